@@ -1,0 +1,134 @@
+"""Arbiters: one per touching body pair, keeping its contacts (and their impulses) across steps.
+
+Stored as a structure of arrays sorted by (body1, body2), the order Box2D-Lite solves them in.
+Per-contact arrays have two slots; `count` says how many are in use.
+"""
+from collections import namedtuple
+
+import numba
+import numpy as np
+
+from engine.collide import collide_boxes
+
+Arbiters = namedtuple(
+    "Arbiters",
+    [
+        "body1", "body2",      # (A,) int64, body1 < body2
+        "count",               # (A,) int64, contacts in use: 1 or 2
+        "friction",            # (A,) combined friction sqrt(mu1 mu2)
+        "normal",              # (A, 2) from body1 to body2
+        "position",            # (A, 2, 2) contact points
+        "separation",          # (A, 2) negative when penetrating
+        "feature",             # (A, 2) int64 feature ids
+        "pn", "pt", "pnb",     # (A, 2) accumulated normal, tangent and bias impulses
+        "mass_n", "mass_t",    # (A, 2) effective masses along normal and tangent
+        "bias",                # (A, 2) position-correction velocity
+        "r1", "r2",            # (A, 2, 2) lever arms from each body centre
+    ],
+)
+
+
+@numba.njit(cache=True)
+def allocate(n):
+    return Arbiters(
+        np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n),
+        np.empty((n, 2)), np.empty((n, 2, 2)), np.empty((n, 2)), np.empty((n, 2), np.int64),
+        np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2)),
+        np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2)),
+        np.zeros((n, 2, 2)), np.zeros((n, 2, 2)),
+    )
+
+
+@numba.njit(cache=True)
+def _shrink(a, n):
+    return Arbiters(
+        a.body1[:n], a.body2[:n], a.count[:n], a.friction[:n], a.normal[:n], a.position[:n],
+        a.separation[:n], a.feature[:n], a.pn[:n], a.pt[:n], a.pnb[:n], a.mass_n[:n],
+        a.mass_t[:n], a.bias[:n], a.r1[:n], a.r2[:n],
+    )
+
+
+def empty():
+    return allocate(0)
+
+
+@numba.njit(cache=True)
+def update_arbiters(pairs, pos, angle, half, friction, old, warm_starting):
+    """Collide every candidate pair and carry matching contacts' impulses over from `old`.
+
+    `pairs` and `old` are both sorted by (body1, body2), so the match is a merge walk.
+    A pair without contacts has no arbiter; a new contact whose feature id matches an old
+    contact of the same pair inherits its accumulated impulses when warm starting.
+    """
+    new = allocate(pairs.shape[0])
+    n_new = 0
+    j = 0
+    n_old = old.body1.shape[0]
+    for k in range(pairs.shape[0]):
+        b1 = pairs[k, 0]
+        b2 = pairs[k, 1]
+        count = collide_boxes(
+            pos[b1], angle[b1], half[b1], pos[b2], angle[b2], half[b2],
+            new.position[n_new], new.separation[n_new], new.feature[n_new], new.normal[n_new],
+        )
+        if count == 0:
+            continue
+        new.body1[n_new] = b1
+        new.body2[n_new] = b2
+        new.count[n_new] = count
+        new.friction[n_new] = np.sqrt(friction[b1] * friction[b2])
+        while j < n_old and (old.body1[j] < b1 or (old.body1[j] == b1 and old.body2[j] < b2)):
+            j += 1
+        if warm_starting and j < n_old and old.body1[j] == b1 and old.body2[j] == b2:
+            for c in range(count):
+                for o in range(old.count[j]):
+                    if old.feature[j, o] == new.feature[n_new, c]:
+                        new.pn[n_new, c] = old.pn[j, o]
+                        new.pt[n_new, c] = old.pt[j, o]
+                        new.pnb[n_new, c] = old.pnb[j, o]
+                        break
+        n_new += 1
+    return _shrink(new, n_new)
+
+
+@numba.njit(cache=True)
+def prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_factor,
+                     allowed_penetration, accumulate_impulses):
+    """Effective masses, lever arms and bias per contact; apply the warm-start impulses."""
+    for a in range(arb.body1.shape[0]):
+        b1 = arb.body1[a]
+        b2 = arb.body2[a]
+        nx = arb.normal[a, 0]
+        ny = arb.normal[a, 1]
+        tx, ty = ny, -nx
+        im1, im2 = inv_mass[b1], inv_mass[b2]
+        ii1, ii2 = inv_inertia[b1], inv_inertia[b2]
+        for c in range(arb.count[a]):
+            r1x = arb.position[a, c, 0] - pos[b1, 0]
+            r1y = arb.position[a, c, 1] - pos[b1, 1]
+            r2x = arb.position[a, c, 0] - pos[b2, 0]
+            r2y = arb.position[a, c, 1] - pos[b2, 1]
+            arb.r1[a, c, 0] = r1x
+            arb.r1[a, c, 1] = r1y
+            arb.r2[a, c, 0] = r2x
+            arb.r2[a, c, 1] = r2y
+            rn1 = r1x * nx + r1y * ny
+            rn2 = r2x * nx + r2y * ny
+            k_normal = im1 + im2
+            k_normal += ii1 * ((r1x * r1x + r1y * r1y) - rn1 * rn1) + ii2 * ((r2x * r2x + r2y * r2y) - rn2 * rn2)
+            arb.mass_n[a, c] = 1.0 / k_normal
+            rt1 = r1x * tx + r1y * ty
+            rt2 = r2x * tx + r2y * ty
+            k_tangent = im1 + im2
+            k_tangent += ii1 * ((r1x * r1x + r1y * r1y) - rt1 * rt1) + ii2 * ((r2x * r2x + r2y * r2y) - rt2 * rt2)
+            arb.mass_t[a, c] = 1.0 / k_tangent
+            arb.bias[a, c] = -bias_factor * inv_dt * min(0.0, arb.separation[a, c] + allowed_penetration)
+            if accumulate_impulses:
+                px = arb.pn[a, c] * nx + arb.pt[a, c] * tx
+                py = arb.pn[a, c] * ny + arb.pt[a, c] * ty
+                vel[b1, 0] -= im1 * px
+                vel[b1, 1] -= im1 * py
+                angvel[b1] -= ii1 * (r1x * py - r1y * px)
+                vel[b2, 0] += im2 * px
+                vel[b2, 1] += im2 * py
+                angvel[b2] += ii2 * (r2x * py - r2y * px)

@@ -1,0 +1,267 @@
+"""Scenes in the `impulse-scene/1` format: load, validate, save.
+
+Validation names the offending field (`bodies[3].mass`) so that a user, or the HTTP
+service passing the message on, can tell exactly what to fix.
+"""
+import gzip
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+FORMAT = "impulse-scene/1"
+
+# Top-level keys; `source`, `description`, `steps` and `frames` are carried by recordings.
+TOP_KEYS = {
+    "format", "name", "source", "description", "dt", "iterations", "gravity",
+    "accumulate_impulses", "warm_starting", "position_correction", "bodies", "joints",
+    "solver", "steps", "frames",
+}
+BODY_KEYS = {"size", "mass", "friction", "position", "rotation", "velocity", "angular_velocity"}
+JOINT_KEYS = {"body1", "body2", "anchor", "softness", "bias_factor"}
+
+# Options each analytic method accepts in the scene's "solver" block, with a checker per
+# option returning an error message or None. Methods add theirs here.
+SOLVER_OPTIONS = {
+    "box2d-lite": {},
+}
+
+# Guards against scenes no engine step could handle in reasonable time or memory.
+MAX_BODIES = 20_000
+MAX_ITERATIONS = 10_000
+
+
+class SceneError(ValueError):
+    """A scene field is missing or invalid; `field` is its path, e.g. `bodies[2].size`."""
+
+    def __init__(self, field_path, message):
+        super().__init__(f"{field_path}: {message}")
+        self.field = field_path
+        self.message = message
+
+
+@dataclass(frozen=True)
+class BodySpec:
+    size: tuple
+    mass: float | None  # None: static
+    friction: float = 0.2
+    position: tuple = (0.0, 0.0)
+    rotation: float = 0.0
+    velocity: tuple = (0.0, 0.0)
+    angular_velocity: float = 0.0
+
+    def to_dict(self):
+        return {
+            "size": list(self.size), "mass": self.mass, "friction": self.friction,
+            "position": list(self.position), "rotation": self.rotation,
+            "velocity": list(self.velocity), "angular_velocity": self.angular_velocity,
+        }
+
+
+@dataclass(frozen=True)
+class JointSpec:
+    body1: int
+    body2: int
+    anchor: tuple
+    softness: float = 0.0
+    bias_factor: float = 0.2
+
+    def to_dict(self):
+        return {"body1": self.body1, "body2": self.body2, "anchor": list(self.anchor),
+                "softness": self.softness, "bias_factor": self.bias_factor}
+
+
+@dataclass(frozen=True)
+class Scene:
+    name: str
+    bodies: tuple
+    joints: tuple = ()
+    dt: float = 1.0 / 60.0
+    iterations: int = 10
+    gravity: tuple = (0.0, -10.0)
+    accumulate_impulses: bool = True
+    warm_starting: bool = True
+    position_correction: bool = True
+    solver: dict = field(default_factory=lambda: {"method": "box2d-lite"})
+
+    @property
+    def method(self):
+        return self.solver.get("method", "box2d-lite")
+
+    def to_dict(self):
+        out = {
+            "format": FORMAT, "name": self.name, "dt": self.dt, "iterations": self.iterations,
+            "gravity": list(self.gravity), "accumulate_impulses": self.accumulate_impulses,
+            "warm_starting": self.warm_starting, "position_correction": self.position_correction,
+            "bodies": [b.to_dict() for b in self.bodies],
+            "joints": [j.to_dict() for j in self.joints],
+        }
+        if self.solver != {"method": "box2d-lite"}:
+            out["solver"] = dict(self.solver)
+        return out
+
+
+# ---------------------------------------------------------------- field checkers
+
+
+def _number(value, where, *, positive=False, minimum=None, maximum=None):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SceneError(where, f"must be a number, got {type(value).__name__}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise SceneError(where, "must be finite")
+    if positive and value <= 0.0:
+        raise SceneError(where, "must be positive")
+    if minimum is not None and value < minimum:
+        raise SceneError(where, f"must be at least {minimum}")
+    if maximum is not None and value > maximum:
+        raise SceneError(where, f"must be at most {maximum}")
+    return value
+
+
+def _integer(value, where, *, minimum=None, maximum=None):
+    if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise SceneError(where, "must be an integer")
+    if minimum is not None and value < minimum:
+        raise SceneError(where, f"must be at least {minimum}")
+    if maximum is not None and value > maximum:
+        raise SceneError(where, f"must be at most {maximum}")
+    return value
+
+
+def _vector(value, where, *, positive=False):
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise SceneError(where, "must be a list of two numbers")
+    return tuple(_number(v, f"{where}[{i}]", positive=positive) for i, v in enumerate(value))
+
+
+def _boolean(value, where):
+    if not isinstance(value, bool):
+        raise SceneError(where, "must be true or false")
+    return value
+
+
+def _mapping(value, where, allowed):
+    if not isinstance(value, dict):
+        raise SceneError(where, "must be an object")
+    for key in value:
+        if key not in allowed:
+            prefix = f"{where}." if where else ""
+            raise SceneError(f"{prefix}{key}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+    return value
+
+
+def _body(data, where):
+    _mapping(data, where, BODY_KEYS)
+    if "size" not in data:
+        raise SceneError(f"{where}.size", "is required")
+    mass = data.get("mass")
+    if mass is not None:
+        mass = _number(mass, f"{where}.mass", positive=True)
+    return BodySpec(
+        size=_vector(data["size"], f"{where}.size", positive=True),
+        mass=mass,
+        friction=_number(data.get("friction", 0.2), f"{where}.friction", minimum=0.0),
+        position=_vector(data.get("position", [0, 0]), f"{where}.position"),
+        rotation=_number(data.get("rotation", 0.0), f"{where}.rotation"),
+        velocity=_vector(data.get("velocity", [0, 0]), f"{where}.velocity"),
+        angular_velocity=_number(data.get("angular_velocity", 0.0), f"{where}.angular_velocity"),
+    )
+
+
+def _joint(data, where, n_bodies, bodies):
+    _mapping(data, where, JOINT_KEYS)
+    for key in ("body1", "body2", "anchor"):
+        if key not in data:
+            raise SceneError(f"{where}.{key}", "is required")
+    b1 = _integer(data["body1"], f"{where}.body1", minimum=0, maximum=n_bodies - 1)
+    b2 = _integer(data["body2"], f"{where}.body2", minimum=0, maximum=n_bodies - 1)
+    if b1 == b2:
+        raise SceneError(f"{where}.body2", "must differ from body1")
+    if bodies[b1].mass is None and bodies[b2].mass is None:
+        raise SceneError(where, "joins two static bodies")
+    return JointSpec(
+        body1=b1, body2=b2,
+        anchor=_vector(data["anchor"], f"{where}.anchor"),
+        softness=_number(data.get("softness", 0.0), f"{where}.softness", minimum=0.0),
+        bias_factor=_number(data.get("bias_factor", 0.2), f"{where}.bias_factor", minimum=0.0, maximum=1.0),
+    )
+
+
+def _solver_block(data):
+    if not isinstance(data, dict):
+        raise SceneError("solver", "must be an object")
+    method = data.get("method", "box2d-lite")
+    if method not in SOLVER_OPTIONS:
+        raise SceneError("solver.method", f"unknown method {method!r} (known: {', '.join(SOLVER_OPTIONS)})")
+    options = SOLVER_OPTIONS[method]
+    _mapping(data, "solver", {"method", *options})
+    out = {"method": method}
+    for key, value in data.items():
+        if key == "method":
+            continue
+        out[key] = options[key](value, f"solver.{key}")
+    return out
+
+
+def scene_from_dict(data):
+    """Validate a scene mapping and build a Scene; raises SceneError naming the bad field."""
+    _mapping(data, "", TOP_KEYS)
+    fmt = data.get("format", FORMAT)
+    if fmt != FORMAT:
+        raise SceneError("format", f"must be {FORMAT!r}")
+    name = data.get("name", "scene")
+    if not isinstance(name, str) or not name or len(name) > 200:
+        raise SceneError("name", "must be a non-empty string of at most 200 characters")
+    bodies = data.get("bodies")
+    if not isinstance(bodies, list) or not bodies:
+        raise SceneError("bodies", "must be a non-empty list")
+    if len(bodies) > MAX_BODIES:
+        raise SceneError("bodies", f"at most {MAX_BODIES} bodies")
+    body_specs = tuple(_body(b, f"bodies[{i}]") for i, b in enumerate(bodies))
+    joints = data.get("joints", [])
+    if not isinstance(joints, list):
+        raise SceneError("joints", "must be a list")
+    joint_specs = tuple(_joint(j, f"joints[{i}]", len(body_specs), body_specs) for i, j in enumerate(joints))
+    return Scene(
+        name=name,
+        bodies=body_specs,
+        joints=joint_specs,
+        dt=_number(data.get("dt", 1.0 / 60.0), "dt", positive=True, maximum=1.0),
+        iterations=_integer(data.get("iterations", 10), "iterations", minimum=0, maximum=MAX_ITERATIONS),
+        gravity=_vector(data.get("gravity", [0.0, -10.0]), "gravity"),
+        accumulate_impulses=_boolean(data.get("accumulate_impulses", True), "accumulate_impulses"),
+        warm_starting=_boolean(data.get("warm_starting", True), "warm_starting"),
+        position_correction=_boolean(data.get("position_correction", True), "position_correction"),
+        solver=_solver_block(data.get("solver", {"method": "box2d-lite"})),
+    )
+
+
+def read_json(path):
+    """The raw mapping in a `.json` or `.json.gz` file."""
+    path = Path(path)
+    opener = gzip.open if path.name.endswith(".gz") else open
+    with opener(path, "rt", encoding="utf-8") as fh:
+        return json.load(fh)
+
+
+def write_json(data, path):
+    path = Path(path)
+    opener = gzip.open if path.name.endswith(".gz") else open
+    with opener(path, "wt", encoding="utf-8") as fh:
+        json.dump(data, fh)
+
+
+def load_scene_file(path):
+    return scene_from_dict(read_json(path))
+
+
+def save_scene(scene, path, frames=None):
+    data = scene.to_dict()
+    if frames is not None:
+        data["steps"] = len(frames)
+        data["frames"] = frames
+    write_json(data, path)
