@@ -1,0 +1,70 @@
+"""Atomic files and directories: write beside the target, fsync, then rename into place.
+
+A reader (or a process restarted after a crash) sees either the old version or the complete
+new one, never a half-written one.
+"""
+import os
+import shutil
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+# Prefix of directories still being written; registries ignore (and may clean up) these.
+TEMP_PREFIX = ".tmp-"
+
+
+def fsync_dir(path):
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_tree(path):
+    for root, _, files in os.walk(path):
+        for name in files:
+            with open(os.path.join(root, name), "rb") as fh:
+                os.fsync(fh.fileno())
+        fsync_dir(root)
+
+
+def write_text(path, text):
+    """Replace a small file atomically (os.replace)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=TEMP_PREFIX, dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    fsync_dir(path.parent)
+
+
+@contextmanager
+def staging_dir(parent):
+    """A fresh temporary directory under `parent`; removed again if the block fails."""
+    parent = Path(parent)
+    parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=TEMP_PREFIX, dir=parent))
+    os.chmod(tmp, 0o755)  # mkdtemp makes it private; published models are ordinary files
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def publish_dir(tmp, target):
+    """Rename a finished staging directory to `target`; fails if `target` exists."""
+    tmp, target = Path(tmp), Path(target)
+    fsync_tree(tmp)
+    if target.exists():
+        raise FileExistsError(target)
+    os.rename(tmp, target)
+    fsync_dir(target.parent)

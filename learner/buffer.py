@@ -1,0 +1,170 @@
+"""The online-training buffer: every deferred case, with its analytic answer, in SQLite (WAL).
+
+- Durable: `append` commits one transaction with `synchronous=FULL` before it returns, so an
+  acknowledged case survives a killed process (and, with WAL, a power cut after the commit).
+- De-duplicated: a case's key is its features (and feature spec) rounded to float16, about
+  three significant digits; a resting stack that defers the same contact every step is
+  stored once. A repeated key is ignored and keeps the first label.
+- Bounded: at most `max_cases` rows; beyond that the oldest rows (lowest id) are dropped
+  first, so the buffer follows what the service sees now.
+- Thread-safe: one connection guarded by a lock (SQLite serialises writers anyway).
+"""
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+DEFAULT_MAX_CASES = 200_000
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS cases (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    key BLOB NOT NULL UNIQUE,
+    created REAL NOT NULL,
+    scene TEXT,
+    reason TEXT NOT NULL,
+    model_version TEXT,
+    method TEXT NOT NULL,
+    feature_spec TEXT NOT NULL,
+    n_features INTEGER NOT NULL,
+    features BLOB NOT NULL,
+    pk BLOB NOT NULL,
+    label BLOB NOT NULL,
+    scale REAL NOT NULL,
+    m_eff REAL NOT NULL,
+    g_dt REAL NOT NULL,
+    count INTEGER NOT NULL,
+    friction REAL NOT NULL
+)
+"""
+
+
+@dataclass
+class Cases:
+    """A batch of deferred arbiter solves (row-aligned arrays)."""
+
+    features: np.ndarray   # (N, F)
+    pk: np.ndarray         # (N, 4) impulses after the cheap iterations
+    label: np.ndarray      # (N, 4) the analytic answer
+    scale: np.ndarray      # (N,) tolerance scale the features were divided by
+    m_eff: np.ndarray      # (N,)
+    count: np.ndarray      # (N,) contacts in use
+    friction: np.ndarray   # (N,)
+    reason: np.ndarray     # (N,) str
+    g_dt: float
+    method: str
+    feature_spec: str
+    scene: str | None = None
+    model_version: str | None = None
+
+    def __len__(self):
+        return self.features.shape[0]
+
+    def keys(self):
+        """Near-duplicate keys: features rounded to float16, prefixed by the spec."""
+        q = np.ascontiguousarray(np.clip(self.features, -6e4, 6e4).astype(np.float16))
+        prefix = f"{self.method}|{self.feature_spec}|".encode()
+        return [prefix + row.tobytes() for row in q]
+
+
+class DeferralBuffer:
+    def __init__(self, path, max_cases=DEFAULT_MAX_CASES):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        if max_cases < 1:
+            raise ValueError("max_cases must be at least 1")
+        self.max_cases = int(max_cases)
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None,
+                                   timeout=30.0)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.execute(SCHEMA)
+
+    # ------------------------------------------------------------------ writing
+
+    def append(self, cases):
+        """Store a Cases batch; returns how many new rows were stored (durable on return)."""
+        if cases is None or len(cases) == 0:
+            return 0
+        now = time.time()
+        f32 = cases.features.astype(np.float32)
+        pk = cases.pk.astype(np.float64)
+        label = cases.label.astype(np.float64)
+        rows = [
+            (key, now, cases.scene, str(cases.reason[i]), cases.model_version, cases.method,
+             cases.feature_spec, f32.shape[1], f32[i].tobytes(), pk[i].tobytes(), label[i].tobytes(),
+             float(cases.scale[i]), float(cases.m_eff[i]), float(cases.g_dt), int(cases.count[i]),
+             float(cases.friction[i]))
+            for i, key in enumerate(cases.keys())
+        ]
+        with self._lock:
+            db = self._db
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                before = db.total_changes
+                db.executemany(
+                    "INSERT OR IGNORE INTO cases (key, created, scene, reason, model_version, method,"
+                    " feature_spec, n_features, features, pk, label, scale, m_eff, g_dt, count, friction)"
+                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
+                stored = db.total_changes - before
+                excess = db.execute("SELECT COUNT(*) FROM cases").fetchone()[0] - self.max_cases
+                if excess > 0:
+                    db.execute("DELETE FROM cases WHERE id IN (SELECT id FROM cases ORDER BY id LIMIT ?)",
+                               (excess,))
+                db.execute("COMMIT")
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+        return stored
+
+    # ------------------------------------------------------------------ reading
+
+    def size(self):
+        with self._lock:
+            return self._db.execute("SELECT COUNT(*) FROM cases").fetchone()[0]
+
+    def summary(self):
+        with self._lock:
+            db = self._db
+            size = db.execute("SELECT COUNT(*) FROM cases").fetchone()[0]
+            by_reason = dict(db.execute("SELECT reason, COUNT(*) FROM cases GROUP BY reason").fetchall())
+            by_scene = dict(db.execute("SELECT COALESCE(scene, ''), COUNT(*) FROM cases GROUP BY scene").fetchall())
+        return {"size": size, "by_reason": by_reason, "by_scene": by_scene}
+
+    def load(self, method, feature_spec):
+        """All stored cases of one method and feature spec as arrays (plus their ids)."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT id, n_features, features, pk, label, scale, m_eff, g_dt, count, friction,"
+                " reason, scene FROM cases WHERE method = ? AND feature_spec = ? ORDER BY id",
+                (method, feature_spec)).fetchall()
+        n = len(rows)
+        width = rows[0][1] if rows else 0
+        out = {
+            "id": np.array([r[0] for r in rows], dtype=np.int64),
+            "features": np.frombuffer(b"".join(r[2] for r in rows), dtype=np.float32).reshape(n, width).astype(np.float64),
+            "pk": np.frombuffer(b"".join(r[3] for r in rows), dtype=np.float64).reshape(n, 4),
+            "label": np.frombuffer(b"".join(r[4] for r in rows), dtype=np.float64).reshape(n, 4),
+            "scale": np.array([r[5] for r in rows], dtype=np.float64),
+            "m_eff": np.array([r[6] for r in rows], dtype=np.float64),
+            "g_dt": np.array([r[7] for r in rows], dtype=np.float64),
+            "count": np.array([r[8] for r in rows], dtype=np.int64),
+            "friction": np.array([r[9] for r in rows], dtype=np.float64),
+            "reason": np.array([r[10] for r in rows], dtype=object),
+            "scene": np.array([r[11] for r in rows], dtype=object),
+        }
+        return out
+
+    def close(self):
+        with self._lock:
+            self._db.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,44 @@
+"""The shipped default model(s) under learner/default_models/, one directory per method.
+
+Rebuild the box2d-lite one (data generation and training, seed 0, about a minute or two):
+
+    python -m service.cli train --rebuild-default
+"""
+import os
+import shutil
+from pathlib import Path
+
+from learner.atomic import fsync_dir, publish_dir, staging_dir
+
+DEFAULT_MODELS = Path(__file__).resolve().parent / "default_models"
+# The training configuration of the shipped model (learner.train.CONFIG plus these).
+DEFAULT_CONFIG = {}
+
+
+def default_model_dir(method="box2d-lite"):
+    """The shipped model directory for a method, or None if none ships."""
+    path = DEFAULT_MODELS / method
+    return path if (path / "model.json").is_file() else None
+
+
+def shipped_methods():
+    if not DEFAULT_MODELS.is_dir():
+        return []
+    return sorted(p.name for p in DEFAULT_MODELS.iterdir() if (p / "model.json").is_file())
+
+
+def install_default_model(model, method="box2d-lite"):
+    """Replace the shipped model directory for `method` with `model`, atomically."""
+    target = DEFAULT_MODELS / method
+    with staging_dir(DEFAULT_MODELS) as tmp:
+        model.write_files(tmp)
+        old = None
+        if target.exists():
+            old = DEFAULT_MODELS / f".old-{method}"
+            shutil.rmtree(old, ignore_errors=True)
+            os.rename(target, old)
+        publish_dir(tmp, target)
+        if old is not None:
+            shutil.rmtree(old)
+            fsync_dir(DEFAULT_MODELS)
+    return target

@@ -1,0 +1,187 @@
+"""Contact-frame features of every arbiter, computed for a whole step in one numba pass.
+
+The model never sees absolute positions or directions: every vector is projected on the
+arbiter's own normal n and tangent t = (n.y, -n.x). Impulse-like quantities are divided by
+the arbiter's tolerance scale `s` (METRICS.md §1's tolerance, evaluated at the impulses after
+the K cheap iterations) and compressed with asinh, because raw impulses span 0.08 to 1660.
+
+A feature spec is part of a model: `k_iterations` analytic iterations run before the features
+are taken (the model predicts a correction on top of them), and `neighbours` adds one round of
+aggregation over the contact graph (what the other arbiters on each body carry).
+"""
+from dataclasses import asdict, dataclass
+
+import numba
+import numpy as np
+
+from engine.solvers.box2d_lite import iterate
+
+# METRICS.md §1: tol = REL_TOL * ||P_ref|| + ABS_TOL * m_eff * |g| * dt.
+REL_TOL = 0.05
+ABS_TOL = 0.01
+
+SLOT_NAMES = ("rn1", "rt1", "rn2", "rt2", "separation", "pk_n", "pk_t", "dpk_n", "dpk_t",
+              "moved_n", "moved_t", "vn_imp", "vt_imp", "bias_imp")
+ARBITER_NAMES = ("two_points", "friction", "im1", "im2", "ii1", "ii2", "log10_scale")
+NEIGHBOUR_NAMES = ("nb1_p", "nb1_dp", "nb1_count", "nb2_p", "nb2_dp", "nb2_count")
+N_SLOT = len(SLOT_NAMES)
+N_OUT = 4  # (Pn, Pt) of two contact slots
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    k_iterations: int = 2
+    neighbours: bool = True
+
+    @property
+    def key(self):
+        """Identifies features that are comparable: the buffer only mixes cases of one key."""
+        return f"k{self.k_iterations}-nb{int(self.neighbours)}-v1"
+
+    @property
+    def names(self):
+        slots = [f"{name}[{c}]" for c in range(2) for name in SLOT_NAMES]
+        return list(ARBITER_NAMES) + slots + (list(NEIGHBOUR_NAMES) if self.neighbours else [])
+
+    @property
+    def size(self):
+        return len(self.names)
+
+    def to_dict(self):
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data):
+        return cls(k_iterations=int(data["k_iterations"]), neighbours=bool(data["neighbours"]))
+
+
+def impulses(arb):
+    """(A, 4) accumulated impulses [Pn0, Pt0, Pn1, Pt1]; unused slots are zero."""
+    return np.stack((arb.pn[:, 0], arb.pt[:, 0], arb.pn[:, 1], arb.pt[:, 1]), axis=1)
+
+
+def tolerance(p, m_eff, g_dt):
+    """METRICS.md §1 tolerance per arbiter for impulses p (N, 4)."""
+    return REL_TOL * np.sqrt((p * p).sum(axis=1)) + ABS_TOL * m_eff * g_dt
+
+
+def gravity_dt(world):
+    return float(np.hypot(world.gravity[0], world.gravity[1]) * world.dt)
+
+
+def cheap_iterations(world, k, mask=None):
+    """Run the first k analytic iterations; returns (warm start, impulses after k - 1), (A, 4) each.
+
+    Split as k - 1 passes, a snapshot, one pass, so that together with the remaining
+    `iterations - k` passes the sequence is exactly the analytic solve.
+    """
+    arb = world.arbiters
+    if mask is None:
+        mask = np.ones(arb.body1.shape[0], dtype=np.bool_)
+    warm = impulses(arb)
+    if k == 0:
+        return warm, warm
+    iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+            k - 1, world.accumulate_impulses, mask)
+    previous = impulses(arb)
+    iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+            1, world.accumulate_impulses, mask)
+    return warm, previous
+
+
+def extract(world, warm, previous, spec):
+    """(features (A, F), scale (A,), m_eff (A,)) for every arbiter, after the cheap iterations."""
+    arb = world.arbiters
+    n = arb.body1.shape[0]
+    out = np.zeros((n, spec.size))
+    scale = np.empty(n)
+    m_eff = np.empty(n)
+    if n:
+        _extract(arb, world.vel, world.angvel, world.inv_mass, world.inv_inertia, warm, previous,
+                 gravity_dt(world), spec.neighbours, out, scale, m_eff)
+    return out, scale, m_eff
+
+
+@numba.njit(cache=True)
+def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours,
+             out, scale, m_eff):
+    n_arb = arb.body1.shape[0]
+    n_arb_feats = 7
+    # Per body: sum of |P| and |dP| over its arbiters, and their number (for the neighbours).
+    body_p = np.zeros(inv_mass.shape[0])
+    body_dp = np.zeros(inv_mass.shape[0])
+    body_n = np.zeros(inv_mass.shape[0])
+    own_p = np.empty(n_arb)
+    own_dp = np.empty(n_arb)
+    for a in range(n_arb):
+        b1, b2 = arb.body1[a], arb.body2[a]
+        im1, im2 = inv_mass[b1], inv_mass[b2]
+        m_eff[a] = 1.0 / (im1 + im2)
+        p2 = 0.0
+        dp2 = 0.0
+        for c in range(arb.count[a]):
+            pn, pt = arb.pn[a, c], arb.pt[a, c]
+            p2 += pn * pn + pt * pt
+            dn = pn - previous[a, 2 * c]
+            dt = pt - previous[a, 2 * c + 1]
+            dp2 += dn * dn + dt * dt
+        s = REL_TOL * np.sqrt(p2) + ABS_TOL * m_eff[a] * g_dt
+        if s <= 0.0:
+            s = 1e-12
+        scale[a] = s
+        own_p[a] = np.sqrt(p2)
+        own_dp[a] = np.sqrt(dp2)
+        for b in (b1, b2):
+            body_p[b] += own_p[a]
+            body_dp[b] += own_dp[a]
+            body_n[b] += 1.0
+
+        out[a, 0] = 1.0 if arb.count[a] == 2 else 0.0
+        out[a, 1] = arb.friction[a]
+        # Inverse masses relative to the pair's effective mass: dimensionless, sum to one.
+        out[a, 2] = im1 * m_eff[a]
+        out[a, 3] = im2 * m_eff[a]
+        out[a, 4] = inv_inertia[b1] * m_eff[a]
+        out[a, 5] = inv_inertia[b2] * m_eff[a]
+        out[a, 6] = np.log10(s)
+
+        nx, ny = arb.normal[a, 0], arb.normal[a, 1]
+        tx, ty = ny, -nx
+        for c in range(arb.count[a]):
+            o = n_arb_feats + 14 * c
+            r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
+            r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
+            out[a, o + 0] = r1x * nx + r1y * ny
+            out[a, o + 1] = r1x * tx + r1y * ty
+            out[a, o + 2] = r2x * nx + r2y * ny
+            out[a, o + 3] = r2x * tx + r2y * ty
+            out[a, o + 4] = arb.separation[a, c]
+            pn, pt = arb.pn[a, c], arb.pt[a, c]
+            out[a, o + 5] = np.arcsinh(pn / s)
+            out[a, o + 6] = np.arcsinh(pt / s)
+            out[a, o + 7] = np.arcsinh((pn - previous[a, 2 * c]) / s)
+            out[a, o + 8] = np.arcsinh((pt - previous[a, 2 * c + 1]) / s)
+            out[a, o + 9] = np.arcsinh((pn - warm[a, 2 * c]) / s)
+            out[a, o + 10] = np.arcsinh((pt - warm[a, 2 * c + 1]) / s)
+            # Relative velocity at the contact after the cheap iterations, as the impulse that
+            # would cancel it, in tolerances.
+            dvx = vel[b2, 0] - angvel[b2] * r2y - vel[b1, 0] + angvel[b1] * r1y
+            dvy = vel[b2, 1] + angvel[b2] * r2x - vel[b1, 1] - angvel[b1] * r1x
+            vn = dvx * nx + dvy * ny
+            vt = dvx * tx + dvy * ty
+            out[a, o + 11] = np.arcsinh(vn * arb.mass_n[a, c] / s)
+            out[a, o + 12] = np.arcsinh(vt * arb.mass_t[a, c] / s)
+            out[a, o + 13] = np.arcsinh(arb.bias[a, c] * arb.mass_n[a, c] / s)
+
+    if neighbours:
+        o = n_arb_feats + 28
+        for a in range(n_arb):
+            s = scale[a]
+            for side in range(2):
+                b = arb.body1[a] if side == 0 else arb.body2[a]
+                # A static body (the ground) touches everything: its neighbours say nothing.
+                if inv_mass[b] == 0.0:
+                    continue
+                out[a, o + 3 * side + 0] = np.arcsinh((body_p[b] - own_p[a]) / s)
+                out[a, o + 3 * side + 1] = np.arcsinh((body_dp[b] - own_dp[a]) / s)
+                out[a, o + 3 * side + 2] = body_n[b] - 1.0

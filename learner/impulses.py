@@ -1,0 +1,57 @@
+"""Numba kernels that put predicted impulses into a world and check what they leave behind."""
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def apply_impulses(arb, mask, p, vel, angvel, inv_mass, inv_inertia):
+    """Set the accumulated impulses of masked arbiters to p (A, 4), applying the difference.
+
+    Applying only the change from what is already accumulated keeps the velocities exactly
+    those the new accumulated impulses imply (the warm start and cheap iterations included).
+    """
+    for a in range(arb.body1.shape[0]):
+        if not mask[a]:
+            continue
+        b1, b2 = arb.body1[a], arb.body2[a]
+        nx, ny = arb.normal[a, 0], arb.normal[a, 1]
+        tx, ty = ny, -nx
+        for c in range(arb.count[a]):
+            dpn = p[a, 2 * c] - arb.pn[a, c]
+            dpt = p[a, 2 * c + 1] - arb.pt[a, c]
+            arb.pn[a, c] = p[a, 2 * c]
+            arb.pt[a, c] = p[a, 2 * c + 1]
+            px = dpn * nx + dpt * tx
+            py = dpn * ny + dpt * ty
+            r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
+            r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
+            vel[b1, 0] -= inv_mass[b1] * px
+            vel[b1, 1] -= inv_mass[b1] * py
+            angvel[b1] -= inv_inertia[b1] * (r1x * py - r1y * px)
+            vel[b2, 0] += inv_mass[b2] * px
+            vel[b2, 1] += inv_mass[b2] * py
+            angvel[b2] += inv_inertia[b2] * (r2x * py - r2y * px)
+
+
+@numba.njit(cache=True)
+def penetrating(arb, mask, tol, vel, angvel):
+    """Masked arbiters with a contact still approaching faster than the tolerance allows.
+
+    An impulse error of `tol` changes the normal velocity by tol / mass_n, so that is the
+    approach speed an accepted prediction may leave; anything faster is inadmissible.
+    """
+    out = np.zeros(arb.body1.shape[0], dtype=np.bool_)
+    for a in range(arb.body1.shape[0]):
+        if not mask[a]:
+            continue
+        b1, b2 = arb.body1[a], arb.body2[a]
+        nx, ny = arb.normal[a, 0], arb.normal[a, 1]
+        for c in range(arb.count[a]):
+            r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
+            r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
+            dvx = vel[b2, 0] - angvel[b2] * r2y - vel[b1, 0] + angvel[b1] * r1y
+            dvy = vel[b2, 1] + angvel[b2] * r2x - vel[b1, 1] - angvel[b1] * r1x
+            vn = dvx * nx + dvy * ny
+            if vn < -tol[a] / arb.mass_n[a, c]:
+                out[a] = True
+    return out

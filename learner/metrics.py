@@ -1,0 +1,174 @@
+"""METRICS.md, implemented once: prediction rate (§1), one-step error (§2), rollouts (§3).
+
+Row-level measures work on teacher-forced rows (a dataset split or buffer cases); world-level
+measures drive live worlds. Every report (evaluate, retrain, the model's own metrics) calls
+these functions.
+"""
+import numpy as np
+
+from engine import World
+from engine.solvers.box2d_lite import Box2DLiteSolver
+from learner import gate
+from learner.features import tolerance
+
+CHECKPOINTS = (30, 60, 120, 180)
+# §3: the smallest position error that counts as a miss, and the energy bound.
+MIN_ENVELOPE = 0.05
+ENERGY_FACTOR = 1.5
+ENERGY_FROM_STEP = 10
+PERTURBATION = 1e-7
+
+
+# ---------------------------------------------------------------- §1, on rows
+
+
+def correct(p, p_ref, m_eff, g_dt):
+    """§1: ||P - P_ref|| <= 0.05 ||P_ref|| + 0.01 m_eff |g| dt, per arbiter."""
+    err = np.sqrt(((p - p_ref) ** 2).sum(axis=1))
+    return err <= tolerance(p_ref, m_eff, g_dt)
+
+
+def rows_subset(rows, index):
+    return {key: (value[index] if isinstance(value, np.ndarray) and value.ndim >= 1 else value)
+            for key, value in rows.items()}
+
+
+def hybrid_counts(codes, ok):
+    """Acceptance precision and deferral by reason from gate codes and correctness."""
+    n = codes.shape[0]
+    accepted = codes == gate.ACCEPTED
+    reasons = {name: int((codes == code).sum()) for code, name in gate.REASONS.items()}
+    return {
+        "accepted": int(accepted.sum()),
+        "acceptance_precision": float(ok[accepted].mean()) if accepted.any() else None,
+        "deferral_rate": float(1.0 - accepted.mean()) if n else None,
+        "deferral_reasons": reasons,
+        "useful_rate": float((accepted & ok).mean()) if n else None,
+    }
+
+
+def row_report(model, rows):
+    """§1 on rows: prediction rates (warm start, K iterations, model) and the hybrid's gate.
+
+    `rows` needs features, pk, p_ref, scale, m_eff, count, friction, g_dt and optionally warm.
+    """
+    n = rows["features"].shape[0]
+    out = {"arbiters": int(n)}
+    if n == 0:
+        return out
+    m_eff, g_dt, p_ref = rows["m_eff"], rows["g_dt"], rows["p_ref"]
+    rates = {}
+    if "warm" in rows:
+        rates["warm_start"] = float(correct(rows["warm"], p_ref, m_eff, g_dt).mean())
+    rates["k_iterations"] = float(correct(rows["pk"], p_ref, m_eff, g_dt).mean())
+    if model is not None:
+        mean, _ = gate.predict(model, rows["features"], rows["pk"], rows["scale"], rows["count"])
+        learned = gate.clamp(mean, rows["friction"])
+        rates["model"] = float(correct(learned, p_ref, m_eff, g_dt).mean())
+        codes, predicted, _ = decide_rows(model, rows)
+        out["hybrid"] = hybrid_counts(codes, correct(predicted, p_ref, m_eff, g_dt))
+    out["prediction_rate"] = rates
+    return out
+
+
+def decide_rows(model, rows, threshold=None):
+    g_dt = rows["g_dt"]
+    # The gate takes one g*dt; rows of one model's domain share it, but be exact per row.
+    return gate.decide(model, rows["features"], rows["pk"], rows["scale"], rows["m_eff"],
+                       rows["count"], rows["friction"], g_dt, threshold)
+
+
+def report_by_family(model, rows, families):
+    """row_report per family name (families: (N,) names) plus the pooled figures."""
+    out = {}
+    for family in sorted(set(families.tolist())):
+        out[family] = row_report(model, rows_subset(rows, np.flatnonzero(families == family)))
+    out["all"] = row_report(model, rows)
+    return out
+
+
+# ----------------------------------------------------------- §2, teacher-forced
+
+
+def snapshot(world):
+    arb = world.arbiters
+    return (world.vel.copy(), world.angvel.copy(), arb.pn.copy(), arb.pt.copy(), world.joints.p.copy())
+
+
+def restore(world, snap):
+    vel, angvel, pn, pt, jp = snap
+    arb = world.arbiters
+    world.vel[:] = vel
+    world.angvel[:] = angvel
+    arb.pn[:] = pn
+    arb.pt[:] = pt
+    world.joints.p[:] = jp
+
+
+# ------------------------------------------------------------------ §3 rollouts
+
+
+def rollout(scene, solver, steps):
+    """(positions (steps, n, 2), kinetic energy (steps,), finite) of a free rollout."""
+    world = World(scene, solver=solver)
+    return _run(world, steps)
+
+
+def _run(world, steps):
+    positions = np.empty((steps, world.n_bodies, 2))
+    energy = np.empty(steps)
+    mass = np.where(world.inv_mass > 0, 1.0 / np.where(world.inv_mass > 0, world.inv_mass, 1.0), 0.0)
+    inertia = np.where(world.inv_inertia > 0, 1.0 / np.where(world.inv_inertia > 0, world.inv_inertia, 1.0), 0.0)
+    finite = True
+    for i in range(steps):
+        world.step()
+        positions[i] = world.pos
+        energy[i] = 0.5 * ((mass * (world.vel ** 2).sum(axis=1)).sum() + (inertia * world.angvel ** 2).sum())
+        if not world.is_finite():
+            finite = False
+            positions[i:] = np.nan
+            energy[i:] = np.inf
+            break
+    return positions, energy, finite
+
+
+def max_distance(a, b):
+    d = np.sqrt(((a - b) ** 2).sum(axis=-1)).max(axis=-1)
+    return np.where(np.isfinite(d), d, np.inf)
+
+
+def reference_rollouts(scene, steps, seed=0):
+    """The analytic rollout and the two that define the chaos envelope (§3)."""
+    ref_pos, ref_energy, _ = rollout(scene, None, steps)
+    perturbed = World(scene)
+    rng = np.random.default_rng(seed)
+    direction = rng.normal(size=perturbed.pos.shape)
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+    perturbed.pos += PERTURBATION * direction
+    pert_pos, _, _ = _run(perturbed, steps)
+    if scene.method == "box2d-lite":
+        fewer = Box2DLiteSolver(iterations=max(scene.iterations - 1, 0))
+        fewer_pos, _, _ = rollout(scene, fewer, steps)
+    else:
+        fewer_pos = pert_pos  # other methods name their own one-less configuration
+    envelope = np.maximum(max_distance(pert_pos, ref_pos), max_distance(fewer_pos, ref_pos))
+    return {"positions": ref_pos, "energy": ref_energy, "envelope": envelope}
+
+
+def tracking(reference, positions, energy, finite, checkpoints=CHECKPOINTS):
+    """§3: error and envelope at each checkpoint, whether it tracks, whether it exploded."""
+    steps = reference["positions"].shape[0]
+    error = max_distance(positions, reference["positions"])
+    marks = [c for c in checkpoints if c <= steps]
+    rows = []
+    tracks = finite
+    for c in marks:
+        allowed = max(MIN_ENVELOPE, float(reference["envelope"][c - 1]))
+        rows.append({"step": c, "error": float(error[c - 1]), "envelope": float(reference["envelope"][c - 1]),
+                     "ok": bool(error[c - 1] <= allowed)})
+        tracks = tracks and error[c - 1] <= allowed
+    peak = float(np.max(reference["energy"]))
+    late = energy[ENERGY_FROM_STEP:]
+    exploded = (not finite) or bool(late.size and np.max(late) > ENERGY_FACTOR * peak)
+    return {"checkpoints": rows, "tracks": bool(tracks and not exploded), "exploded": exploded,
+            "peak_energy_ratio": float(np.max(late) / peak) if late.size and peak > 0 else None}

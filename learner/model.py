@@ -1,0 +1,114 @@
+"""The model: an ensemble of small MLPs, evaluated in NumPy, and its directory on disk.
+
+Every member maps standardised contact-frame features to a correction, in tolerance scales,
+of the impulses after the cheap iterations: P = P_K + s * y. The members' weights are stacked
+(members, in, out) so the whole ensemble runs over all arbiters of a step as one batched
+matmul per layer. Training (torch) lives in learner/train.py; nothing here imports torch.
+
+A model directory holds `model.json` (everything needed to use and to rebuild the model:
+feature spec, standardisation, training domain, gate threshold, teacher method, data recipe,
+training curve, evaluation) and `weights.npz`.
+"""
+import json
+from pathlib import Path
+
+import numpy as np
+
+from learner.atomic import publish_dir, staging_dir
+from learner.features import FeatureSpec
+
+FORMAT = "hybrid-impulse-model/1"
+ACTIVATIONS = {
+    "tanh": np.tanh,
+    "relu": lambda x: np.maximum(x, 0.0),
+}
+
+
+class EnsembleModel:
+    """A loaded model: weights plus the metadata in model.json (`info`)."""
+
+    def __init__(self, weights, biases, info):
+        self.weights = [np.ascontiguousarray(w, dtype=np.float64) for w in weights]
+        self.biases = [np.ascontiguousarray(b, dtype=np.float64) for b in biases]
+        self.info = info
+        self.spec = FeatureSpec.from_dict(info["features"])
+        std = info["standardisation"]
+        self.x_mean = np.asarray(std["mean"], dtype=np.float64)
+        self.x_inv_std = 1.0 / np.asarray(std["std"], dtype=np.float64)
+        domain = info["domain"]
+        self.domain_lo = np.asarray(domain["lo"], dtype=np.float64)
+        self.domain_hi = np.asarray(domain["hi"], dtype=np.float64)
+        self.activation = ACTIVATIONS[info["architecture"]["activation"]]
+
+    # ------------------------------------------------------------------ metadata
+
+    @property
+    def version(self):
+        return self.info.get("version")
+
+    @property
+    def method(self):
+        return self.info["method"]
+
+    @property
+    def members(self):
+        return self.weights[0].shape[0]
+
+    @property
+    def threshold(self):
+        return float(self.info["gate"]["threshold"])
+
+    @property
+    def target_precision(self):
+        return float(self.info["gate"]["target_precision"])
+
+    def scene_in_domain(self, world):
+        """The scene-wide part of the domain: the time step and gravity trained on."""
+        domain = self.info["domain"]
+        return (abs(world.dt - domain["dt"]) <= 1e-12 * max(1.0, domain["dt"])
+                and np.allclose(world.gravity, domain["gravity"], rtol=1e-9, atol=1e-12)
+                and world.iterations == domain["iterations"])
+
+    # ------------------------------------------------------------------- forward
+
+    def forward(self, features):
+        """(members, N, 4) corrections in tolerance scales for features (N, F)."""
+        h = (features - self.x_mean) * self.x_inv_std
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = np.matmul(h, w) + b[:, None, :]
+            if i < last:
+                h = self.activation(h)
+        return h
+
+    # -------------------------------------------------------------------- on disk
+
+    def save(self, parent, name):
+        """Write the model as parent/name atomically; returns the directory."""
+        target = Path(parent) / name
+        with staging_dir(parent) as tmp:
+            self.write_files(tmp)
+            publish_dir(tmp, target)
+        return target
+
+    def write_files(self, directory):
+        directory = Path(directory)
+        arrays = {}
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            arrays[f"w{i}"] = w.astype(np.float32) if self.info.get("float32") else w
+            arrays[f"b{i}"] = b.astype(np.float32) if self.info.get("float32") else b
+        np.savez_compressed(directory / "weights.npz", **arrays)
+        (directory / "model.json").write_text(json.dumps(self.info, indent=1, sort_keys=True))
+
+
+def load_model(directory):
+    """The model in a directory written by EnsembleModel.save (or a shipped default)."""
+    directory = Path(directory)
+    info = json.loads((directory / "model.json").read_text())
+    if info.get("format") != FORMAT:
+        raise ValueError(f"{directory}: not a {FORMAT} model directory")
+    with np.load(directory / "weights.npz") as data:
+        layers = len([k for k in data.files if k.startswith("w")])
+        weights = [data[f"w{i}"] for i in range(layers)]
+        biases = [data[f"b{i}"] for i in range(layers)]
+    return EnsembleModel(weights, biases, info)

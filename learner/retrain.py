@@ -1,0 +1,143 @@
+"""Retraining: a challenger from the base data plus the buffer, promoted only if it is better.
+
+1. The champion is the registry's active model. Its base data is regenerated from the recipe
+   recorded in the model (cached under the registry root), split by launch as before.
+2. The buffer's cases of the champion's method and feature spec are split by case id: 70 %
+   train, 10 % validation, 20 % held out.
+3. The challenger trains on base-train + buffer-train, is calibrated on base-val + buffer-val.
+4. Both are measured by the gate on the held-out base launches and the held-out buffer cases.
+   The challenger is promoted only if (PROMOTION below) it accepts more cases correctly on the
+   buffer slice, is no worse on the base launches, and keeps its precision at target.
+Every challenger is registered (kept for inspection and rollback); only a promoted one becomes
+active. An exception anywhere (including from `progress`) leaves the registry's active model and
+the buffer as they were: nothing is activated until the very end, the buffer is only read.
+"""
+import hashlib
+import json
+
+import numpy as np
+
+from learner.datagen import generate
+from learner.dataset import load_dataset
+from learner.metrics import correct, hybrid_counts, decide_rows
+from learner.train import ROW_KEYS, dataset_rows, train_ensemble
+
+# Promotion: the challenger's useful rate (accepted and correct / all) on held-out buffer
+# cases must beat the champion's; on held-out base launches it may trail by at most
+# BASE_SLACK (noise of a small held-out set); its acceptance precision on both may fall at
+# most PRECISION_SLACK below the target (or below the champion's own, if that is lower).
+BASE_SLACK = 0.01
+PRECISION_SLACK = 0.005
+BUFFER_HELDOUT, BUFFER_VAL = 20, 10  # percent of buffer cases, by id
+
+
+def _buffer_split(ids):
+    """0 train / 1 val / 2 held out, fixed per case id."""
+    bucket = (ids * 2654435761) % 100
+    return np.where(bucket < BUFFER_HELDOUT, 2, np.where(bucket < BUFFER_HELDOUT + BUFFER_VAL, 1, 0))
+
+
+def _buffer_rows(cases, index):
+    rows = {key: cases[key][index] for key in ("features", "pk", "scale", "m_eff", "count", "friction", "g_dt")}
+    rows["p_ref"] = cases["label"][index]
+    return rows
+
+
+def _merge(a, b):
+    return {key: np.concatenate([a[key], b[key]]) for key in ROW_KEYS}
+
+
+def base_dataset(registry, champion, launch_fraction=1.0, show_progress=False):
+    """The champion's base data, regenerated from its recipe once and cached in the registry."""
+    recipe = champion.info["data"]["recipe"]
+    key = hashlib.sha256(json.dumps([recipe, champion.spec.to_dict(), launch_fraction],
+                                    sort_keys=True).encode()).hexdigest()[:16]
+    path = registry.root / "base_data" / key
+    if not path.exists():
+        data = generate(recipe, champion.spec, launch_fraction=launch_fraction, show_progress=show_progress)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            data.save(path)
+        except FileExistsError:
+            pass  # another retrain cached it first
+    return load_dataset(path)
+
+
+def gate_metrics(model, rows):
+    if rows["features"].shape[0] == 0:
+        return {"arbiters": 0, "accepted": 0, "acceptance_precision": None, "deferral_rate": None,
+                "useful_rate": None, "deferral_reasons": {}}
+    codes, predicted, _ = decide_rows(model, rows)
+    out = hybrid_counts(codes, correct(predicted, rows["p_ref"], rows["m_eff"], rows["g_dt"]))
+    out["arbiters"] = int(rows["features"].shape[0])
+    return out
+
+
+def promotion(champion, challenger, target):
+    """(promote?, reasons) from gate_metrics of both models on 'base' and 'buffer'."""
+    why = []
+    cb, nb = champion["buffer"], challenger["buffer"]
+    if not nb["arbiters"]:
+        why.append("no held-out buffer cases to judge on")
+    elif (nb["useful_rate"] or 0.0) <= (cb["useful_rate"] or 0.0):
+        why.append(f"not better on the buffer: useful rate {nb['useful_rate']:.3f} vs {cb['useful_rate'] or 0.0:.3f}")
+    cbase, nbase = champion["base"], challenger["base"]
+    if nbase["arbiters"] and (nbase["useful_rate"] or 0.0) < (cbase["useful_rate"] or 0.0) - BASE_SLACK:
+        why.append(f"worse on the base launches: useful rate {nbase['useful_rate']:.3f} vs {cbase['useful_rate']:.3f}")
+    for part in ("base", "buffer"):
+        mine, theirs = challenger[part], champion[part]
+        floor = min(target, theirs["acceptance_precision"] or target) - PRECISION_SLACK
+        if mine["accepted"] and mine["acceptance_precision"] < floor:
+            why.append(f"precision on {part} {mine['acceptance_precision']:.4f} below {floor:.4f}")
+    return not why, why
+
+
+def retrain(registry, buffer, *, seed=0, progress=None, config=None, launch_fraction=1.0):
+    """Train, judge and maybe promote a challenger; see the module docstring.
+
+    `progress(fraction, message)` is called as it goes. `config` overrides the training
+    configuration (learner.train.CONFIG) and `launch_fraction` thins the regenerated base data
+    (tests use both to stay small).
+    """
+    def report(fraction, message):
+        if progress is not None:
+            progress(fraction, message)
+
+    champion = registry.load()
+    if champion is None:
+        registry.ensure_default()
+        champion = registry.load()
+    if champion is None:
+        raise RuntimeError("no model to retrain from: the registry is empty and no default ships")
+    report(0.0, "base data")
+    base = base_dataset(registry, champion, launch_fraction)
+    split_seed = champion.info["data"].get("split_seed", 0)
+    base_rows = {name: dataset_rows(base, base.rows(name, split_seed)) for name in ("train", "val", "test")}
+
+    report(0.1, "buffer")
+    cases = buffer.load(champion.method, champion.spec.key)
+    part = _buffer_split(cases["id"])
+    buffer_rows = {name: _buffer_rows(cases, np.flatnonzero(part == i)) for i, name in enumerate(("train", "val", "test"))}
+
+    report(0.15, "training")
+    train_config = {**champion.info["training"]["config"], **(config or {})}
+    challenger = train_ensemble(
+        _merge(base_rows["train"], buffer_rows["train"]), _merge(base_rows["val"], buffer_rows["val"]),
+        champion.spec, train_config, seed=seed,
+        progress=(lambda f, m: report(0.15 + 0.75 * f, m)), show_progress=False,
+        info={"data": {**champion.info["data"], "buffer_cases": int(len(cases["id"])),
+                       "buffer_train": int((part == 0).sum())},
+              "parent": champion.version, "origin": "retrain"})
+
+    report(0.9, "judging")
+    judged = {}
+    for name, model in (("champion", champion), ("challenger", challenger)):
+        judged[name] = {"base": gate_metrics(model, base_rows["test"]), "buffer": gate_metrics(model, buffer_rows["test"])}
+    promote, why = promotion(judged["champion"], judged["challenger"], challenger.target_precision)
+    metrics = {**judged, "promoted": promote, "reasons": why, "champion_version": champion.version}
+    challenger.info["metrics"] = {"retrain": metrics}
+    version = registry.register(challenger)
+    if promote:
+        registry.activate(version)
+    report(1.0, "promoted" if promote else "rejected")
+    return {"state": "succeeded" if promote else "rejected", "metrics": metrics, "model_version": version}

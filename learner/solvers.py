@@ -1,0 +1,182 @@
+"""The contact solvers a World can use: analytic (a thin wrapper), learned and hybrid.
+
+Both model-driven solvers first run the model's K cheap analytic iterations, take the
+contact-frame features of every arbiter in one numba pass, and evaluate the ensemble once
+over all arbiters of the step.
+
+- `learned` accepts every prediction (clamped to the admissible set) and runs no further
+  contact iterations; joints still get the remaining iterations (joints are never modelled).
+- `hybrid` accepts a prediction only where the gate (learner/gate.py) trusts it; the deferred
+  arbiters get the remaining `iterations - K` analytic passes with the accepted impulses in
+  place, so a step that defers everything is exactly the analytic step. Deferred cases, with
+  the impulses those passes give as their label, go to the online-training buffer.
+
+Every `solve` returns {"arbiters", "contacts", "learned", "deferred", "deferral_reasons"}.
+"""
+from pathlib import Path
+
+import numpy as np
+
+from engine.methods import analytic_solver
+from engine.solvers.box2d_lite import iterate
+from learner import gate
+from learner.buffer import Cases
+from learner.features import FeatureSpec, cheap_iterations, extract, gravity_dt, impulses, tolerance
+from learner.impulses import apply_impulses, penetrating
+
+KINDS = ("analytic", "learned", "hybrid")
+# The method whose iterations the feature pipeline runs; other methods are deferred whole.
+FEATURE_METHOD = "box2d-lite"
+
+
+def step_stats(arb, learned=0, reasons=None):
+    reasons = {name: int((reasons or {}).get(name, 0)) for name in gate.ALL_REASONS}
+    return {"arbiters": int(arb.body1.shape[0]), "contacts": int(arb.count.sum()),
+            "learned": int(learned), "deferred": int(sum(reasons.values())), "deferral_reasons": reasons}
+
+
+class AnalyticSolver:
+    """The scene's analytic method, reporting the same statistics as the learned solvers."""
+
+    kind = "analytic"
+    model_version = None
+
+    def __init__(self, scene):
+        self.inner = analytic_solver(scene)
+
+    def solve(self, world):
+        self.inner.solve(world)
+        return step_stats(world.arbiters)
+
+
+class LearnedSolver:
+    """Every arbiter's impulses from the model; for measurement, not for safety."""
+
+    kind = "learned"
+
+    def __init__(self, scene, model):
+        if model is None:
+            raise ValueError("the learned solver needs a model")
+        self.model = model
+        self.model_version = model.version
+        self.spec = model.spec
+
+    def solve(self, world):
+        arb = world.arbiters
+        n = arb.body1.shape[0]
+        k = self.spec.k_iterations
+        remaining = max(world.iterations - k, 0)
+        none = np.zeros(n, dtype=np.bool_)
+        if n:
+            warm, previous = cheap_iterations(world, k)
+            features, scale, _ = extract(world, warm, previous, self.spec)
+            pk = impulses(arb)
+            mean, _ = gate.predict(self.model, features, pk, scale, arb.count)
+            predicted = gate.clamp(mean, arb.friction)
+            apply_impulses(arb, np.ones(n, dtype=np.bool_), predicted, world.vel, world.angvel,
+                           world.inv_mass, world.inv_inertia)
+        else:
+            remaining = world.iterations
+        # Joints only: no arbiter is in the mask.
+        iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                remaining, world.accumulate_impulses, none)
+        return step_stats(arb, learned=n)
+
+
+class HybridSolver:
+    """Learned where the gate trusts the model, analytic everywhere else."""
+
+    kind = "hybrid"
+
+    def __init__(self, scene, model=None, buffer=None, scene_label=None):
+        self.model = model
+        self.model_version = model.version if model is not None else None
+        self.spec = model.spec if model is not None else FeatureSpec()
+        self.buffer = buffer
+        self.scene_label = scene_label if scene_label is not None else scene.name
+        self.analytic = analytic_solver(scene)
+        self.last_decisions = None  # per-arbiter gate codes of the last step, for measurement
+
+    def _whole_world_reason(self, world):
+        if self.model is None:
+            return "no_model"
+        if world.scene.method != self.model.method:
+            return "method_mismatch"
+        if not self.model.scene_in_domain(world):
+            return "out_of_domain"
+        return None
+
+    def solve(self, world):
+        arb = world.arbiters
+        n = arb.body1.shape[0]
+        reason = self._whole_world_reason(world)
+        can_featurise = world.scene.method == FEATURE_METHOD and world.accumulate_impulses
+        if n == 0 or (reason is not None and (self.buffer is None or not can_featurise)):
+            # Nothing to model, or nothing to learn from: the plain analytic step.
+            self.analytic.solve(world)
+            self.last_decisions = np.full(n, gate.OUT_OF_DOMAIN, dtype=np.int64)
+            return step_stats(arb, reasons={reason: n} if n else None)
+
+        k = min(self.spec.k_iterations, world.iterations)
+        warm, previous = cheap_iterations(world, k)
+        features, scale, m_eff = extract(world, warm, previous, self.spec)
+        pk = impulses(arb)
+        g_dt = gravity_dt(world)
+        if reason is None:
+            codes, predicted, _ = gate.decide(self.model, features, pk, scale, m_eff, arb.count,
+                                              arb.friction, g_dt)
+            accept = codes == gate.ACCEPTED
+            if accept.any():
+                apply_impulses(arb, accept, predicted, world.vel, world.angvel, world.inv_mass,
+                               world.inv_inertia)
+                tol = tolerance(predicted, m_eff, g_dt)
+                bad = penetrating(arb, accept, tol, world.vel, world.angvel)
+                if bad.any():
+                    apply_impulses(arb, bad, pk, world.vel, world.angvel, world.inv_mass,
+                                   world.inv_inertia)
+                    codes[bad] = gate.INADMISSIBLE
+                    accept &= ~bad
+            names = np.array([""] + [gate.REASONS[c] for c in sorted(gate.REASONS)], dtype=object)[codes]
+        else:
+            codes = np.full(n, gate.OUT_OF_DOMAIN, dtype=np.int64)
+            accept = np.zeros(n, dtype=np.bool_)
+            names = np.full(n, reason, dtype=object)
+
+        deferred = ~accept
+        iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                world.iterations - k, world.accumulate_impulses, deferred)
+        self.last_decisions = codes
+        if self.buffer is not None and deferred.any() and can_featurise:
+            self.buffer.append(Cases(
+                features=features[deferred], pk=pk[deferred], label=impulses(arb)[deferred],
+                scale=scale[deferred], m_eff=m_eff[deferred], count=arb.count[deferred].copy(),
+                friction=arb.friction[deferred].copy(), reason=names[deferred], g_dt=g_dt,
+                method=world.scene.method, feature_spec=self.spec.key, scene=self.scene_label,
+                model_version=self.model_version))
+        counts = {}
+        for name in gate.ALL_REASONS:
+            counts[name] = int(np.count_nonzero(names[deferred] == name)) if deferred.any() else 0
+        return step_stats(arb, learned=int(accept.sum()), reasons=counts)
+
+
+def make_solver(kind, scene, model=None, buffer=None, scene_label=None):
+    """A solver for World(scene, solver=...), or None for "analytic" (the world's own)."""
+    if kind == "analytic":
+        return None
+    if kind == "learned":
+        return LearnedSolver(scene, model)
+    if kind == "hybrid":
+        return HybridSolver(scene, model, buffer=buffer, scene_label=scene_label)
+    raise ValueError(f"unknown solver kind {kind!r} (known: {', '.join(KINDS)})")
+
+
+def solver_for_cli(kind, scene, model_path=None):
+    """For `engine.replay --solver learned|hybrid`: the model at model_path or the shipped one."""
+    from learner.defaults import default_model_dir
+    from learner.model import load_model
+
+    path = Path(model_path) if model_path else default_model_dir(scene.method)
+    model = load_model(path) if path is not None and path.exists() else None
+    if kind == "learned" and model is None:
+        raise SystemExit(f"no model for method {scene.method!r}" + (f" at {path}" if path else ""))
+    return make_solver(kind, scene, model=model)
