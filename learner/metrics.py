@@ -172,3 +172,113 @@ def tracking(reference, positions, energy, finite, checkpoints=CHECKPOINTS):
     exploded = (not finite) or bool(late.size and np.max(late) > ENERGY_FACTOR * peak)
     return {"checkpoints": rows, "tracks": bool(tracks and not exploded), "exploded": exploded,
             "peak_energy_ratio": float(np.max(late) / peak) if late.size and peak > 0 else None}
+
+
+# ------------------------------------------------ §1 and §2 in live worlds
+
+
+class WarmStartOnly:
+    """The baseline: keep the warm start (last step's impulses), run no iterations at all."""
+
+    kind = "warm_start"
+    model_version = None
+
+    def solve(self, world):
+        return None
+
+
+def teacher_forced(scene, solvers, steps):
+    """§1 and §2 for several solvers on the analytic trajectory of `scene`.
+
+    At every step each solver gets the same pre-solve state (after collide and pre-step) and
+    its impulses and velocities are compared with the analytic solve's; then the analytic
+    solve advances the world. Returns {name: measures}.
+    """
+    from engine.world import integrate_velocities
+
+    world = World(scene)
+    analytic = world.solver
+    acc = {name: {"arbiters": 0, "correct": 0, "dv": [], "dw": [], "accepted": 0, "accepted_correct": 0,
+                  "reasons": {name: 0 for name in gate.ALL_REASONS}} for name in solvers}
+    for _ in range(steps):
+        world.collide()
+        world.prestep()
+        before = snapshot(world)
+        results = {}
+        for name, solver in solvers.items():
+            restore(world, before)
+            stats = solver.solve(world) or {}
+            results[name] = (impulses_of(world), world.vel.copy(), world.angvel.copy(), stats,
+                             getattr(solver, "last_decisions", None))
+        restore(world, before)
+        analytic.solve(world)
+        p_ref = impulses_of(world)
+        n = p_ref.shape[0]
+        if n:
+            arb = world.arbiters
+            m_eff = 1.0 / (world.inv_mass[arb.body1] + world.inv_mass[arb.body2])
+            g_dt = float(np.hypot(*world.gravity) * world.dt)
+            dynamic = world.inv_mass > 0
+            for name, (p, vel, angvel, stats, decisions) in results.items():
+                a = acc[name]
+                ok = correct(p, p_ref, m_eff, g_dt)
+                a["arbiters"] += n
+                a["correct"] += int(ok.sum())
+                a["dv"].append(np.sqrt(((vel - world.vel) ** 2).sum(axis=1))[dynamic])
+                a["dw"].append(np.abs(angvel - world.angvel)[dynamic])
+                if decisions is not None and len(decisions) == n:
+                    accepted = decisions == gate.ACCEPTED
+                    a["accepted"] += int(accepted.sum())
+                    a["accepted_correct"] += int((accepted & ok).sum())
+                for reason, count in stats.get("deferral_reasons", {}).items():
+                    a["reasons"][reason] += count
+        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        world.step_count += 1
+    return acc
+
+
+def impulses_of(world):
+    arb = world.arbiters
+    return np.stack((arb.pn[:, 0], arb.pt[:, 0], arb.pn[:, 1], arb.pt[:, 1]), axis=1)
+
+
+def summarise_teacher_forced(acc):
+    """Totals of teacher_forced (possibly summed over launches) as rates and errors."""
+    out = {}
+    for name, a in acc.items():
+        dv = np.concatenate(a["dv"]) if a["dv"] else np.zeros(0)
+        dw = np.concatenate(a["dw"]) if a["dw"] else np.zeros(0)
+        n = a["arbiters"]
+        entry = {
+            "arbiters": n,
+            "prediction_rate": a["correct"] / n if n else None,
+            "one_step": {"dv_max": float(dv.max()) if dv.size else 0.0,
+                         "dv_rms": float(np.sqrt((dv ** 2).mean())) if dv.size else 0.0,
+                         "dw_max": float(dw.max()) if dw.size else 0.0,
+                         "dw_rms": float(np.sqrt((dw ** 2).mean())) if dw.size else 0.0},
+        }
+        if a["accepted"] or sum(a["reasons"].values()):
+            deferred = sum(a["reasons"].values())
+            entry["hybrid"] = {
+                "accepted": a["accepted"],
+                "acceptance_precision": a["accepted_correct"] / a["accepted"] if a["accepted"] else None,
+                "deferral_rate": deferred / n if n else None,
+                "deferral_reasons": {k: v for k, v in a["reasons"].items()},
+            }
+        out[name] = entry
+    return out
+
+
+def merge_teacher_forced(total, acc):
+    for name, a in acc.items():
+        if name not in total:
+            total[name] = a
+            continue
+        t = total[name]
+        for key in ("arbiters", "correct", "accepted", "accepted_correct"):
+            t[key] += a[key]
+        t["dv"] += a["dv"]
+        t["dw"] += a["dw"]
+        for reason, count in a["reasons"].items():
+            t["reasons"][reason] += count
+    return total

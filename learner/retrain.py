@@ -4,7 +4,9 @@
    recorded in the model (cached under the registry root), split by launch as before.
 2. The buffer's cases of the champion's method and feature spec are split by case id: 70 %
    train, 10 % validation, 20 % held out.
-3. The challenger trains on base-train + buffer-train, is calibrated on base-val + buffer-val.
+3. The challenger starts from the champion's weights (fine-tuning: what it knows of the base
+   data is kept, and a short run suffices), trains on base-train + buffer-train, and is
+   calibrated on base-val + buffer-val. Its training domain spans both.
 4. Both are measured by the gate on the held-out base launches and the held-out buffer cases.
    The challenger is promoted only if (PROMOTION below) it accepts more cases correctly on the
    buffer slice, is no worse on the base launches, and keeps its precision at target.
@@ -92,12 +94,16 @@ def promotion(champion, challenger, target):
     return not why, why
 
 
-def retrain(registry, buffer, *, seed=0, progress=None, config=None, launch_fraction=1.0):
+# Retraining fine-tunes: fewer epochs than training from scratch.
+RETRAIN_CONFIG = {"max_epochs": 15, "patience": 3}
+
+
+def retrain(registry, buffer, *, seed=0, progress=None, config=None, launch_fraction=1.0, from_scratch=False):
     """Train, judge and maybe promote a challenger; see the module docstring.
 
     `progress(fraction, message)` is called as it goes. `config` overrides the training
-    configuration (learner.train.CONFIG) and `launch_fraction` thins the regenerated base data
-    (tests use both to stay small).
+    configuration (learner.train.CONFIG, then RETRAIN_CONFIG); `launch_fraction` thins the
+    regenerated base data; `from_scratch` trains a fresh network instead of fine-tuning.
     """
     def report(fraction, message):
         if progress is not None:
@@ -120,14 +126,16 @@ def retrain(registry, buffer, *, seed=0, progress=None, config=None, launch_frac
     buffer_rows = {name: _buffer_rows(cases, np.flatnonzero(part == i)) for i, name in enumerate(("train", "val", "test"))}
 
     report(0.15, "training")
-    train_config = {**champion.info["training"]["config"], **(config or {})}
+    train_config = {**champion.info["training"]["config"], **({} if from_scratch else RETRAIN_CONFIG),
+                    **(config or {})}
     challenger = train_ensemble(
         _merge(base_rows["train"], buffer_rows["train"]), _merge(base_rows["val"], buffer_rows["val"]),
         champion.spec, train_config, seed=seed,
         progress=(lambda f, m: report(0.15 + 0.75 * f, m)), show_progress=False,
         info={"data": {**champion.info["data"], "buffer_cases": int(len(cases["id"])),
                        "buffer_train": int((part == 0).sum())},
-              "parent": champion.version, "origin": "retrain"})
+              "parent": champion.version, "origin": "retrain"},
+        init=None if from_scratch else champion)
 
     report(0.9, "judging")
     judged = {}

@@ -82,9 +82,11 @@ def _prepare(rows, x_mean, x_std):
 
 
 def train_ensemble(train_rows, val_rows, spec, config=None, seed=0, progress=None, show_progress=True,
-                   info=None):
+                   info=None, init=None):
     """An EnsembleModel trained on row dicts (ROW_KEYS), calibrated on the validation rows.
 
+    `init`: a model of the same architecture to start from (its weights and standardisation),
+    so a retrain fine-tunes the champion instead of starting over.
     `progress(fraction, message)` is called after every epoch; an exception it raises aborts
     the run (nothing is written: the caller decides where a model goes).
     """
@@ -100,13 +102,23 @@ def train_ensemble(train_rows, val_rows, spec, config=None, seed=0, progress=Non
         train_rows = {k: v[keep] if isinstance(v, np.ndarray) else v for k, v in train_rows.items()}
         n_train = keep.size
 
-    x_mean = train_rows["features"].mean(axis=0)
-    x_std = train_rows["features"].std(axis=0)
-    x_std = np.where(x_std > 1e-9, x_std, 1.0)
+    if init is not None:
+        x_mean, x_std = init.x_mean.copy(), 1.0 / init.x_inv_std
+        config.update(members=init.members, hidden=[w.shape[2] for w in init.weights[:-1]],
+                      activation=init.info["architecture"]["activation"])
+    else:
+        x_mean = train_rows["features"].mean(axis=0)
+        x_std = train_rows["features"].std(axis=0)
+        x_std = np.where(x_std > 1e-9, x_std, 1.0)
     tx, ty, ts, tinv, tmask = _prepare(train_rows, x_mean, x_std)
     vx, vy, vs, vinv, vmask = _prepare(val_rows, x_mean, x_std)
     members = config["members"]
     net = TorchEnsemble(spec.size, config["hidden"], members, config["activation"], generator)
+    if init is not None:
+        with torch.no_grad():
+            for i, (w, b) in enumerate(zip(init.weights, init.biases)):
+                net.weights[i].copy_(_tensor(w))
+                net.biases[i].copy_(_tensor(b))
     optimiser = torch.optim.Adam(net.parameters(), lr=config["lr"])
 
     def val_loss():
@@ -164,7 +176,8 @@ def train_ensemble(train_rows, val_rows, spec, config=None, seed=0, progress=Non
                    "iterations": 10, "margin": gate.DOMAIN_MARGIN},
         "gate": {"threshold": 0.0, "target_precision": config["target_precision"]},
         "training": {"seed": seed, "config": config, "rows": int(n_train), "curve": curve,
-                     "best_epoch": best[1], "stopped_early": stopped_early},
+                     "best_epoch": best[1], "stopped_early": stopped_early,
+                     "initialised_from": init.version if init is not None else None},
         "float32": True,
     }
     model_info.update(info or {})

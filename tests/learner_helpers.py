@@ -1,0 +1,38 @@
+"""Shared helpers of the learner tests: tiny datasets and models, scenes of unseen families."""
+import copy
+import functools
+
+from engine.catalog import scene_dict
+from engine.scene import scene_from_dict
+
+
+@functools.lru_cache(maxsize=None)
+def tiny_dataset():
+    from learner.datagen import PRESETS, generate
+
+    return generate(PRESETS["tiny"], show_progress=False)
+
+
+@functools.lru_cache(maxsize=None)
+def tiny_model(seed=0, epochs=4):
+    from learner.train import train_on_dataset
+
+    model = train_on_dataset(tiny_dataset(), {"max_epochs": epochs, "members": 5, "hidden": [8, 8]},
+                             seed=seed, show_progress=False)
+    model.info["version"] = f"tiny-{seed}-{epochs}"
+    return model
+
+
+def fresh_copy(model):
+    from learner.model import EnsembleModel
+
+    return EnsembleModel(model.weights, model.biases, copy.deepcopy(model.info))
+
+
+def slippery_bomb_box(x, friction=0.7):
+    """Scenario 1 with every body's friction changed: a family the default model never saw."""
+    data = scene_dict("bomb_box", {"x": x})
+    for body in data["bodies"]:
+        body["friction"] = friction
+    data["name"] = f"slippery_bomb_box_{x}"
+    return scene_from_dict(data)

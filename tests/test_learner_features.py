@@ -1,0 +1,61 @@
+"""Contact-frame features and the teacher recording."""
+import math
+
+import numpy as np
+
+from engine import World, load_scene
+from engine.catalog import scene_dict
+from engine.scene import scene_from_dict
+from learner.datagen import TeacherRecorder, record_launch
+from learner.features import FeatureSpec
+
+
+def _rotated(data, angle, shift):
+    c, s = math.cos(angle), math.sin(angle)
+
+    def rot(v):
+        return [c * v[0] - s * v[1], s * v[0] + c * v[1]]
+
+    out = dict(data)
+    out["gravity"] = rot(data["gravity"])
+    out["bodies"] = []
+    for body in data["bodies"]:
+        b = dict(body)
+        p = rot(body["position"])
+        b["position"] = [p[0] + shift[0], p[1] + shift[1]]
+        b["velocity"] = rot(body["velocity"])
+        b["rotation"] = body["rotation"] + angle
+        out["bodies"].append(b)
+    return scene_from_dict(out)
+
+
+def test_features_do_not_change_when_the_whole_world_is_rotated_and_moved():
+    data = scene_dict("bomb_box", {"x": -1.3, "rotation": 0.4, "spin": 1.0})
+    # Start the box a little above the ground: exactly touching, rounding decides the contact.
+    data["bodies"][1]["position"] = [0.0, 0.53]
+    spec = FeatureSpec()
+    plain = record_launch(scene_from_dict(data), 70, spec, 0)
+    moved = record_launch(_rotated(data, 0.7, (3.0, -2.0)), 70, spec, 0)
+    assert plain["features"].shape == moved["features"].shape and len(plain["features"]) > 50
+    assert np.allclose(plain["features"], moved["features"], atol=1e-6)
+    assert np.allclose(plain["p_ref"], moved["p_ref"], atol=1e-6)
+
+
+def test_recording_the_teacher_leaves_the_analytic_trajectory_bit_for_bit():
+    scene = load_scene("bomb_stack", {"x": 0.7})
+    plain = World(scene)
+    recorded = World(scene, solver=TeacherRecorder(FeatureSpec(k_iterations=3)))
+    plain.step(60)
+    recorded.step(60)
+    assert np.array_equal(plain.pos, recorded.pos) and np.array_equal(plain.vel, recorded.vel)
+
+
+def test_teacher_rows_are_the_impulses_after_all_iterations():
+    rows = record_launch(load_scene("single_box"), 120, FeatureSpec(), 0)
+    # Resting on the ground, the 200 kg box's two contacts carry m g dt / 2 each.
+    late = rows["p_ref"][-1]
+    assert np.isclose(late[0] + late[2], 200.0 * 10.0 / 60.0, rtol=0.02)
+    assert np.all(rows["count"] == 2)
+    # Neighbour features: one arbiter only, so nothing to aggregate.
+    names = FeatureSpec().names
+    assert np.all(rows["features"][:, names.index("nb2_count")] == 0)

@@ -1,0 +1,107 @@
+"""The whole online loop on a small case: defer an unseen family, buffer it, retrain, promote.
+
+The unseen family is scenario 1 with every friction at 0.7 (the default model saw 0.2 only).
+"""
+import numpy as np
+import pytest
+
+from engine import World
+from learner import gate
+from learner.buffer import DeferralBuffer
+from learner.metrics import summarise_teacher_forced, teacher_forced
+from learner.registry import ModelRegistry
+from learner.retrain import retrain
+from learner.solvers import make_solver
+from learner_helpers import slippery_bomb_box
+
+TRAIN_X = (-4.0, -2.5, -1.0, 0.5, 2.0, 3.5)
+HELDOUT_X = (-3.25, 1.25, 2.75)
+STEPS = 150
+# The default base data (cached after the first retrain) and a short training run.
+QUICK = {"max_epochs": 8, "patience": 3}
+FRACTION = 1.0
+
+
+def deferral_and_precision(model, xs):
+    total = {}
+    for x in xs:
+        scene = slippery_bomb_box(x)
+        acc = teacher_forced(scene, {"hybrid": make_solver("hybrid", scene, model)}, STEPS)
+        for key, value in acc["hybrid"].items():
+            if isinstance(value, dict):
+                total.setdefault(key, {r: 0 for r in value})
+                for r, v in value.items():
+                    total[key][r] += v
+            elif isinstance(value, list):
+                total.setdefault(key, []).extend(value)
+            else:
+                total[key] = total.get(key, 0) + value
+    return summarise_teacher_forced({"hybrid": total})["hybrid"]
+
+
+@pytest.fixture(scope="module")
+def loop(tmp_path_factory):
+    root = tmp_path_factory.mktemp("online")
+    registry = ModelRegistry(root / "registry")
+    default = registry.ensure_default()
+    buffer = DeferralBuffer(root / "buffer.sqlite")
+    before = deferral_and_precision(registry.load(), HELDOUT_X)
+    model = registry.load()
+    for x in TRAIN_X:
+        scene = slippery_bomb_box(x)
+        World(scene, solver=make_solver("hybrid", scene, model, buffer, "slippery_bomb_box")).step(STEPS)
+    filled = buffer.summary()
+    result = retrain(registry, buffer, seed=0, config=QUICK, launch_fraction=FRACTION)
+    return {"registry": registry, "buffer": buffer, "default": default, "before": before,
+            "filled": filled, "result": result}
+
+
+def test_an_unseen_family_is_deferred_and_fills_the_buffer(loop):
+    before = loop["before"]
+    assert before["hybrid"]["deferral_rate"] > 0.9
+    assert before["hybrid"]["deferral_reasons"]["out_of_domain"] >= 0.9 * before["arbiters"]
+    filled = loop["filled"]
+    assert filled["size"] > 100
+    assert set(filled["by_scene"]) == {"slippery_bomb_box"}
+    assert filled["by_reason"].get("out_of_domain", 0) > 0.9 * filled["size"]
+
+
+def test_one_retraining_promotes_a_challenger_that_defers_half_as_often(loop):
+    result, registry = loop["result"], loop["registry"]
+    assert result["state"] == "succeeded", result["metrics"]["reasons"]
+    judged = result["metrics"]
+    assert judged["challenger"]["buffer"]["useful_rate"] > judged["champion"]["buffer"]["useful_rate"]
+    assert registry.active_version() == result["model_version"] != loop["default"]
+    model = registry.load()
+    after = deferral_and_precision(model, HELDOUT_X)
+    assert after["hybrid"]["deferral_rate"] <= 0.5 * loop["before"]["hybrid"]["deferral_rate"]
+    assert after["hybrid"]["acceptance_precision"] >= model.target_precision
+    # The old version is kept for rollback.
+    assert loop["default"] in [v["version"] for v in registry.versions()]
+
+
+def test_a_worse_challenger_is_rejected_and_the_current_model_stays(loop):
+    registry, buffer = loop["registry"], loop["buffer"]
+    active = registry.active_version()
+    # From scratch with lr 0: the challenger is its random initialisation.
+    result = retrain(registry, buffer, seed=1, config={"max_epochs": 1, "lr": 0.0}, launch_fraction=FRACTION,
+                     from_scratch=True)
+    assert result["state"] == "rejected"
+    assert any(reason.startswith(("not better", "worse")) for reason in result["metrics"]["reasons"])
+    assert registry.active_version() == active != result["model_version"]
+
+
+def test_a_crash_mid_training_leaves_model_and_buffer_intact(loop):
+    registry, buffer = loop["registry"], loop["buffer"]
+    active, versions, size = registry.active_version(), registry.versions(), buffer.size()
+
+    def crash(fraction, message):
+        if message.startswith("epoch 2"):
+            raise RuntimeError("simulated crash")
+
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        retrain(registry, buffer, seed=2, config=QUICK, progress=crash, launch_fraction=FRACTION)
+    assert registry.active_version() == active
+    assert registry.versions() == versions
+    assert buffer.size() == size and buffer.summary() == buffer.summary()
+    assert registry.load() is not None

@@ -1,0 +1,57 @@
+"""The model registry: versions, the active pointer, the shipped default, half-written versions."""
+import pytest
+
+from learner.defaults import default_model_dir
+from learner.registry import ModelRegistry
+from learner_helpers import fresh_copy, tiny_model
+
+
+def test_ensure_default_installs_and_activates_the_shipped_model(tmp_path):
+    assert default_model_dir("box2d-lite") is not None, "the default model must ship"
+    registry = ModelRegistry(tmp_path)
+    assert registry.active_version() is None and registry.load() is None
+    version = registry.ensure_default()
+    assert version == registry.active_version()
+    model = registry.load()
+    assert model.method == "box2d-lite" and model.version == version
+    versions = registry.versions()
+    assert [v["version"] for v in versions] == [version]
+    assert {"version", "created", "method", "metrics"} <= set(versions[0])
+    # A second call on a non-empty registry changes nothing.
+    assert registry.ensure_default() == version and len(registry.versions()) == 1
+
+
+def test_register_activate_and_roll_back(tmp_path):
+    registry = ModelRegistry(tmp_path)
+    first = registry.ensure_default()
+    second = registry.register(fresh_copy(tiny_model()))
+    assert registry.active_version() == first  # registering does not activate
+    registry.activate(second)
+    assert registry.load().version == second
+    registry.activate(first)  # rollback
+    assert registry.active_version() == first
+    assert [v["version"] for v in registry.versions()] == [first, second]
+    # A fresh registry object on the same root sees the same state.
+    assert ModelRegistry(tmp_path).active_version() == first
+
+
+def test_unknown_versions_raise_key_error(tmp_path):
+    registry = ModelRegistry(tmp_path)
+    with pytest.raises(KeyError):
+        registry.activate("v9999")
+    with pytest.raises(KeyError):
+        registry.load("v9999")
+
+
+def test_a_half_written_version_is_invisible(tmp_path):
+    registry = ModelRegistry(tmp_path)
+    active = registry.ensure_default()
+    # What a crash between writing and renaming leaves behind.
+    leftover = registry.models / ".tmp-crashed"
+    leftover.mkdir()
+    (leftover / "model.json").write_text("{")
+    assert [v["version"] for v in registry.versions()] == [active]
+    with pytest.raises(KeyError):
+        registry.activate(".tmp-crashed")
+    registry.clean_staging()
+    assert not leftover.exists()
