@@ -3,15 +3,18 @@
 Per arbiter, in this order (the first failing check names the reason):
   out_of_domain  a feature lies outside the box spanned by the training data (plus a margin);
   uncertain      the ensemble's spread, in units of the tolerance, exceeds the threshold that
-                 was calibrated on validation data to reach the target acceptance precision;
+                 was calibrated on validation data to reach the target acceptance precision,
+                 or the spread as a velocity (spread / m_eff) exceeds the model's velocity cap:
+                 at an impact 5 % of the impulse is a velocity error no rollout forgives;
   inadmissible   clamping to the admissible set (Pn >= 0, |Pt| <= mu Pn) moves the prediction
                  by more than the tolerance. (The solver adds a second inadmissible check that
                  needs the world: no accepted contact may be left penetrating.)
 The same code decides on recorded rows (calibration, evaluation, retraining) and in the step.
 """
+import numba
 import numpy as np
 
-from learner.features import tolerance
+from learner.features import ABS_TOL, REL_TOL
 
 ACCEPTED, OUT_OF_DOMAIN, UNCERTAIN, INADMISSIBLE = 0, 1, 2, 3
 REASONS = {OUT_OF_DOMAIN: "out_of_domain", UNCERTAIN: "uncertain", INADMISSIBLE: "inadmissible"}
@@ -61,26 +64,77 @@ def predict(model, features, pk, scale, count):
 def decide(model, features, pk, scale, m_eff, count, friction, g_dt, threshold=None):
     """(decision codes (N,), clamped predictions (N, 4), uncertainty (N,)).
 
-    The model is evaluated only on in-domain rows. Uncertainty is the ensemble spread over the
-    tolerance of the prediction; rows that never reach the model get +inf.
+    The ensemble runs once over all rows (one batched matmul per layer); one numba pass then
+    applies the checks. Uncertainty is the ensemble spread over the tolerance of the
+    prediction; out-of-domain rows get +inf and keep pk as their "prediction".
     """
     n = features.shape[0]
-    codes = np.full(n, OUT_OF_DOMAIN, dtype=np.int64)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64), pk.copy(), np.zeros(0)
+    out = model.forward(features)
+    limit = model.threshold if threshold is None else threshold
+    g = np.ascontiguousarray(np.broadcast_to(np.asarray(g_dt, dtype=np.float64), (n,)))
+    return _decide_kernel(out, features, model.domain_lo, model.domain_hi, pk, scale, m_eff,
+                          count, friction, g, float(limit), model.velocity_cap)
+
+
+@numba.njit(cache=True)
+def _decide_kernel(out, features, lo, hi, pk, scale, m_eff, count, friction, g_dt, threshold, cap):
+    members, n = out.shape[0], out.shape[1]
+    codes = np.empty(n, dtype=np.int64)
     predicted = pk.copy()
     uncertainty = np.full(n, np.inf)
-    inside = np.flatnonzero(in_domain(model, features))
-    if inside.size:
-        mean, spread = predict(model, features[inside], pk[inside], scale[inside], count[inside])
-        clamped = clamp(mean, friction[inside])
-        g = g_dt[inside] if np.ndim(g_dt) else g_dt
-        tol = tolerance(clamped, m_eff[inside], g)
-        u = np.sqrt((spread * spread).sum(axis=1)) / tol
-        moved = np.sqrt(((clamped - mean) ** 2).sum(axis=1))
-        limit = model.threshold if threshold is None else threshold
-        code = np.where(u > limit, UNCERTAIN, np.where(moved > tol, INADMISSIBLE, ACCEPTED))
-        codes[inside] = code
-        predicted[inside] = clamped
-        uncertainty[inside] = u
+    mean = np.empty(4)
+    raw = np.empty(4)
+    for a in range(n):
+        inside = True
+        for f in range(features.shape[1]):
+            if not (lo[f] <= features[a, f] <= hi[f]):
+                inside = False
+                break
+        if not inside:
+            codes[a] = OUT_OF_DOMAIN
+            continue
+        slots = 4 if count[a] == 2 else 2
+        var = 0.0
+        for j in range(4):
+            if j >= slots:
+                mean[j] = 0.0
+                raw[j] = 0.0
+                continue
+            s1 = 0.0
+            for m in range(members):
+                s1 += out[m, a, j]
+            mu = s1 / members
+            s2 = 0.0
+            for m in range(members):
+                d = out[m, a, j] - mu
+                s2 += d * d
+            var += s2 / members * scale[a] * scale[a]
+            raw[j] = pk[a, j] + scale[a] * mu
+        # Clamp onto the admissible set: Pn >= 0, |Pt| <= mu Pn.
+        moved2 = 0.0
+        p2 = 0.0
+        for c in range(0, slots, 2):
+            pn = max(raw[c], 0.0)
+            limit = friction[a] * pn
+            pt = min(max(raw[c + 1], -limit), limit)
+            moved2 += (pn - raw[c]) ** 2 + (pt - raw[c + 1]) ** 2
+            p2 += pn * pn + pt * pt
+            predicted[a, c] = pn
+            predicted[a, c + 1] = pt
+        for j in range(slots, 4):
+            predicted[a, j] = 0.0
+        tol = REL_TOL * np.sqrt(p2) + ABS_TOL * m_eff[a] * g_dt[a]
+        spread = np.sqrt(var)
+        u = spread / tol
+        uncertainty[a] = u
+        if u > threshold or spread / m_eff[a] > cap:
+            codes[a] = UNCERTAIN
+        elif np.sqrt(moved2) > tol:
+            codes[a] = INADMISSIBLE
+        else:
+            codes[a] = ACCEPTED
     return codes, predicted, uncertainty
 
 

@@ -55,3 +55,25 @@ def penetrating(arb, mask, tol, vel, angvel):
             if vn < -tol[a] / arb.mass_n[a, c]:
                 out[a] = True
     return out
+
+
+@numba.njit(cache=True)
+def touching_deferred(arb, accept, inv_mass):
+    """Accepted arbiters that share a dynamic body with a deferred one.
+
+    The deferred arbiters are re-solved around the accepted impulses, which stay fixed: an
+    error in an accepted neighbour cannot be corrected, so a cautious gate defers those too.
+    """
+    n_bodies = inv_mass.shape[0]
+    has_deferred = np.zeros(n_bodies, dtype=np.bool_)
+    for a in range(arb.body1.shape[0]):
+        if not accept[a]:
+            has_deferred[arb.body1[a]] = True
+            has_deferred[arb.body2[a]] = True
+    out = np.zeros(arb.body1.shape[0], dtype=np.bool_)
+    for a in range(arb.body1.shape[0]):
+        if accept[a]:
+            b1, b2 = arb.body1[a], arb.body2[a]
+            if (inv_mass[b1] != 0.0 and has_deferred[b1]) or (inv_mass[b2] != 0.0 and has_deferred[b2]):
+                out[a] = True
+    return out

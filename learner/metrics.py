@@ -22,10 +22,13 @@ PERTURBATION = 1e-7
 # ---------------------------------------------------------------- §1, on rows
 
 
-def correct(p, p_ref, m_eff, g_dt):
-    """§1: ||P - P_ref|| <= 0.05 ||P_ref|| + 0.01 m_eff |g| dt, per arbiter."""
+def correct(p, p_ref, m_eff, g_dt, fraction=1.0):
+    """§1: ||P - P_ref|| <= 0.05 ||P_ref|| + 0.01 m_eff |g| dt, per arbiter.
+
+    `fraction` < 1 asks for a stricter tolerance (the gate may be calibrated that way).
+    """
     err = np.sqrt(((p - p_ref) ** 2).sum(axis=1))
-    return err <= tolerance(p_ref, m_eff, g_dt)
+    return err <= fraction * tolerance(p_ref, m_eff, g_dt)
 
 
 def rows_subset(rows, index):

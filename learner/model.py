@@ -59,6 +59,17 @@ class EnsembleModel:
         return float(self.info["gate"]["threshold"])
 
     @property
+    def velocity_cap(self):
+        """Largest ensemble spread, as a velocity (m/s), the gate accepts (None: no cap)."""
+        cap = self.info["gate"].get("velocity_cap")
+        return np.inf if cap is None else float(cap)
+
+    @property
+    def defer_neighbours(self):
+        """Whether an arbiter next to a deferred one (sharing a dynamic body) is deferred too."""
+        return bool(self.info["gate"].get("defer_neighbours", False))
+
+    @property
     def target_precision(self):
         return float(self.info["gate"]["target_precision"])
 
@@ -67,7 +78,8 @@ class EnsembleModel:
         domain = self.info["domain"]
         return (abs(world.dt - domain["dt"]) <= 1e-12 * max(1.0, domain["dt"])
                 and np.allclose(world.gravity, domain["gravity"], rtol=1e-9, atol=1e-12)
-                and world.iterations == domain["iterations"])
+                and world.iterations == domain["iterations"]
+                and world.accumulate_impulses and world.warm_starting)
 
     # ------------------------------------------------------------------- forward
 

@@ -22,7 +22,7 @@ from engine.solvers.box2d_lite import iterate
 from learner import gate
 from learner.buffer import Cases
 from learner.features import FeatureSpec, cheap_iterations, extract, gravity_dt, impulses, tolerance
-from learner.impulses import apply_impulses, penetrating
+from learner.impulses import apply_impulses, penetrating, touching_deferred
 
 KINDS = ("analytic", "learned", "hybrid")
 # The method whose iterations the feature pipeline runs; other methods are deferred whole.
@@ -96,15 +96,19 @@ class HybridSolver:
         self.scene_label = scene_label if scene_label is not None else scene.name
         self.analytic = analytic_solver(scene)
         self.last_decisions = None  # per-arbiter gate codes of the last step, for measurement
+        self._scene_checked = None
+        self._scene_ok = False
 
     def _whole_world_reason(self, world):
         if self.model is None:
             return "no_model"
         if world.scene.method != self.model.method:
             return "method_mismatch"
-        if not self.model.scene_in_domain(world):
-            return "out_of_domain"
-        return None
+        if self._scene_checked is not world.scene:
+            # The scene never changes under a world: check its constants once.
+            self._scene_ok = self.model.scene_in_domain(world)
+            self._scene_checked = world.scene
+        return None if self._scene_ok else "out_of_domain"
 
     def solve(self, world):
         arb = world.arbiters
@@ -126,6 +130,10 @@ class HybridSolver:
             codes, predicted, _ = gate.decide(self.model, features, pk, scale, m_eff, arb.count,
                                               arb.friction, g_dt)
             accept = codes == gate.ACCEPTED
+            if self.model.defer_neighbours and accept.any():
+                near = touching_deferred(arb, accept, world.inv_mass)
+                codes[near] = gate.UNCERTAIN
+                accept &= ~near
             if accept.any():
                 apply_impulses(arb, accept, predicted, world.vel, world.angvel, world.inv_mass,
                                world.inv_inertia)
@@ -136,27 +144,33 @@ class HybridSolver:
                                    world.inv_inertia)
                     codes[bad] = gate.INADMISSIBLE
                     accept &= ~bad
-            names = np.array([""] + [gate.REASONS[c] for c in sorted(gate.REASONS)], dtype=object)[codes]
+            tally = np.bincount(codes, minlength=4)
+            counts = {name: int(tally[code]) for code, name in gate.REASONS.items()}
         else:
             codes = np.full(n, gate.OUT_OF_DOMAIN, dtype=np.int64)
             accept = np.zeros(n, dtype=np.bool_)
-            names = np.full(n, reason, dtype=object)
+            counts = {reason: n}
 
         deferred = ~accept
         iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                 world.iterations - k, world.accumulate_impulses, deferred)
         self.last_decisions = codes
-        if self.buffer is not None and deferred.any() and can_featurise:
+        if self.buffer is not None and can_featurise and deferred.any():
+            if reason is None:
+                names = REASON_NAMES[codes[deferred]]
+            else:
+                names = np.full(int(deferred.sum()), reason, dtype=object)
             self.buffer.append(Cases(
                 features=features[deferred], pk=pk[deferred], label=impulses(arb)[deferred],
                 scale=scale[deferred], m_eff=m_eff[deferred], count=arb.count[deferred].copy(),
-                friction=arb.friction[deferred].copy(), reason=names[deferred], g_dt=g_dt,
+                friction=arb.friction[deferred].copy(), reason=names, g_dt=g_dt,
                 method=world.scene.method, feature_spec=self.spec.key, scene=self.scene_label,
                 model_version=self.model_version))
-        counts = {}
-        for name in gate.ALL_REASONS:
-            counts[name] = int(np.count_nonzero(names[deferred] == name)) if deferred.any() else 0
         return step_stats(arb, learned=int(accept.sum()), reasons=counts)
+
+
+# Gate code -> reason name (code 0, accepted, never reaches the buffer).
+REASON_NAMES = np.array([""] + [gate.REASONS[c] for c in sorted(gate.REASONS)], dtype=object)
 
 
 def make_solver(kind, scene, model=None, buffer=None, scene_label=None):

@@ -33,6 +33,15 @@ CONFIG = {
     "patience": 5,
     "max_train_rows": 60_000,
     "target_precision": 0.99,
+    # The gate is calibrated to be right within this fraction of the METRICS.md tolerance: a
+    # prediction at the edge of the tolerance, repeated every step, drifts past the chaos
+    # envelope in rollouts (1.0: the tolerance itself).
+    "gate_tolerance": 1.0,
+    # Largest ensemble spread as a velocity (m/s) the gate accepts: at impacts 5 % of the
+    # impulse is a velocity error that shows in every rollout (None: no cap).
+    "velocity_cap": 0.003,
+    # Defer an arbiter that shares a dynamic body with a deferred one (learner/impulses.py).
+    "defer_neighbours": True,
 }
 ROW_KEYS = ("features", "pk", "p_ref", "scale", "m_eff", "count", "friction", "g_dt")
 
@@ -174,7 +183,9 @@ def train_ensemble(train_rows, val_rows, spec, config=None, seed=0, progress=Non
         "standardisation": {"mean": x_mean.tolist(), "std": x_std.tolist()},
         "domain": {"lo": lo.tolist(), "hi": hi.tolist(), "dt": 1.0 / 60.0, "gravity": [0.0, -10.0],
                    "iterations": 10, "margin": gate.DOMAIN_MARGIN},
-        "gate": {"threshold": 0.0, "target_precision": config["target_precision"]},
+        "gate": {"threshold": 0.0, "target_precision": config["target_precision"],
+                 "tolerance_fraction": config["gate_tolerance"],
+                 "velocity_cap": config["velocity_cap"], "defer_neighbours": config["defer_neighbours"]},
         "training": {"seed": seed, "config": config, "rows": int(n_train), "curve": curve,
                      "best_epoch": best[1], "stopped_early": stopped_early,
                      "initialised_from": init.version if init is not None else None},
@@ -191,7 +202,8 @@ def calibrate_gate(model, rows):
     codes, predicted, uncertainty = gate.decide(model, rows["features"], rows["pk"], rows["scale"],
                                                 rows["m_eff"], rows["count"], rows["friction"],
                                                 rows["g_dt"], threshold=np.inf)
-    ok = correct(predicted, rows["p_ref"], rows["m_eff"], rows["g_dt"])
+    fraction = model.info["gate"].get("tolerance_fraction", 1.0)
+    ok = correct(predicted, rows["p_ref"], rows["m_eff"], rows["g_dt"], fraction)
     eligible = codes == gate.ACCEPTED
     threshold, accepted, precision = gate.calibrate(uncertainty, ok, eligible, model.target_precision)
     model.info["gate"].update({"threshold": threshold, "calibration": {

@@ -1,0 +1,69 @@
+"""The hybrid with the shipped default model on held-out bomb launches of scenarios 1-3 (METRICS.md §3).
+
+Scenario 2 (the bomb into a stack of 10) is chaotic from the first contacts of the stack: its
+envelope is the 9-iteration solver's own divergence, and the hybrid's differences are of the
+same size, so strict tracking there is a known gap (issue 7) kept as a strict xfail: it
+starts failing loudly the day it is fixed. It must still never explode and stay near the envelope.
+"""
+import functools
+
+import pytest
+
+from learner.defaults import default_model_dir
+from learner.metrics import reference_rollouts, rollout, tracking
+from learner.model import load_model
+from learner.solvers import make_solver
+from learner.sweeps import heldout_launches
+
+STEPS = 180
+LAUNCHES = 3
+
+
+@functools.lru_cache(maxsize=None)
+def shipped():
+    return load_model(default_model_dir("box2d-lite"))
+
+
+@functools.lru_cache(maxsize=None)
+def results(family):
+    out = []
+    for launch in heldout_launches(family, LAUNCHES):
+        scene = launch.build()
+        reference = reference_rollouts(scene, STEPS)
+        positions, energy, finite = rollout(scene, make_solver("hybrid", scene, shipped()), STEPS)
+        out.append((launch.label, reference, tracking(reference, positions, energy, finite)))
+    return out
+
+
+@pytest.mark.parametrize("family", ["scenario1", "scenario3"])
+def test_hybrid_rollouts_track_the_analytic_ones(family):
+    for label, _, result in results(family):
+        assert not result["exploded"], label
+        assert result["tracks"], (label, result["checkpoints"])
+
+
+@pytest.mark.parametrize("family", ["scenario1", "scenario2", "scenario3"])
+def test_hybrid_rollouts_never_explode_and_stay_near_the_envelope(family):
+    for label, _, result in results(family):
+        assert not result["exploded"], label
+        for mark in result["checkpoints"]:
+            assert mark["error"] <= 1.5 * max(0.05, mark["envelope"]), (label, mark)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 7: scenario 2 is chaotic; the hybrid is as far off as 9 iterations")
+def test_hybrid_rollouts_track_in_the_chaotic_stack():
+    assert all(result["tracks"] for _, _, result in results("scenario2"))
+
+
+def test_the_gate_meets_its_target_precision_on_held_out_launches():
+    from learner.metrics import merge_teacher_forced, summarise_teacher_forced, teacher_forced
+
+    model = shipped()
+    for family in ("scenario1", "scenario2", "scenario3"):
+        total = {}
+        for launch in heldout_launches(family, 2):
+            scene = launch.build()
+            merge_teacher_forced(total, teacher_forced(scene, {"hybrid": make_solver("hybrid", scene, model)}, 150))
+        hybrid = summarise_teacher_forced(total)["hybrid"]["hybrid"]
+        assert hybrid["accepted"] > 0, family
+        assert hybrid["acceptance_precision"] >= model.target_precision, (family, hybrid)
