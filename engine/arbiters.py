@@ -67,12 +67,21 @@ def update_arbiters(pairs, pos, angle, half, friction, old, warm_starting):
     for k in range(pairs.shape[0]):
         b1 = pairs[k, 0]
         b2 = pairs[k, 1]
-        count = collide_boxes(
-            pos[b1], angle[b1], half[b1], pos[b2], angle[b2], half[b2],
-            new.position[n_new], new.separation[n_new], new.feature[n_new], new.normal[n_new],
-        )
+        (count, nx, ny, x0, y0, sep0, f0, x1, y1, sep1, f1) = collide_boxes(
+            pos[b1, 0], pos[b1, 1], angle[b1], half[b1, 0], half[b1, 1],
+            pos[b2, 0], pos[b2, 1], angle[b2], half[b2, 0], half[b2, 1])
         if count == 0:
             continue
+        new.normal[n_new, 0] = nx
+        new.normal[n_new, 1] = ny
+        new.position[n_new, 0, 0] = x0
+        new.position[n_new, 0, 1] = y0
+        new.separation[n_new, 0] = sep0
+        new.feature[n_new, 0] = f0
+        new.position[n_new, 1, 0] = x1
+        new.position[n_new, 1, 1] = y1
+        new.separation[n_new, 1] = sep1
+        new.feature[n_new, 1] = f1
         new.body1[n_new] = b1
         new.body2[n_new] = b2
         new.count[n_new] = count

@@ -13,90 +13,112 @@ NO_EDGE, EDGE1, EDGE2, EDGE3, EDGE4 = 0, 1, 2, 3, 4
 RELATIVE_TOL = 0.95
 ABSOLUTE_TOL = 0.01
 
-# Slots of the per-vertex edge record: (in-edge, out-edge) of box 1, then of box 2.
-IN1, OUT1, IN2, OUT2 = 0, 1, 2, 3
+# A clip vertex's feature id packs four 3-bit edge numbers: the (in, out) edges of box 1 and of
+# box 2 that the vertex came from. Equal ids mean the same feature across steps.
+IN1_SHIFT, OUT1_SHIFT, IN2_SHIFT, OUT2_SHIFT = 0, 3, 6, 9
+EDGE_MASK = 7
+
+# What collide_boxes returns for a separated pair.
+NO_CONTACT = (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0.0, 0.0, 0.0, 0)
 
 
 @numba.njit(cache=True)
-def encode_feature(edges):
-    """Pack four edge numbers (0..4) into one integer; equal ids mean the same feature."""
-    return edges[IN1] + 8 * edges[OUT1] + 64 * edges[IN2] + 512 * edges[OUT2]
+def feature_id(in1, out1, in2, out2):
+    return (in1 << IN1_SHIFT) | (out1 << OUT1_SHIFT) | (in2 << IN2_SHIFT) | (out2 << OUT2_SHIFT)
 
 
 @numba.njit(cache=True)
-def _incident_edge(vx, vy, edges, hx, hy, px, py, c, s, nx, ny):
+def _set_edge(feature, shift, edge):
+    return (feature & ~(EDGE_MASK << shift)) | (edge << shift)
+
+
+@numba.njit(cache=True)
+def _edge(feature, shift):
+    return (feature >> shift) & EDGE_MASK
+
+
+@numba.njit(cache=True)
+def flip_feature(f):
+    """Swap the roles of the two boxes (when the reference face belongs to box B)."""
+    return feature_id(_edge(f, IN2_SHIFT), _edge(f, OUT2_SHIFT), _edge(f, IN1_SHIFT), _edge(f, OUT1_SHIFT))
+
+
+@numba.njit(cache=True)
+def _incident_edge(hx, hy, px, py, c, s, nx, ny):
     """The edge of a box (half-extents h, centre p, rotation (c, s)) most anti-parallel to n.
 
-    Writes its two world-space end points into vx, vy and their box-2 edge ids into edges.
+    Returns its two world-space end points with their features: (x0, y0, f0, x1, y1, f1).
     """
     # The reference normal in the box's own frame, pointing into the box.
     lx = -(c * nx + s * ny)
     ly = -(-s * nx + c * ny)
     if abs(lx) > abs(ly):
         if lx >= 0.0:
-            ax, ay, a_in, a_out = hx, -hy, EDGE3, EDGE4
-            bx, by, b_in, b_out = hx, hy, EDGE4, EDGE1
+            ax, ay, fa = hx, -hy, feature_id(NO_EDGE, NO_EDGE, EDGE3, EDGE4)
+            bx, by, fb = hx, hy, feature_id(NO_EDGE, NO_EDGE, EDGE4, EDGE1)
         else:
-            ax, ay, a_in, a_out = -hx, hy, EDGE1, EDGE2
-            bx, by, b_in, b_out = -hx, -hy, EDGE2, EDGE3
+            ax, ay, fa = -hx, hy, feature_id(NO_EDGE, NO_EDGE, EDGE1, EDGE2)
+            bx, by, fb = -hx, -hy, feature_id(NO_EDGE, NO_EDGE, EDGE2, EDGE3)
     else:
         if ly >= 0.0:
-            ax, ay, a_in, a_out = hx, hy, EDGE4, EDGE1
-            bx, by, b_in, b_out = -hx, hy, EDGE1, EDGE2
+            ax, ay, fa = hx, hy, feature_id(NO_EDGE, NO_EDGE, EDGE4, EDGE1)
+            bx, by, fb = -hx, hy, feature_id(NO_EDGE, NO_EDGE, EDGE1, EDGE2)
         else:
-            ax, ay, a_in, a_out = -hx, -hy, EDGE2, EDGE3
-            bx, by, b_in, b_out = hx, -hy, EDGE3, EDGE4
-    vx[0] = px + (c * ax - s * ay)
-    vy[0] = py + (s * ax + c * ay)
-    vx[1] = px + (c * bx - s * by)
-    vy[1] = py + (s * bx + c * by)
-    edges[0, :] = NO_EDGE
-    edges[1, :] = NO_EDGE
-    edges[0, IN2] = a_in
-    edges[0, OUT2] = a_out
-    edges[1, IN2] = b_in
-    edges[1, OUT2] = b_out
+            ax, ay, fa = -hx, -hy, feature_id(NO_EDGE, NO_EDGE, EDGE2, EDGE3)
+            bx, by, fb = hx, -hy, feature_id(NO_EDGE, NO_EDGE, EDGE3, EDGE4)
+    return (px + (c * ax - s * ay), py + (s * ax + c * ay), fa,
+            px + (c * bx - s * by), py + (s * bx + c * by), fb)
 
 
 @numba.njit(cache=True)
-def _clip(out_x, out_y, out_edges, in_x, in_y, in_edges, nx, ny, offset, clip_edge):
-    """Keep the part of a segment behind the plane n.x <= offset; returns the point count."""
+def _clip(x0, y0, f0, x1, y1, f1, nx, ny, offset, clip_edge):
+    """Keep the part of segment (v0, v1) behind the plane n.x <= offset.
+
+    Returns (count, x0, y0, f0, x1, y1, f1); a point made by the cut takes the feature of the
+    vertex it replaces, with the clipping edge recorded in it.
+    """
+    d0 = nx * x0 + ny * y0 - offset
+    d1 = nx * x1 + ny * y1 - offset
     count = 0
-    d0 = nx * in_x[0] + ny * in_y[0] - offset
-    d1 = nx * in_x[1] + ny * in_y[1] - offset
+    ox0 = oy0 = ox1 = oy1 = 0.0
+    of0 = of1 = 0
     if d0 <= 0.0:
-        out_x[count] = in_x[0]
-        out_y[count] = in_y[0]
-        out_edges[count, :] = in_edges[0, :]
-        count += 1
+        ox0, oy0, of0 = x0, y0, f0
+        count = 1
     if d1 <= 0.0:
-        out_x[count] = in_x[1]
-        out_y[count] = in_y[1]
-        out_edges[count, :] = in_edges[1, :]
+        if count == 0:
+            ox0, oy0, of0 = x1, y1, f1
+        else:
+            ox1, oy1, of1 = x1, y1, f1
         count += 1
     if d0 * d1 < 0.0:
         t = d0 / (d0 - d1)
-        out_x[count] = in_x[0] + t * (in_x[1] - in_x[0])
-        out_y[count] = in_y[0] + t * (in_y[1] - in_y[0])
+        cx = x0 + t * (x1 - x0)
+        cy = y0 + t * (y1 - y0)
         if d0 > 0.0:
-            out_edges[count, :] = in_edges[0, :]
-            out_edges[count, IN1] = clip_edge
-            out_edges[count, IN2] = NO_EDGE
+            cf = _set_edge(_set_edge(f0, IN1_SHIFT, clip_edge), IN2_SHIFT, NO_EDGE)
         else:
-            out_edges[count, :] = in_edges[1, :]
-            out_edges[count, OUT1] = clip_edge
-            out_edges[count, OUT2] = NO_EDGE
+            cf = _set_edge(_set_edge(f1, OUT1_SHIFT, clip_edge), OUT2_SHIFT, NO_EDGE)
+        if count == 0:
+            ox0, oy0, of0 = cx, cy, cf
+        else:
+            ox1, oy1, of1 = cx, cy, cf
         count += 1
-    return count
+    return count, ox0, oy0, of0, ox1, oy1, of1
 
 
 @numba.njit(cache=True)
-def collide_boxes(pa, angle_a, ha, pb, angle_b, hb, out_pos, out_sep, out_feature, out_normal):
-    """Contacts between box A and box B (0, 1 or 2). The normal points from A to B.
+def collide_boxes(pax, pay, angle_a, hax, hay, pbx, pby, angle_b, hbx, hby):
+    """Contacts between box A and box B. The normal points from A to B.
 
-    pa, pb: centres; ha, hb: half-extents. Fills out_pos (2, 2), out_sep (2,),
-    out_feature (2,) and out_normal (2,) and returns the number of contacts.
+    p: centres, h: half-extents. Returns (count, nx, ny, x0, y0, sep0, feature0,
+    x1, y1, sep1, feature1); only the first `count` (0, 1 or 2) points are meaningful.
+    Scalars in and out: no arrays, so no allocation or reference counting per pair.
     """
+    pa = (pax, pay)
+    pb = (pbx, pby)
+    ha = (hax, hay)
+    hb = (hbx, hby)
     ca, sa = np.cos(angle_a), np.sin(angle_a)
     cb, sb = np.cos(angle_b), np.sin(angle_b)
     dpx = pb[0] - pa[0]
@@ -115,11 +137,11 @@ def collide_boxes(pa, angle_a, ha, pb, angle_b, hb, out_pos, out_sep, out_featur
     face_ax = abs(dax) - ha[0] - (c11 * hb[0] + c12 * hb[1])
     face_ay = abs(day) - ha[1] - (c21 * hb[0] + c22 * hb[1])
     if face_ax > 0.0 or face_ay > 0.0:
-        return 0
+        return NO_CONTACT
     face_bx = abs(dbx) - (c11 * ha[0] + c21 * ha[1]) - hb[0]
     face_by = abs(dby) - (c12 * ha[0] + c22 * ha[1]) - hb[1]
     if face_bx > 0.0 or face_by > 0.0:
-        return 0
+        return NO_CONTACT
 
     # Axes in the order A.x, A.y, B.x, B.y; 0..3.
     axis = 0
@@ -138,9 +160,6 @@ def collide_boxes(pa, angle_a, ha, pb, angle_b, hb, out_pos, out_sep, out_featur
         separation = face_by
         nx, ny = (-sb, cb) if dby > 0.0 else (sb, -cb)
 
-    inc_x = np.empty(2)
-    inc_y = np.empty(2)
-    inc_edges = np.empty((2, 4), dtype=np.int64)
     # The reference face's outward normal, its offset, and its two side planes.
     if axis == 0 or axis == 1:
         fnx, fny = nx, ny
@@ -156,7 +175,7 @@ def collide_boxes(pa, angle_a, ha, pb, angle_b, hb, out_pos, out_sep, out_featur
             side = pa[0] * snx + pa[1] * sny
             neg_side, pos_side = -side + ha[0], side + ha[0]
             neg_edge, pos_edge = EDGE2, EDGE4
-        _incident_edge(inc_x, inc_y, inc_edges, hb[0], hb[1], pb[0], pb[1], cb, sb, fnx, fny)
+        x0, y0, f0, x1, y1, f1 = _incident_edge(hb[0], hb[1], pb[0], pb[1], cb, sb, fnx, fny)
     else:
         fnx, fny = -nx, -ny
         if axis == 2:
@@ -171,34 +190,28 @@ def collide_boxes(pa, angle_a, ha, pb, angle_b, hb, out_pos, out_sep, out_featur
             side = pb[0] * snx + pb[1] * sny
             neg_side, pos_side = -side + hb[0], side + hb[0]
             neg_edge, pos_edge = EDGE2, EDGE4
-        _incident_edge(inc_x, inc_y, inc_edges, ha[0], ha[1], pa[0], pa[1], ca, sa, fnx, fny)
+        x0, y0, f0, x1, y1, f1 = _incident_edge(ha[0], ha[1], pa[0], pa[1], ca, sa, fnx, fny)
 
     # Clip the incident edge against the two side planes of the reference face.
-    x1 = np.empty(2)
-    y1 = np.empty(2)
-    e1 = np.empty((2, 4), dtype=np.int64)
-    if _clip(x1, y1, e1, inc_x, inc_y, inc_edges, -snx, -sny, neg_side, neg_edge) < 2:
-        return 0
-    x2 = np.empty(2)
-    y2 = np.empty(2)
-    e2 = np.empty((2, 4), dtype=np.int64)
-    if _clip(x2, y2, e2, x1, y1, e1, snx, sny, pos_side, pos_edge) < 2:
-        return 0
+    count, x0, y0, f0, x1, y1, f1 = _clip(x0, y0, f0, x1, y1, f1, -snx, -sny, neg_side, neg_edge)
+    if count < 2:
+        return NO_CONTACT
+    count, x0, y0, f0, x1, y1, f1 = _clip(x0, y0, f0, x1, y1, f1, snx, sny, pos_side, pos_edge)
+    if count < 2:
+        return NO_CONTACT
 
-    count = 0
+    # Keep the points below the reference face, slid onto it.
     flip = axis >= 2
-    for i in range(2):
-        sep = fnx * x2[i] + fny * y2[i] - front
-        if sep <= 0.0:
-            out_sep[count] = sep
-            # Slide the point onto the reference face.
-            out_pos[count, 0] = x2[i] - sep * fnx
-            out_pos[count, 1] = y2[i] - sep * fny
-            if flip:
-                e2[i, IN1], e2[i, IN2] = e2[i, IN2], e2[i, IN1]
-                e2[i, OUT1], e2[i, OUT2] = e2[i, OUT2], e2[i, OUT1]
-            out_feature[count] = encode_feature(e2[i])
-            count += 1
-    out_normal[0] = nx
-    out_normal[1] = ny
-    return count
+    sep0 = fnx * x0 + fny * y0 - front
+    sep1 = fnx * x1 + fny * y1 - front
+    f0 = flip_feature(f0) if flip else f0
+    f1 = flip_feature(f1) if flip else f1
+    c0 = (x0 - sep0 * fnx, y0 - sep0 * fny, sep0, f0)
+    c1 = (x1 - sep1 * fnx, y1 - sep1 * fny, sep1, f1)
+    if sep0 <= 0.0 and sep1 <= 0.0:
+        return (2, nx, ny) + c0 + c1
+    if sep0 <= 0.0:
+        return (1, nx, ny) + c0 + c0
+    if sep1 <= 0.0:
+        return (1, nx, ny) + c1 + c1
+    return NO_CONTACT

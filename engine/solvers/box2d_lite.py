@@ -1,65 +1,148 @@
 """The `box2d-lite` contact solve: sequential impulses with accumulated clamping.
 
 This is step 5 of the step: a fixed number of passes over every arbiter (in body-index
-order) and then every joint. It is inherently sequential, so it lives in one numba kernel.
+order) and then every joint. The passes are inherently sequential, so they live in one numba
+kernel. Arbiters are visited level by level (`schedule.level_order`), which reproduces
+Box2D-Lite's order exactly for every body, and two independent arbiters are solved side by
+side so the processor can overlap their long chains of dependent arithmetic.
 """
 import numba
 import numpy as np
 
 from engine.joints import apply_joint_impulse
+from engine.solvers.schedule import level_order
+
+
+
+@numba.njit(inline="always")
+def _max(a, b):
+    # Box2D-Lite's Max and Min; plain selects, without Python's NaN handling.
+    return a if a > b else b
+
+
+@numba.njit(inline="always")
+def _min(a, b):
+    return a if a < b else b
+
+
+@numba.njit(inline="always")
+def _point(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, nx, ny, r1x, r1y, r2x, r2y,
+           mass_n, mass_t, bias, pn, pt, mu, accumulate_impulses):
+    """One contact point: the normal impulse, then friction; returns the new body velocities
+    and accumulated impulses."""
+    tx, ty = ny, -nx
+    # Relative velocity at the contact: v2 + w2 x r2 - v1 - w1 x r1.
+    dvx = ((v2x - w2 * r2y) - v1x) + w1 * r1y
+    dvy = ((v2y + w2 * r2x) - v1y) - w1 * r1x
+    vn = dvx * nx + dvy * ny
+    dpn = mass_n * (-vn + bias)
+    if accumulate_impulses:
+        pn0 = pn
+        pn = _max(pn0 + dpn, 0.0)
+        dpn = pn - pn0
+    else:
+        dpn = _max(dpn, 0.0)
+    px, py = dpn * nx, dpn * ny
+    v1x -= im1 * px
+    v1y -= im1 * py
+    w1 -= ii1 * (r1x * py - r1y * px)
+    v2x += im2 * px
+    v2y += im2 * py
+    w2 += ii2 * (r2x * py - r2y * px)
+
+    dvx = ((v2x - w2 * r2y) - v1x) + w1 * r1y
+    dvy = ((v2y + w2 * r2x) - v1y) - w1 * r1x
+    vt = dvx * tx + dvy * ty
+    dpt = mass_t * (-vt)
+    if accumulate_impulses:
+        max_pt = mu * pn
+        pt0 = pt
+        pt = _max(-max_pt, _min(pt0 + dpt, max_pt))
+        dpt = pt - pt0
+    else:
+        max_pt = mu * dpn
+        dpt = _max(-max_pt, _min(dpt, max_pt))
+    px, py = dpt * tx, dpt * ty
+    v1x -= im1 * px
+    v1y -= im1 * py
+    w1 -= ii1 * (r1x * py - r1y * px)
+    v2x += im2 * px
+    v2y += im2 * py
+    w2 += ii2 * (r2x * py - r2y * px)
+    return v1x, v1y, w1, v2x, v2y, w2, pn, pt
+
+
+# Per-point constants of the pass, packed contiguously: lever arms, effective masses, bias.
+R1X, R1Y, R2X, R2Y, MASS_N, MASS_T, BIAS = range(7)
+POINT_WIDTH = 8
 
 
 @numba.njit(cache=True)
-def apply_contact_impulses(arb, a, vel, angvel, inv_mass, inv_inertia, accumulate_impulses):
-    """One pass over the contacts of arbiter a: normal impulse, then friction, per point."""
-    b1 = arb.body1[a]
-    b2 = arb.body2[a]
-    im1, im2 = inv_mass[b1], inv_mass[b2]
-    ii1, ii2 = inv_inertia[b1], inv_inertia[b2]
-    nx, ny = arb.normal[a, 0], arb.normal[a, 1]
-    tx, ty = ny, -nx
+def _pack_points(arb):
+    n = arb.body1.shape[0]
+    packed = np.empty((n, 2, POINT_WIDTH))
+    for a in range(n):
+        for c in range(arb.count[a]):
+            packed[a, c, R1X] = arb.r1[a, c, 0]
+            packed[a, c, R1Y] = arb.r1[a, c, 1]
+            packed[a, c, R2X] = arb.r2[a, c, 0]
+            packed[a, c, R2Y] = arb.r2[a, c, 1]
+            packed[a, c, MASS_N] = arb.mass_n[a, c]
+            packed[a, c, MASS_T] = arb.mass_t[a, c]
+            packed[a, c, BIAS] = arb.bias[a, c]
+    return packed
+
+
+@numba.njit(inline="always")
+def _solve_packed_point(v, a, c, im1, ii1, im2, ii2, arb, packed, accumulate_impulses):
+    """_point for point c of arbiter a; v = (v1x, v1y, w1, v2x, v2y, w2)."""
+    q = packed[a, c]
+    out = _point(v[0], v[1], v[2], v[3], v[4], v[5], im1, ii1, im2, ii2,
+                 arb.normal[a, 0], arb.normal[a, 1], q[R1X], q[R1Y], q[R2X], q[R2Y],
+                 q[MASS_N], q[MASS_T], q[BIAS], arb.pn[a, c], arb.pt[a, c], arb.friction[a],
+                 accumulate_impulses)
+    arb.pn[a, c] = out[6]
+    arb.pt[a, c] = out[7]
+    return out[:6]
+
+
+@numba.njit(inline="always")
+def _load(vel, angvel, b1, b2):
+    return vel[b1, 0], vel[b1, 1], angvel[b1], vel[b2, 0], vel[b2, 1], angvel[b2]
+
+
+@numba.njit(inline="always")
+def _store(vel, angvel, b1, b2, v):
+    vel[b1, 0], vel[b1, 1], angvel[b1] = v[0], v[1], v[2]
+    vel[b2, 0], vel[b2, 1], angvel[b2] = v[3], v[4], v[5]
+
+
+@numba.njit(inline="always")
+def _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses):
+    """One pass over the points of arbiter a."""
+    b1, b2 = arb.body1[a], arb.body2[a]
+    im1, ii1, im2, ii2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
+    v = _load(vel, angvel, b1, b2)
     for c in range(arb.count[a]):
-        r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
-        r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
+        v = _solve_packed_point(v, a, c, im1, ii1, im2, ii2, arb, packed, accumulate_impulses)
+    _store(vel, angvel, b1, b2, v)
 
-        # Relative velocity at the contact: v2 + w2 x r2 - v1 - w1 x r1.
-        dvx = ((vel[b2, 0] - angvel[b2] * r2y) - vel[b1, 0]) + angvel[b1] * r1y
-        dvy = ((vel[b2, 1] + angvel[b2] * r2x) - vel[b1, 1]) - angvel[b1] * r1x
-        vn = dvx * nx + dvy * ny
-        dpn = arb.mass_n[a, c] * (-vn + arb.bias[a, c])
-        if accumulate_impulses:
-            pn0 = arb.pn[a, c]
-            arb.pn[a, c] = max(pn0 + dpn, 0.0)
-            dpn = arb.pn[a, c] - pn0
-        else:
-            dpn = max(dpn, 0.0)
-        px, py = dpn * nx, dpn * ny
-        vel[b1, 0] -= im1 * px
-        vel[b1, 1] -= im1 * py
-        angvel[b1] -= ii1 * (r1x * py - r1y * px)
-        vel[b2, 0] += im2 * px
-        vel[b2, 1] += im2 * py
-        angvel[b2] += ii2 * (r2x * py - r2y * px)
 
-        dvx = ((vel[b2, 0] - angvel[b2] * r2y) - vel[b1, 0]) + angvel[b1] * r1y
-        dvy = ((vel[b2, 1] + angvel[b2] * r2x) - vel[b1, 1]) - angvel[b1] * r1x
-        vt = dvx * tx + dvy * ty
-        dpt = arb.mass_t[a, c] * (-vt)
-        if accumulate_impulses:
-            max_pt = arb.friction[a] * arb.pn[a, c]
-            pt0 = arb.pt[a, c]
-            arb.pt[a, c] = max(-max_pt, min(pt0 + dpt, max_pt))
-            dpt = arb.pt[a, c] - pt0
-        else:
-            max_pt = arb.friction[a] * dpn
-            dpt = max(-max_pt, min(dpt, max_pt))
-        px, py = dpt * tx, dpt * ty
-        vel[b1, 0] -= im1 * px
-        vel[b1, 1] -= im1 * py
-        angvel[b1] -= ii1 * (r1x * py - r1y * px)
-        vel[b2, 0] += im2 * px
-        vel[b2, 1] += im2 * py
-        angvel[b2] += ii2 * (r2x * py - r2y * px)
+@numba.njit(inline="always")
+def _solve_two(a, b, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses):
+    """One pass over two two-point arbiters that share no dynamic body, interleaved in
+    straight-line code so their chains of dependent arithmetic overlap. A static body shared
+    by both never changes velocity (zero inverse mass), so the store order does not matter."""
+    a1, a2, b1, b2 = arb.body1[a], arb.body2[a], arb.body1[b], arb.body2[b]
+    ima1, iia1, ima2, iia2 = inv_mass[a1], inv_inertia[a1], inv_mass[a2], inv_inertia[a2]
+    imb1, iib1, imb2, iib2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
+    va = _load(vel, angvel, a1, a2)
+    vb = _load(vel, angvel, b1, b2)
+    for c in range(2):
+        va = _solve_packed_point(va, a, c, ima1, iia1, ima2, iia2, arb, packed, accumulate_impulses)
+        vb = _solve_packed_point(vb, b, c, imb1, iib1, imb2, iib2, arb, packed, accumulate_impulses)
+    _store(vel, angvel, a1, a2, va)
+    _store(vel, angvel, b1, b2, vb)
 
 
 @numba.njit(cache=True)
@@ -69,12 +152,34 @@ def iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_
     Arbiters outside the mask keep the impulses already applied (a learned solver's accepted
     predictions) and are left alone, so the rest converge around them.
     """
-    n_arb = arb.body1.shape[0]
+    order, starts = level_order(arb.body1, arb.body2, inv_mass, vel.shape[0])
+    # Only the arbiters to solve, still grouped by level.
+    todo = np.empty(order.shape[0], np.int64)
+    todo_starts = np.empty(starts.shape[0], np.int64)
+    n_todo = 0
+    for lv in range(starts.shape[0] - 1):
+        todo_starts[lv] = n_todo
+        for k in range(starts[lv], starts[lv + 1]):
+            if solve_mask[order[k]]:
+                todo[n_todo] = order[k]
+                n_todo += 1
+    todo_starts[starts.shape[0] - 1] = n_todo
+    packed = _pack_points(arb)
+    count = arb.count
     n_joint = jt.body1.shape[0]
     for _ in range(iterations):
-        for a in range(n_arb):
-            if solve_mask[a]:
-                apply_contact_impulses(arb, a, vel, angvel, inv_mass, inv_inertia, accumulate_impulses)
+        for lv in range(todo_starts.shape[0] - 1):
+            k = todo_starts[lv]
+            end = todo_starts[lv + 1]
+            while k < end:
+                a = todo[k]
+                if k + 1 < end and count[a] == 2 and count[todo[k + 1]] == 2:
+                    _solve_two(a, todo[k + 1], arb, packed, vel, angvel, inv_mass, inv_inertia,
+                               accumulate_impulses)
+                    k += 2
+                else:
+                    _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses)
+                    k += 1
         for j in range(n_joint):
             apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
 

@@ -1,0 +1,93 @@
+"""Engine speed: microseconds per step on big pyramids, beside pymunk (Chipmunk2D).
+
+Both engines run the same scene (same boxes, masses, friction, gravity, time step and 10
+iterations) side by side in one process, after a warm-up that excludes JIT compilation; the
+figure is the median over repeats (METRICS.md §4). Quote the ratios: machines are noisy.
+"""
+import json
+import math
+import statistics
+import time
+
+from engine import World, load_scene
+from engine.progress import progress
+
+SCENES = ("pyramid_20", "pyramid_40")
+
+
+def time_steps(step, steps, repeats):
+    """Median microseconds per step over `repeats` runs of `steps` calls of step()."""
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(steps):
+            step()
+        samples.append((time.perf_counter() - start) / steps * 1e6)
+    return statistics.median(samples)
+
+
+def pymunk_space(scene):
+    """The scene as a pymunk space; Chipmunk multiplies frictions where Box2D-Lite takes the
+    geometric mean, so each shape gets sqrt(mu) to make every pair's friction match."""
+    import pymunk
+
+    space = pymunk.Space()
+    space.gravity = tuple(scene.gravity)
+    space.iterations = scene.iterations
+    # Box2D-Lite has no restitution and sleeps nothing; keep Chipmunk the same.
+    for body_spec in scene.bodies:
+        w, h = body_spec.size
+        if body_spec.mass is None:
+            body = pymunk.Body(body_type=pymunk.Body.STATIC)
+        else:
+            body = pymunk.Body(body_spec.mass, body_spec.mass * (w * w + h * h) / 12.0)
+        body.position = tuple(body_spec.position)
+        body.angle = body_spec.rotation
+        if body_spec.mass is not None:
+            body.velocity = tuple(body_spec.velocity)
+            body.angular_velocity = body_spec.angular_velocity
+        shape = pymunk.Poly.create_box(body, (w, h))
+        shape.friction = math.sqrt(body_spec.friction)
+        shape.elasticity = 0.0
+        space.add(body, shape)
+    return space
+
+
+def bench_scene(name, steps, repeats, warmup):
+    scene = load_scene(name)
+    world = World(scene)
+    world.step(warmup)
+    ours = time_steps(world.step, steps, repeats)
+    space = pymunk_space(scene)
+    for _ in range(warmup):
+        space.step(scene.dt)
+    theirs = time_steps(lambda: space.step(scene.dt), steps, repeats)
+    return {"scene": name, "bodies": len(scene.bodies), "contacts": world.contact_count,
+            "us_per_step": ours, "pymunk_us_per_step": theirs, "ratio_to_pymunk": ours / theirs}
+
+
+def add_arguments(parser):
+    parser.add_argument("--steps", type=int, default=60, help="steps per timed repeat (default 60)")
+    parser.add_argument("--repeats", type=int, default=5, help="timed repeats; the median is reported (default 5)")
+    parser.add_argument("--warmup", type=int, default=300,
+                        help="untimed steps first, so both pyramids have settled (default 300)")
+    parser.add_argument("--scenes", nargs="+", default=list(SCENES))
+    parser.add_argument("--json", action="store_true", help="print the rows as JSON")
+
+
+def run(args):
+    rows = [bench_scene(name, args.steps, args.repeats, args.warmup)
+            for name in progress(args.scenes, desc="bench engine")]
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    print(f"{'scene':<14}{'bodies':>7}{'contacts':>9}{'ours us':>10}{'pymunk us':>11}{'ours/pymunk':>12}")
+    for r in rows:
+        print(f"{r['scene']:<14}{r['bodies']:>7}{r['contacts']:>9}{r['us_per_step']:>10.1f}"
+              f"{r['pymunk_us_per_step']:>11.1f}{r['ratio_to_pymunk']:>12.2f}")
+    by_name = {r["scene"]: r for r in rows}
+    if "pyramid_20" in by_name and "pyramid_40" in by_name:
+        scale = by_name["pyramid_40"]["us_per_step"] / by_name["pyramid_20"]["us_per_step"]
+        print(f"pyramid_40 / pyramid_20 (ours): {scale:.2f}x for "
+              f"{by_name['pyramid_40']['bodies'] / by_name['pyramid_20']['bodies']:.2f}x the bodies")
+    return 0

@@ -1,0 +1,51 @@
+"""An order for the sequential-impulse passes that keeps Box2D-Lite's results bit for bit.
+
+An arbiter's solve reads and writes only its two bodies' velocities, so arbiters that share no
+dynamic body commute. Giving each arbiter a level (one more than the last level seen on either
+of its dynamic bodies, in Box2D-Lite's order) and solving level by level visits every body's
+arbiters in the original order, while arbiters in one level are independent: the kernel can
+overlap their dependency chains. Static bodies never change velocity, so they link nothing.
+"""
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def level_order(body1, body2, inv_mass, n_bodies):
+    """(order, level_starts): arbiter indices grouped by level; level k is
+    order[level_starts[k]:level_starts[k + 1]], in original order within a level."""
+    n = body1.shape[0]
+    last = np.zeros(n_bodies, np.int64)
+    level = np.empty(n, np.int64)
+    top = 0
+    for a in range(n):
+        b1 = body1[a]
+        b2 = body2[a]
+        lv = 0
+        if inv_mass[b1] != 0.0:
+            lv = last[b1]
+        if inv_mass[b2] != 0.0 and last[b2] > lv:
+            lv = last[b2]
+        lv += 1
+        level[a] = lv
+        if inv_mass[b1] != 0.0:
+            last[b1] = lv
+        if inv_mass[b2] != 0.0:
+            last[b2] = lv
+        if lv > top:
+            top = lv
+    # Counting sort by level (stable).
+    starts = np.zeros(top + 2, np.int64)
+    for a in range(n):
+        starts[level[a]] += 1
+    running = 0
+    for lv in range(top + 2):
+        here = starts[lv]
+        starts[lv] = running
+        running += here
+    fill = starts.copy()
+    order = np.empty(n, np.int64)
+    for a in range(n):
+        order[fill[level[a]]] = a
+        fill[level[a]] += 1
+    return order, starts[1:]
