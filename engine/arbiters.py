@@ -53,9 +53,11 @@ def empty():
 
 
 @numba.njit(cache=True)
-def update_arbiters(pairs, pos, angle, half, friction, old, warm_starting):
+def update_arbiters(pairs, pos, angle, half, friction, margin, old, warm_starting):
     """Collide every candidate pair and carry matching contacts' impulses over from `old`.
 
+    margin[i] is body i's share of the speculative distance: a pair keeps points up to
+    margin[b1] + margin[b2] apart (all zeros for box2d-lite: touching or penetrating only).
     `pairs` and `old` are both sorted by (body1, body2), so the match is a merge walk.
     A pair without contacts has no arbiter; a new contact whose feature id matches an old
     contact of the same pair inherits its accumulated impulses when warm starting.
@@ -68,7 +70,7 @@ def update_arbiters(pairs, pos, angle, half, friction, old, warm_starting):
         b1 = pairs[k, 0]
         b2 = pairs[k, 1]
         count = collide_boxes(
-            pos[b1], angle[b1], half[b1], pos[b2], angle[b2], half[b2],
+            pos[b1], angle[b1], half[b1], pos[b2], angle[b2], half[b2], margin[b1] + margin[b2],
             new.position[n_new], new.separation[n_new], new.feature[n_new], new.normal[n_new],
         )
         if count == 0:

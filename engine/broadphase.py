@@ -13,8 +13,8 @@ BOUND_MARGIN = 1e-9
 
 
 @numba.njit(cache=True)
-def bounds(pos, angle, half):
-    """Axis-aligned bounds (n, 4): min x, min y, max x, max y."""
+def bounds(pos, angle, half, margin):
+    """Axis-aligned bounds (n, 4): min x, min y, max x, max y, each widened by margin[i]."""
     n = pos.shape[0]
     out = np.empty((n, 4))
     for i in range(n):
@@ -22,7 +22,7 @@ def bounds(pos, angle, half):
         s = abs(np.sin(angle[i]))
         ex = c * half[i, 0] + s * half[i, 1]
         ey = s * half[i, 0] + c * half[i, 1]
-        pad = BOUND_MARGIN * (1.0 + ex + ey)
+        pad = BOUND_MARGIN * (1.0 + ex + ey) + margin[i]
         out[i, 0] = pos[i, 0] - ex - pad
         out[i, 1] = pos[i, 1] - ey - pad
         out[i, 2] = pos[i, 0] + ex + pad
@@ -31,10 +31,14 @@ def bounds(pos, angle, half):
 
 
 @numba.njit(cache=True)
-def overlapping_pairs(pos, angle, half, inv_mass):
-    """Pairs (k, 2) with i < j, sorted by (i, j), whose bounds overlap; static-static skipped."""
+def overlapping_pairs(pos, angle, half, inv_mass, margin):
+    """Pairs (k, 2) with i < j, sorted by (i, j), whose bounds overlap; static-static skipped.
+
+    margin[i] widens body i's bound: a method that creates contacts ahead of time (soft-step's
+    speculative contacts) needs the pairs that may touch within the step; box2d-lite passes 0.
+    """
     n = pos.shape[0]
-    box = bounds(pos, angle, half)
+    box = bounds(pos, angle, half, margin)
     order = np.argsort(box[:, 0], kind="mergesort")
     capacity = 4 * n + 16
     keys = np.empty(capacity, dtype=np.int64)

@@ -91,11 +91,12 @@ def _clip(out_x, out_y, out_edges, in_x, in_y, in_edges, nx, ny, offset, clip_ed
 
 
 @numba.njit(cache=True)
-def collide_boxes(pa, angle_a, ha, pb, angle_b, hb, out_pos, out_sep, out_feature, out_normal):
+def collide_boxes(pa, angle_a, ha, pb, angle_b, hb, margin, out_pos, out_sep, out_feature, out_normal):
     """Contacts between box A and box B (0, 1 or 2). The normal points from A to B.
 
-    pa, pb: centres; ha, hb: half-extents. Fills out_pos (2, 2), out_sep (2,),
-    out_feature (2,) and out_normal (2,) and returns the number of contacts.
+    pa, pb: centres; ha, hb: half-extents. Points up to `margin` apart count as contacts
+    (speculative contacts, positive separation); Box2D-Lite's margin is 0. Fills out_pos (2, 2),
+    out_sep (2,), out_feature (2,) and out_normal (2,) and returns the number of contacts.
     """
     ca, sa = np.cos(angle_a), np.sin(angle_a)
     cb, sb = np.cos(angle_b), np.sin(angle_b)
@@ -114,11 +115,11 @@ def collide_boxes(pa, angle_a, ha, pb, angle_b, hb, out_pos, out_sep, out_featur
 
     face_ax = abs(dax) - ha[0] - (c11 * hb[0] + c12 * hb[1])
     face_ay = abs(day) - ha[1] - (c21 * hb[0] + c22 * hb[1])
-    if face_ax > 0.0 or face_ay > 0.0:
+    if face_ax > margin or face_ay > margin:
         return 0
     face_bx = abs(dbx) - (c11 * ha[0] + c21 * ha[1]) - hb[0]
     face_by = abs(dby) - (c12 * ha[0] + c22 * ha[1]) - hb[1]
-    if face_bx > 0.0 or face_by > 0.0:
+    if face_bx > margin or face_by > margin:
         return 0
 
     # Axes in the order A.x, A.y, B.x, B.y; 0..3.
@@ -189,7 +190,7 @@ def collide_boxes(pa, angle_a, ha, pb, angle_b, hb, out_pos, out_sep, out_featur
     flip = axis >= 2
     for i in range(2):
         sep = fnx * x2[i] + fny * y2[i] - front
-        if sep <= 0.0:
+        if sep <= margin:
             out_sep[count] = sep
             # Slide the point onto the reference face.
             out_pos[count, 0] = x2[i] - sep * fnx

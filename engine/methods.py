@@ -1,10 +1,24 @@
-"""The analytic methods a scene can ask for in its "solver" block, by name."""
-from engine.solvers.box2d_lite import Box2DLiteSolver
+"""The analytic methods a scene can ask for in its "solver" block, by name.
+
+A method owns the step after collide (`advance(world)`), says how far ahead contacts are
+created (`contact_margins(world)`) and provides its analytic contact solve
+(`default_solver()`), the part a learned solver may replace (engine/solvers/__init__.py).
+"""
+from engine.solvers.box2d_lite import Box2DLiteMethod
+
+METHODS = {
+    "box2d-lite": Box2DLiteMethod,
+}
+
+
+def method_for(scene):
+    """A fresh method object for the scene's method (one per world: it may keep stage data)."""
+    method = scene.method
+    if method not in METHODS:
+        raise ValueError(f"unknown solver method {method!r}")
+    return METHODS[method](scene)
 
 
 def analytic_solver(scene):
     """The analytic contact solver for the scene's method."""
-    method = scene.method
-    if method == "box2d-lite":
-        return Box2DLiteSolver()
-    raise ValueError(f"unknown solver method {method!r}")
+    return method_for(scene).default_solver()

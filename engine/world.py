@@ -1,16 +1,19 @@
 """The world: bodies as arrays, and the step, read top to bottom.
 
-    broad phase -> collide (arbiters, warm-start matching) -> integrate forces
-    -> pre-step (contacts, joints) -> contact solve (the replaceable solver)
-    -> integrate velocities
+    broad phase -> collide (arbiters, warm-start matching) -> the scene's method advances:
+      box2d-lite: integrate forces -> pre-step (contacts, joints) -> contact solve
+                  (the replaceable solver) -> integrate velocities
+      soft-step:  per substep: integrate forces -> warm start -> soft solve (the replaceable
+                  solver) -> integrate velocities -> relax   (engine/solvers/soft_step.py)
 """
-import numba
 import numpy as np
 
 from engine import arbiters as arbiter_store
 from engine.arbiters import prestep_contacts, update_arbiters
 from engine.broadphase import overlapping_pairs
+from engine.integrate import integrate_forces, integrate_velocities  # noqa: F401 (re-exported)
 from engine.joints import make_joints, prestep_joints
+from engine.methods import method_for
 
 # Box2D-Lite's position correction: fraction of penetration removed per step, and the
 # penetration allowed before it kicks in (keeps resting contacts from jittering).
@@ -18,34 +21,18 @@ BIAS_FACTOR = 0.2
 ALLOWED_PENETRATION = 0.01
 
 
-@numba.njit(cache=True)
-def integrate_forces(vel, inv_mass, dt, gx, gy):
-    for i in range(vel.shape[0]):
-        if inv_mass[i] != 0.0:
-            vel[i, 0] += dt * gx
-            vel[i, 1] += dt * gy
-
-
-@numba.njit(cache=True)
-def integrate_velocities(pos, angle, vel, angvel, dt):
-    for i in range(pos.shape[0]):
-        pos[i, 0] += dt * vel[i, 0]
-        pos[i, 1] += dt * vel[i, 1]
-        angle[i] += dt * angvel[i]
-
-
-def _default_solver(scene):
-    from engine.methods import analytic_solver
-
-    return analytic_solver(scene)
-
-
 class World:
-    """A scene in motion. `solver` replaces the contact solve; None means the scene's method."""
+    """A scene in motion.
+
+    The scene's method (`scene.solver["method"]`) owns everything after collide; `solver`
+    replaces only its contact solve (see engine/solvers/__init__.py), None meaning the method's
+    own analytic solve.
+    """
 
     def __init__(self, scene, solver=None):
         self.scene = scene
-        self.solver = solver if solver is not None else _default_solver(scene)
+        self.method = method_for(scene)
+        self.solver = solver if solver is not None else self.method.default_solver()
         self.dt = scene.dt
         self.iterations = scene.iterations
         self.gravity = np.array(scene.gravity, dtype=np.float64)
@@ -78,6 +65,8 @@ class World:
         self.arbiters = arbiter_store.empty()
         self.step_count = 0
         self.last_stats = {}
+        if hasattr(self.method, "reset"):
+            self.method.reset(self)
         if hasattr(self.solver, "reset"):
             self.solver.reset(self)
 
@@ -105,13 +94,21 @@ class World:
     # ------------------------------------------------------------------- step
 
     def collide(self):
-        """Broad phase and narrow phase: this step's arbiters, warm-started from the last."""
-        pairs = overlapping_pairs(self.pos, self.angle, self.half, self.inv_mass)
+        """Broad phase and narrow phase: this step's arbiters, warm-started from the last.
+
+        The method says how far ahead contacts are created (per-body margins, zeros for
+        box2d-lite, whose contacts are touching or penetrating only).
+        """
+        margin = self.method.contact_margins(self)
+        pairs = overlapping_pairs(self.pos, self.angle, self.half, self.inv_mass, margin)
         self.arbiters = update_arbiters(pairs, self.pos, self.angle, self.half, self.friction,
-                                        self.arbiters, self.warm_starting)
+                                        margin, self.arbiters, self.warm_starting)
 
     def prestep(self):
-        """Forces, effective masses, biases and warm starts: the state the solver sees."""
+        """box2d-lite's pre-step: forces, effective masses, biases and warm starts.
+
+        This is the state the box2d-lite contact solve sees (teacher forcing records it).
+        """
         inv_dt = 1.0 / self.dt
         integrate_forces(self.vel, self.inv_mass, self.dt, self.gravity[0], self.gravity[1])
         bias_factor = BIAS_FACTOR if self.position_correction else 0.0
@@ -125,9 +122,7 @@ class World:
         """Advance n steps; returns the solver's statistics for the last step (may be empty)."""
         for _ in range(n):
             self.collide()
-            self.prestep()
-            stats = self.solver.solve(self)
-            integrate_velocities(self.pos, self.angle, self.vel, self.angvel, self.dt)
+            stats = self.method.advance(self)
             self.step_count += 1
             self.last_stats = stats or {}
         return self.last_stats

@@ -1,0 +1,47 @@
+"""Contact solvers, and the seam where a learned solver replaces the analytic one.
+
+A scene's method (engine/methods.py) owns the step after collide. It calls
+`world.solver.solve(world)` where the contact solve happens; `World(scene, solver=...)` swaps
+that one call and nothing else. Every solver has
+
+    name              a short label ("analytic", "learned", "hybrid", ...)
+    solve(world)      the contact solve (below); returns a stats dict or None
+    reset(world)      optional: called by World.reset()
+
+and must leave `world.arbiters.pn` / `pt` holding each contact's accumulated impulses and
+`world.vel` / `angvel` changed by exactly the impulses it added on top of those already applied
+(equal and opposite on the two bodies, so momentum is conserved). Arbiters it does not handle it
+passes to the method's analytic kernel with a boolean `solve_mask` of the arbiters to solve; the
+others keep what it applied and the analytic passes converge around them.
+
+## box2d-lite (engine/solvers/box2d_lite.py)
+
+`solve(world)` is called once per step, after `world.prestep()` (gravity, effective masses
+`mass_n`/`mass_t`, lever arms `r1`/`r2`, `bias`, warm start applied). It replaces the
+`world.iterations` passes of sequential impulses; the teacher target is `(pn, pt)` after them.
+Deferred arbiters: `box2d_lite.iterate(arb, joints, vel, angvel, inv_mass, inv_inertia,
+iterations, accumulate_impulses, solve_mask)` (joints are solved there too).
+
+## soft-step (engine/solvers/soft_step.py)
+
+`solve(world)` is called once per **substep** (`substeps` times a step), for the biased soft
+contact solve of that substep. Before the call, the method has integrated gravity over the
+substep, applied the warm start (contacts and joints) and solved the joints. After it, the method
+integrates positions and runs the relax passes (unbiased, analytic, never replaced), so a wrong
+prediction is damped rather than integrated.
+
+What the solver sees for the substep:
+  - `world.arbiters`: `normal`, `r1`/`r2`, `mass_n`/`mass_t`, `friction`, `pn`/`pt` (the
+    accumulated impulses so far, already applied to the velocities);
+  - `world.method.stage` (`soft_step.Stage`): `h` (substep length), `substep` (0-based index),
+    `separation` (A, 2) current separation of each contact (positive: speculative, not yet
+    touching), `bias_rate`, `mass_scale`, `impulse_scale` (A,) the soft coefficients of each
+    arbiter for this substep, `max_push` (m/s), `linear_slop` (m).
+
+The teacher target is `(pn, pt)` after the analytic soft solve of the substep
+(`soft_step.solve_contacts(world, mask)` with every arbiter in the mask; it also applies the
+`iterations` option's passes and the two-point block solve). Deferred arbiters:
+`soft_step.solve_contacts(world, solve_mask)`.
+
+Stats dicts returned by the substeps' solves are summed key by key (numbers) into the step's
+stats, so counts such as learned/deferred arbiter solves add up over the substeps.

@@ -6,6 +6,7 @@ order) and then every joint. It is inherently sequential, so it lives in one num
 import numba
 import numpy as np
 
+from engine.integrate import integrate_velocities
 from engine.joints import apply_joint_impulse
 
 
@@ -94,3 +95,25 @@ class Box2DLiteSolver:
         iterate(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass,
                 world.inv_inertia, iterations, world.accumulate_impulses, mask)
         return None
+
+
+class Box2DLiteMethod:
+    """The `box2d-lite` method after collide: pre-step -> contact solve -> integrate velocities."""
+
+    name = "box2d-lite"
+
+    def __init__(self, scene):
+        self._no_margin = np.zeros(len(scene.bodies))
+
+    def default_solver(self):
+        return Box2DLiteSolver()
+
+    def contact_margins(self, world):
+        # Box2D-Lite creates contacts only for touching or penetrating boxes.
+        return self._no_margin
+
+    def advance(self, world):
+        world.prestep()
+        stats = world.solver.solve(world)
+        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        return stats
