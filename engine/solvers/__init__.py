@@ -45,3 +45,4 @@ The teacher target is `(pn, pt)` after the analytic soft solve of the substep
 
 Stats dicts returned by the substeps' solves are summed key by key (numbers) into the step's
 stats, so counts such as learned/deferred arbiter solves add up over the substeps.
+"""
