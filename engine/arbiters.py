@@ -53,8 +53,11 @@ def empty():
 
 
 @numba.njit(cache=True)
-def update_arbiters(pairs, pos, angle, half, friction, old, warm_starting):
+def update_arbiters(pairs, pos, angle, half, friction, margin, old, warm_starting):
     """Collide every candidate pair and carry matching contacts' impulses over from `old`.
+
+    margin[i] is body i's share of the speculative distance: a pair keeps points up to
+    margin[b1] + margin[b2] apart (all zeros for box2d-lite: touching or penetrating only).
 
     `pairs` and `old` are both sorted by (body1, body2), so the match is a merge walk.
     A pair without contacts has no arbiter; a new contact whose feature id matches an old
@@ -69,7 +72,7 @@ def update_arbiters(pairs, pos, angle, half, friction, old, warm_starting):
         b2 = pairs[k, 1]
         (count, nx, ny, x0, y0, sep0, f0, x1, y1, sep1, f1) = collide_boxes(
             pos[b1, 0], pos[b1, 1], angle[b1], half[b1, 0], half[b1, 1],
-            pos[b2, 0], pos[b2, 1], angle[b2], half[b2, 0], half[b2, 1])
+            pos[b2, 0], pos[b2, 1], angle[b2], half[b2, 0], half[b2, 1], margin[b1] + margin[b2])
         if count == 0:
             continue
         new.normal[n_new, 0] = nx

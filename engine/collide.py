@@ -108,8 +108,11 @@ def _clip(x0, y0, f0, x1, y1, f1, nx, ny, offset, clip_edge):
 
 
 @numba.njit(cache=True)
-def collide_boxes(pax, pay, angle_a, hax, hay, pbx, pby, angle_b, hbx, hby):
+def collide_boxes(pax, pay, angle_a, hax, hay, pbx, pby, angle_b, hbx, hby, margin):
     """Contacts between box A and box B. The normal points from A to B.
+
+    Points up to `margin` apart count as contacts (speculative contacts, positive separation);
+    Box2D-Lite's margin is 0: touching or penetrating only.
 
     p: centres, h: half-extents. Returns (count, nx, ny, x0, y0, sep0, feature0,
     x1, y1, sep1, feature1); only the first `count` (0, 1 or 2) points are meaningful.
@@ -136,11 +139,11 @@ def collide_boxes(pax, pay, angle_a, hax, hay, pbx, pby, angle_b, hbx, hby):
 
     face_ax = abs(dax) - ha[0] - (c11 * hb[0] + c12 * hb[1])
     face_ay = abs(day) - ha[1] - (c21 * hb[0] + c22 * hb[1])
-    if face_ax > 0.0 or face_ay > 0.0:
+    if face_ax > margin or face_ay > margin:
         return NO_CONTACT
     face_bx = abs(dbx) - (c11 * ha[0] + c21 * ha[1]) - hb[0]
     face_by = abs(dby) - (c12 * ha[0] + c22 * ha[1]) - hb[1]
-    if face_bx > 0.0 or face_by > 0.0:
+    if face_bx > margin or face_by > margin:
         return NO_CONTACT
 
     # Axes in the order A.x, A.y, B.x, B.y; 0..3.
@@ -208,10 +211,10 @@ def collide_boxes(pax, pay, angle_a, hax, hay, pbx, pby, angle_b, hbx, hby):
     f1 = flip_feature(f1) if flip else f1
     c0 = (x0 - sep0 * fnx, y0 - sep0 * fny, sep0, f0)
     c1 = (x1 - sep1 * fnx, y1 - sep1 * fny, sep1, f1)
-    if sep0 <= 0.0 and sep1 <= 0.0:
+    if sep0 <= margin and sep1 <= margin:
         return (2, nx, ny) + c0 + c1
-    if sep0 <= 0.0:
+    if sep0 <= margin:
         return (1, nx, ny) + c0 + c0
-    if sep1 <= 0.0:
+    if sep1 <= margin:
         return (1, nx, ny) + c1 + c1
     return NO_CONTACT

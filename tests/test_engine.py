@@ -104,6 +104,7 @@ def test_state_is_plain_lists_shaped_like_a_frame():
 def test_broad_phase_finds_exactly_the_all_pairs_contacts(name, steps):
     """The sweep must give the same arbiters as Box2D-Lite's test of every pair."""
     world = World(load_scene(name))
+    no_margin = np.zeros(world.n_bodies)
     seen = 0
     for _ in range(steps):
         world.step()
@@ -113,10 +114,10 @@ def test_broad_phase_finds_exactly_the_all_pairs_contacts(name, steps):
 
         def touching(pairs):
             arb = update_arbiters(pairs, world.pos, world.angle, world.half, world.friction,
-                                  world.arbiters, True)
+                                  no_margin, world.arbiters, True)
             return list(zip(arb.body1.tolist(), arb.body2.tolist()))
 
-        fast = touching(overlapping_pairs(world.pos, world.angle, world.half, world.inv_mass))
+        fast = touching(overlapping_pairs(world.pos, world.angle, world.half, world.inv_mass, no_margin))
         every = touching(all_pairs(world.n_bodies, world.inv_mass))
         assert fast == every, f"step {world.step_count}: broad phase differs from all pairs"
         seen += len(every)
