@@ -108,6 +108,22 @@ def _clip(x0, y0, f0, x1, y1, f1, nx, ny, offset, clip_edge):
 
 
 @numba.njit(cache=True)
+def _reference_face(px, py, c, s, hx, hy, fnx, fny, along_x):
+    """The reference face of a box (centre p, rotation (c, s), half-extents h) whose outward
+    normal fn is the box's x axis (along_x) or y axis: the face's offset along fn, the side
+    normal, the offsets of the two side planes, and the edges those planes belong to."""
+    if along_x:
+        front = px * fnx + py * fny + hx
+        snx, sny = -s, c
+        side = px * snx + py * sny
+        return front, snx, sny, -side + hy, side + hy, EDGE3, EDGE1
+    front = px * fnx + py * fny + hy
+    snx, sny = c, s
+    side = px * snx + py * sny
+    return front, snx, sny, -side + hx, side + hx, EDGE2, EDGE4
+
+
+@numba.njit(cache=True)
 def collide_boxes(pax, pay, angle_a, hax, hay, pbx, pby, angle_b, hbx, hby, margin):
     """Contacts between box A and box B. The normal points from A to B.
 
@@ -163,36 +179,17 @@ def collide_boxes(pax, pay, angle_a, hax, hay, pbx, pby, angle_b, hbx, hby, marg
         separation = face_by
         nx, ny = (-sb, cb) if dby > 0.0 else (sb, -cb)
 
-    # The reference face's outward normal, its offset, and its two side planes.
-    if axis == 0 or axis == 1:
+    # The reference face belongs to A for axes 0-1 (its outward normal is n) and to B for
+    # axes 2-3 (outward normal -n); the incident edge comes from the other box.
+    if axis < 2:
         fnx, fny = nx, ny
-        if axis == 0:
-            front = pa[0] * fnx + pa[1] * fny + ha[0]
-            snx, sny = -sa, ca
-            side = pa[0] * snx + pa[1] * sny
-            neg_side, pos_side = -side + ha[1], side + ha[1]
-            neg_edge, pos_edge = EDGE3, EDGE1
-        else:
-            front = pa[0] * fnx + pa[1] * fny + ha[1]
-            snx, sny = ca, sa
-            side = pa[0] * snx + pa[1] * sny
-            neg_side, pos_side = -side + ha[0], side + ha[0]
-            neg_edge, pos_edge = EDGE2, EDGE4
+        front, snx, sny, neg_side, pos_side, neg_edge, pos_edge = _reference_face(
+            pa[0], pa[1], ca, sa, ha[0], ha[1], fnx, fny, axis == 0)
         x0, y0, f0, x1, y1, f1 = _incident_edge(hb[0], hb[1], pb[0], pb[1], cb, sb, fnx, fny)
     else:
         fnx, fny = -nx, -ny
-        if axis == 2:
-            front = pb[0] * fnx + pb[1] * fny + hb[0]
-            snx, sny = -sb, cb
-            side = pb[0] * snx + pb[1] * sny
-            neg_side, pos_side = -side + hb[1], side + hb[1]
-            neg_edge, pos_edge = EDGE3, EDGE1
-        else:
-            front = pb[0] * fnx + pb[1] * fny + hb[1]
-            snx, sny = cb, sb
-            side = pb[0] * snx + pb[1] * sny
-            neg_side, pos_side = -side + hb[0], side + hb[0]
-            neg_edge, pos_edge = EDGE2, EDGE4
+        front, snx, sny, neg_side, pos_side, neg_edge, pos_edge = _reference_face(
+            pb[0], pb[1], cb, sb, hb[0], hb[1], fnx, fny, axis == 2)
         x0, y0, f0, x1, y1, f1 = _incident_edge(ha[0], ha[1], pa[0], pa[1], ca, sa, fnx, fny)
 
     # Clip the incident edge against the two side planes of the reference face.

@@ -27,6 +27,13 @@ def _min(a, b):
 
 
 @numba.njit(inline="always")
+def _apply(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, r1x, r1y, r2x, r2y, px, py):
+    """Impulse P at the contact: -P on body 1, +P on body 2 (momentum is conserved)."""
+    return (v1x - im1 * px, v1y - im1 * py, w1 - ii1 * (r1x * py - r1y * px),
+            v2x + im2 * px, v2y + im2 * py, w2 + ii2 * (r2x * py - r2y * px))
+
+
+@numba.njit(inline="always")
 def _point(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, nx, ny, r1x, r1y, r2x, r2y,
            mass_n, mass_t, bias, pn, pt, mu, accumulate_impulses):
     """One contact point: the normal impulse, then friction; returns the new body velocities
@@ -43,13 +50,8 @@ def _point(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, nx, ny, r1x, r1y, r2x
         dpn = pn - pn0
     else:
         dpn = _max(dpn, 0.0)
-    px, py = dpn * nx, dpn * ny
-    v1x -= im1 * px
-    v1y -= im1 * py
-    w1 -= ii1 * (r1x * py - r1y * px)
-    v2x += im2 * px
-    v2y += im2 * py
-    w2 += ii2 * (r2x * py - r2y * px)
+    v1x, v1y, w1, v2x, v2y, w2 = _apply(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
+                                        r1x, r1y, r2x, r2y, dpn * nx, dpn * ny)
 
     dvx = ((v2x - w2 * r2y) - v1x) + w1 * r1y
     dvy = ((v2y + w2 * r2x) - v1y) - w1 * r1x
@@ -63,13 +65,8 @@ def _point(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, nx, ny, r1x, r1y, r2x
     else:
         max_pt = mu * dpn
         dpt = _max(-max_pt, _min(dpt, max_pt))
-    px, py = dpt * tx, dpt * ty
-    v1x -= im1 * px
-    v1y -= im1 * py
-    w1 -= ii1 * (r1x * py - r1y * px)
-    v2x += im2 * px
-    v2y += im2 * py
-    w2 += ii2 * (r2x * py - r2y * px)
+    v1x, v1y, w1, v2x, v2y, w2 = _apply(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
+                                        r1x, r1y, r2x, r2y, dpt * tx, dpt * ty)
     return v1x, v1y, w1, v2x, v2y, w2, pn, pt
 
 
