@@ -21,7 +21,8 @@ BODY_KEYS = {"size", "mass", "friction", "position", "rotation", "velocity", "an
 JOINT_KEYS = {"body1", "body2", "anchor", "softness", "bias_factor"}
 
 # Options each analytic method accepts in the scene's "solver" block, with a checker per
-# option returning an error message or None. Methods add theirs here.
+# option returning an error message or None. Methods add theirs here; every method also
+# accepts WORK_OPTIONS (defined below, after the checkers).
 SOLVER_OPTIONS = {
     "box2d-lite": {},
 }
@@ -191,6 +192,19 @@ def _joint(data, where, n_bodies, bodies):
     )
 
 
+# Work-saving options every method honours, all off by default: adaptive iterations
+# (engine/solvers/adaptive.py).
+WORK_OPTIONS = {
+    "adaptive": _boolean,
+    "adaptive_min_iterations": lambda v, where: _integer(v, where, minimum=1, maximum=MAX_ITERATIONS),
+    "adaptive_tolerance_factor": lambda v, where: _number(v, where, minimum=0.0, maximum=1e6),
+}
+# A threshold without its switch would silently do nothing: name it instead.
+WORK_OPTION_SWITCH = {key: key.split("_")[0] for key in WORK_OPTIONS if "_" in key}
+for _options in SOLVER_OPTIONS.values():
+    _options.update(WORK_OPTIONS)
+
+
 def _solver_block(data):
     if not isinstance(data, dict):
         raise SceneError("solver", "must be an object")
@@ -204,6 +218,9 @@ def _solver_block(data):
         if key == "method":
             continue
         out[key] = options[key](value, f"solver.{key}")
+    for key, switch in WORK_OPTION_SWITCH.items():
+        if key in out and out.get(switch) is not True:
+            raise SceneError(f"solver.{key}", f"applies only with solver.{switch}: true")
     return out
 
 

@@ -1,0 +1,172 @@
+"""Adaptive iterations: sequential impulses that stop iterating an arbiter once it has converged.
+
+Every arbiter in the mask gets `min_iterations` passes; after each later pass an arbiter whose
+impulse increment in that pass fell below its tolerance is frozen, and rejoins only if a
+neighbour that has not converged pushes one of its bodies afterwards. The loop ends when
+every arbiter is frozen and untouched, or after `max_iterations` passes; joints get every
+pass. The tolerance is METRICS.md §1's, times a factor:
+
+    tol = factor * (0.05 * ||P|| + 0.01 * m_eff * |g| * dt),   m_eff = 1 / (invMass1 + invMass2)
+
+with `P` the arbiter's accumulated (Pn, Pt) over its contact slots and the increment the change
+of those numbers in the last pass. An arbiter freezes only when its increment is strictly
+below the tolerance, so a zero factor never freezes anything and reproduces the plain
+`box2d-lite` iterations bit for bit (the same passes, the same order, the same arithmetic).
+"""
+import numba
+import numpy as np
+
+from engine.joints import apply_joint_impulse
+from engine.solvers.box2d_lite import apply_contact_impulses, iterate
+
+# The prototype's "convergence freeze" settings (LEARNING-NOTES.md): 2 passes for all, then
+# only the arbiters whose increment exceeds 0.1 x the tolerance.
+DEFAULT_MIN_ITERATIONS = 2
+DEFAULT_TOLERANCE_FACTOR = 0.1
+
+# METRICS.md §1: relative and absolute (gravity impulse over one step) parts of the tolerance.
+RELATIVE_TOL = 0.05
+GRAVITY_TOL = 0.01
+
+
+@numba.njit(cache=True)
+def _tolerance(p_norm, im1, im2, factor, gravity_dt):
+    im = im1 + im2
+    m_eff = 1.0 / im if im > 0.0 else 0.0
+    return factor * (RELATIVE_TOL * p_norm + GRAVITY_TOL * m_eff * gravity_dt)
+
+
+@numba.njit(cache=True)
+def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations, max_iterations,
+                     tolerance_factor, gravity_dt, solve_mask, joint_mask):
+    """Up to `max_iterations` passes over the arbiters in solve_mask that have not converged.
+
+    Joints in joint_mask get every pass (they are few; freezing them drifts soft chains).
+    Arbiters outside solve_mask are left alone (a learned solver's accepted predictions, a
+    sleeping island). Returns (arbiter passes, arbiters frozen at the end, passes run).
+    """
+    n_arb = arb.body1.shape[0]
+    n_joint = jt.body1.shape[0]
+    # Sequence numbers order every arbiter solve of the step. frozen_at[a]: when a froze
+    # (-1: iterating); touched[b]: the last solve that still moved body b by more than its
+    # arbiter's tolerance. A frozen arbiter whose body is touched after it froze is stale
+    # again and rejoins: sequential impulses couple neighbours, so convergence is local.
+    frozen_at = np.full(n_arb, -1, np.int64)
+    touched = np.full(vel.shape[0], -1, np.int64)
+    pn0 = np.empty(2)
+    pt0 = np.empty(2)
+    arbiter_passes = 0
+    frozen = 0
+    passes = 0
+    seq = 0
+    for it in range(max_iterations):
+        passes += 1
+        # Freezing is judged once the minimum is done; after the last pass it would not matter.
+        judge = it + 1 >= min_iterations and it + 1 < max_iterations
+        unconverged = False
+        for a in range(n_arb):
+            if not solve_mask[a]:
+                continue
+            b1 = arb.body1[a]
+            b2 = arb.body2[a]
+            if frozen_at[a] >= 0:
+                if touched[b1] <= frozen_at[a] and touched[b2] <= frozen_at[a]:
+                    continue
+                frozen_at[a] = -1
+                frozen -= 1
+            count = arb.count[a]
+            for c in range(count):
+                pn0[c] = arb.pn[a, c]
+                pt0[c] = arb.pt[a, c]
+            apply_contact_impulses(arb, a, vel, angvel, inv_mass, inv_inertia, True)
+            arbiter_passes += 1
+            seq += 1
+            if judge:
+                inc2 = 0.0
+                p2 = 0.0
+                for c in range(count):
+                    dn = arb.pn[a, c] - pn0[c]
+                    dt = arb.pt[a, c] - pt0[c]
+                    inc2 += dn * dn + dt * dt
+                    p2 += arb.pn[a, c] * arb.pn[a, c] + arb.pt[a, c] * arb.pt[a, c]
+                tol = _tolerance(np.sqrt(p2), inv_mass[b1], inv_mass[b2], tolerance_factor, gravity_dt)
+                if np.sqrt(inc2) < tol:
+                    frozen_at[a] = seq
+                    frozen += 1
+                    continue
+                touched[b1] = seq
+                touched[b2] = seq
+            unconverged = True
+        for j in range(n_joint):
+            if joint_mask[j]:
+                apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
+        # Every arbiter frozen and untouched: further passes could only move the joints.
+        if not unconverged and n_joint == 0:
+            break
+    return arbiter_passes, frozen, passes
+
+
+def _check_count(value, name, minimum):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name}: must be an integer of at least {minimum}, got {value!r}")
+    return int(value)
+
+
+class AdaptiveSolver:
+    """The analytic solve with adaptive iterations; a configuration for speed-against-error.
+
+    `max_iterations=None` uses the scene's iteration count. Steps return statistics:
+    `arbiters` (this step's), `asleep` (left alone: in a sleeping island), `iterated` (given at
+    least one pass), `frozen` (stopped before the maximum), `arbiter_passes` and
+    `iteration_equivalents` (passes per iterated arbiter; the plain method's is `iterations`).
+    """
+
+    name = "analytic"
+
+    def __init__(self, min_iterations=DEFAULT_MIN_ITERATIONS, max_iterations=None,
+                 tolerance_factor=DEFAULT_TOLERANCE_FACTOR):
+        self.min_iterations = _check_count(min_iterations, "min_iterations", 1)
+        self.max_iterations = None if max_iterations is None else _check_count(max_iterations, "max_iterations", 0)
+        if isinstance(tolerance_factor, bool) or not isinstance(tolerance_factor, (int, float)) \
+                or not np.isfinite(tolerance_factor) or tolerance_factor < 0:
+            raise ValueError(f"tolerance_factor: must be a finite number >= 0, got {tolerance_factor!r}")
+        self.tolerance_factor = float(tolerance_factor)
+
+    def __repr__(self):
+        return (f"AdaptiveSolver(min_iterations={self.min_iterations}, max_iterations={self.max_iterations}, "
+                f"tolerance_factor={self.tolerance_factor})")
+
+    def solve(self, world):
+        arb = world.arbiters
+        max_iterations = world.iterations if self.max_iterations is None else self.max_iterations
+        arbiter_mask, joint_mask = awake_masks(world)
+        n_arb = arb.body1.shape[0]
+        asleep = int(n_arb - np.count_nonzero(arbiter_mask))
+        iterated = n_arb - asleep
+        if not world.accumulate_impulses:
+            # Without accumulated impulses there is no increment to judge: plain passes.
+            iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                    max_iterations, False, arbiter_mask)
+            passes, frozen = iterated * max_iterations, 0
+        else:
+            gravity_dt = float(np.hypot(*world.gravity)) * world.dt
+            passes, frozen, _ = iterate_adaptive(
+                arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                min(self.min_iterations, max_iterations), max_iterations, self.tolerance_factor,
+                gravity_dt, arbiter_mask, joint_mask)
+        return {
+            "arbiters": n_arb, "asleep": asleep, "iterated": iterated, "frozen": int(frozen),
+            "arbiter_passes": int(passes),
+            "iteration_equivalents": passes / iterated if iterated else 0.0,
+        }
+
+
+def awake_masks(world):
+    """(arbiter mask, joint mask) of the constraints to solve: all, or the world's awake ones."""
+    arbiter_mask = getattr(world, "arbiter_awake", None)
+    joint_mask = getattr(world, "joint_awake", None)
+    if arbiter_mask is None:
+        arbiter_mask = np.ones(world.arbiters.body1.shape[0], dtype=np.bool_)
+    if joint_mask is None:
+        joint_mask = np.ones(world.joints.body1.shape[0], dtype=np.bool_)
+    return arbiter_mask, joint_mask

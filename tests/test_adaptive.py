@@ -1,0 +1,129 @@
+"""Adaptive iterations: the same answers as the plain solve for less work, and exactly the
+plain solve when nothing may freeze."""
+import numpy as np
+import pytest
+
+from conftest import reference_files
+from engine import SceneError, World, load_scene, scene_from_dict
+from engine.catalog import scene_dict
+from engine.scene import read_json
+from engine.solvers.adaptive import AdaptiveSolver
+from engine.solvers.box2d_lite import Box2DLiteSolver
+from engine.world import integrate_velocities
+
+
+def with_solver_block(name, **options):
+    data = scene_dict(name)
+    data["solver"] = {"method": "box2d-lite", **options}
+    return scene_from_dict(data)
+
+
+FILES = reference_files()
+
+
+@pytest.mark.parametrize("path", FILES, ids=[p.name.split(".")[0] for p in FILES])
+def test_zero_tolerance_is_the_plain_method_bit_for_bit(path, reference_dir):
+    data = read_json(path)
+    data["solver"] = {"method": "box2d-lite", "adaptive": True, "adaptive_tolerance_factor": 0}
+    adaptive = World(scene_from_dict(data))
+    assert isinstance(adaptive.solver, AdaptiveSolver)
+    del data["solver"]
+    plain = World(scene_from_dict(data))
+    for _ in range(len(data["frames"])):
+        plain.step()
+        stats = adaptive.step()
+        assert stats["frozen"] == 0
+        for a, b in ((plain.pos, adaptive.pos), (plain.angle, adaptive.angle),
+                     (plain.vel, adaptive.vel), (plain.angvel, adaptive.angvel)):
+            assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("name", ["bridge", "dominos"])
+def test_zero_tolerance_matches_with_joints(name):
+    plain = World(load_scene(name))
+    adaptive = World(load_scene(name), solver=AdaptiveSolver(tolerance_factor=0.0))
+    plain.step(200)
+    adaptive.step(200)
+    assert np.array_equal(plain.pos, adaptive.pos) and np.array_equal(plain.angvel, adaptive.angvel)
+
+
+def test_same_impulses_as_the_plain_solve_for_less_work():
+    """Teacher forced (METRICS.md §1): from each pre-solve state of the plain rollout, adaptive
+    impulses are within the tolerance of the plain ones for nearly every arbiter."""
+    world = World(load_scene("bomb_pyramid"))
+    plain, adaptive = Box2DLiteSolver(), AdaptiveSolver()
+    gravity_dt = np.hypot(*world.gravity) * world.dt
+    correct = total = passes = plain_passes = 0
+    for _ in range(150):
+        world.collide()
+        world.prestep()
+        arb = world.arbiters
+        saved = [a.copy() for a in arb], world.vel.copy(), world.angvel.copy()
+        stats = adaptive.solve(world)
+        p_adaptive = np.concatenate([arb.pn, arb.pt], axis=1)
+        for a, s in zip(arb, saved[0]):
+            a[...] = s
+        world.vel[...], world.angvel[...] = saved[1], saved[2]
+        plain.solve(world)
+        p_ref = np.concatenate([arb.pn, arb.pt], axis=1)
+        m_eff = 1.0 / (world.inv_mass[arb.body1] + world.inv_mass[arb.body2])
+        tol = 0.05 * np.linalg.norm(p_ref, axis=1) + 0.01 * m_eff * gravity_dt
+        correct += int((np.linalg.norm(p_adaptive - p_ref, axis=1) <= tol).sum())
+        total += arb.body1.shape[0]
+        passes += stats["arbiter_passes"]
+        plain_passes += world.iterations * arb.body1.shape[0]
+        assert stats["iterated"] == arb.body1.shape[0] and stats["asleep"] == 0
+        assert 2 * stats["iterated"] <= stats["arbiter_passes"] <= world.iterations * stats["iterated"]
+        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+    assert total > 5000
+    assert correct / total >= 0.97
+    # Settling rows and the impact fill these steps; measured 0.87 of the plain passes.
+    assert passes / plain_passes <= 0.9
+
+
+def test_a_box_at_rest_converges_after_the_minimum():
+    world = World(with_solver_block("single_box", adaptive=True, adaptive_min_iterations=3))
+    world.step(100)
+    stats = world.step()
+    assert stats == {"arbiters": 1, "asleep": 0, "iterated": 1, "frozen": 1, "arbiter_passes": 3,
+                     "iteration_equivalents": 3.0}
+
+
+def test_an_impact_keeps_iterating():
+    world = World(with_solver_block("bomb_box", adaptive=True))
+    # After its first step on the ground the box converges in the minimum of passes; the
+    # bomb hits it at step 34.
+    work = [world.step()["iteration_equivalents"] for _ in range(60)]
+    assert work[1:33] == [2.0] * 32
+    assert max(work[33:40]) >= 3 * 2.0
+
+
+@pytest.mark.parametrize("options, field", [
+    ({"adaptive": "yes"}, "solver.adaptive"),
+    ({"adaptive": True, "adaptive_min_iterations": 0}, "solver.adaptive_min_iterations"),
+    ({"adaptive": True, "adaptive_min_iterations": 2.5}, "solver.adaptive_min_iterations"),
+    ({"adaptive": True, "adaptive_tolerance_factor": -0.1}, "solver.adaptive_tolerance_factor"),
+    ({"adaptive": True, "adaptive_tolerance_factor": float("nan")}, "solver.adaptive_tolerance_factor"),
+    ({"adaptive_tolerance_factor": 0.1}, "solver.adaptive_tolerance_factor"),
+    ({"adaptive": False, "adaptive_min_iterations": 3}, "solver.adaptive_min_iterations"),
+])
+def test_bad_options_name_the_field(options, field):
+    with pytest.raises(SceneError) as err:
+        with_solver_block("single_box", **options)
+    assert err.value.field == field
+
+
+def test_options_are_off_by_default_and_round_trip():
+    assert isinstance(World(load_scene("single_box")).solver, Box2DLiteSolver)
+    scene = with_solver_block("single_box", adaptive=True, adaptive_tolerance_factor=0.5)
+    again = scene_from_dict(scene.to_dict())
+    assert again.solver == {"method": "box2d-lite", "adaptive": True, "adaptive_tolerance_factor": 0.5}
+    assert World(again).solver.tolerance_factor == 0.5
+
+
+@pytest.mark.parametrize("kwargs", [{"min_iterations": 0}, {"max_iterations": -1},
+                                    {"tolerance_factor": -1.0}, {"tolerance_factor": "0.1"},
+                                    {"min_iterations": True}])
+def test_solver_parameters_are_checked(kwargs):
+    with pytest.raises(ValueError):
+        AdaptiveSolver(**kwargs)

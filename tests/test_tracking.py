@@ -1,0 +1,74 @@
+"""The rollout error, chaos envelope and tracking verdict of METRICS.md §3."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from engine import load_scene
+from engine.solvers.box2d_lite import Box2DLiteSolver
+from engine.tracking import (CHECKPOINTS, ERROR_FLOOR, Trajectory, envelope, one_notch_fewer,
+                             perturbed, rollout, rollout_error, tracks)
+
+
+@pytest.fixture(scope="module")
+def bomb_box():
+    scene = load_scene("bomb_box", {"x": -2.5})
+    reference = rollout(scene, 180)
+    return scene, reference, envelope(scene, 180, reference=reference)
+
+
+def test_the_analytic_rollout_tracks_itself(bomb_box):
+    scene, reference, env = bomb_box
+    verdict = tracks(reference, rollout(scene, 180), env)
+    assert verdict.tracks and verdict.failures() == []
+    assert set(verdict.errors) == set(CHECKPOINTS) and all(e == 0.0 for e in verdict.errors.values())
+
+
+def test_the_envelope_is_the_larger_of_its_two_parts(bomb_box):
+    scene, reference, env = bomb_box
+    nine = rollout(dataclasses.replace(scene, iterations=9), 180)
+    assert env.solver == rollout_error(reference, nine)
+    for c in CHECKPOINTS:
+        assert env.limit[c] == max(env.rounding[c], env.solver[c])
+    # Nine iterations instead of ten make a visible difference once the bomb has hit.
+    assert env.solver[180] > 1e-3
+
+
+def test_one_iteration_tracks_nothing(bomb_box):
+    scene, reference, env = bomb_box
+    verdict = tracks(reference, rollout(scene, 180, solver=Box2DLiteSolver(1)), env)
+    assert not verdict.tracks
+    assert verdict.failures()
+
+
+def test_an_energy_blow_up_does_not_track(bomb_box):
+    _, reference, env = bomb_box
+    hot = Trajectory(reference.positions, reference.energy.copy())
+    hot.energy[50] = 1.6 * reference.energy.max()
+    verdict = tracks(reference, hot, env)
+    assert not verdict.tracks and "kinetic energy" in verdict.failures()[0]
+
+
+def test_a_non_finite_rollout_has_unbounded_error(bomb_box):
+    _, reference, env = bomb_box
+    positions = {c: p.copy() for c, p in reference.positions.items()}
+    positions[120][1, 0] = np.nan
+    verdict = tracks(reference, Trajectory(positions, reference.energy), env)
+    assert verdict.errors[120] == np.inf and not verdict.tracks
+
+
+def test_perturbation_moves_every_body_by_the_distance():
+    scene = load_scene("pyramid_11")
+    moved = perturbed(scene)
+    shift = np.array([b.position for b in moved.bodies]) - np.array([b.position for b in scene.bodies])
+    assert np.allclose(np.hypot(*shift.T), 1e-7, rtol=1e-6)
+    assert perturbed(scene) == moved  # a fixed seed
+
+
+def test_floor_applies_below_a_tiny_envelope():
+    scene = load_scene("single_box")
+    reference = rollout(scene, 60, checkpoints=(30, 60))
+    env = envelope(scene, 60, checkpoints=(30, 60), reference=reference)
+    verdict = tracks(reference, reference, env)
+    assert verdict.limits == {30: ERROR_FLOOR, 60: ERROR_FLOOR}
+    assert one_notch_fewer(scene).iterations == scene.iterations - 1
