@@ -17,7 +17,9 @@ import numba
 import numpy as np
 
 from engine.joints import apply_joint_impulse
-from engine.solvers.box2d_lite import apply_contact_impulses, iterate
+# The plain kernel's per-arbiter solves, so both kernels share one arithmetic.
+from engine.solvers.box2d_lite import _pack_points, _solve_one, _solve_two, iterate
+from engine.solvers.schedule import level_order
 
 # The prototype's "convergence freeze" settings (LEARNING-NOTES.md): 2 passes for all, then
 # only the arbiters whose increment exceeds 0.1 x the tolerance.
@@ -29,11 +31,25 @@ RELATIVE_TOL = 0.05
 GRAVITY_TOL = 0.01
 
 
-@numba.njit(cache=True)
-def _tolerance(p_norm, im1, im2, factor, gravity_dt):
-    im = im1 + im2
-    m_eff = 1.0 / im if im > 0.0 else 0.0
-    return factor * (RELATIVE_TOL * p_norm + GRAVITY_TOL * m_eff * gravity_dt)
+@numba.njit(inline="always")
+def _snapshot(arb, a, saved, slot):
+    for c in range(arb.count[a]):
+        saved[slot, c, 0] = arb.pn[a, c]
+        saved[slot, c, 1] = arb.pt[a, c]
+
+
+@numba.njit(inline="always")
+def _converged(arb, a, saved, slot, relative_tol, gravity_tol):
+    """Was arbiter a's last increment below its tolerance? (gravity_tol: its absolute part)"""
+    inc2 = 0.0
+    p2 = 0.0
+    for c in range(arb.count[a]):
+        dn = arb.pn[a, c] - saved[slot, c, 0]
+        dt = arb.pt[a, c] - saved[slot, c, 1]
+        inc2 += dn * dn + dt * dt
+        p2 += arb.pn[a, c] * arb.pn[a, c] + arb.pt[a, c] * arb.pt[a, c]
+    tol = relative_tol * np.sqrt(p2) + gravity_tol[a]
+    return inc2 < tol * tol
 
 
 @numba.njit(cache=True)
@@ -44,65 +60,90 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
     Joints in joint_mask get every pass (they are few; freezing them drifts soft chains).
     Arbiters outside solve_mask are left alone (a learned solver's accepted predictions, a
     sleeping island). Returns (arbiter passes, arbiters frozen at the end, passes run).
+
+    Arbiters are visited in the plain kernel's level order, which keeps every body's sequence
+    of solves, so the results equal passes in Box2D-Lite's order; passes that judge nothing
+    run the plain kernel's loop (two independent arbiters side by side).
     """
     n_arb = arb.body1.shape[0]
     n_joint = jt.body1.shape[0]
-    # Sequence numbers order every arbiter solve of the step. frozen_at[a]: when a froze
-    # (-1: iterating); touched[b]: the last solve that still moved body b by more than its
-    # arbiter's tolerance. A frozen arbiter whose body is touched after it froze is stale
-    # again and rejoins: sequential impulses couple neighbours, so convergence is local.
+    order, starts = level_order(arb.body1, arb.body2, inv_mass, vel.shape[0])
+    packed = _pack_points(arb)
+    # Sequence numbers order the solves of the step. frozen_at[a]: when a froze (-1: still
+    # iterating); touched[b]: the last solve that had not converged and moved dynamic body b.
+    # A frozen arbiter whose body is touched after it froze is stale again and rejoins:
+    # sequential impulses couple neighbours, so convergence is judged locally.
     frozen_at = np.full(n_arb, -1, np.int64)
     touched = np.full(vel.shape[0], -1, np.int64)
-    pn0 = np.empty(2)
-    pt0 = np.empty(2)
+    # The tolerance's parts: relative to ||P||, and each arbiter's share of a step of gravity.
+    relative_tol = tolerance_factor * RELATIVE_TOL
+    gravity_tol = np.empty(n_arb)
+    for a in range(n_arb):
+        im = inv_mass[arb.body1[a]] + inv_mass[arb.body2[a]]
+        gravity_tol[a] = tolerance_factor * GRAVITY_TOL * gravity_dt / im if im > 0.0 else 0.0
+    todo = np.empty(n_arb, np.int64)
+    todo_starts = np.empty(starts.shape[0], np.int64)
+    saved = np.empty((2, 2, 2))
     arbiter_passes = 0
     frozen = 0
     passes = 0
     seq = 0
+    count = arb.count
     for it in range(max_iterations):
-        passes += 1
-        # Freezing is judged once the minimum is done; after the last pass it would not matter.
-        judge = it + 1 >= min_iterations and it + 1 < max_iterations
-        unconverged = False
-        for a in range(n_arb):
-            if not solve_mask[a]:
-                continue
-            b1 = arb.body1[a]
-            b2 = arb.body2[a]
-            if frozen_at[a] >= 0:
-                if touched[b1] <= frozen_at[a] and touched[b2] <= frozen_at[a]:
+        # This pass's arbiters, grouped by level: the unfrozen, and the frozen whose bodies
+        # were touched after they froze.
+        n_todo = 0
+        for lv in range(starts.shape[0] - 1):
+            todo_starts[lv] = n_todo
+            for k in range(starts[lv], starts[lv + 1]):
+                a = order[k]
+                if not solve_mask[a]:
                     continue
-                frozen_at[a] = -1
-                frozen -= 1
-            count = arb.count[a]
-            for c in range(count):
-                pn0[c] = arb.pn[a, c]
-                pt0[c] = arb.pt[a, c]
-            apply_contact_impulses(arb, a, vel, angvel, inv_mass, inv_inertia, True)
-            arbiter_passes += 1
-            seq += 1
-            if judge:
-                inc2 = 0.0
-                p2 = 0.0
-                for c in range(count):
-                    dn = arb.pn[a, c] - pn0[c]
-                    dt = arb.pt[a, c] - pt0[c]
-                    inc2 += dn * dn + dt * dt
-                    p2 += arb.pn[a, c] * arb.pn[a, c] + arb.pt[a, c] * arb.pt[a, c]
-                tol = _tolerance(np.sqrt(p2), inv_mass[b1], inv_mass[b2], tolerance_factor, gravity_dt)
-                if np.sqrt(inc2) < tol:
+                if frozen_at[a] >= 0:
+                    if touched[arb.body1[a]] <= frozen_at[a] and touched[arb.body2[a]] <= frozen_at[a]:
+                        continue
+                    frozen_at[a] = -1
+                    frozen -= 1
+                todo[n_todo] = a
+                n_todo += 1
+        todo_starts[starts.shape[0] - 1] = n_todo
+        if n_todo == 0 and n_joint == 0:
+            break
+        passes += 1
+        arbiter_passes += n_todo
+        # Freezing is judged once the minimum is done; after the last pass it would not matter.
+        if it + 1 >= min_iterations and it + 1 < max_iterations:
+            for k in range(n_todo):
+                a = todo[k]
+                _snapshot(arb, a, saved, 0)
+                _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, True)
+                seq += 1
+                if _converged(arb, a, saved, 0, relative_tol, gravity_tol):
                     frozen_at[a] = seq
                     frozen += 1
-                    continue
-                touched[b1] = seq
-                touched[b2] = seq
-            unconverged = True
+                else:
+                    # Static bodies never move, so they carry no staleness.
+                    if inv_mass[arb.body1[a]] != 0.0:
+                        touched[arb.body1[a]] = seq
+                    if inv_mass[arb.body2[a]] != 0.0:
+                        touched[arb.body2[a]] = seq
+        else:
+            # The plain kernel's pass: two independent two-point arbiters side by side.
+            for lv in range(todo_starts.shape[0] - 1):
+                k = todo_starts[lv]
+                end = todo_starts[lv + 1]
+                while k < end:
+                    a = todo[k]
+                    if k + 1 < end and count[a] == 2 and count[todo[k + 1]] == 2:
+                        _solve_two(a, todo[k + 1], arb, packed, vel, angvel, inv_mass, inv_inertia, True)
+                        k += 2
+                    else:
+                        _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, True)
+                        k += 1
+            seq += n_todo
         for j in range(n_joint):
             if joint_mask[j]:
                 apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
-        # Every arbiter frozen and untouched: further passes could only move the joints.
-        if not unconverged and n_joint == 0:
-            break
     return arbiter_passes, frozen, passes
 
 
