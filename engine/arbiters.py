@@ -48,17 +48,39 @@ def _shrink(a, n):
     )
 
 
+@numba.njit(cache=True)
+def _copy_arbiter(src, i, dst, k):
+    dst.body1[k] = src.body1[i]
+    dst.body2[k] = src.body2[i]
+    dst.count[k] = src.count[i]
+    dst.friction[k] = src.friction[i]
+    dst.normal[k] = src.normal[i]
+    dst.position[k] = src.position[i]
+    dst.separation[k] = src.separation[i]
+    dst.feature[k] = src.feature[i]
+    dst.pn[k] = src.pn[i]
+    dst.pt[k] = src.pt[i]
+    dst.pnb[k] = src.pnb[i]
+    dst.mass_n[k] = src.mass_n[i]
+    dst.mass_t[k] = src.mass_t[i]
+    dst.bias[k] = src.bias[i]
+    dst.r1[k] = src.r1[i]
+    dst.r2[k] = src.r2[i]
+
+
 def empty():
     return allocate(0)
 
 
 @numba.njit(cache=True)
-def update_arbiters(pairs, pos, angle, half, friction, old, warm_starting):
+def update_arbiters(pairs, pos, angle, half, friction, old, warm_starting, awake=None):
     """Collide every candidate pair and carry matching contacts' impulses over from `old`.
 
     `pairs` and `old` are both sorted by (body1, body2), so the match is a merge walk.
     A pair without contacts has no arbiter; a new contact whose feature id matches an old
     contact of the same pair inherits its accumulated impulses when warm starting.
+    With `awake` (per body; static bodies False), a pair with no awake body keeps its old
+    arbiter as it was: neither body has moved, so colliding again would give the same one.
     """
     new = allocate(pairs.shape[0])
     n_new = 0
@@ -67,6 +89,13 @@ def update_arbiters(pairs, pos, angle, half, friction, old, warm_starting):
     for k in range(pairs.shape[0]):
         b1 = pairs[k, 0]
         b2 = pairs[k, 1]
+        if awake is not None and not awake[b1] and not awake[b2]:
+            while j < n_old and (old.body1[j] < b1 or (old.body1[j] == b1 and old.body2[j] < b2)):
+                j += 1
+            if j < n_old and old.body1[j] == b1 and old.body2[j] == b2:
+                _copy_arbiter(old, j, new, n_new)
+                n_new += 1
+            continue
         (count, nx, ny, x0, y0, sep0, f0, x1, y1, sep1, f1) = collide_boxes(
             pos[b1, 0], pos[b1, 1], angle[b1], half[b1, 0], half[b1, 1],
             pos[b2, 0], pos[b2, 1], angle[b2], half[b2, 0], half[b2, 1])
@@ -102,9 +131,12 @@ def update_arbiters(pairs, pos, angle, half, friction, old, warm_starting):
 
 @numba.njit(cache=True)
 def prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_factor,
-                     allowed_penetration, accumulate_impulses):
-    """Effective masses, lever arms and bias per contact; apply the warm-start impulses."""
+                     allowed_penetration, accumulate_impulses, mask=None):
+    """Effective masses, lever arms and bias per contact; apply the warm-start impulses.
+    Arbiters outside `mask` (asleep) are left as they are."""
     for a in range(arb.body1.shape[0]):
+        if mask is not None and not mask[a]:
+            continue
         b1 = arb.body1[a]
         b2 = arb.body2[a]
         nx = arb.normal[a, 0]

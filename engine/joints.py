@@ -43,8 +43,11 @@ def make_joints(specs, pos, angle):
 
 @numba.njit(cache=True)
 def prestep_joints(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, inv_dt,
-                   position_correction, warm_starting):
+                   position_correction, warm_starting, mask=None):
+    # Joints outside `mask` (asleep) are left as they are.
     for j in range(jt.body1.shape[0]):
+        if mask is not None and not mask[j]:
+            continue
         b1 = jt.body1[j]
         b2 = jt.body2[j]
         c1, s1 = np.cos(angle[b1]), np.sin(angle[b1])

@@ -193,11 +193,15 @@ def _joint(data, where, n_bodies, bodies):
 
 
 # Work-saving options every method honours, all off by default: adaptive iterations
-# (engine/solvers/adaptive.py).
+# (engine/solvers/adaptive.py) and sleeping islands (engine/islands.py).
 WORK_OPTIONS = {
     "adaptive": _boolean,
     "adaptive_min_iterations": lambda v, where: _integer(v, where, minimum=1, maximum=MAX_ITERATIONS),
     "adaptive_tolerance_factor": lambda v, where: _number(v, where, minimum=0.0, maximum=1e6),
+    "sleep": _boolean,
+    "sleep_linear_speed": lambda v, where: _number(v, where, minimum=0.0, maximum=1e6),
+    "sleep_angular_speed": lambda v, where: _number(v, where, minimum=0.0, maximum=1e6),
+    "sleep_time": lambda v, where: _number(v, where, positive=True, maximum=1e6),
 }
 # A threshold without its switch would silently do nothing: name it instead.
 WORK_OPTION_SWITCH = {key: key.split("_")[0] for key in WORK_OPTIONS if "_" in key}

@@ -2,7 +2,11 @@
 
     broad phase -> collide (arbiters, warm-start matching) -> integrate forces
     -> pre-step (contacts, joints) -> contact solve (the replaceable solver)
-    -> integrate velocities
+    -> integrate velocities -> sleeping islands (when the scene sleeps)
+
+Solvers see `arbiter_awake` and `joint_awake`, per-arbiter and per-joint masks of what this
+step solves: all True unless the scene's "solver" block has "sleep": true, and a sleeping
+arbiter must be left alone (its impulses are kept for when its island wakes).
 """
 import numba
 import numpy as np
@@ -10,7 +14,9 @@ import numpy as np
 from engine import arbiters as arbiter_store
 from engine.arbiters import prestep_contacts, update_arbiters
 from engine.broadphase import overlapping_pairs
+from engine.islands import Sleep
 from engine.joints import make_joints, prestep_joints
+from engine.scene import _number, _vector, SceneError
 
 # Box2D-Lite's position correction: fraction of penetration removed per step, and the
 # penetration allowed before it kicks in (keeps resting contacts from jittering).
@@ -19,9 +25,9 @@ ALLOWED_PENETRATION = 0.01
 
 
 @numba.njit(cache=True)
-def integrate_forces(vel, inv_mass, dt, gx, gy):
+def integrate_forces(vel, inv_mass, dt, gx, gy, awake=None):
     for i in range(vel.shape[0]):
-        if inv_mass[i] != 0.0:
+        if inv_mass[i] != 0.0 and (awake is None or awake[i]):
             vel[i, 0] += dt * gx
             vel[i, 1] += dt * gy
 
@@ -63,6 +69,7 @@ class World:
             self.inv_mass = np.where(static, 0.0, 1.0 / mass)
             self.inv_inertia = np.where(static, 0.0, 1.0 / inertia)
         self.friction = np.array([b.friction for b in bodies], dtype=np.float64)
+        self.sleep = Sleep.from_options(scene.solver, ~static) if scene.solver.get("sleep") else None
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -76,6 +83,10 @@ class World:
         self.angvel = np.array([b.angular_velocity for b in bodies], dtype=np.float64)
         self.joints = make_joints(self.scene.joints, self.pos, self.angle)
         self.arbiters = arbiter_store.empty()
+        self.arbiter_awake = np.ones(0, dtype=np.bool_)
+        self.joint_awake = np.ones(self.joints.body1.shape[0], dtype=np.bool_)
+        if self.sleep is not None:
+            self.sleep.reset()
         self.step_count = 0
         self.last_stats = {}
         if hasattr(self.solver, "reset"):
@@ -98,6 +109,42 @@ class World:
     def contact_count(self):
         return int(self.arbiters.count.sum())
 
+    def wake(self, body):
+        """Wake `body` and its island (a no-op for an awake or static body)."""
+        body = self._body_index(body)
+        if self.sleep is not None:
+            self.sleep.wake_body(body)
+
+    def set_body(self, body, position=None, rotation=None, velocity=None, angular_velocity=None):
+        """Change a body's state; every value is checked before any is set, and the body's
+        island wakes. Raises SceneError naming the bad field."""
+        body = self._body_index(body)
+        new = {}
+        if position is not None:
+            new["position"] = _vector(position, "position")
+        if rotation is not None:
+            new["rotation"] = _number(rotation, "rotation")
+        if velocity is not None:
+            new["velocity"] = _vector(velocity, "velocity")
+        if angular_velocity is not None:
+            new["angular_velocity"] = _number(angular_velocity, "angular_velocity")
+        if self.inv_mass[body] == 0.0 and new:
+            raise SceneError("body", f"body {body} is static")
+        self.wake(body)
+        if "position" in new:
+            self.pos[body] = new["position"]
+        if "rotation" in new:
+            self.angle[body] = new["rotation"]
+        if "velocity" in new:
+            self.vel[body] = new["velocity"]
+        if "angular_velocity" in new:
+            self.angvel[body] = new["angular_velocity"]
+
+    def _body_index(self, body):
+        if isinstance(body, bool) or not isinstance(body, (int, np.integer)) or not 0 <= body < self.n_bodies:
+            raise SceneError("body", f"must be a body index from 0 to {self.n_bodies - 1}, got {body!r}")
+        return int(body)
+
     def is_finite(self):
         return bool(np.isfinite(self.pos).all() and np.isfinite(self.angle).all()
                     and np.isfinite(self.vel).all() and np.isfinite(self.angvel).all())
@@ -105,29 +152,61 @@ class World:
     # ------------------------------------------------------------------- step
 
     def collide(self):
-        """Broad phase and narrow phase: this step's arbiters, warm-started from the last."""
+        """Broad phase and narrow phase: this step's arbiters, warm-started from the last.
+        With sleeping, pairs of resting bodies keep their arbiters and touched islands wake."""
         pairs = overlapping_pairs(self.pos, self.angle, self.half, self.inv_mass)
+        if self.sleep is None:
+            self.arbiters = update_arbiters(pairs, self.pos, self.angle, self.half, self.friction,
+                                            self.arbiters, self.warm_starting)
+            self.arbiter_awake = np.ones(self.arbiters.body1.shape[0], dtype=np.bool_)
+            return
         self.arbiters = update_arbiters(pairs, self.pos, self.angle, self.half, self.friction,
-                                        self.arbiters, self.warm_starting)
+                                        self.arbiters, self.warm_starting, self.sleep.awake)
+        self.sleep.wake_touched(self.arbiters)
+        self.arbiter_awake = self.sleep.arbiter_mask(self.arbiters)
+        self.joint_awake = self.sleep.joint_mask(self.joints)
 
     def prestep(self):
         """Forces, effective masses, biases and warm starts: the state the solver sees."""
         inv_dt = 1.0 / self.dt
-        integrate_forces(self.vel, self.inv_mass, self.dt, self.gravity[0], self.gravity[1])
+        awake = None if self.sleep is None else self.sleep.awake
+        integrate_forces(self.vel, self.inv_mass, self.dt, self.gravity[0], self.gravity[1], awake)
         bias_factor = BIAS_FACTOR if self.position_correction else 0.0
         prestep_contacts(self.arbiters, self.pos, self.vel, self.angvel, self.inv_mass,
                          self.inv_inertia, inv_dt, bias_factor, ALLOWED_PENETRATION,
-                         self.accumulate_impulses)
+                         self.accumulate_impulses, None if awake is None else self.arbiter_awake)
         prestep_joints(self.joints, self.pos, self.angle, self.vel, self.angvel, self.inv_mass,
-                       self.inv_inertia, inv_dt, self.position_correction, self.warm_starting)
+                       self.inv_inertia, inv_dt, self.position_correction, self.warm_starting,
+                       None if awake is None else self.joint_awake)
 
     def step(self, n=1):
         """Advance n steps; returns the solver's statistics for the last step (may be empty)."""
         for _ in range(n):
+            if self.sleep is not None:
+                self.sleep.wake_disturbed(self)
+                if not self.sleep.any_awake:
+                    # Everything sleeps: nothing can move until something wakes it.
+                    self.arbiter_awake[:] = False
+                    self.joint_awake[:] = False
+                    self.step_count += 1
+                    self.last_stats = self._sleep_stats({})
+                    continue
             self.collide()
             self.prestep()
             stats = self.solver.solve(self)
+            # Sleeping bodies have zero velocity, so integrating them leaves them exactly put.
             integrate_velocities(self.pos, self.angle, self.vel, self.angvel, self.dt)
+            if self.sleep is not None:
+                self.sleep.after_step(self)
+                stats = self._sleep_stats(stats or {})
             self.step_count += 1
             self.last_stats = stats or {}
         return self.last_stats
+
+    def _sleep_stats(self, stats):
+        n_arb = self.arbiters.body1.shape[0]
+        asleep = n_arb - int(np.count_nonzero(self.arbiter_awake))
+        out = {"arbiters": n_arb, "asleep": asleep, "iterated": n_arb - asleep}
+        out.update(stats)
+        out["sleeping_bodies"] = self.sleep.sleeping_bodies
+        return out

@@ -180,14 +180,14 @@ class AdaptiveSolver:
     def solve(self, world):
         arb = world.arbiters
         max_iterations = world.iterations if self.max_iterations is None else self.max_iterations
-        arbiter_mask, joint_mask = awake_masks(world)
+        arbiter_mask, joint_mask = world.arbiter_awake, world.joint_awake
         n_arb = arb.body1.shape[0]
         asleep = int(n_arb - np.count_nonzero(arbiter_mask))
         iterated = n_arb - asleep
         if not world.accumulate_impulses:
             # Without accumulated impulses there is no increment to judge: plain passes.
             iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                    max_iterations, False, arbiter_mask)
+                    max_iterations, False, arbiter_mask, joint_mask)
             passes, frozen = iterated * max_iterations, 0
         else:
             gravity_dt = float(np.hypot(*world.gravity)) * world.dt
@@ -201,13 +201,3 @@ class AdaptiveSolver:
             "iteration_equivalents": passes / iterated if iterated else 0.0,
         }
 
-
-def awake_masks(world):
-    """(arbiter mask, joint mask) of the constraints to solve: all, or the world's awake ones."""
-    arbiter_mask = getattr(world, "arbiter_awake", None)
-    joint_mask = getattr(world, "joint_awake", None)
-    if arbiter_mask is None:
-        arbiter_mask = np.ones(world.arbiters.body1.shape[0], dtype=np.bool_)
-    if joint_mask is None:
-        joint_mask = np.ones(world.joints.body1.shape[0], dtype=np.bool_)
-    return arbiter_mask, joint_mask

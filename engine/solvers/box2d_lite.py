@@ -146,11 +146,13 @@ def _solve_two(a, b, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate
 
 
 @numba.njit(cache=True)
-def iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses, solve_mask):
-    """`iterations` passes of sequential impulses over the arbiters in solve_mask and all joints.
+def iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses, solve_mask,
+            joint_mask=None):
+    """`iterations` passes of sequential impulses over the arbiters in solve_mask and the joints
+    in joint_mask (None: all).
 
     Arbiters outside the mask keep the impulses already applied (a learned solver's accepted
-    predictions) and are left alone, so the rest converge around them.
+    predictions, a sleeping island) and are left alone, so the rest converge around them.
     """
     order, starts = level_order(arb.body1, arb.body2, inv_mass, vel.shape[0])
     # Only the arbiters to solve, still grouped by level.
@@ -181,7 +183,8 @@ def iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_
                     _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses)
                     k += 1
         for j in range(n_joint):
-            apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
+            if joint_mask is None or joint_mask[j]:
+                apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
 
 
 class Box2DLiteSolver:
@@ -195,7 +198,8 @@ class Box2DLiteSolver:
 
     def solve(self, world):
         iterations = world.iterations if self.iterations is None else self.iterations
-        mask = np.ones(world.arbiters.body1.shape[0], dtype=np.bool_)
+        # Only the awake arbiters and joints (all of them unless the scene sleeps).
         iterate(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass,
-                world.inv_inertia, iterations, world.accumulate_impulses, mask)
+                world.inv_inertia, iterations, world.accumulate_impulses, world.arbiter_awake,
+                world.joint_awake)
         return None
