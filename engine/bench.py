@@ -73,6 +73,8 @@ def add_arguments(parser):
                         help="untimed steps first, so both pyramids have settled (default 300)")
     parser.add_argument("--scenes", nargs="+", default=list(SCENES))
     parser.add_argument("--json", action="store_true", help="print the rows as JSON")
+    parser.add_argument("--no-work", action="store_true",
+                        help="skip the adaptive-iteration and sleeping rows (engine/bench_work.py)")
 
 
 def run(args):
@@ -90,4 +92,9 @@ def run(args):
         scale = by_name["pyramid_40"]["us_per_step"] / by_name["pyramid_20"]["us_per_step"]
         print(f"pyramid_40 / pyramid_20 (ours): {scale:.2f}x for "
               f"{by_name['pyramid_40']['bodies'] / by_name['pyramid_20']['bodies']:.2f}x the bodies")
+    if not args.no_work:
+        from engine import bench_work
+
+        bench_work.print_rows(bench_work.adaptive_rows(repeats=args.repeats),
+                              bench_work.sleep_rows(repeats=args.repeats))
     return 0
