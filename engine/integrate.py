@@ -3,10 +3,10 @@ import numba
 
 
 @numba.njit(cache=True)
-def integrate_forces(vel, inv_mass, dt, gx, gy):
-    """v += dt * g for every dynamic body (static bodies have inv_mass 0)."""
+def integrate_forces(vel, inv_mass, dt, gx, gy, awake=None):
+    """v += dt * g for every dynamic body (static bodies have inv_mass 0) that is awake."""
     for i in range(vel.shape[0]):
-        if inv_mass[i] != 0.0:
+        if inv_mass[i] != 0.0 and (awake is None or awake[i]):
             vel[i, 0] += dt * gx
             vel[i, 1] += dt * gy
 
