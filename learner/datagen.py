@@ -50,6 +50,8 @@ PRESETS = {
 class TeacherRecorder:
     """A solver that is the analytic box2d-lite solve, recording every arbiter as it goes."""
 
+    name = "teacher-recorder"
+
     def __init__(self, spec):
         self.spec = spec
         self.rows = []
@@ -59,14 +61,14 @@ class TeacherRecorder:
         n = arb.body1.shape[0]
         if n == 0:
             iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                    world.iterations, world.accumulate_impulses, np.zeros(0, dtype=np.bool_))
+                    world.iterations, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
             return None
         k = self.spec.k_iterations
         warm, previous = cheap_iterations(world, k)
         features, scale, m_eff = extract(world, warm, previous, self.spec)
         pk = impulses(arb)
         iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                world.iterations - k, world.accumulate_impulses, np.ones(n, dtype=np.bool_))
+                world.iterations - k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
         self.rows.append({
             "features": features, "pk": pk, "p_ref": impulses(arb), "warm": warm, "scale": scale,
             "m_eff": m_eff, "friction": arb.friction.copy(), "count": arb.count.copy(),

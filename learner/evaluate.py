@@ -28,8 +28,8 @@ import numpy as np  # noqa: E402
 from engine import World, load_scene  # noqa: E402
 from engine.progress import progress  # noqa: E402
 from engine.solvers.box2d_lite import Box2DLiteSolver  # noqa: E402
-from learner.metrics import (WarmStartOnly, merge_teacher_forced, reference_rollouts, rollout,  # noqa: E402
-                             summarise_teacher_forced, teacher_forced, tracking)
+from learner.metrics import (WarmStartOnly, merge_teacher_forced, reference_rollouts,  # noqa: E402
+                             rollout_verdict, summarise_teacher_forced, teacher_forced)
 from learner.model import load_model  # noqa: E402
 from learner.solvers import make_solver  # noqa: E402
 from learner.sweeps import heldout_launches  # noqa: E402
@@ -50,12 +50,10 @@ def evaluate_family(model, family, launches, steps, rollouts, seed=0, show_progr
               "teacher_forced": summarise_teacher_forced(totals), "rollouts": []}
     for launch in progress(chosen[:rollouts], desc=f"{family} §3", enabled=show_progress):
         scene = launch.build()
-        reference = reference_rollouts(scene, steps, seed)
+        reference = reference_rollouts(scene, steps)
         entry = {"launch": launch.label}
         for kind in ("hybrid", "learned"):
-            solver = make_solver(kind, scene, model)
-            positions, energy, finite = rollout(scene, solver, steps)
-            entry[kind] = tracking(reference, positions, energy, finite)
+            entry[kind] = rollout_verdict(scene, make_solver(kind, scene, model), steps, reference)
         report["rollouts"].append(entry)
     return report
 

@@ -69,23 +69,22 @@ def gravity_dt(world):
     return float(np.hypot(world.gravity[0], world.gravity[1]) * world.dt)
 
 
-def cheap_iterations(world, k, mask=None):
+def cheap_iterations(world, k):
     """Run the first k analytic iterations; returns (warm start, impulses after k - 1), (A, 4) each.
 
     Split as k - 1 passes, a snapshot, one pass, so that together with the remaining
-    `iterations - k` passes the sequence is exactly the analytic solve.
+    `iterations - k` passes the sequence is exactly the analytic solve. Only the awake
+    arbiters and joints are iterated (all of them unless the scene sleeps).
     """
     arb = world.arbiters
-    if mask is None:
-        mask = np.ones(arb.body1.shape[0], dtype=np.bool_)
     warm = impulses(arb)
     if k == 0:
         return warm, warm
     iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-            k - 1, world.accumulate_impulses, mask)
+            k - 1, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
     previous = impulses(arb)
     iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-            1, world.accumulate_impulses, mask)
+            1, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
     return warm, previous
 
 

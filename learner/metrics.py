@@ -1,23 +1,15 @@
 """METRICS.md, implemented once: prediction rate (§1), one-step error (§2), rollouts (§3).
 
 Row-level measures work on teacher-forced rows (a dataset split or buffer cases); world-level
-measures drive live worlds. Every report (evaluate, retrain, the model's own metrics) calls
-these functions.
+measures drive live worlds. §3 is engine/tracking.py's, wrapped here for the reports. Every
+report (evaluate, retrain, the model's own metrics, the tests) calls these functions.
 """
 import numpy as np
 
 from engine import World
-from engine.solvers.box2d_lite import Box2DLiteSolver
+from engine import tracking as engine_tracking
 from learner import gate
 from learner.features import tolerance
-
-CHECKPOINTS = (30, 60, 120, 180)
-# §3: the smallest position error that counts as a miss, and the energy bound.
-MIN_ENVELOPE = 0.05
-ENERGY_FACTOR = 1.5
-ENERGY_FROM_STEP = 10
-PERTURBATION = 1e-7
-
 
 # ---------------------------------------------------------------- §1, on rows
 
@@ -109,72 +101,24 @@ def restore(world, snap):
 
 
 # ------------------------------------------------------------------ §3 rollouts
+# The engine owns §3 (engine/tracking.py); these wrap its verdict for reports.
 
 
-def rollout(scene, solver, steps):
-    """(positions (steps, n, 2), kinetic energy (steps,), finite) of a free rollout."""
-    world = World(scene, solver=solver)
-    return _run(world, steps)
+def reference_rollouts(scene, steps):
+    """(analytic rollout, chaos envelope) of a scene, shared by every solver measured on it."""
+    reference = engine_tracking.rollout(scene, steps)
+    return reference, engine_tracking.envelope(scene, steps, reference=reference)
 
 
-def _run(world, steps):
-    positions = np.empty((steps, world.n_bodies, 2))
-    energy = np.empty(steps)
-    mass = np.where(world.inv_mass > 0, 1.0 / np.where(world.inv_mass > 0, world.inv_mass, 1.0), 0.0)
-    inertia = np.where(world.inv_inertia > 0, 1.0 / np.where(world.inv_inertia > 0, world.inv_inertia, 1.0), 0.0)
-    finite = True
-    for i in range(steps):
-        world.step()
-        positions[i] = world.pos
-        energy[i] = 0.5 * ((mass * (world.vel ** 2).sum(axis=1)).sum() + (inertia * world.angvel ** 2).sum())
-        if not world.is_finite():
-            finite = False
-            positions[i:] = np.nan
-            energy[i:] = np.inf
-            break
-    return positions, energy, finite
-
-
-def max_distance(a, b):
-    d = np.sqrt(((a - b) ** 2).sum(axis=-1)).max(axis=-1)
-    return np.where(np.isfinite(d), d, np.inf)
-
-
-def reference_rollouts(scene, steps, seed=0):
-    """The analytic rollout and the two that define the chaos envelope (§3)."""
-    ref_pos, ref_energy, _ = rollout(scene, None, steps)
-    perturbed = World(scene)
-    rng = np.random.default_rng(seed)
-    direction = rng.normal(size=perturbed.pos.shape)
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True)
-    perturbed.pos += PERTURBATION * direction
-    pert_pos, _, _ = _run(perturbed, steps)
-    if scene.method == "box2d-lite":
-        fewer = Box2DLiteSolver(iterations=max(scene.iterations - 1, 0))
-        fewer_pos, _, _ = rollout(scene, fewer, steps)
-    else:
-        fewer_pos = pert_pos  # other methods name their own one-less configuration
-    envelope = np.maximum(max_distance(pert_pos, ref_pos), max_distance(fewer_pos, ref_pos))
-    return {"positions": ref_pos, "energy": ref_energy, "envelope": envelope}
-
-
-def tracking(reference, positions, energy, finite, checkpoints=CHECKPOINTS):
-    """§3: error and envelope at each checkpoint, whether it tracks, whether it exploded."""
-    steps = reference["positions"].shape[0]
-    error = max_distance(positions, reference["positions"])
-    marks = [c for c in checkpoints if c <= steps]
-    rows = []
-    tracks = finite
-    for c in marks:
-        allowed = max(MIN_ENVELOPE, float(reference["envelope"][c - 1]))
-        rows.append({"step": c, "error": float(error[c - 1]), "envelope": float(reference["envelope"][c - 1]),
-                     "ok": bool(error[c - 1] <= allowed)})
-        tracks = tracks and error[c - 1] <= allowed
-    peak = float(np.max(reference["energy"]))
-    late = energy[ENERGY_FROM_STEP:]
-    exploded = (not finite) or bool(late.size and np.max(late) > ENERGY_FACTOR * peak)
-    return {"checkpoints": rows, "tracks": bool(tracks and not exploded), "exploded": exploded,
-            "peak_energy_ratio": float(np.max(late) / peak) if late.size and peak > 0 else None}
+def rollout_verdict(scene, solver, steps, reference=None):
+    """§3 for one solver: per checkpoint error and envelope, tracks, exploded."""
+    reference, env = reference if reference is not None else reference_rollouts(scene, steps)
+    test = engine_tracking.rollout(scene, steps, solver=solver)
+    verdict = engine_tracking.tracks(reference, test, env)
+    marks = [{"step": c, "error": verdict.errors[c], "envelope": env.limit[c], "ok": verdict.errors[c] <= verdict.limits[c]}
+             for c in sorted(verdict.errors)]
+    return {"tracks": verdict.tracks, "exploded": not verdict.energy_peak <= verdict.energy_limit,
+            "checkpoints": marks, "failures": verdict.failures()}
 
 
 # ------------------------------------------------ §1 and §2 in live worlds

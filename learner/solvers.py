@@ -38,7 +38,7 @@ def step_stats(arb, learned=0, reasons=None):
 class AnalyticSolver:
     """The scene's analytic method, reporting the same statistics as the learned solvers."""
 
-    kind = "analytic"
+    kind = name = "analytic"
     model_version = None
 
     def __init__(self, scene):
@@ -52,7 +52,7 @@ class AnalyticSolver:
 class LearnedSolver:
     """Every arbiter's impulses from the model; for measurement, not for safety."""
 
-    kind = "learned"
+    kind = name = "learned"
 
     def __init__(self, scene, model):
         if model is None:
@@ -67,26 +67,26 @@ class LearnedSolver:
         k = self.spec.k_iterations
         remaining = max(world.iterations - k, 0)
         none = np.zeros(n, dtype=np.bool_)
-        if n:
+        awake = world.arbiter_awake
+        if awake.any():
             warm, previous = cheap_iterations(world, k)
             features, scale, _ = extract(world, warm, previous, self.spec)
             pk = impulses(arb)
             mean, _ = gate.predict(self.model, features, pk, scale, arb.count)
             predicted = gate.clamp(mean, arb.friction)
-            apply_impulses(arb, np.ones(n, dtype=np.bool_), predicted, world.vel, world.angvel,
-                           world.inv_mass, world.inv_inertia)
+            apply_impulses(arb, awake, predicted, world.vel, world.angvel, world.inv_mass, world.inv_inertia)
         else:
             remaining = world.iterations
         # Joints only: no arbiter is in the mask.
         iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                remaining, world.accumulate_impulses, none)
-        return step_stats(arb, learned=n)
+                remaining, world.accumulate_impulses, none, world.joint_awake)
+        return step_stats(arb, learned=int(awake.sum()))
 
 
 class HybridSolver:
     """Learned where the gate trusts the model, analytic everywhere else."""
 
-    kind = "hybrid"
+    kind = name = "hybrid"
 
     def __init__(self, scene, model=None, buffer=None, scene_label=None):
         self.model = model
@@ -113,13 +113,16 @@ class HybridSolver:
     def solve(self, world):
         arb = world.arbiters
         n = arb.body1.shape[0]
+        # Sleeping arbiters (scenes with "sleep") are neither modelled nor solved.
+        awake = world.arbiter_awake
+        n_awake = int(awake.sum())
         reason = self._whole_world_reason(world)
         can_featurise = world.scene.method == FEATURE_METHOD and world.accumulate_impulses
-        if n == 0 or (reason is not None and (self.buffer is None or not can_featurise)):
+        if n_awake == 0 or (reason is not None and (self.buffer is None or not can_featurise)):
             # Nothing to model, or nothing to learn from: the plain analytic step.
             self.analytic.solve(world)
             self.last_decisions = np.full(n, gate.OUT_OF_DOMAIN, dtype=np.int64)
-            return step_stats(arb, reasons={reason: n} if n else None)
+            return step_stats(arb, reasons={reason: n_awake} if n_awake else None)
 
         k = min(self.spec.k_iterations, world.iterations)
         warm, previous = cheap_iterations(world, k)
@@ -129,7 +132,7 @@ class HybridSolver:
         if reason is None:
             codes, predicted, _ = gate.decide(self.model, features, pk, scale, m_eff, arb.count,
                                               arb.friction, g_dt)
-            accept = codes == gate.ACCEPTED
+            accept = (codes == gate.ACCEPTED) & awake
             if self.model.defer_neighbours and accept.any():
                 near = touching_deferred(arb, accept, world.inv_mass)
                 codes[near] = gate.UNCERTAIN
@@ -144,16 +147,16 @@ class HybridSolver:
                                    world.inv_inertia)
                     codes[bad] = gate.INADMISSIBLE
                     accept &= ~bad
-            tally = np.bincount(codes, minlength=4)
+            tally = np.bincount(codes[awake], minlength=4)
             counts = {name: int(tally[code]) for code, name in gate.REASONS.items()}
         else:
             codes = np.full(n, gate.OUT_OF_DOMAIN, dtype=np.int64)
             accept = np.zeros(n, dtype=np.bool_)
-            counts = {reason: n}
+            counts = {reason: n_awake}
 
-        deferred = ~accept
+        deferred = ~accept & awake
         iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                world.iterations - k, world.accumulate_impulses, deferred)
+                world.iterations - k, world.accumulate_impulses, deferred, world.joint_awake)
         self.last_decisions = codes
         if self.buffer is not None and can_featurise and deferred.any():
             if reason is None:

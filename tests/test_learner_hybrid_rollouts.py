@@ -10,7 +10,7 @@ import functools
 import pytest
 
 from learner.defaults import default_model_dir
-from learner.metrics import reference_rollouts, rollout, tracking
+from learner.metrics import rollout_verdict
 from learner.model import load_model
 from learner.solvers import make_solver
 from learner.sweeps import heldout_launches
@@ -29,9 +29,7 @@ def results(family):
     out = []
     for launch in heldout_launches(family, LAUNCHES):
         scene = launch.build()
-        reference = reference_rollouts(scene, STEPS)
-        positions, energy, finite = rollout(scene, make_solver("hybrid", scene, shipped()), STEPS)
-        out.append((launch.label, reference, tracking(reference, positions, energy, finite)))
+        out.append((launch.label, None, rollout_verdict(scene, make_solver("hybrid", scene, shipped()), STEPS)))
     return out
 
 

@@ -115,3 +115,21 @@ def test_unknown_solver_kind_is_refused():
     with pytest.raises(ValueError):
         make_solver("magic", load_scene("single_box"))
     assert make_solver("analytic", load_scene("single_box")) is None
+
+
+def test_sleeping_arbiters_are_neither_modelled_nor_solved():
+    from engine.catalog import scene_dict
+    from engine.scene import scene_from_dict
+
+    data = scene_dict("vertical_stack")
+    data["solver"] = {"method": "box2d-lite", "sleep": True}
+    scene = scene_from_dict(data)
+    model = fresh_copy(tiny_model())
+    model.info["gate"]["threshold"] = -1.0  # defer everything: must equal the analytic step
+    plain, hybrid, stats = run_both(scene, make_solver("hybrid", scene, model), 400)
+    assert np.array_equal(plain.pos, hybrid.pos)
+    asleep = [s for s in stats if s.get("asleep")]
+    assert asleep, "the stack should fall asleep within 400 steps"
+    for s in stats:
+        # When everything sleeps the world skips the solve (and its statistics) altogether.
+        assert s.get("learned", 0) + s.get("deferred", 0) == s["arbiters"] - s.get("asleep", 0)
