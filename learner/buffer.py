@@ -63,6 +63,15 @@ class Cases:
     def __len__(self):
         return self.features.shape[0]
 
+    @classmethod
+    def concat(cls, batches):
+        """One batch from several of the same world (same method, spec, scene, model, g*dt)."""
+        first = batches[0]
+        arrays = {name: np.concatenate([getattr(b, name) for b in batches])
+                  for name in ("features", "pk", "label", "scale", "m_eff", "count", "friction", "reason")}
+        return cls(**arrays, g_dt=first.g_dt, method=first.method, feature_spec=first.feature_spec,
+                   scene=first.scene, model_version=first.model_version)
+
     def keys(self):
         """Near-duplicate keys: features rounded to float16, prefixed by the spec."""
         q = np.ascontiguousarray(np.clip(self.features, -6e4, 6e4).astype(np.float16))

@@ -78,6 +78,12 @@ class TeacherRecorder:
         return None
 
 
+def world_constants(scene):
+    """What every launch of a dataset shares, and what a model's domain requires of a scene."""
+    return {"method": scene.method, "dt": scene.dt, "gravity": list(scene.gravity),
+            "iterations": scene.iterations}
+
+
 def record_launch(scene, steps, spec, launch_index, max_rows=None, rng=None):
     """The rows of one launch (a dict of arrays)."""
     recorder = TeacherRecorder(spec)
@@ -113,13 +119,20 @@ def generate(recipe, spec=None, launch_fraction=1.0, show_progress=True):
         launches = launches[::every]
     rng = np.random.default_rng(recipe.get("seed", 0))
     parts = []
+    world = None
     for index, launch in enumerate(progress(launches, desc="datagen", enabled=show_progress)):
         max_rows = recipe["families"][launch.family].get("max_rows")
-        parts.append(record_launch(launch.build(), recipe["steps"], spec, index, max_rows, rng))
+        scene = launch.build()
+        constants = world_constants(scene)
+        if world is not None and constants != world:
+            raise ValueError(f"{launch.label}: time step, gravity, iterations or method differ from the other launches")
+        world = constants
+        parts.append(record_launch(scene, recipe["steps"], spec, index, max_rows, rng))
     manifest = {
         "format": "hybrid-impulse-dataset/1",
         "recipe": recipe, "launch_fraction": launch_fraction,
-        "features": spec.to_dict(), "feature_names": spec.names, "method": "box2d-lite",
+        "features": spec.to_dict(), "feature_names": spec.names, "method": world["method"],
+        "world": world,
         "launches": [l.to_dict() for l in launches],
         "rows": int(sum(p["features"].shape[0] for p in parts)),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -45,7 +45,7 @@ class FeatureSpec:
 
     @property
     def size(self):
-        return len(self.names)
+        return len(ARBITER_NAMES) + 2 * N_SLOT + (len(NEIGHBOUR_NAMES) if self.neighbours else 0)
 
     def to_dict(self):
         return asdict(self)
@@ -55,9 +55,17 @@ class FeatureSpec:
         return cls(k_iterations=int(data["k_iterations"]), neighbours=bool(data["neighbours"]))
 
 
+@numba.njit(cache=True)
 def impulses(arb):
     """(A, 4) accumulated impulses [Pn0, Pt0, Pn1, Pt1]; unused slots are zero."""
-    return np.stack((arb.pn[:, 0], arb.pt[:, 0], arb.pn[:, 1], arb.pt[:, 1]), axis=1)
+    n = arb.pn.shape[0]
+    out = np.empty((n, 4))
+    for a in range(n):
+        out[a, 0] = arb.pn[a, 0]
+        out[a, 1] = arb.pt[a, 0]
+        out[a, 2] = arb.pn[a, 1]
+        out[a, 3] = arb.pt[a, 1]
+    return out
 
 
 def tolerance(p, m_eff, g_dt):
@@ -88,16 +96,17 @@ def cheap_iterations(world, k):
     return warm, previous
 
 
-def extract(world, warm, previous, spec):
+def extract(world, warm, previous, spec, g_dt=None):
     """(features (A, F), scale (A,), m_eff (A,)) for every arbiter, after the cheap iterations."""
     arb = world.arbiters
+    g_dt = gravity_dt(world) if g_dt is None else g_dt
     n = arb.body1.shape[0]
     out = np.zeros((n, spec.size))
     scale = np.empty(n)
     m_eff = np.empty(n)
     if n:
         _extract(arb, world.vel, world.angvel, world.inv_mass, world.inv_inertia, warm, previous,
-                 gravity_dt(world), spec.neighbours, out, scale, m_eff)
+                 g_dt, spec.neighbours, out, scale, m_eff)
     return out, scale, m_eff
 
 

@@ -73,7 +73,7 @@ def decide(model, features, pk, scale, m_eff, count, friction, g_dt, threshold=N
         return np.zeros(0, dtype=np.int64), pk.copy(), np.zeros(0)
     out = model.forward(features)
     limit = model.threshold if threshold is None else threshold
-    g = np.ascontiguousarray(np.broadcast_to(np.asarray(g_dt, dtype=np.float64), (n,)))
+    g = np.full(n, g_dt) if np.ndim(g_dt) == 0 else np.ascontiguousarray(g_dt, dtype=np.float64)
     return _decide_kernel(out, features, model.domain_lo, model.domain_hi, pk, scale, m_eff,
                           count, friction, g, float(limit), model.velocity_cap)
 

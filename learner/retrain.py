@@ -122,6 +122,10 @@ def retrain(registry, buffer, *, seed=0, progress=None, config=None, launch_frac
 
     report(0.1, "buffer")
     cases = buffer.load(champion.method, champion.spec.key)
+    # Only cases of worlds inside the champion's scene-wide domain (same g * dt) are comparable.
+    domain = champion.info["domain"]
+    same_world = np.isclose(cases["g_dt"], np.hypot(*domain["gravity"]) * domain["dt"], rtol=1e-9)
+    cases = {key: value[same_world] for key, value in cases.items()}
     part = _buffer_split(cases["id"])
     buffer_rows = {name: _buffer_rows(cases, np.flatnonzero(part == i)) for i, name in enumerate(("train", "val", "test"))}
 
@@ -135,7 +139,8 @@ def retrain(registry, buffer, *, seed=0, progress=None, config=None, launch_frac
         info={"data": {**champion.info["data"], "buffer_cases": int(len(cases["id"])),
                        "buffer_train": int((part == 0).sum())},
               "parent": champion.version, "origin": "retrain"},
-        init=None if from_scratch else champion)
+        init=None if from_scratch else champion,
+        world={"method": champion.method, **{k: domain[k] for k in ("dt", "gravity", "iterations")}})
 
     report(0.9, "judging")
     judged = {}

@@ -88,7 +88,9 @@ class HybridSolver:
 
     kind = name = "hybrid"
 
-    def __init__(self, scene, model=None, buffer=None, scene_label=None):
+    def __init__(self, scene, model=None, buffer=None, scene_label=None, flush_steps=1):
+        """`flush_steps`: deferred cases are appended to the buffer every this many steps (each
+        append is one durable transaction); call flush() to write what is pending."""
         self.model = model
         self.model_version = model.version if model is not None else None
         self.spec = model.spec if model is not None else FeatureSpec()
@@ -98,6 +100,21 @@ class HybridSolver:
         self.last_decisions = None  # per-arbiter gate codes of the last step, for measurement
         self._scene_checked = None
         self._scene_ok = False
+        self.flush_steps = max(1, int(flush_steps))
+        self._pending = []
+        self._unflushed_steps = 0
+
+    def flush(self):
+        """Append the pending deferred cases to the buffer; returns how many were stored."""
+        if not self._pending or self.buffer is None:
+            self._pending = []
+            return 0
+        batch, self._pending = Cases.concat(self._pending), []
+        self._unflushed_steps = 0
+        return self.buffer.append(batch)
+
+    def reset(self, world):
+        self.flush()
 
     def _whole_world_reason(self, world):
         if self.model is None:
@@ -125,10 +142,10 @@ class HybridSolver:
             return step_stats(arb, reasons={reason: n_awake} if n_awake else None)
 
         k = min(self.spec.k_iterations, world.iterations)
-        warm, previous = cheap_iterations(world, k)
-        features, scale, m_eff = extract(world, warm, previous, self.spec)
-        pk = impulses(arb)
         g_dt = gravity_dt(world)
+        warm, previous = cheap_iterations(world, k)
+        features, scale, m_eff = extract(world, warm, previous, self.spec, g_dt)
+        pk = impulses(arb)
         if reason is None:
             codes, predicted, _ = gate.decide(self.model, features, pk, scale, m_eff, arb.count,
                                               arb.friction, g_dt)
@@ -163,12 +180,16 @@ class HybridSolver:
                 names = REASON_NAMES[codes[deferred]]
             else:
                 names = np.full(int(deferred.sum()), reason, dtype=object)
-            self.buffer.append(Cases(
+            self._pending.append(Cases(
                 features=features[deferred], pk=pk[deferred], label=impulses(arb)[deferred],
                 scale=scale[deferred], m_eff=m_eff[deferred], count=arb.count[deferred].copy(),
                 friction=arb.friction[deferred].copy(), reason=names, g_dt=g_dt,
                 method=world.scene.method, feature_spec=self.spec.key, scene=self.scene_label,
                 model_version=self.model_version))
+        if self._pending:
+            self._unflushed_steps += 1
+            if self._unflushed_steps >= self.flush_steps:
+                self.flush()
         return step_stats(arb, learned=int(accept.sum()), reasons=counts)
 
 
@@ -176,14 +197,17 @@ class HybridSolver:
 REASON_NAMES = np.array([""] + [gate.REASONS[c] for c in sorted(gate.REASONS)], dtype=object)
 
 
-def make_solver(kind, scene, model=None, buffer=None, scene_label=None):
-    """A solver for World(scene, solver=...), or None for "analytic" (the world's own)."""
+def make_solver(kind, scene, model=None, buffer=None, scene_label=None, **options):
+    """A solver for World(scene, solver=...), or None for "analytic" (the world's own).
+
+    `options` go to the hybrid solver (e.g. flush_steps=30 to batch buffer writes; then call
+    its flush() when a request is done)."""
     if kind == "analytic":
         return None
     if kind == "learned":
         return LearnedSolver(scene, model)
     if kind == "hybrid":
-        return HybridSolver(scene, model, buffer=buffer, scene_label=scene_label)
+        return HybridSolver(scene, model, buffer=buffer, scene_label=scene_label, **options)
     raise ValueError(f"unknown solver kind {kind!r} (known: {', '.join(KINDS)})")
 
 

@@ -90,11 +90,16 @@ def _prepare(rows, x_mean, x_std):
     return x, y, _tensor(rows["scale"]), inv_tol, _tensor(gate.slot_mask(rows["count"]))
 
 
+# The catalog's scenes, for rows that do not say what world they came from.
+DEFAULT_WORLD = {"method": "box2d-lite", "dt": 1.0 / 60.0, "gravity": [0.0, -10.0], "iterations": 10}
+
+
 def train_ensemble(train_rows, val_rows, spec, config=None, seed=0, progress=None, show_progress=True,
-                   info=None, init=None):
+                   info=None, init=None, world=None):
     """An EnsembleModel trained on row dicts (ROW_KEYS), calibrated on the validation rows.
 
-    `init`: a model of the same architecture to start from (its weights and standardisation),
+    `world`: the method, dt, gravity and iterations the rows were recorded with (the model's
+    scene-wide domain). `init`: a model of the same architecture to start from (its weights and standardisation),
     so a retrain fine-tunes the champion instead of starting over.
     `progress(fraction, message)` is called after every epoch; an exception it raises aborts
     the run (nothing is written: the caller decides where a model goes).
@@ -173,16 +178,17 @@ def train_ensemble(train_rows, val_rows, spec, config=None, seed=0, progress=Non
     weights = [net.weights[i].detach().numpy().copy() for i in range(n_layers)]
     biases = [net.biases[i].detach().numpy().copy() for i in range(n_layers)]
     lo, hi = gate.domain_bounds(train_rows["features"])
+    world = world or DEFAULT_WORLD
     model_info = {
         "format": FORMAT,
-        "method": "box2d-lite",
+        "method": world["method"],
         "features": spec.to_dict(),
         "feature_names": spec.names,
         "architecture": {"members": members, "hidden": list(config["hidden"]), "activation": config["activation"],
                          "output": "correction to the K-iteration impulses, in tolerance scales"},
         "standardisation": {"mean": x_mean.tolist(), "std": x_std.tolist()},
-        "domain": {"lo": lo.tolist(), "hi": hi.tolist(), "dt": 1.0 / 60.0, "gravity": [0.0, -10.0],
-                   "iterations": 10, "margin": gate.DOMAIN_MARGIN},
+        "domain": {"lo": lo.tolist(), "hi": hi.tolist(), "dt": world["dt"], "gravity": list(world["gravity"]),
+                   "iterations": world["iterations"], "margin": gate.DOMAIN_MARGIN},
         "gate": {"threshold": 0.0, "target_precision": config["target_precision"],
                  "tolerance_fraction": config["gate_tolerance"],
                  "velocity_cap": config["velocity_cap"], "defer_neighbours": config["defer_neighbours"]},
@@ -225,7 +231,7 @@ def train_on_dataset(data, config=None, seed=0, progress=None, show_progress=Tru
                      "rows": len(data), "launches": len(data.manifest["launches"]),
                      "split_seed": seed, "created": data.manifest.get("created")}}
     model = train_ensemble(dataset_rows(data, train_idx), dataset_rows(data, val_idx), spec, config, seed,
-                           progress, show_progress, info)
+                           progress, show_progress, info, world=data.manifest.get("world"))
     families = data.families()
     model.info["metrics"] = {"test_rows": report_by_family(model, dataset_rows(data, test_idx), families[test_idx])}
     return model
@@ -281,6 +287,8 @@ def run(args):
         data = generate(PRESETS["default"])
         model = train_on_dataset(data, {**DEFAULT_CONFIG, **config}, seed=args.seed)
         model.info["version"] = "box2d-lite-default"
+        model.info["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+        model.info["rebuild"] = "python -m service.cli train --rebuild-default"
         path = install_default_model(model)
     else:
         if not args.data:

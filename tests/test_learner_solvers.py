@@ -133,3 +133,27 @@ def test_sleeping_arbiters_are_neither_modelled_nor_solved():
     for s in stats:
         # When everything sleeps the world skips the solve (and its statistics) altogether.
         assert s.get("learned", 0) + s.get("deferred", 0) == s["arbiters"] - s.get("asleep", 0)
+
+
+def test_the_step_path_never_imports_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys, learner, learner.solvers, learner.registry, learner.buffer, learner.evaluate; "
+            "from engine import World, load_scene; s = load_scene('bomb_box'); "
+            "from learner.registry import ModelRegistry; import tempfile, pathlib; "
+            "r = ModelRegistry(pathlib.Path(tempfile.mkdtemp())); r.ensure_default(); "
+            "World(s, solver=learner.solvers.make_solver('hybrid', s, r.load())).step(40); "
+            "sys.exit(1 if 'torch' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code], cwd=str(__import__("pathlib").Path(__file__).parents[1])).returncode == 0
+
+
+def test_batched_buffer_writes_keep_every_case_once_flushed(tmp_path):
+    scene = load_scene("bomb_stack", {"x": 0.9})
+    every, batched = DeferralBuffer(tmp_path / "a.sqlite"), DeferralBuffer(tmp_path / "b.sqlite")
+    World(scene, solver=make_solver("hybrid", scene, None, every)).step(45)
+    solver = make_solver("hybrid", scene, None, batched, flush_steps=20)
+    World(scene, solver=solver).step(45)
+    assert 0 < batched.size() < every.size()  # the last 5 steps' cases are still pending
+    solver.flush()
+    assert batched.size() == every.size()
