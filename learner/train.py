@@ -20,7 +20,7 @@ import torch
 from engine.progress import progress as progress_bar
 from learner import gate
 from learner.features import FeatureSpec, tolerance
-from learner.metrics import correct, report_by_family, row_report
+from learner.metrics import correct, report_by_family
 from learner.model import FORMAT, EnsembleModel
 
 CONFIG = {

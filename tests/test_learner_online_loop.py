@@ -2,13 +2,11 @@
 
 The unseen family is scenario 1 with every friction at 0.7 (the default model saw 0.2 only).
 """
-import numpy as np
 import pytest
 
 from engine import World
-from learner import gate
 from learner.buffer import DeferralBuffer
-from learner.metrics import summarise_teacher_forced, teacher_forced
+from learner.metrics import merge_teacher_forced, summarise_teacher_forced, teacher_forced
 from learner.registry import ModelRegistry
 from learner.retrain import retrain
 from learner.solvers import make_solver
@@ -23,20 +21,12 @@ FRACTION = 1.0
 
 
 def deferral_and_precision(model, xs):
+    """Teacher-forced hybrid measures (METRICS.md §1) over held-out launches of the family."""
     total = {}
     for x in xs:
         scene = slippery_bomb_box(x)
-        acc = teacher_forced(scene, {"hybrid": make_solver("hybrid", scene, model)}, STEPS)
-        for key, value in acc["hybrid"].items():
-            if isinstance(value, dict):
-                total.setdefault(key, {r: 0 for r in value})
-                for r, v in value.items():
-                    total[key][r] += v
-            elif isinstance(value, list):
-                total.setdefault(key, []).extend(value)
-            else:
-                total[key] = total.get(key, 0) + value
-    return summarise_teacher_forced({"hybrid": total})["hybrid"]
+        merge_teacher_forced(total, teacher_forced(scene, {"hybrid": make_solver("hybrid", scene, model)}, STEPS))
+    return summarise_teacher_forced(total)["hybrid"]
 
 
 @pytest.fixture(scope="module")
