@@ -21,6 +21,7 @@ FORMAT = "hybrid-impulse-model/1"
 ACTIVATIONS = {
     "tanh": np.tanh,
     "relu": lambda x: np.maximum(x, 0.0),
+    "softsign": lambda x: x / (1.0 + np.abs(x)),
 }
 
 
@@ -68,6 +69,20 @@ class EnsembleModel:
     def defer_neighbours(self):
         """Whether an arbiter next to a deferred one (sharing a dynamic body) is deferred too."""
         return bool(self.info["gate"].get("defer_neighbours", False))
+
+    @property
+    def learned_members(self):
+        """How many members the learned solver averages (all unless the model says fewer)."""
+        return int(self.info.get("learned_members") or self.members)
+
+    @property
+    def packed(self):
+        """The weights laid out for the fused kernels (learner/fused.py), built once."""
+        if getattr(self, "_packed", None) is None:
+            from learner.fused import PackedModel
+
+            self._packed = PackedModel(self)
+        return self._packed
 
     @property
     def target_precision(self):

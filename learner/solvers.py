@@ -19,7 +19,7 @@ import numpy as np
 
 from engine.methods import analytic_solver
 from engine.solvers.box2d_lite import iterate
-from learner import gate
+from learner import fused, gate
 from learner.buffer import Cases
 from learner.features import FeatureSpec, cheap_iterations, extract, gravity_dt, impulses, tolerance
 from learner.impulses import apply_impulses, penetrating, touching_deferred
@@ -54,12 +54,18 @@ class LearnedSolver:
 
     kind = name = "learned"
 
-    def __init__(self, scene, model):
+    def __init__(self, scene, model, members=None):
+        """`members`: how many of the ensemble's members to average (default: the model's
+        `learned_members`, else all); the learned solver needs no spread, so fewer is cheaper."""
         if model is None:
             raise ValueError("the learned solver needs a model")
         self.model = model
         self.model_version = model.version
         self.spec = model.spec
+        members = model.learned_members if members is None else int(members)
+        if not 1 <= members <= model.members:
+            raise ValueError(f"members must be from 1 to {model.members}, got {members}")
+        self.members = members
 
     def solve(self, world):
         arb = world.arbiters
@@ -69,12 +75,8 @@ class LearnedSolver:
         none = np.zeros(n, dtype=np.bool_)
         awake = world.arbiter_awake
         if awake.any():
-            warm, previous = cheap_iterations(world, k)
-            features, scale, _ = extract(world, warm, previous, self.spec)
-            pk = impulses(arb)
-            mean, _ = gate.predict(self.model, features, pk, scale, arb.count)
-            predicted = gate.clamp(mean, arb.friction)
-            apply_impulses(arb, awake, predicted, world.vel, world.angvel, world.inv_mass, world.inv_inertia)
+            # K passes, features, the members' mean, clamp and apply: one compiled call.
+            fused.learned_step(world, self.model.packed, self.spec, gravity_dt(world), self.members)
         else:
             remaining = world.iterations
         # Joints only: no arbiter is in the mask.
@@ -143,12 +145,15 @@ class HybridSolver:
 
         k = min(self.spec.k_iterations, world.iterations)
         g_dt = gravity_dt(world)
-        warm, previous = cheap_iterations(world, k)
-        features, scale, m_eff = extract(world, warm, previous, self.spec, g_dt)
-        pk = impulses(arb)
         if reason is None:
-            codes, predicted, _ = gate.decide(self.model, features, pk, scale, m_eff, arb.count,
-                                              arb.friction, g_dt)
+            # K passes, features, ensemble and the gate's checks: one compiled call.
+            features, scale, m_eff, pk, codes, predicted = fused.hybrid_decide(
+                world, self.model, self.model.packed, g_dt)
+        else:
+            warm, previous = cheap_iterations(world, k)
+            features, scale, m_eff = extract(world, warm, previous, self.spec, g_dt)
+            pk = impulses(arb)
+        if reason is None:
             accept = (codes == gate.ACCEPTED) & awake
             if self.model.defer_neighbours and accept.any():
                 near = touching_deferred(arb, accept, world.inv_mass)
@@ -200,12 +205,12 @@ REASON_NAMES = np.array([""] + [gate.REASONS[c] for c in sorted(gate.REASONS)], 
 def make_solver(kind, scene, model=None, buffer=None, scene_label=None, **options):
     """A solver for World(scene, solver=...), or None for "analytic" (the world's own).
 
-    `options` go to the hybrid solver (e.g. flush_steps=30 to batch buffer writes; then call
-    its flush() when a request is done)."""
+    `options` go to the solver: the hybrid's flush_steps (e.g. 30 to batch buffer writes; then
+    call its flush() when a request is done), the learned solver's members."""
     if kind == "analytic":
         return None
     if kind == "learned":
-        return LearnedSolver(scene, model)
+        return LearnedSolver(scene, model, **options)
     if kind == "hybrid":
         return HybridSolver(scene, model, buffer=buffer, scene_label=scene_label, **options)
     raise ValueError(f"unknown solver kind {kind!r} (known: {', '.join(KINDS)})")

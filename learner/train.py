@@ -63,7 +63,8 @@ class TorchEnsemble(torch.nn.Module):
                 w = w * 0.1  # start near "no correction": the K-iteration answer
             self.weights.append(torch.nn.Parameter(w))
             self.biases.append(torch.nn.Parameter(torch.zeros(members, b, dtype=torch.float64)))
-        self.act = torch.tanh if activation == "tanh" else torch.relu
+        self.act = {"tanh": torch.tanh, "relu": torch.relu,
+                    "softsign": torch.nn.functional.softsign}[activation]
 
     def forward(self, x):
         """x (members, B, F) -> (members, B, 4)."""

@@ -91,15 +91,22 @@ def test_hybrid_accepts_only_what_the_gate_allows():
 
 
 @pytest.mark.parametrize("kind", ["learned", "hybrid"])
-def test_free_flight_and_joints_never_call_the_model(kind):
+def test_free_flight_and_joints_never_call_the_model(kind, monkeypatch):
+    from learner import solvers
+
     model = fresh_copy(tiny_model())
     calls = []
-    inner = model.forward
-    model.forward = lambda x: calls.append(len(x)) or inner(x)
+    for name in ("learned_step", "hybrid_decide"):
+        inner = getattr(solvers.fused, name)
+        monkeypatch.setattr(solvers.fused, name, lambda *a, inner=inner, name=name: calls.append(name) or inner(*a))
     scene = load_scene("pendulum")  # a box on a joint, never touching the ground
     plain, other, stats = run_both(scene, make_solver(kind, scene, model), 100)
     assert calls == [] and all(s["arbiters"] == 0 for s in stats)
     assert np.array_equal(plain.pos, other.pos)
+    # The same spies see the model called once a contact exists.
+    scene = load_scene("bomb_box", {"x": 1.0})
+    World(scene, solver=make_solver(kind, scene, model)).step(80)
+    assert calls and set(calls) == {"learned_step" if kind == "learned" else "hybrid_decide"}
 
 
 def test_replay_runs_the_hybrid_with_the_shipped_model(tmp_path, capsys):

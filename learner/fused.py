@@ -1,0 +1,166 @@
+"""The learned step fused into one numba call: cheap iterations -> features -> ensemble -> decode.
+
+The NumPy path (features.extract, EnsembleModel.forward, gate.predict) costs a dozen array
+calls per step, and on the 11-row pyramid their overhead alone exceeds the ten analytic
+passes it is meant to replace. Here the whole chain runs in one compiled call per step:
+
+    K cheap passes (the engine's own kernel) -> contact-frame features (features._extract)
+    -> every ensemble member, per arbiter, in straight loops -> the gate's checks or the
+    learned solver's clamp -> (learned) the impulses applied.
+
+The arithmetic is the NumPy path's: the same features, the same weights, the same gate
+kernel; only the forward pass is re-written as loops (tests check it against
+EnsembleModel.forward). `members` < the model's members evaluates only the first ones (the
+learned solver needs no spread; one member is the cheap configuration).
+"""
+import numba
+import numpy as np
+from numba.typed import List
+
+from engine.solvers.box2d_lite import iterate
+from learner.features import _extract, impulses
+from learner.gate import _decide_kernel
+from learner.impulses import apply_impulses
+
+# Activations the kernels know. numba's scalar tanh costs about 16 ns, more than the matrix
+# products of a small member: relu and softsign (x / (1 + |x|)) are the fast ones.
+TANH, RELU, SOFTSIGN = 0, 1, 2
+ACTIVATION_CODES = {"tanh": TANH, "relu": RELU, "softsign": SOFTSIGN}
+
+
+class PackedModel:
+    """A model's weights in the layout the kernels read (typed lists, float64, contiguous)."""
+
+    def __init__(self, model):
+        self.weights = List([np.ascontiguousarray(w, dtype=np.float64) for w in model.weights])
+        self.biases = List([np.ascontiguousarray(b, dtype=np.float64) for b in model.biases])
+        self.x_mean = np.ascontiguousarray(model.x_mean)
+        self.x_inv_std = np.ascontiguousarray(model.x_inv_std)
+        self.activation = ACTIVATION_CODES[model.info["architecture"]["activation"]]
+        self.width = max(max(w.shape[1], w.shape[2]) for w in model.weights)
+        self.members = model.members
+
+
+@numba.njit(cache=True)
+def _forward(features, x_mean, x_inv_std, weights, biases, activation, members, width, out):
+    """out[m] = member m's outputs (N, 4) for m < members: EnsembleModel.forward's math, one
+    small matrix product per layer and member (BLAS, no per-call overhead inside the kernel)."""
+    x = (features - x_mean) * x_inv_std
+    n_layers = len(weights)
+    for m in range(members):
+        h = x
+        for layer in range(n_layers):
+            z = np.dot(h, weights[layer][m]) + biases[layer][m]
+            if layer < n_layers - 1:
+                h = _activate(z, activation)
+            else:
+                out[m] = z
+
+
+@numba.njit(cache=True)
+def _activate(z, activation):
+    if activation == TANH:
+        return np.tanh(z)
+    if activation == RELU:
+        return np.maximum(z, 0.0)
+    return z / (1.0 + np.abs(z))  # softsign
+
+
+def forward(packed, features, members=None):
+    """(members, N, 4) like EnsembleModel.forward, from the compiled loops."""
+    members = packed.members if members is None else members
+    out = np.zeros((members, features.shape[0], 4))
+    if features.shape[0]:
+        _forward(np.ascontiguousarray(features, dtype=np.float64), packed.x_mean, packed.x_inv_std,
+                 packed.weights, packed.biases, packed.activation, members, packed.width, out)
+    return out
+
+
+@numba.njit(cache=True)
+def _cheap_iterations(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake):
+    """features.cheap_iterations inside the kernel: (warm start, impulses after k - 1 passes)."""
+    warm = impulses(arb)
+    if k == 0:
+        return warm, warm.copy()
+    iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, k - 1, accumulate, awake, joint_awake)
+    previous = impulses(arb)
+    iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, 1, accumulate, awake, joint_awake)
+    return warm, previous
+
+
+@numba.njit(cache=True)
+def _featurise_and_forward(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake,
+                           g_dt, neighbours, n_features, x_mean, x_inv_std, weights, biases, activation,
+                           members, width):
+    warm, previous = _cheap_iterations(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake,
+                                       joint_awake)
+    n = arb.body1.shape[0]
+    features = np.zeros((n, n_features))
+    scale = np.empty(n)
+    m_eff = np.empty(n)
+    _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, features, scale, m_eff)
+    out = np.zeros((members, n, 4))
+    _forward(features, x_mean, x_inv_std, weights, biases, activation, members, width, out)
+    return features, scale, m_eff, out
+
+
+@numba.njit(cache=True)
+def _learned_kernel(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake,
+                    g_dt, neighbours, n_features, x_mean, x_inv_std, weights, biases, activation,
+                    members, width):
+    features, scale, m_eff, out = _featurise_and_forward(
+        arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake, g_dt, neighbours,
+        n_features, x_mean, x_inv_std, weights, biases, activation, members, width)
+    n = arb.body1.shape[0]
+    predicted = np.zeros((n, 4))
+    for a in range(n):
+        slots = 2 * arb.count[a]
+        for c in range(0, slots, 2):
+            # Mean correction of the members, in tolerance scales, on top of the K-pass impulses.
+            yn = 0.0
+            yt = 0.0
+            for m in range(members):
+                yn += out[m, a, c]
+                yt += out[m, a, c + 1]
+            pn = (arb.pn[a, c // 2] + scale[a] * yn / members)
+            pt = (arb.pt[a, c // 2] + scale[a] * yt / members)
+            # The admissible set: Pn >= 0, |Pt| <= mu Pn (gate.clamp).
+            pn = max(pn, 0.0)
+            limit = arb.friction[a] * pn
+            predicted[a, c] = pn
+            predicted[a, c + 1] = min(max(pt, -limit), limit)
+    apply_impulses(arb, awake, predicted, vel, angvel, inv_mass, inv_inertia)
+
+
+def learned_step(world, packed, spec, g_dt, members):
+    """The learned solver's contact solve in one call: K passes, then every awake arbiter's
+    impulses predicted (the first `members` members' mean), clamped and applied."""
+    _learned_kernel(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                    spec.k_iterations, world.accumulate_impulses, world.arbiter_awake, world.joint_awake,
+                    g_dt, spec.neighbours, spec.size, packed.x_mean, packed.x_inv_std, packed.weights,
+                    packed.biases, packed.activation, members, packed.width)
+
+
+@numba.njit(cache=True)
+def _hybrid_kernel(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake,
+                   g_dt, neighbours, n_features, x_mean, x_inv_std, weights, biases, activation,
+                   members, width, lo, hi, threshold, cap):
+    features, scale, m_eff, out = _featurise_and_forward(
+        arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake, g_dt, neighbours,
+        n_features, x_mean, x_inv_std, weights, biases, activation, members, width)
+    pk = impulses(arb)
+    g = np.full(pk.shape[0], g_dt)
+    codes, predicted, uncertainty = _decide_kernel(out, features, lo, hi, pk, scale, m_eff, arb.count,
+                                                   arb.friction, g, threshold, cap)
+    return features, scale, m_eff, pk, codes, predicted
+
+
+def hybrid_decide(world, model, packed, g_dt):
+    """The hybrid's first half in one call: K passes, features, ensemble and the gate's per-arbiter
+    checks (gate.decide). Returns (features, scale, m_eff, pk, codes, predicted)."""
+    spec = model.spec
+    return _hybrid_kernel(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass,
+                          world.inv_inertia, spec.k_iterations, world.accumulate_impulses, world.arbiter_awake,
+                          world.joint_awake, g_dt, spec.neighbours, spec.size, packed.x_mean, packed.x_inv_std,
+                          packed.weights, packed.biases, packed.activation, packed.members, packed.width,
+                          model.domain_lo, model.domain_hi, model.threshold, model.velocity_cap)
