@@ -17,7 +17,9 @@ import numba
 import numpy as np
 from numba.typed import List
 
-from engine.solvers.box2d_lite import iterate
+from engine.joints import apply_joint_impulse
+from engine.solvers.box2d_lite import _pack_points, _solve_one, _solve_two
+from engine.solvers.schedule import level_order
 from learner.features import _extract, impulses
 from learner.gate import _decide_kernel
 from learner.impulses import apply_impulses
@@ -78,13 +80,45 @@ def forward(packed, features, members=None):
 
 @numba.njit(cache=True)
 def _cheap_iterations(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake):
-    """features.cheap_iterations inside the kernel: (warm start, impulses after k - 1 passes)."""
+    """features.cheap_iterations inside the kernel: (warm start, impulses after k - 1 passes).
+
+    The engine's passes (box2d_lite.iterate: the same level order, the same per-arbiter
+    solves, joints after each pass), with the schedule built once for all k passes.
+    """
     warm = impulses(arb)
     if k == 0:
         return warm, warm.copy()
-    iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, k - 1, accumulate, awake, joint_awake)
-    previous = impulses(arb)
-    iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, 1, accumulate, awake, joint_awake)
+    order, starts = level_order(arb.body1, arb.body2, inv_mass, vel.shape[0])
+    todo = np.empty(order.shape[0], np.int64)
+    todo_starts = np.empty(starts.shape[0], np.int64)
+    n_todo = 0
+    for lv in range(starts.shape[0] - 1):
+        todo_starts[lv] = n_todo
+        for i in range(starts[lv], starts[lv + 1]):
+            if awake[order[i]]:
+                todo[n_todo] = order[i]
+                n_todo += 1
+    todo_starts[starts.shape[0] - 1] = n_todo
+    packed = _pack_points(arb)
+    count = arb.count
+    previous = warm
+    for it in range(k):
+        if it == k - 1:
+            previous = impulses(arb)
+        for lv in range(todo_starts.shape[0] - 1):
+            i = todo_starts[lv]
+            end = todo_starts[lv + 1]
+            while i < end:
+                a = todo[i]
+                if i + 1 < end and count[a] == 2 and count[todo[i + 1]] == 2:
+                    _solve_two(a, todo[i + 1], arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate)
+                    i += 2
+                else:
+                    _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate)
+                    i += 1
+        for j in range(jt.body1.shape[0]):
+            if joint_awake[j]:
+                apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
     return warm, previous
 
 

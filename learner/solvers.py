@@ -80,8 +80,9 @@ class LearnedSolver:
         else:
             remaining = world.iterations
         # Joints only: no arbiter is in the mask.
-        iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                remaining, world.accumulate_impulses, none, world.joint_awake)
+        if world.joints.body1.shape[0]:
+            iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                    remaining, world.accumulate_impulses, none, world.joint_awake)
         return step_stats(arb, learned=int(awake.sum()))
 
 
