@@ -17,6 +17,7 @@ from engine import World
 from engine.progress import progress
 from engine.solvers.box2d_lite import iterate
 from learner.dataset import Dataset, concat
+from learner.metrics import restore, snapshot
 from learner.features import FeatureSpec, cheap_iterations, extract, gravity_dt, impulses
 from learner.sweeps import FAMILIES, training_launches
 
@@ -52,8 +53,12 @@ class TeacherRecorder:
 
     name = "teacher-recorder"
 
-    def __init__(self, spec):
+    def __init__(self, spec, teacher_iterations=None):
+        """`teacher_iterations`: label with the impulses after this many passes from the same
+        pre-solve state (a converged teacher) instead of the scene's own; the trajectory is
+        still the scene's analytic one."""
         self.spec = spec
+        self.teacher_iterations = teacher_iterations
         self.rows = []
 
     def solve(self, world):
@@ -67,10 +72,18 @@ class TeacherRecorder:
         warm, previous = cheap_iterations(world, k)
         features, scale, m_eff = extract(world, warm, previous, self.spec)
         pk = impulses(arb)
+        label = None
+        if self.teacher_iterations is not None and self.teacher_iterations != world.iterations:
+            saved = snapshot(world)
+            iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                    self.teacher_iterations - k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
+            label = impulses(arb)
+            restore(world, saved)
         iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                 world.iterations - k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
         self.rows.append({
-            "features": features, "pk": pk, "p_ref": impulses(arb), "warm": warm, "scale": scale,
+            "features": features, "pk": pk, "p_ref": impulses(arb) if label is None else label,
+            "warm": warm, "scale": scale,
             "m_eff": m_eff, "friction": arb.friction.copy(), "count": arb.count.copy(),
             "step": np.full(n, world.step_count + 1, dtype=np.int64),
             "g_dt": np.full(n, gravity_dt(world)),
@@ -84,9 +97,9 @@ def world_constants(scene):
             "iterations": scene.iterations}
 
 
-def record_launch(scene, steps, spec, launch_index, max_rows=None, rng=None):
+def record_launch(scene, steps, spec, launch_index, max_rows=None, rng=None, teacher_iterations=None):
     """The rows of one launch (a dict of arrays)."""
-    recorder = TeacherRecorder(spec)
+    recorder = TeacherRecorder(spec, teacher_iterations)
     World(scene, solver=recorder).step(steps)
     if not recorder.rows:
         width = spec.size
@@ -127,7 +140,8 @@ def generate(recipe, spec=None, launch_fraction=1.0, show_progress=True):
         if world is not None and constants != world:
             raise ValueError(f"{launch.label}: time step, gravity, iterations or method differ from the other launches")
         world = constants
-        parts.append(record_launch(scene, recipe["steps"], spec, index, max_rows, rng))
+        parts.append(record_launch(scene, recipe["steps"], spec, index, max_rows, rng,
+                                   recipe.get("teacher_iterations")))
     manifest = {
         "format": "hybrid-impulse-dataset/1",
         "recipe": recipe, "launch_fraction": launch_fraction,
@@ -158,6 +172,8 @@ def recipe_from_args(args):
         recipe["steps"] = args.steps
     if args.seed is not None:
         recipe["seed"] = args.seed
+    if args.teacher_iterations is not None:
+        recipe["teacher_iterations"] = args.teacher_iterations
     return recipe
 
 
@@ -170,6 +186,8 @@ def add_arguments(parser):
     parser.add_argument("--steps", type=int, help="steps per launch")
     parser.add_argument("--seed", type=int, help="seed of the random launches and row subsampling")
     parser.add_argument("--k", type=int, default=2, help="cheap analytic iterations before the features (default 2)")
+    parser.add_argument("--teacher-iterations", type=int,
+                        help="label with the impulses after this many passes (a converged teacher; default: the scene's)")
     parser.add_argument("--no-neighbours", action="store_true", help="leave out the contact-graph features")
     parser.add_argument("--out", required=True, help="dataset directory to create")
 

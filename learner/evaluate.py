@@ -27,6 +27,7 @@ import numpy as np  # noqa: E402
 
 from engine import World, load_scene  # noqa: E402
 from engine.progress import progress  # noqa: E402
+from engine.solvers.adaptive import AdaptiveSolver  # noqa: E402
 from engine.solvers.box2d_lite import Box2DLiteSolver  # noqa: E402
 from learner.metrics import (WarmStartOnly, merge_teacher_forced, reference_rollouts,  # noqa: E402
                              rollout_verdict, summarise_teacher_forced, teacher_forced)
@@ -37,15 +38,30 @@ from learner.sweeps import heldout_launches  # noqa: E402
 DEFAULT_FAMILIES = ("scenario1", "scenario2", "scenario3")
 
 
-def evaluate_family(model, family, launches, steps, rollouts, seed=0, show_progress=True):
+def model_teacher_iterations(model):
+    """The passes the model's labels came from (None: the scene's own)."""
+    return model.info.get("data", {}).get("recipe", {}).get("teacher_iterations")
+
+
+def evaluate_family(model, family, launches, steps, rollouts, seed=0, show_progress=True,
+                    teacher_iterations=None):
+    """`teacher_iterations`: judge §1-2 against that many passes (a converged teacher); the
+    scene's own analytic solve is then one more solver under test."""
     chosen = heldout_launches(family, launches, seed)
     totals = {}
     k = model.spec.k_iterations
     for launch in progress(chosen, desc=f"{family} §1-2", enabled=show_progress):
         scene = launch.build()
-        solvers = {"warm_start": WarmStartOnly(), f"analytic_{k}_iterations": Box2DLiteSolver(iterations=k),
-                   "learned": make_solver("learned", scene, model), "hybrid": make_solver("hybrid", scene, model)}
-        merge_teacher_forced(totals, teacher_forced(scene, solvers, steps))
+        solvers = {"warm_start": WarmStartOnly(), f"analytic_{k}_iterations": Box2DLiteSolver(iterations=k)}
+        teacher = None
+        if teacher_iterations is not None and teacher_iterations != scene.iterations:
+            teacher = Box2DLiteSolver(iterations=teacher_iterations)
+            solvers[f"analytic_{scene.iterations}_iterations"] = Box2DLiteSolver()
+            solvers["analytic_adaptive"] = AdaptiveSolver()
+        solvers.update({"learned": make_solver("learned", scene, model),
+                        "learned_1_member": make_solver("learned", scene, model, members=1),
+                        "hybrid": make_solver("hybrid", scene, model)})
+        merge_teacher_forced(totals, teacher_forced(scene, solvers, steps, teacher))
     report = {"launches": [l.label for l in chosen], "steps": steps,
               "teacher_forced": summarise_teacher_forced(totals), "rollouts": []}
     for launch in progress(chosen[:rollouts], desc=f"{family} §3", enabled=show_progress):
@@ -75,10 +91,13 @@ def speed(model, scenes, steps, repeats):
     out = {}
     for name, scene in scenes.items():
         row = {}
-        for kind in ("analytic", "hybrid", "learned"):
-            row[kind] = time_steps(scene, make_solver(kind, scene, model), steps, repeats)
-        row["hybrid_ratio"] = row["hybrid"] / row["analytic"]
-        row["learned_ratio"] = row["learned"] / row["analytic"]
+        solvers = {kind: make_solver(kind, scene, model) for kind in ("analytic", "hybrid", "learned")}
+        solvers["learned_1_member"] = make_solver("learned", scene, model, members=1)
+        solvers["analytic_adaptive"] = AdaptiveSolver()
+        for kind, solver in solvers.items():
+            row[kind] = time_steps(scene, solver, steps, repeats)
+        for kind in ("hybrid", "learned", "learned_1_member", "analytic_adaptive"):
+            row[f"{kind}_ratio"] = row[kind] / row["analytic"]
         out[name] = row
     return out
 
@@ -88,8 +107,11 @@ def _pct(x):
 
 
 def print_report(result):
+    teacher = result["teacher_iterations"]
+    teacher = f"{teacher} iterations" if teacher else "the scene's own iterations"
     print(f"model {result['model']['version']} (method {result['model']['method']}, "
-          f"K = {result['model']['k_iterations']}, target precision {result['model']['target_precision']})")
+          f"K = {result['model']['k_iterations']}, target precision {result['model']['target_precision']}); "
+          f"teacher: {teacher}")
     for family, rep in result["families"].items():
         print(f"\n{family}: {len(rep['launches'])} held-out launches x {rep['steps']} steps")
         print(f"  {'solver':<22}{'arbiters':>9}{'pred.rate':>10}{'dv max':>9}{'dv rms':>9}{'dw max':>9}"
@@ -111,7 +133,9 @@ def print_report(result):
     print("\nmicroseconds per step (median; ratios against analytic, same process):")
     for name, row in result["speed"].items():
         print(f"  {name:<28} analytic {row['analytic']:8.1f}  hybrid {row['hybrid']:8.1f} "
-              f"({row['hybrid_ratio']:.2f}x)  learned {row['learned']:8.1f} ({row['learned_ratio']:.2f}x)")
+              f"({row['hybrid_ratio']:.2f}x)  learned {row['learned']:8.1f} ({row['learned_ratio']:.2f}x)"
+              f"  learned, 1 member {row['learned_1_member']:8.1f} ({row['learned_1_member_ratio']:.2f}x)"
+              f"  adaptive {row['analytic_adaptive']:8.1f} ({row['analytic_adaptive_ratio']:.2f}x)")
 
 
 def add_arguments(parser):
@@ -123,6 +147,8 @@ def add_arguments(parser):
     parser.add_argument("--steps", type=int, default=180, help="steps per launch (default 180)")
     parser.add_argument("--repeats", type=int, default=5, help="timing repeats (default 5)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--teacher-iterations", type=int,
+                        help="judge §1-2 against this many passes (default: what the model was trained on)")
     parser.add_argument("--out", help="also write the results here as JSON")
 
 
@@ -144,12 +170,13 @@ def run(args):
         return 2
     model = load_model(path)
     families = [f.strip() for f in args.families.split(",") if f.strip()]
+    teacher = args.teacher_iterations if args.teacher_iterations is not None else model_teacher_iterations(model)
     result = {"model": {"path": str(path), "version": model.version, "method": model.method,
                         "k_iterations": model.spec.k_iterations, "target_precision": model.target_precision},
-              "families": {}}
+              "teacher_iterations": teacher, "families": {}}
     for family in families:
         result["families"][family] = evaluate_family(model, family, args.launches, args.steps, args.rollouts,
-                                                     args.seed)
+                                                     args.seed, teacher_iterations=teacher)
     scenes = {heldout_launches(f, 1, args.seed)[0].label: heldout_launches(f, 1, args.seed)[0].build()
               for f in families}
     scenes["pyramid_11"] = load_scene("pyramid_11")

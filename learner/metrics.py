@@ -134,17 +134,19 @@ class WarmStartOnly:
         return None
 
 
-def teacher_forced(scene, solvers, steps):
+def teacher_forced(scene, solvers, steps, teacher=None):
     """§1 and §2 for several solvers on the analytic trajectory of `scene`.
 
     At every step each solver gets the same pre-solve state (after collide and pre-step) and
-    its impulses and velocities are compared with the analytic solve's; then the analytic
-    solve advances the world. Returns {name: measures}.
+    its impulses and velocities are compared with the teacher's (default: the analytic solve;
+    e.g. Box2DLiteSolver(iterations=100) for a converged teacher); then the analytic solve
+    advances the world. Returns {name: measures}.
     """
     from engine.world import integrate_velocities
 
     world = World(scene)
     analytic = world.solver
+    teacher = analytic if teacher is None else teacher
     acc = {name: {"arbiters": 0, "correct": 0, "dv": [], "dw": [], "accepted": 0, "accepted_correct": 0,
                   "reasons": {name: 0 for name in gate.ALL_REASONS}} for name in solvers}
     for _ in range(steps):
@@ -158,8 +160,12 @@ def teacher_forced(scene, solvers, steps):
             results[name] = (impulses_of(world), world.vel.copy(), world.angvel.copy(), stats,
                              getattr(solver, "last_decisions", None))
         restore(world, before)
-        analytic.solve(world)
+        teacher.solve(world)
         p_ref = impulses_of(world)
+        ref_vel, ref_angvel = world.vel.copy(), world.angvel.copy()
+        if teacher is not analytic:
+            restore(world, before)
+            analytic.solve(world)
         n = p_ref.shape[0]
         if n:
             arb = world.arbiters
@@ -171,8 +177,8 @@ def teacher_forced(scene, solvers, steps):
                 ok = correct(p, p_ref, m_eff, g_dt)
                 a["arbiters"] += n
                 a["correct"] += int(ok.sum())
-                a["dv"].append(np.sqrt(((vel - world.vel) ** 2).sum(axis=1))[dynamic])
-                a["dw"].append(np.abs(angvel - world.angvel)[dynamic])
+                a["dv"].append(np.sqrt(((vel - ref_vel) ** 2).sum(axis=1))[dynamic])
+                a["dw"].append(np.abs(angvel - ref_angvel)[dynamic])
                 if decisions is not None and len(decisions) == n:
                     accepted = decisions == gate.ACCEPTED
                     a["accepted"] += int(accepted.sum())

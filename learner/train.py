@@ -272,7 +272,8 @@ def add_arguments(parser):
 def run(args):
     from learner.datagen import PRESETS, generate
     from learner.dataset import load_dataset
-    from learner.defaults import DEFAULT_CONFIG, install_default_model
+    from learner.defaults import DEFAULT_CONFIG, DEFAULT_FEATURES, install_default_model
+    from learner.features import FeatureSpec
 
     try:
         config = json.loads(args.config) if args.config else {}
@@ -285,7 +286,7 @@ def run(args):
         return 2
     started = time.time()
     if args.rebuild_default:
-        data = generate(PRESETS["default"])
+        data = generate(PRESETS["default"], FeatureSpec.from_dict(DEFAULT_FEATURES))
         model = train_on_dataset(data, {**DEFAULT_CONFIG, **config}, seed=args.seed)
         model.info["version"] = "box2d-lite-default"
         model.info["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())

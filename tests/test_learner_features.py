@@ -59,3 +59,36 @@ def test_teacher_rows_are_the_impulses_after_all_iterations():
     # Neighbour features: one arbiter only, so nothing to aggregate.
     names = FeatureSpec().names
     assert np.all(rows["features"][:, names.index("nb2_count")] == 0)
+
+
+def test_a_converged_teacher_labels_with_more_passes_and_keeps_the_trajectory():
+    from engine.integrate import integrate_velocities
+    from engine.solvers.box2d_lite import Box2DLiteSolver
+    from learner.metrics import restore, snapshot
+
+    scene = load_scene("bomb_stack", {"x": 0.7})
+    plain = World(scene)
+    converged = TeacherRecorder(FeatureSpec(k_iterations=2), teacher_iterations=60)
+    recorded = World(scene, solver=converged)
+    for _ in range(25):
+        plain.collide()
+        plain.prestep()
+        saved = snapshot(plain)
+        Box2DLiteSolver(iterations=60).solve(plain)
+        expected = np.stack((plain.arbiters.pn[:, 0], plain.arbiters.pt[:, 0], plain.arbiters.pn[:, 1],
+                             plain.arbiters.pt[:, 1]), axis=1)
+        restore(plain, saved)
+        plain.solver.solve(plain)
+        integrate_velocities(plain.pos, plain.angle, plain.vel, plain.angvel, plain.dt)
+        plain.step_count += 1
+        recorded.step()
+        assert np.array_equal(plain.pos, recorded.pos)
+        if expected.shape[0]:
+            assert np.allclose(converged.rows[-1]["p_ref"], expected, rtol=0, atol=1e-12)
+    # In the stack, 60 passes differ from the scene's 10 somewhere.
+    own = TeacherRecorder(FeatureSpec(k_iterations=2))
+    World(scene, solver=own).step(25)
+    labels = np.concatenate([r["p_ref"] for r in converged.rows])
+    own_labels = np.concatenate([r["p_ref"] for r in own.rows])
+    assert labels.shape == own_labels.shape and labels.shape[0] > 20
+    assert not np.allclose(labels, own_labels, rtol=1e-3, atol=1e-6)
