@@ -1,10 +1,11 @@
 """Adaptive iterations: sequential impulses that stop iterating an arbiter once it has converged.
 
-Every arbiter in the mask gets `min_iterations` passes; after each later pass an arbiter whose
-impulse increment in that pass fell below its tolerance is frozen, and rejoins only if a
-neighbour that has not converged pushes one of its bodies afterwards. The loop ends when
-every arbiter is frozen and untouched, or after `max_iterations` passes; joints get every
-pass. The tolerance is METRICS.md §1's, times a factor:
+Every arbiter in the mask gets `min_iterations` passes; in each later (judged) pass an arbiter
+whose impulse increment in that pass fell below its tolerance is frozen and, with `rejoin`,
+comes back only if a neighbour that has not converged pushes one of its bodies afterwards. The
+loop ends when every arbiter is frozen (and untouched), or after `max_iterations` passes;
+joints get every pass. Convergence is judged inside the plain kernel's fast pass (each solve
+returns its increment), so a judged pass costs about what a plain one does. The tolerance is METRICS.md §1's, times a factor:
 
     tol = factor * (0.05 * ||P|| + 0.01 * m_eff * |g| * dt),   m_eff = 1 / (invMass1 + invMass2)
 
@@ -18,7 +19,8 @@ import numpy as np
 
 from engine.joints import apply_joint_impulse
 # The plain kernel's per-arbiter solves, so both kernels share one arithmetic.
-from engine.solvers.box2d_lite import _pack_points, _solve_one, _solve_two, iterate
+from engine.solvers.box2d_lite import (BIAS, MASS_N, MASS_T, R1X, R1Y, R2X, R2Y, _load, _pack_points,
+                                       _point, _store, iterate)
 from engine.solvers.schedule import level_order
 
 # The prototype's "convergence freeze" settings (LEARNING-NOTES.md): 2 passes for all, then
@@ -32,47 +34,89 @@ GRAVITY_TOL = 0.01
 
 
 @numba.njit(inline="always")
-def _snapshot(arb, a, saved, slot):
-    for c in range(arb.count[a]):
-        saved[slot, c, 0] = arb.pn[a, c]
-        saved[slot, c, 1] = arb.pt[a, c]
+def _tracked_point(v, a, c, im1, ii1, im2, ii2, arb, packed):
+    """The plain kernel's point solve (accumulated impulses), also returning the point's
+    squared increment and squared accumulated impulse, for judging convergence in the pass."""
+    q = packed[a, c]
+    pn0 = arb.pn[a, c]
+    pt0 = arb.pt[a, c]
+    out = _point(v[0], v[1], v[2], v[3], v[4], v[5], im1, ii1, im2, ii2,
+                 arb.normal[a, 0], arb.normal[a, 1], q[R1X], q[R1Y], q[R2X], q[R2Y],
+                 q[MASS_N], q[MASS_T], q[BIAS], pn0, pt0, arb.friction[a], True)
+    pn, pt = out[6], out[7]
+    arb.pn[a, c] = pn
+    arb.pt[a, c] = pt
+    dn = pn - pn0
+    dt = pt - pt0
+    return out[:6], dn * dn + dt * dt, pn * pn + pt * pt
 
 
 @numba.njit(inline="always")
-def _converged(arb, a, saved, slot, relative_tol, gravity_tol):
-    """Was arbiter a's last increment below its tolerance? (gravity_tol: its absolute part)"""
+def _tracked_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia):
+    """One pass over arbiter a's points; returns its squared increment and squared impulse."""
+    b1, b2 = arb.body1[a], arb.body2[a]
+    im1, ii1, im2, ii2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
+    v = _load(vel, angvel, b1, b2)
     inc2 = 0.0
     p2 = 0.0
     for c in range(arb.count[a]):
-        dn = arb.pn[a, c] - saved[slot, c, 0]
-        dt = arb.pt[a, c] - saved[slot, c, 1]
-        inc2 += dn * dn + dt * dt
-        p2 += arb.pn[a, c] * arb.pn[a, c] + arb.pt[a, c] * arb.pt[a, c]
-    tol = relative_tol * np.sqrt(p2) + gravity_tol[a]
+        v, dinc, dp = _tracked_point(v, a, c, im1, ii1, im2, ii2, arb, packed)
+        inc2 += dinc
+        p2 += dp
+    _store(vel, angvel, b1, b2, v)
+    return inc2, p2
+
+
+@numba.njit(inline="always")
+def _tracked_two(a, b, arb, packed, vel, angvel, inv_mass, inv_inertia):
+    """_tracked_one for two independent two-point arbiters, interleaved like the plain
+    kernel's `_solve_two` so their dependency chains overlap."""
+    a1, a2, b1, b2 = arb.body1[a], arb.body2[a], arb.body1[b], arb.body2[b]
+    ima1, iia1, ima2, iia2 = inv_mass[a1], inv_inertia[a1], inv_mass[a2], inv_inertia[a2]
+    imb1, iib1, imb2, iib2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
+    va = _load(vel, angvel, a1, a2)
+    vb = _load(vel, angvel, b1, b2)
+    va, inc_a0, p_a0 = _tracked_point(va, a, 0, ima1, iia1, ima2, iia2, arb, packed)
+    vb, inc_b0, p_b0 = _tracked_point(vb, b, 0, imb1, iib1, imb2, iib2, arb, packed)
+    va, inc_a1, p_a1 = _tracked_point(va, a, 1, ima1, iia1, ima2, iia2, arb, packed)
+    vb, inc_b1, p_b1 = _tracked_point(vb, b, 1, imb1, iib1, imb2, iib2, arb, packed)
+    _store(vel, angvel, a1, a2, va)
+    _store(vel, angvel, b1, b2, vb)
+    return inc_a0 + inc_a1, p_a0 + p_a1, inc_b0 + inc_b1, p_b0 + p_b1
+
+
+@numba.njit(inline="always")
+def _below(inc2, p2, relative_tol, gravity_tol):
+    """Is an increment (squared norm inc2) below the tolerance of an impulse (squared norm p2)?
+
+    Scalars only: an inlined helper taking arrays, with branches, would keep numba's reference
+    counting of those arrays (and of every array of the arbiter store) in the hot loop."""
+    tol = relative_tol * np.sqrt(p2) + gravity_tol
     return inc2 < tol * tol
 
 
 @numba.njit(cache=True)
 def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations, max_iterations,
-                     tolerance_factor, gravity_dt, solve_mask, joint_mask):
+                     tolerance_factor, gravity_dt, solve_mask, joint_mask, check_every=1, rejoin=True):
     """Up to `max_iterations` passes over the arbiters in solve_mask that have not converged.
 
     Joints in joint_mask get every pass (they are few; freezing them drifts soft chains).
     Arbiters outside solve_mask are left alone (a learned solver's accepted predictions, a
     sleeping island). Returns (arbiter passes, arbiters frozen at the end, passes run).
 
-    Arbiters are visited in the plain kernel's level order, which keeps every body's sequence
-    of solves, so the results equal passes in Box2D-Lite's order; passes that judge nothing
-    run the plain kernel's loop (two independent arbiters side by side).
+    Every pass is the plain kernel's: arbiters in level order (which keeps every body's
+    sequence of solves, so results equal passes in Box2D-Lite's order), two independent
+    arbiters side by side; each solve also yields its increment, so convergence is judged
+    inside the pass, on passes min_iterations, min_iterations + check_every, ... With
+    `rejoin`, a frozen arbiter whose body an unconverged solve moved after it froze is
+    stale and rejoins the next pass; without, it stays frozen for the rest of the step.
     """
     n_arb = arb.body1.shape[0]
     n_joint = jt.body1.shape[0]
     order, starts = level_order(arb.body1, arb.body2, inv_mass, vel.shape[0])
     packed = _pack_points(arb)
     # Sequence numbers order the solves of the step. frozen_at[a]: when a froze (-1: still
-    # iterating); touched[b]: the last solve that had not converged and moved dynamic body b.
-    # A frozen arbiter whose body is touched after it froze is stale again and rejoins:
-    # sequential impulses couple neighbours, so convergence is judged locally.
+    # iterating); touched[b]: the last solve that had not converged and moved body b.
     frozen_at = np.full(n_arb, -1, np.int64)
     touched = np.full(vel.shape[0], -1, np.int64)
     # The tolerance's parts: relative to ||P||, and each arbiter's share of a step of gravity.
@@ -83,15 +127,14 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
         gravity_tol[a] = tolerance_factor * GRAVITY_TOL * gravity_dt / im if im > 0.0 else 0.0
     todo = np.empty(n_arb, np.int64)
     todo_starts = np.empty(starts.shape[0], np.int64)
-    saved = np.empty((2, 2, 2))
     arbiter_passes = 0
     frozen = 0
     passes = 0
     seq = 0
     count = arb.count
     for it in range(max_iterations):
-        # This pass's arbiters, grouped by level: the unfrozen, and the frozen whose bodies
-        # were touched after they froze.
+        # This pass's arbiters, grouped by level: the unfrozen, and (with rejoin) the frozen
+        # whose bodies were touched after they froze.
         n_todo = 0
         for lv in range(starts.shape[0] - 1):
             todo_starts[lv] = n_todo
@@ -100,7 +143,11 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
                 if not solve_mask[a]:
                     continue
                 if frozen_at[a] >= 0:
-                    if touched[arb.body1[a]] <= frozen_at[a] and touched[arb.body2[a]] <= frozen_at[a]:
+                    b1 = arb.body1[a]
+                    b2 = arb.body2[a]
+                    # Static bodies never move, so they carry no staleness.
+                    if not rejoin or ((touched[b1] <= frozen_at[a] or inv_mass[b1] == 0.0)
+                                      and (touched[b2] <= frozen_at[a] or inv_mass[b2] == 0.0)):
                         continue
                     frozen_at[a] = -1
                     frozen -= 1
@@ -111,36 +158,47 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
             break
         passes += 1
         arbiter_passes += n_todo
-        # Freezing is judged once the minimum is done; after the last pass it would not matter.
-        if it + 1 >= min_iterations and it + 1 < max_iterations:
-            for k in range(n_todo):
+        # Judged from the minimum on, every check_every passes; after the last it would not matter.
+        judge = it + 1 >= min_iterations and it + 1 < max_iterations \
+            and (it + 1 - min_iterations) % check_every == 0
+        for lv in range(todo_starts.shape[0] - 1):
+            k = todo_starts[lv]
+            end = todo_starts[lv + 1]
+            while k < end:
                 a = todo[k]
-                _snapshot(arb, a, saved, 0)
-                _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, True)
-                seq += 1
-                if _converged(arb, a, saved, 0, relative_tol, gravity_tol):
-                    frozen_at[a] = seq
-                    frozen += 1
-                else:
-                    # Static bodies never move, so they carry no staleness.
-                    if inv_mass[arb.body1[a]] != 0.0:
-                        touched[arb.body1[a]] = seq
-                    if inv_mass[arb.body2[a]] != 0.0:
-                        touched[arb.body2[a]] = seq
-        else:
-            # The plain kernel's pass: two independent two-point arbiters side by side.
-            for lv in range(todo_starts.shape[0] - 1):
-                k = todo_starts[lv]
-                end = todo_starts[lv + 1]
-                while k < end:
-                    a = todo[k]
-                    if k + 1 < end and count[a] == 2 and count[todo[k + 1]] == 2:
-                        _solve_two(a, todo[k + 1], arb, packed, vel, angvel, inv_mass, inv_inertia, True)
-                        k += 2
+                if k + 1 < end and count[a] == 2 and count[todo[k + 1]] == 2:
+                    b = todo[k + 1]
+                    inc_a, p_a, inc_b, p_b = _tracked_two(a, b, arb, packed, vel, angvel, inv_mass,
+                                                          inv_inertia)
+                    if judge:
+                        seq += 1
+                        if _below(inc_a, p_a, relative_tol, gravity_tol[a]):
+                            frozen_at[a] = seq
+                            frozen += 1
+                        else:
+                            touched[arb.body1[a]] = seq
+                            touched[arb.body2[a]] = seq
+                        seq += 1
+                        if _below(inc_b, p_b, relative_tol, gravity_tol[b]):
+                            frozen_at[b] = seq
+                            frozen += 1
+                        else:
+                            touched[arb.body1[b]] = seq
+                            touched[arb.body2[b]] = seq
                     else:
-                        _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, True)
-                        k += 1
-            seq += n_todo
+                        seq += 2
+                    k += 2
+                else:
+                    inc_a, p_a = _tracked_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia)
+                    seq += 1
+                    if judge:
+                        if _below(inc_a, p_a, relative_tol, gravity_tol[a]):
+                            frozen_at[a] = seq
+                            frozen += 1
+                        else:
+                            touched[arb.body1[a]] = seq
+                            touched[arb.body2[a]] = seq
+                    k += 1
         for j in range(n_joint):
             if joint_mask[j]:
                 apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
@@ -165,7 +223,9 @@ class AdaptiveSolver:
     name = "analytic"
 
     def __init__(self, min_iterations=DEFAULT_MIN_ITERATIONS, max_iterations=None,
-                 tolerance_factor=DEFAULT_TOLERANCE_FACTOR):
+                 tolerance_factor=DEFAULT_TOLERANCE_FACTOR, check_every=1, rejoin=True):
+        self.check_every = _check_count(check_every, "check_every", 1)
+        self.rejoin = bool(rejoin)
         self.min_iterations = _check_count(min_iterations, "min_iterations", 1)
         self.max_iterations = None if max_iterations is None else _check_count(max_iterations, "max_iterations", 0)
         if isinstance(tolerance_factor, bool) or not isinstance(tolerance_factor, (int, float)) \
@@ -175,7 +235,7 @@ class AdaptiveSolver:
 
     def __repr__(self):
         return (f"AdaptiveSolver(min_iterations={self.min_iterations}, max_iterations={self.max_iterations}, "
-                f"tolerance_factor={self.tolerance_factor})")
+                f"tolerance_factor={self.tolerance_factor}, check_every={self.check_every}, rejoin={self.rejoin})")
 
     def solve(self, world):
         arb = world.arbiters
@@ -194,7 +254,7 @@ class AdaptiveSolver:
             passes, frozen, _ = iterate_adaptive(
                 arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                 min(self.min_iterations, max_iterations), max_iterations, self.tolerance_factor,
-                gravity_dt, arbiter_mask, joint_mask)
+                gravity_dt, arbiter_mask, joint_mask, self.check_every, self.rejoin)
         return {
             "arbiters": n_arb, "asleep": asleep, "iterated": iterated, "frozen": int(frozen),
             "arbiter_passes": int(passes),
