@@ -120,9 +120,15 @@ def _fewer_iterations(scene):
     return dataclasses.replace(scene, iterations=scene.iterations - 1)
 
 
+def _more_iterations(scene):
+    return dataclasses.replace(scene, iterations=scene.iterations + 1)
+
+
 # method -> the same scene with its solver one notch cheaper (METRICS.md §3: 9 iterations
 # instead of 10; for soft-step, one substep fewer). A method registers its own here.
 ONE_NOTCH_FEWER = {"box2d-lite": _fewer_iterations}
+# ... and one notch dearer (11 iterations), for the two-sided envelope (an option).
+ONE_NOTCH_MORE = {"box2d-lite": _more_iterations}
 
 
 def one_notch_fewer(scene):
@@ -132,15 +138,38 @@ def one_notch_fewer(scene):
         raise ValueError(f"no 'one notch fewer' variant known for method {scene.method!r}") from None
 
 
-def envelope(scene, steps=max(CHECKPOINTS), checkpoints=CHECKPOINTS, reference=None):
+def one_notch_more(scene):
+    try:
+        return ONE_NOTCH_MORE[scene.method](scene)
+    except KeyError:
+        raise ValueError(f"no 'one notch more' variant known for method {scene.method!r}") from None
+
+
+def envelope(scene, steps=max(CHECKPOINTS), checkpoints=CHECKPOINTS, reference=None,
+             seeds=(PERTURBATION_SEED,), two_sided=False):
     """The chaos envelope of `scene`'s analytic method at each checkpoint (METRICS.md §3).
 
-    `reference` (the analytic rollout of `scene`, if already run) saves one rollout.
+    `reference` (the analytic rollout of `scene`, if already run) saves one rollout. `seeds`:
+    the perturbation seeds whose rollouts bound the rounding part (the largest distance over
+    them). METRICS.md's definition is one fixed seed, the default; on a chaotic scene one
+    perturbed rollout is a single sample of how far rounding alone carries the engine, so
+    the verdict flips with the seed, and several seeds give a better-posed envelope.
+    `two_sided`: the solver part is the larger distance to one notch fewer and one notch
+    more (9 and 11 iterations), so a solver's sensitivity is sampled on both sides of it.
+    The defaults are METRICS.md's definition.
     """
+    if isinstance(seeds, (int, np.integer)) or len(seeds) == 0:
+        raise ValueError(f"seeds: must be a non-empty sequence of integers, got {seeds!r}")
     if reference is None:
         reference = rollout(scene, steps, checkpoints)
-    rounding = rollout_error(reference, rollout(perturbed(scene), steps, checkpoints))
+    rounding = None
+    for seed in seeds:
+        here = rollout_error(reference, rollout(perturbed(scene, seed=seed), steps, checkpoints))
+        rounding = here if rounding is None else {c: max(rounding[c], here[c]) for c in here}
     solver = rollout_error(reference, rollout(one_notch_fewer(scene), steps, checkpoints))
+    if two_sided:
+        more = rollout_error(reference, rollout(one_notch_more(scene), steps, checkpoints))
+        solver = {c: max(solver[c], more[c]) for c in solver}
     limit = {c: max(rounding[c], solver[c]) for c in rounding}
     return Envelope(limit, rounding, solver)
 

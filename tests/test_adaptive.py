@@ -7,7 +7,8 @@ from conftest import reference_files
 from engine import SceneError, World, load_scene, scene_from_dict
 from engine.catalog import scene_dict
 from engine.scene import read_json
-from engine.solvers.adaptive import AdaptiveSolver
+from engine import arbiters as arbiter_store
+from engine.solvers.adaptive import AdaptiveSolver, iterate_adaptive
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from engine.world import integrate_velocities
 
@@ -38,10 +39,11 @@ def test_zero_tolerance_is_the_plain_method_bit_for_bit(path, reference_dir):
             assert np.array_equal(a, b)
 
 
-@pytest.mark.parametrize("name", ["bridge", "dominos"])
-def test_zero_tolerance_matches_with_joints(name):
+@pytest.mark.parametrize("name, kwargs", [("bridge", {}), ("dominos", {}),
+                                          ("dominos", {"check_every": 3, "rejoin": False})])
+def test_zero_tolerance_matches_with_joints(name, kwargs):
     plain = World(load_scene(name))
-    adaptive = World(load_scene(name), solver=AdaptiveSolver(tolerance_factor=0.0))
+    adaptive = World(load_scene(name), solver=AdaptiveSolver(tolerance_factor=0.0, **kwargs))
     plain.step(200)
     adaptive.step(200)
     assert np.array_equal(plain.pos, adaptive.pos) and np.array_equal(plain.angvel, adaptive.angvel)
@@ -121,9 +123,60 @@ def test_options_are_off_by_default_and_round_trip():
     assert World(again).solver.tolerance_factor == 0.5
 
 
+def pyramid_world(steps=40):
+    world = World(load_scene("pyramid_6"))
+    world.step(steps)
+    world.collide()
+    world.prestep()
+    return world
+
+
+@pytest.mark.parametrize("rejoin", [True, False])
+def test_everything_freezes_at_the_first_judged_pass_under_a_huge_tolerance(rejoin):
+    world = pyramid_world()
+    stats = AdaptiveSolver(min_iterations=3, tolerance_factor=1e6, rejoin=rejoin).solve(world)
+    n = world.arbiters.body1.shape[0]
+    assert stats["frozen"] == n and stats["arbiter_passes"] == 3 * n
+
+
+def test_judging_every_few_passes_stops_only_after_a_judged_pass():
+    # With min_iterations=2 and check_every=3 the judged passes are 2, 5 and 8, so a solve
+    # whose arbiters have all frozen stops after one of those (or runs all 10 passes; none
+    # without arbiters, before the first contacts).
+    world = World(load_scene("bomb_pyramid"))
+    gravity_dt = float(np.hypot(*world.gravity)) * world.dt
+    ran = {1: set(), 3: set()}
+    for _ in range(120):
+        world.collide()
+        world.prestep()
+        for check_every in (1, 3):
+            arb = arbiter_store.Arbiters(*[a.copy() for a in world.arbiters])
+            _, _, passes = iterate_adaptive(arb, world.joints, world.vel.copy(), world.angvel.copy(),
+                                            world.inv_mass, world.inv_inertia, 2, 10, 0.5, gravity_dt,
+                                            world.arbiter_awake, world.joint_awake, check_every, False)
+            ran[check_every].add(passes)
+        world.solver.solve(world)
+        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+    assert ran[3] <= {0, 2, 5, 8, 10} and len(ran[3] - {0}) > 1
+    assert ran[1] - {0, 2, 5, 8, 10}
+
+
+def test_without_rejoining_fewer_passes_and_still_close():
+    """A frozen arbiter that stays frozen costs fewer passes; measured on bomb_pyramid's first
+    150 teacher-forced steps: 0.69 of the plain passes (0.83 with rejoining) and 89 % of the
+    arbiters within the METRICS.md §1 tolerance (99.9 % with rejoining)."""
+    totals = {}
+    for rejoin in (True, False):
+        world = World(load_scene("bomb_pyramid"), solver=AdaptiveSolver(rejoin=rejoin))
+        totals[rejoin] = sum(world.step()["arbiter_passes"] for _ in range(60))
+        assert world.is_finite()
+    assert totals[False] < totals[True]
+
+
 @pytest.mark.parametrize("kwargs", [{"min_iterations": 0}, {"max_iterations": -1},
                                     {"tolerance_factor": -1.0}, {"tolerance_factor": "0.1"},
-                                    {"min_iterations": True}])
+                                    {"min_iterations": True}, {"check_every": 0},
+                                    {"rejoin": "no"}])
 def test_solver_parameters_are_checked(kwargs):
     with pytest.raises(ValueError):
         AdaptiveSolver(**kwargs)

@@ -72,3 +72,26 @@ def test_floor_applies_below_a_tiny_envelope():
     verdict = tracks(reference, reference, env)
     assert verdict.limits == {30: ERROR_FLOOR, 60: ERROR_FLOOR}
     assert one_notch_fewer(scene).iterations == scene.iterations - 1
+
+
+def test_several_seeds_and_both_notches_widen_the_envelope(bomb_box):
+    """The better-posed option: the rounding part is the worst over the seeds, the solver part
+    the worse of one iteration fewer and one more; the defaults are METRICS.md's envelope."""
+    scene, reference, env = bomb_box
+    assert envelope(scene, 180, reference=reference, seeds=(0,)) == env
+    wide = envelope(scene, 180, reference=reference, seeds=(0, 1, 2), two_sided=True)
+    eleven = rollout_error(reference, rollout(dataclasses.replace(scene, iterations=11), 180))
+    seeds = [rollout_error(reference, rollout(perturbed(scene, seed=s), 180)) for s in (0, 1, 2)]
+    for c in CHECKPOINTS:
+        assert wide.rounding[c] == max(e[c] for e in seeds) >= env.rounding[c]
+        assert wide.solver[c] == max(env.solver[c], eleven[c])
+        assert wide.limit[c] == max(wide.rounding[c], wide.solver[c]) >= env.limit[c]
+    # The seeds differ, so the rounding part is a worst case, not one sample.
+    assert len({e[180] for e in seeds}) == 3
+
+
+@pytest.mark.parametrize("seeds", [(), 3])
+def test_seeds_must_be_a_non_empty_sequence(bomb_box, seeds):
+    scene, reference, _ = bomb_box
+    with pytest.raises(ValueError):
+        envelope(scene, 180, reference=reference, seeds=seeds)

@@ -214,7 +214,9 @@ def _check_count(value, name, minimum):
 class AdaptiveSolver:
     """The analytic solve with adaptive iterations; a configuration for speed-against-error.
 
-    `max_iterations=None` uses the scene's iteration count. Steps return statistics:
+    `max_iterations=None` uses the scene's iteration count; `check_every`: judge convergence
+    on every k-th pass after the minimum; `rejoin=False`: a frozen arbiter stays frozen for the
+    rest of the step (cheaper passes, less accurate impulses). Steps return statistics:
     `arbiters` (this step's), `asleep` (left alone: in a sleeping island), `iterated` (given at
     least one pass), `frozen` (stopped before the maximum), `arbiter_passes` and
     `iteration_equivalents` (passes per iterated arbiter; the plain method's is `iterations`).
@@ -225,6 +227,8 @@ class AdaptiveSolver:
     def __init__(self, min_iterations=DEFAULT_MIN_ITERATIONS, max_iterations=None,
                  tolerance_factor=DEFAULT_TOLERANCE_FACTOR, check_every=1, rejoin=True):
         self.check_every = _check_count(check_every, "check_every", 1)
+        if not isinstance(rejoin, (bool, np.bool_)):
+            raise ValueError(f"rejoin: must be True or False, got {rejoin!r}")
         self.rejoin = bool(rejoin)
         self.min_iterations = _check_count(min_iterations, "min_iterations", 1)
         self.max_iterations = None if max_iterations is None else _check_count(max_iterations, "max_iterations", 0)
