@@ -31,40 +31,69 @@ class _TimedSolver:
         return out
 
 
+# The adaptive configurations measured beside the plain method: the prototype's settings, the
+# same without rejoining, and the cheapest (the METRICS.md §1 tolerance itself, no rejoining).
+ADAPTIVE_CONFIGS = {
+    "adaptive": {},
+    "no rejoin": {"rejoin": False},
+    "tol x1, no rejoin": {"tolerance_factor": 1.0, "rejoin": False},
+}
+# Controls judged by the same verdicts: the plain solve one iteration dearer and two cheaper.
+CONTROLS = {"plain 11 it": 11, "plain 8 it": 8}
+# The better-posed verdict (engine/tracking.py options): five perturbation seeds and the
+# solver's sensitivity on both sides (9 and 11 iterations).
+ROBUST_SEEDS = (0, 1, 2, 3, 4)
+
+
+def _makers():
+    out = {"plain": Box2DLiteSolver}
+    for name, kwargs in ADAPTIVE_CONFIGS.items():
+        out[name] = (lambda kw: lambda: AdaptiveSolver(**kw))(kwargs)
+    return out
+
+
 def adaptive_rows(steps=300, repeats=5, launches=LAUNCHES):
-    """bomb_pyramid: plain against adaptive over a `steps`-step rollout, and tracking."""
+    """bomb_pyramid: plain against each adaptive configuration over a `steps`-step rollout
+    (each its own rollout; the worlds step in turn, one step each, so noise hits all alike),
+    and the tracking verdicts."""
     scene = load_scene("bomb_pyramid")
-    makers = {"plain": Box2DLiteSolver, "adaptive": AdaptiveSolver}
+    makers = _makers()
     step_us = {k: [] for k in makers}
     solve_us = {k: [] for k in makers}
     passes = {}
     for repeat in range(repeats + 1):  # the first round warms up (JIT)
-        for name, make in makers.items():
-            solver = _TimedSolver(make())
-            world = World(scene, solver=solver)
-            start = time.perf_counter()
-            total = 0
-            for _ in range(steps):
+        solvers = {k: _TimedSolver(make()) for k, make in makers.items()}
+        worlds = {k: World(scene, solver=solver) for k, solver in solvers.items()}
+        seconds = dict.fromkeys(makers, 0.0)
+        total = dict.fromkeys(makers, 0)
+        for _ in range(steps):
+            for name, world in worlds.items():
+                start = time.perf_counter()
                 stats = world.step()
-                total += stats.get("arbiter_passes", world.iterations * world.arbiters.body1.shape[0])
-            if repeat:
-                step_us[name].append((time.perf_counter() - start) / steps * 1e6)
-                solve_us[name].append(solver.seconds / steps * 1e6)
-            passes[name] = total / steps
+                seconds[name] += time.perf_counter() - start
+                total[name] += stats.get("arbiter_passes", world.iterations * world.arbiters.body1.shape[0])
+        if repeat:
+            for name in makers:
+                step_us[name].append(seconds[name] / steps * 1e6)
+                solve_us[name].append(solvers[name].seconds / steps * 1e6)
+        passes = {k: v / steps for k, v in total.items()}
     step = {k: statistics.median(v) for k, v in step_us.items()}
     solve = {k: statistics.median(v) for k, v in solve_us.items()}
+    judged = {**{k: (lambda kw: lambda: AdaptiveSolver(**kw))(kw) for k, kw in ADAPTIVE_CONFIGS.items()},
+              **{k: (lambda n: lambda: Box2DLiteSolver(n))(n) for k, n in CONTROLS.items()}}
     verdicts = []
     for x in launches:
         s = load_scene("bomb_pyramid", {"x": x})
         ref = rollout(s, steps)
         env = envelope(s, steps, reference=ref)
-        verdicts.append({
-            "x": x,
-            "adaptive": tracks(ref, rollout(s, steps, solver=AdaptiveSolver()), env),
-            # Control: a strictly more accurate analytic solve, judged the same way.
-            "plain_11_iterations": tracks(ref, rollout(s, steps, solver=Box2DLiteSolver(11)), env),
-        })
-    return {"step_us": step, "solve_us": solve, "passes_per_step": passes, "verdicts": verdicts}
+        robust = envelope(s, steps, reference=ref, seeds=ROBUST_SEEDS, two_sided=True)
+        row = {"x": x}
+        for name, make in judged.items():
+            test = rollout(s, steps, solver=make())
+            row[name] = {"metrics": tracks(ref, test, env), "robust": tracks(ref, test, robust)}
+        verdicts.append(row)
+    return {"step_us": step, "solve_us": solve, "passes_per_step": passes, "verdicts": verdicts,
+            "judged": list(judged)}
 
 
 def _with_side_box(rows, sleep, iterations=10):
@@ -127,20 +156,27 @@ def sleep_rows(rows=20, settle_steps=300, timed_steps=60, repeats=5, after_bomb=
 OUTCOME_TOLERANCE = 0.02
 
 
+def _worst(verdict):
+    return max(verdict.errors[c] / verdict.limits[c] for c in verdict.errors)
+
+
 def print_rows(adaptive, sleep):
     a = adaptive
-    print("\nadaptive iterations, bomb_pyramid, 300-step rollout (median of repeats):")
-    print(f"{'config':<12}{'step us':>9}{'solve us':>10}{'passes/step':>13}")
-    for k in ("plain", "adaptive"):
-        print(f"{k:<12}{a['step_us'][k]:>9.1f}{a['solve_us'][k]:>10.1f}{a['passes_per_step'][k]:>13.0f}")
-    print(f"adaptive / plain: step {a['step_us']['adaptive'] / a['step_us']['plain']:.2f}x, "
-          f"contact solve {a['solve_us']['adaptive'] / a['solve_us']['plain']:.2f}x, "
-          f"arbiter passes {a['passes_per_step']['adaptive'] / a['passes_per_step']['plain']:.2f}x (target 0.6x)")
-    for v in a["verdicts"]:
-        ad, ctl = v["adaptive"], v["plain_11_iterations"]
-        worst = max(ad.errors[c] / ad.limits[c] for c in ad.errors)
-        print(f"  launch x={v['x']:+.1f}: adaptive tracks={ad.tracks} (worst error/limit {worst:.2f}); "
-              f"11 iterations tracks={ctl.tracks}")
+    print("\nadaptive iterations, bomb_pyramid, 300-step rollouts stepped in turn (median of repeats):")
+    print(f"{'config':<20}{'step us':>9}{'solve us':>10}{'passes/step':>13}{'step x':>8}{'solve x':>9}{'passes x':>10}")
+    base = "plain"
+    for k in a["step_us"]:
+        print(f"{k:<20}{a['step_us'][k]:>9.1f}{a['solve_us'][k]:>10.1f}{a['passes_per_step'][k]:>13.0f}"
+              f"{a['step_us'][k] / a['step_us'][base]:>8.2f}{a['solve_us'][k] / a['solve_us'][base]:>9.2f}"
+              f"{a['passes_per_step'][k] / a['passes_per_step'][base]:>10.2f}")
+    print("(target: adaptive step <= 0.60x plain, and tracking)")
+    print("tracking (METRICS.md §3; 'robust': 5 perturbation seeds, 9 and 11 iterations), "
+          "launches tracked, worst error/limit per launch:")
+    for name in a["judged"]:
+        for kind in ("metrics", "robust"):
+            vs = [v[name][kind] for v in a["verdicts"]]
+            print(f"  {name:<20}{kind:<8}{sum(v.tracks for v in vs)}/{len(vs)}  "
+                  + " ".join(f"{_worst(v):.2f}" for v in vs))
     s = sleep
     print(f"\nsleeping, settled pyramid_20 (+ a resting box): {s['sleeping_bodies']}/{s['bodies']} bodies asleep")
     print(f"  awake step {s['step_us']['awake']:.1f} us, sleeping step {s['step_us']['asleep']:.2f} us: "
