@@ -185,6 +185,63 @@ def tall_stack(boxes=20, gap=0.05, mass=1.0):
     return _scene(f"tall_stack_{boxes}", bodies)
 
 
+# ---------------------------------------------------- hard cases (METRICS.md section 5)
+# Each starts at rest in its intended configuration (boxes touching, no gaps) unless the
+# case is about motion, so "where it should come to rest" is where it starts.
+
+
+def heavy_on_light(ratio=100.0, light=1.0):
+    """Mass ratio: a 1 m box of `ratio` x `light` kg resting on a 1 m box of `light` kg."""
+    return _scene("heavy_on_light", [_ground(), _body((1.0, 1.0), light, (0.0, 0.5)),
+                                     _body((1.0, 1.0), ratio * light, (0.0, 1.5))])
+
+
+def heavy_plank(mass=200.0, light=1.0):
+    """Mass ratio: a 4 m x 0.5 m plank of `mass` kg on two 0.5 m boxes of `light` kg, 3 m apart."""
+    bodies = [_ground(), _body((0.5, 0.5), light, (-1.5, 0.25)), _body((0.5, 0.5), light, (1.5, 0.25)),
+              _body((4.0, 0.5), mass, (0.0, 0.75))]
+    return _scene("heavy_plank", bodies)
+
+
+def bullet(speed=100.0, mass=0.2, target_mass=20.0, distance=5.0):
+    """A 0.2 m bullet fired horizontally at `speed` m/s into the middle of a 1 m box on the ground."""
+    bodies = [_ground(), _body((1.0, 1.0), target_mass, (0.0, 0.5)),
+              _body((0.2, 0.2), mass, (-distance, 0.5), velocity=(speed, 0.0))]
+    return _scene("bullet", bodies)
+
+
+def overlap(percent=25.0, columns=3, rows=3):
+    """Boxes created overlapping: a grid of 1 m boxes, each overlapping its neighbours (and the
+    bottom row the ground) by `percent` % of its size."""
+    step = 1.0 - percent / 100.0
+    bodies = [_ground()]
+    for row in range(rows):
+        for col in range(columns):
+            bodies.append(_body((1.0, 1.0), 1.0, ((col - (columns - 1) / 2.0) * step, 0.5 - (1.0 - step) + row * step)))
+    return _scene("overlap", bodies)
+
+
+def plates(thickness=0.05, count=10, width=2.0, mass=1.0):
+    """Thin plates: `count` plates `thickness` m thick stacked flat on the ground."""
+    bodies = [_ground()] + [_body((width, thickness), mass, (0.0, thickness * (i + 0.5))) for i in range(count)]
+    return _scene("plates", bodies)
+
+
+def hanging_chain(links=30, load=100.0, link_mass=1.0):
+    """A chain of `links` 1 m links hanging from a fixed point, a box of `load` x `link_mass` kg
+    at its end; it starts hanging straight, at rest (rigid joints, 0.1 m gaps between links)."""
+    top = links + 5.0  # the load hangs clear of the ground
+    bodies = [_ground()]
+    joints = [_joint(0, 1, (0.0, top))]
+    for i in range(links):
+        bodies.append(_body((0.2, 0.9), link_mass, (0.0, top - 0.5 - i)))
+        if i > 0:
+            joints.append(_joint(i, i + 1, (0.0, top - i)))
+    bodies.append(_body((1.0, 1.0), load * link_mass, (0.0, top - links - 0.55)))
+    joints.append(_joint(links, links + 1, (0.0, top - links)))
+    return _scene("hanging_chain", bodies, joints)
+
+
 # name -> (builder, one-line description, name of the parameter a numeric suffix sets,
 #          how to read the suffix)
 CATALOG = {
@@ -201,6 +258,12 @@ CATALOG = {
     "bomb_stack": (bomb_stack, "seed paper scenario 2: the bomb into a stack of 10 boxes", "x", lambda s: int(s) / 10.0),
     "bomb_pyramid": (bomb_pyramid, "seed paper scenario 3 with a bomb: the 11-row pyramid hit", "x", lambda s: int(s) / 10.0),
     "tall_stack": (tall_stack, "an aligned column of boxes; tall_stack_N for N boxes", "boxes", int),
+    "heavy_on_light": (heavy_on_light, "hard case: a heavy box on a light one; heavy_on_light_R for ratio R:1", "ratio", float),
+    "heavy_plank": (heavy_plank, "hard case: a heavy plank on two 1 kg boxes; heavy_plank_M for M kg", "mass", float),
+    "bullet": (bullet, "hard case: a small fast box into a box; bullet_S for S m/s", "speed", float),
+    "overlap": (overlap, "hard case: a grid of boxes created overlapping; overlap_P for P %", "percent", float),
+    "plates": (plates, "hard case: a stack of thin plates; plates_T for T cm thick", "thickness", lambda s: int(s) / 100.0),
+    "hanging_chain": (hanging_chain, "hard case: a long chain holding a heavy box; hanging_chain_N for N links", "links", int),
 }
 
 _SUFFIX = re.compile(r"^(?P<base>[a-z_]+?)_(?P<value>-?\d+)$")

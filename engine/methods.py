@@ -5,9 +5,11 @@ created (`contact_margins(world)`) and provides its analytic contact solve
 (`default_solver()`), the part a learned solver may replace (engine/solvers/__init__.py).
 """
 from engine.solvers.box2d_lite import Box2DLiteMethod
+from engine.solvers.soft_step import SoftStepMethod
 
 METHODS = {
     "box2d-lite": Box2DLiteMethod,
+    "soft-step": SoftStepMethod,
 }
 
 

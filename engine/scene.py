@@ -20,11 +20,6 @@ TOP_KEYS = {
 BODY_KEYS = {"size", "mass", "friction", "position", "rotation", "velocity", "angular_velocity"}
 JOINT_KEYS = {"body1", "body2", "anchor", "softness", "bias_factor"}
 
-# Options each analytic method accepts in the scene's "solver" block, with a checker per
-# option returning an error message or None. Methods add theirs here.
-SOLVER_OPTIONS = {
-    "box2d-lite": {},
-}
 
 # Guards against scenes no engine step could handle in reasonable time or memory.
 MAX_BODIES = 20_000
@@ -152,6 +147,37 @@ def _mapping(value, where, allowed):
             prefix = f"{where}." if where else ""
             raise SceneError(f"{prefix}{key}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
     return value
+
+
+def _option(check, **limits):
+    """A solver-option checker: (value, field path) -> the validated value."""
+    return lambda value, where: check(value, where, **limits)
+
+
+# Options each analytic method accepts in the scene's "solver" block, with a checker per
+# option returning the validated value (or raising SceneError naming `solver.<option>`).
+# Defaults live with the method (engine/solvers/soft_step.py DEFAULTS).
+SOLVER_OPTIONS = {
+    "box2d-lite": {},
+    "soft-step": {
+        "substeps": _option(_integer, minimum=1, maximum=64),
+        "iterations": _option(_integer, minimum=1, maximum=100),
+        "relax_iterations": _option(_integer, minimum=0, maximum=100),
+        # A spring faster than the substep rate is no longer soft; 0 means rigid.
+        "contact_hertz": _option(_number, minimum=0.0, maximum=1000.0),
+        "contact_damping_ratio": _option(_number, minimum=0.0, maximum=1000.0),
+        "joint_hertz": _option(_number, minimum=0.0, maximum=1000.0),
+        "joint_damping_ratio": _option(_number, minimum=0.0, maximum=1000.0),
+        "max_push_speed": _option(_number, positive=True, maximum=1000.0),
+        "linear_slop": _option(_number, minimum=0.0, maximum=1.0),
+        "speculative_distance": _option(_number, minimum=0.0, maximum=10.0),
+        "speed_margin": _boolean,
+        "block_solve": _boolean,
+        "heavy_mass_ratio": _option(_number, minimum=1.0),
+        "heavy_iterations": _option(_integer, minimum=0, maximum=100),
+        "heavy_relax_iterations": _option(_integer, minimum=0, maximum=100),
+    },
+}
 
 
 def _body(data, where):

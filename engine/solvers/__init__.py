@@ -33,10 +33,11 @@ prediction is damped rather than integrated.
 What the solver sees for the substep:
   - `world.arbiters`: `normal`, `r1`/`r2`, `mass_n`/`mass_t`, `friction`, `pn`/`pt` (the
     accumulated impulses so far, already applied to the velocities);
-  - `world.method.stage` (`soft_step.Stage`): `h` (substep length), `substep` (0-based index),
-    `separation` (A, 2) current separation of each contact (positive: speculative, not yet
-    touching), `bias_rate`, `mass_scale`, `impulse_scale` (A,) the soft coefficients of each
-    arbiter for this substep, `max_push` (m/s), `linear_slop` (m).
+  - `world.method.h` (substep length, s) and `world.method.substep` (0-based index);
+  - `world.method.stage` (`soft_step.Stage`): `separation` (A, 2) current separation of each
+    contact (positive: speculative, not yet touching), `bias_rate`, `mass_scale`,
+    `impulse_scale` (A,) the soft coefficients of each arbiter (stiffer against static
+    bodies), `params[MAX_PUSH]` (m/s) and `params[SLOP]` (m).
 
 The teacher target is `(pn, pt)` after the analytic soft solve of the substep
 (`soft_step.solve_contacts(world, mask)` with every arbiter in the mask; it also applies the

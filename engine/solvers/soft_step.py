@@ -1,0 +1,491 @@
+"""The `soft-step` method: substeps, soft contacts and joints, warm starting, relax.
+
+Box2D v3's solver (../shared/docs/SOLVERS.md), one step of length dt after collide:
+
+    prepare:  lever arms, effective masses, base separations, soft coefficients
+    substeps times, h = dt / substeps:
+        integrate gravity -> warm start -> solve joints (biased)
+        -> solve contacts (biased, soft: the seam a learned solver replaces)
+        -> integrate positions -> relax joints and contacts (no bias)
+
+Contacts are not collided again inside the step: each contact's separation follows the two
+bodies' motion since the step began. Past Box2D v3's defaults, for the hard cases:
+
+  - speculative margins grow with each body's speed (`speed_margin`): a contact exists as soon as
+    a body could reach another within the step, so a 200 m/s bullet cannot tunnel;
+  - the two points of an arbiter are solved together (`block_solve`, a 2x2 mixed LCP) so a box
+    resting on two corners shares its load exactly instead of rocking;
+  - worlds with a high mass ratio across a contact (`heavy_mass_ratio`) get extra relax passes
+    (`heavy_relax_iterations`) and extra biased passes (`heavy_iterations`), which is where
+    Gauss-Seidel converges slowest.
+"""
+import math
+from collections import namedtuple
+
+import numba
+import numpy as np
+
+from engine.integrate import integrate_forces, integrate_velocities
+
+# Option defaults; every one can be set in the scene's "solver" block (engine/scene.py checks them).
+DEFAULTS = {
+    "substeps": 4,
+    "iterations": 1,             # biased passes per substep (Box2D v3: 1)
+    # Past Box2D v3's defaults (30 Hz contacts, 60 Hz / 2 joints, 1 relax pass, 5 mm slop):
+    # a soft contact sags under a load F by F / (m_eff omega^2) and every contact keeps its slop,
+    # so a 50-box stack loses decimetres; stiffer contacts and joints and a 1 mm slop keep tall
+    # stacks and a chain under a 100:1 load within 0.3 m, a second relax pass keeps the
+    # 20-row pyramid from spreading (measured by `hybrid-impulse bench stability`).
+    "relax_iterations": 2,       # unbiased passes per substep
+    "contact_hertz": 60.0,       # contact stiffness; kept at most a quarter of the substep rate
+    "contact_damping_ratio": 10.0,
+    "joint_hertz": 120.0,
+    "joint_damping_ratio": 10.0,
+    "max_push_speed": 3.0,       # m/s: overlapping boxes separate no faster than this
+    "linear_slop": 0.001,        # m of penetration left alone, so resting contacts do not jitter
+    "speculative_distance": 0.02,  # m: contacts exist this far before touching
+    "speed_margin": True,        # widen the speculative margin by each body's reach in a step
+    "block_solve": True,
+    "heavy_mass_ratio": 10.0,
+    "heavy_iterations": 2,
+    "heavy_relax_iterations": 4,
+}
+
+# Box2D 2.x's guard on the 2x2 block solve: beyond this condition number the two points are
+# nearly the same constraint and are solved one at a time instead.
+MAX_CONDITION_NUMBER = 1000.0
+
+# Per-step stage data, also what a learned solver reads (engine/solvers/__init__.py).
+Stage = namedtuple(
+    "Stage",
+    [
+        "pos0", "angle0",        # (n, 2), (n,) body poses at the start of the step
+        "adjusted",              # (A, 2) separation minus the lever-arm offset along the normal
+        "separation",            # (A, 2) current separation (positive: speculative)
+        "bias_rate", "mass_scale", "impulse_scale",  # (A,) soft coefficients per arbiter
+        "params",                # (3,) h, max_push, linear_slop
+        "joint_soft",            # (3,) joint bias_rate, mass_scale, impulse_scale
+    ],
+)
+H, MAX_PUSH, SLOP = 0, 1, 2
+
+
+
+def soft_coefficients(hertz, damping_ratio, h):
+    """(bias_rate, mass_scale, impulse_scale) of a spring of `hertz` and `damping_ratio`."""
+    if hertz == 0.0:
+        return 0.0, 1.0, 0.0  # rigid
+    omega = 2.0 * math.pi * hertz
+    a1 = 2.0 * damping_ratio + h * omega
+    a2 = h * omega * a1
+    a3 = 1.0 / (1.0 + a2)
+    return omega / a1, a2 * a3, a3
+
+
+# ------------------------------------------------------------------ kernels
+
+
+@numba.njit(cache=True)
+def prepare_contacts(arb, stage, pos, inv_mass, inv_inertia, contact_soft, static_soft):
+    """Lever arms, effective masses, adjusted separations, softness; the largest mass ratio."""
+    worst_ratio = 1.0
+    for a in range(arb.body1.shape[0]):
+        b1 = arb.body1[a]
+        b2 = arb.body2[a]
+        nx, ny = arb.normal[a, 0], arb.normal[a, 1]
+        tx, ty = ny, -nx
+        im1, im2 = inv_mass[b1], inv_mass[b2]
+        ii1, ii2 = inv_inertia[b1], inv_inertia[b2]
+        soft = static_soft if (im1 == 0.0 or im2 == 0.0) else contact_soft
+        stage.bias_rate[a] = soft[0]
+        stage.mass_scale[a] = soft[1]
+        stage.impulse_scale[a] = soft[2]
+        if im1 != 0.0 and im2 != 0.0:
+            worst_ratio = max(worst_ratio, max(im1, im2) / min(im1, im2))
+        for c in range(arb.count[a]):
+            r1x = arb.position[a, c, 0] - pos[b1, 0]
+            r1y = arb.position[a, c, 1] - pos[b1, 1]
+            r2x = arb.position[a, c, 0] - pos[b2, 0]
+            r2y = arb.position[a, c, 1] - pos[b2, 1]
+            arb.r1[a, c, 0], arb.r1[a, c, 1] = r1x, r1y
+            arb.r2[a, c, 0], arb.r2[a, c, 1] = r2x, r2y
+            rn1 = r1x * ny - r1y * nx
+            rn2 = r2x * ny - r2y * nx
+            arb.mass_n[a, c] = 1.0 / (im1 + im2 + ii1 * rn1 * rn1 + ii2 * rn2 * rn2)
+            rt1 = r1x * ty - r1y * tx
+            rt2 = r2x * ty - r2y * tx
+            arb.mass_t[a, c] = 1.0 / (im1 + im2 + ii1 * rt1 * rt1 + ii2 * rt2 * rt2)
+            stage.adjusted[a, c] = arb.separation[a, c] - ((r2x - r1x) * nx + (r2y - r1y) * ny)
+            stage.separation[a, c] = arb.separation[a, c]
+    return worst_ratio
+
+
+@numba.njit(cache=True)
+def update_separations(arb, stage, pos, angle):
+    """Each contact's separation now, from how far its two anchor points moved since collide."""
+    for a in range(arb.body1.shape[0]):
+        b1 = arb.body1[a]
+        b2 = arb.body2[a]
+        c1, s1 = np.cos(angle[b1] - stage.angle0[b1]), np.sin(angle[b1] - stage.angle0[b1])
+        c2, s2 = np.cos(angle[b2] - stage.angle0[b2]), np.sin(angle[b2] - stage.angle0[b2])
+        dx = (pos[b2, 0] - stage.pos0[b2, 0]) - (pos[b1, 0] - stage.pos0[b1, 0])
+        dy = (pos[b2, 1] - stage.pos0[b2, 1]) - (pos[b1, 1] - stage.pos0[b1, 1])
+        for c in range(arb.count[a]):
+            r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
+            r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
+            # Anchor offset r2 - r1 with each lever arm turned by its body's rotation so far.
+            ox = (c2 * r2x - s2 * r2y) - (c1 * r1x - s1 * r1y)
+            oy = (s2 * r2x + c2 * r2y) - (s1 * r1x + c1 * r1y)
+            stage.separation[a, c] = (dx + ox) * arb.normal[a, 0] + (dy + oy) * arb.normal[a, 1] \
+                + stage.adjusted[a, c]
+
+
+@numba.njit(cache=True)
+def _apply(b1, b2, px, py, r1x, r1y, r2x, r2y, vel, angvel, inv_mass, inv_inertia):
+    """Impulse +P on body 2 and -P on body 1 at the given lever arms."""
+    vel[b1, 0] -= inv_mass[b1] * px
+    vel[b1, 1] -= inv_mass[b1] * py
+    angvel[b1] -= inv_inertia[b1] * (r1x * py - r1y * px)
+    vel[b2, 0] += inv_mass[b2] * px
+    vel[b2, 1] += inv_mass[b2] * py
+    angvel[b2] += inv_inertia[b2] * (r2x * py - r2y * px)
+
+
+@numba.njit(cache=True)
+def _normal_speed(arb, a, c, vel, angvel, b1, b2):
+    r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
+    r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
+    dvx = (vel[b2, 0] - angvel[b2] * r2y) - (vel[b1, 0] - angvel[b1] * r1y)
+    dvy = (vel[b2, 1] + angvel[b2] * r2x) - (vel[b1, 1] + angvel[b1] * r1x)
+    return dvx * arb.normal[a, 0] + dvy * arb.normal[a, 1]
+
+
+@numba.njit(cache=True)
+def warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia):
+    """Apply every accumulated impulse (contacts and joints) at the start of a substep."""
+    for a in range(arb.body1.shape[0]):
+        b1, b2 = arb.body1[a], arb.body2[a]
+        nx, ny = arb.normal[a, 0], arb.normal[a, 1]
+        for c in range(arb.count[a]):
+            px = arb.pn[a, c] * nx + arb.pt[a, c] * ny
+            py = arb.pn[a, c] * ny - arb.pt[a, c] * nx
+            _apply(b1, b2, px, py, arb.r1[a, c, 0], arb.r1[a, c, 1], arb.r2[a, c, 0],
+                   arb.r2[a, c, 1], vel, angvel, inv_mass, inv_inertia)
+    for j in range(jt.body1.shape[0]):
+        _apply(jt.body1[j], jt.body2[j], jt.p[j, 0], jt.p[j, 1], jt.r1[j, 0], jt.r1[j, 1],
+               jt.r2[j, 0], jt.r2[j, 1], vel, angvel, inv_mass, inv_inertia)
+
+
+@numba.njit(cache=True)
+def _point_coefficients(arb, stage, a, c, use_bias):
+    """(bias, mass_scale, impulse_scale) of one contact point for this pass."""
+    s = stage.separation[a, c]
+    if s > 0.0:
+        # Speculative: allow exactly the approach that closes the gap within the substep.
+        return s / stage.params[H], 1.0, 0.0
+    if use_bias:
+        bias = max(stage.bias_rate[a] * min(0.0, s + stage.params[SLOP]), -stage.params[MAX_PUSH])
+        return bias, stage.mass_scale[a], stage.impulse_scale[a]
+    return 0.0, 1.0, 0.0
+
+
+@numba.njit(cache=True)
+def _solve_normal_point(arb, stage, a, c, bias, ms, imp_s, vel, angvel, inv_mass, inv_inertia):
+    b1, b2 = arb.body1[a], arb.body2[a]
+    vn = _normal_speed(arb, a, c, vel, angvel, b1, b2)
+    old = arb.pn[a, c]
+    new = max(old - ms * arb.mass_n[a, c] * (vn + bias) - imp_s * old, 0.0)
+    arb.pn[a, c] = new
+    d = new - old
+    _apply(b1, b2, d * arb.normal[a, 0], d * arb.normal[a, 1], arb.r1[a, c, 0], arb.r1[a, c, 1],
+           arb.r2[a, c, 0], arb.r2[a, c, 1], vel, angvel, inv_mass, inv_inertia)
+
+
+@numba.njit(cache=True)
+def _solve_normal_block(arb, a, bias1, bias2, ms1, ms2, vel, angvel, inv_mass, inv_inertia):
+    """Both normal impulses of a two-point arbiter at once; False if the 2x2 is ill-conditioned.
+
+    One point's soft update, P' = max(P - ms m (vn + b) - is P, 0), equals max(y, 0) with
+    y = ms (P - m (vn + b)) (ms + is = 1): the rigid solution, scaled. For two points y uses the
+    2x2 effective mass K, and the clamp becomes the mixed LCP P' >= 0, w = K (P' - y) >= 0,
+    P'.w = 0, solved by trying which points push (both, only the first, only the second, neither).
+    """
+    b1, b2 = arb.body1[a], arb.body2[a]
+    nx, ny = arb.normal[a, 0], arb.normal[a, 1]
+    im = inv_mass[b1] + inv_mass[b2]
+    ii1, ii2 = inv_inertia[b1], inv_inertia[b2]
+    rn1a = arb.r1[a, 0, 0] * ny - arb.r1[a, 0, 1] * nx
+    rn2a = arb.r2[a, 0, 0] * ny - arb.r2[a, 0, 1] * nx
+    rn1b = arb.r1[a, 1, 0] * ny - arb.r1[a, 1, 1] * nx
+    rn2b = arb.r2[a, 1, 0] * ny - arb.r2[a, 1, 1] * nx
+    k11 = im + ii1 * rn1a * rn1a + ii2 * rn2a * rn2a
+    k22 = im + ii1 * rn1b * rn1b + ii2 * rn2b * rn2b
+    k12 = im + ii1 * rn1a * rn1b + ii2 * rn2a * rn2b
+    det = k11 * k22 - k12 * k12
+    if not k11 * k11 < MAX_CONDITION_NUMBER * det:
+        return False
+    p1, p2 = arb.pn[a, 0], arb.pn[a, 1]
+    e1 = _normal_speed(arb, a, 0, vel, angvel, b1, b2) + bias1
+    e2 = _normal_speed(arb, a, 1, vel, angvel, b1, b2) + bias2
+    y1 = ms1 * (p1 - (k22 * e1 - k12 * e2) / det)
+    y2 = ms2 * (p2 - (-k12 * e1 + k11 * e2) / det)
+    c1 = -(k11 * y1 + k12 * y2)
+    c2 = -(k12 * y1 + k22 * y2)
+    x1, x2 = y1, y2  # both points pushing
+    if not (x1 >= 0.0 and x2 >= 0.0):
+        x1, x2 = -c1 / k11, 0.0  # only the first
+        if not (x1 >= 0.0 and k12 * x1 + c2 >= 0.0):
+            x1, x2 = 0.0, -c2 / k22  # only the second
+            if not (x2 >= 0.0 and k12 * x2 + c1 >= 0.0):
+                x1, x2 = 0.0, 0.0  # neither
+                if not (c1 >= 0.0 and c2 >= 0.0):
+                    return False
+    arb.pn[a, 0], arb.pn[a, 1] = x1, x2
+    d1, d2 = x1 - p1, x2 - p2
+    _apply(b1, b2, d1 * nx, d1 * ny, arb.r1[a, 0, 0], arb.r1[a, 0, 1], arb.r2[a, 0, 0],
+           arb.r2[a, 0, 1], vel, angvel, inv_mass, inv_inertia)
+    _apply(b1, b2, d2 * nx, d2 * ny, arb.r1[a, 1, 0], arb.r1[a, 1, 1], arb.r2[a, 1, 0],
+           arb.r2[a, 1, 1], vel, angvel, inv_mass, inv_inertia)
+    return True
+
+
+@numba.njit(cache=True)
+def _solve_friction(arb, a, vel, angvel, inv_mass, inv_inertia):
+    b1, b2 = arb.body1[a], arb.body2[a]
+    tx, ty = arb.normal[a, 1], -arb.normal[a, 0]
+    for c in range(arb.count[a]):
+        r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
+        r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
+        dvx = (vel[b2, 0] - angvel[b2] * r2y) - (vel[b1, 0] - angvel[b1] * r1y)
+        dvy = (vel[b2, 1] + angvel[b2] * r2x) - (vel[b1, 1] + angvel[b1] * r1x)
+        vt = dvx * tx + dvy * ty
+        limit = arb.friction[a] * arb.pn[a, c]
+        old = arb.pt[a, c]
+        new = max(-limit, min(old - arb.mass_t[a, c] * vt, limit))
+        arb.pt[a, c] = new
+        d = new - old
+        _apply(b1, b2, d * tx, d * ty, r1x, r1y, r2x, r2y, vel, angvel, inv_mass, inv_inertia)
+
+
+@numba.njit(cache=True)
+def solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
+                          block_solve, solve_mask):
+    """`passes` soft passes over the arbiters in solve_mask: normal impulses, then friction."""
+    for _ in range(passes):
+        for a in range(arb.body1.shape[0]):
+            if not solve_mask[a]:
+                continue
+            bias1, ms1, is1 = _point_coefficients(arb, stage, a, 0, use_bias)
+            done = False
+            if arb.count[a] == 2:
+                bias2, ms2, is2 = _point_coefficients(arb, stage, a, 1, use_bias)
+                if block_solve:
+                    done = _solve_normal_block(arb, a, bias1, bias2, ms1, ms2, vel, angvel, inv_mass,
+                                               inv_inertia)
+                if not done:
+                    _solve_normal_point(arb, stage, a, 0, bias1, ms1, is1, vel, angvel, inv_mass, inv_inertia)
+                    _solve_normal_point(arb, stage, a, 1, bias2, ms2, is2, vel, angvel, inv_mass, inv_inertia)
+            else:
+                _solve_normal_point(arb, stage, a, 0, bias1, ms1, is1, vel, angvel, inv_mass, inv_inertia)
+            _solve_friction(arb, a, vel, angvel, inv_mass, inv_inertia)
+
+
+@numba.njit(cache=True)
+def prepare_joints(jt, angle):
+    """World-frame lever arms from the bodies' current rotations."""
+    for j in range(jt.body1.shape[0]):
+        b1, b2 = jt.body1[j], jt.body2[j]
+        c1, s1 = np.cos(angle[b1]), np.sin(angle[b1])
+        c2, s2 = np.cos(angle[b2]), np.sin(angle[b2])
+        jt.r1[j, 0] = c1 * jt.local1[j, 0] - s1 * jt.local1[j, 1]
+        jt.r1[j, 1] = s1 * jt.local1[j, 0] + c1 * jt.local1[j, 1]
+        jt.r2[j, 0] = c2 * jt.local2[j, 0] - s2 * jt.local2[j, 1]
+        jt.r2[j, 1] = s2 * jt.local2[j, 0] + c2 * jt.local2[j, 1]
+
+
+@numba.njit(cache=True)
+def solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, joint_soft, use_bias,
+                        passes):
+    """Soft point joints: lever arms and drift from the current poses, then `passes` passes."""
+    prepare_joints(jt, angle)
+    for _ in range(passes):
+        for j in range(jt.body1.shape[0]):
+            b1, b2 = jt.body1[j], jt.body2[j]
+            r1x, r1y = jt.r1[j, 0], jt.r1[j, 1]
+            r2x, r2y = jt.r2[j, 0], jt.r2[j, 1]
+            im = inv_mass[b1] + inv_mass[b2]
+            ii1, ii2 = inv_inertia[b1], inv_inertia[b2]
+            k11 = im + ii1 * r1y * r1y + ii2 * r2y * r2y
+            k12 = -ii1 * r1x * r1y - ii2 * r2x * r2y
+            k22 = im + ii1 * r1x * r1x + ii2 * r2x * r2x
+            inv_det = 1.0 / (k11 * k22 - k12 * k12)
+            dvx = (vel[b2, 0] - angvel[b2] * r2y) - (vel[b1, 0] - angvel[b1] * r1y)
+            dvy = (vel[b2, 1] + angvel[b2] * r2x) - (vel[b1, 1] + angvel[b1] * r1x)
+            ms, imp_s = 1.0, 0.0
+            if use_bias:
+                rate = joint_soft[0]
+                dvx += rate * ((pos[b2, 0] + r2x) - (pos[b1, 0] + r1x))
+                dvy += rate * ((pos[b2, 1] + r2y) - (pos[b1, 1] + r1y))
+                ms, imp_s = joint_soft[1], joint_soft[2]
+            ix = -ms * inv_det * (k22 * dvx - k12 * dvy) - imp_s * jt.p[j, 0]
+            iy = -ms * inv_det * (-k12 * dvx + k11 * dvy) - imp_s * jt.p[j, 1]
+            jt.p[j, 0] += ix
+            jt.p[j, 1] += iy
+            _apply(b1, b2, ix, iy, r1x, r1y, r2x, r2y, vel, angvel, inv_mass, inv_inertia)
+
+
+@numba.njit(cache=True)
+def run_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy,
+                 substeps, use_bias, passes, relax_passes, block_solve, solve_mask):
+    """The whole substep loop in one kernel, for the analytic solve (no Python between stages).
+
+    Stage for stage the same as SoftStepMethod._substep_loop, which calls a replaceable solver.
+    """
+    h = stage.params[H]
+    for _ in range(substeps):
+        integrate_forces(vel, inv_mass, h, gx, gy)
+        prepare_joints(jt, angle)
+        warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia)
+        solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
+                            use_bias, passes)
+        update_separations(arb, stage, pos, angle)
+        solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
+                              block_solve, solve_mask)
+        integrate_velocities(pos, angle, vel, angvel, h)
+        solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
+                            False, relax_passes)
+        update_separations(arb, stage, pos, angle)
+        solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, False, relax_passes,
+                              block_solve, solve_mask)
+
+
+# ------------------------------------------------------------------ method and solver
+
+
+def solve_contacts(world, solve_mask=None):
+    """The analytic biased soft solve of the current substep over the arbiters in solve_mask."""
+    method = world.method
+    if solve_mask is None:
+        solve_mask = np.ones(world.arbiters.body1.shape[0], dtype=np.bool_)
+    solve_contacts_kernel(world.arbiters, method.stage, world.vel, world.angvel, world.inv_mass,
+                          world.inv_inertia, method.use_bias, method.passes, method.block_solve,
+                          solve_mask)
+
+
+class SoftStepSolver:
+    """The analytic contact solve of one soft-step substep (biased, soft, block-solved)."""
+
+    name = "analytic"
+
+    def solve(self, world):
+        solve_contacts(world)
+        return None
+
+
+class SoftStepMethod:
+    """The `soft-step` method after collide: prepare, then the substep loop."""
+
+    name = "soft-step"
+
+    def __init__(self, scene):
+        options = dict(DEFAULTS)
+        options.update({k: v for k, v in scene.solver.items() if k != "method"})
+        self.options = options
+        self.substeps = options["substeps"]
+        self.block_solve = options["block_solve"]
+        self.use_bias = scene.position_correction
+        self.h = scene.dt / self.substeps
+        # Box2D v3 keeps the contact spring at most a quarter of the substep rate, and makes
+        # contacts against static bodies twice as stiff.
+        hertz = min(options["contact_hertz"], 0.25 / self.h)
+        zeta = options["contact_damping_ratio"]
+        self.contact_soft = np.array(soft_coefficients(hertz, zeta, self.h))
+        self.static_soft = np.array(soft_coefficients(2.0 * hertz, zeta, self.h))
+        joint_soft = soft_coefficients(options["joint_hertz"], options["joint_damping_ratio"], self.h)
+        self.joint_soft = np.array(joint_soft)
+        self.params = np.array([self.h, options["max_push_speed"], options["linear_slop"]])
+        self.stage = None
+        self.passes = options["iterations"]
+        self.joint_mass_ratio = _joint_mass_ratio(scene)
+
+    def default_solver(self):
+        return SoftStepSolver()
+
+    def reset(self, world):
+        self.stage = None
+
+    def contact_margins(self, world):
+        """Half the speculative distance per body, plus (speed_margin) its reach in one step."""
+        margin = np.full(world.n_bodies, 0.5 * self.options["speculative_distance"])
+        if self.options["speed_margin"]:
+            dynamic = world.inv_mass != 0.0
+            radius = np.hypot(world.half[:, 0], world.half[:, 1])
+            speed = (np.hypot(world.vel[:, 0], world.vel[:, 1]) + np.abs(world.angvel) * radius
+                     + np.hypot(*world.gravity) * world.dt)
+            margin += np.where(dynamic, speed * world.dt, 0.0)
+        return margin
+
+    def advance(self, world):
+        arb = world.arbiters
+        n_arb = arb.body1.shape[0]
+        if not world.warm_starting:
+            world.joints.p[:] = 0.0
+        self.stage = Stage(
+            world.pos.copy(), world.angle.copy(), np.zeros((n_arb, 2)), np.zeros((n_arb, 2)),
+            np.zeros(n_arb), np.zeros(n_arb), np.zeros(n_arb), self.params, self.joint_soft,
+        )
+        worst_ratio = prepare_contacts(arb, self.stage, world.pos, world.inv_mass,
+                                       world.inv_inertia, self.contact_soft, self.static_soft)
+        heavy = max(worst_ratio, self.joint_mass_ratio) >= self.options["heavy_mass_ratio"]
+        self.passes = self.options["iterations"] + (self.options["heavy_iterations"] if heavy else 0)
+        relax_passes = self.options["relax_iterations"] + (
+            self.options["heavy_relax_iterations"] if heavy else 0)
+        if type(world.solver) is SoftStepSolver:
+            run_substeps(arb, world.joints, self.stage, world.pos, world.angle, world.vel,
+                         world.angvel, world.inv_mass, world.inv_inertia, world.gravity[0],
+                         world.gravity[1], self.substeps, self.use_bias, self.passes, relax_passes,
+                         self.block_solve, np.ones(n_arb, dtype=np.bool_))
+            return None
+        return self._substep_loop(world, relax_passes)
+
+    def _substep_loop(self, world, relax_passes):
+        """run_substeps stage for stage, with the contact solve left to world.solver."""
+        arb, jt, stage, h = world.arbiters, world.joints, self.stage, self.h
+        everything = np.ones(arb.body1.shape[0], dtype=np.bool_)
+        totals = {}
+        for substep in range(self.substeps):
+            self.substep = substep
+            integrate_forces(world.vel, world.inv_mass, h, world.gravity[0], world.gravity[1])
+            prepare_joints(jt, world.angle)
+            warm_start(arb, jt, world.vel, world.angvel, world.inv_mass, world.inv_inertia)
+            solve_joints_kernel(jt, world.pos, world.angle, world.vel, world.angvel, world.inv_mass,
+                                world.inv_inertia, stage.joint_soft, self.use_bias, self.passes)
+            update_separations(arb, stage, world.pos, world.angle)
+            _add_stats(totals, world.solver.solve(world))
+            integrate_velocities(world.pos, world.angle, world.vel, world.angvel, h)
+            solve_joints_kernel(jt, world.pos, world.angle, world.vel, world.angvel, world.inv_mass,
+                                world.inv_inertia, stage.joint_soft, False, relax_passes)
+            update_separations(arb, stage, world.pos, world.angle)
+            solve_contacts_kernel(arb, stage, world.vel, world.angvel, world.inv_mass,
+                                  world.inv_inertia, False, relax_passes, self.block_solve, everything)
+        return totals
+
+
+def _add_stats(totals, stats):
+    for key, value in (stats or {}).items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and key in totals:
+            totals[key] += value
+        else:
+            totals[key] = value
+
+
+def _joint_mass_ratio(scene):
+    """The largest mass ratio between two dynamic bodies a joint connects (1 if none)."""
+    masses = np.array([b.mass if b.mass is not None else np.nan for b in scene.bodies])
+    if not scene.joints:
+        return 1.0
+    m1 = masses[[j.body1 for j in scene.joints]]
+    m2 = masses[[j.body2 for j in scene.joints]]
+    ratio = np.maximum(m1, m2) / np.minimum(m1, m2)
+    ratio = ratio[np.isfinite(ratio)]
+    return float(ratio.max()) if ratio.size else 1.0
