@@ -1,0 +1,97 @@
+"""`hybrid-impulse bench stability`: the hard-case suite with every method, as a table.
+
+Each case of engine.stability.SUITE runs for 20 s of simulated time (METRICS.md section 5)
+with each configuration in CONFIGURATIONS; a configuration is (label, method, solver factory),
+the factory building the contact solver for a scene or returning None for the method's own
+analytic solve. The hybrid row over soft-step is added by registering a factory:
+
+    CONFIGURATIONS.append(("hybrid/soft-step", "soft-step", lambda scene: make_hybrid(scene)))
+
+(the learner's hybrid solver; `hybrid_factory` below is the one place that does it).
+"""
+import sys
+import time
+
+from engine.stability import (COMPARED_SCENES, CRITERIA, SECONDS, SUITE, case_scene, measure,
+                              method_difference, run_case)
+
+# (label, method, solver factory or None)
+CONFIGURATIONS = [
+    ("box2d-lite", "box2d-lite", None),
+    ("soft-step", "soft-step", None),
+]
+
+
+def hybrid_factory():
+    """The hybrid over soft-step, or None while the learner provides none (issue 3)."""
+    try:
+        from learner.solvers import solver_for_cli  # noqa: PLC0415 (optional until issue 3 lands)
+    except ImportError:
+        return None
+    return lambda scene: solver_for_cli("hybrid", scene, None)
+
+
+def configurations(include_hybrid=True):
+    rows = list(CONFIGURATIONS)
+    if include_hybrid:
+        factory = hybrid_factory()
+        if factory is not None:
+            rows.append(("hybrid/soft-step", "soft-step", factory))
+    return rows
+
+
+def add_arguments(parser):
+    parser.add_argument("--cases", nargs="*", default=None, help="case names (default: the whole suite)")
+    parser.add_argument("--seconds", type=float, default=SECONDS, help="simulated time per case (default 20)")
+    parser.add_argument("--no-hybrid", action="store_true", help="only the analytic methods")
+    parser.add_argument("--compare", action="store_true",
+                        help="instead: soft-step against box2d-lite on pyramid_11 and the bomb scenes (600 steps)")
+
+
+def _cell(value):
+    return "-" if value is None else ("pass" if value else "FAIL")
+
+
+def compare():
+    print(f"{'scene':<16}{'final m':>10}{'worst m':>10}{'top dy m':>10}{'envelope m':>12}  both stable")
+    for name in COMPARED_SCENES:
+        d = method_difference(name, 600)
+        print(f"{name:<16}{d['final']:>10.4f}{d['worst']:>10.4f}{d['top_height']:>10.4f}{d['envelope']:>12.4f}  "
+              f"{'yes' if d['both_stable'] else 'no'}")
+    print("final/worst: max body distance soft-step vs box2d-lite at step 600 / over the run; "
+          "envelope: box2d-lite vs itself with one iteration fewer at step 600")
+    return 0
+
+
+def run(args):
+    if args.compare:
+        return compare()
+    cases = SUITE if not args.cases else [c for c in SUITE if c.name in args.cases]
+    unknown = set(args.cases or ()) - {c.name for c in SUITE}
+    if unknown:
+        print(f"--cases: unknown case(s) {', '.join(sorted(unknown))} (known: {', '.join(c.name for c in SUITE)})",
+              file=sys.stderr)
+        return 2
+    if args.seconds <= 0:
+        print("--seconds: must be positive", file=sys.stderr)
+        return 2
+    header = (f"{'case':<22}{'method':<18}" + "".join(f"{c:<10}" for c in CRITERIA)
+              + f"{'max pen m':>10}{'E drift m':>10}{'h lost m':>10}{'peak m/s':>10}{'final m/s':>10}{'wall s':>8}")
+    print(header)
+    passed = {}
+    for case in cases:
+        for label, method, factory in configurations(not args.no_hybrid):
+            scene = case_scene(case, method)
+            start = time.perf_counter()
+            checks, out = measure(run_case(scene, args.seconds, solver=factory(scene) if factory else None),
+                                  case.category)
+            wall = time.perf_counter() - start
+            ok = all(checks.values())
+            passed.setdefault(label, []).append(ok)
+            print(f"{case.name:<22}{label:<18}" + "".join(f"{_cell(checks.get(c)):<10}" for c in CRITERIA)
+                  + f"{out['max_penetration']:>10.4f}{out['energy_drift']:>10.3f}{out['height_lost']:>10.3f}"
+                  + f"{out['peak_speed']:>10.2f}{out['final_speed']:>10.3f}{wall:>8.1f}", flush=True)
+    print()
+    for label, results in passed.items():
+        print(f"{label}: {sum(results)} of {len(results)} hard cases pass")
+    return 0

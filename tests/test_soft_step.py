@@ -1,0 +1,146 @@
+"""The soft-step method: option validation, the solver seam, conservation, speculative contacts."""
+import numpy as np
+import pytest
+
+from engine import SceneError, World, load_scene, scene_from_dict
+from engine.catalog import scene_dict
+from engine.solvers import soft_step
+from engine.solvers.soft_step import SoftStepMethod, SoftStepSolver
+
+
+def soft_scene(name, **options):
+    data = scene_dict(name)
+    data["solver"] = {"method": "soft-step", **options}
+    return scene_from_dict(data)
+
+
+@pytest.mark.parametrize("options, field", [
+    ({"substeps": 0}, "solver.substeps"),
+    ({"substeps": 2.5}, "solver.substeps"),
+    ({"substeps": "4"}, "solver.substeps"),
+    ({"contact_hertz": -1.0}, "solver.contact_hertz"),
+    ({"joint_damping_ratio": float("nan")}, "solver.joint_damping_ratio"),
+    ({"block_solve": "yes"}, "solver.block_solve"),
+    ({"relax_iterations": -1}, "solver.relax_iterations"),
+    ({"max_push_speed": 0.0}, "solver.max_push_speed"),
+    ({"bogus": 1}, "solver.bogus"),
+])
+def test_bad_options_name_their_field(options, field):
+    with pytest.raises(SceneError) as err:
+        soft_scene("single_box", **options)
+    assert err.value.field == field
+
+
+def test_box2d_lite_takes_no_soft_step_options():
+    data = scene_dict("single_box")
+    data["solver"] = {"method": "box2d-lite", "substeps": 4}
+    with pytest.raises(SceneError) as err:
+        scene_from_dict(data)
+    assert err.value.field == "solver.substeps"
+
+
+def test_options_survive_a_round_trip_and_reach_the_method():
+    scene = soft_scene("single_box", substeps=8, block_solve=False)
+    again = scene_from_dict(scene.to_dict())
+    assert again.solver == {"method": "soft-step", "substeps": 8, "block_solve": False}
+    world = World(again)
+    assert isinstance(world.method, SoftStepMethod)
+    assert world.method.substeps == 8 and world.method.h == pytest.approx(again.dt / 8)
+
+
+class DelegatingSolver:
+    """Not the analytic solver's type, so the method takes the Python substep loop."""
+
+    name = "delegating"
+
+    def __init__(self):
+        self.calls = 0
+
+    def solve(self, world):
+        self.calls += 1
+        soft_step.solve_contacts(world)
+        return {"solves": 1}
+
+
+@pytest.mark.parametrize("name", ["bomb_stack_25", "dominos", "heavy_on_light_1000"])
+def test_the_solver_seam_reproduces_the_fused_kernel_bit_for_bit(name):
+    fused = World(soft_scene(name))
+    solver = DelegatingSolver()
+    seam = World(soft_scene(name), solver=solver)
+    for _ in range(90):
+        fused.step()
+        stats = seam.step()
+        assert np.array_equal(fused.pos, seam.pos) and np.array_equal(fused.angvel, seam.angvel)
+    assert stats == {"solves": 4}  # summed over the 4 substeps
+    assert solver.calls == 90 * 4
+
+
+class SkipFirstArbiter:
+    """Solves every arbiter but the first, which keeps the impulses it had before the call."""
+
+    name = "skip"
+
+    def solve(self, world):
+        mask = np.ones(world.arbiters.body1.shape[0], dtype=np.bool_)
+        if mask.size:
+            mask[0] = False
+            self.before = world.arbiters.pn[0].copy()
+        soft_step.solve_contacts(world, mask)
+        if mask.size:
+            assert np.array_equal(world.arbiters.pn[0], self.before)
+        return None
+
+
+def test_arbiters_outside_the_mask_keep_their_impulses():
+    world = World(soft_scene("pyramid_4"), solver=SkipFirstArbiter())
+    world.step(30)
+    assert world.is_finite()
+
+
+def test_momentum_is_conserved_without_gravity():
+    data = scene_dict("bomb_box_-25")
+    data["gravity"] = [0.0, 0.0]
+    data["bodies"] = data["bodies"][1:]  # no static ground: nothing outside to push against
+    data["bodies"][0]["velocity"] = [0.5, 0.0]
+    data["solver"] = {"method": "soft-step"}
+    world = World(scene_from_dict(data))
+    mass = 1.0 / world.inv_mass
+    before = (mass[:, None] * world.vel).sum(axis=0)
+    touched = 0
+    for _ in range(240):
+        world.step()
+        touched += world.contact_count
+    assert touched > 0
+    np.testing.assert_allclose((mass[:, None] * world.vel).sum(axis=0), before, atol=1e-9)
+
+
+def test_a_box_comes_to_rest_on_the_ground_within_the_slop():
+    world = World(soft_scene("single_box"))
+    world.step(240)
+    assert world.pos[1, 1] == pytest.approx(0.5, abs=2 * soft_step.DEFAULTS["linear_slop"])
+    assert abs(world.vel[1]).max() < 1e-6
+
+
+def test_speculative_margins_cover_a_fast_body_s_reach():
+    world = World(load_scene("bullet_200"))  # box2d-lite: no margins at all
+    assert not world.method.contact_margins(world).any()
+    soft = World(soft_scene("bullet_200"))
+    margin = soft.method.contact_margins(soft)
+    assert margin[2] >= 200.0 * soft.dt  # the bullet reaches 3.3 m within one step
+    assert margin[0] == pytest.approx(0.5 * soft_step.DEFAULTS["speculative_distance"])
+    soft.collide()  # 4.4 m away: already a speculative contact, positive separation
+    assert soft.arbiters.count.sum() >= 2 and soft.arbiters.separation.max() > 0.0
+
+
+def test_without_speed_margins_the_bullet_tunnels():
+    """The speed-widened margin is what stops it (the criterion can fail)."""
+    from engine.stability import HardCase, evaluate_case
+
+    checks, _ = evaluate_case(HardCase("bullet_200", "bullet"), "soft-step", {"speed_margin": False},
+                              seconds=1.0)
+    assert not checks["no_tunnel"]
+
+
+def test_the_analytic_solver_is_the_method_default():
+    world = World(soft_scene("single_box"))
+    assert type(world.solver) is SoftStepSolver and world.solver.name == "analytic"

@@ -1,0 +1,66 @@
+"""METRICS.md section 5 on a fast subset of the hard-case suite, and the criteria themselves."""
+import argparse
+
+import numpy as np
+import pytest
+
+from engine import load_scene
+from engine.stability import (CATEGORIES, CRITERIA_OF, SUITE, HardCase, evaluate_case,
+                              method_difference, settled_heights)
+
+# A few seconds each at most, every category but the 20-row pyramid (the bench runs it).
+FAST = ["tall_stack_30", "heavy_on_light_1000", "heavy_plank_200", "bullet_200", "overlap_25",
+        "plates_5", "hanging_chain_30"]
+BY_NAME = {case.name: case for case in SUITE}
+
+
+def test_the_suite_covers_every_category_of_metrics_section_5():
+    assert {case.category for case in SUITE} == set(CATEGORIES)
+    for case in SUITE:
+        load_scene(case.name, case.params)  # every case is a catalog scene
+
+
+@pytest.mark.parametrize("name", FAST)
+def test_soft_step_passes_the_hard_case(name):
+    checks, out = evaluate_case(BY_NAME[name], "soft-step")
+    assert set(checks) == set(CRITERIA_OF[BY_NAME[name].category])
+    assert all(checks.values()), (checks, out)
+
+
+@pytest.mark.parametrize("name, criterion", [
+    ("bullet_200", "no_tunnel"), ("overlap_25", "separate"), ("heavy_on_light_1000", "heavy"),
+    ("tall_stack_30", "stack"), ("hanging_chain_30", "chain"),
+])
+def test_box2d_lite_fails_where_expected(name, criterion):
+    """The criteria can fail: Box2D-Lite's method fails these (METRICS.md expects it)."""
+    checks, _ = evaluate_case(BY_NAME[name], "box2d-lite")
+    assert not checks[criterion]
+
+
+def test_settled_heights_close_every_gap():
+    settled = settled_heights(load_scene("pyramid_20"))
+    assert settled.max() == pytest.approx(19.5)  # 20 rows of 1 m boxes on the ground at y = 0
+    stack = settled_heights(load_scene("tall_stack_10"))  # 5 cm gaps in the scene
+    np.testing.assert_allclose(stack[1:], np.arange(10) + 0.5)
+
+
+def test_a_sinking_stack_fails_the_stack_criterion():
+    """Soft contacts 10x softer sag a 30-box stack by far more than 0.3 m."""
+    checks, out = evaluate_case(BY_NAME["tall_stack_30"], "soft-step", {"contact_hertz": 6.0}, seconds=5.0)
+    assert not checks["stack"] and out["height_lost"] > 0.3
+
+
+def test_soft_step_stays_near_box2d_lite_on_a_settling_bomb():
+    d = method_difference("bomb_box_0", 300)
+    assert d["both_stable"] and d["final"] < 0.05
+
+
+def test_the_bench_prints_a_row_per_case_and_method(capsys):
+    from learner import stability
+
+    parser = argparse.ArgumentParser()
+    stability.add_arguments(parser)
+    assert stability.run(parser.parse_args(["--cases", "bullet_50", "--seconds", "2", "--no-hybrid"])) == 0
+    out = capsys.readouterr().out
+    assert "bullet_50" in out and "box2d-lite" in out and "soft-step: 1 of 1" in out
+    assert stability.run(parser.parse_args(["--cases", "nope"])) == 2
