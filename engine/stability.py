@@ -12,7 +12,9 @@ One implementation of the criteria, used by `hybrid-impulse bench stability` and
     thickness   (plates) no contact ever penetrates more than a quarter of the plate thickness,
                 and the plates keep their order
     chain       (joint chains) the load ends at most 0.3 m below where it started
-    at_rest     every body's fastest point is slower than 0.5 m/s at the end
+    at_rest     every body (its centre, and its fastest point) is slower than 0.5 m/s at the end
+
+A body's speed is the speed of its centre; the fastest point adds |w| times its half diagonal.
 
 "Settled height" is where a body rests with every gap below it closed (a pyramid's rows start
 apart; a stack whose top sinks into the box below loses height). Pure engine: no learner import.
@@ -75,9 +77,10 @@ SUITE = (
 )
 
 Run = namedtuple("Run", [
-    "scene", "pos", "angle", "speed", "finite", "penetration", "energy",
+    "scene", "pos", "angle", "speed", "point_speed", "finite", "penetration", "energy",
 ])
-# pos (steps + 1, n, 2), angle (steps + 1, n), speed (steps + 1, n): fastest point of each body;
+# pos (steps + 1, n, 2), angle (steps + 1, n), speed (steps + 1, n): each body's centre,
+# point_speed (steps + 1, n): its fastest point;
 # penetration (steps,): deepest contact in each step; energy (steps + 1,): kinetic + potential.
 
 
@@ -116,20 +119,24 @@ def run_case(scene, seconds=SECONDS, solver=None):
     pos = np.empty((steps + 1, n, 2))
     angle = np.empty((steps + 1, n))
     speed = np.empty((steps + 1, n))
+    point_speed = np.empty((steps + 1, n))
     energy = np.empty(steps + 1)
     penetration = np.zeros(steps)
-    pos[0], angle[0], speed[0], energy[0] = world.pos, world.angle, _point_speed(world), _energy(world)
+    pos[0], angle[0], energy[0] = world.pos, world.angle, _energy(world)
+    speed[0], point_speed[0] = np.hypot(*world.vel.T), _point_speed(world)
     finite = True
     for k in range(steps):
         world.step()
         if not world.is_finite():
             finite = False
-            pos, angle, speed, energy, penetration = pos[:k + 1], angle[:k + 1], speed[:k + 1], energy[:k + 1], penetration[:k]
+            pos, angle, energy, penetration = pos[:k + 1], angle[:k + 1], energy[:k + 1], penetration[:k]
+            speed, point_speed = speed[:k + 1], point_speed[:k + 1]
             break
         pos[k + 1], angle[k + 1] = world.pos, world.angle
-        speed[k + 1], energy[k + 1] = _point_speed(world), _energy(world)
+        speed[k + 1], point_speed[k + 1] = np.hypot(*world.vel.T), _point_speed(world)
+        energy[k + 1] = _energy(world)
         penetration[k] = _deepest_penetration(world.arbiters)
-    return Run(scene, pos, angle, speed, finite, penetration, energy)
+    return Run(scene, pos, angle, speed, point_speed, finite, penetration, energy)
 
 
 # ------------------------------------------------------------------ geometry of the cases
@@ -221,7 +228,7 @@ def measure(run, category):
         load = _heaviest(scene)
         checks["chain"] = bool(run.pos[0, load, 1] - final_pos[load, 1] < FALL_LIMIT)
         out["height_lost"] = float(run.pos[0, load, 1] - final_pos[load, 1])
-    checks["at_rest"] = out["final_speed"] < REST_SPEED
+    checks["at_rest"] = bool(out["final_speed"] < REST_SPEED and run.point_speed[-1][dyn].max() < REST_SPEED)
     return {c: bool(checks[c]) for c in wanted}, out
 
 

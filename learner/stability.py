@@ -44,6 +44,8 @@ def add_arguments(parser):
     parser.add_argument("--cases", nargs="*", default=None, help="case names (default: the whole suite)")
     parser.add_argument("--seconds", type=float, default=SECONDS, help="simulated time per case (default 20)")
     parser.add_argument("--no-hybrid", action="store_true", help="only the analytic methods")
+    parser.add_argument("--cost", action="store_true",
+                        help="instead: microseconds per step of soft-step vs box2d-lite on pyramid_20, side by side")
     parser.add_argument("--compare", action="store_true",
                         help="instead: soft-step against box2d-lite on pyramid_11 and the bomb scenes (600 steps)")
 
@@ -63,7 +65,36 @@ def compare():
     return 0
 
 
+def cost(scene_name="pyramid_20", warmup=60, repeats=7, steps=20):
+    """Median us/step of each method (METRICS.md section 4), interleaved in one process."""
+    import numpy as np
+
+    from engine import World
+    from engine.catalog import scene_dict
+    from engine.scene import scene_from_dict
+
+    worlds = {}
+    for method in ("box2d-lite", "soft-step"):
+        data = scene_dict(scene_name)
+        data["solver"] = {"method": method}
+        worlds[method] = World(scene_from_dict(data))
+        worlds[method].step(warmup)  # JIT compilation and the first impacts stay out
+    times = {m: [] for m in worlds}
+    for _ in range(repeats):
+        for method, world in worlds.items():
+            start = time.perf_counter()
+            world.step(steps)
+            times[method].append((time.perf_counter() - start) / steps * 1e6)
+    median = {m: float(np.median(t)) for m, t in times.items()}
+    for method, us in median.items():
+        print(f"{scene_name} {method:<11} {us:9.1f} us/step (median of {repeats} x {steps} steps)")
+    print(f"soft-step / box2d-lite: {median['soft-step'] / median['box2d-lite']:.2f}x")
+    return 0
+
+
 def run(args):
+    if args.cost:
+        return cost()
     if args.compare:
         return compare()
     cases = SUITE if not args.cases else [c for c in SUITE if c.name in args.cases]

@@ -28,7 +28,7 @@ def test_soft_step_passes_the_hard_case(name):
 
 
 @pytest.mark.parametrize("name, criterion", [
-    ("bullet_200", "no_tunnel"), ("overlap_25", "separate"), ("heavy_on_light_1000", "heavy"),
+    ("bullet_200", "no_tunnel"), ("plates_5", "thickness"), ("heavy_on_light_1000", "heavy"),
     ("tall_stack_30", "stack"), ("hanging_chain_30", "chain"),
 ])
 def test_box2d_lite_fails_where_expected(name, criterion):
