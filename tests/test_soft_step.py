@@ -144,3 +144,37 @@ def test_without_speed_margins_the_bullet_tunnels():
 def test_the_analytic_solver_is_the_method_default():
     world = World(soft_scene("single_box"))
     assert type(world.solver) is SoftStepSolver and world.solver.name == "analytic"
+
+
+def test_soft_step_sleeps_and_a_bomb_wakes_the_island():
+    data = scene_dict("tall_stack_3")
+    data["solver"] = {"method": "soft-step", "sleep": True}
+    world = World(scene_from_dict(data))
+    for _ in range(600):
+        world.step()
+        if not world.sleep.any_awake:
+            break
+    assert world.sleep.sleeping_bodies == 3
+    resting = world.pos.copy()
+    world.step(30)  # asleep: nothing moves, nothing is solved
+    assert np.array_equal(world.pos, resting)
+    world.set_body(3, velocity=[3.0, 0.0])  # a push wakes the island
+    world.step()
+    assert world.sleep.any_awake and not np.array_equal(world.pos, resting)
+
+
+def test_adaptive_iterations_are_box2d_lite_only():
+    with pytest.raises(SceneError) as err:
+        soft_scene("single_box", adaptive=True)
+    assert err.value.field == "solver.adaptive"
+
+
+def test_block_and_sequential_solves_hold_a_resting_box_alike():
+    """A centred box at rest: both carry its weight, split evenly over the two points."""
+    for block in (True, False):
+        world = World(soft_scene("single_box", block_solve=block))
+        world.step(240)
+        pn = world.arbiters.pn[0]
+        weight_per_substep = 200.0 * 10.0 * world.method.h
+        assert pn.sum() == pytest.approx(weight_per_substep, rel=1e-3)
+        assert pn[0] == pytest.approx(pn[1], rel=1e-3)

@@ -161,9 +161,11 @@ def _normal_speed(arb, a, c, vel, angvel, b1, b2):
 
 
 @numba.njit(cache=True)
-def warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia):
+def warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint_awake):
     """Apply every accumulated impulse (contacts and joints) at the start of a substep."""
     for a in range(arb.body1.shape[0]):
+        if not arbiter_awake[a]:
+            continue
         b1, b2 = arb.body1[a], arb.body2[a]
         nx, ny = arb.normal[a, 0], arb.normal[a, 1]
         for c in range(arb.count[a]):
@@ -172,6 +174,8 @@ def warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia):
             _apply(b1, b2, px, py, arb.r1[a, c, 0], arb.r1[a, c, 1], arb.r2[a, c, 0],
                    arb.r2[a, c, 1], vel, angvel, inv_mass, inv_inertia)
     for j in range(jt.body1.shape[0]):
+        if not joint_awake[j]:
+            continue
         _apply(jt.body1[j], jt.body2[j], jt.p[j, 0], jt.p[j, 1], jt.r1[j, 0], jt.r1[j, 1],
                jt.r2[j, 0], jt.r2[j, 1], vel, angvel, inv_mass, inv_inertia)
 
@@ -305,11 +309,13 @@ def prepare_joints(jt, angle):
 
 @numba.njit(cache=True)
 def solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, joint_soft, use_bias,
-                        passes):
+                        passes, joint_awake):
     """Soft point joints: lever arms and drift from the current poses, then `passes` passes."""
     prepare_joints(jt, angle)
     for _ in range(passes):
         for j in range(jt.body1.shape[0]):
+            if not joint_awake[j]:
+                continue
             b1, b2 = jt.body1[j], jt.body2[j]
             r1x, r1y = jt.r1[j, 0], jt.r1[j, 1]
             r2x, r2y = jt.r2[j, 0], jt.r2[j, 1]
@@ -336,37 +342,39 @@ def solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, join
 
 @numba.njit(cache=True)
 def run_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy,
-                 substeps, use_bias, passes, relax_passes, block_solve, solve_mask):
+                 substeps, use_bias, passes, relax_passes, block_solve, body_awake, arbiter_awake,
+                 joint_awake):
     """The whole substep loop in one kernel, for the analytic solve (no Python between stages).
 
     Stage for stage the same as SoftStepMethod._substep_loop, which calls a replaceable solver.
     """
     h = stage.params[H]
     for _ in range(substeps):
-        integrate_forces(vel, inv_mass, h, gx, gy)
+        integrate_forces(vel, inv_mass, h, gx, gy, body_awake)
         prepare_joints(jt, angle)
-        warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia)
+        warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint_awake)
         solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
-                            use_bias, passes)
+                            use_bias, passes, joint_awake)
         update_separations(arb, stage, pos, angle)
         solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
-                              block_solve, solve_mask)
+                              block_solve, arbiter_awake)
         integrate_velocities(pos, angle, vel, angvel, h)
         solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
-                            False, relax_passes)
+                            False, relax_passes, joint_awake)
         update_separations(arb, stage, pos, angle)
         solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, False, relax_passes,
-                              block_solve, solve_mask)
+                              block_solve, arbiter_awake)
 
 
 # ------------------------------------------------------------------ method and solver
 
 
 def solve_contacts(world, solve_mask=None):
-    """The analytic biased soft solve of the current substep over the arbiters in solve_mask."""
+    """The analytic biased soft solve of the current substep over the arbiters in solve_mask
+    (default: every awake arbiter; a sleeping one must never be solved)."""
     method = world.method
     if solve_mask is None:
-        solve_mask = np.ones(world.arbiters.body1.shape[0], dtype=np.bool_)
+        solve_mask = world.arbiter_awake
     solve_contacts_kernel(world.arbiters, method.stage, world.vel, world.angvel, world.inv_mass,
                           world.inv_inertia, method.use_bias, method.passes, method.block_solve,
                           solve_mask)
@@ -444,31 +452,40 @@ class SoftStepMethod:
             run_substeps(arb, world.joints, self.stage, world.pos, world.angle, world.vel,
                          world.angvel, world.inv_mass, world.inv_inertia, world.gravity[0],
                          world.gravity[1], self.substeps, self.use_bias, self.passes, relax_passes,
-                         self.block_solve, np.ones(n_arb, dtype=np.bool_))
+                         self.block_solve, _body_awake(world), world.arbiter_awake, world.joint_awake)
             return None
         return self._substep_loop(world, relax_passes)
 
     def _substep_loop(self, world, relax_passes):
         """run_substeps stage for stage, with the contact solve left to world.solver."""
         arb, jt, stage, h = world.arbiters, world.joints, self.stage, self.h
-        everything = np.ones(arb.body1.shape[0], dtype=np.bool_)
+        body_awake, arbiter_awake, joint_awake = _body_awake(world), world.arbiter_awake, world.joint_awake
         totals = {}
         for substep in range(self.substeps):
             self.substep = substep
-            integrate_forces(world.vel, world.inv_mass, h, world.gravity[0], world.gravity[1])
+            integrate_forces(world.vel, world.inv_mass, h, world.gravity[0], world.gravity[1], body_awake)
             prepare_joints(jt, world.angle)
-            warm_start(arb, jt, world.vel, world.angvel, world.inv_mass, world.inv_inertia)
+            warm_start(arb, jt, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                       arbiter_awake, joint_awake)
             solve_joints_kernel(jt, world.pos, world.angle, world.vel, world.angvel, world.inv_mass,
-                                world.inv_inertia, stage.joint_soft, self.use_bias, self.passes)
+                                world.inv_inertia, stage.joint_soft, self.use_bias, self.passes,
+                                joint_awake)
             update_separations(arb, stage, world.pos, world.angle)
             _add_stats(totals, world.solver.solve(world))
             integrate_velocities(world.pos, world.angle, world.vel, world.angvel, h)
             solve_joints_kernel(jt, world.pos, world.angle, world.vel, world.angvel, world.inv_mass,
-                                world.inv_inertia, stage.joint_soft, False, relax_passes)
+                                world.inv_inertia, stage.joint_soft, False, relax_passes, joint_awake)
             update_separations(arb, stage, world.pos, world.angle)
             solve_contacts_kernel(arb, stage, world.vel, world.angvel, world.inv_mass,
-                                  world.inv_inertia, False, relax_passes, self.block_solve, everything)
+                                  world.inv_inertia, False, relax_passes, self.block_solve, arbiter_awake)
         return totals
+
+
+def _body_awake(world):
+    """Per-body mask of the bodies this step moves (every body unless the scene sleeps)."""
+    if world.sleep is None:
+        return np.ones(world.n_bodies, dtype=np.bool_)
+    return world.sleep.awake
 
 
 def _add_stats(totals, stats):
