@@ -39,10 +39,13 @@ What the solver sees for the substep:
     `impulse_scale` (A,) the soft coefficients of each arbiter (stiffer against static
     bodies), `params[MAX_PUSH]` (m/s) and `params[SLOP]` (m).
 
-The teacher target is `(pn, pt)` after the analytic soft solve of the substep
-(`soft_step.solve_contacts(world, mask)` with every arbiter in the mask; it also applies the
-`iterations` option's passes and the two-point block solve). Deferred arbiters:
-`soft_step.solve_contacts(world, solve_mask)`.
+The teacher target is `(pn, pt)` after the analytic soft solve of the substep,
+`soft_step.solve_contacts(world)`: `world.method.passes` passes (the `iterations` option, plus
+`heavy_iterations` in a world with a high mass ratio) with the two-point block solve. To record
+it, run a world with a solver that snapshots the state above, calls `solve_contacts(world)` and
+snapshots `(pn, pt)`: the method then steps exactly as with its own solver (tested bit for bit).
+Deferred arbiters: `soft_step.solve_contacts(world, solve_mask)`; its default mask is
+`world.arbiter_awake`, and any mask must leave sleeping arbiters out (`& world.arbiter_awake`).
 
 Stats dicts returned by the substeps' solves are summed key by key (numbers) into the step's
 stats, so counts such as learned/deferred arbiter solves add up over the substeps.
