@@ -194,7 +194,7 @@ def _point_coefficients(arb, stage, a, c, use_bias):
 
 
 @numba.njit(cache=True)
-def _solve_normal_point(arb, stage, a, c, bias, ms, imp_s, vel, angvel, inv_mass, inv_inertia):
+def _solve_normal_point(arb, a, c, bias, ms, imp_s, vel, angvel, inv_mass, inv_inertia):
     b1, b2 = arb.body1[a], arb.body2[a]
     vn = _normal_speed(arb, a, c, vel, angvel, b1, b2)
     old = arb.pn[a, c]
@@ -287,10 +287,10 @@ def solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bi
                     done = _solve_normal_block(arb, a, bias1, bias2, ms1, ms2, vel, angvel, inv_mass,
                                                inv_inertia)
                 if not done:
-                    _solve_normal_point(arb, stage, a, 0, bias1, ms1, is1, vel, angvel, inv_mass, inv_inertia)
-                    _solve_normal_point(arb, stage, a, 1, bias2, ms2, is2, vel, angvel, inv_mass, inv_inertia)
+                    _solve_normal_point(arb, a, 0, bias1, ms1, is1, vel, angvel, inv_mass, inv_inertia)
+                    _solve_normal_point(arb, a, 1, bias2, ms2, is2, vel, angvel, inv_mass, inv_inertia)
             else:
-                _solve_normal_point(arb, stage, a, 0, bias1, ms1, is1, vel, angvel, inv_mass, inv_inertia)
+                _solve_normal_point(arb, a, 0, bias1, ms1, is1, vel, angvel, inv_mass, inv_inertia)
             _solve_friction(arb, a, vel, angvel, inv_mass, inv_inertia)
 
 
@@ -412,7 +412,8 @@ class SoftStepMethod:
         joint_soft = soft_coefficients(options["joint_hertz"], options["joint_damping_ratio"], self.h)
         self.joint_soft = np.array(joint_soft)
         self.params = np.array([self.h, options["max_push_speed"], options["linear_slop"]])
-        self.stage = None
+        self.stage = None  # this step's Stage, built after collide
+        self.substep = 0   # index of the substep being solved
         self.passes = options["iterations"]
         self.joint_mass_ratio = _joint_mass_ratio(scene)
 
