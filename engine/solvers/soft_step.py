@@ -86,6 +86,22 @@ def soft_coefficients(hertz, damping_ratio, h):
 
 
 @numba.njit(cache=True)
+def speculative_margins(vel, angvel, half, inv_mass, base, dt, gravity_dv):
+    """Per body: `base`, plus for dynamic bodies the farthest any of its points can travel in
+    dt (centre speed, gravity's gain over the step, spin times the half diagonal)."""
+    n = vel.shape[0]
+    out = np.full(n, base)
+    if dt == 0.0:
+        return out
+    for i in range(n):
+        if inv_mass[i] != 0.0:
+            radius = np.hypot(half[i, 0], half[i, 1])
+            speed = np.hypot(vel[i, 0], vel[i, 1]) + gravity_dv + abs(angvel[i]) * radius
+            out[i] += speed * dt
+    return out
+
+
+@numba.njit(cache=True)
 def prepare_contacts(arb, stage, pos, inv_mass, inv_inertia, contact_soft, static_soft):
     """Lever arms, effective masses, adjusted separations, softness; the largest mass ratio."""
     worst_ratio = 1.0
@@ -123,11 +139,16 @@ def prepare_contacts(arb, stage, pos, inv_mass, inv_inertia, contact_soft, stati
 @numba.njit(cache=True)
 def update_separations(arb, stage, pos, angle):
     """Each contact's separation now, from how far its two anchor points moved since collide."""
+    n = pos.shape[0]
+    turn_c = np.empty(n)  # each body's rotation since the step began, as cos and sin
+    turn_s = np.empty(n)
+    for i in range(n):
+        turn_c[i] = np.cos(angle[i] - stage.angle0[i])
+        turn_s[i] = np.sin(angle[i] - stage.angle0[i])
     for a in range(arb.body1.shape[0]):
         b1 = arb.body1[a]
         b2 = arb.body2[a]
-        c1, s1 = np.cos(angle[b1] - stage.angle0[b1]), np.sin(angle[b1] - stage.angle0[b1])
-        c2, s2 = np.cos(angle[b2] - stage.angle0[b2]), np.sin(angle[b2] - stage.angle0[b2])
+        c1, s1, c2, s2 = turn_c[b1], turn_s[b1], turn_c[b2], turn_s[b2]
         dx = (pos[b2, 0] - stage.pos0[b2, 0]) - (pos[b1, 0] - stage.pos0[b1, 0])
         dy = (pos[b2, 1] - stage.pos0[b2, 1]) - (pos[b1, 1] - stage.pos0[b1, 1])
         for c in range(arb.count[a]):
@@ -180,118 +201,151 @@ def warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint
                jt.r2[j, 0], jt.r2[j, 1], vel, angvel, inv_mass, inv_inertia)
 
 
-@numba.njit(cache=True)
-def _point_coefficients(arb, stage, a, c, use_bias):
-    """(bias, mass_scale, impulse_scale) of one contact point for this pass."""
-    s = stage.separation[a, c]
+@numba.njit(inline="always")
+def _max(a, b):
+    return a if a > b else b  # a plain select, without Python's NaN handling
+
+
+@numba.njit(inline="always")
+def _min(a, b):
+    return a if a < b else b
+
+
+@numba.njit(inline="always")
+def _coefficients(s, use_bias, h, slop, max_push, bias_rate, mass_scale, impulse_scale):
+    """(bias, mass_scale, impulse_scale) of a contact point at separation s for this pass."""
     if s > 0.0:
         # Speculative: allow exactly the approach that closes the gap within the substep.
-        return s / stage.params[H], 1.0, 0.0
+        return s / h, 1.0, 0.0
     if use_bias:
-        bias = max(stage.bias_rate[a] * min(0.0, s + stage.params[SLOP]), -stage.params[MAX_PUSH])
-        return bias, stage.mass_scale[a], stage.impulse_scale[a]
+        return _max(bias_rate * _min(0.0, s + slop), -max_push), mass_scale, impulse_scale
     return 0.0, 1.0, 0.0
 
 
-@numba.njit(cache=True)
-def _solve_normal_point(arb, a, c, bias, ms, imp_s, vel, angvel, inv_mass, inv_inertia):
-    b1, b2 = arb.body1[a], arb.body2[a]
-    vn = _normal_speed(arb, a, c, vel, angvel, b1, b2)
-    old = arb.pn[a, c]
-    new = max(old - ms * arb.mass_n[a, c] * (vn + bias) - imp_s * old, 0.0)
-    arb.pn[a, c] = new
-    d = new - old
-    _apply(b1, b2, d * arb.normal[a, 0], d * arb.normal[a, 1], arb.r1[a, c, 0], arb.r1[a, c, 1],
-           arb.r2[a, c, 0], arb.r2[a, c, 1], vel, angvel, inv_mass, inv_inertia)
+@numba.njit(inline="always")
+def _speed(v1x, v1y, w1, v2x, v2y, w2, r1x, r1y, r2x, r2y, dx, dy):
+    """Relative velocity at a contact (v2 + w2 x r2 - v1 - w1 x r1) along (dx, dy)."""
+    return ((v2x - w2 * r2y) - (v1x - w1 * r1y)) * dx + ((v2y + w2 * r2x) - (v1y + w1 * r1x)) * dy
 
 
-@numba.njit(cache=True)
-def _solve_normal_block(arb, a, bias1, bias2, ms1, ms2, vel, angvel, inv_mass, inv_inertia):
-    """Both normal impulses of a two-point arbiter at once; False if the 2x2 is ill-conditioned.
+@numba.njit(inline="always")
+def _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, r1x, r1y, r2x, r2y, px, py):
+    """Impulse +P on body 2 and -P on body 1 at the given lever arms."""
+    return (v1x - im1 * px, v1y - im1 * py, w1 - ii1 * (r1x * py - r1y * px),
+            v2x + im2 * px, v2y + im2 * py, w2 + ii2 * (r2x * py - r2y * px))
+
+
+@numba.njit(inline="always")
+def _block(p1, p2, e1, e2, k11, k12, k22, ms1, ms2):
+    """Both normal impulses of a two-point arbiter at once: (solved, P1', P2').
 
     One point's soft update, P' = max(P - ms m (vn + b) - is P, 0), equals max(y, 0) with
     y = ms (P - m (vn + b)) (ms + is = 1): the rigid solution, scaled. For two points y uses the
     2x2 effective mass K, and the clamp becomes the mixed LCP P' >= 0, w = K (P' - y) >= 0,
-    P'.w = 0, solved by trying which points push (both, only the first, only the second, neither).
+    P'.w = 0, solved by trying which points push (both, only the first, only the second,
+    neither). Not solved where K is ill-conditioned (the points are nearly one constraint).
     """
-    b1, b2 = arb.body1[a], arb.body2[a]
-    nx, ny = arb.normal[a, 0], arb.normal[a, 1]
-    im = inv_mass[b1] + inv_mass[b2]
-    ii1, ii2 = inv_inertia[b1], inv_inertia[b2]
-    rn1a = arb.r1[a, 0, 0] * ny - arb.r1[a, 0, 1] * nx
-    rn2a = arb.r2[a, 0, 0] * ny - arb.r2[a, 0, 1] * nx
-    rn1b = arb.r1[a, 1, 0] * ny - arb.r1[a, 1, 1] * nx
-    rn2b = arb.r2[a, 1, 0] * ny - arb.r2[a, 1, 1] * nx
-    k11 = im + ii1 * rn1a * rn1a + ii2 * rn2a * rn2a
-    k22 = im + ii1 * rn1b * rn1b + ii2 * rn2b * rn2b
-    k12 = im + ii1 * rn1a * rn1b + ii2 * rn2a * rn2b
     det = k11 * k22 - k12 * k12
     if not k11 * k11 < MAX_CONDITION_NUMBER * det:
-        return False
-    p1, p2 = arb.pn[a, 0], arb.pn[a, 1]
-    e1 = _normal_speed(arb, a, 0, vel, angvel, b1, b2) + bias1
-    e2 = _normal_speed(arb, a, 1, vel, angvel, b1, b2) + bias2
+        return False, p1, p2
     y1 = ms1 * (p1 - (k22 * e1 - k12 * e2) / det)
     y2 = ms2 * (p2 - (-k12 * e1 + k11 * e2) / det)
     c1 = -(k11 * y1 + k12 * y2)
     c2 = -(k12 * y1 + k22 * y2)
-    x1, x2 = y1, y2  # both points pushing
-    if not (x1 >= 0.0 and x2 >= 0.0):
-        x1, x2 = -c1 / k11, 0.0  # only the first
-        if not (x1 >= 0.0 and k12 * x1 + c2 >= 0.0):
-            x1, x2 = 0.0, -c2 / k22  # only the second
-            if not (x2 >= 0.0 and k12 * x2 + c1 >= 0.0):
-                x1, x2 = 0.0, 0.0  # neither
-                if not (c1 >= 0.0 and c2 >= 0.0):
-                    return False
-    arb.pn[a, 0], arb.pn[a, 1] = x1, x2
-    d1, d2 = x1 - p1, x2 - p2
-    _apply(b1, b2, d1 * nx, d1 * ny, arb.r1[a, 0, 0], arb.r1[a, 0, 1], arb.r2[a, 0, 0],
-           arb.r2[a, 0, 1], vel, angvel, inv_mass, inv_inertia)
-    _apply(b1, b2, d2 * nx, d2 * ny, arb.r1[a, 1, 0], arb.r1[a, 1, 1], arb.r2[a, 1, 0],
-           arb.r2[a, 1, 1], vel, angvel, inv_mass, inv_inertia)
-    return True
-
-
-@numba.njit(cache=True)
-def _solve_friction(arb, a, vel, angvel, inv_mass, inv_inertia):
-    b1, b2 = arb.body1[a], arb.body2[a]
-    tx, ty = arb.normal[a, 1], -arb.normal[a, 0]
-    for c in range(arb.count[a]):
-        r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
-        r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
-        dvx = (vel[b2, 0] - angvel[b2] * r2y) - (vel[b1, 0] - angvel[b1] * r1y)
-        dvy = (vel[b2, 1] + angvel[b2] * r2x) - (vel[b1, 1] + angvel[b1] * r1x)
-        vt = dvx * tx + dvy * ty
-        limit = arb.friction[a] * arb.pn[a, c]
-        old = arb.pt[a, c]
-        new = max(-limit, min(old - arb.mass_t[a, c] * vt, limit))
-        arb.pt[a, c] = new
-        d = new - old
-        _apply(b1, b2, d * tx, d * ty, r1x, r1y, r2x, r2y, vel, angvel, inv_mass, inv_inertia)
+    if y1 >= 0.0 and y2 >= 0.0:
+        return True, y1, y2  # both points pushing
+    x1 = -c1 / k11
+    if x1 >= 0.0 and k12 * x1 + c2 >= 0.0:
+        return True, x1, 0.0  # only the first
+    x2 = -c2 / k22
+    if x2 >= 0.0 and k12 * x2 + c1 >= 0.0:
+        return True, 0.0, x2  # only the second
+    if c1 >= 0.0 and c2 >= 0.0:
+        return True, 0.0, 0.0  # neither
+    return False, p1, p2
 
 
 @numba.njit(cache=True)
 def solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
                           block_solve, solve_mask):
-    """`passes` soft passes over the arbiters in solve_mask: normal impulses, then friction."""
+    """`passes` soft passes over the arbiters in solve_mask, in body-index order: each
+    arbiter's normal impulses (together where it can), then its friction.
+
+    Straight-line code over scalars: the two bodies' velocities stay in registers for the
+    whole arbiter.
+    """
+    h, slop, max_push = stage.params[H], stage.params[SLOP], stage.params[MAX_PUSH]
     for _ in range(passes):
         for a in range(arb.body1.shape[0]):
             if not solve_mask[a]:
                 continue
-            bias1, ms1, is1 = _point_coefficients(arb, stage, a, 0, use_bias)
-            done = False
+            b1, b2 = arb.body1[a], arb.body2[a]
+            im1, ii1, im2, ii2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
+            v1x, v1y, w1 = vel[b1, 0], vel[b1, 1], angvel[b1]
+            v2x, v2y, w2 = vel[b2, 0], vel[b2, 1], angvel[b2]
+            nx, ny = arb.normal[a, 0], arb.normal[a, 1]
+            rate, scale_m, scale_i = stage.bias_rate[a], stage.mass_scale[a], stage.impulse_scale[a]
+            r1ax, r1ay, r2ax, r2ay = arb.r1[a, 0, 0], arb.r1[a, 0, 1], arb.r2[a, 0, 0], arb.r2[a, 0, 1]
+            bias1, ms1, is1 = _coefficients(stage.separation[a, 0], use_bias, h, slop, max_push,
+                                            rate, scale_m, scale_i)
+            p1 = arb.pn[a, 0]
+            e1 = _speed(v1x, v1y, w1, v2x, v2y, w2, r1ax, r1ay, r2ax, r2ay, nx, ny) + bias1
             if arb.count[a] == 2:
-                bias2, ms2, is2 = _point_coefficients(arb, stage, a, 1, use_bias)
+                r1bx, r1by, r2bx, r2by = arb.r1[a, 1, 0], arb.r1[a, 1, 1], arb.r2[a, 1, 0], arb.r2[a, 1, 1]
+                bias2, ms2, is2 = _coefficients(stage.separation[a, 1], use_bias, h, slop, max_push,
+                                                rate, scale_m, scale_i)
+                p2 = arb.pn[a, 1]
+                done = False
                 if block_solve:
-                    done = _solve_normal_block(arb, a, bias1, bias2, ms1, ms2, vel, angvel, inv_mass,
-                                               inv_inertia)
+                    rn1a = r1ax * ny - r1ay * nx
+                    rn2a = r2ax * ny - r2ay * nx
+                    rn1b = r1bx * ny - r1by * nx
+                    rn2b = r2bx * ny - r2by * nx
+                    k11 = im1 + im2 + ii1 * rn1a * rn1a + ii2 * rn2a * rn2a
+                    k22 = im1 + im2 + ii1 * rn1b * rn1b + ii2 * rn2b * rn2b
+                    k12 = im1 + im2 + ii1 * rn1a * rn1b + ii2 * rn2a * rn2b
+                    e2 = _speed(v1x, v1y, w1, v2x, v2y, w2, r1bx, r1by, r2bx, r2by, nx, ny) + bias2
+                    done, q1, q2 = _block(p1, p2, e1, e2, k11, k12, k22, ms1, ms2)
+                    if done:
+                        d1, d2 = q1 - p1, q2 - p2
+                        v1x, v1y, w1, v2x, v2y, w2 = _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
+                                                           r1ax, r1ay, r2ax, r2ay, d1 * nx, d1 * ny)
+                        v1x, v1y, w1, v2x, v2y, w2 = _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
+                                                           r1bx, r1by, r2bx, r2by, d2 * nx, d2 * ny)
+                        arb.pn[a, 0], arb.pn[a, 1] = q1, q2
                 if not done:
-                    _solve_normal_point(arb, a, 0, bias1, ms1, is1, vel, angvel, inv_mass, inv_inertia)
-                    _solve_normal_point(arb, a, 1, bias2, ms2, is2, vel, angvel, inv_mass, inv_inertia)
+                    # One point at a time: P' = max(P - ms m (vn + b) - is P, 0).
+                    q1 = _max(p1 - ms1 * arb.mass_n[a, 0] * e1 - is1 * p1, 0.0)
+                    d1 = q1 - p1
+                    v1x, v1y, w1, v2x, v2y, w2 = _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
+                                                       r1ax, r1ay, r2ax, r2ay, d1 * nx, d1 * ny)
+                    e2 = _speed(v1x, v1y, w1, v2x, v2y, w2, r1bx, r1by, r2bx, r2by, nx, ny) + bias2
+                    q2 = _max(p2 - ms2 * arb.mass_n[a, 1] * e2 - is2 * p2, 0.0)
+                    d2 = q2 - p2
+                    v1x, v1y, w1, v2x, v2y, w2 = _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
+                                                       r1bx, r1by, r2bx, r2by, d2 * nx, d2 * ny)
+                    arb.pn[a, 0], arb.pn[a, 1] = q1, q2
             else:
-                _solve_normal_point(arb, a, 0, bias1, ms1, is1, vel, angvel, inv_mass, inv_inertia)
-            _solve_friction(arb, a, vel, angvel, inv_mass, inv_inertia)
+                q1 = _max(p1 - ms1 * arb.mass_n[a, 0] * e1 - is1 * p1, 0.0)
+                d1 = q1 - p1
+                v1x, v1y, w1, v2x, v2y, w2 = _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
+                                                   r1ax, r1ay, r2ax, r2ay, d1 * nx, d1 * ny)
+                arb.pn[a, 0] = q1
+            # Friction, point by point, within the friction cone of the new normal impulse.
+            tx, ty = ny, -nx
+            mu = arb.friction[a]
+            for c in range(arb.count[a]):
+                r1x, r1y, r2x, r2y = arb.r1[a, c, 0], arb.r1[a, c, 1], arb.r2[a, c, 0], arb.r2[a, c, 1]
+                vt = _speed(v1x, v1y, w1, v2x, v2y, w2, r1x, r1y, r2x, r2y, tx, ty)
+                limit = mu * arb.pn[a, c]
+                old = arb.pt[a, c]
+                new = _max(-limit, _min(old - arb.mass_t[a, c] * vt, limit))
+                arb.pt[a, c] = new
+                d = new - old
+                v1x, v1y, w1, v2x, v2y, w2 = _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
+                                                   r1x, r1y, r2x, r2y, d * tx, d * ty)
+            vel[b1, 0], vel[b1, 1], angvel[b1] = v1x, v1y, w1
+            vel[b2, 0], vel[b2, 1], angvel[b2] = v2x, v2y, w2
 
 
 @numba.njit(cache=True)
@@ -425,14 +479,10 @@ class SoftStepMethod:
 
     def contact_margins(self, world):
         """Half the speculative distance per body, plus (speed_margin) its reach in one step."""
-        margin = np.full(world.n_bodies, 0.5 * self.options["speculative_distance"])
-        if self.options["speed_margin"]:
-            dynamic = world.inv_mass != 0.0
-            radius = np.hypot(world.half[:, 0], world.half[:, 1])
-            speed = (np.hypot(world.vel[:, 0], world.vel[:, 1]) + np.abs(world.angvel) * radius
-                     + np.hypot(*world.gravity) * world.dt)
-            margin += np.where(dynamic, speed * world.dt, 0.0)
-        return margin
+        reach_dt = world.dt if self.options["speed_margin"] else 0.0
+        return speculative_margins(world.vel, world.angvel, world.half, world.inv_mass,
+                                   0.5 * self.options["speculative_distance"], reach_dt,
+                                   float(np.hypot(*world.gravity)) * world.dt)
 
     def advance(self, world):
         arb = world.arbiters
