@@ -65,7 +65,7 @@ def compare():
     return 0
 
 
-def cost(scene_name="pyramid_20", warmup=60, repeats=7, steps=20):
+def cost(scene_name="pyramid_20", warmup=120, repeats=15, steps=20):
     """Median us/step of each method (METRICS.md section 4), interleaved in one process."""
     import numpy as np
 
