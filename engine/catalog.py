@@ -4,6 +4,7 @@ A name may carry its main parameter as a suffix: `pyramid_20` (rows), `tall_stac
 (boxes), `bomb_box_-25` (launch x in tenths of a metre, as the reference recordings name it).
 """
 import math
+import random
 import re
 
 from engine.scene import SceneError, scene_from_dict
@@ -179,9 +180,12 @@ def bomb_pyramid(x=0.0, y=25.0, rotation=0.0, spin=0.0, speed=1.5, rows=11):
     return _scene("bomb_pyramid", bodies)
 
 
-def tall_stack(boxes=20, gap=0.05, mass=1.0):
-    """An aligned column of 1 m boxes, `gap` apart."""
-    bodies = [_ground()] + [_body((1.0, 1.0), mass, (0.0, 0.5 + gap + (1.0 + gap) * i)) for i in range(boxes)]
+def tall_stack(boxes=20, gap=0.05, mass=1.0, jitter=0.0, seed=1):
+    """A column of 1 m boxes, `gap` apart, aligned or (jitter > 0) each shifted sideways by a
+    seeded random amount of up to `jitter` m."""
+    shift = random.Random(seed)
+    bodies = [_ground()] + [_body((1.0, 1.0), mass, (shift.uniform(-jitter, jitter) if jitter else 0.0,
+                                                     0.5 + gap + (1.0 + gap) * i)) for i in range(boxes)]
     return _scene(f"tall_stack_{boxes}", bodies)
 
 

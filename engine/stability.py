@@ -43,6 +43,11 @@ class HardCase:
     name: str           # a catalog name (suffix included)
     category: str       # one of CATEGORIES
     params: dict = field(default_factory=dict)
+    tag: str = ""       # tells apart cases of one catalog name
+
+    @property
+    def label(self):
+        return f"{self.name}_{self.tag}" if self.tag else self.name
 
 
 CATEGORIES = ("tall stack", "mass ratio", "bullet", "overlap", "plates", "pyramid", "joint chain")
@@ -63,6 +68,9 @@ SUITE = (
     HardCase("tall_stack_30", "tall stack", {"gap": 0.0}),
     HardCase("tall_stack_40", "tall stack", {"gap": 0.0}),
     HardCase("tall_stack_50", "tall stack", {"gap": 0.0}),
+    # Boxes shifted by up to 5 cm: each contact carries its load unevenly. Holds with 8 substeps
+    # (stiffer springs); with the default 4 the soft contacts' uneven sag tilts it over.
+    HardCase("tall_stack_30", "tall stack", {"gap": 0.0, "jitter": 0.05}, tag="jitter"),
     HardCase("heavy_on_light_100", "mass ratio"),
     HardCase("heavy_on_light_1000", "mass ratio"),
     HardCase("heavy_plank_200", "mass ratio"),

@@ -44,6 +44,8 @@ def add_arguments(parser):
     parser.add_argument("--cases", nargs="*", default=None, help="case names (default: the whole suite)")
     parser.add_argument("--seconds", type=float, default=SECONDS, help="simulated time per case (default 20)")
     parser.add_argument("--no-hybrid", action="store_true", help="only the analytic methods")
+    parser.add_argument("--substeps", type=int, default=None,
+                        help="soft-step substeps (default: the method's, 4); its springs stiffen with them")
     parser.add_argument("--cost", action="store_true",
                         help="instead: microseconds per step of soft-step vs box2d-lite on pyramid_20, side by side")
     parser.add_argument("--compare", action="store_true",
@@ -65,7 +67,7 @@ def compare():
     return 0
 
 
-def cost(scene_name="pyramid_20", warmup=120, repeats=15, steps=20):
+def cost(scene_name="pyramid_20", warmup=120, repeats=15, steps=20, soft_options=None):
     """Median us/step of each method (METRICS.md section 4), interleaved in one process."""
     import numpy as np
 
@@ -76,7 +78,8 @@ def cost(scene_name="pyramid_20", warmup=120, repeats=15, steps=20):
     worlds = {}
     for method in ("box2d-lite", "soft-step"):
         data = scene_dict(scene_name)
-        data["solver"] = {"method": method}
+        options = (soft_options or {}) if method == "soft-step" else {}
+        data["solver"] = {"method": method, **options}
         worlds[method] = World(scene_from_dict(data))
         worlds[method].step(warmup)  # JIT compilation and the first impacts stay out
     times = {m: [] for m in worlds}
@@ -93,14 +96,18 @@ def cost(scene_name="pyramid_20", warmup=120, repeats=15, steps=20):
 
 
 def run(args):
+    if args.substeps is not None and not 1 <= args.substeps <= 64:
+        print("--substeps: must be from 1 to 64", file=sys.stderr)
+        return 2
+    soft_options = {} if args.substeps is None else {"substeps": args.substeps}
     if args.cost:
-        return cost()
+        return cost(soft_options=soft_options)
     if args.compare:
         return compare()
-    cases = SUITE if not args.cases else [c for c in SUITE if c.name in args.cases]
-    unknown = set(args.cases or ()) - {c.name for c in SUITE}
+    cases = SUITE if not args.cases else [c for c in SUITE if c.label in args.cases]
+    unknown = set(args.cases or ()) - {c.label for c in SUITE}
     if unknown:
-        print(f"--cases: unknown case(s) {', '.join(sorted(unknown))} (known: {', '.join(c.name for c in SUITE)})",
+        print(f"--cases: unknown case(s) {', '.join(sorted(unknown))} (known: {', '.join(c.label for c in SUITE)})",
               file=sys.stderr)
         return 2
     if args.seconds <= 0:
@@ -112,14 +119,14 @@ def run(args):
     passed = {}
     for case in cases:
         for label, method, factory in configurations(not args.no_hybrid):
-            scene = case_scene(case, method)
+            scene = case_scene(case, method, soft_options if method == "soft-step" else None)
             start = time.perf_counter()
             checks, out = measure(run_case(scene, args.seconds, solver=factory(scene) if factory else None),
                                   case.category)
             wall = time.perf_counter() - start
             ok = all(checks.values())
             passed.setdefault(label, []).append(ok)
-            print(f"{case.name:<22}{label:<18}" + "".join(f"{_cell(checks.get(c)):<10}" for c in CRITERIA)
+            print(f"{case.label:<22}{label:<18}" + "".join(f"{_cell(checks.get(c)):<10}" for c in CRITERIA)
                   + f"{out['max_penetration']:>10.4f}{out['energy_drift']:>10.3f}{out['height_lost']:>10.3f}"
                   + f"{out['peak_speed']:>10.2f}{out['final_speed']:>10.3f}{wall:>8.1f}", flush=True)
     print()

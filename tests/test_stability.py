@@ -11,7 +11,7 @@ from engine.stability import (CATEGORIES, CRITERIA_OF, SUITE, HardCase, evaluate
 # A few seconds each at most, every category but the 20-row pyramid (the bench runs it).
 FAST = ["tall_stack_30", "heavy_on_light_1000", "heavy_plank_200", "bullet_200", "overlap_25",
         "plates_5", "hanging_chain_30"]
-BY_NAME = {case.name: case for case in SUITE}
+BY_NAME = {case.label: case for case in SUITE}
 
 
 def test_the_suite_covers_every_category_of_metrics_section_5():
@@ -64,3 +64,22 @@ def test_the_bench_prints_a_row_per_case_and_method(capsys):
     out = capsys.readouterr().out
     assert "bullet_50" in out and "box2d-lite" in out and "soft-step: 1 of 1" in out
     assert stability.run(parser.parse_args(["--cases", "nope"])) == 2
+
+
+def test_a_jittered_tall_stack_holds_with_eight_substeps():
+    """Springs stiffen with the substep rate: 8 substeps keep uneven loads from tilting it."""
+    checks, out = evaluate_case(BY_NAME["tall_stack_30_jitter"], "soft-step", {"substeps": 8})
+    assert all(checks.values()), (checks, out)
+
+
+def test_contact_stiffness_follows_the_substeps():
+    from engine import World
+    from engine.stability import case_scene
+    from engine.solvers.soft_step import soft_coefficients
+
+    for substeps in (4, 8):
+        world = World(case_scene(BY_NAME["tall_stack_20"], "soft-step", {"substeps": substeps}))
+        h = world.method.h
+        hertz = 0.25 / h  # a quarter of the substep rate
+        np.testing.assert_allclose(world.method.contact_soft, soft_coefficients(hertz, 10.0, h))
+        np.testing.assert_allclose(world.method.joint_soft, soft_coefficients(2 * hertz, 10.0, h))

@@ -33,13 +33,13 @@ DEFAULTS = {
     "iterations": 1,             # biased passes per substep (Box2D v3: 1)
     # Past Box2D v3's defaults (30 Hz contacts, 60 Hz / 2 joints, 1 relax pass, 5 mm slop):
     # a soft contact sags under a load F by F / (m_eff omega^2) and every contact keeps its slop,
-    # so a 50-box stack loses decimetres; stiffer contacts and joints and a 1 mm slop keep tall
-    # stacks and a chain under a 100:1 load within 0.3 m, a second relax pass keeps the
-    # 20-row pyramid from spreading (measured by `hybrid-impulse bench stability`).
+    # so a 50-box stack loses decimetres; contacts as stiff as the substeps allow, joints twice
+    # that, and a 1 mm slop keep tall stacks and a chain under a 100:1 load within 0.3 m, a
+    # second relax pass keeps the 20-row pyramid from spreading (`hybrid-impulse bench stability`).
     "relax_iterations": 2,       # unbiased passes per substep
-    "contact_hertz": 60.0,       # contact stiffness; kept at most a quarter of the substep rate
+    "contact_hertz": None,       # None: a quarter of the substep rate (60 Hz at 4 x 60 Hz), the most
     "contact_damping_ratio": 10.0,
-    "joint_hertz": 120.0,
+    "joint_hertz": None,         # None: twice the contact stiffness
     "joint_damping_ratio": 10.0,
     "max_push_speed": 3.0,       # m/s: overlapping boxes separate no faster than this
     "linear_slop": 0.001,        # m of penetration left alone, so resting contacts do not jitter
@@ -459,11 +459,12 @@ class SoftStepMethod:
         self.h = scene.dt / self.substeps
         # Box2D v3 keeps the contact spring at most a quarter of the substep rate, and makes
         # contacts against static bodies twice as stiff.
-        hertz = min(options["contact_hertz"], 0.25 / self.h)
+        hertz = 0.25 / self.h if options["contact_hertz"] is None else min(options["contact_hertz"], 0.25 / self.h)
         zeta = options["contact_damping_ratio"]
         self.contact_soft = np.array(soft_coefficients(hertz, zeta, self.h))
         self.static_soft = np.array(soft_coefficients(2.0 * hertz, zeta, self.h))
-        joint_soft = soft_coefficients(options["joint_hertz"], options["joint_damping_ratio"], self.h)
+        joint_hertz = 2.0 * hertz if options["joint_hertz"] is None else options["joint_hertz"]
+        joint_soft = soft_coefficients(joint_hertz, options["joint_damping_ratio"], self.h)
         self.joint_soft = np.array(joint_soft)
         self.params = np.array([self.h, options["max_push_speed"], options["linear_slop"]])
         self.stage = None  # this step's Stage, built after collide
