@@ -409,7 +409,7 @@ def run_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia,
         warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint_awake)
         solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
                             use_bias, passes, joint_awake)
-        update_separations(arb, stage, pos, angle)
+        # Separations are current: positions last moved before the previous substep's relax.
         solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
                               block_solve, arbiter_awake)
         integrate_velocities(pos, angle, vel, angvel, h)
@@ -522,7 +522,6 @@ class SoftStepMethod:
             solve_joints_kernel(jt, world.pos, world.angle, world.vel, world.angvel, world.inv_mass,
                                 world.inv_inertia, stage.joint_soft, self.use_bias, self.passes,
                                 joint_awake)
-            update_separations(arb, stage, world.pos, world.angle)
             _add_stats(totals, world.solver.solve(world))
             integrate_velocities(world.pos, world.angle, world.vel, world.angvel, h)
             solve_joints_kernel(jt, world.pos, world.angle, world.vel, world.angvel, world.inv_mass,
