@@ -67,8 +67,10 @@ def compare():
     return 0
 
 
-def cost(scene_name="pyramid_20", warmup=120, repeats=15, steps=20, soft_options=None):
-    """Median us/step of each method (METRICS.md section 4), interleaved in one process."""
+def cost(scene_name="pyramid_20", warmup=120, repeats=31, steps=10, soft_options=None):
+    """us/step of each method (METRICS.md section 4): the two worlds step in turns, `steps`
+    steps each, `repeats` times; prints the medians and the median of the per-turn ratios
+    (a shared machine slows both sides of one turn alike, so the ratio is the steadier number)."""
     import numpy as np
 
     from engine import World
@@ -88,10 +90,12 @@ def cost(scene_name="pyramid_20", warmup=120, repeats=15, steps=20, soft_options
             start = time.perf_counter()
             world.step(steps)
             times[method].append((time.perf_counter() - start) / steps * 1e6)
-    median = {m: float(np.median(t)) for m, t in times.items()}
-    for method, us in median.items():
-        print(f"{scene_name} {method:<11} {us:9.1f} us/step (median of {repeats} x {steps} steps)")
-    print(f"soft-step / box2d-lite: {median['soft-step'] / median['box2d-lite']:.2f}x")
+    for method, us in times.items():
+        print(f"{scene_name} {method:<11} {float(np.median(us)):9.1f} us/step (median of {repeats} x {steps} steps)")
+    ratios = np.array(times["soft-step"]) / np.array(times["box2d-lite"])
+    print(f"soft-step{' ' + str(soft_options) if soft_options else ''} / box2d-lite: "
+          f"{float(np.median(ratios)):.2f}x (median per-turn ratio; quartiles "
+          f"{float(np.percentile(ratios, 25)):.2f}-{float(np.percentile(ratios, 75)):.2f})")
     return 0
 
 
