@@ -15,9 +15,15 @@ bodies' motion since the step began. Past Box2D v3's defaults, for the hard case
     a body could reach another within the step, so a 200 m/s bullet cannot tunnel;
   - the two points of an arbiter are solved together (`block_solve`, a 2x2 mixed LCP) so a box
     resting on two corners shares its load exactly instead of rocking;
-  - worlds with a high mass ratio across a contact (`heavy_mass_ratio`) get extra relax passes
-    (`heavy_relax_iterations`) and extra biased passes (`heavy_iterations`), which is where
-    Gauss-Seidel converges slowest.
+  - worlds with a high mass ratio across a contact or joint (`heavy_mass_ratio`) get extra
+    relax passes (`heavy_relax_iterations`) and extra biased passes (`heavy_iterations`), which
+    is where Gauss-Seidel converges slowest;
+  - springs as stiff as the substeps allow (a soft contact sags by F / (m_eff omega^2) under a
+    load F, so stacks sink and, where loads are uneven, lean), and a 1 mm slop.
+
+Known limit: the sag grows with load over effective mass, and omega is capped by the substep
+rate. At 4 substeps a 30-box stack with boxes shifted by up to 5 cm leans over; 8 substeps
+(stiffer springs, `relax_iterations: 1`) hold it.
 """
 import math
 from collections import namedtuple
