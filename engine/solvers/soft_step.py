@@ -32,6 +32,9 @@ import numba
 import numpy as np
 
 from engine.integrate import integrate_forces, integrate_velocities
+# Box2D-Lite's scalar helpers: plain-select max/min, and an impulse on two bodies' velocities.
+from engine.solvers.box2d_lite import _apply as _push
+from engine.solvers.box2d_lite import _max, _min
 
 # Option defaults; every one can be set in the scene's "solver" block (engine/scene.py checks them).
 DEFAULTS = {
@@ -208,16 +211,6 @@ def warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint
 
 
 @numba.njit(inline="always")
-def _max(a, b):
-    return a if a > b else b  # a plain select, without Python's NaN handling
-
-
-@numba.njit(inline="always")
-def _min(a, b):
-    return a if a < b else b
-
-
-@numba.njit(inline="always")
 def _coefficients(s, use_bias, h, slop, max_push, bias_rate, mass_scale, impulse_scale):
     """(bias, mass_scale, impulse_scale) of a contact point at separation s for this pass."""
     if s > 0.0:
@@ -232,13 +225,6 @@ def _coefficients(s, use_bias, h, slop, max_push, bias_rate, mass_scale, impulse
 def _speed(v1x, v1y, w1, v2x, v2y, w2, r1x, r1y, r2x, r2y, dx, dy):
     """Relative velocity at a contact (v2 + w2 x r2 - v1 - w1 x r1) along (dx, dy)."""
     return ((v2x - w2 * r2y) - (v1x - w1 * r1y)) * dx + ((v2y + w2 * r2x) - (v1y + w1 * r1x)) * dy
-
-
-@numba.njit(inline="always")
-def _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, r1x, r1y, r2x, r2y, px, py):
-    """Impulse +P on body 2 and -P on body 1 at the given lever arms."""
-    return (v1x - im1 * px, v1y - im1 * py, w1 - ii1 * (r1x * py - r1y * px),
-            v2x + im2 * px, v2y + im2 * py, w2 + ii2 * (r2x * py - r2y * px))
 
 
 @numba.njit(inline="always")
