@@ -20,12 +20,6 @@ TOP_KEYS = {
 BODY_KEYS = {"size", "mass", "friction", "position", "rotation", "velocity", "angular_velocity"}
 JOINT_KEYS = {"body1", "body2", "anchor", "softness", "bias_factor"}
 
-# Options each analytic method accepts in the scene's "solver" block, with a checker per
-# option returning an error message or None. Methods add theirs here; every method also
-# accepts WORK_OPTIONS (defined below, after the checkers).
-SOLVER_OPTIONS = {
-    "box2d-lite": {},
-}
 
 # Guards against scenes no engine step could handle in reasonable time or memory.
 MAX_BODIES = 20_000
@@ -155,6 +149,39 @@ def _mapping(value, where, allowed):
     return value
 
 
+def _option(check, **limits):
+    """A solver-option checker: (value, field path) -> the validated value."""
+    return lambda value, where: check(value, where, **limits)
+
+
+# Options each analytic method accepts in the scene's "solver" block, with a checker per
+# option returning the validated value (or raising SceneError naming `solver.<option>`).
+# Defaults live with the method (engine/solvers/soft_step.py DEFAULTS); every method also
+# accepts WORK_OPTIONS (below).
+SOLVER_OPTIONS = {
+    "box2d-lite": {},
+    "soft-step": {
+        "substeps": _option(_integer, minimum=1, maximum=64),
+        "iterations": _option(_integer, minimum=1, maximum=100),
+        "relax_iterations": _option(_integer, minimum=0, maximum=100),
+        # A spring faster than the substep rate is no longer soft; 0 means rigid.
+        "contact_hertz": _option(_number, minimum=0.0, maximum=1000.0),
+        "contact_damping_ratio": _option(_number, minimum=0.0, maximum=1000.0),
+        "joint_hertz": _option(_number, minimum=0.0, maximum=1000.0),
+        "joint_damping_ratio": _option(_number, minimum=0.0, maximum=1000.0),
+        "max_push_speed": _option(_number, positive=True, maximum=1000.0),
+        "linear_slop": _option(_number, minimum=0.0, maximum=1.0),
+        "speculative_distance": _option(_number, minimum=0.0, maximum=10.0),
+        "speed_margin": _boolean,
+        "block_solve": _boolean,
+        "block_relax": _boolean,
+        "heavy_mass_ratio": _option(_number, minimum=1.0),
+        "heavy_iterations": _option(_integer, minimum=0, maximum=100),
+        "heavy_relax_iterations": _option(_integer, minimum=0, maximum=100),
+    },
+}
+
+
 def _body(data, where):
     _mapping(data, where, BODY_KEYS)
     if "size" not in data:
@@ -205,8 +232,10 @@ WORK_OPTIONS = {
 }
 # A threshold without its switch would silently do nothing: name it instead.
 WORK_OPTION_SWITCH = {key: key.split("_")[0] for key in WORK_OPTIONS if "_" in key}
-for _options in SOLVER_OPTIONS.values():
-    _options.update(WORK_OPTIONS)
+for _method, _options in SOLVER_OPTIONS.items():
+    # Adaptive iterations are a box2d-lite solver; soft-step takes sleeping only.
+    _options.update({k: v for k, v in WORK_OPTIONS.items()
+                     if _method == "box2d-lite" or not k.startswith("adaptive")})
 
 
 def _solver_block(data):
