@@ -1,8 +1,9 @@
-"""Broad phase: the body pairs whose bounding boxes overlap, by sweep and prune along x.
+"""Broad phase: the body pairs whose bounding boxes overlap, by sweep and prune.
 
 Box2D-Lite tests all n^2 pairs; a box pair can only produce contacts when its axis-aligned
 bounds overlap, so collecting those pairs and sorting them by (lower, higher) index gives the
-same arbiters in the same order in O(n log n + pairs).
+same arbiters in the same order in O(n log n + pairs). The sweep runs along whichever axis the
+bodies are spread over most (x for a pyramid, y for a tall stack), so few bounds overlap along it.
 """
 import numba
 import numpy as np
@@ -31,6 +32,17 @@ def bounds(pos, angle, half, margin):
 
 
 @numba.njit(cache=True)
+def sweep_axes(pos):
+    """Bound columns (sweep min, sweep max, other min, other max): sweep along the axis with
+    the larger spread of body centres."""
+    spread_x = pos[:, 0].max() - pos[:, 0].min() if pos.shape[0] else 0.0
+    spread_y = pos[:, 1].max() - pos[:, 1].min() if pos.shape[0] else 0.0
+    if spread_x >= spread_y:
+        return 0, 2, 1, 3
+    return 1, 3, 0, 2
+
+
+@numba.njit(cache=True)
 def overlapping_pairs(pos, angle, half, inv_mass, margin):
     """Pairs (k, 2) with i < j, sorted by (i, j), whose bounds overlap; static-static skipped.
 
@@ -39,7 +51,8 @@ def overlapping_pairs(pos, angle, half, inv_mass, margin):
     """
     n = pos.shape[0]
     box = bounds(pos, angle, half, margin)
-    order = np.argsort(box[:, 0], kind="mergesort")
+    lo_s, hi_s, lo_o, hi_o = sweep_axes(pos)
+    order = np.argsort(box[:, lo_s], kind="mergesort")
     capacity = 4 * n + 16
     keys = np.empty(capacity, dtype=np.int64)
     count = 0
@@ -51,13 +64,13 @@ def overlapping_pairs(pos, angle, half, inv_mass, margin):
         kept = 0
         for a in range(n_active):
             j = active[a]
-            if box[j, 2] >= box[i, 0]:
+            if box[j, hi_s] >= box[i, lo_s]:
                 active[kept] = j
                 kept += 1
         n_active = kept
         for a in range(n_active):
             j = active[a]
-            if box[j, 1] > box[i, 3] or box[i, 1] > box[j, 3]:
+            if box[j, lo_o] > box[i, hi_o] or box[i, lo_o] > box[j, hi_o]:
                 continue
             if inv_mass[i] == 0.0 and inv_mass[j] == 0.0:
                 continue

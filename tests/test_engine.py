@@ -100,6 +100,7 @@ def test_state_is_plain_lists_shaped_like_a_frame():
 
 
 @pytest.mark.parametrize("name,steps", [("pyramid_11", 200), ("dominos", 200), ("bomb_stack", 120),
+                                        ("tall_stack_30", 120),
                                         ("varying_friction", 200), ("teeter", 200)])
 def test_broad_phase_finds_exactly_the_all_pairs_contacts(name, steps):
     """The sweep must give the same arbiters as Box2D-Lite's test of every pair."""
