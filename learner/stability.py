@@ -1,0 +1,139 @@
+"""`hybrid-impulse bench stability`: the hard-case suite with every method, as a table.
+
+Each case of engine.stability.SUITE runs for 20 s of simulated time (METRICS.md section 5)
+with each configuration in CONFIGURATIONS; a configuration is (label, method, solver factory),
+the factory building the contact solver for a scene or returning None for the method's own
+analytic solve. The hybrid row over soft-step is added by registering a factory:
+
+    CONFIGURATIONS.append(("hybrid/soft-step", "soft-step", lambda scene: make_hybrid(scene)))
+
+(the learner's hybrid solver; `hybrid_factory` below is the one place that does it).
+"""
+import sys
+import time
+
+from engine.stability import (COMPARED_SCENES, CRITERIA, SECONDS, SUITE, case_scene, measure,
+                              method_difference, run_case)
+
+# (label, method, solver factory or None)
+CONFIGURATIONS = [
+    ("box2d-lite", "box2d-lite", None),
+    ("soft-step", "soft-step", None),
+]
+
+
+def hybrid_factory():
+    """The hybrid over soft-step, or None while the learner provides none (issue 3)."""
+    try:
+        from learner.solvers import solver_for_cli  # noqa: PLC0415 (optional until issue 3 lands)
+    except ImportError:
+        return None
+    return lambda scene: solver_for_cli("hybrid", scene, None)
+
+
+def configurations(include_hybrid=True):
+    rows = list(CONFIGURATIONS)
+    if include_hybrid:
+        factory = hybrid_factory()
+        if factory is not None:
+            rows.append(("hybrid/soft-step", "soft-step", factory))
+    return rows
+
+
+def add_arguments(parser):
+    parser.add_argument("--cases", nargs="*", default=None, help="case names (default: the whole suite)")
+    parser.add_argument("--seconds", type=float, default=SECONDS, help="simulated time per case (default 20)")
+    parser.add_argument("--no-hybrid", action="store_true", help="only the analytic methods")
+    parser.add_argument("--substeps", type=int, default=None,
+                        help="soft-step substeps (default: the method's, 4); its springs stiffen with them")
+    parser.add_argument("--cost", action="store_true",
+                        help="instead: microseconds per step of soft-step vs box2d-lite on pyramid_20, side by side")
+    parser.add_argument("--compare", action="store_true",
+                        help="instead: soft-step against box2d-lite on pyramid_11 and the bomb scenes (600 steps)")
+
+
+def _cell(value):
+    return "-" if value is None else ("pass" if value else "FAIL")
+
+
+def compare():
+    print(f"{'scene':<16}{'final m':>10}{'worst m':>10}{'top dy m':>10}{'envelope m':>12}  both stable")
+    for name in COMPARED_SCENES:
+        d = method_difference(name, 600)
+        print(f"{name:<16}{d['final']:>10.4f}{d['worst']:>10.4f}{d['top_height']:>10.4f}{d['envelope']:>12.4f}  "
+              f"{'yes' if d['both_stable'] else 'no'}")
+    print("final/worst: max body distance soft-step vs box2d-lite at step 600 / over the run; "
+          "envelope: box2d-lite vs itself with one iteration fewer at step 600")
+    return 0
+
+
+def cost(scene_name="pyramid_20", warmup=120, repeats=31, steps=10, soft_options=None):
+    """us/step of each method (METRICS.md section 4): the two worlds step in turns, `steps`
+    steps each, `repeats` times; prints the medians and the median of the per-turn ratios
+    (a shared machine slows both sides of one turn alike, so the ratio is the steadier number)."""
+    import numpy as np
+
+    from engine import World
+    from engine.catalog import scene_dict
+    from engine.scene import scene_from_dict
+
+    worlds = {}
+    for method in ("box2d-lite", "soft-step"):
+        data = scene_dict(scene_name)
+        options = (soft_options or {}) if method == "soft-step" else {}
+        data["solver"] = {"method": method, **options}
+        worlds[method] = World(scene_from_dict(data))
+        worlds[method].step(warmup)  # JIT compilation and the first impacts stay out
+    times = {m: [] for m in worlds}
+    for _ in range(repeats):
+        for method, world in worlds.items():
+            start = time.perf_counter()
+            world.step(steps)
+            times[method].append((time.perf_counter() - start) / steps * 1e6)
+    for method, us in times.items():
+        print(f"{scene_name} {method:<11} {float(np.median(us)):9.1f} us/step (median of {repeats} x {steps} steps)")
+    ratios = np.array(times["soft-step"]) / np.array(times["box2d-lite"])
+    print(f"soft-step{' ' + str(soft_options) if soft_options else ''} / box2d-lite: "
+          f"{float(np.median(ratios)):.2f}x (median per-turn ratio; quartiles "
+          f"{float(np.percentile(ratios, 25)):.2f}-{float(np.percentile(ratios, 75)):.2f})")
+    return 0
+
+
+def run(args):
+    if args.substeps is not None and not 1 <= args.substeps <= 64:
+        print("--substeps: must be from 1 to 64", file=sys.stderr)
+        return 2
+    soft_options = {} if args.substeps is None else {"substeps": args.substeps}
+    if args.cost:
+        return cost(soft_options=soft_options)
+    if args.compare:
+        return compare()
+    cases = SUITE if not args.cases else [c for c in SUITE if c.label in args.cases]
+    unknown = set(args.cases or ()) - {c.label for c in SUITE}
+    if unknown:
+        print(f"--cases: unknown case(s) {', '.join(sorted(unknown))} (known: {', '.join(c.label for c in SUITE)})",
+              file=sys.stderr)
+        return 2
+    if args.seconds <= 0:
+        print("--seconds: must be positive", file=sys.stderr)
+        return 2
+    header = (f"{'case':<22}{'method':<18}" + "".join(f"{c:<10}" for c in CRITERIA)
+              + f"{'max pen m':>10}{'E drift m':>10}{'h lost m':>10}{'peak m/s':>10}{'final m/s':>10}{'wall s':>8}")
+    print(header)
+    passed = {}
+    for case in cases:
+        for label, method, factory in configurations(not args.no_hybrid):
+            scene = case_scene(case, method, soft_options if method == "soft-step" else None)
+            start = time.perf_counter()
+            checks, out = measure(run_case(scene, args.seconds, solver=factory(scene) if factory else None),
+                                  case.category)
+            wall = time.perf_counter() - start
+            ok = all(checks.values())
+            passed.setdefault(label, []).append(ok)
+            print(f"{case.label:<22}{label:<18}" + "".join(f"{_cell(checks.get(c)):<10}" for c in CRITERIA)
+                  + f"{out['max_penetration']:>10.4f}{out['energy_drift']:>10.3f}{out['height_lost']:>10.3f}"
+                  + f"{out['peak_speed']:>10.2f}{out['final_speed']:>10.3f}{wall:>8.1f}", flush=True)
+    print()
+    for label, results in passed.items():
+        print(f"{label}: {sum(results)} of {len(results)} hard cases pass")
+    return 0
