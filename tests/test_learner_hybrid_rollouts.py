@@ -2,8 +2,11 @@
 
 Scenario 2 (the bomb into a stack of 10) is chaotic from the first contacts of the stack: its
 envelope is the 9-iteration solver's own divergence, and the hybrid's differences are of the
-same size, so strict tracking there is a known gap (issue 7) kept as a strict xfail: it
-starts failing loudly the day it is fixed. It must still never explode and stay near the envelope.
+same size. With the K = 5 default model (velocity cap 0.001) bomb_stack(x=-4.975) sits on
+its envelope: error / envelope 1.000, 0.999 and 1.005 at steps 60, 120 and 180 (the K = 2 model
+missed by 16 %, docs/RESEARCH-NOTES.md). Strict tracking there is a known gap (issue 7) kept
+as a strict xfail: it starts failing loudly the day it is fixed. It must still never explode
+and stay near the envelope.
 """
 import functools
 
@@ -48,7 +51,7 @@ def test_hybrid_rollouts_never_explode_and_stay_near_the_envelope(family):
             assert mark["error"] <= 1.5 * max(0.05, mark["envelope"]), (label, mark)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 7: scenario 2 is chaotic; the hybrid is as far off as 9 iterations")
+@pytest.mark.xfail(strict=True, reason="issue 7: scenario 2 is chaotic; the hybrid is as far off as 9 iterations (0.5 % over at step 180)")
 def test_hybrid_rollouts_track_in_the_chaotic_stack():
     assert all(result["tracks"] for _, _, result in results("scenario2"))
 
