@@ -184,6 +184,77 @@ def teacher_forced(scene, solvers, steps):
     return acc
 
 
+def copy_state(source, target):
+    """Put `source`'s state (bodies, arbiters with their warm starts, joints) into `target`.
+
+    The two worlds must hold the same bodies; their methods and solvers may differ. The next
+    `target.step()` then starts from exactly the state `source.step()` would start from.
+    """
+    if source.sleep is not None or target.sleep is not None:
+        raise ValueError("copy_state: scenes that sleep are not supported")
+    for name in ("pos", "angle", "vel", "angvel"):
+        getattr(target, name)[:] = getattr(source, name)
+    target.arbiters = type(source.arbiters)(*(a.copy() for a in source.arbiters))
+    target.joints = type(source.joints)(*(a.copy() for a in source.joints))
+    target.arbiter_awake = source.arbiter_awake.copy()
+    target.joint_awake = source.joint_awake.copy()
+    target.step_count = source.step_count
+
+
+def teacher_forced_steps(reference_scene, configs, steps, compare_impulses=True):
+    """§1 and §2 of whole steps: each configuration against a converged reference.
+
+    `configs`: {name: (scene, solver or None)}, scenes with the reference's bodies (e.g. the
+    same scene with fewer iterations, fewer substeps, or a learned solver). At every step each
+    configuration's world is put in the reference trajectory's state and takes one step; its
+    velocities (and, with `compare_impulses`, its impulses by §1) are compared with the
+    reference's step from that state, and the reference advances. For box2d-lite this equals
+    `teacher_forced` (the pre-solve state is a function of the state before the step), but it
+    also compares methods whose step is not one solve (soft-step with another substep count).
+    Returns {name: measures} in `teacher_forced`'s form, plus "solves" (arbiter solves the
+    solver reported: learned + deferred) so the deferral rate counts substeps too.
+    """
+    reference = World(reference_scene)
+    worlds = {name: World(scene, solver=solver) for name, (scene, solver) in configs.items()}
+    acc = {name: {"arbiters": 0, "correct": 0, "dv": [], "dw": [], "accepted": 0, "accepted_correct": 0,
+                  "solves": 0, "impulse_steps": 0,
+                  "reasons": {name: 0 for name in gate.ALL_REASONS}} for name in configs}
+    dynamic = reference.inv_mass > 0
+    g_dt = float(np.hypot(*reference.gravity) * reference.dt)
+    for _ in range(steps):
+        results = {}
+        for name, world in worlds.items():
+            copy_state(reference, world)
+            stats = world.step() or {}
+            results[name] = (impulses_of(world), world.vel.copy(), world.angvel.copy(), stats,
+                             getattr(world.solver, "last_decisions", None))
+        reference.step()
+        p_ref = impulses_of(reference)
+        n = p_ref.shape[0]
+        arb = reference.arbiters
+        m_eff = 1.0 / (reference.inv_mass[arb.body1] + reference.inv_mass[arb.body2])
+        for name, (p, vel, angvel, stats, decisions) in results.items():
+            a = acc[name]
+            a["solves"] += int(stats.get("learned", 0)) + int(stats.get("deferred", 0))
+            for reason, count in stats.get("deferral_reasons", {}).items():
+                a["reasons"][reason] += count
+            if not n:
+                continue  # a free flight: every solver is exact there (teacher_forced skips it too)
+            a["arbiters"] += n
+            a["dv"].append(np.sqrt(((vel - reference.vel) ** 2).sum(axis=1))[dynamic])
+            a["dw"].append(np.abs(angvel - reference.angvel)[dynamic])
+            # Same state, same method: the same arbiters in the same order (checked, not assumed).
+            if compare_impulses and p.shape == p_ref.shape:
+                ok = correct(p, p_ref, m_eff, g_dt)
+                a["correct"] += int(ok.sum())
+                a["impulse_steps"] += n
+                if decisions is not None and len(decisions) == n:
+                    accepted = decisions == gate.ACCEPTED
+                    a["accepted"] += int(accepted.sum())
+                    a["accepted_correct"] += int((accepted & ok).sum())
+    return acc
+
+
 def impulses_of(world):
     arb = world.arbiters
     return np.stack((arb.pn[:, 0], arb.pt[:, 0], arb.pn[:, 1], arb.pt[:, 1]), axis=1)
@@ -196,9 +267,11 @@ def summarise_teacher_forced(acc):
         dv = np.concatenate(a["dv"]) if a["dv"] else np.zeros(0)
         dw = np.concatenate(a["dw"]) if a["dw"] else np.zeros(0)
         n = a["arbiters"]
+        # teacher_forced_steps counts the arbiters whose impulses were compared separately.
+        compared = a.get("impulse_steps", n)
         entry = {
             "arbiters": n,
-            "prediction_rate": a["correct"] / n if n else None,
+            "prediction_rate": a["correct"] / compared if compared else None,
             "one_step": {"dv_max": float(dv.max()) if dv.size else 0.0,
                          "dv_rms": float(np.sqrt((dv ** 2).mean())) if dv.size else 0.0,
                          "dw_max": float(dw.max()) if dw.size else 0.0,
@@ -209,7 +282,8 @@ def summarise_teacher_forced(acc):
             entry["hybrid"] = {
                 "accepted": a["accepted"],
                 "acceptance_precision": a["accepted_correct"] / a["accepted"] if a["accepted"] else None,
-                "deferral_rate": deferred / n if n else None,
+                "deferral_rate": (deferred / a["solves"] if a.get("solves")
+                                  else deferred / n if n else None),
                 "deferral_reasons": {k: v for k, v in a["reasons"].items()},
             }
         out[name] = entry
@@ -222,8 +296,9 @@ def merge_teacher_forced(total, acc):
             total[name] = a
             continue
         t = total[name]
-        for key in ("arbiters", "correct", "accepted", "accepted_correct"):
-            t[key] += a[key]
+        for key in ("arbiters", "correct", "accepted", "accepted_correct", "solves", "impulse_steps"):
+            if key in a:
+                t[key] = t.get(key, 0) + a[key]
         t["dv"] += a["dv"]
         t["dw"] += a["dw"]
         for reason, count in a["reasons"].items():

@@ -10,6 +10,10 @@ over all arbiters of the step.
   arbiters get the remaining `iterations - K` analytic passes with the accepted impulses in
   place, so a step that defers everything is exactly the analytic step. Deferred cases, with
   the impulses those passes give as their label, go to the online-training buffer.
+  `threshold` overrides the model's calibrated uncertainty threshold (the report's sweep).
+- `warm-start` takes every prediction (clamped) as the starting point of `iterations` (1 or 2)
+  further analytic passes over every arbiter: the model's K cheap iterations, the network, then
+  those passes (K + iterations passes in all, never the scene's full count).
 
 Every `solve` returns {"arbiters", "contacts", "learned", "deferred", "deferral_reasons"}.
 """
@@ -24,7 +28,7 @@ from learner.buffer import Cases
 from learner.features import FeatureSpec, cheap_iterations, extract, gravity_dt, impulses, tolerance
 from learner.impulses import apply_impulses, penetrating, touching_deferred
 
-KINDS = ("analytic", "learned", "hybrid")
+KINDS = ("analytic", "learned", "hybrid", "warm-start")
 # The method whose iterations the feature pipeline runs; other methods are deferred whole.
 FEATURE_METHOD = "box2d-lite"
 
@@ -88,9 +92,14 @@ class HybridSolver:
 
     kind = name = "hybrid"
 
-    def __init__(self, scene, model=None, buffer=None, scene_label=None, flush_steps=1):
+    def __init__(self, scene, model=None, buffer=None, scene_label=None, flush_steps=1, threshold=None):
         """`flush_steps`: deferred cases are appended to the buffer every this many steps (each
-        append is one durable transaction); call flush() to write what is pending."""
+        append is one durable transaction); call flush() to write what is pending.
+        `threshold`: the gate's uncertainty threshold (None: the model's calibrated one)."""
+        if threshold is not None and not (isinstance(threshold, (int, float)) and not isinstance(threshold, bool)
+                                          and threshold >= 0):
+            raise ValueError(f"threshold: must be a number >= 0, got {threshold!r}")
+        self.threshold = None if threshold is None else float(threshold)
         self.model = model
         self.model_version = model.version if model is not None else None
         self.spec = model.spec if model is not None else FeatureSpec()
@@ -148,7 +157,7 @@ class HybridSolver:
         pk = impulses(arb)
         if reason is None:
             codes, predicted, _ = gate.decide(self.model, features, pk, scale, m_eff, arb.count,
-                                              arb.friction, g_dt)
+                                              arb.friction, g_dt, self.threshold)
             accept = (codes == gate.ACCEPTED) & awake
             if self.model.defer_neighbours and accept.any():
                 near = touching_deferred(arb, accept, world.inv_mass)
@@ -193,6 +202,42 @@ class HybridSolver:
         return step_stats(arb, learned=int(accept.sum()), reasons=counts)
 
 
+class WarmStartSolver:
+    """The model's impulses as a warm start, then `iterations` analytic passes over every arbiter.
+
+    The K cheap iterations and the prediction are the learned solver's; the passes then pull
+    every prediction towards the analytic solution (each pass clamps, so the result is always
+    admissible). Joints get the K cheap passes and these.
+    """
+
+    kind = name = "warm-start"
+
+    def __init__(self, scene, model, iterations=1):
+        if model is None:
+            raise ValueError("the warm-start solver needs a model")
+        if model.method != FEATURE_METHOD:
+            raise ValueError(f"the warm-start solver runs {FEATURE_METHOD} passes; the model is for {model.method!r}")
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
+            raise ValueError(f"iterations: must be an integer >= 0, got {iterations!r}")
+        self.model = model
+        self.model_version = model.version
+        self.spec = model.spec
+        self.iterations = int(iterations)
+
+    def solve(self, world):
+        arb = world.arbiters
+        awake = world.arbiter_awake
+        if awake.any():
+            warm, previous = cheap_iterations(world, self.spec.k_iterations)
+            features, scale, _ = extract(world, warm, previous, self.spec)
+            mean, _ = gate.predict(self.model, features, impulses(arb), scale, arb.count)
+            apply_impulses(arb, awake, gate.clamp(mean, arb.friction), world.vel, world.angvel,
+                           world.inv_mass, world.inv_inertia)
+        iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                self.iterations, world.accumulate_impulses, awake, world.joint_awake)
+        return step_stats(arb, learned=int(awake.sum()))
+
+
 # Gate code -> reason name (code 0, accepted, never reaches the buffer).
 REASON_NAMES = np.array([""] + [gate.REASONS[c] for c in sorted(gate.REASONS)], dtype=object)
 
@@ -201,13 +246,16 @@ def make_solver(kind, scene, model=None, buffer=None, scene_label=None, **option
     """A solver for World(scene, solver=...), or None for "analytic" (the world's own).
 
     `options` go to the hybrid solver (e.g. flush_steps=30 to batch buffer writes; then call
-    its flush() when a request is done)."""
+    its flush() when a request is done; threshold=0.2 to move its gate) or to the warm-start
+    solver (iterations=2)."""
     if kind == "analytic":
         return None
     if kind == "learned":
         return LearnedSolver(scene, model)
     if kind == "hybrid":
         return HybridSolver(scene, model, buffer=buffer, scene_label=scene_label, **options)
+    if kind == "warm-start":
+        return WarmStartSolver(scene, model, **options)
     raise ValueError(f"unknown solver kind {kind!r} (known: {', '.join(KINDS)})")
 
 

@@ -95,3 +95,20 @@ def test_seeds_must_be_a_non_empty_sequence(bomb_box, seeds):
     scene, reference, _ = bomb_box
     with pytest.raises(ValueError):
         envelope(scene, 180, reference=reference, seeds=seeds)
+
+
+def test_soft_step_one_notch_is_one_substep():
+    """METRICS.md §3: for soft-step the solver part of the envelope is one substep fewer."""
+    from engine.catalog import scene_dict
+    from engine.scene import scene_from_dict
+
+    data = scene_dict("bomb_box")
+    data["solver"] = {"method": "soft-step", "substeps": 16}
+    scene = scene_from_dict(data)
+    assert one_notch_fewer(scene).solver["substeps"] == 15
+    assert one_notch_fewer(scene).solver["method"] == "soft-step"
+    data["solver"] = {"method": "soft-step"}  # the method's default, 4
+    assert one_notch_fewer(scene_from_dict(data)).solver["substeps"] == 3
+    data["solver"] = {"method": "soft-step", "substeps": 1}
+    with pytest.raises(ValueError):
+        one_notch_fewer(scene_from_dict(data))
