@@ -121,19 +121,27 @@ def run(args):
               + f"{'max pen m':>10}{'E drift m':>10}{'h lost m':>10}{'peak m/s':>10}{'final m/s':>10}{'wall s':>8}")
     print(header)
     passed = {}
-    for case in cases:
-        for label, method, factory in configurations(not args.no_hybrid):
-            scene = case_scene(case, method, soft_options if method == "soft-step" else None)
-            start = time.perf_counter()
-            checks, out = measure(run_case(scene, args.seconds, solver=factory(scene) if factory else None),
-                                  case.category)
-            wall = time.perf_counter() - start
-            ok = all(checks.values())
-            passed.setdefault(label, []).append(ok)
-            print(f"{case.label:<22}{label:<18}" + "".join(f"{_cell(checks.get(c)):<10}" for c in CRITERIA)
-                  + f"{out['max_penetration']:>10.4f}{out['energy_drift']:>10.3f}{out['height_lost']:>10.3f}"
-                  + f"{out['peak_speed']:>10.2f}{out['final_speed']:>10.3f}{wall:>8.1f}", flush=True)
+    for row in table_rows(cases, args.seconds, not args.no_hybrid, soft_options):
+        checks, out = row["checks"], row["measures"]
+        passed.setdefault(row["method"], []).append(row["passed"])
+        print(f"{row['case']:<22}{row['method']:<18}" + "".join(f"{_cell(checks.get(c)):<10}" for c in CRITERIA)
+              + f"{out['max_penetration']:>10.4f}{out['energy_drift']:>10.3f}{out['height_lost']:>10.3f}"
+              + f"{out['peak_speed']:>10.2f}{out['final_speed']:>10.3f}{row['wall_s']:>8.1f}", flush=True)
     print()
     for label, results in passed.items():
         print(f"{label}: {sum(results)} of {len(results)} hard cases pass")
     return 0
+
+
+def table_rows(cases=SUITE, seconds=SECONDS, include_hybrid=True, soft_options=None):
+    """The table's rows, one per case and configuration, as they are measured (a generator):
+    {"case", "category", "method", "checks": {criterion: bool or None}, "passed",
+    "measures": engine.stability.measure's numbers, "wall_s"}."""
+    for case in cases:
+        for label, method, factory in configurations(include_hybrid):
+            scene = case_scene(case, method, soft_options if method == "soft-step" else None)
+            start = time.perf_counter()
+            checks, out = measure(run_case(scene, seconds, solver=factory(scene) if factory else None),
+                                  case.category)
+            yield {"case": case.label, "category": case.category, "method": label, "checks": checks,
+                   "passed": all(checks.values()), "measures": out, "wall_s": time.perf_counter() - start}
