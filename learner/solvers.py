@@ -10,7 +10,8 @@ over all arbiters of the step.
   arbiters get the remaining `iterations - K` analytic passes with the accepted impulses in
   place, so a step that defers everything is exactly the analytic step. Deferred cases, with
   the impulses those passes give as their label, go to the online-training buffer.
-  `threshold` overrides the model's calibrated uncertainty threshold (the report's sweep).
+  `threshold` and `velocity_cap` override the gate's calibrated uncertainty threshold and its
+  velocity cap (the report sweeps both).
 - `warm-start` takes every prediction (clamped) as the starting point of `iterations` (1 or 2)
   further analytic passes over every arbiter: the model's K cheap iterations, the network, then
   those passes (K + iterations passes in all, never the scene's full count).
@@ -92,14 +93,18 @@ class HybridSolver:
 
     kind = name = "hybrid"
 
-    def __init__(self, scene, model=None, buffer=None, scene_label=None, flush_steps=1, threshold=None):
+    def __init__(self, scene, model=None, buffer=None, scene_label=None, flush_steps=1, threshold=None,
+                 velocity_cap=None):
         """`flush_steps`: deferred cases are appended to the buffer every this many steps (each
         append is one durable transaction); call flush() to write what is pending.
-        `threshold`: the gate's uncertainty threshold (None: the model's calibrated one)."""
-        if threshold is not None and not (isinstance(threshold, (int, float)) and not isinstance(threshold, bool)
-                                          and threshold >= 0):
-            raise ValueError(f"threshold: must be a number >= 0, got {threshold!r}")
+        `threshold`, `velocity_cap`: the gate's uncertainty threshold and velocity cap (m/s)
+        (None: the model's calibrated ones)."""
+        for name, value in (("threshold", threshold), ("velocity_cap", velocity_cap)):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                      or not value >= 0):
+                raise ValueError(f"{name}: must be a number >= 0, got {value!r}")
         self.threshold = None if threshold is None else float(threshold)
+        self.velocity_cap = None if velocity_cap is None else float(velocity_cap)
         self.model = model
         self.model_version = model.version if model is not None else None
         self.spec = model.spec if model is not None else FeatureSpec()
@@ -157,7 +162,7 @@ class HybridSolver:
         pk = impulses(arb)
         if reason is None:
             codes, predicted, _ = gate.decide(self.model, features, pk, scale, m_eff, arb.count,
-                                              arb.friction, g_dt, self.threshold)
+                                              arb.friction, g_dt, self.threshold, self.velocity_cap)
             accept = (codes == gate.ACCEPTED) & awake
             if self.model.defer_neighbours and accept.any():
                 near = touching_deferred(arb, accept, world.inv_mass)
