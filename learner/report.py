@@ -59,6 +59,7 @@ REFERENCE_ITERATIONS = 100
 REFERENCE_SUBSTEPS = 16
 REFERENCE = (f"the same method converged: box2d-lite with {REFERENCE_ITERATIONS} iterations, "
              f"soft-step with {REFERENCE_SUBSTEPS} substeps")
+REFERENCE_OF = {"box2d-lite": f"box2d-lite {REFERENCE_ITERATIONS} it", "soft-step": f"soft-step {REFERENCE_SUBSTEPS} sub"}
 BASELINE = "box2d-lite 10 it"  # the configuration speed ratios are quoted against
 ITERATIONS = (1, 2, 4, 10)
 SUBSTEPS = (1, 2, 4, 8)
@@ -78,7 +79,7 @@ QUICK_STABILITY_CASES = ("tall_stack_20", "heavy_on_light_100", "bullet_100", "o
 @dataclass(frozen=True)
 class Settings:
     families: tuple = tuple(FAMILIES)
-    launches: int = 3          # held-out launches per seed-paper family
+    launches: int = 5          # held-out launches per seed-paper family
     steps: int = 180           # steps per launch (teacher forcing, rollouts, timing)
     repeats: int = 7           # timing repeats after the warm-up (METRICS.md §4: at least 5)
     timing_launches: int = 3   # launches per family the timing runs over
@@ -214,7 +215,7 @@ def measure_family(family, configs, settings, show_progress=True):
         hybrid = s.get("hybrid", {})
         rows.append({
             "scene": family_scene(family, settings), "family": family, "solver": c.solver, "config": c.label,
-            "method": c.method, "model": c.model,
+            "method": c.method, "model": c.model, "reference": REFERENCE_OF.get(c.method),
             "us_per_step": timing[c.label]["us"], "speed_ratio": timing[c.label]["ratio"],
             "error": s["one_step"]["dv_rms"], "error_max": s["one_step"]["dv_max"],
             "error_w": s["one_step"]["dw_rms"],
