@@ -146,9 +146,11 @@ def configurations(models):
         version = model.version
         out.append(Config(f"learned{tag}", "learned", model.method, {}, _learned("learned", model), version))
         for factor in GATE_FACTORS:
+            gate = {"threshold": factor * model.threshold}
+            if getattr(model, "velocity_cap", None) is not None:
+                gate["velocity_cap"] = factor * model.velocity_cap
             out.append(Config(f"hybrid gate x{factor:g}{tag}", "hybrid", model.method, {},
-                              _learned("hybrid", model, threshold=factor * model.threshold,
-                                       velocity_cap=factor * model.velocity_cap), version))
+                              _learned("hybrid", model, **gate), version))
         if model.method == "box2d-lite":
             for n in WARM_START_ITERATIONS:
                 out.append(Config(f"warm-start +{n} it", "warm-start", model.method, {},
@@ -177,7 +179,7 @@ def family_scene(family, settings):
 def _try_build(config, scene):
     try:
         return config.make(scene) if config.make is not None else None, None
-    except (ValueError, KeyError) as error:  # a model that cannot drive this scene or method
+    except (ValueError, KeyError, TypeError) as error:  # a model that cannot drive this scene or method
         return None, str(error)
 
 
@@ -334,18 +336,18 @@ def findings(rows):
     for scene in scenes:
         group = [r for r in rows if r["scene"] == scene]
         learned = [r for r in group if r["solver"] in LEARNED_KINDS]
-        # Only rows measured against the same reference compare: the learned rows' method.
-        methods = {r["method"] for r in learned}
-        analytic = [r for r in group if r["solver"] in ("analytic", "soft-step") and r["method"] in methods]
         if not learned:
             lines.append(f"- **{scene}**: no learned configuration could run here.")
             continue
+        # Only rows measured against the same reference compare: a learned row's own method.
+        analytic_of = {m: [r for r in group if r["solver"] in ("analytic", "soft-step") and r["method"] == m]
+                       for m in dict.fromkeys(r["method"] for r in learned)}
         on_front = [r for r in learned if r.get("pareto")]
         if on_front:
             winning.append(scene)
-        best_analytic = min(analytic, key=lambda r: (r["error"], r["us_per_step"])) if analytic else None
         parts = []
         for r in sorted(learned, key=lambda r: r["us_per_step"]):
+            analytic = analytic_of[r["method"]]
             beats = [a for a in analytic if _dominates(r, a)]
             beaten = [a for a in analytic if _dominates(a, r)]
             text = f"{r['config']} ({r['us_per_step']:.0f} us/step, error {_g(r['error'])} m/s"
@@ -365,15 +367,17 @@ def findings(rows):
                 if not r.get("pareto"):
                     text += " (another learned configuration dominates it)"
             parts.append(text)
-        freeze = next((a for a in analytic if a["config"] == "adaptive 2-10 it"), None)
         head = f"- **{scene}**: " + ("learned configurations on the Pareto front: "
                                       + ", ".join(r["config"] for r in on_front) if on_front
                                       else "no learned configuration is on the Pareto front")
-        if best_analytic is not None:
-            head += f"; the most accurate analytic one is {best_analytic['config']} " \
-                    f"(error {_g(best_analytic['error'])} m/s at {best_analytic['us_per_step']:.0f} us/step)"
+        for method, analytic in analytic_of.items():
+            if analytic:
+                best = min(analytic, key=lambda r: (r["error"], r["us_per_step"]))
+                head += f"; the most accurate analytic {method} configuration is {best['config']} " \
+                        f"(error {_g(best['error'])} m/s at {best['us_per_step']:.0f} us/step)"
+        freeze = next((a for a in analytic_of.get("box2d-lite", []) if a["config"] == "adaptive 2-10 it"), None)
         if freeze is not None:
-            better = [r["config"] for r in learned if _dominates(r, freeze)]
+            better = [r["config"] for r in learned if r["method"] == "box2d-lite" and _dominates(r, freeze)]
             head += "; against the convergence-freeze baseline (adaptive 2-10 it): " + (
                 ", ".join(better) + (" beat it" if len(better) > 1 else " beats it") if better
                 else "no learned configuration beats it")
@@ -398,7 +402,7 @@ def markdown(result):
            f"family in turns, one thread; `x {BASELINE}` is the median per-repeat ratio (quote these, "
            "not the absolute times: the machine is shared).", "",
            "Models: " + (", ".join(f"`{m['version']}` ({m['method']}, K = {m['k_iterations']}, "
-                                   f"calibrated gate threshold {m['threshold']:.3g}, velocity cap {m['velocity_cap']:.3g} m/s; "
+                                   f"calibrated gate threshold {m['threshold']:.3g}, velocity cap {_g(m['velocity_cap'])} m/s; "
                                    "`hybrid gate xF` scales both by F)" for m in result["models"])
                          or "none (no learned rows)"), "",
            "![speed against error](speed_vs_error.png)", "", "## Findings", ""]
@@ -562,7 +566,7 @@ def build_report(settings, models, command="hybrid-impulse bench speed-vs-error"
         "reference": REFERENCE, "command": command, "settings": dataclasses.asdict(settings),
         "models": [{"version": m.version, "method": m.method, "k_iterations": m.spec.k_iterations,
                     "threshold": float(m.threshold),
-                    "velocity_cap": float(m.velocity_cap)} for m in models],
+                    "velocity_cap": getattr(m, "velocity_cap", None)} for m in models],
         "families": families, "rows": rows, "stability": stability,
         "wall_s": time.perf_counter() - started,
     }

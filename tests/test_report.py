@@ -226,3 +226,16 @@ def test_findings_are_computed_from_the_numbers():
     rows[2]["pareto"] = False
     text = "\n".join(report.findings(rows))
     assert "0 of 1 scene families (none)" in text and "no learned configuration beats it" in text
+
+
+def test_findings_compare_a_learned_row_only_with_its_own_method():
+    rows = [{"scene": "s", "method": "box2d-lite", "config": "box2d-lite 1 it", "solver": "analytic",
+             "us_per_step": 1.0, "error": 0.001, "deferral": None, "pareto": True},
+            {"scene": "s", "method": "soft-step", "config": "soft-step 4 sub", "solver": "soft-step",
+             "us_per_step": 50.0, "error": 0.5, "deferral": None, "pareto": False},
+            {"scene": "s", "method": "soft-step", "config": "learned (soft-step)", "solver": "learned",
+             "us_per_step": 10.0, "error": 0.1, "deferral": 0.0, "pareto": True}]
+    text = "\n".join(report.findings(rows))
+    # box2d-lite 1 it is faster and closer to its own reference, but that is another reference.
+    assert "learned (soft-step) (10 us/step, error 0.1 m/s) wins: faster and more accurate than soft-step 4 sub" in text
+    assert "box2d-lite 1 it" not in text
