@@ -237,21 +237,24 @@ def scene_dict(name, params=None):
         raise SceneError("scene", f"unknown built-in scene {name!r}")
     base, implied = resolved
     builder = CATALOG[base][0]
-    merged = dict(implied)
     allowed = builder.__code__.co_varnames[: builder.__code__.co_argcount]
     defaults = dict(zip(allowed[len(allowed) - len(builder.__defaults__ or ()):], builder.__defaults__ or ()))
-    for key, value in (params or {}).items():
+    # A name's suffix is checked like an explicit parameter: `pyramid_100000000` must not build.
+    given = [("scene", key, value) for key, value in implied.items()]
+    given += [(f"params.{key}", key, value) for key, value in (params or {}).items()]
+    merged = {}
+    for where, key, value in given:
         if key not in allowed:
-            raise SceneError(f"params.{key}", f"unknown parameter (allowed: {', '.join(allowed) or 'none'})")
+            raise SceneError(where, f"unknown parameter (allowed: {', '.join(allowed) or 'none'})")
         expected = type(defaults[key])
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise SceneError(f"params.{key}", "must be a finite number")
+            raise SceneError(where, "must be a finite number")
         if expected is int:
             if float(value) != int(value) or not 1 <= value <= 200:
-                raise SceneError(f"params.{key}", "must be an integer from 1 to 200")
+                raise SceneError(where, f"{key} must be an integer from 1 to 200")
             value = int(value)
         elif abs(value) > 1e4:
-            raise SceneError(f"params.{key}", "must be within [-1e4, 1e4]")
+            raise SceneError(where, f"{key} must be within [-1e4, 1e4]")
         merged[key] = value
     data = builder(**merged)
     data["name"] = name
