@@ -1,0 +1,69 @@
+"""The FastAPI app: `create_app(settings)` wires settings, the learner, the routes and the error handlers.
+
+    uvicorn's view:  RequestMetrics -> BodyLimit -> FastAPI (errors -> routes -> engine / learner)
+
+The lifespan opens the learner on the data directory (installing the shipped model on a first
+start), and closes the buffer on the way out. `GET /` is left for the browser viewer.
+"""
+import logging
+from contextlib import asynccontextmanager
+
+import anyio
+from fastapi import FastAPI
+
+from service import learning
+from service.errors import install_handlers
+from service.metrics import ServiceMetrics
+from service.middleware import BodyLimitMiddleware, RequestMetricsMiddleware
+from service.routes import health, learner, scenes, worlds
+from service.settings import Settings
+from service.state import ServiceState
+from service.threads import set_torch_threads
+from service.training import TrainingJobs
+from service.world_store import WorldStore
+
+log = logging.getLogger("hybrid_impulse.service")
+
+
+def create_app(settings=None, *, open_learner=learning.open_learner):
+    """The app. `open_learner(settings)` returns a `learning.Learner` (tests pass their own)."""
+    settings = settings or Settings.from_env()
+    metrics = ServiceMetrics()
+
+    @asynccontextmanager
+    async def lifespan(app):
+        set_torch_threads(settings.torch_threads)
+        try:
+            learner_handle = await anyio.to_thread.run_sync(open_learner, settings)
+            learner_error = None
+        except learning.LearnerUnavailable as exc:
+            log.warning("serving analytic worlds only: %s", exc)
+            learner_handle, learner_error = None, str(exc)
+        jobs = TrainingJobs(learner_handle.train) if learner_handle is not None else None
+        app.state.service = ServiceState(
+            settings=settings, metrics=metrics,
+            worlds=WorldStore(settings.max_worlds, settings.world_ttl_s, on_expire=metrics.worlds_expired.inc),
+            learner=learner_handle, learner_error=learner_error, jobs=jobs,
+            step_limiter=anyio.CapacityLimiter(settings.step_workers),
+        )
+        try:
+            yield
+        finally:
+            if jobs is not None:
+                jobs.shutdown()
+            if learner_handle is not None:
+                learner_handle.close()
+
+    app = FastAPI(
+        title="hybrid-impulse",
+        version="0.1.0",
+        summary="2D rigid-body worlds stepped by a learned contact solver that defers to Box2D-Lite",
+        lifespan=lifespan,
+    )
+    install_handlers(app)
+    for module in (health, scenes, worlds, learner):
+        app.include_router(module.router)
+    # Added last runs first: metrics see every request, 413s included.
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(RequestMetricsMiddleware, metrics=metrics)
+    return app

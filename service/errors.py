@@ -1,0 +1,176 @@
+"""Every error the API returns has one shape, names the offending field, and is never a 500.
+
+    {"error": "validation_error", "detail": "steps: must be at most 10000", "field": "steps",
+     "errors": [{"field": "steps", "message": "must be at most 10000", "type": "too_large"}]}
+
+Request bodies are parsed strictly here rather than by FastAPI: Python's `json` module accepts
+`NaN`, `Infinity` and turns `1e999` into infinity, and FastAPI's default 422 handler then fails
+with a 500 trying to echo those values back. `StrictJSONRoute` refuses them up front, naming the
+field, and the handlers below never echo input values at all.
+"""
+import json
+import logging
+import math
+
+from fastapi import HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
+
+log = logging.getLogger("hybrid_impulse.service")
+
+# HTTP status -> default error code for errors raised without one.
+STATUS_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "not_found",
+                405: "method_not_allowed", 409: "conflict", 413: "body_too_large", 415: "unsupported_media_type",
+                422: "validation_error", 429: "too_many_worlds", 503: "unavailable"}
+
+
+class ApiError(Exception):
+    """An error the client can act on: status, short code, message and the field it concerns."""
+
+    def __init__(self, status, message, *, code=None, field=None, headers=None):
+        super().__init__(message)
+        self.status = status
+        self.code = code or STATUS_CODES.get(status, "error")
+        self.message = message
+        self.field = field
+        self.headers = headers
+
+
+def error_response(status, code, detail, field=None, errors=(), headers=None):
+    body = {"error": code, "detail": detail, "field": field, "errors": list(errors)}
+    return JSONResponse(body, status_code=status, headers=headers)
+
+
+def field_path(loc):
+    """('body', 'spec', 'bodies', 0, 'size') -> 'spec.bodies[0].size'; ('path', 'world_id') -> 'world_id'."""
+    parts = list(loc)
+    if parts and parts[0] in ("body", "path", "query", "header"):
+        source = parts.pop(0)
+        if not parts:
+            return "body" if source == "body" else None
+    out = ""
+    for part in parts:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else str(part)
+    return out or None
+
+
+# ---------------------------------------------------------------- strict JSON bodies
+
+
+def _first_non_finite(data):
+    """The location (tuple) of the first NaN or infinite number in parsed JSON, or None."""
+    stack = [((), data)]
+    while stack:
+        where, value = stack.pop()
+        if isinstance(value, float) and not math.isfinite(value):
+            return where
+        if isinstance(value, dict):
+            stack.extend(((*where, k), v) for k, v in reversed(list(value.items())))
+        elif isinstance(value, list):
+            stack.extend(((*where, i), v) for i, v in reversed(list(enumerate(value))))
+    return None
+
+
+def parse_json_body(raw):
+    """Parsed JSON, or RequestValidationError naming where it is malformed or non-finite."""
+    saw_non_finite = False
+
+    def note_constant(token):  # NaN, Infinity, -Infinity
+        nonlocal saw_non_finite
+        saw_non_finite = True
+        return float(token)
+
+    def parse_float(text):  # 1e999 overflows to infinity
+        nonlocal saw_non_finite
+        value = float(text)
+        if not math.isfinite(value):
+            saw_non_finite = True
+        return value
+
+    def invalid(message, loc=("body",), kind="json_invalid"):
+        return RequestValidationError([{"type": kind, "loc": loc, "msg": message}])
+
+    try:
+        data = json.loads(raw, parse_constant=note_constant, parse_float=parse_float)
+    except json.JSONDecodeError as exc:
+        raise invalid(f"invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    except UnicodeDecodeError:
+        raise invalid("invalid JSON: the body is not UTF-8 text") from None
+    except ValueError as exc:  # e.g. an integer literal longer than Python's 4300-digit limit
+        raise invalid(f"invalid JSON: {exc}") from None
+    except RecursionError:
+        raise invalid("invalid JSON: nested too deeply") from None
+    if saw_non_finite:
+        where = _first_non_finite(data)
+        raise invalid("must be a finite number (NaN, Infinity and out-of-range literals such as 1e999 are not JSON numbers)",
+                      ("body", *where), "finite_number")
+    return data
+
+
+def _is_json(content_type):
+    if not content_type:
+        return False
+    media = content_type.split(";", 1)[0].strip().lower()
+    return media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
+
+
+class StrictJSONRoute(APIRoute):
+    """An APIRoute whose JSON body is parsed by `parse_json_body` before FastAPI sees it."""
+
+    def get_route_handler(self):
+        handler = super().get_route_handler()
+
+        async def strict_handler(request: Request):
+            if _is_json(request.headers.get("content-type")):
+                raw = await request.body()
+                if raw:
+                    # Starlette caches the parsed body here; FastAPI then reads it without reparsing.
+                    request._json = parse_json_body(raw)
+            return await handler(request)
+
+        return strict_handler
+
+
+# ---------------------------------------------------------------- handlers
+
+
+async def _api_error(request, exc: ApiError):
+    return error_response(exc.status, exc.code, f"{exc.field}: {exc.message}" if exc.field else exc.message,
+                          exc.field, [{"field": exc.field, "message": exc.message, "type": exc.code}], exc.headers)
+
+
+async def _validation_error(request, exc: RequestValidationError):
+    errors = []
+    for err in exc.errors():
+        message = str(err.get("msg", "invalid"))
+        if message.startswith("Value error, "):
+            message = message[len("Value error, "):]
+        errors.append({"field": field_path(err.get("loc", ())), "message": message, "type": err.get("type")})
+    first = errors[0] if errors else {"field": None, "message": "invalid request"}
+    detail = f"{first['field']}: {first['message']}" if first["field"] else first["message"]
+    return error_response(422, "validation_error", detail, first["field"], errors)
+
+
+async def _http_error(request, exc: HTTPException):
+    code = STATUS_CODES.get(exc.status_code, "error")
+    detail = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
+    return error_response(exc.status_code, code, detail, headers=getattr(exc, "headers", None))
+
+
+async def _unexpected(request, exc: Exception):
+    # A bug, not bad input; logged with its traceback, answered without internals.
+    log.exception("unhandled error on %s %s", request.method, request.url.path)
+    return error_response(500, "internal_error", "internal error (logged on the server)")
+
+
+def install_handlers(app):
+    from starlette.exceptions import HTTPException as StarletteHTTPException
+
+    app.add_exception_handler(ApiError, _api_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(Exception, _unexpected)

@@ -1,0 +1,129 @@
+"""The service's handle on the learner: model registry, deferral buffer, active model, solvers.
+
+Everything here calls the learner's public API (learner.registry, learner.buffer,
+learner.solvers, learner.retrain); the service itself trains nothing and solves nothing.
+Retraining runs in a child process, so the model fit never holds the stepping threads' GIL.
+"""
+import logging
+import multiprocessing
+import signal
+import threading
+from concurrent.futures import ProcessPoolExecutor
+
+log = logging.getLogger("hybrid_impulse.service")
+
+
+class LearnerUnavailable(RuntimeError):
+    """The learner package (or part of it) is not installed: only analytic worlds are served."""
+
+
+class Learner:
+    """The registry and buffer under the data directory, and the model new worlds get."""
+
+    def __init__(self, registry, buffer, make_solver, train):
+        self.registry = registry
+        self.buffer = buffer
+        self._make_solver = make_solver
+        self._train = train  # train(seed) -> retrain's result dict
+        self._lock = threading.Lock()
+        self.model = None
+        self.model_version = None
+        self.reload_model()
+
+    def reload_model(self):
+        """Load the registry's active model; worlds created from now on use it."""
+        with self._lock:
+            version = self.registry.active_version()
+            model = self.registry.load(version) if version is not None else None
+            self.model, self.model_version = model, version if model is not None else None
+        return self.model_version
+
+    def make_solver(self, kind, scene, scene_label):
+        model = self.model
+        return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label)
+
+    def versions(self):
+        return self.registry.versions(), self.registry.active_version()
+
+    def activate(self, version):
+        """Make `version` active and load it; KeyError if the registry has no such version."""
+        known = {v["version"] for v in self.registry.versions()}
+        if version not in known:  # checked here too, so no name reaches the registry's paths unvetted
+            raise KeyError(version)
+        self.registry.activate(version)
+        self.reload_model()
+        return version
+
+    def train(self, seed):
+        result = self._train(seed)
+        if result.get("state") == "succeeded":
+            self.reload_model()
+        return result
+
+    def buffer_summary(self):
+        return self.buffer.summary()
+
+    def close(self):
+        self.buffer.close()
+
+
+def open_learner(settings):
+    """The learner on `settings.data_dir`: install the shipped model on first start, load the active one."""
+    try:
+        from learner.buffer import DeferralBuffer
+        from learner.registry import ModelRegistry
+        from learner.solvers import make_solver
+        import learner.retrain  # noqa: F401  (fail now, not at the first training request)
+    except ImportError as exc:
+        raise LearnerUnavailable(f"the learner is not installed ({exc})") from exc
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    registry = ModelRegistry(settings.models_dir)
+    registry.ensure_default()
+    buffer = DeferralBuffer(settings.buffer_path, max_cases=settings.buffer_max_cases)
+
+    def train(seed):
+        return retrain_in_child_process(settings, seed)
+
+    return Learner(registry, buffer, make_solver, train)
+
+
+# ---------------------------------------------------------------- retraining in a child process
+
+
+def retrain_in_child_process(settings, seed):
+    """Run learner.retrain.retrain in a fresh process on the same data directory; its result."""
+    context = multiprocessing.get_context("spawn")  # no forked copies of the server's threads and locks
+    with ProcessPoolExecutor(max_workers=1, mp_context=context, initializer=_die_with_parent,
+                             initargs=(settings.torch_threads,)) as pool:
+        return pool.submit(_retrain, str(settings.models_dir), str(settings.buffer_path),
+                           settings.buffer_max_cases, seed).result()
+
+
+def _die_with_parent(threads):
+    """If the server is killed, the training process goes too (Linux), rather than activating a
+    model for a service that no longer knows about the job."""
+    try:
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):
+        pass
+    from service.threads import limit_blas_threads, set_torch_threads
+
+    limit_blas_threads(threads)
+    set_torch_threads(threads)
+
+
+def _retrain(models_dir, buffer_path, max_cases, seed):
+    from pathlib import Path
+
+    from learner.buffer import DeferralBuffer
+    from learner.registry import ModelRegistry
+    from learner.retrain import retrain
+
+    buffer = DeferralBuffer(Path(buffer_path), max_cases=max_cases)
+    try:
+        return retrain(ModelRegistry(Path(models_dir)), buffer, seed=seed)
+    finally:
+        buffer.close()

@@ -1,0 +1,89 @@
+"""The learner: retraining jobs, model versions (promote or roll back), the deferral buffer.
+
+The mutating routes (train, activate) need `Authorization: Bearer <token>` when the server was
+started with HYBRID_IMPULSE_LEARNER_TOKEN set.
+"""
+import hmac
+
+from fastapi import APIRouter, Body, Depends, Path, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from service.errors import ApiError, StrictJSONRoute
+from service.schemas import (Activated, BufferSummary, ErrorResponse, Job, JobList, ModelList, TrainAccepted,
+                             TrainRequest)
+from service.state import ServiceState, service_state
+from service.training import JobAlreadyRunning
+
+router = APIRouter(prefix="/v1/learner", route_class=StrictJSONRoute, tags=["learner"])
+
+_bearer = HTTPBearer(auto_error=False, description="needed when HYBRID_IMPULSE_LEARNER_TOKEN is set")
+UNAUTHORIZED = {401: {"model": ErrorResponse, "description": "missing or wrong token"}}
+
+
+def require_token(credentials: HTTPAuthorizationCredentials | None = Depends(_bearer),
+                  svc: ServiceState = Depends(service_state)):
+    expected = svc.settings.learner_token
+    if expected is None:
+        return
+    given = credentials.credentials if credentials is not None else ""
+    if not hmac.compare_digest(given.encode(), expected.encode()):
+        raise ApiError(401, "this route needs `Authorization: Bearer <token>` with the server's learner token",
+                       field="authorization", headers={"WWW-Authenticate": "Bearer"})
+
+
+@router.post("/train", status_code=202, response_model=TrainAccepted, dependencies=[Depends(require_token)],
+             summary="retrain on the buffer in the background",
+             responses={**UNAUTHORIZED, 409: {"model": ErrorResponse, "description": "a job is already running"}})
+async def train(response: Response, request: TrainRequest | None = Body(None),
+                svc: ServiceState = Depends(service_state)):
+    svc.require_learner()
+    try:
+        job = svc.jobs.submit((request or TrainRequest()).seed)
+    except JobAlreadyRunning as exc:
+        raise ApiError(409, f"training job {exc.job_id} is still running; GET /v1/learner/jobs/{exc.job_id}",
+                       code="job_running") from None
+    url = f"/v1/learner/jobs/{job.job_id}"
+    response.headers["Location"] = url
+    return {"job_id": job.job_id, "status_url": url}
+
+
+@router.get("/jobs", response_model=JobList, summary="training jobs since the server started")
+async def list_jobs(svc: ServiceState = Depends(service_state)):
+    svc.require_learner()
+    return {"jobs": [job.to_dict() for job in svc.jobs.jobs()]}
+
+
+@router.get("/jobs/{job_id}", response_model=Job, responses={404: {"model": ErrorResponse}},
+            summary="a training job's state, metrics and resulting model version")
+async def get_job(job_id: str = Path(max_length=64), svc: ServiceState = Depends(service_state)):
+    svc.require_learner()
+    job = svc.jobs.get(job_id)
+    if job is None:
+        raise ApiError(404, f"no training job {job_id!r}", field="job_id")
+    return job.to_dict()
+
+
+@router.get("/models", response_model=ModelList, summary="the registered model versions and the active one")
+async def list_models(svc: ServiceState = Depends(service_state)):
+    learner = svc.require_learner()
+    versions, active = await svc.in_worker(learner.versions)
+    return {"active": active, "versions": versions}
+
+
+@router.post("/models/{version}/activate", response_model=Activated, dependencies=[Depends(require_token)],
+             summary="make a version active (promote or roll back); new worlds use it",
+             responses={**UNAUTHORIZED, 404: {"model": ErrorResponse}})
+async def activate(version: str = Path(max_length=128), svc: ServiceState = Depends(service_state)):
+    learner = svc.require_learner()
+    try:
+        active = await svc.in_worker(learner.activate, version)
+    except KeyError:
+        raise ApiError(404, f"no model version {version!r} (GET /v1/learner/models lists them)",
+                       field="version") from None
+    return {"active": active}
+
+
+@router.get("/buffer", response_model=BufferSummary, summary="the deferred cases collected for retraining")
+async def buffer(svc: ServiceState = Depends(service_state)):
+    learner = svc.require_learner()
+    return await svc.in_worker(learner.buffer_summary)

@@ -1,0 +1,37 @@
+"""Start the HTTP service: `hybrid-impulse serve --host 127.0.0.1 --port 8000 --data-dir DIR`.
+
+Every flag can also be set by an environment variable (HYBRID_IMPULSE_PORT, ...; see
+service/settings.py); HYBRID_IMPULSE_LEARNER_TOKEN protects the learner's mutating routes.
+"""
+import logging
+import sys
+
+from service import settings as service_settings
+from service.threads import limit_blas_threads
+
+
+def add_arguments(parser):
+    service_settings.add_arguments(parser)
+    parser.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    parser.add_argument("--access-log", action="store_true", help="log every request (off: it costs throughput)")
+
+
+def run(args):
+    try:
+        settings = service_settings.from_args(args)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    # Before NumPy is imported (by the app below): BLAS reads these once, at load.
+    limit_blas_threads(settings.torch_threads)
+    import uvicorn
+
+    from service.app import create_app
+
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    print(f"hybrid-impulse: data directory {settings.data_dir}", flush=True)
+    config = uvicorn.Config(create_app(settings), host=settings.host, port=settings.port,
+                            log_level=args.log_level, access_log=args.access_log, timeout_graceful_shutdown=10)
+    uvicorn.Server(config).run()
+    return 0

@@ -1,0 +1,107 @@
+"""Training jobs: one at a time, run by a background worker, their states kept for the API.
+
+    queued -> running -> succeeded | rejected | failed
+
+`rejected` is retrain's verdict that the challenger did not beat the current model (which stays
+active); `failed` is an exception, after which the active model and the buffer are as they were.
+"""
+import logging
+import math
+import threading
+import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass
+
+log = logging.getLogger("hybrid_impulse.service")
+
+STATES = ("queued", "running", "succeeded", "rejected", "failed")
+
+
+@dataclass
+class Job:
+    job_id: str
+    seed: int
+    state: str = "queued"
+    created: float = 0.0
+    started: float | None = None
+    finished: float | None = None
+    metrics: dict | None = None
+    model_version: str | None = None
+    error: str | None = None
+
+    def to_dict(self):
+        return asdict(self)
+
+
+class JobAlreadyRunning(Exception):
+    def __init__(self, job_id):
+        super().__init__(job_id)
+        self.job_id = job_id
+
+
+class TrainingJobs:
+    def __init__(self, train):
+        self._train = train  # train(seed) -> {"state", "metrics", "model_version"}
+        self._jobs = {}
+        self._lock = threading.Lock()
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="training")
+
+    def submit(self, seed):
+        """Queue a job; JobAlreadyRunning if one is queued or running."""
+        with self._lock:
+            for job in self._jobs.values():
+                if job.state in ("queued", "running"):
+                    raise JobAlreadyRunning(job.job_id)
+            job = Job(uuid.uuid4().hex, seed, created=time.time())
+            self._jobs[job.job_id] = job
+        self._worker.submit(self._run, job)
+        return job
+
+    def _run(self, job):
+        job.state, job.started = "running", time.time()
+        try:
+            result = self._train(job.seed)
+            state = result.get("state")
+            if state not in ("succeeded", "rejected"):
+                raise RuntimeError(f"retrain returned state {state!r}")
+            job.metrics = _json_safe(result.get("metrics") or {})
+            job.model_version = result.get("model_version")
+            job.state = state
+        except Exception as exc:  # the job fails; the service and its model carry on
+            log.exception("training job %s failed", job.job_id)
+            job.error, job.state = f"{type(exc).__name__}: {exc}", "failed"
+        finally:
+            job.finished = time.time()
+
+    def get(self, job_id):
+        return self._jobs.get(job_id)
+
+    def jobs(self):
+        with self._lock:
+            return list(self._jobs.values())
+
+    def counts_by_state(self):
+        counts = dict.fromkeys(STATES, 0)
+        for job in self.jobs():
+            counts[job.state] += 1
+        return counts
+
+    def shutdown(self):
+        self._worker.shutdown(wait=False, cancel_futures=True)
+
+
+def _json_safe(value):
+    """Metrics as JSON can carry them: non-finite floats become null, tuples lists."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    try:  # numpy scalars
+        return _json_safe(value.item())
+    except AttributeError:
+        return str(value)
