@@ -37,9 +37,23 @@ class ApiError(Exception):
         self.headers = headers
 
 
-def error_response(status, code, detail, field=None, errors=(), headers=None):
-    body = {"error": code, "detail": detail, "field": field, "errors": list(errors)}
-    return JSONResponse(body, status_code=status, headers=headers)
+def error_content(code, detail, field=None, errors=None):
+    if errors is None:
+        errors = [{"field": field, "message": detail, "type": code}] if field else []
+    return {"error": code, "detail": detail, "field": field, "errors": list(errors)}
+
+
+def error_response(status, code, detail, field=None, errors=None, headers=None):
+    return JSONResponse(error_content(code, detail, field, errors), status_code=status, headers=headers)
+
+
+class BodyTooLarge(HTTPException):
+    """Raised while the body streams in; an HTTPException so that FastAPI passes it through."""
+
+    field = "body"
+
+    def __init__(self, limit):
+        super().__init__(413, f"the request body is over the limit of {limit} bytes")
 
 
 def field_path(loc):
@@ -158,7 +172,8 @@ async def _validation_error(request, exc: RequestValidationError):
 async def _http_error(request, exc: HTTPException):
     code = STATUS_CODES.get(exc.status_code, "error")
     detail = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
-    return error_response(exc.status_code, code, detail, headers=getattr(exc, "headers", None))
+    return error_response(exc.status_code, code, detail, getattr(exc, "field", None),
+                          headers=getattr(exc, "headers", None))
 
 
 async def _unexpected(request, exc: Exception):

@@ -9,13 +9,7 @@ import time
 # Any other method a client invents is counted as "other": labels stay a bounded set.
 METHODS = {"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"}
 
-from fastapi import HTTPException
-
-
-def _error_body(detail, limit):
-    return json.dumps({"error": "body_too_large", "detail": detail, "field": "body",
-                       "errors": [{"field": "body", "message": detail, "type": "body_too_large"}],
-                       "max_body_bytes": limit}).encode()
+from service.errors import BodyTooLarge, error_content
 
 
 class BodyLimitMiddleware:
@@ -33,10 +27,15 @@ class BodyLimitMiddleware:
             if name == b"content-length":
                 declared = int(value) if value.isdigit() else -1
         if declared is not None and (declared > self.max_bytes or declared < 0):
-            detail = (f"request body of {declared} bytes is over the limit of {self.max_bytes} bytes"
-                      if declared >= 0 else "malformed Content-Length header")
-            body = _error_body(detail, self.max_bytes)
-            await send({"type": "http.response.start", "status": 413 if declared >= 0 else 400,
+            if declared >= 0:
+                status, content = 413, error_content(
+                    "body_too_large", f"the request body of {declared} bytes is over the limit of "
+                                      f"{self.max_bytes} bytes", "body")
+            else:
+                status, content = 400, error_content("bad_request", "malformed Content-Length header",
+                                                     "content-length")
+            body = json.dumps(content).encode()
+            await send({"type": "http.response.start", "status": status,
                         "headers": [(b"content-type", b"application/json"),
                                     (b"content-length", str(len(body)).encode()), (b"connection", b"close")]})
             await send({"type": "http.response.body", "body": body})
@@ -52,7 +51,7 @@ class BodyLimitMiddleware:
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_bytes:
-                    raise HTTPException(413, f"request body is over the limit of {self.max_bytes} bytes")
+                    raise BodyTooLarge(self.max_bytes)
             return message
 
         return await self.app(scope, limited_receive, send)
