@@ -120,8 +120,8 @@ def parse_json_body(raw):
         raise invalid("invalid JSON: nested too deeply") from None
     if saw_non_finite:
         where = _first_non_finite(data)
-        raise invalid("must be a finite number (NaN, Infinity and out-of-range literals such as 1e999 are not JSON numbers)",
-                      ("body", *where), "finite_number")
+        raise invalid("must be a finite number (NaN, Infinity and out-of-range literals such as 1e999 "
+                      "are not JSON numbers)", ("body", *where), "finite_number")
     return data
 
 

@@ -40,6 +40,13 @@ class ErrorResponse(BaseModel):
     errors: list[ErrorItem] = Field(default_factory=list)
 
 
+# Every router documents these in place of FastAPI's default 422 shape, which this API does not use.
+ERROR_RESPONSES = {
+    413: {"model": ErrorResponse, "description": "the request body is over the server's limit"},
+    422: {"model": ErrorResponse, "description": "invalid request; `field` names what to fix"},
+}
+
+
 # ------------------------------------------------------------------ scenes
 
 

@@ -3,10 +3,10 @@ from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse, PlainTextResponse
 
 from service.errors import StrictJSONRoute
-from service.schemas import Health, Readiness
+from service.schemas import ERROR_RESPONSES, Health, Readiness
 from service.state import ServiceState, service_state
 
-router = APIRouter(route_class=StrictJSONRoute, tags=["health"])
+router = APIRouter(route_class=StrictJSONRoute, responses=ERROR_RESPONSES, tags=["health"])
 
 
 @router.get("/healthz", response_model=Health, summary="the process answers")

@@ -9,12 +9,13 @@ from fastapi import APIRouter, Body, Depends, Path, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.errors import ApiError, StrictJSONRoute
-from service.schemas import (Activated, BufferSummary, ErrorResponse, Job, JobList, ModelList, TrainAccepted,
-                             TrainRequest)
+from service.schemas import (ERROR_RESPONSES, Activated, BufferSummary, ErrorResponse, Job, JobList, ModelList,
+                             TrainAccepted, TrainRequest)
 from service.state import ServiceState, service_state
 from service.training import JobAlreadyRunning
 
-router = APIRouter(prefix="/v1/learner", route_class=StrictJSONRoute, tags=["learner"])
+router = APIRouter(prefix="/v1/learner", route_class=StrictJSONRoute, responses=ERROR_RESPONSES,
+                   tags=["learner"])
 
 _bearer = HTTPBearer(auto_error=False, description="needed when HYBRID_IMPULSE_LEARNER_TOKEN is set")
 UNAUTHORIZED = {401: {"model": ErrorResponse, "description": "missing or wrong token"}}

@@ -6,10 +6,11 @@ from fastapi import APIRouter, Depends, Path
 from engine.catalog import describe
 from service.errors import StrictJSONRoute
 from service.scene_source import builtin_scene_dict
-from service.schemas import SCENE_NAME, ErrorResponse, SceneList
+from service.schemas import ERROR_RESPONSES, SCENE_NAME, ErrorResponse, SceneList
 from service.state import ServiceState, service_state
 
-router = APIRouter(prefix="/v1/scenes", route_class=StrictJSONRoute, tags=["scenes"])
+router = APIRouter(prefix="/v1/scenes", route_class=StrictJSONRoute, responses=ERROR_RESPONSES,
+                   tags=["scenes"])
 
 
 @router.get("", response_model=SceneList, summary="the built-in scenes")

@@ -4,11 +4,13 @@ from fastapi import APIRouter, Body, Depends, Path, Response
 from engine import World
 from service.errors import ApiError, StrictJSONRoute
 from service.scene_source import scene_for_request
-from service.schemas import CreateWorld, ErrorResponse, StepRequest, WorldDetail, WorldList, WorldStepped
+from service.schemas import (ERROR_RESPONSES, CreateWorld, ErrorResponse, StepRequest, WorldDetail, WorldList,
+                             WorldStepped)
 from service.state import ServiceState, service_state
 from service.world_store import WorldLimitReached, step_world
 
-router = APIRouter(prefix="/v1/worlds", route_class=StrictJSONRoute, tags=["worlds"])
+router = APIRouter(prefix="/v1/worlds", route_class=StrictJSONRoute, responses=ERROR_RESPONSES,
+                   tags=["worlds"])
 
 WorldId = Path(max_length=64, description="as returned by POST /v1/worlds")
 NOT_FOUND = {404: {"model": ErrorResponse, "description": "no such world (deleted or expired)"}}
