@@ -1,0 +1,81 @@
+"""The service as users run it: a real uvicorn process on 127.0.0.1, and kill -9 durability."""
+import signal
+import threading
+
+import httpx
+import pytest
+
+from engine import World, load_scene
+from server_process import running_server, start_server
+
+
+def test_real_server_on_loopback_steps_like_the_engine(tmp_path):
+    with running_server(tmp_path / "data", tmp_path / "server.log") as (proc, url):
+        assert url.startswith("http://127.0.0.1:")
+        with httpx.Client(base_url=url, timeout=30) as http:
+            created = http.post("/v1/worlds", json={"scene": "pyramid_11", "solver": "analytic"})
+            assert created.status_code == 201
+            location = created.headers["location"]
+            stepped = http.post(f"{location}/step", json={"steps": 100}).json()
+            direct = World(load_scene("pyramid_11"))
+            direct.step(100)
+            assert stepped["state"] == direct.state()
+            assert http.post(f"{location}/step", content=b'{"steps": NaN}',
+                             headers={"content-type": "application/json"}).status_code == 422
+            assert http.post(f"{location}/step", content=b"{" + b" " * 2_000_000 + b"}",
+                             headers={"content-type": "application/json"}).status_code == 413
+            assert http.delete(location).status_code == 204
+            assert http.get(location).status_code == 404
+            assert 'route="/v1/worlds/{world_id}/step"' in http.get("/metrics").text
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(15) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal once it has shut down
+    log = (tmp_path / "server.log").read_text()
+    assert "Application shutdown complete" in log and "Traceback" not in log
+
+
+def test_kill_minus_nine_loses_no_acknowledged_buffer_case(tmp_path):
+    pytest.importorskip("learner.buffer", reason="needs the learner's DeferralBuffer (learner/buffer.py)")
+    data = tmp_path / "data"
+    scenes = ["bomb_box_-50", "bomb_box_-25", "bomb_box_25", "bomb_stack_0"]
+    proc, url = start_server(data, tmp_path / "first.log")
+    try:
+        with httpx.Client(base_url=url, timeout=60) as http:
+            worlds = [http.post("/v1/worlds", json={"scene": s, "solver": "hybrid"}).json() for s in scenes]
+            model = http.get("/v1/learner/models").json()["active"]
+            deferred = 0
+            for _ in range(6):
+                for world in worlds:
+                    r = http.post(f"/v1/worlds/{world['world_id']}/step", json={"steps": 20})
+                    assert r.status_code == 200, r.text
+                    deferred += r.json()["stats"]["deferred"]
+            assert deferred > 0, "no step deferred anything: nothing to check"
+            acknowledged = http.get("/v1/learner/buffer").json()
+            assert acknowledged["size"] > 0
+
+            # More steps in flight from other threads while the server is killed.
+            def keep_stepping(world_id):
+                with httpx.Client(base_url=url, timeout=60) as client:
+                    try:
+                        while True:
+                            client.post(f"/v1/worlds/{world_id}/step", json={"steps": 5})
+                    except httpx.HTTPError:
+                        pass  # the server is gone
+
+            threads = [threading.Thread(target=keep_stepping, args=(w["world_id"],)) for w in worlds]
+            for t in threads:
+                t.start()
+            threading.Event().wait(0.5)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    for t in threads:
+        t.join(30)
+
+    with running_server(data, tmp_path / "second.log") as (_, url):
+        with httpx.Client(base_url=url, timeout=60) as http:
+            after = http.get("/v1/learner/buffer").json()
+            assert http.get("/v1/learner/models").json()["active"] == model
+    assert after["size"] >= acknowledged["size"]
+    for key in ("by_reason", "by_scene"):
+        for name, count in acknowledged[key].items():
+            assert after[key].get(name, 0) >= count, (key, name)
