@@ -34,5 +34,5 @@ class ServiceState:
         return self.learner
 
 
-def service_state(request: Request) -> ServiceState:
+async def service_state(request: Request) -> ServiceState:
     return request.app.state.service

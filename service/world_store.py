@@ -105,14 +105,18 @@ def step_world(world, steps):
     reasons = {}
     start = time.perf_counter()
     for _ in range(steps):
-        stats = world.step() or {}
-        # The plain analytic solver reports nothing; count what it solved from the world.
-        arbiters += stats.get("arbiters", len(world.arbiters.count))
-        contacts += stats.get("contacts", world.contact_count)
+        stats = world.step()
+        if not stats:  # the plain analytic solver reports nothing: count what it solved
+            count = world.arbiters.count
+            arbiters += len(count)
+            contacts += int(count.sum())
+            continue
+        arbiters += stats.get("arbiters", 0)
+        contacts += stats.get("contacts", 0)
         learned += stats.get("learned", 0)
         deferred += stats.get("deferred", 0)
-        for reason, count in stats.get("deferral_reasons", {}).items():
-            reasons[reason] = reasons.get(reason, 0) + count
+        for reason, n in stats.get("deferral_reasons", {}).items():
+            reasons[reason] = reasons.get(reason, 0) + n
     elapsed_ms = (time.perf_counter() - start) * 1e3
     unexplained = deferred - sum(reasons.values())
     if unexplained > 0:

@@ -21,7 +21,7 @@ _bearer = HTTPBearer(auto_error=False, description="needed when HYBRID_IMPULSE_L
 UNAUTHORIZED = {401: {"model": ErrorResponse, "description": "missing or wrong token"}}
 
 
-def require_token(credentials: HTTPAuthorizationCredentials | None = Depends(_bearer),
+async def require_token(credentials: HTTPAuthorizationCredentials | None = Depends(_bearer),
                   svc: ServiceState = Depends(service_state)):
     expected = svc.settings.learner_token
     if expected is None:
