@@ -20,5 +20,5 @@ def method_for(scene):
 
 
 def analytic_solver(scene):
-    """The analytic contact solver for the scene's method."""
+    """The analytic contact solver for the scene's method (and its work-saving options)."""
     return method_for(scene).default_solver()
