@@ -8,7 +8,6 @@ import logging
 import multiprocessing
 import signal
 import threading
-from concurrent.futures import ProcessPoolExecutor
 
 log = logging.getLogger("hybrid_impulse.service")
 
@@ -64,6 +63,9 @@ class Learner:
         return self.buffer.summary()
 
     def close(self):
+        stop = getattr(self._train, "stop", None)
+        if stop is not None:
+            stop()  # a fit still running ends with the server
         self.buffer.close()
 
 
@@ -81,25 +83,79 @@ def open_learner(settings):
     registry.ensure_default()
     buffer = DeferralBuffer(settings.buffer_path, max_cases=settings.buffer_max_cases)
 
-    def train(seed):
-        return retrain_in_child_process(settings, seed)
-
-    return Learner(registry, buffer, make_solver, train)
+    return Learner(registry, buffer, make_solver, ChildProcessTraining(settings))
 
 
 # ---------------------------------------------------------------- retraining in a child process
 
 
-def retrain_in_child_process(settings, seed):
-    """Run learner.retrain.retrain in a fresh process on the same data directory; its result."""
-    context = multiprocessing.get_context("spawn")  # no forked copies of the server's threads and locks
-    with ProcessPoolExecutor(max_workers=1, mp_context=context, initializer=_die_with_parent,
-                             initargs=(settings.torch_threads,)) as pool:
-        return pool.submit(_retrain, str(settings.models_dir), str(settings.buffer_path),
-                           settings.buffer_max_cases, seed).result()
+class ChildProcessTraining:
+    """`train(seed)`: learner.retrain.retrain in a fresh process on the same data directory.
+
+    A process of its own keeps the fit from holding the stepping threads' GIL, and lets the
+    server end it (`stop`) when it shuts down; the registry's atomic writes mean a process
+    ended mid-fit leaves the active model as it was.
+    """
+
+    def __init__(self, settings):
+        self.settings = settings
+        self._process = None
+
+    def __call__(self, seed):
+        context = multiprocessing.get_context("spawn")  # no forked copies of the server's threads and locks
+        receive, send = context.Pipe(duplex=False)
+        s = self.settings
+        process = context.Process(target=_retrain_child, name="retrain",
+                                  args=(send, str(s.models_dir), str(s.buffer_path), s.buffer_max_cases,
+                                        seed, s.torch_threads))
+        process.start()
+        send.close()
+        self._process = process
+        try:
+            outcome, value = receive.recv()
+        except EOFError:
+            process.join()
+            raise RuntimeError(f"the training process ended without a result (exit code {process.exitcode})") from None
+        finally:
+            receive.close()
+            self._process = None
+        process.join()
+        if outcome != "ok":
+            raise RuntimeError(value)
+        return value
+
+    def stop(self):
+        process = self._process
+        if process is not None and process.is_alive():
+            process.terminate()
 
 
-def _die_with_parent(threads):
+def _retrain_child(send, models_dir, buffer_path, max_cases, seed, threads):
+    _die_with_parent()
+    try:
+        from pathlib import Path
+
+        from service.threads import limit_blas_threads, set_torch_threads
+
+        limit_blas_threads(threads)
+        set_torch_threads(threads)
+        from learner.buffer import DeferralBuffer
+        from learner.registry import ModelRegistry
+        from learner.retrain import retrain
+
+        buffer = DeferralBuffer(Path(buffer_path), max_cases=max_cases)
+        try:
+            result = retrain(ModelRegistry(Path(models_dir)), buffer, seed=seed)
+        finally:
+            buffer.close()
+        send.send(("ok", result))
+    except Exception as exc:  # reported to the job, which fails; nothing was activated
+        send.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        send.close()
+
+
+def _die_with_parent():
     """If the server is killed, the training process goes too (Linux), rather than activating a
     model for a service that no longer knows about the job."""
     try:
@@ -109,21 +165,3 @@ def _die_with_parent(threads):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
     except (OSError, AttributeError):
         pass
-    from service.threads import limit_blas_threads, set_torch_threads
-
-    limit_blas_threads(threads)
-    set_torch_threads(threads)
-
-
-def _retrain(models_dir, buffer_path, max_cases, seed):
-    from pathlib import Path
-
-    from learner.buffer import DeferralBuffer
-    from learner.registry import ModelRegistry
-    from learner.retrain import retrain
-
-    buffer = DeferralBuffer(Path(buffer_path), max_cases=max_cases)
-    try:
-        return retrain(ModelRegistry(Path(models_dir)), buffer, seed=seed)
-    finally:
-        buffer.close()

@@ -73,3 +73,16 @@ def test_every_metric_family_is_exposed():
                  "arbiters_learned_total", "arbiters_deferred_total", "worlds", "worlds_expired_total",
                  "buffer_cases", "active_model_info", "training_jobs"):
         assert f"# TYPE hybrid_impulse_{name} " in text
+
+
+def test_child_process_training_reports_a_failure_and_leaves_the_data_alone(tmp_path):
+    from service.learning import ChildProcessTraining
+
+    # A models path that cannot be a directory: whatever the learner does, it must fail cleanly.
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    settings = Settings(data_dir=blocker)
+    with pytest.raises(RuntimeError) as failure:
+        ChildProcessTraining(settings)(seed=0)
+    assert str(failure.value)  # the child's error, passed on as text
+    assert blocker.read_text() == "not a directory"
