@@ -79,3 +79,36 @@ def test_kill_minus_nine_loses_no_acknowledged_buffer_case(tmp_path):
     for key in ("by_reason", "by_scene"):
         for name, count in acknowledged[key].items():
             assert after[key].get(name, 0) >= count, (key, name)
+
+
+def test_a_long_step_blocks_neither_other_worlds_nor_shows_half_a_step(tmp_path):
+    with running_server(tmp_path / "data", tmp_path / "server.log") as (_, url):
+        with httpx.Client(base_url=url, timeout=120) as http:
+            long_world = http.post("/v1/worlds", json={"scene": "pyramid_20", "solver": "analytic"}).json()
+            other = http.post("/v1/worlds", json={"scene": "single_box", "solver": "analytic"}).json()
+            done = threading.Event()
+            result = {}
+
+            def long_request():
+                result["r"] = httpx.post(f"{url}/v1/worlds/{long_world['world_id']}/step",
+                                         json={"steps": 4000}, timeout=300)
+                done.set()
+
+            thread = threading.Thread(target=long_request)
+            thread.start()
+            # The list reads step counts without waiting for worlds' locks: it shows the long
+            # request under way.
+            while not done.is_set():
+                listed = {w["world_id"]: w["step"] for w in http.get("/v1/worlds").json()["worlds"]}
+                if listed[long_world["world_id"]] > 0:
+                    break
+            assert not done.is_set(), "the long request finished before it could be observed"
+            served = [http.post(f"/v1/worlds/{other['world_id']}/step", json={"steps": 1}).status_code
+                      for _ in range(20)]
+            other_done_first = not done.is_set()
+            seen = http.get(f"/v1/worlds/{long_world['world_id']}").json()["step"]  # waits for the lock
+            thread.join()
+    assert served == [200] * 20
+    assert other_done_first, "the other world waited for the long request"
+    assert seen == 4000  # the world's lock: a GET never sees the middle of a request
+    assert result["r"].status_code == 200 and result["r"].json()["step"] == 4000

@@ -51,7 +51,8 @@ async def create_world(request: CreateWorld, response: Response, svc: ServiceSta
     return entry.detail()
 
 
-@router.get("", response_model=WorldList, summary="the live worlds")
+@router.get("", response_model=WorldList,
+            summary="the live worlds (a world being stepped shows its step count as it goes)")
 async def list_worlds(svc: ServiceState = Depends(service_state)):
     return {"worlds": [e.summary() for e in svc.worlds.entries()], "max_worlds": svc.settings.max_worlds}
 
