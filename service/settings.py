@@ -27,7 +27,7 @@ class Settings:
     max_steps: int = 10_000  # per step request
     max_body_bytes: int = 1_048_576  # request body; larger gets 413
     world_ttl_s: float = 3600.0  # a world nobody touched for this long is deleted
-    step_workers: int = 4  # threads stepping worlds; the event loop never steps
+    step_workers: int = 8  # threads stepping worlds (the event loop never steps); more overlap the buffer's fsyncs
     torch_threads: int = 1  # intra-op threads for torch (and BLAS through OMP_NUM_THREADS)
     buffer_max_cases: int = 200_000
     learner_token: str = None  # when set, the learner's mutating routes need `Authorization: Bearer ...`
@@ -92,7 +92,7 @@ def add_arguments(parser):
     parser.add_argument("--max-body-bytes", type=int, help="request body size at most (default 1 MiB)")
     parser.add_argument("--world-ttl", dest="world_ttl_s", type=float,
                         help="seconds before an untouched world is deleted (default 3600)")
-    parser.add_argument("--step-workers", type=int, help="threads that step worlds (default 4)")
+    parser.add_argument("--step-workers", type=int, help="threads that step worlds (default 8)")
     parser.add_argument("--torch-threads", type=int, help="torch and BLAS threads (default 1)")
     parser.add_argument("--buffer-max-cases", type=int, help="deferral buffer capacity (default 200000)")
 
