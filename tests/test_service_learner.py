@@ -1,0 +1,80 @@
+"""The service on the real learner (learner.registry, .buffer, .solvers, .retrain): the shipped
+model installed on first start, hybrid worlds deferring into the SQLite buffer, retraining in
+a child process through the API, and the active model surviving a restart."""
+import time
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+
+pytest.importorskip("learner.retrain", reason="needs the learner package (learner/retrain.py and friends)")
+
+from server_process import running_server  # noqa: E402
+from service.app import create_app  # noqa: E402
+from service.settings import Settings  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+    with TestClient(create_app(Settings(data_dir=tmp_path_factory.mktemp("data")))) as c:
+        yield c
+
+
+def test_first_start_installs_and_activates_the_shipped_model(client):
+    ready = client.get("/readyz").json()
+    assert ready["ready"] is True and ready["model_version"]
+    models = client.get("/v1/learner/models").json()
+    assert models["active"] == ready["model_version"]
+    assert models["active"] in {v["version"] for v in models["versions"]}
+    assert client.post("/v1/learner/models/no-such-version/activate").status_code == 404
+
+
+def test_hybrid_world_learns_defers_and_fills_the_buffer(client):
+    before = client.get("/v1/learner/buffer").json()["size"]
+    world = client.post("/v1/worlds", json={"scene": "bomb_stack_0"}).json()
+    assert world["solver"] == "hybrid" and world["model_version"] == client.get("/readyz").json()["model_version"]
+    stats = client.post(f"/v1/worlds/{world['world_id']}/step", json={"steps": 90}).json()["stats"]
+    assert stats["learned"] + stats["deferred"] == stats["arbiters"] > 0
+    assert sum(stats["deferral_reasons"].values()) == stats["deferred"]
+    buffer = client.get("/v1/learner/buffer").json()
+    if stats["deferred"]:
+        assert buffer["size"] > before and buffer["by_scene"].get("bomb_stack_0", 0) > 0
+    metrics = client.get("/metrics").text
+    assert f'hybrid_impulse_buffer_cases {buffer["size"]}' in metrics
+    assert f'hybrid_impulse_arbiters_learned_total{{solver="hybrid"}} {stats["learned"]}' in metrics
+
+
+def test_hybrid_reset_repeats_bit_for_bit(client):
+    world = client.post("/v1/worlds", json={"scene": "bomb_box_25"}).json()
+    url = f"/v1/worlds/{world['world_id']}"
+    first = [client.post(f"{url}/step", json={"steps": 15}).json() for _ in range(4)]
+    client.post(f"{url}/reset")
+    again = [client.post(f"{url}/step", json={"steps": 15}).json() for _ in range(4)]
+    assert [f["state"] for f in first] == [a["state"] for a in again]
+    assert [f["stats"]["learned"] for f in first] == [a["stats"]["learned"] for a in again]
+
+
+def test_retraining_through_the_api_and_the_active_model_after_restart(tmp_path):
+    data = tmp_path / "data"
+    with running_server(data, tmp_path / "first.log") as (_, url):
+        with httpx.Client(base_url=url, timeout=60) as http:
+            world = http.post("/v1/worlds", json={"scene": "bomb_stack_0"}).json()
+            for _ in range(3):
+                http.post(f"/v1/worlds/{world['world_id']}/step", json={"steps": 60}).raise_for_status()
+            champion = http.get("/v1/learner/models").json()["active"]
+            accepted = http.post("/v1/learner/train", json={"seed": 1})
+            assert accepted.status_code == 202
+            assert http.post("/v1/learner/train").status_code == 409
+            # Stepping goes on while the model trains in its own process.
+            assert http.post(f"/v1/worlds/{world['world_id']}/step", json={"steps": 5}).status_code == 200
+            deadline = time.monotonic() + 240
+            while (job := http.get(accepted.json()["status_url"]).json())["state"] in ("queued", "running"):
+                assert time.monotonic() < deadline, "training took over 4 minutes"
+                time.sleep(0.5)
+            assert job["state"] in ("succeeded", "rejected"), job["error"]
+            assert job["metrics"] and job["model_version"]
+            active = http.get("/v1/learner/models").json()["active"]
+            assert active == (job["model_version"] if job["state"] == "succeeded" else champion)
+            assert http.post("/v1/worlds", json={"scene": "single_box"}).json()["model_version"] == active
+    with running_server(data, tmp_path / "second.log") as (_, url):
+        assert httpx.get(f"{url}/v1/learner/models", timeout=60).json()["active"] == active
