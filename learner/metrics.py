@@ -1,0 +1,231 @@
+"""METRICS.md, implemented once: prediction rate (§1), one-step error (§2), rollouts (§3).
+
+Row-level measures work on teacher-forced rows (a dataset split or buffer cases); world-level
+measures drive live worlds. §3 is engine/tracking.py's, wrapped here for the reports. Every
+report (evaluate, retrain, the model's own metrics, the tests) calls these functions.
+"""
+import numpy as np
+
+from engine import World
+from engine import tracking as engine_tracking
+from learner import gate
+from learner.features import tolerance
+
+# ---------------------------------------------------------------- §1, on rows
+
+
+def correct(p, p_ref, m_eff, g_dt, fraction=1.0):
+    """§1: ||P - P_ref|| <= 0.05 ||P_ref|| + 0.01 m_eff |g| dt, per arbiter.
+
+    `fraction` < 1 asks for a stricter tolerance (the gate may be calibrated that way).
+    """
+    err = np.sqrt(((p - p_ref) ** 2).sum(axis=1))
+    return err <= fraction * tolerance(p_ref, m_eff, g_dt)
+
+
+def rows_subset(rows, index):
+    return {key: (value[index] if isinstance(value, np.ndarray) and value.ndim >= 1 else value)
+            for key, value in rows.items()}
+
+
+def hybrid_counts(codes, ok):
+    """Acceptance precision and deferral by reason from gate codes and correctness."""
+    n = codes.shape[0]
+    accepted = codes == gate.ACCEPTED
+    reasons = {name: int((codes == code).sum()) for code, name in gate.REASONS.items()}
+    return {
+        "accepted": int(accepted.sum()),
+        "acceptance_precision": float(ok[accepted].mean()) if accepted.any() else None,
+        "deferral_rate": float(1.0 - accepted.mean()) if n else None,
+        "deferral_reasons": reasons,
+        "useful_rate": float((accepted & ok).mean()) if n else None,
+    }
+
+
+def row_report(model, rows):
+    """§1 on rows: prediction rates (warm start, K iterations, model) and the hybrid's gate.
+
+    `rows` needs features, pk, p_ref, scale, m_eff, count, friction, g_dt and optionally warm.
+    """
+    n = rows["features"].shape[0]
+    out = {"arbiters": int(n)}
+    if n == 0:
+        return out
+    m_eff, g_dt, p_ref = rows["m_eff"], rows["g_dt"], rows["p_ref"]
+    rates = {}
+    if "warm" in rows:
+        rates["warm_start"] = float(correct(rows["warm"], p_ref, m_eff, g_dt).mean())
+    rates["k_iterations"] = float(correct(rows["pk"], p_ref, m_eff, g_dt).mean())
+    if model is not None:
+        mean, _ = gate.predict(model, rows["features"], rows["pk"], rows["scale"], rows["count"])
+        learned = gate.clamp(mean, rows["friction"])
+        rates["model"] = float(correct(learned, p_ref, m_eff, g_dt).mean())
+        codes, predicted, _ = decide_rows(model, rows)
+        out["hybrid"] = hybrid_counts(codes, correct(predicted, p_ref, m_eff, g_dt))
+    out["prediction_rate"] = rates
+    return out
+
+
+def decide_rows(model, rows, threshold=None):
+    g_dt = rows["g_dt"]
+    # The gate takes one g*dt; rows of one model's domain share it, but be exact per row.
+    return gate.decide(model, rows["features"], rows["pk"], rows["scale"], rows["m_eff"],
+                       rows["count"], rows["friction"], g_dt, threshold)
+
+
+def report_by_family(model, rows, families):
+    """row_report per family name (families: (N,) names) plus the pooled figures."""
+    out = {}
+    for family in sorted(set(families.tolist())):
+        out[family] = row_report(model, rows_subset(rows, np.flatnonzero(families == family)))
+    out["all"] = row_report(model, rows)
+    return out
+
+
+# ----------------------------------------------------------- §2, teacher-forced
+
+
+def snapshot(world):
+    arb = world.arbiters
+    return (world.vel.copy(), world.angvel.copy(), arb.pn.copy(), arb.pt.copy(), world.joints.p.copy())
+
+
+def restore(world, snap):
+    vel, angvel, pn, pt, jp = snap
+    arb = world.arbiters
+    world.vel[:] = vel
+    world.angvel[:] = angvel
+    arb.pn[:] = pn
+    arb.pt[:] = pt
+    world.joints.p[:] = jp
+
+
+# ------------------------------------------------------------------ §3 rollouts
+# The engine owns §3 (engine/tracking.py); these wrap its verdict for reports.
+
+
+def reference_rollouts(scene, steps):
+    """(analytic rollout, chaos envelope) of a scene, shared by every solver measured on it."""
+    reference = engine_tracking.rollout(scene, steps)
+    return reference, engine_tracking.envelope(scene, steps, reference=reference)
+
+
+def rollout_verdict(scene, solver, steps, reference=None):
+    """§3 for one solver: per checkpoint error and envelope, tracks, exploded."""
+    reference, env = reference if reference is not None else reference_rollouts(scene, steps)
+    test = engine_tracking.rollout(scene, steps, solver=solver)
+    verdict = engine_tracking.tracks(reference, test, env)
+    marks = [{"step": c, "error": verdict.errors[c], "envelope": env.limit[c], "ok": verdict.errors[c] <= verdict.limits[c]}
+             for c in sorted(verdict.errors)]
+    return {"tracks": verdict.tracks, "exploded": not verdict.energy_peak <= verdict.energy_limit,
+            "checkpoints": marks, "failures": verdict.failures()}
+
+
+# ------------------------------------------------ §1 and §2 in live worlds
+
+
+class WarmStartOnly:
+    """The baseline: keep the warm start (last step's impulses), run no iterations at all."""
+
+    kind = "warm_start"
+    model_version = None
+
+    def solve(self, world):
+        return None
+
+
+def teacher_forced(scene, solvers, steps):
+    """§1 and §2 for several solvers on the analytic trajectory of `scene`.
+
+    At every step each solver gets the same pre-solve state (after collide and pre-step) and
+    its impulses and velocities are compared with the analytic solve's; then the analytic
+    solve advances the world. Returns {name: measures}.
+    """
+    from engine.world import integrate_velocities
+
+    world = World(scene)
+    analytic = world.solver
+    acc = {name: {"arbiters": 0, "correct": 0, "dv": [], "dw": [], "accepted": 0, "accepted_correct": 0,
+                  "reasons": {name: 0 for name in gate.ALL_REASONS}} for name in solvers}
+    for _ in range(steps):
+        world.collide()
+        world.prestep()
+        before = snapshot(world)
+        results = {}
+        for name, solver in solvers.items():
+            restore(world, before)
+            stats = solver.solve(world) or {}
+            results[name] = (impulses_of(world), world.vel.copy(), world.angvel.copy(), stats,
+                             getattr(solver, "last_decisions", None))
+        restore(world, before)
+        analytic.solve(world)
+        p_ref = impulses_of(world)
+        n = p_ref.shape[0]
+        if n:
+            arb = world.arbiters
+            m_eff = 1.0 / (world.inv_mass[arb.body1] + world.inv_mass[arb.body2])
+            g_dt = float(np.hypot(*world.gravity) * world.dt)
+            dynamic = world.inv_mass > 0
+            for name, (p, vel, angvel, stats, decisions) in results.items():
+                a = acc[name]
+                ok = correct(p, p_ref, m_eff, g_dt)
+                a["arbiters"] += n
+                a["correct"] += int(ok.sum())
+                a["dv"].append(np.sqrt(((vel - world.vel) ** 2).sum(axis=1))[dynamic])
+                a["dw"].append(np.abs(angvel - world.angvel)[dynamic])
+                if decisions is not None and len(decisions) == n:
+                    accepted = decisions == gate.ACCEPTED
+                    a["accepted"] += int(accepted.sum())
+                    a["accepted_correct"] += int((accepted & ok).sum())
+                for reason, count in stats.get("deferral_reasons", {}).items():
+                    a["reasons"][reason] += count
+        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        world.step_count += 1
+    return acc
+
+
+def impulses_of(world):
+    arb = world.arbiters
+    return np.stack((arb.pn[:, 0], arb.pt[:, 0], arb.pn[:, 1], arb.pt[:, 1]), axis=1)
+
+
+def summarise_teacher_forced(acc):
+    """Totals of teacher_forced (possibly summed over launches) as rates and errors."""
+    out = {}
+    for name, a in acc.items():
+        dv = np.concatenate(a["dv"]) if a["dv"] else np.zeros(0)
+        dw = np.concatenate(a["dw"]) if a["dw"] else np.zeros(0)
+        n = a["arbiters"]
+        entry = {
+            "arbiters": n,
+            "prediction_rate": a["correct"] / n if n else None,
+            "one_step": {"dv_max": float(dv.max()) if dv.size else 0.0,
+                         "dv_rms": float(np.sqrt((dv ** 2).mean())) if dv.size else 0.0,
+                         "dw_max": float(dw.max()) if dw.size else 0.0,
+                         "dw_rms": float(np.sqrt((dw ** 2).mean())) if dw.size else 0.0},
+        }
+        if a["accepted"] or sum(a["reasons"].values()):
+            deferred = sum(a["reasons"].values())
+            entry["hybrid"] = {
+                "accepted": a["accepted"],
+                "acceptance_precision": a["accepted_correct"] / a["accepted"] if a["accepted"] else None,
+                "deferral_rate": deferred / n if n else None,
+                "deferral_reasons": {k: v for k, v in a["reasons"].items()},
+            }
+        out[name] = entry
+    return out
+
+
+def merge_teacher_forced(total, acc):
+    for name, a in acc.items():
+        if name not in total:
+            total[name] = a
+            continue
+        t = total[name]
+        for key in ("arbiters", "correct", "accepted", "accepted_correct"):
+            t[key] += a[key]
+        t["dv"] += a["dv"]
+        t["dw"] += a["dw"]
+        for reason, count in a["reasons"].items():
+            t["reasons"][reason] += count
+    return total
