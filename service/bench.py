@@ -136,10 +136,12 @@ def _direct_solver(kind, scene, data_dir):
     from learner.buffer import DeferralBuffer
     from learner.registry import ModelRegistry
     from learner.solvers import make_solver
+    from service.learning import FLUSH_STEPS
 
     registry = ModelRegistry(Path(data_dir) / "models")
     buffer = DeferralBuffer(Path(tempfile.mkdtemp(prefix="bench-direct-")) / "buffer.sqlite3")
-    return make_solver(kind, scene, model=registry.load(), buffer=buffer, scene_label=scene.name), buffer
+    options = {"flush_steps": FLUSH_STEPS} if kind == "hybrid" else {}
+    return make_solver(kind, scene, model=registry.load(), buffer=buffer, scene_label=scene.name, **options), buffer
 
 
 def _overhead(url, kind, data_dir, repeats, steps=100, scene_name="pyramid_11"):
@@ -175,6 +177,8 @@ def _overhead(url, kind, data_dir, repeats, steps=100, scene_name="pyramid_11"):
         world.reset()
         start = time.perf_counter()
         world.step(steps)
+        if hasattr(solver, "flush"):
+            solver.flush()  # as the service does before it answers
         direct.append(time.perf_counter() - start)
     http.request("DELETE", world_url)
     http.getresponse().read()

@@ -11,6 +11,11 @@ import threading
 
 log = logging.getLogger("hybrid_impulse.service")
 
+# A hybrid world writes its deferred cases to the buffer every this many steps, and always at the
+# end of a step request (service.world_store.step_world), before the request is answered: one
+# durable transaction per request or per second of simulated time, not one per step.
+FLUSH_STEPS = 60
+
 
 class LearnerUnavailable(RuntimeError):
     """The learner package (or part of it) is not installed: only analytic worlds are served."""
@@ -39,7 +44,8 @@ class Learner:
 
     def make_solver(self, kind, scene, scene_label):
         model = self.model
-        return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label)
+        options = {"flush_steps": FLUSH_STEPS} if kind == "hybrid" else {}
+        return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label, **options)
 
     def versions(self):
         return self.registry.versions(), self.registry.active_version()

@@ -100,7 +100,10 @@ class WorldStore:
 
 
 def step_world(world, steps):
-    """Advance `steps` steps; the per-request totals of the solver's statistics (StepStats)."""
+    """Advance `steps` steps; the per-request totals of the solver's statistics (StepStats).
+
+    A solver that batches its buffer writes (the hybrid's `flush`) writes the rest here.
+    """
     arbiters = contacts = learned = deferred = 0
     reasons = {}
     start = time.perf_counter()
@@ -117,6 +120,9 @@ def step_world(world, steps):
         deferred += stats.get("deferred", 0)
         for reason, n in stats.get("deferral_reasons", {}).items():
             reasons[reason] = reasons.get(reason, 0) + n
+    flush = getattr(world.solver, "flush", None)
+    if flush is not None:
+        flush()  # the deferred cases are durable before the request is answered
     elapsed_ms = (time.perf_counter() - start) * 1e3
     unexplained = deferred - sum(reasons.values())
     if unexplained > 0:

@@ -62,26 +62,38 @@ class MemoryBuffer:
 
 
 class DeferringSolver:
-    """The analytic solve, with the hybrid's statistics: every arbiter deferred as `reason`."""
+    """The analytic solve, with the hybrid's statistics: every arbiter deferred as `reason`,
+    its cases written to the buffer every `flush_steps` steps or on `flush()`."""
 
-    def __init__(self, model, buffer, scene_label, reason):
+    def __init__(self, model, buffer, scene_label, reason, flush_steps):
         self.model_version = model["model"] if model else None
         self._analytic = Box2DLiteSolver()
         self._buffer, self._label, self._reason = buffer, scene_label, reason
+        self._flush_steps, self._pending, self._steps = flush_steps, [], 0
+
+    def flush(self):
+        if self._pending and self._buffer is not None:
+            self._buffer.append(self._pending)
+        self._pending, self._steps = [], 0
+
+    def reset(self, world):
+        self.flush()
 
     def solve(self, world):
         self._analytic.solve(world)
         n = len(world.arbiters.count)
-        if n and self._buffer is not None:
-            self._buffer.append([{"scene": self._label, "reason": self._reason, "step": world.step_count}] * n)
+        self._pending += [{"scene": self._label, "reason": self._reason, "step": world.step_count}] * n
+        self._steps += 1
+        if self._steps >= self._flush_steps:
+            self.flush()
         return {"arbiters": n, "contacts": world.contact_count, "learned": 0, "deferred": n,
                 "deferral_reasons": {self._reason: n} if n else {}}
 
 
-def make_solver(kind, scene, model=None, buffer=None, scene_label=None):
+def make_solver(kind, scene, model=None, buffer=None, scene_label=None, flush_steps=1):
     if kind == "analytic":
         return None
-    return DeferringSolver(model, buffer, scene_label, "no_model" if model is None else "uncertain")
+    return DeferringSolver(model, buffer, scene_label, "no_model" if model is None else "uncertain", flush_steps)
 
 
 class ControlledTraining:
