@@ -5,7 +5,7 @@ Every limit the service enforces lives here, so an operator can see and tune the
     HYBRID_IMPULSE_MAX_WORLDS=64 hybrid-impulse serve --max-steps 500
 """
 import os
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 ENV_PREFIX = "HYBRID_IMPULSE_"
@@ -65,9 +65,6 @@ class Settings:
             values[f.name] = _parse(f.name, raw, f.type)
         values.update({k: v for k, v in overrides.items() if v is not None})
         return cls(**values)
-
-    def with_overrides(self, **overrides):
-        return replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
 def _parse(name, raw, kind):

@@ -198,7 +198,8 @@ def test_hybrid_stats_and_buffer(client):
                        "by_scene": {"bomb_box_0": stats["deferred"]}}
     metrics = client.get("/metrics").text
     assert 'hybrid_impulse_steps_total{solver="hybrid"} 90' in metrics
-    assert f'hybrid_impulse_arbiters_deferred_total{{solver="hybrid",reason="uncertain"}} {stats["deferred"]}' in metrics
+    deferred = f'hybrid_impulse_arbiters_deferred_total{{solver="hybrid",reason="uncertain"}} {stats["deferred"]}'
+    assert deferred in metrics
     assert f"hybrid_impulse_buffer_cases {stats['deferred']}" in metrics
 
 

@@ -53,6 +53,14 @@ def test_malformed_json(client, world, raw):
     assert client.get(f"/v1/worlds/{world['world_id']}").json()["step"] == 0
 
 
+@pytest.mark.parametrize("depth", [900, 5000])
+def test_deeply_nested_specs(client, depth):
+    raw = b'{"solver": "analytic", "spec": {"bodies": ' + b"[" * depth + b"]" * depth + b"}}"
+    r = post_json(client, "/v1/worlds", raw)
+    assert r.status_code == 422, r.text
+    assert r.json()["field"] in ("spec.bodies[0]", "body")
+
+
 def test_truncated_create_request_names_where(client):
     r = post_json(client, "/v1/worlds", b'{"scene": "bomb_box", "solver": "anal')
     assert r.status_code == 422 and r.json()["field"] == "body" and "line 1 column" in r.json()["detail"]
