@@ -28,7 +28,7 @@ class Learner:
         self.registry = registry
         self.buffer = buffer
         self._make_solver = make_solver
-        self._train = train  # train(seed) -> retrain's result dict
+        self._train = train  # train(seed, progress) -> retrain's result dict
         self._lock = threading.Lock()
         self.model = None
         self.model_version = None
@@ -59,8 +59,9 @@ class Learner:
         self.reload_model()
         return version
 
-    def train(self, seed):
-        result = self._train(seed)
+    def train(self, seed, progress=None):
+        """Retrain (blocking); `progress(fraction, message)` hears how far it got."""
+        result = self._train(seed, progress)
         if result.get("state") == "succeeded":
             self.reload_model()
         return result
@@ -107,7 +108,7 @@ class ChildProcessTraining:
         self.settings = settings
         self._process = None
 
-    def __call__(self, seed):
+    def __call__(self, seed, progress=None):
         context = multiprocessing.get_context("spawn")  # no forked copies of the server's threads and locks
         receive, send = context.Pipe(duplex=False)
         s = self.settings
@@ -118,7 +119,12 @@ class ChildProcessTraining:
         send.close()
         self._process = process
         try:
-            outcome, value = receive.recv()
+            while True:
+                outcome, value = receive.recv()
+                if outcome != "progress":
+                    break
+                if progress is not None:
+                    progress(*value)
         except EOFError:
             process.join()
             raise RuntimeError(f"the training process ended without a result (exit code {process.exitcode})") from None
@@ -151,7 +157,10 @@ def _retrain_child(send, models_dir, buffer_path, max_cases, seed, threads):
 
         buffer = DeferralBuffer(Path(buffer_path), max_cases=max_cases)
         try:
-            result = retrain(ModelRegistry(Path(models_dir)), buffer, seed=seed)
+            def progress(fraction, message):
+                send.send(("progress", (float(fraction), str(message))))
+
+            result = retrain(ModelRegistry(Path(models_dir)), buffer, seed=seed, progress=progress)
         finally:
             buffer.close()
         send.send(("ok", result))

@@ -142,6 +142,8 @@ class Job(BaseModel):
     job_id: str
     state: JobState
     seed: int
+    progress: float | None = Field(None, description="0 to 1, as the retraining reports it")
+    stage: str | None = Field(None, description="what the retraining is doing now")
     metrics: dict[str, Any] | None = None
     model_version: str | None = None
     error: str | None = None

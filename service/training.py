@@ -26,6 +26,8 @@ class Job:
     created: float = 0.0
     started: float | None = None
     finished: float | None = None
+    progress: float | None = None  # 0..1 as retrain reports it
+    stage: str | None = None  # what retrain is doing now
     metrics: dict | None = None
     model_version: str | None = None
     error: str | None = None
@@ -42,7 +44,7 @@ class JobAlreadyRunning(Exception):
 
 class TrainingJobs:
     def __init__(self, train):
-        self._train = train  # train(seed) -> {"state", "metrics", "model_version"}
+        self._train = train  # train(seed, progress) -> {"state", "metrics", "model_version"}
         self._jobs = {}
         self._lock = threading.Lock()
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="training")
@@ -60,14 +62,18 @@ class TrainingJobs:
 
     def _run(self, job):
         job.state, job.started = "running", time.time()
+
+        def progress(fraction, message):
+            job.progress, job.stage = fraction, message
+
         try:
-            result = self._train(job.seed)
+            result = self._train(job.seed, progress)
             state = result.get("state")
             if state not in ("succeeded", "rejected"):
                 raise RuntimeError(f"retrain returned state {state!r}")
             job.metrics = _json_safe(result.get("metrics") or {})
             job.model_version = result.get("model_version")
-            job.state = state
+            job.progress, job.stage, job.state = 1.0, None, state
         except Exception as exc:  # the job fails; the service and its model carry on
             log.exception("training job %s failed", job.job_id)
             job.error, job.state = f"{type(exc).__name__}: {exc}", "failed"

@@ -108,7 +108,8 @@ class ControlledTraining:
     def release(self):
         self._release.set()
 
-    def __call__(self, seed):
+    def __call__(self, seed, progress=None):
+        progress(0.5, "halfway")
         self.started.set()
         self._release.wait(10)
         if self.outcome == "failed":

@@ -265,7 +265,8 @@ def test_training_job_lifecycle_and_conflict(tmp_path):
         job_id, url = r.json()["job_id"], r.json()["status_url"]
         assert r.headers["location"] == url == f"/v1/learner/jobs/{job_id}"
         assert training.started.wait(5)
-        assert c.get(url).json()["state"] == "running"
+        running = c.get(url).json()
+        assert running["state"] == "running" and running["progress"] == 0.5 and running["stage"] == "halfway"
         conflict = c.post("/v1/learner/train")
         assert conflict.status_code == 409 and job_id in conflict.json()["detail"]
 
@@ -276,6 +277,7 @@ def test_training_job_lifecycle_and_conflict(tmp_path):
         training.release()
         job = _wait_for_job(c, url)
         assert job["state"] == "succeeded" and job["model_version"] == "m2" and job["seed"] == 3
+        assert job["progress"] == 1.0
         assert job["metrics"] == {"prediction_rate": 0.5, "loss": None}  # NaN has no JSON form
         assert job["finished"] >= job["started"] >= job["created"]
         assert c.get("/v1/learner/models").json()["active"] == "m2"

@@ -68,11 +68,14 @@ def test_retraining_through_the_api_and_the_active_model_after_restart(tmp_path)
             # Stepping goes on while the model trains in its own process.
             assert http.post(f"/v1/worlds/{world['world_id']}/step", json={"steps": 5}).status_code == 200
             deadline = time.monotonic() + 240
+            stages = set()
             while (job := http.get(accepted.json()["status_url"]).json())["state"] in ("queued", "running"):
                 assert time.monotonic() < deadline, "training took over 4 minutes"
-                time.sleep(0.5)
+                stages.add(job["stage"])
+                time.sleep(0.2)
             assert job["state"] in ("succeeded", "rejected"), job["error"]
-            assert job["metrics"] and job["model_version"]
+            assert job["metrics"] and job["model_version"] and job["progress"] == 1.0
+            assert stages - {None}, "retrain's progress reached the job"
             active = http.get("/v1/learner/models").json()["active"]
             assert active == (job["model_version"] if job["state"] == "succeeded" else champion)
             assert http.post("/v1/worlds", json={"scene": "single_box"}).json()["model_version"] == active
