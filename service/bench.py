@@ -11,20 +11,15 @@ World in this process, alternated, each from step 0, median of the repeats (METR
 """
 import asyncio
 import json
-import os
-import re
 import signal
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from http.client import HTTPConnection
 from pathlib import Path
 
+from service.launcher import start_server
 from service.threads import limit_blas_threads
-
-LISTENING = re.compile(r"Uvicorn running on (http://[^\s]+)")
 
 
 def add_arguments(parser):
@@ -35,29 +30,6 @@ def add_arguments(parser):
     parser.add_argument("--solver", default="hybrid", choices=["analytic", "learned", "hybrid"])
     parser.add_argument("--repeats", type=int, default=15, help="repeats of the overhead measurement (default 15)")
     parser.add_argument("--out", help="also write the results here as JSON")
-
-
-# ---------------------------------------------------------------- the server under test
-
-
-def start_server(data_dir, log_path):
-    """`hybrid-impulse serve` on an ephemeral loopback port; (process, base URL)."""
-    import httpx
-
-    with open(log_path, "w") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", "0",
-                                 "--data-dir", str(data_dir)], stdout=log, stderr=subprocess.STDOUT,
-                                start_new_session=True)
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        found = LISTENING.search(Path(log_path).read_text())
-        if found and httpx.get(f"{found.group(1)}/healthz", timeout=10).status_code == 200:
-            return proc, found.group(1)
-        if proc.poll() is not None:
-            break
-        time.sleep(0.1)
-    proc.kill()
-    raise RuntimeError(f"the server did not start; its log:\n{Path(log_path).read_text()}")
 
 
 # ---------------------------------------------------------------- load
@@ -208,14 +180,11 @@ def run(args):
     try:
         with httpx.Client(base_url=url, timeout=60) as http:
             solver = args.solver
-            probe = http.post("/v1/worlds", json={"scene": args.scene, "solver": solver})
-            if probe.status_code == 503 and solver != "analytic":
-                print(f"note: the server has no learner ({probe.json()['detail']}); measuring solver 'analytic'")
+            if solver != "analytic" and http.get("/readyz").json()["model_version"] is None:
+                print("note: the server has no model (GET /readyz); measuring solver 'analytic'")
                 solver = "analytic"
-                probe = http.post("/v1/worlds", json={"scene": args.scene, "solver": solver})
-            probe.raise_for_status()
-            world_ids = [probe.json()["world_id"]]
-            for _ in range(args.clients - 1):
+            world_ids = []
+            for _ in range(args.clients):
                 r = http.post("/v1/worlds", json={"scene": args.scene, "solver": solver})
                 r.raise_for_status()
                 world_ids.append(r.json()["world_id"])
@@ -245,7 +214,7 @@ def run(args):
                   f"overhead {overhead['overhead'] * 100:+.1f} %")
     finally:
         if proc is not None:
-            os.killpg(proc.pid, signal.SIGTERM)
+            proc.send_signal(signal.SIGTERM)
             proc.wait(30)
     if args.out:
         Path(args.out).write_text(json.dumps({"load": load, "overhead": overhead}, indent=2))

@@ -1,4 +1,5 @@
 """The service as users run it: a real uvicorn process on 127.0.0.1, and kill -9 durability."""
+import json
 import signal
 import threading
 
@@ -6,7 +7,8 @@ import httpx
 import pytest
 
 from engine import World, load_scene
-from server_process import running_server, start_server
+from server_process import running_server
+from service.launcher import start_server
 
 
 def test_real_server_on_loopback_steps_like_the_engine(tmp_path):
@@ -112,3 +114,15 @@ def test_a_long_step_blocks_neither_other_worlds_nor_shows_half_a_step(tmp_path)
     assert other_done_first, "the other world waited for the long request"
     assert seen == 4000  # the world's lock: a GET never sees the middle of a request
     assert result["r"].status_code == 200 and result["r"].json()["step"] == 4000
+
+
+def test_bench_service_runs_end_to_end(tmp_path):
+    # A smoke run of `hybrid-impulse bench service` (tiny load); its numbers are for the command.
+    from service.cli import main
+
+    out = tmp_path / "bench.json"
+    assert main(["bench", "service", "--clients", "2", "--duration", "0.5", "--repeats", "1",
+                 "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["load"]["requests"] > 0 and result["load"]["errors"] == 0
+    assert result["overhead"]["http_ms"] > 0 and result["overhead"]["direct_ms"] > 0
