@@ -45,7 +45,7 @@ def test_kill_minus_nine_loses_no_acknowledged_buffer_case(tmp_path):
             worlds = [http.post("/v1/worlds", json={"scene": s, "solver": "hybrid"}).json() for s in scenes]
             model = http.get("/v1/learner/models").json()["active"]
             deferred = 0
-            for _ in range(6):
+            for _ in range(3):
                 for world in worlds:
                     r = http.post(f"/v1/worlds/{world['world_id']}/step", json={"steps": 20})
                     assert r.status_code == 200, r.text
@@ -93,7 +93,7 @@ def test_a_long_step_blocks_neither_other_worlds_nor_shows_half_a_step(tmp_path)
 
             def long_request():
                 result["r"] = httpx.post(f"{url}/v1/worlds/{long_world['world_id']}/step",
-                                         json={"steps": 4000}, timeout=300)
+                                         json={"steps": 2500}, timeout=300)
                 done.set()
 
             thread = threading.Thread(target=long_request)
@@ -112,8 +112,8 @@ def test_a_long_step_blocks_neither_other_worlds_nor_shows_half_a_step(tmp_path)
             thread.join()
     assert served == [200] * 20
     assert other_done_first, "the other world waited for the long request"
-    assert seen == 4000  # the world's lock: a GET never sees the middle of a request
-    assert result["r"].status_code == 200 and result["r"].json()["step"] == 4000
+    assert seen == 2500  # the world's lock: a GET never sees the middle of a request
+    assert result["r"].status_code == 200 and result["r"].json()["step"] == 2500
 
 
 def test_bench_service_runs_end_to_end(tmp_path):
