@@ -61,10 +61,14 @@ class WorldStore:
     def __len__(self):
         return len(self._entries)
 
-    def add(self, world, scene, solver, model_version):
+    def check_room(self):
+        """WorldLimitReached unless a world can be added (after expiring idle ones if full)."""
         self.expire_idle(force=len(self._entries) >= self.max_worlds)
         if len(self._entries) >= self.max_worlds:
             raise WorldLimitReached(self.max_worlds)
+
+    def add(self, world, scene, solver, model_version):
+        self.check_room()
         entry = WorldEntry(uuid.uuid4().hex, world, scene, solver, model_version)
         self._entries[entry.world_id] = entry
         return entry

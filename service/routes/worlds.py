@@ -23,11 +23,20 @@ def _entry(svc, world_id):
     return entry
 
 
+def _too_many_worlds(svc):
+    return ApiError(429, f"the server holds its limit of {svc.settings.max_worlds} worlds; "
+                         "delete one (DELETE /v1/worlds/{id}) or wait for idle ones to expire", code="too_many_worlds")
+
+
 @router.post("", status_code=201, response_model=WorldDetail, summary="create a world",
              responses={404: {"model": ErrorResponse}, 409: {"model": ErrorResponse},
                         422: {"model": ErrorResponse}, 429: {"model": ErrorResponse}})
 async def create_world(request: CreateWorld, response: Response, svc: ServiceState = Depends(service_state)):
     max_bodies = svc.settings.max_bodies
+    try:
+        svc.worlds.check_room()  # before building a world that could not be kept (add checks again)
+    except WorldLimitReached:
+        raise _too_many_worlds(svc) from None
 
     def build():
         scene, label = scene_for_request(request.scene, request.params, request.spec, max_bodies=max_bodies)
@@ -44,9 +53,7 @@ async def create_world(request: CreateWorld, response: Response, svc: ServiceSta
     try:
         entry = svc.worlds.add(world, label, request.solver, model_version)
     except WorldLimitReached:
-        raise ApiError(429, f"the server holds its limit of {svc.settings.max_worlds} worlds; "
-                            "delete one (DELETE /v1/worlds/{id}) or wait for idle ones to expire",
-                       code="too_many_worlds") from None
+        raise _too_many_worlds(svc) from None
     response.headers["Location"] = f"/v1/worlds/{entry.world_id}"
     return entry.detail()
 
