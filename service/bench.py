@@ -116,22 +116,34 @@ def _direct_solver(kind, scene, data_dir):
     return make_solver(kind, scene, model=registry.load(), buffer=buffer, scene_label=scene.name, **options), buffer
 
 
-def _overhead(url, kind, data_dir, repeats, steps=100, scene_name="pyramid_11"):
+class _Client:
+    """Blocking JSON requests on one keep-alive connection (stdlib: little client-side work)."""
+
+    def __init__(self, url):
+        host, port = url.split("//", 1)[1].split(":")
+        self.http = HTTPConnection(host, int(port), timeout=60)
+
+    def request(self, method, path, payload=None, ok=range(200, 300)):
+        body = json.dumps(payload).encode() if payload is not None else b""
+        self.http.request(method, path, body, {"content-type": "application/json"})
+        response = self.http.getresponse()
+        data = response.read()
+        if response.status not in ok:
+            raise RuntimeError(f"{method} {path}: {response.status} {data[:200]!r}")
+        return response, json.loads(data) if data else None
+
+    def post(self, path, payload=None):
+        return self.request("POST", path, payload)
+
+    def close(self):
+        self.http.close()
+
+
+def _overhead(http, kind, data_dir, repeats, steps=100, scene_name="pyramid_11"):
     """Median ms of a `steps`-step request and of the same steps on a World here, each from step 0."""
     from engine import World, load_scene
 
-    host, port = url.split("//", 1)[1].split(":")
-    http = HTTPConnection(host, int(port), timeout=60)  # stdlib, keep-alive: little client-side work
-
-    def post(path, payload=None):
-        body = json.dumps(payload).encode() if payload is not None else b""
-        http.request("POST", path, body, {"content-type": "application/json"})
-        response = http.getresponse()
-        data = response.read()
-        if response.status >= 300:
-            raise RuntimeError(f"POST {path}: {response.status} {data[:200]!r}")
-        return response, json.loads(data)
-
+    post = http.post
     response, created = post("/v1/worlds", {"scene": scene_name, "solver": kind})
     world_url = response.getheader("location")
     scene = load_scene(scene_name)
@@ -153,8 +165,6 @@ def _overhead(url, kind, data_dir, repeats, steps=100, scene_name="pyramid_11"):
             solver.flush()  # as the service does before it answers
         direct.append(time.perf_counter() - start)
     http.request("DELETE", world_url)
-    http.getresponse().read()
-    http.close()
     if buffer is not None:
         buffer.close()
     return {"http_ms": statistics.median(over_http) * 1e3, "direct_ms": statistics.median(direct) * 1e3,
@@ -166,53 +176,49 @@ def _overhead(url, kind, data_dir, repeats, steps=100, scene_name="pyramid_11"):
 
 def run(args):
     limit_blas_threads(1)
-    import httpx
-
-    proc = None
-    data_dir = None
+    proc = data_dir = None
     if args.url is None:
-        data_dir = Path(tempfile.mkdtemp(prefix="hybrid-impulse-bench-"))
-        proc, url = start_server(data_dir / "data", data_dir / "server.log")
-        data_dir = data_dir / "data"
+        root = Path(tempfile.mkdtemp(prefix="hybrid-impulse-bench-"))
+        data_dir = root / "data"
+        proc, url = start_server(data_dir, root / "server.log")
         print(f"server: {url} (data {data_dir})")
     else:
         url = args.url.rstrip("/")
+    http = _Client(url)
     try:
-        with httpx.Client(base_url=url, timeout=60) as http:
-            solver = args.solver
-            if solver != "analytic" and http.get("/readyz").json()["model_version"] is None:
-                print("note: the server has no model (GET /readyz); measuring solver 'analytic'")
-                solver = "analytic"
-            world_ids = []
-            for _ in range(args.clients):
-                r = http.post("/v1/worlds", json={"scene": args.scene, "solver": solver})
-                r.raise_for_status()
-                world_ids.append(r.json()["world_id"])
+        solver = args.solver
+        _, ready = http.request("GET", "/readyz", ok=(200, 503))
+        if solver != "analytic" and ready["model_version"] is None:
+            print(f"note: the server has no model ({'; '.join(ready['reasons'])}); measuring solver 'analytic'")
+            solver = "analytic"
+        world_ids = [http.post("/v1/worlds", {"scene": args.scene, "solver": solver})[1]["world_id"]
+                     for _ in range(args.clients)]
 
-            print(f"load: {args.clients} clients, one {solver} {args.scene} world each, {{\"steps\": 1}} "
-                  f"per request, {args.duration:g} s")
-            latencies, errors, wall = asyncio.run(_load(url, world_ids, args.duration))
-            for world_id in world_ids:
-                http.delete(f"/v1/worlds/{world_id}")
-            load = {"clients": args.clients, "scene": args.scene, "solver": solver, "duration_s": wall,
-                    "requests": len(latencies), "requests_per_s": len(latencies) / wall,
-                    "p50_ms": _percentile(latencies, 50) * 1e3, "p99_ms": _percentile(latencies, 99) * 1e3,
-                    "errors": len(errors), "error_kinds": sorted({str(e) for e in errors})}
-            print(f"  {load['requests']} requests in {wall:.1f} s: {load['requests_per_s']:.0f} requests/s, "
-                  f"p50 {load['p50_ms']:.1f} ms, p99 {load['p99_ms']:.1f} ms, errors {load['errors']}")
+        print(f"load: {args.clients} clients, one {solver} {args.scene} world each, {{\"steps\": 1}} "
+              f"per request, {args.duration:g} s")
+        latencies, errors, wall = asyncio.run(_load(url, world_ids, args.duration))
+        for world_id in world_ids:
+            http.request("DELETE", f"/v1/worlds/{world_id}")
+        load = {"clients": args.clients, "scene": args.scene, "solver": solver, "duration_s": wall,
+                "requests": len(latencies), "requests_per_s": len(latencies) / wall,
+                "p50_ms": _percentile(latencies, 50) * 1e3, "p99_ms": _percentile(latencies, 99) * 1e3,
+                "errors": len(errors), "error_kinds": sorted({str(e) for e in errors})}
+        print(f"  {load['requests']} requests in {wall:.1f} s: {load['requests_per_s']:.0f} requests/s, "
+              f"p50 {load['p50_ms']:.1f} ms, p99 {load['p99_ms']:.1f} ms, errors {load['errors']}")
 
-            print(f"overhead: 100 steps of pyramid_11 ({solver}) over HTTP against the engine in this process, "
-                  f"median of {args.repeats}")
-            if data_dir is None and solver != "analytic":
-                print("  (with --url the direct side needs the server's data dir: measuring 'analytic')")
-                solver = "analytic"
-            overhead = _overhead(url, solver, data_dir, args.repeats)
-            overhead["solver"] = solver
-            overhead["overhead"] = overhead["http_ms"] / overhead["direct_ms"] - 1
-            print(f"  HTTP {overhead['http_ms']:.2f} ms, direct {overhead['direct_ms']:.2f} ms "
-                  f"(server's own stepping {overhead['server_step_ms']:.2f} ms): "
-                  f"overhead {overhead['overhead'] * 100:+.1f} %")
+        if data_dir is None and solver != "analytic":
+            print("note: with --url the direct side cannot load the server's model: overhead measured with 'analytic'")
+            solver = "analytic"
+        print(f"overhead: 100 steps of pyramid_11 ({solver}) over HTTP against the engine in this process, "
+              f"median of {args.repeats}")
+        overhead = _overhead(http, solver, data_dir, args.repeats)
+        overhead["solver"] = solver
+        overhead["overhead"] = overhead["http_ms"] / overhead["direct_ms"] - 1
+        print(f"  HTTP {overhead['http_ms']:.2f} ms, direct {overhead['direct_ms']:.2f} ms "
+              f"(server's own stepping {overhead['server_step_ms']:.2f} ms): "
+              f"overhead {overhead['overhead'] * 100:+.1f} %")
     finally:
+        http.close()
         if proc is not None:
             proc.send_signal(signal.SIGTERM)
             proc.wait(30)

@@ -4,6 +4,7 @@ import re
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 LISTENING = re.compile(r"Uvicorn running on (http://127\.0\.0\.1:\d+)")
@@ -12,8 +13,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def start_server(data_dir, log_path, *args, env=None, timeout_s=120):
     """(process, base URL) once the server answers /healthz; its output goes to `log_path`."""
-    import httpx
-
     with open(log_path, "w") as log:
         proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", "0",
@@ -22,8 +21,10 @@ def start_server(data_dir, log_path, *args, env=None, timeout_s=120):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         found = LISTENING.search(Path(log_path).read_text())
-        if found and httpx.get(f"{found.group(1)}/healthz", timeout=10).status_code == 200:
-            return proc, found.group(1)
+        if found:
+            with urllib.request.urlopen(f"{found.group(1)}/healthz", timeout=10) as response:
+                if response.status == 200:
+                    return proc, found.group(1)
         if proc.poll() is not None:
             break
         time.sleep(0.05)
