@@ -4,10 +4,12 @@
     hybrid-impulse bench service --duration 5    # shorter
     hybrid-impulse bench service --url http://127.0.0.1:8000   # against a running server
 
-Load: each client owns one world and posts `{"steps": 1}` to it as fast as answers come back;
-requests per second, p50 and p99 latency (as the client sees it) and errors.
-Overhead: a 100-step request on the 11-row pyramid against the same 100 steps on an engine
-World in this process, alternated, each from step 0, median of the repeats (METRICS.md, speed).
+Overhead (first, on a fresh server): a 100-step request on the 11-row pyramid against the same
+100 steps on an engine World in this process with the same solver, alternated, each from step 0,
+median of the repeats (METRICS.md, speed).
+Load: each client owns one world and posts `{"steps": 1}` to it as fast as answers come back, on
+its own keep-alive connection; requests per second, p50 and p99 latency (as the client sees
+it) and errors.
 """
 import asyncio
 import json
@@ -15,7 +17,7 @@ import signal
 import statistics
 import tempfile
 import time
-from http.client import HTTPConnection
+from http.client import HTTPConnection, RemoteDisconnected
 from pathlib import Path
 
 from service.launcher import start_server
@@ -125,12 +127,20 @@ class _Client:
 
     def request(self, method, path, payload=None, ok=range(200, 300)):
         body = json.dumps(payload).encode() if payload is not None else b""
-        self.http.request(method, path, body, {"content-type": "application/json"})
-        response = self.http.getresponse()
-        data = response.read()
+        try:
+            response, data = self._send(method, path, body)
+        except (RemoteDisconnected, ConnectionResetError, BrokenPipeError):
+            # The server closes a keep-alive connection left idle (during the load phase): once more.
+            self.http.close()
+            response, data = self._send(method, path, body)
         if response.status not in ok:
             raise RuntimeError(f"{method} {path}: {response.status} {data[:200]!r}")
         return response, json.loads(data) if data else None
+
+    def _send(self, method, path, body):
+        self.http.request(method, path, body, {"content-type": "application/json"})
+        response = self.http.getresponse()
+        return response, response.read()
 
     def post(self, path, payload=None):
         return self.request("POST", path, payload)
@@ -191,6 +201,20 @@ def run(args):
         if solver != "analytic" and ready["model_version"] is None:
             print(f"note: the server has no model ({'; '.join(ready['reasons'])}); measuring solver 'analytic'")
             solver = "analytic"
+        # First, while the server and its buffer are as fresh as the direct side's.
+        overhead_solver = solver
+        if data_dir is None and solver != "analytic":
+            print("note: with --url the direct side cannot load the server's model: overhead measured with 'analytic'")
+            overhead_solver = "analytic"
+        print(f"overhead: 100 steps of pyramid_11 ({overhead_solver}) over HTTP against the engine in this "
+              f"process, median of {args.repeats}")
+        overhead = _overhead(http, overhead_solver, data_dir, args.repeats)
+        overhead["solver"] = overhead_solver
+        overhead["overhead"] = overhead["http_ms"] / overhead["direct_ms"] - 1
+        print(f"  HTTP {overhead['http_ms']:.2f} ms, direct {overhead['direct_ms']:.2f} ms "
+              f"(server's own stepping {overhead['server_step_ms']:.2f} ms): "
+              f"overhead {overhead['overhead'] * 100:+.1f} %")
+
         world_ids = [http.post("/v1/worlds", {"scene": args.scene, "solver": solver})[1]["world_id"]
                      for _ in range(args.clients)]
 
@@ -205,18 +229,6 @@ def run(args):
                 "errors": len(errors), "error_kinds": sorted({str(e) for e in errors})}
         print(f"  {load['requests']} requests in {wall:.1f} s: {load['requests_per_s']:.0f} requests/s, "
               f"p50 {load['p50_ms']:.1f} ms, p99 {load['p99_ms']:.1f} ms, errors {load['errors']}")
-
-        if data_dir is None and solver != "analytic":
-            print("note: with --url the direct side cannot load the server's model: overhead measured with 'analytic'")
-            solver = "analytic"
-        print(f"overhead: 100 steps of pyramid_11 ({solver}) over HTTP against the engine in this process, "
-              f"median of {args.repeats}")
-        overhead = _overhead(http, solver, data_dir, args.repeats)
-        overhead["solver"] = solver
-        overhead["overhead"] = overhead["http_ms"] / overhead["direct_ms"] - 1
-        print(f"  HTTP {overhead['http_ms']:.2f} ms, direct {overhead['direct_ms']:.2f} ms "
-              f"(server's own stepping {overhead['server_step_ms']:.2f} ms): "
-              f"overhead {overhead['overhead'] * 100:+.1f} %")
     finally:
         http.close()
         if proc is not None:
