@@ -15,7 +15,7 @@ from service import learning
 from service.errors import install_handlers
 from service.metrics import ServiceMetrics
 from service.middleware import BodyLimitMiddleware, RequestMetricsMiddleware
-from service.routes import health, learner, scenes, worlds
+from service.routes import health, learner, scenes, viewer, worlds
 from service.settings import Settings
 from service.state import ServiceState
 from service.threads import set_torch_threads
@@ -61,7 +61,7 @@ def create_app(settings=None, *, open_learner=learning.open_learner):
         lifespan=lifespan,
     )
     install_handlers(app)
-    for module in (health, scenes, worlds, learner):
+    for module in (health, scenes, worlds, learner, viewer):
         app.include_router(module.router)
     # Added last runs first: metrics see every request, 413s included.
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)

@@ -80,6 +80,8 @@ class CreateWorld(Request):
 
 class StepRequest(Request):
     steps: Annotated[int, Field(strict=True, ge=1, description="steps to advance (at most the server's max_steps)")] = 1
+    include_contacts: Annotated[bool, Field(strict=True, description=(
+        "also return the last step's contact points and who solved each (the viewer draws them)"))] = False
 
 
 class WorldState(BaseModel):
@@ -117,8 +119,15 @@ class StepStats(BaseModel):
     elapsed_ms: float = Field(description="time spent stepping, excluding HTTP")
 
 
+class ContactPoint(BaseModel):
+    position: list[Number]
+    kind: Literal["analytic", "learned", "deferred", "asleep"]
+
+
 class WorldStepped(WorldDetail):
     stats: StepStats
+    contact_points: list[ContactPoint] | None = Field(
+        None, description="with include_contacts: the last step's contact points")
 
 
 class WorldList(BaseModel):

@@ -4,6 +4,7 @@ from fastapi import APIRouter, Body, Depends, Path, Response
 from engine import World
 from service.errors import ApiError, StrictJSONRoute
 from service.scene_source import scene_for_request
+from service.contact_view import contact_points
 from service.schemas import (ERROR_RESPONSES, CreateWorld, ErrorResponse, StepRequest, WorldDetail, WorldList,
                              WorldStepped)
 from service.state import ServiceState, service_state
@@ -76,7 +77,8 @@ async def get_world(world_id: str = WorldId, svc: ServiceState = Depends(service
                         422: {"model": ErrorResponse}})
 async def step(world_id: str = WorldId, request: StepRequest | None = Body(None),
                svc: ServiceState = Depends(service_state)):
-    steps = (request or StepRequest()).steps
+    request = request or StepRequest()
+    steps = request.steps
     if steps > svc.settings.max_steps:
         raise ApiError(422, f"must be at most {svc.settings.max_steps} per request", field="steps",
                        code="validation_error")
@@ -88,6 +90,8 @@ async def step(world_id: str = WorldId, request: StepRequest | None = Body(None)
         stats = await svc.in_worker(step_world, entry.world, steps)
         svc.metrics.record_steps(entry.solver, stats)
         out = entry.detail()
+        if request.include_contacts:
+            out["contact_points"] = contact_points(entry.world)
     out["stats"] = stats
     return out
 
