@@ -69,6 +69,15 @@ class ModelRegistry:
             self._cache[version] = load_model(self.path(version))
         return self._cache[version]
 
+    def load_for_method(self, method):
+        """The active model if it learned from `method`, else the newest version that did
+        (None if there is none): each scene gets a model of its own method."""
+        active = self.active_version()
+        if active is not None and self.load(active).method == method:
+            return self.load(active)
+        versions = [v["version"] for v in self.versions() if v["method"] == method]
+        return self.load(versions[-1]) if versions else None
+
     def activate(self, version):
         if not self._is_version(self.path(version)):
             raise KeyError(version)

@@ -200,10 +200,21 @@ REASON_NAMES = np.array([""] + [gate.REASONS[c] for c in sorted(gate.REASONS)], 
 def make_solver(kind, scene, model=None, buffer=None, scene_label=None, **options):
     """A solver for World(scene, solver=...), or None for "analytic" (the world's own).
 
+    `model` may be a ModelRegistry: the registry's model for the scene's method is used. A
+    soft-step scene gets the soft-step solvers (learner/soft_step.py).
+
     `options` go to the hybrid solver (e.g. flush_steps=30 to batch buffer writes; then call
     its flush() when a request is done)."""
     if kind == "analytic":
         return None
+    if hasattr(model, "load_for_method"):  # a ModelRegistry: its model for the scene's method
+        model = model.load_for_method(scene.method)
+    if scene.method == "soft-step" and kind in ("learned", "hybrid"):
+        from learner import soft_step  # noqa: PLC0415 (it imports this module)
+
+        if kind == "learned":
+            return soft_step.SoftStepLearnedSolver(scene, model)
+        return soft_step.SoftStepHybridSolver(scene, model, buffer=buffer, scene_label=scene_label, **options)
     if kind == "learned":
         return LearnedSolver(scene, model)
     if kind == "hybrid":

@@ -7,7 +7,9 @@ analytic solve. The hybrid row over soft-step is added by registering a factory:
 
     CONFIGURATIONS.append(("hybrid/soft-step", "soft-step", lambda scene: make_hybrid(scene)))
 
-(the learner's hybrid solver; `hybrid_factory` below is the one place that does it).
+(the learner's hybrid solver; `hybrid_factory` below is the one place that does it). Hybrid
+rows also print the fraction of arbiter solves (one per arbiter per substep) they deferred,
+with the count per reason.
 """
 import sys
 import time
@@ -50,6 +52,14 @@ def add_arguments(parser):
                         help="instead: microseconds per step of soft-step vs box2d-lite on pyramid_20, side by side")
     parser.add_argument("--compare", action="store_true",
                         help="instead: soft-step against box2d-lite on pyramid_11 and the bomb scenes (600 steps)")
+
+
+def _deferral(solver):
+    """A hybrid's deferred fraction of its arbiter solves over the run, and the reasons."""
+    if not hasattr(solver, "deferral_rate"):
+        return ""
+    reasons = ", ".join(f"{k} {v}" for k, v in solver.totals["reasons"].items() if v)
+    return f"{solver.deferral_rate():>9.1%}  {reasons or '-'} (of {solver.totals['solves']})"
 
 
 def _cell(value):
@@ -118,21 +128,23 @@ def run(args):
         print("--seconds: must be positive", file=sys.stderr)
         return 2
     header = (f"{'case':<22}{'method':<18}" + "".join(f"{c:<10}" for c in CRITERIA)
-              + f"{'max pen m':>10}{'E drift m':>10}{'h lost m':>10}{'peak m/s':>10}{'final m/s':>10}{'wall s':>8}")
+              + f"{'max pen m':>10}{'E drift m':>10}{'h lost m':>10}{'peak m/s':>10}{'final m/s':>10}{'wall s':>8}"
+              + f"{'deferred':>10}  by reason")
     print(header)
     passed = {}
     for case in cases:
         for label, method, factory in configurations(not args.no_hybrid):
             scene = case_scene(case, method, soft_options if method == "soft-step" else None)
+            solver = factory(scene) if factory else None
             start = time.perf_counter()
-            checks, out = measure(run_case(scene, args.seconds, solver=factory(scene) if factory else None),
-                                  case.category)
+            checks, out = measure(run_case(scene, args.seconds, solver=solver), case.category)
             wall = time.perf_counter() - start
             ok = all(checks.values())
             passed.setdefault(label, []).append(ok)
             print(f"{case.label:<22}{label:<18}" + "".join(f"{_cell(checks.get(c)):<10}" for c in CRITERIA)
                   + f"{out['max_penetration']:>10.4f}{out['energy_drift']:>10.3f}{out['height_lost']:>10.3f}"
-                  + f"{out['peak_speed']:>10.2f}{out['final_speed']:>10.3f}{wall:>8.1f}", flush=True)
+                  + f"{out['peak_speed']:>10.2f}{out['final_speed']:>10.3f}{wall:>8.1f}" + _deferral(solver),
+                  flush=True)
     print()
     for label, results in passed.items():
         print(f"{label}: {sum(results)} of {len(results)} hard cases pass")

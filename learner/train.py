@@ -9,6 +9,7 @@ e <= 1 is exactly "correct". Training stops when the validation loss has not imp
 
     hybrid-impulse train --data data/default --registry data/registry
     hybrid-impulse train --rebuild-default        # regenerates the shipped default model
+    hybrid-impulse train --rebuild-default --method soft-step   # and the soft-step one
 """
 import json
 import time
@@ -265,7 +266,9 @@ def add_arguments(parser):
     parser.add_argument("--config", default=None, help=f"JSON overrides of {json.dumps(CONFIG)}")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rebuild-default", action="store_true",
-                        help="regenerate the default data and rebuild learner/default_models/box2d-lite")
+                        help="regenerate the default data and rebuild learner/default_models/<--method>")
+    parser.add_argument("--method", choices=("box2d-lite", "soft-step"), default="box2d-lite",
+                        help="with --rebuild-default: which shipped model (soft-step: learner/soft_step.py)")
 
 
 def run(args):
@@ -283,7 +286,11 @@ def run(args):
         print(f"--config: unknown keys {sorted(unknown)} (known: {sorted(CONFIG)})")
         return 2
     started = time.time()
-    if args.rebuild_default:
+    if args.rebuild_default and args.method == "soft-step":
+        from learner.soft_step import rebuild_default
+
+        model, path = rebuild_default(config, seed=args.seed)
+    elif args.rebuild_default:
         data = generate(PRESETS["default"])
         model = train_on_dataset(data, {**DEFAULT_CONFIG, **config}, seed=args.seed)
         model.info["version"] = "box2d-lite-default"
