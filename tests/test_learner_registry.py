@@ -1,7 +1,7 @@
 """The model registry: versions, the active pointer, the shipped default, half-written versions."""
 import pytest
 
-from learner.defaults import default_model_dir
+from learner.defaults import default_model_dir, shipped_methods
 from learner.registry import ModelRegistry
 from learner_helpers import fresh_copy, tiny_model
 
@@ -15,10 +15,12 @@ def test_ensure_default_installs_and_activates_the_shipped_model(tmp_path):
     model = registry.load()
     assert model.method == "box2d-lite" and model.version == version
     versions = registry.versions()
-    assert [v["version"] for v in versions] == [version]
+    # Every shipped method's model is installed beside it (box2d-lite's is the active one).
+    assert sorted(v["version"] for v in versions) == [f"v0000-{m}-default" for m in shipped_methods()]
+    assert {"box2d-lite", "soft-step"} <= set(shipped_methods())
     assert {"version", "created", "method", "metrics"} <= set(versions[0])
     # A second call on a non-empty registry changes nothing.
-    assert registry.ensure_default() == version and len(registry.versions()) == 1
+    assert registry.ensure_default() == version and len(registry.versions()) == len(versions)
 
 
 def test_register_activate_and_roll_back(tmp_path):
@@ -30,7 +32,7 @@ def test_register_activate_and_roll_back(tmp_path):
     assert registry.load().version == second
     registry.activate(first)  # rollback
     assert registry.active_version() == first
-    assert [v["version"] for v in registry.versions()] == [first, second]
+    assert [v["version"] for v in registry.versions() if v["method"] == "box2d-lite"] == [first, second]
     # A fresh registry object on the same root sees the same state.
     assert ModelRegistry(tmp_path).active_version() == first
 
@@ -50,7 +52,7 @@ def test_a_half_written_version_is_invisible(tmp_path):
     leftover = registry.models / ".tmp-crashed"
     leftover.mkdir()
     (leftover / "model.json").write_text("{")
-    assert [v["version"] for v in registry.versions()] == [active]
+    assert sorted(v["version"] for v in registry.versions()) == [f"v0000-{m}-default" for m in shipped_methods()]
     with pytest.raises(KeyError):
         registry.activate(".tmp-crashed")
     registry.clean_staging()
