@@ -124,11 +124,20 @@ def _more_iterations(scene):
     return dataclasses.replace(scene, iterations=scene.iterations + 1)
 
 
+def _substeps(scene, change):
+    from engine.solvers.soft_step import DEFAULTS  # noqa: PLC0415
+
+    substeps = scene.solver.get("substeps", DEFAULTS["substeps"]) + change
+    if substeps < 1:
+        raise ValueError("the scene has no substep to take away")
+    return dataclasses.replace(scene, solver={**scene.solver, "substeps": substeps})
+
+
 # method -> the same scene with its solver one notch cheaper (METRICS.md §3: 9 iterations
 # instead of 10; for soft-step, one substep fewer). A method registers its own here.
-ONE_NOTCH_FEWER = {"box2d-lite": _fewer_iterations}
+ONE_NOTCH_FEWER = {"box2d-lite": _fewer_iterations, "soft-step": lambda scene: _substeps(scene, -1)}
 # ... and one notch dearer (11 iterations), for the two-sided envelope (an option).
-ONE_NOTCH_MORE = {"box2d-lite": _more_iterations}
+ONE_NOTCH_MORE = {"box2d-lite": _more_iterations, "soft-step": lambda scene: _substeps(scene, +1)}
 
 
 def one_notch_fewer(scene):

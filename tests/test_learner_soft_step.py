@@ -176,3 +176,11 @@ def test_a_tiny_soft_step_dataset_trains_a_soft_step_model():
     assert model.method == "soft-step" and model.info["soft_step"]["options"]["substeps"] == 4
     assert model.info["features"]["kind"] == "soft-step"
     assert model.forward(data["features"][:5]).shape == (5, 5, 4) and 0.0 <= model.threshold
+
+
+def test_the_chaos_envelope_of_soft_step_takes_one_substep_away():
+    from engine.tracking import one_notch_fewer, one_notch_more
+
+    scene = soft("bomb_box", substeps=6)
+    assert one_notch_fewer(scene).solver == {"method": "soft-step", "substeps": 5}
+    assert one_notch_more(soft("bomb_box")).solver["substeps"] == 5  # default 4, plus one
