@@ -399,18 +399,25 @@ class SoftStepLearnedSolver:
 
     kind = name = "learned"
 
-    def __init__(self, scene, model):
+    def __init__(self, scene, model, members=None):
+        """`members`: how many of the ensemble's members to average (default: the model's
+        `learned_members`, else all), as for box2d-lite's learned solver."""
         if model is None or model.method != METHOD:
             raise ValueError("the learned solver over soft-step needs a soft-step model")
         _check_model(model)
         self.model, self.model_version, self.spec = model, model.version, spec_of(model)
+        members = getattr(model, "learned_members", model.members) if members is None else int(members)
+        if not 1 <= members <= model.members:
+            raise ValueError(f"members must be from 1 to {model.members}, got {members}")
+        self.members = members
 
     def solve(self, world):
         arb, awake = world.arbiters, world.arbiter_awake
         if not awake.any():
             return step_stats(arb)
         features, pk, scale, _, _ = soft_features(world, self.spec, awake)
-        mean, _ = gate.predict(self.model, features, pk, scale, arb.count)
+        out = self.model.forward(features)[:self.members] * gate.slot_mask(arb.count)[None]
+        mean = pk + scale[:, None] * out.mean(axis=0)
         apply_impulses(arb, awake, gate.clamp(mean, arb.friction), world.vel, world.angvel,
                        world.inv_mass, world.inv_inertia)
         return step_stats(arb, learned=int(awake.sum()))
@@ -426,8 +433,10 @@ class SoftStepHybridSolver(HybridSolver):
     life, for a bench's deferral rate.
     """
 
-    def __init__(self, scene, model=None, buffer=None, scene_label=None, flush_steps=1):
-        super().__init__(scene, model, buffer=buffer, scene_label=scene_label, flush_steps=flush_steps)
+    def __init__(self, scene, model=None, buffer=None, scene_label=None, flush_steps=1, threshold=None,
+                 velocity_cap=None):
+        super().__init__(scene, model, buffer=buffer, scene_label=scene_label, flush_steps=flush_steps,
+                         threshold=threshold, velocity_cap=velocity_cap)
         _check_model(model)
         self.spec = spec_of(model) if model is not None and model.method == METHOD else SoftFeatureSpec()
         self._step_reasons = {}
@@ -472,7 +481,7 @@ class SoftStepHybridSolver(HybridSolver):
         features, pk, scale, m_eff, vn_iso = soft_features(world, self.spec, awake)
         if reason is None:
             codes, predicted, _ = gate.decide(self.model, features, pk, scale, m_eff, arb.count,
-                                              arb.friction, g_h)
+                                              arb.friction, g_h, self.threshold, self.velocity_cap)
             accept = (codes == gate.ACCEPTED) & awake
             if self.model.defer_neighbours and accept.any():
                 near = touching_deferred(arb, accept | ~awake, world.inv_mass)

@@ -64,7 +64,8 @@ class TorchEnsemble(torch.nn.Module):
                 w = w * 0.1  # start near "no correction": the K-iteration answer
             self.weights.append(torch.nn.Parameter(w))
             self.biases.append(torch.nn.Parameter(torch.zeros(members, b, dtype=torch.float64)))
-        self.act = torch.tanh if activation == "tanh" else torch.relu
+        self.act = {"tanh": torch.tanh, "relu": torch.relu,
+                    "softsign": torch.nn.functional.softsign}[activation]
 
     def forward(self, x):
         """x (members, B, F) -> (members, B, 4)."""
@@ -274,7 +275,8 @@ def add_arguments(parser):
 def run(args):
     from learner.datagen import PRESETS, generate
     from learner.dataset import load_dataset
-    from learner.defaults import DEFAULT_CONFIG, install_default_model
+    from learner.defaults import DEFAULT_CONFIG, DEFAULT_FEATURES, install_default_model
+    from learner.features import FeatureSpec
 
     try:
         config = json.loads(args.config) if args.config else {}
@@ -291,7 +293,7 @@ def run(args):
 
         model, path = rebuild_default(config, seed=args.seed)
     elif args.rebuild_default:
-        data = generate(PRESETS["default"])
+        data = generate(PRESETS["default"], FeatureSpec.from_dict(DEFAULT_FEATURES))
         model = train_on_dataset(data, {**DEFAULT_CONFIG, **config}, seed=args.seed)
         model.info["version"] = "box2d-lite-default"
         model.info["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
