@@ -19,7 +19,7 @@ import numpy as np
 
 from engine.joints import apply_joint_impulse
 # The plain kernel's per-arbiter solves, so both kernels share one arithmetic.
-from engine.solvers.box2d_lite import (BIAS, MASS_N, MASS_T, R1X, R1Y, R2X, R2Y, _load, _pack_points,
+from engine.solvers.box2d_lite import (BIAS, MASS_N, MASS_T, R1X, R1Y, R2X, R2Y, _load, pack_points,
                                        _point, _store, iterate)
 from engine.solvers.schedule import level_order
 
@@ -114,7 +114,7 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
     n_arb = arb.body1.shape[0]
     n_joint = jt.body1.shape[0]
     order, starts = level_order(arb.body1, arb.body2, inv_mass, vel.shape[0])
-    packed = _pack_points(arb)
+    packed = pack_points(arb)
     # Sequence numbers order the solves of the step. frozen_at[a]: when a froze (-1: still
     # iterating); touched[b]: the last solve that had not converged and moved body b.
     frozen_at = np.full(n_arb, -1, np.int64)

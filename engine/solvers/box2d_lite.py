@@ -11,7 +11,7 @@ import numpy as np
 
 from engine.integrate import integrate_velocities
 from engine.joints import apply_joint_impulse
-from engine.solvers.schedule import level_order
+from engine.solvers.schedule import masked_levels
 
 
 
@@ -76,7 +76,7 @@ POINT_WIDTH = 8
 
 
 @numba.njit(cache=True)
-def _pack_points(arb):
+def pack_points(arb):
     n = arb.body1.shape[0]
     packed = np.empty((n, 2, POINT_WIDTH))
     for a in range(n):
@@ -152,37 +152,32 @@ def iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_
     Arbiters outside the mask keep the impulses already applied (a learned solver's accepted
     predictions, a sleeping island) and are left alone, so the rest converge around them.
     """
-    order, starts = level_order(arb.body1, arb.body2, inv_mass, vel.shape[0])
-    # Only the arbiters to solve, still grouped by level.
-    todo = np.empty(order.shape[0], np.int64)
-    todo_starts = np.empty(starts.shape[0], np.int64)
-    n_todo = 0
-    for lv in range(starts.shape[0] - 1):
-        todo_starts[lv] = n_todo
-        for k in range(starts[lv], starts[lv + 1]):
-            if solve_mask[order[k]]:
-                todo[n_todo] = order[k]
-                n_todo += 1
-    todo_starts[starts.shape[0] - 1] = n_todo
-    packed = _pack_points(arb)
-    count = arb.count
-    n_joint = jt.body1.shape[0]
+    todo, starts = masked_levels(arb.body1, arb.body2, inv_mass, vel.shape[0], solve_mask)
+    packed = pack_points(arb)
     for _ in range(iterations):
-        for lv in range(todo_starts.shape[0] - 1):
-            k = todo_starts[lv]
-            end = todo_starts[lv + 1]
-            while k < end:
-                a = todo[k]
-                if k + 1 < end and count[a] == 2 and count[todo[k + 1]] == 2:
-                    _solve_two(a, todo[k + 1], arb, packed, vel, angvel, inv_mass, inv_inertia,
-                               accumulate_impulses)
-                    k += 2
-                else:
-                    _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses)
-                    k += 1
-        for j in range(n_joint):
+        contact_pass(todo, starts, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses)
+        for j in range(jt.body1.shape[0]):
             if joint_mask is None or joint_mask[j]:
                 apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
+
+
+@numba.njit(cache=True)
+def contact_pass(todo, starts, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses):
+    """One pass of sequential impulses over the scheduled arbiters (schedule.masked_levels),
+    level by level, two independent two-point arbiters at a time."""
+    count = arb.count
+    for lv in range(starts.shape[0] - 1):
+        k = starts[lv]
+        end = starts[lv + 1]
+        while k < end:
+            a = todo[k]
+            if k + 1 < end and count[a] == 2 and count[todo[k + 1]] == 2:
+                _solve_two(a, todo[k + 1], arb, packed, vel, angvel, inv_mass, inv_inertia,
+                           accumulate_impulses)
+                k += 2
+            else:
+                _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses)
+                k += 1
 
 
 class Box2DLiteSolver:
@@ -232,3 +227,7 @@ class Box2DLiteMethod:
         stats = world.solver.solve(world)
         integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
         return stats
+
+
+# The name other kernels imported before it was public.
+_pack_points = pack_points

@@ -49,3 +49,21 @@ def level_order(body1, body2, inv_mass, n_bodies):
         order[fill[level[a]]] = a
         fill[level[a]] += 1
     return order, starts[1:]
+
+
+@numba.njit(cache=True)
+def masked_levels(body1, body2, inv_mass, n_bodies, mask):
+    """level_order restricted to the arbiters in `mask`: (todo, starts), level k being
+    todo[starts[k]:starts[k + 1]]."""
+    order, starts = level_order(body1, body2, inv_mass, n_bodies)
+    todo = np.empty(order.shape[0], np.int64)
+    todo_starts = np.empty(starts.shape[0], np.int64)
+    n_todo = 0
+    for lv in range(starts.shape[0] - 1):
+        todo_starts[lv] = n_todo
+        for k in range(starts[lv], starts[lv + 1]):
+            if mask[order[k]]:
+                todo[n_todo] = order[k]
+                n_todo += 1
+    todo_starts[starts.shape[0] - 1] = n_todo
+    return todo, todo_starts
