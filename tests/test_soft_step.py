@@ -71,8 +71,9 @@ def test_the_solver_seam_reproduces_the_fused_kernel_bit_for_bit(name):
         fused.step()
         stats = seam.step()
         assert np.array_equal(fused.pos, seam.pos) and np.array_equal(fused.angvel, seam.angvel)
-    assert stats == {"solves": 4}  # summed over the 4 substeps
-    assert solver.calls == 90 * 4
+    substeps = soft_step.DEFAULTS["substeps"]
+    assert stats == {"solves": substeps}  # summed over the substeps
+    assert solver.calls == 90 * substeps
 
 
 class SkipFirstArbiter:

@@ -38,7 +38,11 @@ from engine.solvers.box2d_lite import _max, _min
 
 # Option defaults; every one can be set in the scene's "solver" block (engine/scene.py checks them).
 DEFAULTS = {
-    "substeps": 4,
+    # 8, not Box2D v3's 4: at 4 a 30-box column with 5 cm of jitter tilts over, a 500 kg box
+    # crushes a stack of five light ones and a 40-link chain under a 300:1 load stretches 0.45 m;
+    # at 8 all of those hold (`hybrid-impulse bench stability`). "substeps": 4 stays available
+    # and costs under 2x box2d-lite per step.
+    "substeps": 8,
     "iterations": 1,             # biased passes per substep (Box2D v3: 1)
     # Past Box2D v3's defaults (30 Hz contacts, 60 Hz / 2 joints, 1 relax pass, 5 mm slop):
     # a soft contact sags under a load F by F / (m_eff omega^2) and every contact keeps its slop,
@@ -46,7 +50,7 @@ DEFAULTS = {
     # that, and a 1 mm slop keep tall stacks and a chain under a 100:1 load within 0.3 m, a
     # second relax pass keeps the 20-row pyramid from spreading (`hybrid-impulse bench stability`).
     "relax_iterations": 2,       # unbiased passes per substep
-    "contact_hertz": None,       # None: a quarter of the substep rate (60 Hz at 4 x 60 Hz), the most
+    "contact_hertz": None,       # None: a quarter of the substep rate (120 Hz at 8 x 60 Hz), the most
     "contact_damping_ratio": 10.0,
     "joint_hertz": None,         # None: twice the contact stiffness
     "joint_damping_ratio": 10.0,
