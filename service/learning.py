@@ -44,6 +44,10 @@ class Learner:
 
     def make_solver(self, kind, scene, scene_label):
         model = self.model
+        if model is not None and getattr(model, "method", scene.method) != scene.method:
+            # The active model learned from another method: use this method's own, if any
+            # (a soft-step world gets the soft-step model; none means `method_mismatch`).
+            model = self.registry.load_for_method(scene.method) or model
         options = {"flush_steps": FLUSH_STEPS} if kind == "hybrid" else {}
         return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label, **options)
 

@@ -81,3 +81,23 @@ def test_retraining_through_the_api_and_the_active_model_after_restart(tmp_path)
             assert http.post("/v1/worlds", json={"scene": "single_box"}).json()["model_version"] == active
     with running_server(data, tmp_path / "second.log") as (_, url):
         assert httpx.get(f"{url}/v1/learner/models", timeout=60).json()["active"] == active
+
+
+def test_a_soft_step_world_gets_the_soft_step_model(tmp_path):
+    """The active model learned from box2d-lite; a soft-step world is given the shipped
+    soft-step model instead of being deferred whole for method_mismatch."""
+    from fastapi.testclient import TestClient
+
+    from engine.catalog import scene_dict
+    from service.app import create_app
+    from service.settings import Settings
+
+    spec = scene_dict("bomb_box", {"x": 1.0})
+    spec["solver"] = {"method": "soft-step"}
+    with TestClient(create_app(Settings(data_dir=tmp_path / "data"))) as client:
+        created = client.post("/v1/worlds", json={"spec": spec, "solver": "hybrid"})
+        assert created.status_code == 201, created.text
+        assert created.json()["model_version"].endswith("soft-step-default")
+        stepped = client.post(f"/v1/worlds/{created.json()['world_id']}/step", json={"steps": 30}).json()
+        assert stepped["stats"]["deferral_reasons"].get("method_mismatch", 0) == 0
+        assert stepped["stats"]["learned"] > 0
