@@ -189,6 +189,8 @@ def add_arguments(parser):
     parser.add_argument("--teacher-iterations", type=int,
                         help="label with the impulses after this many passes (a converged teacher; default: the scene's)")
     parser.add_argument("--no-neighbours", action="store_true", help="leave out the contact-graph features")
+    parser.add_argument("--rounds", type=int, default=1, choices=(1, 2),
+                        help="rounds of contact-graph aggregation (2: balance and second-hop features)")
     parser.add_argument("--out", required=True, help="dataset directory to create")
 
 
@@ -197,7 +199,7 @@ def run(args):
         print("error: --k must be >= 0, --steps and --stride >= 1")
         return 2
     recipe = recipe_from_args(args)
-    spec = FeatureSpec(k_iterations=args.k, neighbours=not args.no_neighbours)
+    spec = FeatureSpec(k_iterations=args.k, neighbours=not args.no_neighbours, rounds=args.rounds)
     data = generate(recipe, spec)
     data.save(args.out)
     families = data.families()

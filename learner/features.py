@@ -7,7 +7,11 @@ the K cheap iterations) and compressed with asinh, because raw impulses span 0.0
 
 A feature spec is part of a model: `k_iterations` analytic iterations run before the features
 are taken (the model predicts a correction on top of them), and `neighbours` adds one round of
-aggregation over the contact graph (what the other arbiters on each body carry).
+aggregation over the contact graph (what the other arbiters on each body carry). `rounds = 2`
+adds, per dynamic body of the arbiter, the impulse this arbiter would have to supply for that
+body's momentum to balance (its weight over the step plus what its other contacts push, as a
+vector, projected on n and t), and a second hop: what the neighbours' own neighbours carry
+(the load from two levels up in a stack).
 """
 from dataclasses import asdict, dataclass
 
@@ -24,6 +28,7 @@ SLOT_NAMES = ("rn1", "rt1", "rn2", "rt2", "separation", "pk_n", "pk_t", "dpk_n",
               "moved_n", "moved_t", "vn_imp", "vt_imp", "bias_imp")
 ARBITER_NAMES = ("two_points", "friction", "im1", "im2", "ii1", "ii2", "log10_scale")
 NEIGHBOUR_NAMES = ("nb1_p", "nb1_dp", "nb1_count", "nb2_p", "nb2_dp", "nb2_count")
+ROUND2_NAMES = ("nb1_need_n", "nb1_need_t", "nb1_hop2", "nb2_need_n", "nb2_need_t", "nb2_hop2")
 N_SLOT = len(SLOT_NAMES)
 N_OUT = 4  # (Pn, Pt) of two contact slots
 
@@ -32,27 +37,37 @@ N_OUT = 4  # (Pn, Pt) of two contact slots
 class FeatureSpec:
     k_iterations: int = 2
     neighbours: bool = True
+    rounds: int = 1  # rounds of contact-graph aggregation (2: balance and second-hop features)
+
+    def __post_init__(self):
+        if self.rounds not in (1, 2):
+            raise ValueError(f"rounds must be 1 or 2, got {self.rounds}")
+        if self.rounds == 2 and not self.neighbours:
+            raise ValueError("rounds = 2 needs the neighbour features")
 
     @property
     def key(self):
         """Identifies features that are comparable: the buffer only mixes cases of one key."""
-        return f"k{self.k_iterations}-nb{int(self.neighbours)}-v1"
+        rounds = "" if self.rounds == 1 else f"r{self.rounds}"
+        return f"k{self.k_iterations}-nb{int(self.neighbours)}{rounds}-v1"
 
     @property
     def names(self):
         slots = [f"{name}[{c}]" for c in range(2) for name in SLOT_NAMES]
-        return list(ARBITER_NAMES) + slots + (list(NEIGHBOUR_NAMES) if self.neighbours else [])
+        return (list(ARBITER_NAMES) + slots + (list(NEIGHBOUR_NAMES) if self.neighbours else [])
+                + (list(ROUND2_NAMES) if self.rounds == 2 else []))
 
     @property
     def size(self):
-        return len(ARBITER_NAMES) + 2 * N_SLOT + (len(NEIGHBOUR_NAMES) if self.neighbours else 0)
+        return len(self.names)
 
     def to_dict(self):
         return asdict(self)
 
     @classmethod
     def from_dict(cls, data):
-        return cls(k_iterations=int(data["k_iterations"]), neighbours=bool(data["neighbours"]))
+        return cls(k_iterations=int(data["k_iterations"]), neighbours=bool(data["neighbours"]),
+                   rounds=int(data.get("rounds", 1)))
 
 
 @numba.njit(cache=True)
@@ -75,6 +90,11 @@ def tolerance(p, m_eff, g_dt):
 
 def gravity_dt(world):
     return float(np.hypot(world.gravity[0], world.gravity[1]) * world.dt)
+
+
+def gravity_dt_vector(world):
+    """(2,) gravity times the time step: the velocity a free body gains per step."""
+    return np.ascontiguousarray(np.asarray(world.gravity, dtype=np.float64) * world.dt)
 
 
 def cheap_iterations(world, k):
@@ -106,13 +126,13 @@ def extract(world, warm, previous, spec, g_dt=None):
     m_eff = np.empty(n)
     if n:
         _extract(arb, world.vel, world.angvel, world.inv_mass, world.inv_inertia, warm, previous,
-                 g_dt, spec.neighbours, out, scale, m_eff)
+                 g_dt, spec.neighbours, spec.rounds, gravity_dt_vector(world), out, scale, m_eff)
     return out, scale, m_eff
 
 
 @numba.njit(cache=True)
-def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours,
-             out, scale, m_eff):
+def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds,
+             g_vec, out, scale, m_eff):
     n_arb = arb.body1.shape[0]
     n_arb_feats = 7
     # Per body: sum of |P| and |dP| over its arbiters, and their number (for the neighbours).
@@ -193,3 +213,64 @@ def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neig
                 out[a, o + 3 * side + 0] = np.arcsinh((body_p[b] - own_p[a]) / s)
                 out[a, o + 3 * side + 1] = np.arcsinh((body_dp[b] - own_dp[a]) / s)
                 out[a, o + 3 * side + 2] = body_n[b] - 1.0
+
+    if neighbours and rounds == 2:
+        _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, n_arb_feats + 28 + 6, out)
+
+
+@numba.njit(cache=True)
+def _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, o, out):
+    """The round-2 features (ROUND2_NAMES) into out[:, o:o + 6]."""
+    n_arb = arb.body1.shape[0]
+    n_bodies = inv_mass.shape[0]
+    # Per body: the weight over the step plus every contact's impulse on it (a vector), and the
+    # sum over its arbiters of what the body on their other side carries besides them.
+    push = np.zeros((n_bodies, 2))
+    hop = np.zeros(n_bodies)
+    for b in range(n_bodies):
+        if inv_mass[b] != 0.0:
+            push[b, 0] = g_vec[0] / inv_mass[b]
+            push[b, 1] = g_vec[1] / inv_mass[b]
+    own = np.empty((n_arb, 2))
+    for a in range(n_arb):
+        nx, ny = arb.normal[a, 0], arb.normal[a, 1]
+        pn = 0.0
+        pt = 0.0
+        for c in range(arb.count[a]):
+            pn += arb.pn[a, c]
+            pt += arb.pt[a, c]
+        # The arbiter pushes body2 by P and body1 by -P (tangent t = (n.y, -n.x)).
+        own[a, 0] = pn * nx + pt * ny
+        own[a, 1] = pn * ny - pt * nx
+        b1, b2 = arb.body1[a], arb.body2[a]
+        push[b1, 0] -= own[a, 0]
+        push[b1, 1] -= own[a, 1]
+        push[b2, 0] += own[a, 0]
+        push[b2, 1] += own[a, 1]
+        if inv_mass[b2] != 0.0:
+            hop[b1] += body_p[b2] - own_p[a]
+        if inv_mass[b1] != 0.0:
+            hop[b2] += body_p[b1] - own_p[a]
+    for a in range(n_arb):
+        s = scale[a]
+        nx, ny = arb.normal[a, 0], arb.normal[a, 1]
+        b1, b2 = arb.body1[a], arb.body2[a]
+        for side in range(2):
+            b = b1 if side == 0 else b2
+            other = b2 if side == 0 else b1
+            if inv_mass[b] == 0.0:
+                continue
+            # What body b gets from everything but this arbiter; the arbiter's impulse on b
+            # that would cancel it (on body1 the arbiter acts with -P, on body2 with +P).
+            sign = 1.0 if side == 0 else -1.0
+            sign_own = -1.0 if side == 0 else 1.0
+            rest_x = push[b, 0] - sign_own * own[a, 0]
+            rest_y = push[b, 1] - sign_own * own[a, 1]
+            need_x = sign * rest_x
+            need_y = sign * rest_y
+            out[a, o + 3 * side + 0] = np.arcsinh((need_x * nx + need_y * ny) / s)
+            out[a, o + 3 * side + 1] = np.arcsinh((need_x * ny - need_y * nx) / s)
+            h = hop[b]
+            if inv_mass[other] != 0.0:
+                h -= body_p[other] - own_p[a]
+            out[a, o + 3 * side + 2] = np.arcsinh(h / s)

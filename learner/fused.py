@@ -20,7 +20,7 @@ from numba.typed import List
 from engine.joints import apply_joint_impulse
 from engine.solvers.box2d_lite import _pack_points, _solve_one, _solve_two
 from engine.solvers.schedule import level_order
-from learner.features import _extract, impulses
+from learner.features import _extract, gravity_dt_vector, impulses
 from learner.gate import _decide_kernel
 from learner.impulses import apply_impulses
 
@@ -124,15 +124,16 @@ def _cheap_iterations(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate
 
 @numba.njit(cache=True)
 def _featurise_and_forward(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake,
-                           g_dt, neighbours, n_features, x_mean, x_inv_std, weights, biases, activation,
-                           members, width):
+                           g_dt, neighbours, rounds, g_vec, n_features, x_mean, x_inv_std, weights, biases,
+                           activation, members, width):
     warm, previous = _cheap_iterations(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake,
                                        joint_awake)
     n = arb.body1.shape[0]
     features = np.zeros((n, n_features))
     scale = np.empty(n)
     m_eff = np.empty(n)
-    _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, features, scale, m_eff)
+    _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds, g_vec, features,
+             scale, m_eff)
     out = np.zeros((members, n, 4))
     _forward(features, x_mean, x_inv_std, weights, biases, activation, members, width, out)
     return features, scale, m_eff, out
@@ -140,11 +141,11 @@ def _featurise_and_forward(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accum
 
 @numba.njit(cache=True)
 def _learned_kernel(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake,
-                    g_dt, neighbours, n_features, x_mean, x_inv_std, weights, biases, activation,
+                    g_dt, neighbours, rounds, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation,
                     members, width):
     features, scale, m_eff, out = _featurise_and_forward(
         arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake, g_dt, neighbours,
-        n_features, x_mean, x_inv_std, weights, biases, activation, members, width)
+        rounds, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, members, width)
     n = arb.body1.shape[0]
     predicted = np.zeros((n, 4))
     for a in range(n):
@@ -171,17 +172,17 @@ def learned_step(world, packed, spec, g_dt, members):
     impulses predicted (the first `members` members' mean), clamped and applied."""
     _learned_kernel(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                     spec.k_iterations, world.accumulate_impulses, world.arbiter_awake, world.joint_awake,
-                    g_dt, spec.neighbours, spec.size, packed.x_mean, packed.x_inv_std, packed.weights,
-                    packed.biases, packed.activation, members, packed.width)
+                    g_dt, spec.neighbours, spec.rounds, gravity_dt_vector(world), spec.size, packed.x_mean,
+                    packed.x_inv_std, packed.weights, packed.biases, packed.activation, members, packed.width)
 
 
 @numba.njit(cache=True)
 def _hybrid_kernel(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake,
-                   g_dt, neighbours, n_features, x_mean, x_inv_std, weights, biases, activation,
+                   g_dt, neighbours, rounds, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation,
                    members, width, lo, hi, threshold, cap):
     features, scale, m_eff, out = _featurise_and_forward(
         arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake, g_dt, neighbours,
-        n_features, x_mean, x_inv_std, weights, biases, activation, members, width)
+        rounds, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, members, width)
     pk = impulses(arb)
     g = np.full(pk.shape[0], g_dt)
     codes, predicted, uncertainty = _decide_kernel(out, features, lo, hi, pk, scale, m_eff, arb.count,
@@ -195,6 +196,7 @@ def hybrid_decide(world, model, packed, g_dt):
     spec = model.spec
     return _hybrid_kernel(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass,
                           world.inv_inertia, spec.k_iterations, world.accumulate_impulses, world.arbiter_awake,
-                          world.joint_awake, g_dt, spec.neighbours, spec.size, packed.x_mean, packed.x_inv_std,
+                          world.joint_awake, g_dt, spec.neighbours, spec.rounds, gravity_dt_vector(world), spec.size,
+                          packed.x_mean, packed.x_inv_std,
                           packed.weights, packed.biases, packed.activation, packed.members, packed.width,
                           model.domain_lo, model.domain_hi, model.threshold, model.velocity_cap)

@@ -92,3 +92,52 @@ def test_a_converged_teacher_labels_with_more_passes_and_keeps_the_trajectory():
     own_labels = np.concatenate([r["p_ref"] for r in own.rows])
     assert labels.shape == own_labels.shape and labels.shape[0] > 20
     assert not np.allclose(labels, own_labels, rtol=1e-3, atol=1e-6)
+
+
+def _recorded_features(scene, steps, spec):
+    recorder = TeacherRecorder(spec)
+    World(scene, solver=recorder).step(steps)
+    return recorder.rows
+
+
+def test_round_two_features_extend_round_one_and_measure_the_load_a_contact_must_carry():
+    one, two = FeatureSpec(k_iterations=3), FeatureSpec(k_iterations=3, rounds=2)
+    assert two.size == one.size + 6 and two.names[:one.size] == one.names and two.key != one.key
+    assert FeatureSpec.from_dict(one.to_dict()) == one and FeatureSpec.from_dict(two.to_dict()) == two
+    assert FeatureSpec.from_dict({"k_iterations": 3, "neighbours": True}) == one  # older models
+    scene = load_scene("vertical_stack")
+    rows_one, rows_two = _recorded_features(scene, 120, one), _recorded_features(scene, 120, two)
+    last_one, last_two = rows_one[-1], rows_two[-1]
+    assert np.array_equal(last_two["features"][:, :one.size], last_one["features"])
+    names = two.names
+    f = last_two["features"]
+    scale, pk = last_two["scale"], last_two["pk"]
+    # At rest, the body above every contact is balanced: the impulse the contact would need to
+    # supply for it equals (to the cheap passes' accuracy) what it does supply, Pn0 + Pn1.
+    carried = pk[:, 0] + pk[:, 2]
+    for side in ("nb1", "nb2"):
+        need = np.sinh(f[:, names.index(f"{side}_need_n")]) * scale
+        dynamic = f[:, names.index(f"{side}_count")] > 0
+        checked = dynamic & (carried > 1.0)
+        assert checked.sum() >= 3
+        assert np.allclose(need[checked], carried[checked], rtol=0.1)
+        assert np.all(np.abs(np.sinh(f[checked, names.index(f"{side}_need_t")]) * scale[checked])
+                      < 0.1 * carried[checked])
+    # Second hop: the bottom contact sees the load two bodies up; on the top box's side (no
+    # other contact) the top contact sees nothing.
+    hop = {side: np.sinh(f[:, names.index(f"{side}_hop2")]) * scale for side in ("nb1", "nb2")}
+    alone = {side: f[:, names.index(f"{side}_count")] == 0 for side in ("nb1", "nb2")}
+    bottom, top = np.argmax(carried), np.argmin(carried)
+    assert max(hop["nb1"][bottom], hop["nb2"][bottom]) > 0.5 * carried[top]
+    assert alone["nb1"][top] or alone["nb2"][top]
+    for side in ("nb1", "nb2"):
+        assert np.all(hop[side][alone[side]] == 0.0)
+
+
+def test_round_two_features_do_not_change_when_the_whole_world_is_rotated_and_moved():
+    data = scene_dict("bomb_stack", {"x": 0.7})
+    spec = FeatureSpec(k_iterations=2, rounds=2)
+    plain = record_launch(scene_from_dict(data), 40, spec, 0)
+    moved = record_launch(_rotated(data, 0.7, (3.0, -2.0)), 40, spec, 0)
+    assert plain["features"].shape == moved["features"].shape and len(plain["features"]) > 50
+    assert np.allclose(plain["features"], moved["features"], atol=1e-5)

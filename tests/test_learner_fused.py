@@ -31,9 +31,10 @@ def test_fused_forward_equals_the_numpy_forward(activation):
     assert np.allclose(fused.forward(model.packed, features, 2), expected[:2], atol=1e-12)
 
 
-@pytest.mark.parametrize("members", [1, 5])
-def test_the_fused_learned_step_equals_the_numpy_learned_step(members):
-    model = tiny_model()
+@pytest.mark.parametrize("members,rounds", [(1, 1), (5, 1), (5, 2)])
+def test_the_fused_learned_step_equals_the_numpy_learned_step(members, rounds):
+    model = tiny_model(rounds=rounds)
+    assert model.spec.rounds == rounds
     a, b = prepared_world(), prepared_world()
     warm, previous = cheap_iterations(a, model.spec.k_iterations)
     features, scale, _ = extract(a, warm, previous, model.spec)
@@ -47,14 +48,22 @@ def test_the_fused_learned_step_equals_the_numpy_learned_step(members):
     assert not np.allclose(b.arbiters.pn, warm[:, [0, 2]])  # something was predicted
 
 
-def test_the_fused_gate_equals_gate_decide():
-    model = tiny_model()
+@pytest.mark.parametrize("rounds", [1, 2])
+def test_the_fused_gate_equals_gate_decide(rounds):
+    model = tiny_model(rounds=rounds)
     # The tiny model knows scenarios 1 and 2: a stack just before the bomb hits, where it accepts some and defers some.
     a, b = (prepared_world(15, "bomb_stack", {"x": 0.4}) for _ in range(2))
     g_dt = gravity_dt(a)
     warm, previous = cheap_iterations(a, model.spec.k_iterations)
     features, scale, m_eff = extract(a, warm, previous, model.spec)
     pk = impulses(a.arbiters)
+    if rounds == 2:
+        # The tiny round-2 model is unsure everywhere here: put its threshold at the median
+        # uncertainty so that the comparison covers both decisions.
+        model = fresh_copy(model)
+        _, _, u = gate.decide(model, features, pk, scale, m_eff, a.arbiters.count, a.arbiters.friction, g_dt,
+                              threshold=np.inf)
+        model.info["gate"].update(threshold=float(np.median(u[np.isfinite(u)])), velocity_cap=None)
     codes, predicted, _ = gate.decide(model, features, pk, scale, m_eff, a.arbiters.count, a.arbiters.friction, g_dt)
     f2, s2, m2, pk2, codes2, predicted2 = fused.hybrid_decide(b, model, model.packed, g_dt)
     assert np.array_equal(codes, codes2) and np.allclose(predicted, predicted2, atol=1e-12)
