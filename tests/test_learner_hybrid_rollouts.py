@@ -1,12 +1,10 @@
 """The hybrid with the shipped default model on held-out bomb launches of scenarios 1-3 (METRICS.md §3).
 
 Scenario 2 (the bomb into a stack of 10) is chaotic from the first contacts of the stack: its
-envelope is the 9-iteration solver's own divergence, and the hybrid's differences are of the
-same size. With the K = 5 default model (velocity cap 0.001) bomb_stack(x=-4.975) sits on
-its envelope: error / envelope 1.000, 0.999 and 1.005 at steps 60, 120 and 180 (the K = 2 model
-missed by 16 %, docs/RESEARCH-NOTES.md). Strict tracking there is a known gap (issue 7) kept
-as a strict xfail: it starts failing loudly the day it is fixed. It must still never explode
-and stay near the envelope.
+envelope is the 9-iteration solver's own divergence. The K = 5 rounds-1 model sat on the
+envelope of bomb_stack(x=-4.975) (1.005x at step 180, a strict xfail); the rounds-2 default
+model tracks every held-out launch there (0.49 against an envelope of 5.12 at step 180,
+docs/RESEARCH-NOTES.md section 7), so scenario 2 is held to tracking like the others.
 """
 import functools
 
@@ -36,7 +34,7 @@ def results(family):
     return out
 
 
-@pytest.mark.parametrize("family", ["scenario1", "scenario3"])
+@pytest.mark.parametrize("family", ["scenario1", "scenario2", "scenario3"])
 def test_hybrid_rollouts_track_the_analytic_ones(family):
     for label, _, result in results(family):
         assert not result["exploded"], label
@@ -49,11 +47,6 @@ def test_hybrid_rollouts_never_explode_and_stay_near_the_envelope(family):
         assert not result["exploded"], label
         for mark in result["checkpoints"]:
             assert mark["error"] <= 1.5 * max(0.05, mark["envelope"]), (label, mark)
-
-
-@pytest.mark.xfail(strict=True, reason="issue 7: scenario 2 is chaotic; the hybrid is as far off as 9 iterations (0.5 % over at step 180)")
-def test_hybrid_rollouts_track_in_the_chaotic_stack():
-    assert all(result["tracks"] for _, _, result in results("scenario2"))
 
 
 def test_the_gate_meets_its_target_precision_on_held_out_launches():
