@@ -190,13 +190,16 @@ def _hybrid_kernel(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, a
     return features, scale, m_eff, pk, codes, predicted
 
 
-def hybrid_decide(world, model, packed, g_dt):
+def hybrid_decide(world, model, packed, g_dt, threshold=None, velocity_cap=None):
     """The hybrid's first half in one call: K passes, features, ensemble and the gate's per-arbiter
-    checks (gate.decide). Returns (features, scale, m_eff, pk, codes, predicted)."""
+    checks (gate.decide; threshold and velocity_cap override the model's own, as there).
+    Returns (features, scale, m_eff, pk, codes, predicted)."""
     spec = model.spec
+    threshold = model.threshold if threshold is None else threshold
+    velocity_cap = model.velocity_cap if velocity_cap is None else velocity_cap
     return _hybrid_kernel(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass,
                           world.inv_inertia, spec.k_iterations, world.accumulate_impulses, world.arbiter_awake,
                           world.joint_awake, g_dt, spec.neighbours, spec.rounds, gravity_dt_vector(world), spec.size,
                           packed.x_mean, packed.x_inv_std,
                           packed.weights, packed.biases, packed.activation, packed.members, packed.width,
-                          model.domain_lo, model.domain_hi, model.threshold, model.velocity_cap)
+                          model.domain_lo, model.domain_hi, float(threshold), float(velocity_cap))

@@ -10,6 +10,11 @@ over all arbiters of the step.
   arbiters get the remaining `iterations - K` analytic passes with the accepted impulses in
   place, so a step that defers everything is exactly the analytic step. Deferred cases, with
   the impulses those passes give as their label, go to the online-training buffer.
+  `threshold` and `velocity_cap` override the gate's calibrated uncertainty threshold and its
+  velocity cap (the report sweeps both).
+- `warm-start` takes every prediction (clamped) as the starting point of `iterations` (1 or 2)
+  further analytic passes over every arbiter: the model's K cheap iterations, the network, then
+  those passes (K + iterations passes in all, never the scene's full count).
 
 Every `solve` returns {"arbiters", "contacts", "learned", "deferred", "deferral_reasons"}.
 """
@@ -24,7 +29,7 @@ from learner.buffer import Cases
 from learner.features import FeatureSpec, cheap_iterations, extract, gravity_dt, impulses, tolerance
 from learner.impulses import apply_impulses, penetrating, touching_deferred
 
-KINDS = ("analytic", "learned", "hybrid")
+KINDS = ("analytic", "learned", "hybrid", "warm-start")
 # The method whose iterations the feature pipeline runs; other methods are deferred whole.
 FEATURE_METHOD = "box2d-lite"
 
@@ -91,9 +96,18 @@ class HybridSolver:
 
     kind = name = "hybrid"
 
-    def __init__(self, scene, model=None, buffer=None, scene_label=None, flush_steps=1):
+    def __init__(self, scene, model=None, buffer=None, scene_label=None, flush_steps=1, threshold=None,
+                 velocity_cap=None):
         """`flush_steps`: deferred cases are appended to the buffer every this many steps (each
-        append is one durable transaction); call flush() to write what is pending."""
+        append is one durable transaction); call flush() to write what is pending.
+        `threshold`, `velocity_cap`: the gate's uncertainty threshold and velocity cap (m/s)
+        (None: the model's calibrated ones)."""
+        for name, value in (("threshold", threshold), ("velocity_cap", velocity_cap)):
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                      or not value >= 0):
+                raise ValueError(f"{name}: must be a number >= 0, got {value!r}")
+        self.threshold = None if threshold is None else float(threshold)
+        self.velocity_cap = None if velocity_cap is None else float(velocity_cap)
         self.model = model
         self.model_version = model.version if model is not None else None
         self.spec = model.spec if model is not None else FeatureSpec()
@@ -149,7 +163,7 @@ class HybridSolver:
         if reason is None:
             # K passes, features, ensemble and the gate's checks: one compiled call.
             features, scale, m_eff, pk, codes, predicted = fused.hybrid_decide(
-                world, self.model, self.model.packed, g_dt)
+                world, self.model, self.model.packed, g_dt, self.threshold, self.velocity_cap)
         else:
             warm, previous = cheap_iterations(world, k)
             features, scale, m_eff = extract(world, warm, previous, self.spec, g_dt)
@@ -199,6 +213,42 @@ class HybridSolver:
         return step_stats(arb, learned=int(accept.sum()), reasons=counts)
 
 
+class WarmStartSolver:
+    """The model's impulses as a warm start, then `iterations` analytic passes over every arbiter.
+
+    The K cheap iterations and the prediction are the learned solver's; the passes then pull
+    every prediction towards the analytic solution (each pass clamps, so the result is always
+    admissible). Joints get the K cheap passes and these.
+    """
+
+    kind = name = "warm-start"
+
+    def __init__(self, scene, model, iterations=1):
+        if model is None:
+            raise ValueError("the warm-start solver needs a model")
+        if model.method != FEATURE_METHOD:
+            raise ValueError(f"the warm-start solver runs {FEATURE_METHOD} passes; the model is for {model.method!r}")
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
+            raise ValueError(f"iterations: must be an integer >= 0, got {iterations!r}")
+        self.model = model
+        self.model_version = model.version
+        self.spec = model.spec
+        self.iterations = int(iterations)
+
+    def solve(self, world):
+        arb = world.arbiters
+        awake = world.arbiter_awake
+        if awake.any():
+            warm, previous = cheap_iterations(world, self.spec.k_iterations)
+            features, scale, _ = extract(world, warm, previous, self.spec)
+            mean, _ = gate.predict(self.model, features, impulses(arb), scale, arb.count)
+            apply_impulses(arb, awake, gate.clamp(mean, arb.friction), world.vel, world.angvel,
+                           world.inv_mass, world.inv_inertia)
+        iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                self.iterations, world.accumulate_impulses, awake, world.joint_awake)
+        return step_stats(arb, learned=int(awake.sum()))
+
+
 # Gate code -> reason name (code 0, accepted, never reaches the buffer).
 REASON_NAMES = np.array([""] + [gate.REASONS[c] for c in sorted(gate.REASONS)], dtype=object)
 
@@ -206,14 +256,28 @@ REASON_NAMES = np.array([""] + [gate.REASONS[c] for c in sorted(gate.REASONS)], 
 def make_solver(kind, scene, model=None, buffer=None, scene_label=None, **options):
     """A solver for World(scene, solver=...), or None for "analytic" (the world's own).
 
+    `model` may be a ModelRegistry: the registry's model for the scene's method is used. A
+    soft-step scene gets the soft-step solvers (learner/soft_step.py).
+
     `options` go to the solver: the hybrid's flush_steps (e.g. 30 to batch buffer writes; then
-    call its flush() when a request is done), the learned solver's members."""
+    call its flush() when a request is done) and threshold / velocity_cap (to move its gate), the
+    learned solver's members, the warm-start solver's iterations (e.g. 2)."""
     if kind == "analytic":
         return None
+    if hasattr(model, "load_for_method"):  # a ModelRegistry: its model for the scene's method
+        model = model.load_for_method(scene.method)
+    if scene.method == "soft-step" and kind in ("learned", "hybrid"):
+        from learner import soft_step  # noqa: PLC0415 (it imports this module)
+
+        if kind == "learned":
+            return soft_step.SoftStepLearnedSolver(scene, model)
+        return soft_step.SoftStepHybridSolver(scene, model, buffer=buffer, scene_label=scene_label, **options)
     if kind == "learned":
         return LearnedSolver(scene, model, **options)
     if kind == "hybrid":
         return HybridSolver(scene, model, buffer=buffer, scene_label=scene_label, **options)
+    if kind == "warm-start":
+        return WarmStartSolver(scene, model, **options)
     raise ValueError(f"unknown solver kind {kind!r} (known: {', '.join(KINDS)})")
 
 

@@ -7,7 +7,9 @@ analytic solve. The hybrid row over soft-step is added by registering a factory:
 
     CONFIGURATIONS.append(("hybrid/soft-step", "soft-step", lambda scene: make_hybrid(scene)))
 
-(the learner's hybrid solver; `hybrid_factory` below is the one place that does it).
+(the learner's hybrid solver; `hybrid_factory` below is the one place that does it). Hybrid
+rows also print the fraction of arbiter solves (one per arbiter per substep) they deferred,
+with the count per reason.
 """
 import sys
 import time
@@ -50,6 +52,22 @@ def add_arguments(parser):
                         help="instead: microseconds per step of soft-step vs box2d-lite on pyramid_20, side by side")
     parser.add_argument("--compare", action="store_true",
                         help="instead: soft-step against box2d-lite on pyramid_11 and the bomb scenes (600 steps)")
+
+
+def _deferral(solver):
+    """A hybrid's deferred fraction of its arbiter solves over the run, with the count per
+    reason and the number of solves (None for a solver that does not keep totals)."""
+    if not hasattr(solver, "deferral_rate"):
+        return None
+    return {"rate": solver.deferral_rate(), "solves": solver.totals["solves"],
+            "reasons": {k: v for k, v in solver.totals["reasons"].items() if v}}
+
+
+def _deferral_cell(deferral):
+    if deferral is None:
+        return ""
+    reasons = ", ".join(f"{k} {v}" for k, v in deferral["reasons"].items())
+    return f"{deferral['rate']:>9.1%}  {reasons or '-'} (of {deferral['solves']})"
 
 
 def _cell(value):
@@ -118,22 +136,33 @@ def run(args):
         print("--seconds: must be positive", file=sys.stderr)
         return 2
     header = (f"{'case':<22}{'method':<18}" + "".join(f"{c:<10}" for c in CRITERIA)
-              + f"{'max pen m':>10}{'E drift m':>10}{'h lost m':>10}{'peak m/s':>10}{'final m/s':>10}{'wall s':>8}")
+              + f"{'max pen m':>10}{'E drift m':>10}{'h lost m':>10}{'peak m/s':>10}{'final m/s':>10}{'wall s':>8}"
+              + f"{'deferred':>10}  by reason")
     print(header)
     passed = {}
-    for case in cases:
-        for label, method, factory in configurations(not args.no_hybrid):
-            scene = case_scene(case, method, soft_options if method == "soft-step" else None)
-            start = time.perf_counter()
-            checks, out = measure(run_case(scene, args.seconds, solver=factory(scene) if factory else None),
-                                  case.category)
-            wall = time.perf_counter() - start
-            ok = all(checks.values())
-            passed.setdefault(label, []).append(ok)
-            print(f"{case.label:<22}{label:<18}" + "".join(f"{_cell(checks.get(c)):<10}" for c in CRITERIA)
-                  + f"{out['max_penetration']:>10.4f}{out['energy_drift']:>10.3f}{out['height_lost']:>10.3f}"
-                  + f"{out['peak_speed']:>10.2f}{out['final_speed']:>10.3f}{wall:>8.1f}", flush=True)
+    for row in table_rows(cases, args.seconds, not args.no_hybrid, soft_options):
+        checks, out = row["checks"], row["measures"]
+        passed.setdefault(row["method"], []).append(row["passed"])
+        print(f"{row['case']:<22}{row['method']:<18}" + "".join(f"{_cell(checks.get(c)):<10}" for c in CRITERIA)
+              + f"{out['max_penetration']:>10.4f}{out['energy_drift']:>10.3f}{out['height_lost']:>10.3f}"
+              + f"{out['peak_speed']:>10.2f}{out['final_speed']:>10.3f}{row['wall_s']:>8.1f}"
+              + _deferral_cell(row["deferral"]), flush=True)
     print()
     for label, results in passed.items():
         print(f"{label}: {sum(results)} of {len(results)} hard cases pass")
     return 0
+
+
+def table_rows(cases=SUITE, seconds=SECONDS, include_hybrid=True, soft_options=None):
+    """The table's rows, one per case and configuration, as they are measured (a generator):
+    {"case", "category", "method", "checks": {criterion: bool or None}, "passed",
+    "measures": engine.stability.measure's numbers, "wall_s"}."""
+    for case in cases:
+        for label, method, factory in configurations(include_hybrid):
+            scene = case_scene(case, method, soft_options if method == "soft-step" else None)
+            solver = factory(scene) if factory else None
+            start = time.perf_counter()
+            checks, out = measure(run_case(scene, seconds, solver=solver), case.category)
+            yield {"case": case.label, "category": case.category, "method": label, "checks": checks,
+                   "passed": all(checks.values()), "measures": out, "wall_s": time.perf_counter() - start,
+                   "deferral": _deferral(solver)}

@@ -1,0 +1,182 @@
+"""The service's handle on the learner: model registry, deferral buffer, active model, solvers.
+
+Everything here calls the learner's public API (learner.registry, learner.buffer,
+learner.solvers, learner.retrain); the service itself trains nothing and solves nothing.
+Retraining runs in a child process, so the model fit never holds the stepping threads' GIL.
+"""
+import logging
+import multiprocessing
+import signal
+import threading
+
+log = logging.getLogger("hybrid_impulse.service")
+
+# A hybrid world writes its deferred cases to the buffer every this many steps, and always at the
+# end of a step request (service.world_store.step_world), before the request is answered: one
+# durable transaction per request or per second of simulated time, not one per step.
+FLUSH_STEPS = 60
+
+
+class LearnerUnavailable(RuntimeError):
+    """The learner package (or part of it) is not installed: only analytic worlds are served."""
+
+
+class Learner:
+    """The registry and buffer under the data directory, and the model new worlds get."""
+
+    def __init__(self, registry, buffer, make_solver, train):
+        self.registry = registry
+        self.buffer = buffer
+        self._make_solver = make_solver
+        self._train = train  # train(seed, progress) -> retrain's result dict
+        self._lock = threading.Lock()
+        self.model = None
+        self.model_version = None
+        self.reload_model()
+
+    def reload_model(self):
+        """Load the registry's active model; worlds created from now on use it."""
+        with self._lock:
+            version = self.registry.active_version()
+            model = self.registry.load(version) if version is not None else None
+            self.model, self.model_version = model, version if model is not None else None
+        return self.model_version
+
+    def make_solver(self, kind, scene, scene_label):
+        model = self.model
+        options = {"flush_steps": FLUSH_STEPS} if kind == "hybrid" else {}
+        return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label, **options)
+
+    def versions(self):
+        return self.registry.versions(), self.registry.active_version()
+
+    def activate(self, version):
+        """Make `version` active and load it; KeyError if the registry has no such version."""
+        known = {v["version"] for v in self.registry.versions()}
+        if version not in known:  # checked here too, so no name reaches the registry's paths unvetted
+            raise KeyError(version)
+        self.registry.activate(version)
+        self.reload_model()
+        return version
+
+    def train(self, seed, progress=None):
+        """Retrain (blocking); `progress(fraction, message)` hears how far it got."""
+        result = self._train(seed, progress)
+        if result.get("state") == "succeeded":
+            self.reload_model()
+        return result
+
+    def buffer_summary(self):
+        return self.buffer.summary()
+
+    def close(self):
+        stop = getattr(self._train, "stop", None)
+        if stop is not None:
+            stop()  # a fit still running ends with the server
+        self.buffer.close()
+
+
+def open_learner(settings):
+    """The learner on `settings.data_dir`: install the shipped model on first start, load the active one."""
+    try:
+        from learner.buffer import DeferralBuffer
+        from learner.registry import ModelRegistry
+        from learner.solvers import make_solver
+        import learner.retrain  # noqa: F401  (fail now, not at the first training request)
+    except ImportError as exc:
+        raise LearnerUnavailable(f"the learner is not installed ({exc})") from exc
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    registry = ModelRegistry(settings.models_dir)
+    registry.ensure_default()
+    buffer = DeferralBuffer(settings.buffer_path, max_cases=settings.buffer_max_cases)
+
+    return Learner(registry, buffer, make_solver, ChildProcessTraining(settings))
+
+
+# ---------------------------------------------------------------- retraining in a child process
+
+
+class ChildProcessTraining:
+    """`train(seed)`: learner.retrain.retrain in a fresh process on the same data directory.
+
+    A process of its own keeps the fit from holding the stepping threads' GIL, and lets the
+    server end it (`stop`) when it shuts down; the registry's atomic writes mean a process
+    ended mid-fit leaves the active model as it was.
+    """
+
+    def __init__(self, settings):
+        self.settings = settings
+        self._process = None
+
+    def __call__(self, seed, progress=None):
+        context = multiprocessing.get_context("spawn")  # no forked copies of the server's threads and locks
+        receive, send = context.Pipe(duplex=False)
+        s = self.settings
+        process = context.Process(target=_retrain_child, name="retrain",
+                                  args=(send, str(s.models_dir), str(s.buffer_path), s.buffer_max_cases,
+                                        seed, s.torch_threads))
+        process.start()
+        send.close()
+        self._process = process
+        try:
+            while True:
+                outcome, value = receive.recv()
+                if outcome != "progress":
+                    break
+                if progress is not None:
+                    progress(*value)
+        except EOFError:
+            process.join()
+            raise RuntimeError(f"the training process ended without a result (exit code {process.exitcode})") from None
+        finally:
+            receive.close()
+            self._process = None
+        process.join()
+        if outcome != "ok":
+            raise RuntimeError(value)
+        return value
+
+    def stop(self):
+        process = self._process
+        if process is not None and process.is_alive():
+            process.terminate()
+
+
+def _retrain_child(send, models_dir, buffer_path, max_cases, seed, threads):
+    _die_with_parent()
+    try:
+        from pathlib import Path
+
+        from service.threads import limit_blas_threads, set_torch_threads
+
+        limit_blas_threads(threads)
+        set_torch_threads(threads)
+        from learner.buffer import DeferralBuffer
+        from learner.registry import ModelRegistry
+        from learner.retrain import retrain
+
+        buffer = DeferralBuffer(Path(buffer_path), max_cases=max_cases)
+        try:
+            def progress(fraction, message):
+                send.send(("progress", (float(fraction), str(message))))
+
+            result = retrain(ModelRegistry(Path(models_dir)), buffer, seed=seed, progress=progress)
+        finally:
+            buffer.close()
+        send.send(("ok", result))
+    except Exception as exc:  # reported to the job, which fails; nothing was activated
+        send.send(("error", f"{type(exc).__name__}: {exc}"))
+    finally:
+        send.close()
+
+
+def _die_with_parent():
+    """If the server is killed, the training process goes too (Linux), rather than activating a
+    model for a service that no longer knows about the job."""
+    try:
+        import ctypes
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):
+        pass
