@@ -3,7 +3,8 @@
 The model never sees absolute positions or directions: every vector is projected on the
 arbiter's own normal n and tangent t = (n.y, -n.x). Impulse-like quantities are divided by
 the arbiter's tolerance scale `s` (METRICS.md §1's tolerance, evaluated at the impulses after
-the K cheap iterations) and compressed with asinh, because raw impulses span 0.08 to 1660.
+the K cheap iterations) and compressed (asinh, or the cheaper x / sqrt(1 + |x|): the spec's
+`compress`), because raw impulses span 0.08 to 1660.
 
 A feature spec is part of a model: `k_iterations` analytic iterations run before the features
 are taken (the model predicts a correction on top of them), and `neighbours` adds one round of
@@ -31,6 +32,15 @@ NEIGHBOUR_NAMES = ("nb1_p", "nb1_dp", "nb1_count", "nb2_p", "nb2_dp", "nb2_count
 ROUND2_NAMES = ("nb1_need_n", "nb1_need_t", "nb1_hop2", "nb2_need_n", "nb2_need_t", "nb2_hop2")
 N_SLOT = len(SLOT_NAMES)
 N_OUT = 4  # (Pn, Pt) of two contact slots
+COMPRESSORS = {"asinh": 0, "sqrt": 1}
+
+
+@numba.njit(cache=True, inline="always")
+def _squash(x, mode):
+    """The compressor: asinh (mode 0) or x / sqrt(1 + |x|) (mode 1)."""
+    if mode == 0:
+        return np.arcsinh(x)
+    return x / np.sqrt(1.0 + abs(x))
 
 
 @dataclass(frozen=True)
@@ -38,8 +48,13 @@ class FeatureSpec:
     k_iterations: int = 2
     neighbours: bool = True
     rounds: int = 1  # rounds of contact-graph aggregation (2: balance and second-hop features)
+    # How impulse ratios are compressed: "asinh" (log-like, ~8 ns in numba) or "sqrt",
+    # x / sqrt(1 + |x|) (~3 ns; grows like sqrt(|x|) instead of log(|x|)).
+    compress: str = "asinh"
 
     def __post_init__(self):
+        if self.compress not in COMPRESSORS:
+            raise ValueError(f"compress must be one of {sorted(COMPRESSORS)}, got {self.compress!r}")
         if self.rounds not in (1, 2):
             raise ValueError(f"rounds must be 1 or 2, got {self.rounds}")
         if self.rounds == 2 and not self.neighbours:
@@ -49,7 +64,8 @@ class FeatureSpec:
     def key(self):
         """Identifies features that are comparable: the buffer only mixes cases of one key."""
         rounds = "" if self.rounds == 1 else f"r{self.rounds}"
-        return f"k{self.k_iterations}-nb{int(self.neighbours)}{rounds}-v1"
+        compress = "" if self.compress == "asinh" else f"-{self.compress}"
+        return f"k{self.k_iterations}-nb{int(self.neighbours)}{rounds}{compress}-v1"
 
     @property
     def names(self):
@@ -67,7 +83,7 @@ class FeatureSpec:
     @classmethod
     def from_dict(cls, data):
         return cls(k_iterations=int(data["k_iterations"]), neighbours=bool(data["neighbours"]),
-                   rounds=int(data.get("rounds", 1)))
+                   rounds=int(data.get("rounds", 1)), compress=str(data.get("compress", "asinh")))
 
 
 @numba.njit(cache=True)
@@ -126,13 +142,14 @@ def extract(world, warm, previous, spec, g_dt=None):
     m_eff = np.empty(n)
     if n:
         _extract(arb, world.vel, world.angvel, world.inv_mass, world.inv_inertia, warm, previous,
-                 g_dt, spec.neighbours, spec.rounds, gravity_dt_vector(world), out, scale, m_eff)
+                 g_dt, spec.neighbours, spec.rounds, COMPRESSORS[spec.compress], gravity_dt_vector(world), out,
+                 scale, m_eff)
     return out, scale, m_eff
 
 
 @numba.njit(cache=True)
 def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds,
-             g_vec, out, scale, m_eff):
+             mode, g_vec, out, scale, m_eff):
     n_arb = arb.body1.shape[0]
     n_arb_feats = 7
     # Per body: sum of |P| and |dP| over its arbiters, and their number (for the neighbours).
@@ -185,21 +202,21 @@ def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neig
             out[a, o + 3] = r2x * tx + r2y * ty
             out[a, o + 4] = arb.separation[a, c]
             pn, pt = arb.pn[a, c], arb.pt[a, c]
-            out[a, o + 5] = np.arcsinh(pn / s)
-            out[a, o + 6] = np.arcsinh(pt / s)
-            out[a, o + 7] = np.arcsinh((pn - previous[a, 2 * c]) / s)
-            out[a, o + 8] = np.arcsinh((pt - previous[a, 2 * c + 1]) / s)
-            out[a, o + 9] = np.arcsinh((pn - warm[a, 2 * c]) / s)
-            out[a, o + 10] = np.arcsinh((pt - warm[a, 2 * c + 1]) / s)
+            out[a, o + 5] = _squash(pn / s, mode)
+            out[a, o + 6] = _squash(pt / s, mode)
+            out[a, o + 7] = _squash((pn - previous[a, 2 * c]) / s, mode)
+            out[a, o + 8] = _squash((pt - previous[a, 2 * c + 1]) / s, mode)
+            out[a, o + 9] = _squash((pn - warm[a, 2 * c]) / s, mode)
+            out[a, o + 10] = _squash((pt - warm[a, 2 * c + 1]) / s, mode)
             # Relative velocity at the contact after the cheap iterations, as the impulse that
             # would cancel it, in tolerances.
             dvx = vel[b2, 0] - angvel[b2] * r2y - vel[b1, 0] + angvel[b1] * r1y
             dvy = vel[b2, 1] + angvel[b2] * r2x - vel[b1, 1] - angvel[b1] * r1x
             vn = dvx * nx + dvy * ny
             vt = dvx * tx + dvy * ty
-            out[a, o + 11] = np.arcsinh(vn * arb.mass_n[a, c] / s)
-            out[a, o + 12] = np.arcsinh(vt * arb.mass_t[a, c] / s)
-            out[a, o + 13] = np.arcsinh(arb.bias[a, c] * arb.mass_n[a, c] / s)
+            out[a, o + 11] = _squash(vn * arb.mass_n[a, c] / s, mode)
+            out[a, o + 12] = _squash(vt * arb.mass_t[a, c] / s, mode)
+            out[a, o + 13] = _squash(arb.bias[a, c] * arb.mass_n[a, c] / s, mode)
 
     if neighbours:
         o = n_arb_feats + 28
@@ -210,16 +227,16 @@ def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neig
                 # A static body (the ground) touches everything: its neighbours say nothing.
                 if inv_mass[b] == 0.0:
                     continue
-                out[a, o + 3 * side + 0] = np.arcsinh((body_p[b] - own_p[a]) / s)
-                out[a, o + 3 * side + 1] = np.arcsinh((body_dp[b] - own_dp[a]) / s)
+                out[a, o + 3 * side + 0] = _squash((body_p[b] - own_p[a]) / s, mode)
+                out[a, o + 3 * side + 1] = _squash((body_dp[b] - own_dp[a]) / s, mode)
                 out[a, o + 3 * side + 2] = body_n[b] - 1.0
 
     if neighbours and rounds == 2:
-        _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, n_arb_feats + 28 + 6, out)
+        _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, n_arb_feats + 28 + 6, mode, out)
 
 
 @numba.njit(cache=True)
-def _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, o, out):
+def _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, o, mode, out):
     """The round-2 features (ROUND2_NAMES) into out[:, o:o + 6]."""
     n_arb = arb.body1.shape[0]
     n_bodies = inv_mass.shape[0]
@@ -268,9 +285,9 @@ def _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, o, out):
             rest_y = push[b, 1] - sign_own * own[a, 1]
             need_x = sign * rest_x
             need_y = sign * rest_y
-            out[a, o + 3 * side + 0] = np.arcsinh((need_x * nx + need_y * ny) / s)
-            out[a, o + 3 * side + 1] = np.arcsinh((need_x * ny - need_y * nx) / s)
+            out[a, o + 3 * side + 0] = _squash((need_x * nx + need_y * ny) / s, mode)
+            out[a, o + 3 * side + 1] = _squash((need_x * ny - need_y * nx) / s, mode)
             h = hop[b]
             if inv_mass[other] != 0.0:
                 h -= body_p[other] - own_p[a]
-            out[a, o + 3 * side + 2] = np.arcsinh(h / s)
+            out[a, o + 3 * side + 2] = _squash(h / s, mode)

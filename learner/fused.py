@@ -20,7 +20,7 @@ from numba.typed import List
 from engine.joints import apply_joint_impulse
 from engine.solvers.box2d_lite import _pack_points, _solve_one, _solve_two
 from engine.solvers.schedule import level_order
-from learner.features import _extract, gravity_dt_vector, impulses
+from learner.features import COMPRESSORS, _extract, gravity_dt_vector, impulses
 from learner.gate import _decide_kernel
 from learner.impulses import apply_impulses
 
@@ -124,7 +124,7 @@ def _cheap_iterations(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate
 
 @numba.njit(cache=True)
 def _featurise_and_forward(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake,
-                           g_dt, neighbours, rounds, g_vec, n_features, x_mean, x_inv_std, weights, biases,
+                           g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases,
                            activation, members, width):
     warm, previous = _cheap_iterations(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake,
                                        joint_awake)
@@ -132,7 +132,7 @@ def _featurise_and_forward(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accum
     features = np.zeros((n, n_features))
     scale = np.empty(n)
     m_eff = np.empty(n)
-    _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds, g_vec, features,
+    _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds, mode, g_vec, features,
              scale, m_eff)
     out = np.zeros((members, n, 4))
     _forward(features, x_mean, x_inv_std, weights, biases, activation, members, width, out)
@@ -141,11 +141,11 @@ def _featurise_and_forward(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accum
 
 @numba.njit(cache=True)
 def _learned_kernel(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake,
-                    g_dt, neighbours, rounds, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation,
+                    g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation,
                     members, width):
     features, scale, m_eff, out = _featurise_and_forward(
         arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake, g_dt, neighbours,
-        rounds, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, members, width)
+        rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, members, width)
     n = arb.body1.shape[0]
     predicted = np.zeros((n, 4))
     for a in range(n):
@@ -172,17 +172,18 @@ def learned_step(world, packed, spec, g_dt, members):
     impulses predicted (the first `members` members' mean), clamped and applied."""
     _learned_kernel(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                     spec.k_iterations, world.accumulate_impulses, world.arbiter_awake, world.joint_awake,
-                    g_dt, spec.neighbours, spec.rounds, gravity_dt_vector(world), spec.size, packed.x_mean,
-                    packed.x_inv_std, packed.weights, packed.biases, packed.activation, members, packed.width)
+                    g_dt, spec.neighbours, spec.rounds, COMPRESSORS[spec.compress], gravity_dt_vector(world),
+                    spec.size, packed.x_mean, packed.x_inv_std, packed.weights, packed.biases, packed.activation,
+                    members, packed.width)
 
 
 @numba.njit(cache=True)
 def _hybrid_kernel(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake,
-                   g_dt, neighbours, rounds, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation,
+                   g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation,
                    members, width, lo, hi, threshold, cap):
     features, scale, m_eff, out = _featurise_and_forward(
         arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake, g_dt, neighbours,
-        rounds, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, members, width)
+        rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, members, width)
     pk = impulses(arb)
     g = np.full(pk.shape[0], g_dt)
     codes, predicted, uncertainty = _decide_kernel(out, features, lo, hi, pk, scale, m_eff, arb.count,
@@ -199,7 +200,7 @@ def hybrid_decide(world, model, packed, g_dt, threshold=None, velocity_cap=None)
     velocity_cap = model.velocity_cap if velocity_cap is None else velocity_cap
     return _hybrid_kernel(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass,
                           world.inv_inertia, spec.k_iterations, world.accumulate_impulses, world.arbiter_awake,
-                          world.joint_awake, g_dt, spec.neighbours, spec.rounds, gravity_dt_vector(world), spec.size,
-                          packed.x_mean, packed.x_inv_std,
+                          world.joint_awake, g_dt, spec.neighbours, spec.rounds, COMPRESSORS[spec.compress],
+                          gravity_dt_vector(world), spec.size, packed.x_mean, packed.x_inv_std,
                           packed.weights, packed.biases, packed.activation, packed.members, packed.width,
                           model.domain_lo, model.domain_hi, float(threshold), float(velocity_cap))

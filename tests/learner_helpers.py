@@ -7,20 +7,21 @@ from engine.scene import scene_from_dict
 
 
 @functools.lru_cache(maxsize=None)
-def tiny_dataset(rounds=1):
+def tiny_dataset(rounds=1, compress="asinh"):
     from learner.datagen import PRESETS, generate
     from learner.features import FeatureSpec
 
-    return generate(PRESETS["tiny"], FeatureSpec(rounds=rounds), show_progress=False)
+    return generate(PRESETS["tiny"], FeatureSpec(rounds=rounds, compress=compress), show_progress=False)
 
 
 @functools.lru_cache(maxsize=None)
-def tiny_model(seed=0, epochs=4, rounds=1):
+def tiny_model(seed=0, epochs=4, rounds=1, compress="asinh"):
     from learner.train import train_on_dataset
 
-    model = train_on_dataset(tiny_dataset(rounds), {"max_epochs": epochs, "members": 5, "hidden": [8, 8]},
+    model = train_on_dataset(tiny_dataset(rounds, compress), {"max_epochs": epochs, "members": 5, "hidden": [8, 8]},
                              seed=seed, show_progress=False)
-    model.info["version"] = f"tiny-{seed}-{epochs}" + ("" if rounds == 1 else f"-r{rounds}")
+    model.info["version"] = (f"tiny-{seed}-{epochs}" + ("" if rounds == 1 else f"-r{rounds}")
+                             + ("" if compress == "asinh" else f"-{compress}"))
     return model
 
 

@@ -9,7 +9,8 @@ def test_datagen_train_evaluate(tmp_path, capsys):
     data = tmp_path / "data"
     assert main(["datagen", "--preset", "tiny", "--steps", "60", "--out", str(data)]) == 0
     manifest = json.loads((data / "manifest.json").read_text())
-    assert manifest["recipe"]["steps"] == 60 and manifest["features"] == {"k_iterations": 2, "neighbours": True, "rounds": 1}
+    assert manifest["recipe"]["steps"] == 60
+    assert manifest["features"] == {"k_iterations": 2, "neighbours": True, "rounds": 1, "compress": "asinh"}
     assert manifest["rows"] > 0 and all("family" in launch for launch in manifest["launches"])
 
     config = json.dumps({"max_epochs": 2, "hidden": [6]})

@@ -141,3 +141,25 @@ def test_round_two_features_do_not_change_when_the_whole_world_is_rotated_and_mo
     moved = record_launch(_rotated(data, 0.7, (3.0, -2.0)), 40, spec, 0)
     assert plain["features"].shape == moved["features"].shape and len(plain["features"]) > 50
     assert np.allclose(plain["features"], moved["features"], atol=1e-5)
+
+
+def test_the_sqrt_compressor_changes_only_how_the_impulse_ratios_are_squashed():
+    asinh, sqrt = FeatureSpec(k_iterations=2, rounds=2), FeatureSpec(k_iterations=2, rounds=2, compress="sqrt")
+    assert asinh.names == sqrt.names and asinh.key != sqrt.key
+    assert FeatureSpec.from_dict(sqrt.to_dict()) == sqrt
+    scene = load_scene("bomb_stack", {"x": 0.7})
+    a, b = record_launch(scene, 40, asinh, 0), record_launch(scene, 40, sqrt, 0)
+    assert np.array_equal(a["p_ref"], b["p_ref"]) and np.array_equal(a["scale"], b["scale"])
+    ratio = np.sinh(a["features"])
+    squashed = ratio / np.sqrt(1.0 + np.abs(ratio))
+    names = asinh.names
+    compressed = [i for i, name in enumerate(names)
+                  if name.split("[")[0] in ("pk_n", "pk_t", "dpk_n", "dpk_t", "moved_n", "moved_t", "vn_imp",
+                                            "vt_imp", "bias_imp", "nb1_p", "nb1_dp", "nb2_p", "nb2_dp", "nb1_need_n",
+                                            "nb1_need_t", "nb1_hop2", "nb2_need_n", "nb2_need_t", "nb2_hop2")]
+    plain = [i for i in range(len(names)) if i not in compressed]
+    assert len(compressed) == 2 * 9 + 4 + 6
+    assert np.allclose(b["features"][:, compressed], squashed[:, compressed], rtol=1e-9, atol=1e-9)
+    assert np.array_equal(b["features"][:, plain], a["features"][:, plain])
+    assert np.abs(b["features"][:, compressed]).max() > 3.0  # some ratios are large enough to tell apart
+

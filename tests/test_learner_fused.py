@@ -31,10 +31,11 @@ def test_fused_forward_equals_the_numpy_forward(activation):
     assert np.allclose(fused.forward(model.packed, features, 2), expected[:2], atol=1e-12)
 
 
-@pytest.mark.parametrize("members,rounds", [(1, 1), (5, 1), (5, 2)])
-def test_the_fused_learned_step_equals_the_numpy_learned_step(members, rounds):
-    model = tiny_model(rounds=rounds)
-    assert model.spec.rounds == rounds
+@pytest.mark.parametrize("members,rounds,compress", [(1, 1, "asinh"), (5, 1, "asinh"), (5, 2, "asinh"),
+                                                    (5, 2, "sqrt")])
+def test_the_fused_learned_step_equals_the_numpy_learned_step(members, rounds, compress):
+    model = tiny_model(rounds=rounds, compress=compress)
+    assert model.spec.rounds == rounds and model.spec.compress == compress
     a, b = prepared_world(), prepared_world()
     warm, previous = cheap_iterations(a, model.spec.k_iterations)
     features, scale, _ = extract(a, warm, previous, model.spec)
