@@ -18,8 +18,8 @@ import numpy as np
 from numba.typed import List
 
 from engine.joints import apply_joint_impulse
-from engine.solvers.box2d_lite import _pack_points, _solve_one, _solve_two
-from engine.solvers.schedule import level_order
+from engine.solvers.box2d_lite import contact_pass, pack_points
+from engine.solvers.schedule import masked_levels
 from learner.features import COMPRESSORS, _extract, gravity_dt_vector, impulses
 from learner.gate import _decide_kernel
 from learner.impulses import apply_impulses
@@ -88,34 +88,13 @@ def _cheap_iterations(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate
     warm = impulses(arb)
     if k == 0:
         return warm, warm.copy()
-    order, starts = level_order(arb.body1, arb.body2, inv_mass, vel.shape[0])
-    todo = np.empty(order.shape[0], np.int64)
-    todo_starts = np.empty(starts.shape[0], np.int64)
-    n_todo = 0
-    for lv in range(starts.shape[0] - 1):
-        todo_starts[lv] = n_todo
-        for i in range(starts[lv], starts[lv + 1]):
-            if awake[order[i]]:
-                todo[n_todo] = order[i]
-                n_todo += 1
-    todo_starts[starts.shape[0] - 1] = n_todo
-    packed = _pack_points(arb)
-    count = arb.count
+    todo, starts = masked_levels(arb.body1, arb.body2, inv_mass, vel.shape[0], awake)
+    packed = pack_points(arb)
     previous = warm
     for it in range(k):
         if it == k - 1:
             previous = impulses(arb)
-        for lv in range(todo_starts.shape[0] - 1):
-            i = todo_starts[lv]
-            end = todo_starts[lv + 1]
-            while i < end:
-                a = todo[i]
-                if i + 1 < end and count[a] == 2 and count[todo[i + 1]] == 2:
-                    _solve_two(a, todo[i + 1], arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate)
-                    i += 2
-                else:
-                    _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate)
-                    i += 1
+        contact_pass(todo, starts, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate)
         for j in range(jt.body1.shape[0]):
             if joint_awake[j]:
                 apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)

@@ -107,8 +107,10 @@ def test_soft_step_one_notch_is_one_substep():
     scene = scene_from_dict(data)
     assert one_notch_fewer(scene).solver["substeps"] == 15
     assert one_notch_fewer(scene).solver["method"] == "soft-step"
-    data["solver"] = {"method": "soft-step"}  # the method's default, 4
-    assert one_notch_fewer(scene_from_dict(data)).solver["substeps"] == 3
+    from engine.solvers.soft_step import DEFAULTS
+
+    data["solver"] = {"method": "soft-step"}  # the method's default
+    assert one_notch_fewer(scene_from_dict(data)).solver["substeps"] == DEFAULTS["substeps"] - 1
     data["solver"] = {"method": "soft-step", "substeps": 1}
     with pytest.raises(ValueError):
         one_notch_fewer(scene_from_dict(data))

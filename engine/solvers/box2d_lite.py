@@ -227,7 +227,3 @@ class Box2DLiteMethod:
         stats = world.solver.solve(world)
         integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
         return stats
-
-
-# The name other kernels imported before it was public.
-_pack_points = pack_points
