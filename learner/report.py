@@ -281,19 +281,37 @@ def time_family(configs, launches, methods, settings):
 # ------------------------------------------------------------------------ Pareto
 
 
+# Errors within this relative margin are the same error: a hybrid that defers nearly every
+# arbiter lands within rounding of the analytic method it defers to, and must not count as
+# "more accurate" (and so on the front) by a few parts in a billion.
+ERROR_TIE = 1e-3
+
+
+def _no_worse(e, than):
+    return e <= than * (1.0 + ERROR_TIE)
+
+
+def _better(e, than):
+    return e < than * (1.0 - ERROR_TIE)
+
+
+def _dominates_point(a, b):
+    """(time, error) a dominates b: no slower, no less accurate, strictly better in one."""
+    return a[0] <= b[0] and _no_worse(a[1], b[1]) and (a[0] < b[0] or _better(a[1], b[1]))
+
+
 def pareto_front(points):
     """Indices of the (time, error) points no other point dominates, fastest first.
 
-    A point is dominated when another is no slower and no less accurate and strictly better in
-    one of the two. Points with a missing or non-finite coordinate are never on the front.
+    A point is dominated when another is no slower and no less accurate (errors within
+    ERROR_TIE are equal) and strictly better in one of the two. Points with a missing or
+    non-finite coordinate are never on the front.
     """
     valid = [i for i, (t, e) in enumerate(points)
              if t is not None and e is not None and np.isfinite(t) and np.isfinite(e)]
     front = []
     for i in valid:
-        ti, ei = points[i]
-        dominated = any(points[j][0] <= ti and points[j][1] <= ei and (points[j][0] < ti or points[j][1] < ei)
-                        for j in valid if j != i)
+        dominated = any(_dominates_point(points[j], points[i]) for j in valid if j != i)
         if not dominated:
             front.append(i)
     return sorted(front, key=lambda i: (points[i][0], points[i][1]))
@@ -316,8 +334,7 @@ def mark_pareto(rows):
 
 
 def _dominates(a, b):
-    return (a["us_per_step"] <= b["us_per_step"] and a["error"] <= b["error"]
-            and (a["us_per_step"] < b["us_per_step"] or a["error"] < b["error"]))
+    return _dominates_point((a["us_per_step"], a["error"]), (b["us_per_step"], b["error"]))
 
 
 def _pct(x):

@@ -239,3 +239,11 @@ def test_findings_compare_a_learned_row_only_with_its_own_method():
     # box2d-lite 1 it is faster and closer to its own reference, but that is another reference.
     assert "learned (soft-step) (10 us/step, error 0.1 m/s) wins: faster and more accurate than soft-step 4 sub" in text
     assert "box2d-lite 1 it" not in text
+
+
+def test_an_error_within_rounding_of_a_faster_one_is_not_a_win():
+    """A hybrid deferring nearly everything equals its analytic method's error to rounding; the
+    faster analytic configuration dominates it."""
+    analytic, hybrid = (75.0, 0.31533252504977), (2560.0, 0.31533252465655)
+    assert report.pareto_front([analytic, hybrid]) == [0]
+    assert report.pareto_front([analytic, (2560.0, 0.30)]) == [0, 1]
