@@ -53,3 +53,16 @@ def test_catalog_builds_the_recorded_scenes(name, reference_dir):
     assert built["joints"] == recorded["joints"]
     for key in ("dt", "iterations", "gravity", "accumulate_impulses", "warm_starting", "position_correction"):
         assert built[key] == recorded[key], key
+
+
+@pytest.mark.parametrize("path", FILES, ids=[p.name.split(".")[0] for p in FILES])
+def test_matches_reference_bit_for_bit_at_every_frame(path, reference_dir):
+    """Beyond the 1e-6 bar: the port performs the C++ arithmetic in the same order, so on this
+    platform every frame of every recording, past the horizon too, is reproduced exactly (a
+    past-horizon difference here means an operation order changed, even if within tolerance)."""
+    data = read_json(path)
+    world = World(scene_from_dict(data))
+    for frame in data["frames"]:
+        world.step()
+        assert world.pos.tolist() == frame["position"], f"step {frame['step']}"
+        assert world.angle.tolist() == frame["rotation"], f"step {frame['step']}"
