@@ -9,6 +9,7 @@ import numba
 import numpy as np
 
 from engine.collide import collide_boxes
+from engine.integrate import apply_impulse
 
 Arbiters = namedtuple(
     "Arbiters",
@@ -168,11 +169,6 @@ def prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_
             arb.mass_t[a, c] = 1.0 / k_tangent
             arb.bias[a, c] = -bias_factor * inv_dt * min(0.0, arb.separation[a, c] + allowed_penetration)
             if accumulate_impulses:
-                px = arb.pn[a, c] * nx + arb.pt[a, c] * tx
-                py = arb.pn[a, c] * ny + arb.pt[a, c] * ty
-                vel[b1, 0] -= im1 * px
-                vel[b1, 1] -= im1 * py
-                angvel[b1] -= ii1 * (r1x * py - r1y * px)
-                vel[b2, 0] += im2 * px
-                vel[b2, 1] += im2 * py
-                angvel[b2] += ii2 * (r2x * py - r2y * px)
+                apply_impulse(b1, b2, arb.pn[a, c] * nx + arb.pt[a, c] * tx,
+                              arb.pn[a, c] * ny + arb.pt[a, c] * ty, r1x, r1y, r2x, r2y,
+                              vel, angvel, inv_mass, inv_inertia)

@@ -4,6 +4,8 @@ from collections import namedtuple
 import numba
 import numpy as np
 
+from engine.integrate import apply_impulse
+
 Joints = namedtuple(
     "Joints",
     [
@@ -81,13 +83,8 @@ def prestep_joints(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, inv_dt,
             jt.bias[j, 0] = 0.0
             jt.bias[j, 1] = 0.0
         if warm_starting:
-            px, py = jt.p[j, 0], jt.p[j, 1]
-            vel[b1, 0] -= inv_mass[b1] * px
-            vel[b1, 1] -= inv_mass[b1] * py
-            angvel[b1] -= ii1 * (r1x * py - r1y * px)
-            vel[b2, 0] += inv_mass[b2] * px
-            vel[b2, 1] += inv_mass[b2] * py
-            angvel[b2] += ii2 * (r2x * py - r2y * px)
+            apply_impulse(b1, b2, jt.p[j, 0], jt.p[j, 1], r1x, r1y, r2x, r2y, vel, angvel,
+                          inv_mass, inv_inertia)
         else:
             jt.p[j, 0] = 0.0
             jt.p[j, 1] = 0.0
@@ -106,11 +103,6 @@ def apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia):
     ey = (jt.bias[j, 1] - dvy) - s * jt.p[j, 1]
     ix = jt.mass[j, 0, 0] * ex + jt.mass[j, 0, 1] * ey
     iy = jt.mass[j, 1, 0] * ex + jt.mass[j, 1, 1] * ey
-    vel[b1, 0] -= inv_mass[b1] * ix
-    vel[b1, 1] -= inv_mass[b1] * iy
-    angvel[b1] -= inv_inertia[b1] * (r1x * iy - r1y * ix)
-    vel[b2, 0] += inv_mass[b2] * ix
-    vel[b2, 1] += inv_mass[b2] * iy
-    angvel[b2] += inv_inertia[b2] * (r2x * iy - r2y * ix)
+    apply_impulse(b1, b2, ix, iy, r1x, r1y, r2x, r2y, vel, angvel, inv_mass, inv_inertia)
     jt.p[j, 0] += ix
     jt.p[j, 1] += iy

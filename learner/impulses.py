@@ -2,6 +2,8 @@
 import numba
 import numpy as np
 
+from engine.integrate import apply_impulse
+
 
 @numba.njit(cache=True)
 def apply_impulses(arb, mask, p, vel, angvel, inv_mass, inv_inertia):
@@ -21,16 +23,9 @@ def apply_impulses(arb, mask, p, vel, angvel, inv_mass, inv_inertia):
             dpt = p[a, 2 * c + 1] - arb.pt[a, c]
             arb.pn[a, c] = p[a, 2 * c]
             arb.pt[a, c] = p[a, 2 * c + 1]
-            px = dpn * nx + dpt * tx
-            py = dpn * ny + dpt * ty
-            r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
-            r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
-            vel[b1, 0] -= inv_mass[b1] * px
-            vel[b1, 1] -= inv_mass[b1] * py
-            angvel[b1] -= inv_inertia[b1] * (r1x * py - r1y * px)
-            vel[b2, 0] += inv_mass[b2] * px
-            vel[b2, 1] += inv_mass[b2] * py
-            angvel[b2] += inv_inertia[b2] * (r2x * py - r2y * px)
+            apply_impulse(b1, b2, dpn * nx + dpt * tx, dpn * ny + dpt * ty,
+                          arb.r1[a, c, 0], arb.r1[a, c, 1], arb.r2[a, c, 0], arb.r2[a, c, 1],
+                          vel, angvel, inv_mass, inv_inertia)
 
 
 @numba.njit(cache=True)

@@ -31,7 +31,7 @@ from collections import namedtuple
 import numba
 import numpy as np
 
-from engine.integrate import integrate_forces, integrate_velocities
+from engine.integrate import apply_impulse, integrate_forces, integrate_velocities
 # Box2D-Lite's scalar helpers: plain-select max/min, and an impulse on two bodies' velocities.
 from engine.solvers.box2d_lite import _apply as _push
 from engine.solvers.box2d_lite import _max, _min
@@ -175,17 +175,6 @@ def update_separations(arb, stage, pos, angle):
 
 
 @numba.njit(cache=True)
-def _apply(b1, b2, px, py, r1x, r1y, r2x, r2y, vel, angvel, inv_mass, inv_inertia):
-    """Impulse +P on body 2 and -P on body 1 at the given lever arms."""
-    vel[b1, 0] -= inv_mass[b1] * px
-    vel[b1, 1] -= inv_mass[b1] * py
-    angvel[b1] -= inv_inertia[b1] * (r1x * py - r1y * px)
-    vel[b2, 0] += inv_mass[b2] * px
-    vel[b2, 1] += inv_mass[b2] * py
-    angvel[b2] += inv_inertia[b2] * (r2x * py - r2y * px)
-
-
-@numba.njit(cache=True)
 def _normal_speed(arb, a, c, vel, angvel, b1, b2):
     r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
     r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
@@ -205,12 +194,12 @@ def warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint
         for c in range(arb.count[a]):
             px = arb.pn[a, c] * nx + arb.pt[a, c] * ny
             py = arb.pn[a, c] * ny - arb.pt[a, c] * nx
-            _apply(b1, b2, px, py, arb.r1[a, c, 0], arb.r1[a, c, 1], arb.r2[a, c, 0],
+            apply_impulse(b1, b2, px, py, arb.r1[a, c, 0], arb.r1[a, c, 1], arb.r2[a, c, 0],
                    arb.r2[a, c, 1], vel, angvel, inv_mass, inv_inertia)
     for j in range(jt.body1.shape[0]):
         if not joint_awake[j]:
             continue
-        _apply(jt.body1[j], jt.body2[j], jt.p[j, 0], jt.p[j, 1], jt.r1[j, 0], jt.r1[j, 1],
+        apply_impulse(jt.body1[j], jt.body2[j], jt.p[j, 0], jt.p[j, 1], jt.r1[j, 0], jt.r1[j, 1],
                jt.r2[j, 0], jt.r2[j, 1], vel, angvel, inv_mass, inv_inertia)
 
 
@@ -387,7 +376,7 @@ def solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, join
             iy = -ms * inv_det * (-k12 * dvx + k11 * dvy) - imp_s * jt.p[j, 1]
             jt.p[j, 0] += ix
             jt.p[j, 1] += iy
-            _apply(b1, b2, ix, iy, r1x, r1y, r2x, r2y, vel, angvel, inv_mass, inv_inertia)
+            apply_impulse(b1, b2, ix, iy, r1x, r1y, r2x, r2y, vel, angvel, inv_mass, inv_inertia)
 
 
 @numba.njit(cache=True)
