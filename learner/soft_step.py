@@ -38,7 +38,7 @@ from learner.buffer import Cases
 from learner.dataset import concat
 from learner.features import FeatureSpec, extract, impulses, tolerance
 from learner.impulses import apply_impulses, touching_deferred
-from learner.solvers import REASON_NAMES, HybridSolver, step_stats
+from learner.solvers import REASON_NAMES, HybridSolver, apply_accepted, reason_counts, step_stats
 from learner.sweeps import BOMB_SCENES, training_launches
 
 METHOD = "soft-step"
@@ -487,20 +487,11 @@ class SoftStepHybridSolver(HybridSolver):
                 near = touching_deferred(arb, accept | ~awake, world.inv_mass)
                 codes[near & accept] = gate.UNCERTAIN
                 accept &= ~near
-            if accept.any():
-                before = impulses(arb)
-                apply_impulses(arb, accept, predicted, world.vel, world.angvel, world.inv_mass,
-                               world.inv_inertia)
-                tol = tolerance(predicted, m_eff, g_h)
-                bad = approaching(arb, accept, tol, world.vel, world.angvel, vn_iso)
-                if bad.any():
-                    # Back to the pre-solve impulses: the analytic solve takes these over.
-                    apply_impulses(arb, bad, before, world.vel, world.angvel, world.inv_mass,
-                                   world.inv_inertia)
-                    codes[bad] = gate.INADMISSIBLE
-                    accept &= ~bad
-            tally = np.bincount(codes[awake], minlength=4)
-            counts = {name: int(tally[code]) for code, name in gate.REASONS.items()}
+            # Inadmissible ones go back to the pre-solve impulses; the analytic solve takes them over.
+            tol = tolerance(predicted, m_eff, g_h)
+            accept = apply_accepted(world, codes, accept, predicted, impulses(arb),
+                                    lambda mask: approaching(arb, mask, tol, world.vel, world.angvel, vn_iso))
+            counts = reason_counts(codes, awake)
         else:
             codes = np.full(n, gate.OUT_OF_DOMAIN, dtype=np.int64)
             accept = np.zeros(n, dtype=np.bool_)

@@ -91,6 +91,27 @@ class LearnedSolver:
         return step_stats(arb, learned=int(awake.sum()))
 
 
+def apply_accepted(world, codes, accept, predicted, fallback, inadmissible):
+    """Apply the accepted predictions; any that `inadmissible(accept)` flags go back to
+    `fallback` (the impulses before) and are recoded INADMISSIBLE. Returns the final accept."""
+    if not accept.any():
+        return accept
+    arb = world.arbiters
+    apply_impulses(arb, accept, predicted, world.vel, world.angvel, world.inv_mass, world.inv_inertia)
+    bad = inadmissible(accept)
+    if bad.any():
+        apply_impulses(arb, bad, fallback, world.vel, world.angvel, world.inv_mass, world.inv_inertia)
+        codes[bad] = gate.INADMISSIBLE
+        accept = accept & ~bad
+    return accept
+
+
+def reason_counts(codes, awake):
+    """{reason name: count} over the awake arbiters' gate codes."""
+    tally = np.bincount(codes[awake], minlength=len(gate.REASONS) + 1)
+    return {name: int(tally[code]) for code, name in gate.REASONS.items()}
+
+
 class HybridSolver:
     """Learned where the gate trusts the model, analytic everywhere else."""
 
@@ -174,18 +195,10 @@ class HybridSolver:
                 near = touching_deferred(arb, accept, world.inv_mass)
                 codes[near] = gate.UNCERTAIN
                 accept &= ~near
-            if accept.any():
-                apply_impulses(arb, accept, predicted, world.vel, world.angvel, world.inv_mass,
-                               world.inv_inertia)
-                tol = tolerance(predicted, m_eff, g_dt)
-                bad = penetrating(arb, accept, tol, world.vel, world.angvel)
-                if bad.any():
-                    apply_impulses(arb, bad, pk, world.vel, world.angvel, world.inv_mass,
-                                   world.inv_inertia)
-                    codes[bad] = gate.INADMISSIBLE
-                    accept &= ~bad
-            tally = np.bincount(codes[awake], minlength=4)
-            counts = {name: int(tally[code]) for code, name in gate.REASONS.items()}
+            tol = tolerance(predicted, m_eff, g_dt)
+            accept = apply_accepted(world, codes, accept, predicted, pk,
+                                    lambda mask: penetrating(arb, mask, tol, world.vel, world.angvel))
+            counts = reason_counts(codes, awake)
         else:
             codes = np.full(n, gate.OUT_OF_DOMAIN, dtype=np.int64)
             accept = np.zeros(n, dtype=np.bool_)
