@@ -107,9 +107,14 @@ def record_launch(scene, steps, spec, launch_index, max_rows=None, rng=None, tea
                  "warm": np.zeros((0, 4)), "scale": np.zeros(0), "m_eff": np.zeros(0),
                  "friction": np.zeros(0), "count": np.zeros(0, np.int64), "step": np.zeros(0, np.int64),
                  "g_dt": np.zeros(0)}
-        rows = empty
-    else:
-        rows = {key: np.concatenate([r[key] for r in recorder.rows]) for key in recorder.rows[0]}
+        return launch_rows([empty], launch_index, None, rng)
+    return launch_rows(recorder.rows, launch_index, max_rows, rng)
+
+
+def launch_rows(recorded, launch_index, max_rows, rng):
+    """One launch's recorded row blocks joined, subsampled (seeded) to at most max_rows, and
+    tagged with the launch, so splits stay by launch."""
+    rows = {key: np.concatenate([r[key] for r in recorded]) for key in recorded[0]}
     n = rows["features"].shape[0]
     if max_rows is not None and n > max_rows:
         keep = np.sort(rng.choice(n, size=max_rows, replace=False))

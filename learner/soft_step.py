@@ -36,6 +36,7 @@ from engine.world import World
 from learner import gate
 from learner.buffer import Cases
 from learner.dataset import concat
+from learner.datagen import launch_rows
 from learner.features import FeatureSpec, extract, impulses, tolerance
 from learner.impulses import apply_impulses, touching_deferred
 from learner.solvers import REASON_NAMES, HybridSolver, apply_accepted, reason_counts, step_stats
@@ -301,14 +302,7 @@ def record(scene, steps, spec, launch_index, max_rows, rng):
     World(scene, solver=recorder).step(steps)
     if not recorder.rows:
         raise ValueError(f"{scene.name}: no contacts to record")
-    rows = {key: np.concatenate([r[key] for r in recorder.rows]) for key in recorder.rows[0]}
-    n = rows["features"].shape[0]
-    if max_rows is not None and n > max_rows:
-        keep = np.sort(rng.choice(n, size=max_rows, replace=False))
-        rows = {key: value[keep] for key, value in rows.items()}
-        n = max_rows
-    rows["launch"] = np.full(n, launch_index, dtype=np.int64)
-    return rows
+    return launch_rows(recorder.rows, launch_index, max_rows, rng)
 
 
 def generate(recipe, spec=None, show_progress=False):

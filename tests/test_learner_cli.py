@@ -38,3 +38,13 @@ def test_bad_arguments_are_refused(tmp_path, capsys):
     assert main(["train", "--config", "{not json"]) == 2
     assert main(["train", "--config", '{"nope": 1}']) == 2
     assert main(["evaluate", "--model", str(tmp_path / "missing")]) == 2
+
+
+def test_a_launch_without_contacts_records_no_rows():
+    """A box still in free fall has no arbiter: the launch yields empty, well-shaped rows."""
+    from engine.catalog import build_scene
+    from learner.datagen import record_launch
+    from learner.features import FeatureSpec
+
+    rows = record_launch(build_scene("single_box"), 5, FeatureSpec(), 3)
+    assert rows["features"].shape == (0, FeatureSpec().size) and rows["launch"].shape == (0,)
