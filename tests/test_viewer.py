@@ -63,7 +63,7 @@ def test_page_is_served(server):
     with urllib.request.urlopen(server + "/", timeout=30) as response:
         body = response.read().decode()
     assert response.headers["content-type"].startswith("text/html")
-    assert "<canvas" in body.replace("${", "") or "canvas" in body
+    assert "<canvas" in body and 'id="probe"' in body
     assert "http://" not in body.replace(server, "") and "https://" not in body  # no external network
 
 
