@@ -192,8 +192,9 @@ def _smallest_moving(scene):
 # ------------------------------------------------------------------ the criteria
 
 
-def measure(run, category):
-    """{criterion: passed} for the category's criteria, plus the table's measurements."""
+def measure(run, category, wanted=None):
+    """{criterion: passed} for the category's criteria (or those in `wanted`), plus the
+    table's measurements."""
     scene, dyn = run.scene, _dynamic(run.scene)
     final_pos, final_speed = run.pos[-1], run.speed[-1]
     settled = settled_heights(scene)
@@ -206,7 +207,7 @@ def measure(run, category):
         "final_speed": float(final_speed[dyn].max()) if run.finite else float("inf"),
     }
     checks = {"finite": run.finite}
-    wanted = CRITERIA_OF[category]
+    wanted = CRITERIA_OF[category] if wanted is None else wanted
     if not run.finite:
         return {c: False for c in wanted}, out
     if "stack" in wanted:
@@ -256,57 +257,3 @@ def evaluate_case(case, method="box2d-lite", options=None, seconds=SECONDS, solv
     """(checks, measurements) of one case with one method (and optionally a solver)."""
     run = run_case(case_scene(case, method, options), seconds, solver=solver)
     return measure(run, case.category)
-
-
-# ------------------------------------------------------------------ method against method
-
-
-COMPARED_SCENES = ("pyramid_11", "bomb_box_-50", "bomb_box_-25", "bomb_box_0", "bomb_box_25",
-                   "bomb_box_50", "bomb_stack_-50", "bomb_stack_0", "bomb_stack_50")
-
-
-def _rollout(name, steps, method, iterations=None):
-    data = scene_dict(name)
-    data["solver"] = {"method": method}
-    if iterations is not None:
-        data["iterations"] = iterations
-    world = World(scene_from_dict(data))
-    positions = np.empty((steps, world.n_bodies, 2))
-    peak = 0.0
-    for k in range(steps):
-        world.step()
-        positions[k] = world.pos
-        peak = max(peak, float(_point_speed(world).max()))
-    return positions, peak, world
-
-
-def _speed_bound(scene):
-    """No body can exceed this without the solver adding energy: every body's start speed
-    plus a fall from the highest start to the lowest (with 1 m of slack)."""
-    speeds = [np.hypot(*b.velocity) + abs(b.angular_velocity) * np.hypot(*b.size) / 2 for b in scene.bodies]
-    heights = [b.position[1] for b in scene.bodies]
-    fall = max(heights) - min(heights) + 1.0
-    return float(np.sqrt(max(speeds) ** 2 + 2.0 * float(np.hypot(*scene.gravity)) * fall))
-
-
-def method_difference(name, steps=600, method="soft-step", baseline="box2d-lite"):
-    """How far `method` lands from `baseline` on a catalog scene, beside the baseline's own
-    sensitivity (the same method with one iteration fewer, METRICS.md section 3).
-
-    Returns a dict: `final` and `worst` max body distance (m) at the end and over the run,
-    `top_height` difference of the highest body at the end (m), `envelope` the baseline
-    against itself with one iteration fewer at the end (m), and `both_stable`: neither rollout
-    let a body exceed the scene's energy bound on speed (otherwise distances mean nothing).
-    """
-    ours, peak_ours, world = _rollout(name, steps, method)
-    theirs, peak_theirs, _ = _rollout(name, steps, baseline)
-    fewer, _, _ = _rollout(name, steps, baseline, iterations=world.scene.iterations - 1)
-    gaps = np.hypot(*(ours - theirs).transpose(2, 0, 1)).max(axis=1)
-    bound = _speed_bound(world.scene)
-    return {
-        "final": float(gaps[-1]), "worst": float(gaps.max()),
-        "top_height": float(ours[-1, :, 1].max() - theirs[-1, :, 1].max()),
-        "envelope": float(np.hypot(*(fewer[-1] - theirs[-1]).T).max()),
-        "both_stable": bool(peak_ours <= bound and peak_theirs <= bound
-                            and np.isfinite(ours).all() and np.isfinite(theirs).all()),
-    }

@@ -14,8 +14,7 @@ with the count per reason.
 import sys
 import time
 
-from engine.stability import (COMPARED_SCENES, CRITERIA, SECONDS, SUITE, case_scene, measure,
-                              method_difference, run_case)
+from engine.stability import CRITERIA, SECONDS, SUITE, case_scene, measure, run_case
 
 # (label, method, solver factory or None)
 CONFIGURATIONS = [
@@ -51,7 +50,8 @@ def add_arguments(parser):
     parser.add_argument("--cost", action="store_true",
                         help="instead: microseconds per step of soft-step vs box2d-lite on pyramid_20, side by side")
     parser.add_argument("--compare", action="store_true",
-                        help="instead: soft-step against box2d-lite on pyramid_11 and the bomb scenes (600 steps)")
+                        help="instead: soft-step against box2d-lite on pyramid_11 and the bomb scenes, per "
+                             "checkpoint beside box2d-lite's envelope (--cases picks scenes)")
 
 
 def _deferral(solver):
@@ -74,15 +74,56 @@ def _cell(value):
     return "-" if value is None else ("pass" if value else "FAIL")
 
 
-def compare():
-    print(f"{'scene':<16}{'final m':>10}{'worst m':>10}{'top dy m':>10}{'envelope m':>12}  both stable")
-    for name in COMPARED_SCENES:
-        d = method_difference(name, 600)
-        print(f"{name:<16}{d['final']:>10.4f}{d['worst']:>10.4f}{d['top_height']:>10.4f}{d['envelope']:>12.4f}  "
-              f"{'yes' if d['both_stable'] else 'no'}")
-    print("final/worst: max body distance soft-step vs box2d-lite at step 600 / over the run; "
-          "envelope: box2d-lite vs itself with one iteration fewer at step 600")
+def compare(scenes=None, soft_options=None):
+    """soft-step vs box2d-lite per scene and checkpoint beside box2d-lite's own envelope
+    (engine/method_compare.py says what is run and what 'stable' means)."""
+    from engine.method_compare import SCENES, compare_scene  # noqa: PLC0415 (only this command)
+
+    print("max body distance (m) of soft-step from box2d-lite, beside box2d-lite's envelope "
+          "(METRICS.md 3: the larger of 9 iterations and 1e-7 m moves); 20 s each")
+    print(f"{'scene':<18}{'step':>5}{'diff':>9}{'dy':>8}{'lite9':>9}{'1e-7 m':>9}{'envelope':>10}"
+          f"{'lite11':>9}{'soft7':>9}{'nearest':>9}  within max(0.05, envelope)")
+    summary = []
+    for name in scenes or SCENES:
+        result = compare_scene(name, soft_options=soft_options)
+        for row in result["rows"]:
+            print(f"{name:<18}{row['step']:>5}{row['diff']:>9.4f}{row['dy']:>8.4f}{row['iterations']:>9.4f}"
+                  f"{row['rounding']:>9.4f}{row['envelope']:>10.4f}{row['lite11']:>9.4f}"
+                  f"{row['soft_envelope']:>9.4f}{row['nearest']:>9.4f}  {'yes' if row['within'] else 'no'}")
+        verdicts = []
+        for label, checks in result["checks"].items():
+            failed = [c for c, ok in checks.items() if not ok]
+            verdicts.append(f"{label} {'stable' if not failed else 'NOT stable (' + ', '.join(failed) + ')'}")
+        print(f"{'':<18}{'; '.join(verdicts)}", flush=True)
+        summary.append(result)
+    print()
+    print("where both are stable (finite, no body faster than the scene's fall allows, every body on "
+          "the ground and at rest after 20 s; pyramid_11 also keeps METRICS.md 5's pyramid criterion):")
+    for result in summary:
+        if not result["both_stable"]:
+            print(f"  {result['scene']:<18}not compared: not both stable")
+            continue
+        last = result["rows"][-1]
+        two_sided = max(last["envelope"], last["lite11"])
+        print(f"  {result['scene']:<18}difference {last['diff']:.3f} m at step {last['step']} "
+              f"(box2d-lite's envelope {last['envelope']:.3f} m, two-sided {two_sided:.3f} m): "
+              f"{_verdict(last['diff'], last['envelope'], two_sided)}")
+    print("diff: soft-step vs box2d-lite; dy: the largest height difference of a body (settling); "
+          "lite9 / 1e-7 m / lite11: box2d-lite vs itself with 9 iterations / moved start positions / "
+          "11 iterations; soft7: soft-step vs itself with one substep fewer; nearest: soft-step vs the "
+          "closest of box2d-lite with 10, 9 and 11 iterations")
     return 0
+
+
+def _verdict(diff, envelope, two_sided):
+    """Where a difference stands: a few centimetres, inside box2d-lite's own envelope, or out."""
+    if diff <= 0.05:
+        return "within 0.05 m"
+    if diff <= envelope:
+        return "within box2d-lite's envelope"
+    if diff <= two_sided:
+        return "within box2d-lite's two-sided envelope (9 and 11 iterations)"
+    return f"outside: {diff / max(0.05, envelope):.1f}x max(0.05 m, envelope)"
 
 
 def cost(scene_name="pyramid_20", warmup=120, repeats=31, steps=10, soft_options=None):
@@ -125,7 +166,16 @@ def run(args):
     if args.cost:
         return cost(soft_options=soft_options)
     if args.compare:
-        return compare()
+        from engine.catalog import scene_dict  # noqa: PLC0415
+        from engine.scene import SceneError  # noqa: PLC0415
+
+        for name in args.cases or ():
+            try:
+                scene_dict(name)
+            except SceneError as err:
+                print(f"--cases: {err}", file=sys.stderr)
+                return 2
+        return compare(args.cases, soft_options)
     cases = SUITE if not args.cases else [c for c in SUITE if c.label in args.cases]
     unknown = set(args.cases or ()) - {c.label for c in SUITE}
     if unknown:

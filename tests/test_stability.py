@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from engine import load_scene
-from engine.stability import (CATEGORIES, CRITERIA_OF, SUITE, HardCase, evaluate_case,
-                              method_difference, settled_heights)
+from engine.method_compare import compare_scene
+from engine.stability import CATEGORIES, CRITERIA_OF, SUITE, HardCase, evaluate_case, settled_heights
 
 # A few seconds each at most, every category but the 20-row pyramid (the bench runs it).
 FAST = ["tall_stack_30", "heavy_on_light_1000", "heavy_plank_200", "bullet_200", "overlap_25",
@@ -51,8 +51,37 @@ def test_a_sinking_stack_fails_the_stack_criterion():
 
 
 def test_soft_step_stays_near_box2d_lite_on_a_settling_bomb():
-    d = method_difference("bomb_box_0", 300)
-    assert d["both_stable"] and d["final"] < 0.05
+    """Both rest the bomb on the box, within 5 cm; at step 60 box2d-lite's bomb is in the air,
+    bounced off by its position correction out of a deep first-contact penetration, while
+    soft-step's speculative contact stopped it on the box."""
+    d = compare_scene("bomb_box_0", 300, (60, 300))
+    assert d["both_stable"]
+    early, late = d["rows"]
+    assert early["diff"] > 0.5 and early["dy"] == pytest.approx(early["diff"], rel=0.05)
+    assert late["diff"] < 0.05 and late["within"]
+    assert late["rounding"] > 0.0 and late["envelope"] == max(late["iterations"], late["rounding"])
+
+
+def test_a_comparison_counts_only_where_both_are_stable():
+    """box2d-lite's bomb drives the light stack through the ground, flinging boxes far faster
+    than any fall in the scene allows, so that scene is not one where both are stable."""
+    d = compare_scene("bomb_stack_0", 120, (120,))
+    assert d["soft_stable"] and not d["lite_stable"] and not d["both_stable"]
+    lite = d["checks"]["box2d-lite"]
+    assert not lite["speed_bound"] and not lite["on_ground"] and lite["finite"]
+
+
+def test_the_compare_bench_prints_checkpoints_and_the_verdict(capsys):
+    from learner import stability
+
+    parser = argparse.ArgumentParser()
+    stability.add_arguments(parser)
+    assert stability.run(parser.parse_args(["--compare", "--cases", "bomb_box_0"])) == 0
+    out = capsys.readouterr().out
+    rows = [line.split() for line in out.splitlines() if line.startswith("bomb_box_0 ")]
+    assert [int(r[1]) for r in rows] == [60, 180, 600, 1200]
+    assert "box2d-lite stable; soft-step stable" in out and "within 0.05 m" in out
+    assert stability.run(parser.parse_args(["--compare", "--cases", "nope"])) == 2
 
 
 def test_the_bench_prints_a_row_per_case_and_method(capsys):

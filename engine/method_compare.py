@@ -1,0 +1,135 @@
+"""soft-step against box2d-lite on the 11-row pyramid and the bomb scenes (issue 4), measured as
+../shared/docs/METRICS.md asks: the difference at several checkpoints beside box2d-lite's own
+envelope (section 3), and only where both methods are stable (section 5).
+
+Per scene, 20 s (1200 steps) of each rollout, all from the catalog scene:
+
+    lite      box2d-lite as the scene sets it (10 iterations): the baseline
+    lite9     box2d-lite with one iteration fewer    } box2d-lite's own envelope: the larger
+    rounding  box2d-lite, positions moved by 1e-7 m  } of the two distances to `lite`
+    lite11    box2d-lite with one iteration more (the two-sided envelope, reported beside)
+    soft      soft-step with its defaults
+    soft7     soft-step with one substep fewer (soft-step's own solver sensitivity)
+
+A method is *stable* on a scene when, over the 20 s, every number stays finite (`finite`), no
+body's fastest point ever exceeds the speed a fall from the highest start to the lowest (plus
+1 m and the start speeds) can give (`speed_bound`: the solver flung nothing), every body ends on
+the ground, not fallen off its edge or through it (`on_ground`), and at the end every body is
+at rest (< 0.5 m/s, `at_rest`, METRICS.md section 5); on pyramid_11 also section 5's pyramid
+criterion (`stack`: its top loses < 0.3 m of settled height and no box ever moves > 0.3 m
+sideways). A bomb scene knocks its stack over on purpose, so `stack` does not apply there.
+
+Pure engine: no learner import.
+"""
+import dataclasses
+
+import numpy as np
+
+from engine.catalog import scene_dict
+from engine.scene import scene_from_dict
+from engine.stability import measure, run_case
+from engine.tracking import ERROR_FLOOR, perturbed
+
+STEPS = 1200                      # 20 s at 60 Hz, as section 5's criteria ask
+CHECKPOINTS = (60, 180, 600, 1200)
+LAUNCHES = (-50, -25, 0, 25, 50)  # launch x in tenths of a metre (the reference recordings' names)
+SCENES = (("pyramid_11",) + tuple(f"bomb_box_{x}" for x in LAUNCHES)
+          + tuple(f"bomb_stack_{x}" for x in LAUNCHES) + tuple(f"bomb_pyramid_{x}" for x in (-50, 0, 50)))
+STABLE_CRITERIA = {"pyramid": ("finite", "stack", "at_rest"), "impact": ("finite", "at_rest")}
+
+
+def category(name):
+    return "impact" if name.startswith("bomb_") else "pyramid"
+
+
+def _scene(name, method, options=None):
+    data = scene_dict(name)
+    data["solver"] = {"method": method, **(options or {})}
+    return scene_from_dict(data)
+
+
+def variants(name, soft_options=None):
+    """label -> scene of every rollout the comparison runs (see the module docstring);
+    `soft_options` go into soft-step's solver block (its defaults where absent)."""
+    lite = _scene(name, "box2d-lite")
+    soft = _scene(name, "soft-step", soft_options)
+    substeps = int(soft.solver.get("substeps", _soft_defaults()["substeps"]))
+    return {
+        "lite": lite,
+        "lite9": dataclasses.replace(lite, iterations=lite.iterations - 1),
+        "rounding": perturbed(lite),
+        "lite11": dataclasses.replace(lite, iterations=lite.iterations + 1),
+        "soft": soft,
+        "soft7": dataclasses.replace(soft, solver={**soft.solver, "substeps": substeps - 1}),
+    }
+
+
+def _soft_defaults():
+    from engine.solvers.soft_step import DEFAULTS  # noqa: PLC0415 (the method owns its defaults)
+
+    return DEFAULTS
+
+
+def speed_bound(scene):
+    """No body can exceed this without the solver adding energy: every body's start speed
+    plus a fall from the highest start to the lowest (with 1 m of slack)."""
+    speeds = [np.hypot(*b.velocity) + abs(b.angular_velocity) * np.hypot(*b.size) / 2 for b in scene.bodies]
+    heights = [b.position[1] for b in scene.bodies]
+    fall = max(heights) - min(heights) + 1.0
+    return float(np.sqrt(max(speeds) ** 2 + 2.0 * float(np.hypot(*scene.gravity)) * fall))
+
+
+def ground_top(scene):
+    """Height of the top face of the scene's ground (its widest static body, axis-aligned)."""
+    ground = max((b for b in scene.bodies if b.mass is None), key=lambda b: b.size[0])
+    return ground.position[1] + ground.size[1] / 2
+
+
+def stable(run, name):
+    """(stable, {criterion: passed}) of one rollout on a compared scene (module docstring)."""
+    checks, _ = measure(run, "pyramid", wanted=STABLE_CRITERIA[category(name)])
+    dynamic = np.array([b.mass is not None for b in run.scene.bodies])
+    checks["speed_bound"] = bool(run.finite and run.point_speed.max() <= speed_bound(run.scene))
+    # A body flung off the ground's edge (or through it) falls for ever: nothing to compare.
+    checks["on_ground"] = bool(run.finite and run.pos[-1, dynamic, 1].min() >= ground_top(run.scene))
+    return all(checks.values()), checks
+
+
+def _distance(a, b, step):
+    """Max body distance between two runs after `step` steps (inf once either went non-finite)."""
+    if step >= a.pos.shape[0] or step >= b.pos.shape[0]:
+        return float("inf")
+    return float(np.hypot(*(a.pos[step] - b.pos[step]).T).max())
+
+
+def _height_gap(a, b, step):
+    if step >= a.pos.shape[0] or step >= b.pos.shape[0]:
+        return float("inf")
+    return float(np.abs(a.pos[step, :, 1] - b.pos[step, :, 1]).max())
+
+
+def compare_scene(name, steps=STEPS, checkpoints=CHECKPOINTS, soft_options=None):
+    """soft-step (with `soft_options`) against box2d-lite on one catalog scene.
+
+    Returns {"scene", "lite_stable", "soft_stable", "both_stable", "checks": {label: criteria},
+    "rows": [per checkpoint: step, diff (m, max body distance soft vs lite), dy (m, the largest
+    height difference), iterations (lite vs lite9), rounding (lite vs 1e-7 m), envelope (the
+    larger: METRICS.md section 3), lite11 (lite vs one iteration more), soft_envelope (soft vs
+    one substep fewer), nearest (soft vs the closest of lite, lite9, lite11), within (diff <=
+    max(0.05 m, envelope))]}.
+    """
+    dt = _scene(name, "box2d-lite").dt
+    runs = {label: run_case(scene, steps * dt) for label, scene in variants(name, soft_options).items()}
+    lite_ok, lite_checks = stable(runs["lite"], name)
+    soft_ok, soft_checks = stable(runs["soft"], name)
+    rows = []
+    for step in (c for c in checkpoints if c <= steps):
+        d = {key: _distance(runs["lite"], runs[key], step) for key in ("soft", "lite9", "rounding", "lite11")}
+        envelope = max(d["lite9"], d["rounding"])
+        rows.append({"step": step, "diff": d["soft"], "dy": _height_gap(runs["lite"], runs["soft"], step),
+                     "iterations": d["lite9"], "rounding": d["rounding"], "envelope": envelope,
+                     "lite11": d["lite11"], "soft_envelope": _distance(runs["soft"], runs["soft7"], step),
+                     "nearest": min(_distance(runs["soft"], runs[key], step) for key in ("lite", "lite9", "lite11")),
+                     "within": d["soft"] <= max(ERROR_FLOOR, envelope)})
+    return {"scene": name, "lite_stable": lite_ok, "soft_stable": soft_ok, "both_stable": lite_ok and soft_ok,
+            "checks": {"box2d-lite": lite_checks, "soft-step": soft_checks}, "rows": rows}
