@@ -12,8 +12,9 @@ Per scene, 20 s (1200 steps) of each rollout, all from the catalog scene:
     soft7     soft-step with one substep fewer (soft-step's own solver sensitivity)
 
 A method is *stable* on a scene when, over the 20 s, every number stays finite (`finite`), no
-body's fastest point ever exceeds the speed a fall from the highest start to the lowest (plus
-1 m and the start speeds) can give (`speed_bound`: the solver flung nothing), every body ends on
+body ever moves faster (by its own kinetic energy, spin included) than the fastest start plus a
+fall from the highest start to the lowest (plus 1 m) allows (`speed_bound`: the solver flung
+nothing), every body ends on
 the ground, not fallen off its edge or through it (`on_ground`), and at the end every body is
 at rest (< 0.5 m/s, `at_rest`, METRICS.md section 5); on pyramid_11 also section 5's pyramid
 criterion (`stack`: its top loses < 0.3 m of settled height and no box ever moves > 0.3 m
@@ -71,12 +72,26 @@ def _soft_defaults():
 
 
 def speed_bound(scene):
-    """No body can exceed this without the solver adding energy: every body's start speed
-    plus a fall from the highest start to the lowest (with 1 m of slack)."""
-    speeds = [np.hypot(*b.velocity) + abs(b.angular_velocity) * np.hypot(*b.size) / 2 for b in scene.bodies]
+    """No body's energy speed (below) can exceed this without the solver adding energy: the
+    fastest start plus a fall from the highest start to the lowest (with 1 m of slack)."""
+    speeds = [np.sqrt(np.hypot(*b.velocity) ** 2 + b.angular_velocity ** 2 * _inertia_per_mass(b.size))
+              for b in scene.bodies]
     heights = [b.position[1] for b in scene.bodies]
     fall = max(heights) - min(heights) + 1.0
     return float(np.sqrt(max(speeds) ** 2 + 2.0 * float(np.hypot(*scene.gravity)) * fall))
+
+
+def _inertia_per_mass(size):
+    return (size[0] ** 2 + size[1] ** 2) / 12.0  # a box's I / m
+
+
+def energy_speeds(run):
+    """(steps + 1, n): each body's speed of its own kinetic energy, sqrt(v^2 + w^2 I / m), so a
+    body spinning after a glancing hit is not counted faster than its energy allows."""
+    size = np.array([b.size for b in run.scene.bodies])
+    radius = np.hypot(size[:, 0], size[:, 1]) / 2.0
+    spin = (run.point_speed - run.speed) / radius  # point speed = |v| + |w| r (engine/stability.py)
+    return np.sqrt(run.speed ** 2 + spin ** 2 * _inertia_per_mass(size.T))
 
 
 def ground_top(scene):
@@ -89,7 +104,7 @@ def stable(run, name):
     """(stable, {criterion: passed}) of one rollout on a compared scene (module docstring)."""
     checks, _ = measure(run, "pyramid", wanted=STABLE_CRITERIA[category(name)])
     dynamic = np.array([b.mass is not None for b in run.scene.bodies])
-    checks["speed_bound"] = bool(run.finite and run.point_speed.max() <= speed_bound(run.scene))
+    checks["speed_bound"] = bool(run.finite and energy_speeds(run).max() <= speed_bound(run.scene))
     # A body flung off the ground's edge (or through it) falls for ever: nothing to compare.
     checks["on_ground"] = bool(run.finite and run.pos[-1, dynamic, 1].min() >= ground_top(run.scene))
     return all(checks.values()), checks
@@ -112,6 +127,7 @@ def compare_scene(name, steps=STEPS, checkpoints=CHECKPOINTS, soft_options=None)
     """soft-step (with `soft_options`) against box2d-lite on one catalog scene.
 
     Returns {"scene", "lite_stable", "soft_stable", "both_stable", "checks": {label: criteria},
+    "variants_stable": {rollout label: stable},
     "rows": [per checkpoint: step, diff (m, max body distance soft vs lite), dy (m, the largest
     height difference), iterations (lite vs lite9), rounding (lite vs 1e-7 m), envelope (the
     larger: METRICS.md section 3), lite11 (lite vs one iteration more), soft_envelope (soft vs
@@ -120,8 +136,8 @@ def compare_scene(name, steps=STEPS, checkpoints=CHECKPOINTS, soft_options=None)
     """
     dt = _scene(name, "box2d-lite").dt
     runs = {label: run_case(scene, steps * dt) for label, scene in variants(name, soft_options).items()}
-    lite_ok, lite_checks = stable(runs["lite"], name)
-    soft_ok, soft_checks = stable(runs["soft"], name)
+    verdicts = {label: stable(run, name) for label, run in runs.items()}
+    (lite_ok, lite_checks), (soft_ok, soft_checks) = verdicts["lite"], verdicts["soft"]
     rows = []
     for step in (c for c in checkpoints if c <= steps):
         d = {key: _distance(runs["lite"], runs[key], step) for key in ("soft", "lite9", "rounding", "lite11")}
@@ -132,4 +148,5 @@ def compare_scene(name, steps=STEPS, checkpoints=CHECKPOINTS, soft_options=None)
                      "nearest": min(_distance(runs["soft"], runs[key], step) for key in ("lite", "lite9", "lite11")),
                      "within": d["soft"] <= max(ERROR_FLOOR, envelope)})
     return {"scene": name, "lite_stable": lite_ok, "soft_stable": soft_ok, "both_stable": lite_ok and soft_ok,
-            "checks": {"box2d-lite": lite_checks, "soft-step": soft_checks}, "rows": rows}
+            "checks": {"box2d-lite": lite_checks, "soft-step": soft_checks},
+            "variants_stable": {label: ok for label, (ok, _) in verdicts.items()}, "rows": rows}

@@ -94,6 +94,9 @@ def compare(scenes=None, soft_options=None):
         for label, checks in result["checks"].items():
             failed = [c for c, ok in checks.items() if not ok]
             verdicts.append(f"{label} {'stable' if not failed else 'NOT stable (' + ', '.join(failed) + ')'}")
+        shaky = [label for label, ok in result["variants_stable"].items() if not ok and label not in ("lite", "soft")]
+        if shaky:
+            verdicts.append(f"not stable either: {', '.join(shaky)}")
         print(f"{'':<18}{'; '.join(verdicts)}", flush=True)
         summary.append(result)
     print()
@@ -104,7 +107,8 @@ def compare(scenes=None, soft_options=None):
             print(f"  {result['scene']:<18}not compared: not both stable")
             continue
         last = result["rows"][-1]
-        two_sided = max(last["envelope"], last["lite11"])
+        # The two-sided envelope counts 11 iterations only where that rollout is stable too.
+        two_sided = max(last["envelope"], last["lite11"] if result["variants_stable"]["lite11"] else 0.0)
         print(f"  {result['scene']:<18}difference {last['diff']:.3f} m at step {last['step']} "
               f"(box2d-lite's envelope {last['envelope']:.3f} m, two-sided {two_sided:.3f} m): "
               f"{_verdict(last['diff'], last['envelope'], two_sided)}")
