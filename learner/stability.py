@@ -47,6 +47,9 @@ def add_arguments(parser):
     parser.add_argument("--no-hybrid", action="store_true", help="only the analytic methods")
     parser.add_argument("--substeps", type=int, default=None,
                         help="soft-step substeps (default: the method's, 4); its springs stiffen with them")
+    parser.add_argument("--soft", action="append", default=[], metavar="KEY=VALUE",
+                        help="a soft-step option for every soft-step row (a key of its solver block, a JSON "
+                             "value, e.g. linear_slop=0.003); repeatable")
     parser.add_argument("--cost", action="store_true",
                         help="instead: microseconds per step of soft-step vs box2d-lite on pyramid_20, side by side")
     parser.add_argument("--compare", action="store_true",
@@ -119,6 +122,32 @@ def compare(scenes=None, soft_options=None):
     return 0
 
 
+def _soft_options(pairs):
+    """{key: value} from KEY=VALUE strings, checked as a soft-step solver block is."""
+    import json  # noqa: PLC0415
+
+    from engine.catalog import scene_dict  # noqa: PLC0415
+    from engine.scene import SceneError, scene_from_dict  # noqa: PLC0415
+
+    options = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep:
+            raise ValueError(f"{pair!r} is not KEY=VALUE")
+        try:
+            options[key] = json.loads(value)
+        except json.JSONDecodeError:
+            raise ValueError(f"{pair!r}: the value is not JSON") from None
+    if options:
+        data = scene_dict("single_box")
+        data["solver"] = {"method": "soft-step", **options}
+        try:
+            scene_from_dict(data)
+        except SceneError as err:
+            raise ValueError(str(err)) from None
+    return options
+
+
 def _verdict(diff, envelope, two_sided):
     """Where a difference stands: a few centimetres, inside box2d-lite's own envelope, or out."""
     if diff <= 0.05:
@@ -167,6 +196,11 @@ def run(args):
         print("--substeps: must be from 1 to 64", file=sys.stderr)
         return 2
     soft_options = {} if args.substeps is None else {"substeps": args.substeps}
+    try:
+        soft_options.update(_soft_options(args.soft))
+    except ValueError as err:
+        print(f"--soft: {err}", file=sys.stderr)
+        return 2
     if args.cost:
         return cost(soft_options=soft_options)
     if args.compare:

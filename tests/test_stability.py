@@ -82,6 +82,12 @@ def test_the_compare_bench_prints_checkpoints_and_the_verdict(capsys):
     assert [int(r[1]) for r in rows] == [60, 180, 600, 1200]
     assert "box2d-lite stable; soft-step stable" in out and "within 0.05 m" in out
     assert stability.run(parser.parse_args(["--compare", "--cases", "nope"])) == 2
+    # Any soft-step option can be compared, checked as a scene's solver block is.
+    assert stability.run(parser.parse_args(["--compare", "--cases", "bomb_box_0", "--soft", "linear_slop=0.01"])) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines() if line.startswith("bomb_box_0 ")]
+    assert float(rows[-1][2]) < 0.008  # box2d-lite's slop: the bomb rests as low as box2d-lite's
+    for bad in ("linear_slop=-1", "nope=1", "linear_slop"):
+        assert stability.run(parser.parse_args(["--compare", "--soft", bad])) == 2
 
 
 def test_the_bench_prints_a_row_per_case_and_method(capsys):
