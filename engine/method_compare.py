@@ -9,7 +9,7 @@ Per scene, 20 s (1200 steps) of each rollout, all from the catalog scene:
     rounding  box2d-lite, positions moved by 1e-7 m  } of the two distances to `lite`
     lite11    box2d-lite with one iteration more (the two-sided envelope, reported beside)
     soft      soft-step with its defaults
-    soft7     soft-step with one substep fewer (soft-step's own solver sensitivity)
+    soft_fewer  soft-step with one substep fewer (soft-step's own solver sensitivity)
 
 A method is *stable* on a scene when, over the 20 s, every number stays finite (`finite`), no
 body ever moves faster (by its own kinetic energy, spin included) than the fastest start plus a
@@ -22,14 +22,12 @@ sideways). A bomb scene knocks its stack over on purpose, so `stack` does not ap
 
 Pure engine: no learner import.
 """
-import dataclasses
-
 import numpy as np
 
 from engine.catalog import scene_dict
 from engine.scene import scene_from_dict
 from engine.stability import measure, run_case
-from engine.tracking import ERROR_FLOOR, perturbed
+from engine.tracking import ERROR_FLOOR, one_notch_fewer, one_notch_more, perturbed
 
 STEPS = 1200                      # 20 s at 60 Hz, as section 5's criteria ask
 CHECKPOINTS = (60, 180, 600, 1200)
@@ -54,21 +52,8 @@ def variants(name, soft_options=None):
     `soft_options` go into soft-step's solver block (its defaults where absent)."""
     lite = _scene(name, "box2d-lite")
     soft = _scene(name, "soft-step", soft_options)
-    substeps = int(soft.solver.get("substeps", _soft_defaults()["substeps"]))
-    return {
-        "lite": lite,
-        "lite9": dataclasses.replace(lite, iterations=lite.iterations - 1),
-        "rounding": perturbed(lite),
-        "lite11": dataclasses.replace(lite, iterations=lite.iterations + 1),
-        "soft": soft,
-        "soft7": dataclasses.replace(soft, solver={**soft.solver, "substeps": substeps - 1}),
-    }
-
-
-def _soft_defaults():
-    from engine.solvers.soft_step import DEFAULTS  # noqa: PLC0415 (the method owns its defaults)
-
-    return DEFAULTS
+    return {"lite": lite, "lite9": one_notch_fewer(lite), "rounding": perturbed(lite),
+            "lite11": one_notch_more(lite), "soft": soft, "soft_fewer": one_notch_fewer(soft)}
 
 
 def speed_bound(scene):
@@ -144,7 +129,7 @@ def compare_scene(name, steps=STEPS, checkpoints=CHECKPOINTS, soft_options=None)
         envelope = max(d["lite9"], d["rounding"])
         rows.append({"step": step, "diff": d["soft"], "dy": _height_gap(runs["lite"], runs["soft"], step),
                      "iterations": d["lite9"], "rounding": d["rounding"], "envelope": envelope,
-                     "lite11": d["lite11"], "soft_envelope": _distance(runs["soft"], runs["soft7"], step),
+                     "lite11": d["lite11"], "soft_envelope": _distance(runs["soft"], runs["soft_fewer"], step),
                      "nearest": min(_distance(runs["soft"], runs[key], step) for key in ("lite", "lite9", "lite11")),
                      "within": d["soft"] <= max(ERROR_FLOOR, envelope)})
     return {"scene": name, "lite_stable": lite_ok, "soft_stable": soft_ok, "both_stable": lite_ok and soft_ok,

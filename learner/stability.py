@@ -85,7 +85,7 @@ def compare(scenes=None, soft_options=None):
     print("max body distance (m) of soft-step from box2d-lite, beside box2d-lite's envelope "
           "(METRICS.md 3: the larger of 9 iterations and 1e-7 m moves); 20 s each")
     print(f"{'scene':<18}{'step':>5}{'diff':>9}{'dy':>8}{'lite9':>9}{'1e-7 m':>9}{'envelope':>10}"
-          f"{'lite11':>9}{'soft7':>9}{'nearest':>9}  within max(0.05, envelope)")
+          f"{'lite11':>9}{'soft-1':>9}{'nearest':>9}  within max(0.05, envelope)")
     summary = []
     for name in scenes or SCENES:
         result = compare_scene(name, soft_options=soft_options)
@@ -117,7 +117,7 @@ def compare(scenes=None, soft_options=None):
               f"{_verdict(last['diff'], last['envelope'], two_sided)}")
     print("diff: soft-step vs box2d-lite; dy: the largest height difference of a body (settling); "
           "lite9 / 1e-7 m / lite11: box2d-lite vs itself with 9 iterations / moved start positions / "
-          "11 iterations; soft7: soft-step vs itself with one substep fewer; nearest: soft-step vs the "
+          "11 iterations; soft-1: soft-step vs itself with one substep fewer; nearest: soft-step vs the "
           "closest of box2d-lite with 10, 9 and 11 iterations")
     return 0
 
