@@ -174,7 +174,6 @@ SOLVER_OPTIONS = {
         "speculative_distance": _option(_number, minimum=0.0, maximum=10.0),
         "speed_margin": _boolean,
         "block_solve": _boolean,
-        "block_relax": _boolean,
         "heavy_mass_ratio": _option(_number, minimum=1.0),
         "heavy_iterations": _option(_integer, minimum=0, maximum=100),
         "heavy_relax_iterations": _option(_integer, minimum=0, maximum=100),
