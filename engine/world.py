@@ -28,6 +28,10 @@ BIAS_FACTOR = 0.2
 ALLOWED_PENETRATION = 0.01
 
 
+def _not_whole(world):
+    return False, None
+
+
 class World:
     """A scene in motion.
 
@@ -58,6 +62,8 @@ class World:
             self.inv_inertia = np.where(static, 0.0, 1.0 / inertia)
         self.friction = np.array([b.friction for b in bodies], dtype=np.float64)
         self.sleep = Sleep.from_options(scene.solver, ~static) if scene.solver.get("sleep") else None
+        # A method may collide and advance in one call for its own solvers (returns (done, stats)).
+        self._whole_step = getattr(self.method, "whole_step", _not_whole)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -189,8 +195,10 @@ class World:
                     self.step_count += 1
                     self.last_stats = self._sleep_stats({})
                     continue
-            self.collide()
-            stats = self.method.advance(self)
+            done, stats = (False, None) if self.sleep is not None else self._whole_step(self)
+            if not done:
+                self.collide()
+                stats = self.method.advance(self)
             if self.sleep is not None:
                 self.sleep.after_step(self)
                 stats = self._sleep_stats(stats or {})

@@ -259,6 +259,12 @@ class AdaptiveSolver:
                 arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                 min(self.min_iterations, max_iterations), max_iterations, self.tolerance_factor,
                 gravity_dt, arbiter_mask, joint_mask, self.check_every, self.rejoin)
+        return self.stats(n_arb, asleep, passes, frozen)
+
+    @staticmethod
+    def stats(n_arb, asleep, passes, frozen):
+        """A step's statistics (also built by the whole-step kernel's path)."""
+        iterated = n_arb - asleep
         return {
             "arbiters": n_arb, "asleep": asleep, "iterated": iterated, "frozen": int(frozen),
             "arbiter_passes": int(passes),

@@ -206,6 +206,7 @@ class Box2DLiteMethod:
     def __init__(self, scene):
         self._no_margin = np.zeros(len(scene.bodies))
         self._options = scene.solver
+        self._whole_step = None
 
     def default_solver(self):
         if self._options.get("adaptive"):
@@ -221,6 +222,47 @@ class Box2DLiteMethod:
     def contact_margins(self, world):
         # Box2D-Lite creates contacts only for touching or penetrating boxes.
         return self._no_margin
+
+    def whole_step(self, world):
+        """Collide and advance in one kernel call (engine/solvers/whole_step.py) when the
+        solver is exactly this method's plain or adaptive solve; returns (done, stats), and
+        (False, None) leaves the step to World.collide and advance."""
+        if self._whole_step is None:
+            # Imported here: the kernel and the adaptive solver build on this module.
+            from engine.solvers.adaptive import AdaptiveSolver
+            from engine.solvers.whole_step import whole_step
+            from engine.world import ALLOWED_PENETRATION, BIAS_FACTOR
+
+            self._whole_step, self._adaptive_type = whole_step, AdaptiveSolver
+            self._position_constants = BIAS_FACTOR, ALLOWED_PENETRATION
+        solver = type(world.solver)
+        if solver is Box2DLiteSolver:
+            adaptive = None
+            iterations = world.iterations if world.solver.iterations is None else world.solver.iterations
+        elif solver is self._adaptive_type:
+            adaptive = world.solver
+            iterations = world.iterations if adaptive.max_iterations is None else adaptive.max_iterations
+        else:
+            return False, None
+        bias_factor, allowed_penetration = self._position_constants
+        gx, gy = world.gravity[0], world.gravity[1]
+        if adaptive is None:
+            min_iterations, factor, gravity_dt, check_every, rejoin = 0, 0.0, 0.0, 1, False
+        else:
+            min_iterations, factor, check_every, rejoin = (adaptive.min_iterations, adaptive.tolerance_factor,
+                                                           adaptive.check_every, adaptive.rejoin)
+            gravity_dt = float(np.hypot(gx, gy)) * world.dt
+        world.arbiters, passes, frozen = self._whole_step(
+            world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass,
+            world.inv_inertia, world.friction, self._no_margin, world.arbiters, world.joints,
+            world.dt, gx, gy, bias_factor if world.position_correction else 0.0, allowed_penetration,
+            world.warm_starting, world.accumulate_impulses, world.position_correction, iterations,
+            adaptive is not None, min_iterations, factor, gravity_dt, check_every, rejoin)
+        n_arb = world.arbiters.body1.shape[0]
+        world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
+        if adaptive is None:
+            return True, None
+        return True, adaptive.stats(n_arb, 0, passes, frozen)
 
     def advance(self, world):
         world.prestep()

@@ -1,0 +1,54 @@
+"""The one-call step (engine/solvers/whole_step.py) is the step made of separate calls, bit for bit."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from engine import World, load_scene
+from engine.solvers.adaptive import AdaptiveSolver
+from engine.solvers.box2d_lite import Box2DLiteSolver
+
+
+class PassThrough:
+    """Any solver other than the method's own takes the separate calls and the solve seam."""
+
+    name = "analytic"
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.calls = 0
+
+    def solve(self, world):
+        self.calls += 1
+        return self.inner.solve(world)
+
+
+def variants(name):
+    scene = load_scene(name)
+    return [scene, dataclasses.replace(scene, accumulate_impulses=False),
+            dataclasses.replace(scene, warm_starting=False, position_correction=False)]
+
+
+@pytest.mark.parametrize("name", ["bridge", "bomb_pyramid", "dominos"])
+@pytest.mark.parametrize("make", [Box2DLiteSolver, lambda: Box2DLiteSolver(7), AdaptiveSolver,
+                                  lambda: AdaptiveSolver(rejoin=False, check_every=2)],
+                         ids=["plain", "plain 7", "adaptive", "adaptive no rejoin"])
+def test_one_call_step_equals_the_separate_calls(name, make):
+    for scene in variants(name):
+        whole, separate = World(scene, solver=make()), World(scene, solver=PassThrough(make()))
+        for _ in range(120):
+            a, b = whole.step(), separate.step()
+            assert a == b
+            for x, y in ((whole.pos, separate.pos), (whole.angle, separate.angle),
+                         (whole.vel, separate.vel), (whole.angvel, separate.angvel)):
+                assert np.array_equal(x, y)
+            for x, y in zip(whole.arbiters, separate.arbiters):
+                assert np.array_equal(x, y)
+            assert np.array_equal(whole.arbiter_awake, separate.arbiter_awake)
+        assert separate.solver.calls == 120
+
+
+def test_a_wrapped_or_learned_solver_still_gets_its_seam():
+    world = World(load_scene("pyramid_6"), solver=PassThrough(Box2DLiteSolver()))
+    world.step(5)
+    assert world.solver.calls == 5
