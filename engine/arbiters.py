@@ -87,6 +87,13 @@ def update_arbiters(pairs, pos, angle, half, friction, margin, old, warm_startin
     arbiter as it was: neither body has moved, so colliding again would give the same one.
     """
     new = allocate(pairs.shape[0])
+    return _shrink(new, collide_into(pairs, pos, angle, half, friction, margin, old, warm_starting, awake, new))
+
+
+@numba.njit(cache=True)
+def collide_into(pairs, pos, angle, half, friction, margin, old, warm_starting, awake, new):
+    """update_arbiters writing into `new` (room for every pair; impulses zero); returns how
+    many arbiters it wrote."""
     n_new = 0
     j = 0
     n_old = old.body1.shape[0]
@@ -130,7 +137,7 @@ def update_arbiters(pairs, pos, angle, half, friction, margin, old, warm_startin
                         new.pnb[n_new, c] = old.pnb[j, o]
                         break
         n_new += 1
-    return _shrink(new, n_new)
+    return n_new
 
 
 @numba.njit(cache=True)
@@ -172,3 +179,116 @@ def prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_
                 apply_impulse(b1, b2, arb.pn[a, c] * nx + arb.pt[a, c] * tx,
                               arb.pn[a, c] * ny + arb.pt[a, c] * ty, r1x, r1y, r2x, r2y,
                               vel, angvel, inv_mass, inv_inertia)
+
+
+# ----------------------------------------------------------------- flat storage
+# A store of n arbiters as two flat arrays (float64 and int64), each field one contiguous
+# block of n rows, in this order. The one-call step (engine/solvers/whole_step.py) hands a
+# step's arbiters back to Python this way: two arrays box in well under a microsecond, the
+# sixteen of the namedtuple in several; World builds the namedtuple of views only when asked.
+INT_FIELDS = (("body1", ()), ("body2", ()), ("count", ()), ("feature", (2,)))
+FLOAT_FIELDS = (("friction", ()), ("normal", (2,)), ("position", (2, 2)), ("separation", (2,)),
+                ("pn", (2,)), ("pt", (2,)), ("pnb", (2,)), ("mass_n", (2,)), ("mass_t", (2,)),
+                ("bias", (2,)), ("r1", (2, 2)), ("r2", (2, 2)))
+INT_WIDTH = 5      # numbers per arbiter in the int64 array: 1 + 1 + 1 + 2
+FLOAT_WIDTH = 29   # ... and in the float64 array: 1 + 2 + 4 + 2 + 6 * 2 + 4 + 4
+
+
+@numba.njit(cache=True)
+def from_flat(fl, it):
+    """The store held in (fl, it) as views (writes go to the flat arrays)."""
+    n = it.shape[0] // INT_WIDTH
+    return Arbiters(
+        it[0:n], it[n:2 * n], it[2 * n:3 * n], fl[0:n], fl[n:3 * n].reshape((n, 2)),
+        fl[3 * n:7 * n].reshape((n, 2, 2)), fl[7 * n:9 * n].reshape((n, 2)),
+        it[3 * n:5 * n].reshape((n, 2)),
+        fl[9 * n:11 * n].reshape((n, 2)), fl[11 * n:13 * n].reshape((n, 2)), fl[13 * n:15 * n].reshape((n, 2)),
+        fl[15 * n:17 * n].reshape((n, 2)), fl[17 * n:19 * n].reshape((n, 2)), fl[19 * n:21 * n].reshape((n, 2)),
+        fl[21 * n:25 * n].reshape((n, 2, 2)), fl[25 * n:29 * n].reshape((n, 2, 2)),
+    )
+
+
+@numba.njit(cache=True)
+def to_flat(arb):
+    """A copy of the store as (float64 array, int64 array)."""
+    n = arb.body1.shape[0]
+    fl = np.empty(n * FLOAT_WIDTH)
+    it = np.empty(n * INT_WIDTH, np.int64)
+    out = from_flat(fl, it)
+    # Whole blocks: a row at a time would build sixteen array views per arbiter.
+    out.body1[:] = arb.body1
+    out.body2[:] = arb.body2
+    out.count[:] = arb.count
+    out.friction[:] = arb.friction
+    out.normal[:] = arb.normal
+    out.position[:] = arb.position
+    out.separation[:] = arb.separation
+    out.feature[:] = arb.feature
+    out.pn[:] = arb.pn
+    out.pt[:] = arb.pt
+    out.pnb[:] = arb.pnb
+    out.mass_n[:] = arb.mass_n
+    out.mass_t[:] = arb.mass_t
+    out.bias[:] = arb.bias
+    out.r1[:] = arb.r1
+    out.r2[:] = arb.r2
+    return fl, it
+
+
+# Numbers per arbiter of each block, in storage order (INT_FIELDS, FLOAT_FIELDS).
+INT_BLOCKS = np.array([1, 1, 1, 2])
+FLOAT_BLOCKS = np.array([1, 2, 4, 2, 2, 2, 2, 2, 2, 2, 4, 4])
+
+
+@numba.njit(cache=True)
+def _compact(flat, blocks, capacity, n):
+    """Flat storage laid out for `capacity` arbiters, of which the first n are used, made the
+    storage of n arbiters: each block moves down to its place (never past its source)."""
+    src = 0
+    dst = 0
+    for w in blocks:
+        for k in range(n * w):
+            flat[dst + k] = flat[src + k]
+        src += capacity * w
+        dst += n * w
+    return flat[:dst]
+
+
+@numba.njit(cache=True)
+def update_arbiters_flat(pairs, pos, angle, half, friction, margin, old, warm_starting):
+    """update_arbiters with the new store in flat storage: (float64 array, int64 array)."""
+    capacity = pairs.shape[0]
+    fl = np.zeros(capacity * FLOAT_WIDTH)
+    it = np.zeros(capacity * INT_WIDTH, np.int64)
+    n = collide_into(pairs, pos, angle, half, friction, margin, old, warm_starting, None,
+                     from_flat(fl, it))
+    return _compact(fl, FLOAT_BLOCKS, capacity, n), _compact(it, INT_BLOCKS, capacity, n)
+
+
+def _layout(fields):
+    # (name, numbers per arbiter, shape after the arbiter axis), in storage order.
+    return tuple((name, int(np.prod(shape, dtype=np.int64)), shape) for name, shape in fields)
+
+
+_LAYOUT = (_layout(INT_FIELDS), _layout(FLOAT_FIELDS))
+_ORDER = tuple(Arbiters._fields.index(name) for layout in _LAYOUT for name, _, _ in layout)
+
+
+def flat_views(fl, it):
+    """from_flat on the Python side (NumPy views, no numba boxing)."""
+    n = it.shape[0] // INT_WIDTH
+    views = [None] * len(_ORDER)
+    k = 0
+    for layout, flat in zip(_LAYOUT, (it, fl)):
+        start = 0
+        for _, width, shape in layout:
+            views[_ORDER[k]] = flat[start:start + n * width].reshape((n, *shape))
+            start += n * width
+            k += 1
+    return Arbiters._make(views)
+
+
+def flat_contact_count(it):
+    """Contacts in a flat store: the sum of its `count` block."""
+    n = it.shape[0] // INT_WIDTH
+    return int(it[2 * n:3 * n].sum())

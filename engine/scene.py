@@ -225,6 +225,7 @@ WORK_OPTIONS = {
     "adaptive": _boolean,
     "adaptive_min_iterations": lambda v, where: _integer(v, where, minimum=1, maximum=MAX_ITERATIONS),
     "adaptive_tolerance_factor": lambda v, where: _number(v, where, minimum=0.0, maximum=1e6),
+    "adaptive_relative_tolerance": lambda v, where: _number(v, where, minimum=0.0, maximum=1e6),
     "sleep": _boolean,
     "sleep_linear_speed": lambda v, where: _number(v, where, minimum=0.0, maximum=1e6),
     "sleep_angular_speed": lambda v, where: _number(v, where, minimum=0.0, maximum=1e6),

@@ -102,8 +102,44 @@ class World:
         }
 
     @property
+    def arbiters(self):
+        """This step's arbiters (engine/arbiters.py). After a one-call step they are held flat
+        and the namedtuple of views is built here on first use (writes reach the flat store)."""
+        if self._arbiters is None:
+            self._arbiters = arbiter_store.flat_views(*self._flat)
+        return self._arbiters
+
+    @arbiters.setter
+    def arbiters(self, value):
+        self._arbiters = value
+        self._flat = None
+
+    def flat_arbiters(self):
+        """The arbiters as the one-call step takes them: (float64, int64) flat arrays."""
+        if self._flat is None:
+            # Set from outside or made by the separate calls: a flat copy, which is the store
+            # from now on (its views are built again on use).
+            self._flat = arbiter_store.to_flat(self._arbiters)
+            self._arbiters = None
+        return self._flat
+
+    def set_flat_arbiters(self, fl, it):
+        """Hold a step's arbiters flat (the namedtuple is built on use); returns their count."""
+        self._flat = (fl, it)
+        self._arbiters = None
+        return it.shape[0] // arbiter_store.INT_WIDTH
+
+    @property
     def contact_count(self):
-        return int(self.arbiters.count.sum())
+        if self._arbiters is None:
+            return arbiter_store.flat_contact_count(self._flat[1])
+        return int(self._arbiters.count.sum())
+
+    @property
+    def arbiter_count(self):
+        if self._arbiters is None:
+            return self._flat[1].shape[0] // arbiter_store.INT_WIDTH
+        return self._arbiters.body1.shape[0]
 
     def wake(self, body):
         """Wake `body` and its island (a no-op for an awake or static body)."""

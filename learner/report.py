@@ -45,7 +45,7 @@ from engine import World  # noqa: E402
 from engine.catalog import scene_dict  # noqa: E402
 from engine.progress import progress  # noqa: E402
 from engine.scene import scene_from_dict  # noqa: E402
-from engine.solvers.adaptive import AdaptiveSolver  # noqa: E402
+from engine.solvers.adaptive import PROTOTYPE, AdaptiveSolver  # noqa: E402
 from engine.solvers.box2d_lite import Box2DLiteSolver  # noqa: E402
 from engine.stability import SUITE  # noqa: E402
 from learner.metrics import (merge_teacher_forced, reference_rollouts, rollout_verdict,  # noqa: E402
@@ -128,7 +128,8 @@ def _fixed(k):
 
 
 def _adaptive(max_iterations):
-    return lambda scene: AdaptiveSolver(min_iterations=2, max_iterations=max_iterations, tolerance_factor=0.1)
+    # The "convergence freeze" prototype's settings (not the solver's defaults).
+    return lambda scene: AdaptiveSolver(max_iterations=max_iterations, **PROTOTYPE)
 
 
 def _learned(kind, model, **options):

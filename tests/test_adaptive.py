@@ -8,7 +8,7 @@ from engine import SceneError, World, load_scene, scene_from_dict
 from engine.catalog import scene_dict
 from engine.scene import read_json
 from engine import arbiters as arbiter_store
-from engine.solvers.adaptive import AdaptiveSolver, iterate_adaptive
+from engine.solvers.adaptive import DEFAULT_MIN_ITERATIONS, PROTOTYPE, AdaptiveSolver, iterate_adaptive
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from engine.world import integrate_velocities
 
@@ -50,10 +50,11 @@ def test_zero_tolerance_matches_with_joints(name, kwargs):
 
 
 def test_same_impulses_as_the_plain_solve_for_less_work():
-    """Teacher forced (METRICS.md §1): from each pre-solve state of the plain rollout, adaptive
-    impulses are within the tolerance of the plain ones for nearly every arbiter."""
+    """Teacher forced (METRICS.md §1): from each pre-solve state of the plain rollout, the
+    prototype's adaptive impulses are within the tolerance of the plain ones for nearly every
+    arbiter. (The default's absolute tolerance is coarser per arbiter: 76 % within it.)"""
     world = World(load_scene("bomb_pyramid"))
-    plain, adaptive = Box2DLiteSolver(), AdaptiveSolver()
+    plain, adaptive = Box2DLiteSolver(), AdaptiveSolver(**PROTOTYPE)
     gravity_dt = np.hypot(*world.gravity) * world.dt
     correct = total = passes = plain_passes = 0
     for _ in range(150):
@@ -96,8 +97,8 @@ def test_an_impact_keeps_iterating():
     # After its first step on the ground the box converges in the minimum of passes; the
     # bomb hits it at step 34.
     work = [world.step()["iteration_equivalents"] for _ in range(60)]
-    assert work[1:33] == [2.0] * 32
-    assert max(work[33:40]) >= 3 * 2.0
+    assert work[1:33] == [float(DEFAULT_MIN_ITERATIONS)] * 32
+    assert max(work[33:40]) >= 5 * DEFAULT_MIN_ITERATIONS
 
 
 @pytest.mark.parametrize("options, field", [
@@ -107,6 +108,7 @@ def test_an_impact_keeps_iterating():
     ({"adaptive": True, "adaptive_tolerance_factor": -0.1}, "solver.adaptive_tolerance_factor"),
     ({"adaptive": True, "adaptive_tolerance_factor": float("nan")}, "solver.adaptive_tolerance_factor"),
     ({"adaptive_tolerance_factor": 0.1}, "solver.adaptive_tolerance_factor"),
+    ({"adaptive": True, "adaptive_relative_tolerance": -0.05}, "solver.adaptive_relative_tolerance"),
     ({"adaptive": False, "adaptive_min_iterations": 3}, "solver.adaptive_min_iterations"),
 ])
 def test_bad_options_name_the_field(options, field):
@@ -162,12 +164,13 @@ def test_judging_every_few_passes_stops_only_after_a_judged_pass():
 
 
 def test_without_rejoining_fewer_passes_and_still_close():
-    """A frozen arbiter that stays frozen costs fewer passes; measured on bomb_pyramid's first
-    150 teacher-forced steps: 0.69 of the plain passes (0.83 with rejoining) and 89 % of the
-    arbiters within the METRICS.md §1 tolerance (99.9 % with rejoining)."""
+    """A frozen arbiter that stays frozen costs fewer passes; measured with the prototype's
+    settings on bomb_pyramid's first 150 teacher-forced steps: 0.69 of the plain passes (0.83
+    with rejoining) and 89 % of the arbiters within the METRICS.md §1 tolerance (99.9 % with
+    rejoining)."""
     totals = {}
     for rejoin in (True, False):
-        world = World(load_scene("bomb_pyramid"), solver=AdaptiveSolver(rejoin=rejoin))
+        world = World(load_scene("bomb_pyramid"), solver=AdaptiveSolver(rejoin=rejoin, **PROTOTYPE))
         totals[rejoin] = sum(world.step()["arbiter_passes"] for _ in range(60))
         assert world.is_finite()
     assert totals[False] < totals[True]
@@ -176,7 +179,29 @@ def test_without_rejoining_fewer_passes_and_still_close():
 @pytest.mark.parametrize("kwargs", [{"min_iterations": 0}, {"max_iterations": -1},
                                     {"tolerance_factor": -1.0}, {"tolerance_factor": "0.1"},
                                     {"min_iterations": True}, {"check_every": 0},
-                                    {"rejoin": "no"}])
+                                    {"rejoin": "no"}, {"relative_tolerance": -0.05},
+                                    {"relative_tolerance": float("inf")}])
 def test_solver_parameters_are_checked(kwargs):
     with pytest.raises(ValueError):
         AdaptiveSolver(**kwargs)
+
+
+def test_default_tracks_the_plain_rollout_like_one_more_iteration_for_fewer_passes():
+    """METRICS.md §3 on bomb_pyramid launches (chaotic: 11 plain iterations track 2 of these 5):
+    the default tracks at least as many in under half the plain passes."""
+    from engine.tracking import envelope, rollout, tracks
+
+    tracked = {"adaptive": 0, "plain 11": 0}
+    passes = plain_passes = 0
+    for x in (-4.4, -1.8, 0.6, 2.1, 3.9):
+        scene = load_scene("bomb_pyramid", {"x": x})
+        reference = rollout(scene, 300)
+        env = envelope(scene, 300, reference=reference)
+        tracked["plain 11"] += tracks(reference, rollout(scene, 300, solver=Box2DLiteSolver(11)), env).tracks
+        world = World(scene, solver=AdaptiveSolver())
+        for _ in range(300):
+            passes += world.step()["arbiter_passes"]
+            plain_passes += world.iterations * world.arbiter_count
+        tracked["adaptive"] += tracks(reference, rollout(scene, 300, solver=AdaptiveSolver()), env).tracks
+    assert tracked["adaptive"] >= tracked["plain 11"]
+    assert passes <= 0.5 * plain_passes

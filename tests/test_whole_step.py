@@ -52,3 +52,22 @@ def test_a_wrapped_or_learned_solver_still_gets_its_seam():
     world = World(load_scene("pyramid_6"), solver=PassThrough(Box2DLiteSolver()))
     world.step(5)
     assert world.solver.calls == 5
+
+
+def test_flat_arbiters_read_and_write_like_the_namedtuple():
+    world = World(load_scene("pyramid_6"))
+    world.step(30)
+    count = world.contact_count
+    assert count == int(world.arbiters.count.sum()) and world.arbiter_count == world.arbiters.body1.shape[0]
+    # The views write through to the flat store the next one-call step starts from.
+    separate = World(load_scene("pyramid_6"), solver=PassThrough(Box2DLiteSolver()))
+    separate.step(30)
+    for w in (world, separate):
+        w.arbiters.pn[:] *= 0.5
+        w.step(5)
+    assert np.array_equal(world.pos, separate.pos)
+    # A store set from outside is taken as it is.
+    world.arbiters = type(world.arbiters)(*(a.copy() for a in separate.arbiters))
+    world.step(5)
+    separate.step(5)
+    assert np.array_equal(world.pos, separate.pos)

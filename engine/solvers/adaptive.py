@@ -5,9 +5,12 @@ whose impulse increment in that pass fell below its tolerance is frozen and, wit
 comes back only if a neighbour that has not converged pushes one of its bodies afterwards. The
 loop ends when every arbiter is frozen (and untouched), or after `max_iterations` passes;
 joints get every pass. Convergence is judged inside the plain kernel's fast pass (each solve
-returns its increment), so a judged pass costs about what a plain one does. The tolerance is METRICS.md §1's, times a factor:
+returns its increment), so a judged pass costs about what a plain one does. The tolerance is in
+METRICS.md §1's units, its two parts weighted:
 
-    tol = factor * (0.05 * ||P|| + 0.01 * m_eff * |g| * dt),   m_eff = 1 / (invMass1 + invMass2)
+    tol = factor * (relative * ||P|| + 0.01 * m_eff * |g| * dt),   m_eff = 1 / (invMass1 + invMass2)
+
+(METRICS.md §1's own tolerance is factor 1, relative 0.05; the default is factor 10, relative 0)
 
 with `P` the arbiter's accumulated (Pn, Pt) over its contact slots and the increment the change
 of those numbers in the last pass. An arbiter freezes only when its increment is strictly
@@ -23,14 +26,22 @@ from engine.solvers.box2d_lite import (BIAS, MASS_N, MASS_T, R1X, R1Y, R2X, R2Y,
                                        _point, _store, iterate)
 from engine.solvers.schedule import level_order
 
-# The prototype's "convergence freeze" settings (LEARNING-NOTES.md): 2 passes for all, then
-# only the arbiters whose increment exceeds 0.1 x the tolerance.
-DEFAULT_MIN_ITERATIONS = 2
-DEFAULT_TOLERANCE_FACTOR = 0.1
-
 # METRICS.md §1: relative and absolute (gravity impulse over one step) parts of the tolerance.
 RELATIVE_TOL = 0.05
 GRAVITY_TOL = 0.01
+
+# Defaults: one pass for all, then an arbiter freezes once a pass changes its impulses by less
+# than a tenth of a step of gravity on its effective mass (10 x the absolute part, none of the
+# relative one). The relative part lets the heavily loaded arbiters of a stack freeze with
+# large absolute errors, and a body's velocity error is the absolute impulse error over its
+# mass: on bomb_pyramid launches the prototype's setting below (2 passes, 0.1 x the full
+# tolerance) ran 0.68-0.83 of the plain passes and tracked fewer launches than this one at
+# 0.4-0.5 (engine/bench_work.py has the curve).
+DEFAULT_MIN_ITERATIONS = 1
+DEFAULT_TOLERANCE_FACTOR = 10.0
+DEFAULT_RELATIVE_TOLERANCE = 0.0
+# The prototype's "convergence freeze" (LEARNING-NOTES.md), as AdaptiveSolver keywords.
+PROTOTYPE = {"min_iterations": 2, "tolerance_factor": 0.1, "relative_tolerance": RELATIVE_TOL}
 
 
 @numba.njit(inline="always")
@@ -97,7 +108,8 @@ def _below(inc2, p2, relative_tol, gravity_tol):
 
 @numba.njit(cache=True)
 def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations, max_iterations,
-                     tolerance_factor, gravity_dt, solve_mask, joint_mask, check_every=1, rejoin=True):
+                     tolerance_factor, gravity_dt, solve_mask, joint_mask, check_every=1, rejoin=True,
+                     relative_tolerance=RELATIVE_TOL):
     """Up to `max_iterations` passes over the arbiters in solve_mask that have not converged.
 
     Joints in joint_mask get every pass (they are few; freezing them drifts soft chains).
@@ -110,6 +122,7 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
     inside the pass, on passes min_iterations, min_iterations + check_every, ... With
     `rejoin`, a frozen arbiter whose body an unconverged solve moved after it froze is
     stale and rejoins the next pass; without, it stays frozen for the rest of the step.
+    `relative_tolerance` is the tolerance's coefficient on ||P|| (METRICS.md §1's 0.05).
     """
     n_arb = arb.body1.shape[0]
     n_joint = jt.body1.shape[0]
@@ -118,9 +131,17 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
     # Sequence numbers order the solves of the step. frozen_at[a]: when a froze (-1: still
     # iterating); touched[b]: the last solve that had not converged and moved body b.
     frozen_at = np.full(n_arb, -1, np.int64)
-    touched = np.full(vel.shape[0], -1, np.int64)
+    touched = np.full(vel.shape[0] + 1, -1, np.int64)
+    # The bodies whose touches make an arbiter stale: a static body never moves, so it reads
+    # the extra slot past the bodies, which no solve writes.
+    moved1 = np.empty(n_arb, np.int64)
+    moved2 = np.empty(n_arb, np.int64)
+    for a in range(n_arb):
+        b1, b2 = arb.body1[a], arb.body2[a]
+        moved1[a] = b1 if inv_mass[b1] != 0.0 else vel.shape[0]
+        moved2[a] = b2 if inv_mass[b2] != 0.0 else vel.shape[0]
     # The tolerance's parts: relative to ||P||, and each arbiter's share of a step of gravity.
-    relative_tol = tolerance_factor * RELATIVE_TOL
+    relative_tol = tolerance_factor * relative_tolerance
     gravity_tol = np.empty(n_arb)
     for a in range(n_arb):
         im = inv_mass[arb.body1[a]] + inv_mass[arb.body2[a]]
@@ -139,20 +160,16 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
         for lv in range(starts.shape[0] - 1):
             todo_starts[lv] = n_todo
             for k in range(starts[lv], starts[lv + 1]):
+                # Branch-free: whether an arbiter is frozen or stale is data, and mispredicted
+                # branches here cost as much as a sparse pass's solves.
                 a = order[k]
-                if not solve_mask[a]:
-                    continue
-                if frozen_at[a] >= 0:
-                    b1 = arb.body1[a]
-                    b2 = arb.body2[a]
-                    # Static bodies never move, so they carry no staleness.
-                    if not rejoin or ((touched[b1] <= frozen_at[a] or inv_mass[b1] == 0.0)
-                                      and (touched[b2] <= frozen_at[a] or inv_mass[b2] == 0.0)):
-                        continue
-                    frozen_at[a] = -1
-                    frozen -= 1
+                at = frozen_at[a]
+                stale = (touched[moved1[a]] > at) | (touched[moved2[a]] > at)
+                take = solve_mask[a] & ((at < 0) | (rejoin & stale))
+                frozen -= take & (at >= 0)
+                frozen_at[a] = -1 if take else at
                 todo[n_todo] = a
-                n_todo += 1
+                n_todo += take
         todo_starts[starts.shape[0] - 1] = n_todo
         if n_todo == 0 and n_joint == 0:
             break
@@ -205,6 +222,12 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
     return arbiter_passes, frozen, passes
 
 
+def _check_number(value, name):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
+        raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
 def _check_count(value, name, minimum):
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(f"{name}: must be an integer of at least {minimum}, got {value!r}")
@@ -225,21 +248,21 @@ class AdaptiveSolver:
     name = "analytic"
 
     def __init__(self, min_iterations=DEFAULT_MIN_ITERATIONS, max_iterations=None,
-                 tolerance_factor=DEFAULT_TOLERANCE_FACTOR, check_every=1, rejoin=True):
+                 tolerance_factor=DEFAULT_TOLERANCE_FACTOR, check_every=1, rejoin=True,
+                 relative_tolerance=DEFAULT_RELATIVE_TOLERANCE):
         self.check_every = _check_count(check_every, "check_every", 1)
         if not isinstance(rejoin, (bool, np.bool_)):
             raise ValueError(f"rejoin: must be True or False, got {rejoin!r}")
         self.rejoin = bool(rejoin)
         self.min_iterations = _check_count(min_iterations, "min_iterations", 1)
         self.max_iterations = None if max_iterations is None else _check_count(max_iterations, "max_iterations", 0)
-        if isinstance(tolerance_factor, bool) or not isinstance(tolerance_factor, (int, float)) \
-                or not np.isfinite(tolerance_factor) or tolerance_factor < 0:
-            raise ValueError(f"tolerance_factor: must be a finite number >= 0, got {tolerance_factor!r}")
-        self.tolerance_factor = float(tolerance_factor)
+        self.tolerance_factor = _check_number(tolerance_factor, "tolerance_factor")
+        self.relative_tolerance = _check_number(relative_tolerance, "relative_tolerance")
 
     def __repr__(self):
         return (f"AdaptiveSolver(min_iterations={self.min_iterations}, max_iterations={self.max_iterations}, "
-                f"tolerance_factor={self.tolerance_factor}, check_every={self.check_every}, rejoin={self.rejoin})")
+                f"tolerance_factor={self.tolerance_factor}, check_every={self.check_every}, rejoin={self.rejoin}, "
+                f"relative_tolerance={self.relative_tolerance})")
 
     def solve(self, world):
         arb = world.arbiters
@@ -258,7 +281,7 @@ class AdaptiveSolver:
             passes, frozen, _ = iterate_adaptive(
                 arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                 min(self.min_iterations, max_iterations), max_iterations, self.tolerance_factor,
-                gravity_dt, arbiter_mask, joint_mask, self.check_every, self.rejoin)
+                gravity_dt, arbiter_mask, joint_mask, self.check_every, self.rejoin, self.relative_tolerance)
         return self.stats(n_arb, asleep, passes, frozen)
 
     @staticmethod

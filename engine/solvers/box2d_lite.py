@@ -211,11 +211,13 @@ class Box2DLiteMethod:
     def default_solver(self):
         if self._options.get("adaptive"):
             # Imported here: the adaptive solver builds on this module's kernels.
-            from engine.solvers.adaptive import DEFAULT_MIN_ITERATIONS, DEFAULT_TOLERANCE_FACTOR, AdaptiveSolver
+            from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TOLERANCE,
+                                                 DEFAULT_TOLERANCE_FACTOR, AdaptiveSolver)
 
             return AdaptiveSolver(
                 min_iterations=self._options.get("adaptive_min_iterations", DEFAULT_MIN_ITERATIONS),
                 tolerance_factor=self._options.get("adaptive_tolerance_factor", DEFAULT_TOLERANCE_FACTOR),
+                relative_tolerance=self._options.get("adaptive_relative_tolerance", DEFAULT_RELATIVE_TOLERANCE),
             )
         return Box2DLiteSolver()
 
@@ -247,18 +249,20 @@ class Box2DLiteMethod:
         bias_factor, allowed_penetration = self._position_constants
         gx, gy = world.gravity[0], world.gravity[1]
         if adaptive is None:
-            min_iterations, factor, gravity_dt, check_every, rejoin = 0, 0.0, 0.0, 1, False
+            min_iterations, factor, gravity_dt, check_every, rejoin, relative = 0, 0.0, 0.0, 1, False, 0.0
         else:
-            min_iterations, factor, check_every, rejoin = (adaptive.min_iterations, adaptive.tolerance_factor,
-                                                           adaptive.check_every, adaptive.rejoin)
+            min_iterations, factor, check_every, rejoin, relative = (
+                adaptive.min_iterations, adaptive.tolerance_factor, adaptive.check_every, adaptive.rejoin,
+                adaptive.relative_tolerance)
             gravity_dt = float(np.hypot(gx, gy)) * world.dt
-        world.arbiters, passes, frozen = self._whole_step(
+        old = world.flat_arbiters()
+        fl, it, passes, frozen = self._whole_step(
             world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass,
-            world.inv_inertia, world.friction, self._no_margin, world.arbiters, world.joints,
+            world.inv_inertia, world.friction, self._no_margin, old[0], old[1], world.joints,
             world.dt, gx, gy, bias_factor if world.position_correction else 0.0, allowed_penetration,
             world.warm_starting, world.accumulate_impulses, world.position_correction, iterations,
-            adaptive is not None, min_iterations, factor, gravity_dt, check_every, rejoin)
-        n_arb = world.arbiters.body1.shape[0]
+            adaptive is not None, min_iterations, factor, gravity_dt, check_every, rejoin, relative)
+        n_arb = world.set_flat_arbiters(fl, it)
         world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
         if adaptive is None:
             return True, None

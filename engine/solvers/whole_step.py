@@ -14,7 +14,7 @@ times or records the solve) gets the separate calls and its seam.
 import numba
 import numpy as np
 
-from engine.arbiters import prestep_contacts, update_arbiters
+from engine.arbiters import from_flat, prestep_contacts, update_arbiters_flat
 from engine.broadphase import overlapping_pairs
 from engine.integrate import integrate_forces, integrate_velocities
 from engine.joints import prestep_joints
@@ -23,16 +23,19 @@ from engine.solvers.box2d_lite import iterate
 
 
 @numba.njit(cache=True)
-def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old, jt,
+def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, jt,
                dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
                position_correction, iterations, adaptive, min_iterations, tolerance_factor,
-               gravity_dt, check_every, rejoin):
-    """One step; returns (arbiters, arbiter passes, arbiters frozen at the end).
+               gravity_dt, check_every, rejoin, relative_tolerance):
+    """One step from the last step's arbiters in flat storage (engine/arbiters.py); returns
+    this step's the same way, then the arbiter passes and the arbiters frozen at the end.
 
     `adaptive` (with accumulated impulses) runs iterate_adaptive, else the plain passes.
     """
+    old = from_flat(old_fl, old_it)
     pairs = overlapping_pairs(pos, angle, half, inv_mass, margin)
-    arb = update_arbiters(pairs, pos, angle, half, friction, margin, old, warm_starting)
+    fl, it = update_arbiters_flat(pairs, pos, angle, half, friction, margin, old, warm_starting)
+    arb = from_flat(fl, it)
     inv_dt = 1.0 / dt
     integrate_forces(vel, inv_mass, dt, gx, gy)
     prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_factor,
@@ -47,10 +50,10 @@ def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, m
         passes, frozen, _ = iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia,
                                              min(min_iterations, iterations), iterations,
                                              tolerance_factor, gravity_dt, solve_mask, joint_mask,
-                                             check_every, rejoin)
+                                             check_every, rejoin, relative_tolerance)
     else:
         iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses,
                 solve_mask, joint_mask)
         passes = n_arb * iterations
     integrate_velocities(pos, angle, vel, angvel, dt)
-    return arb, passes, frozen
+    return fl, it, passes, frozen
