@@ -8,7 +8,7 @@ from collections import namedtuple
 import numba
 import numpy as np
 
-from engine.collide import collide_boxes
+from engine.collide import collide_boxes_rotated
 from engine.integrate import apply_impulse
 
 Arbiters = namedtuple(
@@ -94,6 +94,12 @@ def update_arbiters(pairs, pos, angle, half, friction, margin, old, warm_startin
 def collide_into(pairs, pos, angle, half, friction, margin, old, warm_starting, awake, new):
     """update_arbiters writing into `new` (room for every pair; impulses zero); returns how
     many arbiters it wrote."""
+    # Each body's rotation once, not once per pair it is in (the same numbers either way).
+    cos = np.empty(angle.shape[0])
+    sin = np.empty(angle.shape[0])
+    for i in range(angle.shape[0]):
+        cos[i] = np.cos(angle[i])
+        sin[i] = np.sin(angle[i])
     n_new = 0
     j = 0
     n_old = old.body1.shape[0]
@@ -107,9 +113,9 @@ def collide_into(pairs, pos, angle, half, friction, margin, old, warm_starting, 
                 _copy_arbiter(old, j, new, n_new)
                 n_new += 1
             continue
-        (count, nx, ny, x0, y0, sep0, f0, x1, y1, sep1, f1) = collide_boxes(
-            pos[b1, 0], pos[b1, 1], angle[b1], half[b1, 0], half[b1, 1],
-            pos[b2, 0], pos[b2, 1], angle[b2], half[b2, 0], half[b2, 1], margin[b1] + margin[b2])
+        (count, nx, ny, x0, y0, sep0, f0, x1, y1, sep1, f1) = collide_boxes_rotated(
+            pos[b1, 0], pos[b1, 1], cos[b1], sin[b1], half[b1, 0], half[b1, 1],
+            pos[b2, 0], pos[b2, 1], cos[b2], sin[b2], half[b2, 0], half[b2, 1], margin[b1] + margin[b2])
         if count == 0:
             continue
         new.normal[n_new, 0] = nx

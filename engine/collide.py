@@ -125,12 +125,19 @@ def _reference_face(px, py, c, s, hx, hy, fnx, fny, along_x):
 
 @numba.njit(cache=True)
 def collide_boxes(pax, pay, angle_a, hax, hay, pbx, pby, angle_b, hbx, hby, margin):
+    """collide_boxes_rotated with the rotations' cosines and sines computed here."""
+    return collide_boxes_rotated(pax, pay, np.cos(angle_a), np.sin(angle_a), hax, hay,
+                                 pbx, pby, np.cos(angle_b), np.sin(angle_b), hbx, hby, margin)
+
+
+@numba.njit(cache=True)
+def collide_boxes_rotated(pax, pay, ca, sa, hax, hay, pbx, pby, cb, sb, hbx, hby, margin):
     """Contacts between box A and box B. The normal points from A to B.
 
     Points up to `margin` apart count as contacts (speculative contacts, positive separation);
     Box2D-Lite's margin is 0: touching or penetrating only.
 
-    p: centres, h: half-extents. Returns (count, nx, ny, x0, y0, sep0, feature0,
+    p: centres, (c, s): cosine and sine of each rotation, h: half-extents. Returns (count, nx, ny, x0, y0, sep0, feature0,
     x1, y1, sep1, feature1); only the first `count` (0, 1 or 2) points are meaningful.
     Scalars in and out: no arrays, so no allocation or reference counting per pair.
     """
@@ -138,8 +145,6 @@ def collide_boxes(pax, pay, angle_a, hax, hay, pbx, pby, angle_b, hbx, hby, marg
     pb = (pbx, pby)
     ha = (hax, hay)
     hb = (hbx, hby)
-    ca, sa = np.cos(angle_a), np.sin(angle_a)
-    cb, sb = np.cos(angle_b), np.sin(angle_b)
     dpx = pb[0] - pa[0]
     dpy = pb[1] - pa[1]
     # Centre offset in each box's frame.
