@@ -2,7 +2,9 @@
 
 Each configuration runs beside the plain method in the same process, repeats interleaved so
 machine noise hits both alike; the figures are medians and the ratios are what to quote
-(METRICS.md §4). Tracking verdicts use engine/tracking.py (METRICS.md §3).
+(METRICS.md §4). The adaptive rows count the thread's CPU time (time.thread_time): on a shared
+machine the wall clock also counts the time other processes hold the core, which swamps a
+difference of microseconds. Tracking verdicts use engine/tracking.py (METRICS.md §3).
 """
 import statistics
 import time
@@ -11,33 +13,40 @@ import numpy as np
 
 from engine import World, load_scene, scene_from_dict
 from engine.catalog import scene_dict
-from engine.solvers.adaptive import AdaptiveSolver
+from engine.solvers.adaptive import DEFAULT_TOLERANCE_FACTOR, PROTOTYPE, AdaptiveSolver
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from engine.tracking import envelope, kinetic_energy, rollout, tracks
 
 LAUNCHES = (-5.0, -2.5, 0.0, 2.5, 5.0)
+_clock = time.thread_time
 
 
 class _TimedSolver:
-    """Adds up the time spent in the contact solve."""
+    """Adds up the time spent in the contact solve. Any wrapper makes the world take the step
+    made of separate kernel calls (the one-call step is for the method's own solvers only), so
+    these rows show that path and the share of it the solve takes."""
+
+    name = "analytic"
 
     def __init__(self, inner):
         self.inner, self.seconds = inner, 0.0
 
     def solve(self, world):
-        start = time.perf_counter()
+        start = _clock()
         out = self.inner.solve(world)
-        self.seconds += time.perf_counter() - start
+        self.seconds += _clock() - start
         return out
 
 
-# The adaptive configurations measured beside the plain method: the prototype's settings, the
-# same without rejoining, and the cheapest (the METRICS.md §1 tolerance itself, no rejoining).
+# The adaptive configurations measured beside the plain method: the default, the same without
+# rejoining, the prototype's "convergence freeze" (LEARNING-NOTES.md), and the default's
+# tolerance factor swept for the cost-against-tracking curve.
 ADAPTIVE_CONFIGS = {
     "adaptive": {},
     "no rejoin": {"rejoin": False},
-    "tol x1, no rejoin": {"tolerance_factor": 1.0, "rejoin": False},
+    "prototype": dict(PROTOTYPE),
 }
+CURVE_FACTORS = (3.0, 10.0, 30.0, 100.0)
 # Controls judged by the same verdicts: the plain solve one iteration dearer and two cheaper.
 CONTROLS = {"plain 11 it": 11, "plain 8 it": 8}
 # The better-posed verdict (engine/tracking.py options): five perturbation seeds and the
@@ -45,42 +54,76 @@ CONTROLS = {"plain 11 it": 11, "plain 8 it": 8}
 ROBUST_SEEDS = (0, 1, 2, 3, 4)
 
 
-def _makers():
-    out = {"plain": Box2DLiteSolver}
-    for name, kwargs in ADAPTIVE_CONFIGS.items():
-        out[name] = (lambda kw: lambda: AdaptiveSolver(**kw))(kwargs)
+def _adaptive(kwargs):
+    return lambda: AdaptiveSolver(**kwargs)
+
+
+def _plain(iterations=None):
+    return lambda: Box2DLiteSolver(iterations)
+
+
+def _configs():
+    """name -> solver factory, for timing and for the verdicts."""
+    out = {"plain": _plain()}
+    out.update({name: _adaptive(kw) for name, kw in ADAPTIVE_CONFIGS.items()})
+    out.update({f"tol x{f:g}": _adaptive({"tolerance_factor": f}) for f in CURVE_FACTORS
+                if f != DEFAULT_TOLERANCE_FACTOR})
+    out.update({name: _plain(n) for name, n in CONTROLS.items()})
     return out
 
 
-def adaptive_rows(steps=300, repeats=5, launches=LAUNCHES):
-    """bomb_pyramid: plain against each adaptive configuration over a `steps`-step rollout
-    (each its own rollout; the worlds step in turn, one step each, so noise hits all alike),
-    and the tracking verdicts."""
-    scene = load_scene("bomb_pyramid")
-    makers = _makers()
+def _time_rollouts(scene, makers, steps, repeats):
+    """Median us per step and mean arbiter passes per step of each configuration's own rollout,
+    the worlds stepped in turn (one step each) so noise hits all alike."""
     step_us = {k: [] for k in makers}
     solve_us = {k: [] for k in makers}
     passes = {}
     for repeat in range(repeats + 1):  # the first round warms up (JIT)
-        solvers = {k: _TimedSolver(make()) for k, make in makers.items()}
+        solvers = {k: make() for k, make in makers.items()}
         worlds = {k: World(scene, solver=solver) for k, solver in solvers.items()}
         seconds = dict.fromkeys(makers, 0.0)
         total = dict.fromkeys(makers, 0)
-        for _ in range(steps):
-            for name, world in worlds.items():
-                start = time.perf_counter()
+        names = list(worlds)
+        for i in range(steps):
+            # Rotated each step: a world stepped right after another kind of step pays for
+            # the caches that one left, and every configuration should pay alike.
+            for name in names[i % len(names):] + names[:i % len(names)]:
+                world = worlds[name]
+                start = _clock()
                 stats = world.step()
-                seconds[name] += time.perf_counter() - start
-                total[name] += stats.get("arbiter_passes", world.iterations * world.arbiters.body1.shape[0])
+                seconds[name] += _clock() - start
+                n_iter = getattr(getattr(world.solver, "inner", world.solver), "iterations", None)
+                total[name] += (stats or {}).get("arbiter_passes",
+                                                 (n_iter or world.iterations) * world.arbiter_count)
         if repeat:
             for name in makers:
                 step_us[name].append(seconds[name] / steps * 1e6)
-                solve_us[name].append(solvers[name].seconds / steps * 1e6)
+                if isinstance(solvers[name], _TimedSolver):
+                    solve_us[name].append(solvers[name].seconds / steps * 1e6)
         passes = {k: v / steps for k, v in total.items()}
-    step = {k: statistics.median(v) for k, v in step_us.items()}
-    solve = {k: statistics.median(v) for k, v in solve_us.items()}
-    judged = {**{k: (lambda kw: lambda: AdaptiveSolver(**kw))(kw) for k, kw in ADAPTIVE_CONFIGS.items()},
-              **{k: (lambda n: lambda: Box2DLiteSolver(n))(n) for k, n in CONTROLS.items()}}
+    return ({k: statistics.median(v) for k, v in step_us.items()},
+            {k: statistics.median(v) for k, v in solve_us.items() if v}, passes)
+
+
+def adaptive_rows(steps=300, repeats=5, launches=LAUNCHES):
+    """bomb_pyramid: plain against each adaptive configuration over a `steps`-step rollout, the
+    same through the separate calls (with the solve's share), and the tracking verdicts on
+    `launches` (held out: the defaults were chosen on other launches)."""
+    scene = load_scene("bomb_pyramid")
+    configs = _configs()
+    step, solve, passes = _time_rollouts(scene, configs, steps, repeats)
+    # The separate calls run other code than the one-call step: timed apart, against the plain
+    # one-call step again, and scaled to the first group's plain figure.
+    separate = {"plain": configs["plain"],
+                "plain, separate calls": lambda: _TimedSolver(Box2DLiteSolver()),
+                "adaptive, separate calls": lambda: _TimedSolver(AdaptiveSolver())}
+    step2, solve2, passes2 = _time_rollouts(scene, separate, steps, repeats)
+    scale = step["plain"] / step2["plain"]
+    for name in list(separate)[1:]:
+        step[name] = step2[name] * scale
+        solve[name] = solve2[name] * scale
+        passes[name] = passes2[name]
+    judged = {k: v for k, v in configs.items() if k != "plain"}
     verdicts = []
     for x in launches:
         s = load_scene("bomb_pyramid", {"x": x})
@@ -162,21 +205,24 @@ def _worst(verdict):
 
 def print_rows(adaptive, sleep):
     a = adaptive
-    print("\nadaptive iterations, bomb_pyramid, 300-step rollouts stepped in turn (median of repeats):")
-    print(f"{'config':<20}{'step us':>9}{'solve us':>10}{'passes/step':>13}{'step x':>8}{'solve x':>9}{'passes x':>10}")
     base = "plain"
+    print("\nadaptive iterations, bomb_pyramid, 300-step rollouts stepped in turn (median of repeats):")
+    print(f"{'config':<26}{'step us':>9}{'solve us':>10}{'passes/step':>13}{'step x':>8}{'passes x':>10}")
     for k in a["step_us"]:
-        print(f"{k:<20}{a['step_us'][k]:>9.1f}{a['solve_us'][k]:>10.1f}{a['passes_per_step'][k]:>13.0f}"
-              f"{a['step_us'][k] / a['step_us'][base]:>8.2f}{a['solve_us'][k] / a['solve_us'][base]:>9.2f}"
+        solve = f"{a['solve_us'][k]:>10.1f}" if k in a["solve_us"] else f"{'-':>10}"
+        print(f"{k:<26}{a['step_us'][k]:>9.1f}{solve}{a['passes_per_step'][k]:>13.0f}"
+              f"{a['step_us'][k] / a['step_us'][base]:>8.2f}"
               f"{a['passes_per_step'][k] / a['passes_per_step'][base]:>10.2f}")
-    print("(target: adaptive step <= 0.60x plain, and tracking)")
-    print("tracking (METRICS.md §3; 'robust': 5 perturbation seeds, 9 and 11 iterations), "
-          "launches tracked, worst error/limit per launch:")
+    print("(target: adaptive step <= 0.60x plain, and tracking; the solve's own time shows only "
+          "through the separate calls, the one-call step times the whole step)")
+    n = len(a["verdicts"])
+    print(f"tracking on {n} held-out launches (METRICS.md §3; 'robust': 5 perturbation seeds, 9 and 11 "
+          "iterations): step x, launches tracked, worst error/limit per launch:")
     for name in a["judged"]:
         for kind in ("metrics", "robust"):
             vs = [v[name][kind] for v in a["verdicts"]]
-            print(f"  {name:<20}{kind:<8}{sum(v.tracks for v in vs)}/{len(vs)}  "
-                  + " ".join(f"{_worst(v):.2f}" for v in vs))
+            print(f"  {name:<20}{a['step_us'][name] / a['step_us'][base]:>6.2f}x  {kind:<8}"
+                  f"{sum(v.tracks for v in vs)}/{len(vs)}  " + " ".join(f"{_worst(v):.2f}" for v in vs))
     s = sleep
     print(f"\nsleeping, settled pyramid_20 (+ a resting box): {s['sleeping_bodies']}/{s['bodies']} bodies asleep")
     print(f"  awake step {s['step_us']['awake']:.1f} us, sleeping step {s['step_us']['asleep']:.2f} us: "
