@@ -278,6 +278,10 @@ def _layout(fields):
 
 _LAYOUT = (_layout(INT_FIELDS), _layout(FLOAT_FIELDS))
 _ORDER = tuple(Arbiters._fields.index(name) for layout in _LAYOUT for name, _, _ in layout)
+# The numba side spells the same layout out (from_flat, the *_BLOCKS): keep them in step.
+assert [w for _, w, _ in _LAYOUT[0]] == INT_BLOCKS.tolist() and sum(INT_BLOCKS) == INT_WIDTH
+assert [w for _, w, _ in _LAYOUT[1]] == FLOAT_BLOCKS.tolist() and sum(FLOAT_BLOCKS) == FLOAT_WIDTH
+assert sorted(_ORDER) == list(range(len(Arbiters._fields)))
 
 
 def flat_views(fl, it):

@@ -7,6 +7,10 @@
                   solver) -> integrate velocities -> relax   (engine/solvers/soft_step.py)
     -> sleeping islands (when the scene sleeps)
 
+For box2d-lite with its own plain or adaptive solve and no sleeping, collide and advance run as
+one numba call (engine/solvers/whole_step.py: the same kernels, bit for bit), and the step's
+arbiters come back flat: `world.arbiters` builds the namedtuple of views on first use.
+
 Solvers see `arbiter_awake` and `joint_awake`, per-arbiter and per-joint masks of what this
 step solves: all True unless the scene's "solver" block has "sleep": true, and a sleeping
 arbiter must be left alone (its impulses are kept for when its island wakes).

@@ -71,3 +71,14 @@ def test_flat_arbiters_read_and_write_like_the_namedtuple():
     world.step(5)
     separate.step(5)
     assert np.array_equal(world.pos, separate.pos)
+
+
+def test_flat_views_on_both_sides_agree():
+    from engine.arbiters import flat_views, from_flat, to_flat
+
+    world = World(load_scene("bomb_pyramid"), solver=PassThrough(Box2DLiteSolver()))
+    world.step(80)
+    fl, it = to_flat(world.arbiters)
+    for store in (flat_views(fl, it), from_flat(fl, it)):
+        for x, y in zip(store, world.arbiters):
+            assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)

@@ -2,7 +2,9 @@
 
 A scene's method (engine/methods.py) owns the step after collide. It calls
 `world.solver.solve(world)` where the contact solve happens; `World(scene, solver=...)` swaps
-that one call and nothing else. Every solver has
+that one call and nothing else. (With the method's own box2d-lite solvers, plain or adaptive,
+and no sleeping, the whole step runs as one kernel call, engine/solvers/whole_step.py, with the
+same results; any other solver, a wrapper included, gets the separate calls and this seam.) Every solver has
 
     name              a short label ("analytic", "learned", "hybrid", ...)
     solve(world)      the contact solve (below); returns a stats dict or None
