@@ -45,6 +45,7 @@ ADAPTIVE_CONFIGS = {
     "adaptive": {},
     "no rejoin": {"rejoin": False},
     "prototype": dict(PROTOTYPE),
+    "judged every 2nd": {"check_every": 2},
 }
 CURVE_FACTORS = (3.0, 10.0, 30.0, 100.0)
 # Controls judged by the same verdicts: the plain solve one iteration dearer and two cheaper.

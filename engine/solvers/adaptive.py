@@ -153,24 +153,28 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
     passes = 0
     seq = 0
     count = arb.count
+    judge = True
+    n_todo = 0
     for it in range(max_iterations):
         # This pass's arbiters, grouped by level: the unfrozen, and (with rejoin) the frozen
-        # whose bodies were touched after they froze.
-        n_todo = 0
-        for lv in range(starts.shape[0] - 1):
-            todo_starts[lv] = n_todo
-            for k in range(starts[lv], starts[lv + 1]):
-                # Branch-free: whether an arbiter is frozen or stale is data, and mispredicted
-                # branches here cost as much as a sparse pass's solves.
-                a = order[k]
-                at = frozen_at[a]
-                stale = (touched[moved1[a]] > at) | (touched[moved2[a]] > at)
-                take = solve_mask[a] & ((at < 0) | (rejoin & stale))
-                frozen -= take & (at >= 0)
-                frozen_at[a] = -1 if take else at
-                todo[n_todo] = a
-                n_todo += take
-        todo_starts[starts.shape[0] - 1] = n_todo
+        # whose bodies were touched after they froze. After an unjudged pass nothing froze
+        # or went stale (check_every > 1), so the list stands.
+        if judge:
+            n_todo = 0
+            for lv in range(starts.shape[0] - 1):
+                todo_starts[lv] = n_todo
+                for k in range(starts[lv], starts[lv + 1]):
+                    # Branch-free: whether an arbiter is frozen or stale is data, and
+                    # mispredicted branches here cost as much as a sparse pass's solves.
+                    a = order[k]
+                    at = frozen_at[a]
+                    stale = (touched[moved1[a]] > at) | (touched[moved2[a]] > at)
+                    take = solve_mask[a] & ((at < 0) | (rejoin & stale))
+                    frozen -= take & (at >= 0)
+                    frozen_at[a] = -1 if take else at
+                    todo[n_todo] = a
+                    n_todo += take
+            todo_starts[starts.shape[0] - 1] = n_todo
         if n_todo == 0 and n_joint == 0:
             break
         passes += 1
