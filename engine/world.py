@@ -7,6 +7,10 @@
                   solver) -> integrate velocities -> relax   (engine/solvers/soft_step.py)
     -> sleeping islands (when the scene sleeps)
 
+For box2d-lite with its own plain or adaptive solve and no sleeping, collide and advance run as
+one numba call (engine/solvers/whole_step.py: the same kernels, bit for bit), and the step's
+arbiters come back flat: `world.arbiters` builds the namedtuple of views on first use.
+
 Solvers see `arbiter_awake` and `joint_awake`, per-arbiter and per-joint masks of what this
 step solves: all True unless the scene's "solver" block has "sleep": true, and a sleeping
 arbiter must be left alone (its impulses are kept for when its island wakes).
@@ -26,6 +30,10 @@ from engine.scene import SceneError, check_number, check_vector
 # penetration allowed before it kicks in (keeps resting contacts from jittering).
 BIAS_FACTOR = 0.2
 ALLOWED_PENETRATION = 0.01
+
+
+def _not_whole(world):
+    return False, None
 
 
 class World:
@@ -58,6 +66,8 @@ class World:
             self.inv_inertia = np.where(static, 0.0, 1.0 / inertia)
         self.friction = np.array([b.friction for b in bodies], dtype=np.float64)
         self.sleep = Sleep.from_options(scene.solver, ~static) if scene.solver.get("sleep") else None
+        # A method may collide and advance in one call for its own solvers (returns (done, stats)).
+        self._whole_step = getattr(self.method, "whole_step", _not_whole)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -96,8 +106,44 @@ class World:
         }
 
     @property
+    def arbiters(self):
+        """This step's arbiters (engine/arbiters.py). After a one-call step they are held flat
+        and the namedtuple of views is built here on first use (writes reach the flat store)."""
+        if self._arbiters is None:
+            self._arbiters = arbiter_store.flat_views(*self._flat)
+        return self._arbiters
+
+    @arbiters.setter
+    def arbiters(self, value):
+        self._arbiters = value
+        self._flat = None
+
+    def flat_arbiters(self):
+        """The arbiters as the one-call step takes them: (float64, int64) flat arrays."""
+        if self._flat is None:
+            # Set from outside or made by the separate calls: a flat copy, which is the store
+            # from now on (its views are built again on use).
+            self._flat = arbiter_store.to_flat(self._arbiters)
+            self._arbiters = None
+        return self._flat
+
+    def set_flat_arbiters(self, fl, it):
+        """Hold a step's arbiters flat (the namedtuple is built on use); returns their count."""
+        self._flat = (fl, it)
+        self._arbiters = None
+        return it.shape[0] // arbiter_store.INT_WIDTH
+
+    @property
     def contact_count(self):
-        return int(self.arbiters.count.sum())
+        if self._arbiters is None:
+            return arbiter_store.flat_contact_count(self._flat[1])
+        return int(self._arbiters.count.sum())
+
+    @property
+    def arbiter_count(self):
+        if self._arbiters is None:
+            return self._flat[1].shape[0] // arbiter_store.INT_WIDTH
+        return self._arbiters.body1.shape[0]
 
     def wake(self, body):
         """Wake `body` and its island (a no-op for an awake or static body)."""
@@ -189,8 +235,10 @@ class World:
                     self.step_count += 1
                     self.last_stats = self._sleep_stats({})
                     continue
-            self.collide()
-            stats = self.method.advance(self)
+            done, stats = (False, None) if self.sleep is not None else self._whole_step(self)
+            if not done:
+                self.collide()
+                stats = self.method.advance(self)
             if self.sleep is not None:
                 self.sleep.after_step(self)
                 stats = self._sleep_stats(stats or {})

@@ -206,21 +206,67 @@ class Box2DLiteMethod:
     def __init__(self, scene):
         self._no_margin = np.zeros(len(scene.bodies))
         self._options = scene.solver
+        self._whole_step = None
 
     def default_solver(self):
         if self._options.get("adaptive"):
             # Imported here: the adaptive solver builds on this module's kernels.
-            from engine.solvers.adaptive import DEFAULT_MIN_ITERATIONS, DEFAULT_TOLERANCE_FACTOR, AdaptiveSolver
+            from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TOLERANCE,
+                                                 DEFAULT_TOLERANCE_FACTOR, AdaptiveSolver)
 
             return AdaptiveSolver(
                 min_iterations=self._options.get("adaptive_min_iterations", DEFAULT_MIN_ITERATIONS),
                 tolerance_factor=self._options.get("adaptive_tolerance_factor", DEFAULT_TOLERANCE_FACTOR),
+                relative_tolerance=self._options.get("adaptive_relative_tolerance", DEFAULT_RELATIVE_TOLERANCE),
             )
         return Box2DLiteSolver()
 
     def contact_margins(self, world):
         # Box2D-Lite creates contacts only for touching or penetrating boxes.
         return self._no_margin
+
+    def whole_step(self, world):
+        """Collide and advance in one kernel call (engine/solvers/whole_step.py) when the
+        solver is exactly this method's plain or adaptive solve; returns (done, stats), and
+        (False, None) leaves the step to World.collide and advance."""
+        if self._whole_step is None:
+            # Imported here: the kernel and the adaptive solver build on this module.
+            from engine.solvers.adaptive import AdaptiveSolver
+            from engine.solvers.whole_step import whole_step
+            from engine.world import ALLOWED_PENETRATION, BIAS_FACTOR
+
+            self._whole_step, self._adaptive_type = whole_step, AdaptiveSolver
+            self._position_constants = BIAS_FACTOR, ALLOWED_PENETRATION
+        solver = type(world.solver)
+        if solver is Box2DLiteSolver:
+            adaptive = None
+            iterations = world.iterations if world.solver.iterations is None else world.solver.iterations
+        elif solver is self._adaptive_type:
+            adaptive = world.solver
+            iterations = world.iterations if adaptive.max_iterations is None else adaptive.max_iterations
+        else:
+            return False, None
+        bias_factor, allowed_penetration = self._position_constants
+        gx, gy = world.gravity[0], world.gravity[1]
+        if adaptive is None:
+            min_iterations, factor, gravity_dt, check_every, rejoin, relative = 0, 0.0, 0.0, 1, False, 0.0
+        else:
+            min_iterations, factor, check_every, rejoin, relative = (
+                adaptive.min_iterations, adaptive.tolerance_factor, adaptive.check_every, adaptive.rejoin,
+                adaptive.relative_tolerance)
+            gravity_dt = float(np.hypot(gx, gy)) * world.dt
+        old = world.flat_arbiters()
+        fl, it, passes, frozen = self._whole_step(
+            world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass,
+            world.inv_inertia, world.friction, self._no_margin, old[0], old[1], world.joints,
+            world.dt, gx, gy, bias_factor if world.position_correction else 0.0, allowed_penetration,
+            world.warm_starting, world.accumulate_impulses, world.position_correction, iterations,
+            adaptive is not None, min_iterations, factor, gravity_dt, check_every, rejoin, relative)
+        n_arb = world.set_flat_arbiters(fl, it)
+        world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
+        if adaptive is None:
+            return True, None
+        return True, adaptive.stats(n_arb, 0, passes, frozen)
 
     def advance(self, world):
         world.prestep()
