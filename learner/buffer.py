@@ -8,6 +8,9 @@
 - Bounded: at most `max_cases` rows; beyond that the oldest rows (lowest id) are dropped
   first, so the buffer follows what the service sees now.
 - Thread-safe: one connection guarded by a lock (SQLite serialises writers anyway).
+- Group commit: appends that arrive while another is committing queue up, and the next writer
+  commits all of them in one transaction. Each commit is an fsync of several milliseconds; many
+  worlds deferring at once would otherwise wait in line for one fsync each.
 """
 import sqlite3
 import threading
@@ -79,6 +82,16 @@ class Cases:
         return [prefix + row.tobytes() for row in q]
 
 
+@dataclass(eq=False)
+class _Queued:
+    """One append's rows, waiting for the commit that makes them durable."""
+
+    rows: list
+    done: bool = False
+    stored: int = 0
+    error: BaseException | None = None
+
+
 class DeferralBuffer:
     def __init__(self, path, max_cases=DEFAULT_MAX_CASES):
         self.path = Path(path)
@@ -86,7 +99,9 @@ class DeferralBuffer:
         if max_cases < 1:
             raise ValueError("max_cases must be at least 1")
         self.max_cases = int(max_cases)
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # the connection
+        self._queue_lock = threading.Lock()  # appends waiting for a commit
+        self._queue = []
         self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None,
                                    timeout=30.0)
         self._db.execute("PRAGMA journal_mode=WAL")
@@ -99,27 +114,48 @@ class DeferralBuffer:
         """Store a Cases batch; returns how many new rows were stored (durable on return)."""
         if cases is None or len(cases) == 0:
             return 0
+        entry = _Queued(self._rows(cases))
+        with self._queue_lock:
+            self._queue.append(entry)
+        with self._lock:
+            if not entry.done:  # nobody took it along yet: commit everything queued so far
+                with self._queue_lock:
+                    group, self._queue = self._queue, []
+                self._commit(group)
+        if entry.error is not None:
+            raise entry.error
+        return entry.stored
+
+    def _rows(self, cases):
         now = time.time()
         f32 = cases.features.astype(np.float32)
         pk = cases.pk.astype(np.float64)
         label = cases.label.astype(np.float64)
-        rows = [
+        return [
             (key, now, cases.scene, str(cases.reason[i]), cases.model_version, cases.method,
              cases.feature_spec, f32.shape[1], f32[i].tobytes(), pk[i].tobytes(), label[i].tobytes(),
              float(cases.scale[i]), float(cases.m_eff[i]), float(cases.g_dt), int(cases.count[i]),
              float(cases.friction[i]))
             for i, key in enumerate(cases.keys())
         ]
-        with self._lock:
-            db = self._db
+
+    def _commit(self, group):
+        """One transaction for a group of queued appends (the connection lock is held).
+
+        Every entry is marked done only after COMMIT: its writer may then acknowledge it. If the
+        transaction fails, none of them is stored and each writer raises the error.
+        """
+        db = self._db
+        try:
             db.execute("BEGIN IMMEDIATE")
             try:
-                before = db.total_changes
-                db.executemany(
-                    "INSERT OR IGNORE INTO cases (key, created, scene, reason, model_version, method,"
-                    " feature_spec, n_features, features, pk, label, scale, m_eff, g_dt, count, friction)"
-                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", rows)
-                stored = db.total_changes - before
+                for entry in group:
+                    before = db.total_changes
+                    db.executemany(
+                        "INSERT OR IGNORE INTO cases (key, created, scene, reason, model_version, method,"
+                        " feature_spec, n_features, features, pk, label, scale, m_eff, g_dt, count, friction)"
+                        " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", entry.rows)
+                    entry.stored = db.total_changes - before
                 excess = db.execute("SELECT COUNT(*) FROM cases").fetchone()[0] - self.max_cases
                 if excess > 0:
                     db.execute("DELETE FROM cases WHERE id IN (SELECT id FROM cases ORDER BY id LIMIT ?)",
@@ -128,7 +164,11 @@ class DeferralBuffer:
             except BaseException:
                 db.execute("ROLLBACK")
                 raise
-        return stored
+        except BaseException as exc:
+            for entry in group:
+                entry.stored, entry.error = 0, exc
+        for entry in group:
+            entry.done = True
 
     # ------------------------------------------------------------------ reading
 

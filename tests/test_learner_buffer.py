@@ -78,6 +78,56 @@ def test_buffer_takes_appends_from_many_threads(tmp_path):
     assert buffer.size() == 4 * 5 * 10
 
 
+def test_appends_waiting_on_a_commit_share_the_next_one(tmp_path):
+    buffer = DeferralBuffer(tmp_path / "b.sqlite")
+    statements = []
+    buffer._db.set_trace_callback(statements.append)
+    results = {}
+
+    def writer(k):
+        results[k] = buffer.append(make_cases(100 * k, 10 - k))
+
+    # While a commit is in progress (the connection lock held), three appends queue up.
+    with buffer._lock:
+        threads = [threading.Thread(target=writer, args=(k,)) for k in range(3)]
+        for t in threads:
+            t.start()
+        while len(buffer._queue) < 3:
+            threading.Event().wait(0.001)
+    for t in threads:
+        t.join()
+    # Each learns its own count, all are stored, and one transaction committed them.
+    assert results == {0: 10, 1: 9, 2: 8}
+    assert buffer.size() == 27
+    assert statements.count("COMMIT") == 1
+
+
+def test_a_failed_group_commit_stores_nothing_and_every_writer_hears_it(tmp_path):
+    buffer = DeferralBuffer(tmp_path / "b.sqlite", max_cases=5)
+    buffer.append(make_cases(0, 3))
+    # The bound's clean-up fails inside the transaction: the inserts roll back with it.
+    buffer._db.execute("CREATE TRIGGER refuse BEFORE DELETE ON cases BEGIN SELECT RAISE(ABORT, 'disk says no'); END")
+    errors = {}
+
+    def writer(k):
+        try:
+            buffer.append(make_cases(100 * (k + 1), 2))
+        except Exception as exc:
+            errors[k] = str(exc)
+
+    with buffer._lock:
+        threads = [threading.Thread(target=writer, args=(k,)) for k in range(2)]
+        for t in threads:
+            t.start()
+        while len(buffer._queue) < 2:
+            threading.Event().wait(0.001)
+    for t in threads:
+        t.join()
+    assert errors == {0: "disk says no", 1: "disk says no"}
+    assert buffer.size() == 3
+    assert not buffer._queue
+
+
 def test_bad_bound_is_refused(tmp_path):
     with pytest.raises(ValueError):
         DeferralBuffer(tmp_path / "b.sqlite", max_cases=0)
