@@ -11,6 +11,8 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
+import numpy as np
+
 
 @dataclass(eq=False)
 class WorldEntry:
@@ -110,13 +112,14 @@ def step_world(world, steps):
     """
     arbiters = contacts = learned = deferred = 0
     reasons = {}
+    # The plain analytic solver reports nothing: keep each step's contact counts (a fresh array
+    # every step) and add them up once at the end rather than summing a small array per step.
+    counts = []
     start = time.perf_counter()
     for _ in range(steps):
         stats = world.step()
-        if not stats:  # the plain analytic solver reports nothing: count what it solved
-            count = world.arbiters.count
-            arbiters += len(count)
-            contacts += int(count.sum())
+        if not stats:
+            counts.append(world.arbiters.count)
             continue
         arbiters += stats.get("arbiters", 0)
         contacts += stats.get("contacts", 0)
@@ -124,6 +127,9 @@ def step_world(world, steps):
         deferred += stats.get("deferred", 0)
         for reason, n in stats.get("deferral_reasons", {}).items():
             reasons[reason] = reasons.get(reason, 0) + n
+    if counts:
+        arbiters += sum(map(len, counts))
+        contacts += int(np.concatenate(counts).sum())
     flush = getattr(world.solver, "flush", None)
     if flush is not None:
         flush()  # the deferred cases are durable before the request is answered
