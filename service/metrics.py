@@ -4,6 +4,7 @@ Three kinds are enough here: counters, gauges and histograms, each a family of s
 by label values. Labels are only ever bounded sets (route templates, solver kinds, deferral
 reasons, job states, the model version), never a world id.
 """
+import bisect
 import math
 import threading
 
@@ -38,9 +39,14 @@ class _Family:
         self._lock = threading.Lock()
 
     def _key(self, labels):
-        if set(labels) != set(self.labelnames):
-            raise ValueError(f"{self.name}: labels must be {self.labelnames}, got {tuple(labels)}")
-        return tuple(str(labels[n]) for n in self.labelnames)
+        # Runs several times per request: as many labels as names, each of them present, is the
+        # same check as comparing the two sets, without building them.
+        try:
+            if len(labels) == len(self.labelnames):
+                return tuple([str(labels[n]) for n in self.labelnames])
+        except KeyError:
+            pass
+        raise ValueError(f"{self.name}: labels must be {self.labelnames}, got {tuple(labels)}")
 
     def render(self):
         lines = [f"# HELP {self.name} {self.help}", f"# TYPE {self.name} {self.kind}"]
@@ -87,23 +93,25 @@ class Histogram(_Family):
 
     def observe(self, value, **labels):
         key = self._key(labels)
+        # The one bucket the value falls in (the last slot: above every bound); the cumulative
+        # counts Prometheus wants are added up when rendering, not on every request.
+        slot = bisect.bisect_left(self.buckets, value)
         with self._lock:
             counts = self._values.get(key)
             if counts is None:
-                # one count per bucket, then the sum and the total count
-                counts = self._values[key] = [0] * len(self.buckets) + [0.0, 0]
-            for i, bound in enumerate(self.buckets):
-                if value <= bound:
-                    counts[i] += 1
-            counts[-2] += value
-            counts[-1] += 1
+                # one count per bucket and one above them all, then the sum
+                counts = self._values[key] = [0] * (len(self.buckets) + 1) + [0.0]
+            counts[slot] += 1
+            counts[-1] += value
 
     def _samples(self, key, counts):
         out = []
-        for bound, count in zip((*self.buckets, math.inf), (*counts[:-2], counts[-1])):
-            out.append(f"{self.name}_bucket{_labels(self.labelnames, key, [('le', _number(bound))])} {count}")
-        out.append(f"{self.name}_sum{_labels(self.labelnames, key)} {_number(counts[-2])}")
-        out.append(f"{self.name}_count{_labels(self.labelnames, key)} {counts[-1]}")
+        cumulative = 0
+        for bound, count in zip((*self.buckets, math.inf), counts[:-1]):
+            cumulative += count
+            out.append(f"{self.name}_bucket{_labels(self.labelnames, key, [('le', _number(bound))])} {cumulative}")
+        out.append(f"{self.name}_sum{_labels(self.labelnames, key)} {_number(counts[-1])}")
+        out.append(f"{self.name}_count{_labels(self.labelnames, key)} {cumulative}")
         return out
 
 

@@ -67,6 +67,19 @@ def test_prometheus_text_format():
         c.inc(wrong="label")
 
 
+def test_histogram_bounds_are_inclusive_and_labels_exact():
+    h = Histogram("lat_seconds", "latency", ("method", "route"), buckets=(0.1, 1.0))
+    for v in (0.1, 1.0, 1.0000001):
+        h.observe(v, method="GET", route="/r")
+    lines = h.render()
+    assert 'lat_seconds_bucket{method="GET",route="/r",le="0.1"} 1' in lines
+    assert 'lat_seconds_bucket{method="GET",route="/r",le="1"} 2' in lines
+    assert 'lat_seconds_bucket{method="GET",route="/r",le="+Inf"} 3' in lines
+    for labels in ({"method": "GET"}, {"method": "GET", "path": "/r"}, {"method": "GET", "route": "/r", "x": 1}):
+        with pytest.raises(ValueError):
+            h.observe(0.5, **labels)
+
+
 def test_every_metric_family_is_exposed():
     text = ServiceMetrics().render()
     for name in ("http_requests_total", "http_request_duration_seconds", "steps_total", "arbiter_solves_total",
