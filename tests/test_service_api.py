@@ -228,6 +228,33 @@ def test_a_world_that_blows_up_says_so_and_stays_inspectable(client):
     assert client.post(f"{url}/reset").json()["finite"] is True
 
 
+@pytest.mark.parametrize("scene, solver, contacts", [
+    ("pyramid_11", "analytic", False), ("bomb_box_-25", "analytic", True), ("bomb_stack", "hybrid", True),
+    ("bomb_stack", "hybrid", False)])
+def test_step_bodies_are_exactly_the_schema(client, scene, solver, contacts):
+    # The step route serialises its body itself (service/responses.py): it must stay WorldStepped.
+    from service.schemas import WorldStepped
+
+    world = create(client, scene=scene, solver=solver)
+    r = client.post(f"/v1/worlds/{world['world_id']}/step", json={"steps": 20, "include_contacts": contacts})
+    assert r.status_code == 200 and r.headers["content-type"] == "application/json"
+    body = r.json()
+    assert WorldStepped.model_validate(body).model_dump(mode="json") == body
+    assert (body["contact_points"] is not None) == contacts
+
+
+def test_a_blown_up_world_with_contacts_still_answers_json(client):
+    from service.schemas import WorldStepped
+
+    spec = {"bodies": [{"size": [1, 1], "mass": 1, "position": [0, 0.4], "velocity": [1.79e308, 0]},
+                       {"size": [4, 1], "position": [0, 0]}], "gravity": [1e308, 0]}
+    world = create(client, spec=spec)
+    r = client.post(f"/v1/worlds/{world['world_id']}/step", json={"steps": 1, "include_contacts": True})
+    assert r.status_code == 200
+    body = r.json()
+    assert body["finite"] is False and WorldStepped.model_validate(body).model_dump(mode="json") == body
+
+
 # ------------------------------------------------------------------ learner
 
 

@@ -3,6 +3,7 @@ from fastapi import APIRouter, Body, Depends, Path, Response
 
 from engine import World
 from service.errors import ApiError, StrictJSONRoute
+from service.responses import json_bytes_response
 from service.scene_source import scene_for_request
 from service.contact_view import contact_points
 from service.schemas import (ERROR_RESPONSES, CreateWorld, ErrorResponse, StepRequest, WorldDetail, WorldList,
@@ -90,10 +91,11 @@ async def step(world_id: str = WorldId, request: StepRequest | None = Body(None)
         stats = await svc.in_worker(step_world, entry.world, steps)
         svc.metrics.record_steps(entry.solver, stats)
         out = entry.detail()
-        if request.include_contacts:
-            out["contact_points"] = contact_points(entry.world)
+        contacts = contact_points(entry.world) if request.include_contacts else None
+    # Keys in WorldStepped's order; serialised once (service/responses.py).
     out["stats"] = stats
-    return out
+    out["contact_points"] = contacts
+    return json_bytes_response(out)
 
 
 @router.post("/{world_id}/reset", response_model=WorldDetail, responses=NOT_FOUND,
