@@ -5,14 +5,17 @@
     hybrid-impulse bench service --url http://127.0.0.1:8000   # against a running server
 
 Overhead (first, on a fresh server): a 100-step request on the 11-row pyramid against the same
-100 steps on an engine World in this process with the same solver, alternated, each from step 0,
-median of the repeats (METRICS.md, speed).
+100 steps on an engine World in this process with the same solver, interleaved (taking turns to
+go first), each from step 0: the ratio of the medians, the quartiles of the per-repeat ratio as
+its spread, the server's own stepping time apart from the HTTP path, and a `GET /healthz` round
+trip as the floor any request pays.
 Load: each client owns one world and posts `{"steps": 1}` to it as fast as answers come back, on
 its own keep-alive connection; requests per second, p50 and p99 latency (as the client sees
 it) and errors.
 """
 import asyncio
 import json
+import re
 import signal
 import statistics
 import tempfile
@@ -30,7 +33,7 @@ def add_arguments(parser):
     parser.add_argument("--duration", type=float, default=20.0, help="seconds of load (default 20)")
     parser.add_argument("--scene", default="bomb_stack", help="scene of the load worlds (default bomb_stack)")
     parser.add_argument("--solver", default="hybrid", choices=["analytic", "learned", "hybrid"])
-    parser.add_argument("--repeats", type=int, default=15, help="repeats of the overhead measurement (default 15)")
+    parser.add_argument("--repeats", type=int, default=41, help="repeats of the overhead measurement (default 41)")
     parser.add_argument("--out", help="also write the results here as JSON")
 
 
@@ -149,8 +152,19 @@ class _Client:
         self.http.close()
 
 
+def _quartiles(values):
+    """(25th, 50th, 75th percentile)."""
+    q = statistics.quantiles(values, n=4, method="inclusive") if len(values) > 1 else [values[0]] * 3
+    return q[0], q[1], q[2]
+
+
 def _overhead(http, kind, data_dir, repeats, steps=100, scene_name="pyramid_11"):
-    """Median ms of a `steps`-step request and of the same steps on a World here, each from step 0."""
+    """A `steps`-step request against the same steps on a World here, each from step 0.
+
+    Interleaved, the two sides taking turns to go first, so that load from elsewhere on the
+    machine falls on both alike; medians over the repeats, with quartiles for the spread. A
+    `GET /healthz` round trip in each repeat shows the floor: what any request costs.
+    """
     from engine import World, load_scene
 
     post = http.post
@@ -159,26 +173,71 @@ def _overhead(http, kind, data_dir, repeats, steps=100, scene_name="pyramid_11")
     scene = load_scene(scene_name)
     solver, buffer = _direct_solver(kind, scene, data_dir)
     world = World(scene, solver=solver)
-    world.step(steps)  # warm-up: JIT caches and model loading on both sides
-    post(f"{world_url}/step", {"steps": steps})
-    over_http, direct, server_side = [], [], []
-    for _ in range(repeats):
+    for _ in range(2):  # warm-up: JIT caches and model loading on both sides
+        world.reset()
+        world.step(steps)
+        post(f"{world_url}/reset")
+        post(f"{world_url}/step", {"steps": steps})
+
+    def over_http():
         post(f"{world_url}/reset")
         start = time.perf_counter()
         _, stepped = post(f"{world_url}/step", {"steps": steps})
-        over_http.append(time.perf_counter() - start)
-        server_side.append(stepped["stats"]["elapsed_ms"] / 1e3)
+        return time.perf_counter() - start, stepped["stats"]["elapsed_ms"] / 1e3
+
+    def direct():
         world.reset()
         start = time.perf_counter()
         world.step(steps)
         if hasattr(solver, "flush"):
             solver.flush()  # as the service does before it answers
-        direct.append(time.perf_counter() - start)
+        return time.perf_counter() - start
+
+    http_s, server_s, direct_s, floor_s = [], [], [], []
+    for i in range(repeats):
+        if i % 2:
+            direct_s.append(direct())
+            h, e = over_http()
+        else:
+            h, e = over_http()
+            direct_s.append(direct())
+        http_s.append(h)
+        server_s.append(e)
+        start = time.perf_counter()
+        http.request("GET", "/healthz")
+        floor_s.append(time.perf_counter() - start)
     http.request("DELETE", world_url)
     if buffer is not None:
         buffer.close()
-    return {"http_ms": statistics.median(over_http) * 1e3, "direct_ms": statistics.median(direct) * 1e3,
-            "server_step_ms": statistics.median(server_side) * 1e3}
+
+    def ms(values):
+        return statistics.median(values) * 1e3
+
+    ratios = [h / d - 1 for h, d in zip(http_s, direct_s)]
+    return {
+        "steps": steps, "scene": scene_name, "repeats": repeats,
+        "http_ms": ms(http_s), "direct_ms": ms(direct_s), "server_step_ms": ms(server_s),
+        "healthz_ms": ms(floor_s),
+        "overhead": ms(http_s) / ms(direct_s) - 1,
+        "pair_overhead_quartiles": _quartiles(ratios),
+        "http_ms_quartiles": [x * 1e3 for x in _quartiles(http_s)],
+        "direct_ms_quartiles": [x * 1e3 for x in _quartiles(direct_s)],
+        # What the stepping alone costs in the server's process, and what the HTTP path adds to it.
+        "server_step_vs_direct": ms(server_s) / ms(direct_s) - 1,
+        "http_path_ms": statistics.median([h - e for h, e in zip(http_s, server_s)]) * 1e3,
+    }
+
+
+def _print_overhead(o):
+    (h25, _, h75), (d25, _, d75) = o["http_ms_quartiles"], o["direct_ms_quartiles"]
+    p25, p50, p75 = (x * 100 for x in o["pair_overhead_quartiles"])
+    print(f"  HTTP {o['http_ms']:.2f} ms (quartiles {h25:.2f}-{h75:.2f}), direct {o['direct_ms']:.2f} ms "
+          f"({d25:.2f}-{d75:.2f}): overhead {o['overhead'] * 100:+.1f} %")
+    print(f"  spread: per-repeat overhead quartiles {p25:+.1f} / {p50:+.1f} / {p75:+.1f} %")
+    print(f"  of which: the server's own stepping {o['server_step_ms']:.2f} ms "
+          f"({o['server_step_vs_direct'] * 100:+.1f} % against direct), the HTTP path around it "
+          f"{o['http_path_ms']:.2f} ms; the floor, a GET /healthz round trip, {o['healthz_ms']:.2f} ms "
+          f"({o['healthz_ms'] / o['direct_ms'] * 100:.1f} % of direct)")
 
 
 # ---------------------------------------------------------------- the command
@@ -191,7 +250,8 @@ def run(args):
         root = Path(tempfile.mkdtemp(prefix="hybrid-impulse-bench-"))
         data_dir = root / "data"
         proc, url = start_server(data_dir, root / "server.log")
-        print(f"server: {url} (data {data_dir})")
+        parser = re.search(r"HTTP parser (\w+)", (root / "server.log").read_text())
+        print(f"server: {url} (data {data_dir}; HTTP parser {parser.group(1) if parser else 'unknown'})")
     else:
         url = args.url.rstrip("/")
     http = _Client(url)
@@ -207,13 +267,10 @@ def run(args):
             print("note: with --url the direct side cannot load the server's model: overhead measured with 'analytic'")
             overhead_solver = "analytic"
         print(f"overhead: 100 steps of pyramid_11 ({overhead_solver}) over HTTP against the engine in this "
-              f"process, median of {args.repeats}")
+              f"process, interleaved, median of {args.repeats}")
         overhead = _overhead(http, overhead_solver, data_dir, args.repeats)
         overhead["solver"] = overhead_solver
-        overhead["overhead"] = overhead["http_ms"] / overhead["direct_ms"] - 1
-        print(f"  HTTP {overhead['http_ms']:.2f} ms, direct {overhead['direct_ms']:.2f} ms "
-              f"(server's own stepping {overhead['server_step_ms']:.2f} ms): "
-              f"overhead {overhead['overhead'] * 100:+.1f} %")
+        _print_overhead(overhead)
 
         world_ids = [http.post("/v1/worlds", {"scene": args.scene, "solver": solver})[1]["world_id"]
                      for _ in range(args.clients)]

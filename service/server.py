@@ -16,6 +16,15 @@ def add_arguments(parser):
     parser.add_argument("--access-log", action="store_true", help="log every request (off: it costs throughput)")
 
 
+def http_parser():
+    """uvicorn's C parser (httptools, a dependency) where it is installed, else its pure-Python h11."""
+    try:
+        import httptools  # noqa: F401
+    except ImportError:
+        return "h11"
+    return "httptools"
+
+
 def run(args):
     try:
         settings = service_settings.from_args(args)
@@ -30,8 +39,9 @@ def run(args):
 
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    print(f"hybrid-impulse: data directory {settings.data_dir}", flush=True)
-    config = uvicorn.Config(create_app(settings), host=settings.host, port=settings.port,
+    parser = http_parser()
+    print(f"hybrid-impulse: data directory {settings.data_dir}, HTTP parser {parser}", flush=True)
+    config = uvicorn.Config(create_app(settings), host=settings.host, port=settings.port, http=parser,
                             log_level=args.log_level, access_log=args.access_log, timeout_graceful_shutdown=10)
     uvicorn.Server(config).run()
     return 0
