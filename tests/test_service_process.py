@@ -125,4 +125,6 @@ def test_bench_service_runs_end_to_end(tmp_path):
                  "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["load"]["requests"] > 0 and result["load"]["errors"] == 0
-    assert result["overhead"]["http_ms"] > 0 and result["overhead"]["direct_ms"] > 0
+    overhead = result["overhead"]
+    assert overhead["http_ms"] > 0 and overhead["direct_ms"] > 0 and overhead["healthz_ms"] > 0
+    assert len(overhead["pair_overhead_quartiles"]) == 3 and overhead["server_step_ms"] > 0
