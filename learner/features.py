@@ -32,15 +32,20 @@ NEIGHBOUR_NAMES = ("nb1_p", "nb1_dp", "nb1_count", "nb2_p", "nb2_dp", "nb2_count
 ROUND2_NAMES = ("nb1_need_n", "nb1_need_t", "nb1_hop2", "nb2_need_n", "nb2_need_t", "nb2_hop2")
 N_SLOT = len(SLOT_NAMES)
 N_OUT = 4  # (Pn, Pt) of two contact slots
-COMPRESSORS = {"asinh": 0, "sqrt": 1}
+COMPRESSORS = {"asinh": 0, "sqrt": 1, "quarter": 2}
 
 
 @numba.njit(cache=True, inline="always")
 def _squash(x, mode):
-    """The compressor: asinh (mode 0) or x / sqrt(1 + |x|) (mode 1)."""
+    """The compressor: asinh (mode 0), x / sqrt(1 + |x|) (mode 1) or x / (1 + |x|)^(3/4) (mode 2)."""
     if mode == 0:
         return np.arcsinh(x)
-    return x / np.sqrt(1.0 + abs(x))
+    if mode == 1:
+        return x / np.sqrt(1.0 + abs(x))
+    # Grows like |x|^(1/4): closer to asinh's log over the ratios' range (up to ~1e4) than
+    # sqrt's |x|^(1/2), and still only square roots and a division (no libm call).
+    r = np.sqrt(1.0 + abs(x))
+    return x / (r * np.sqrt(r))
 
 
 @dataclass(frozen=True)
@@ -49,7 +54,8 @@ class FeatureSpec:
     neighbours: bool = True
     rounds: int = 1  # rounds of contact-graph aggregation (2: balance and second-hop features)
     # How impulse ratios are compressed: "asinh" (log-like, ~8 ns in numba) or "sqrt",
-    # x / sqrt(1 + |x|) (~3 ns; grows like sqrt(|x|) instead of log(|x|)).
+    # x / sqrt(1 + |x|) (~3 ns; grows like sqrt(|x|) instead of log(|x|)), or "quarter",
+    # x / (1 + |x|)^(3/4) (two square roots; grows like |x|^(1/4)).
     compress: str = "asinh"
 
     def __post_init__(self):

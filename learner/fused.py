@@ -12,6 +12,11 @@ The arithmetic is the NumPy path's: the same features, the same weights, the sam
 kernel; only the forward pass is re-written as loops (tests check it against
 EnsembleModel.forward). `members` < the model's members evaluates only the first ones (the
 learned solver needs no spread; one member is the cheap configuration).
+
+numba's on-disk cache keys these kernels on this file only: they inline features._squash and
+_extract, so a change there (a new compressor) needs this file touched or learner/__pycache__
+cleared, or a stale kernel computes the old features (seen: a "quarter" model evaluated with
+the sqrt compressor).
 """
 import numba
 import numpy as np

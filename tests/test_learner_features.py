@@ -2,6 +2,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from engine import World, load_scene
 from engine.catalog import scene_dict
@@ -143,15 +144,21 @@ def test_round_two_features_do_not_change_when_the_whole_world_is_rotated_and_mo
     assert np.allclose(plain["features"], moved["features"], atol=1e-5)
 
 
-def test_the_sqrt_compressor_changes_only_how_the_impulse_ratios_are_squashed():
-    asinh, sqrt = FeatureSpec(k_iterations=2, rounds=2), FeatureSpec(k_iterations=2, rounds=2, compress="sqrt")
-    assert asinh.names == sqrt.names and asinh.key != sqrt.key
-    assert FeatureSpec.from_dict(sqrt.to_dict()) == sqrt
+# The cheaper compressors, written out in NumPy: x / sqrt(1 + |x|) and x / (1 + |x|)^(3/4).
+CHEAP_COMPRESSORS = {"sqrt": lambda x: x / np.sqrt(1.0 + np.abs(x)),
+                     "quarter": lambda x: x / (1.0 + np.abs(x)) ** 0.75}
+
+
+@pytest.mark.parametrize("compress", sorted(CHEAP_COMPRESSORS))
+def test_a_cheaper_compressor_changes_only_how_the_impulse_ratios_are_squashed(compress):
+    asinh, cheap = FeatureSpec(k_iterations=2, rounds=2), FeatureSpec(k_iterations=2, rounds=2, compress=compress)
+    assert asinh.names == cheap.names and asinh.key != cheap.key
+    assert FeatureSpec.from_dict(cheap.to_dict()) == cheap
     scene = load_scene("bomb_stack", {"x": 0.7})
-    a, b = record_launch(scene, 40, asinh, 0), record_launch(scene, 40, sqrt, 0)
+    a, b = record_launch(scene, 40, asinh, 0), record_launch(scene, 40, cheap, 0)
     assert np.array_equal(a["p_ref"], b["p_ref"]) and np.array_equal(a["scale"], b["scale"])
     ratio = np.sinh(a["features"])
-    squashed = ratio / np.sqrt(1.0 + np.abs(ratio))
+    squashed = CHEAP_COMPRESSORS[compress](ratio)
     names = asinh.names
     compressed = [i for i, name in enumerate(names)
                   if name.split("[")[0] in ("pk_n", "pk_t", "dpk_n", "dpk_t", "moved_n", "moved_t", "vn_imp",
