@@ -14,6 +14,7 @@ body's momentum to balance (its weight over the step plus what its other contact
 vector, projected on n and t), and a second hop: what the neighbours' own neighbours carry
 (the load from two levels up in a stack).
 """
+import functools
 from dataclasses import asdict, dataclass
 
 import numba
@@ -79,8 +80,9 @@ class FeatureSpec:
         return (list(ARBITER_NAMES) + slots + (list(NEIGHBOUR_NAMES) if self.neighbours else [])
                 + (list(ROUND2_NAMES) if self.rounds == 2 else []))
 
-    @property
+    @functools.cached_property
     def size(self):
+        # Cached: the fused kernels take it every step, and building the names costs ~4 us.
         return len(self.names)
 
     def to_dict(self):

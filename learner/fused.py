@@ -20,7 +20,6 @@ the sqrt compressor).
 """
 import numba
 import numpy as np
-from numba.typed import List
 
 from engine.joints import apply_joint_impulse
 from engine.solvers.box2d_lite import contact_pass, pack_points
@@ -36,11 +35,13 @@ ACTIVATION_CODES = {"tanh": TANH, "relu": RELU, "softsign": SOFTSIGN}
 
 
 class PackedModel:
-    """A model's weights in the layout the kernels read (typed lists, float64, contiguous)."""
+    """A model's weights in the layout the kernels read (tuples of float64 arrays, contiguous)."""
 
     def __init__(self, model):
-        self.weights = List([np.ascontiguousarray(w, dtype=np.float64) for w in model.weights])
-        self.biases = List([np.ascontiguousarray(b, dtype=np.float64) for b in model.biases])
+        # Tuples, not typed Lists: a call unboxes a tuple of arrays faster and indexing it inside
+        # the kernel is cheaper (notes section 10.5: ~6 us of a one-member solve on pyramid_11).
+        self.weights = tuple(np.ascontiguousarray(w, dtype=np.float64) for w in model.weights)
+        self.biases = tuple(np.ascontiguousarray(b, dtype=np.float64) for b in model.biases)
         self.x_mean = np.ascontiguousarray(model.x_mean)
         self.x_inv_std = np.ascontiguousarray(model.x_inv_std)
         self.activation = ACTIVATION_CODES[model.info["architecture"]["activation"]]
