@@ -11,7 +11,6 @@ import time
 import uuid
 from dataclasses import dataclass, field
 
-import numpy as np
 
 
 @dataclass(eq=False)
@@ -112,14 +111,14 @@ def step_world(world, steps):
     """
     arbiters = contacts = learned = deferred = 0
     reasons = {}
-    # The plain analytic solver reports nothing: keep each step's contact counts (a fresh array
-    # every step) and add them up once at the end rather than summing a small array per step.
-    counts = []
     start = time.perf_counter()
     for _ in range(steps):
         stats = world.step()
-        if not stats:
-            counts.append(world.arbiters.count)
+        if not stats:  # the plain analytic solver reports nothing: count what it solved
+            # arbiter_count / contact_count read the one-call step's flat store; going through
+            # world.arbiters would build its namedtuple of views every step.
+            arbiters += world.arbiter_count
+            contacts += world.contact_count
             continue
         arbiters += stats.get("arbiters", 0)
         contacts += stats.get("contacts", 0)
@@ -127,9 +126,6 @@ def step_world(world, steps):
         deferred += stats.get("deferred", 0)
         for reason, n in stats.get("deferral_reasons", {}).items():
             reasons[reason] = reasons.get(reason, 0) + n
-    if counts:
-        arbiters += sum(map(len, counts))
-        contacts += int(np.concatenate(counts).sum())
     flush = getattr(world.solver, "flush", None)
     if flush is not None:
         flush()  # the deferred cases are durable before the request is answered
