@@ -33,11 +33,11 @@ from engine.scene import scene_from_dict
 from engine.solvers import soft_step
 from engine.stability import SUITE, case_scene
 from engine.world import World
-from learner import gate
+from learner import gate, soft_fused
 from learner.buffer import Cases
 from learner.dataset import concat
 from learner.datagen import launch_rows
-from learner.features import FeatureSpec, extract, impulses, tolerance
+from learner.features import COMPRESSORS, FeatureSpec, extract, gravity_dt_vector, impulses, tolerance
 from learner.impulses import apply_impulses, touching_deferred
 from learner.solvers import REASON_NAMES, HybridSolver, apply_accepted, reason_counts, step_stats
 from learner.sweeps import BOMB_SCENES, training_launches
@@ -383,6 +383,31 @@ DEFAULT_CONFIG = {"hidden": [16, 16], "max_epochs": 25}
 # ------------------------------------------------------------------ the solvers
 
 
+def _loop_args(world, relax_passes):
+    """soft_step.run_substeps' arguments, as SoftStepMethod.advance passes them."""
+    method = world.method
+    return (world.arbiters, world.joints, method.stage, world.pos, world.angle, world.vel, world.angvel,
+            world.inv_mass, world.inv_inertia, world.gravity[0], world.gravity[1], method.substeps,
+            method.use_bias, method.passes, relax_passes, method.block_solve, soft_step._body_awake(world),
+            world.arbiter_awake, world.joint_awake)
+
+
+def _feature_args(world, spec):
+    """soft_fused.soft_features_kernel's feature arguments (stack depth: constant over a step)."""
+    arb, base = world.arbiters, spec.base
+    return (gravity_h(world), base.neighbours, base.rounds, COMPRESSORS[base.compress],
+            gravity_dt_vector(world), base.size, stack_depth(arb.body1, arb.body2, world.inv_mass))
+
+
+def _substep_totals(arb, substeps, learned, reasons):
+    """What step_stats of each substep sums to over the step (soft_step._add_stats)."""
+    stats = step_stats(arb, learned=learned, reasons=reasons)
+    stats["arbiters"] *= substeps
+    stats["contacts"] *= substeps
+    return stats
+
+
+
 def _check_model(model):
     if model is not None and model.method == METHOD:
         spec_of(model)  # a soft-step model must carry the soft-step feature layout
@@ -415,6 +440,18 @@ class SoftStepLearnedSolver:
         apply_impulses(arb, awake, gate.clamp(mean, arb.friction), world.vel, world.angvel,
                        world.inv_mass, world.inv_inertia)
         return step_stats(arb, learned=int(awake.sum()))
+
+    def run_substeps(self, world, relax_passes):
+        """The method's whole substep loop with this solve, in one compiled call
+        (learner/soft_fused.py); returns the statistics the per-substep solves add up to."""
+        arb, method = world.arbiters, world.method
+        packed = self.model.packed
+        soft_fused.learned_substeps(*_loop_args(world, relax_passes), *_feature_args(world, self.spec),
+                                    packed.x_mean, packed.x_inv_std, packed.weights, packed.biases,
+                                    packed.activation, self.members, packed.width)
+        method.substep = method.substeps - 1
+        n_awake = int(world.arbiter_awake.sum())
+        return _substep_totals(arb, method.substeps, method.substeps * n_awake, {})
 
 
 class SoftStepHybridSolver(HybridSolver):
@@ -506,6 +543,71 @@ class SoftStepHybridSolver(HybridSolver):
             if self._unflushed_steps >= self.flush_steps:
                 self.flush()
         return self._stats(world, int(accept.sum()), counts)
+
+    def run_substeps(self, world, relax_passes):
+        """The method's whole substep loop with this solve, in one compiled call
+        (learner/soft_fused.py): the same arithmetic as solve() per substep, the same statistics,
+        decisions and buffer rows (one batch per step instead of one per substep)."""
+        arb, method = world.arbiters, world.method
+        n, substeps = arb.body1.shape[0], method.substeps
+        awake = world.arbiter_awake
+        n_awake = int(awake.sum())
+        reason = self._whole_world_reason(world) if world.scene.method == METHOD else "method_mismatch"
+        method.substep = substeps - 1
+        if n_awake == 0 or (reason is not None and self.buffer is None):
+            # Nothing to model, or nothing to learn from: the plain analytic loop.
+            soft_step.run_substeps(*_loop_args(world, relax_passes))
+            self.last_decisions = np.full(n, gate.OUT_OF_DOMAIN, dtype=np.int64)
+            counts = {reason: n_awake} if n_awake and reason else {}
+            return self._step_totals(arb, substeps, n_awake, 0, {k: v * substeps for k, v in counts.items()})
+
+        model = self.model
+        use_model = reason is None
+        if model is not None:  # unused (use_model False) where the world is out of its domain
+            packed = model.packed
+            threshold = model.threshold if self.threshold is None else self.threshold
+            cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
+            weights = (packed.x_mean, packed.x_inv_std, packed.weights, packed.biases, packed.activation,
+                       packed.members, packed.width, model.domain_lo, model.domain_hi, float(threshold),
+                       float(cap), model.defer_neighbours)
+        else:  # features and labels only, for the buffer: placeholder weights, never read
+            weights = (np.zeros(1), np.zeros(1), (np.zeros((1, 1, 1)),), (np.zeros((1, 1)),), 0, 1, 1,
+                       np.zeros(1), np.zeros(1), 0.0, 0.0, False)
+        features, pk, scale, m_eff, codes, accept, label = soft_fused.hybrid_substeps(
+            *_loop_args(world, relax_passes), *_feature_args(world, self.spec), use_model, *weights)
+        self.last_decisions = codes[-1].copy()
+        learned = int(accept.sum())
+        if use_model:
+            tally = np.bincount(codes[:, awake].ravel(), minlength=len(gate.REASONS) + 1)
+            counts = {name: int(tally[code]) for code, name in gate.REASONS.items()}
+        else:
+            counts = {reason: substeps * n_awake}
+        deferred = ~accept & awake[None, :]
+        if self.buffer is not None and deferred.any():
+            names = REASON_NAMES[codes[deferred]] if use_model else np.full(int(deferred.sum()), reason, dtype=object)
+            self._pending.append(Cases(
+                features=features[deferred], pk=pk[deferred], label=label[deferred], scale=scale[deferred],
+                m_eff=m_eff[deferred], count=np.broadcast_to(arb.count, deferred.shape)[deferred].copy(),
+                friction=np.broadcast_to(arb.friction, deferred.shape)[deferred].copy(), reason=names,
+                g_dt=gravity_h(world), method=METHOD, feature_spec=self.spec.key, scene=self.scene_label,
+                model_version=self.model_version))
+        if self._pending:
+            self._unflushed_steps += 1
+            if self._unflushed_steps >= self.flush_steps:
+                self.flush()
+        return self._step_totals(arb, substeps, n_awake, learned, counts)
+
+    def _step_totals(self, arb, substeps, n_awake, learned, counts):
+        """_stats over a whole step: what the per-substep statistics add up to."""
+        self._step_reasons = {name: 0 for name in gate.ALL_REASONS}
+        for name, value in counts.items():
+            self._step_reasons[name] += value
+            self.totals["reasons"][name] += value
+        self.totals["solves"] += substeps * n_awake
+        self.totals["learned"] += learned
+        stats = _substep_totals(arb, substeps, learned, counts)
+        stats["deferral_reasons"] = dict(self._step_reasons)
+        return stats
 
 
 __all__ = ["SoftFeatureSpec", "SoftTeacherRecorder", "SoftStepHybridSolver", "SoftStepLearnedSolver",

@@ -491,6 +491,11 @@ class SoftStepMethod:
                          world.gravity[1], self.substeps, self.use_bias, self.passes, relax_passes,
                          self.block_solve, _body_awake(world), world.arbiter_awake, world.joint_awake)
             return None
+        # A solver may run the whole loop in one call (learner/soft_fused.py); absent or None:
+        # it is called per substep.
+        whole = getattr(world.solver, "run_substeps", None)
+        if whole is not None:
+            return whole(world, relax_passes)
         return self._substep_loop(world, relax_passes)
 
     def _substep_loop(self, world, relax_passes):

@@ -1,0 +1,325 @@
+"""The soft-step learned and hybrid steps in one numba call per step (all substeps).
+
+learner/soft_step.py's solvers run once per substep in Python: a dozen NumPy calls for the
+features, the ensemble, the gate, apply / rollback and the deferred solve, plus the seven
+engine kernels of each substep (engine/solvers/soft_step.py's _substep_loop). Their dispatch
+overhead is 25-80x the analytic step. Here run_substeps' loop runs inside one kernel with the
+contact solve replaced by the learned or hybrid solve of soft_step.py, stage for stage:
+
+    isolated solve -> features (features._extract + the soft-step columns) -> ensemble
+    (fused._forward) -> gate (gate._decide_kernel, touching_deferred) -> apply, rollback of
+    approaching ones -> analytic solve of the deferred.
+
+The arithmetic is soft_step.py's; only numba's libm (tanh, asinh, log10) differs from NumPy's
+SIMD loops by an ulp here and there (tests/test_soft_fused.py bounds the difference). The
+hybrid kernel returns every substep's features, base predictions, labels and codes so the
+deferred cases go to the buffer in one batch per step.
+"""
+import numba
+import numpy as np
+
+from engine.arbiters import Arbiters
+from engine.integrate import integrate_forces, integrate_velocities
+from engine.solvers.soft_step import (H, MAX_PUSH, SLOP, prepare_joints, solve_contacts_kernel,
+                                      solve_joints_kernel, update_separations, warm_start)
+from learner.features import ABS_TOL, REL_TOL, _extract, impulses
+from learner.fused import TANH, _activate
+from learner.gate import ACCEPTED, INADMISSIBLE, UNCERTAIN, _decide_kernel
+from learner.impulses import apply_impulses, touching_deferred
+
+N_BASE_ARBITER, N_BASE_SLOT = 7, 14  # soft_step.py's layout constants
+SEPARATION, BIAS_IMP = 4, 13
+N_ARBITER_EXTRA, N_SLOT_EXTRA = 5, 5
+
+
+@numba.njit(cache=True, inline="always")
+def _tanh(x):
+    """tanh from one exp: libm's tanh costs ~16 ns in numba, exp ~5 ns (NumPy's SIMD loop, which
+    the per-substep path used, ~1.4 ns); both are within an ulp of the result's magnitude."""
+    e = np.exp(-2.0 * abs(x))
+    t = (1.0 - e) / (1.0 + e)
+    return t if x >= 0.0 else -t
+
+
+@numba.njit(cache=True)
+def _forward(features, x_mean, x_inv_std, weights, biases, activation, members, out):
+    """fused._forward's math (one BLAS product per layer and member), the bias and activation
+    applied in place and tanh from _tanh: out[m] = member m's outputs (N, 4) for m < members."""
+    x = (features - x_mean) * x_inv_std
+    n_layers = len(weights)
+    for m in range(members):
+        h = x
+        for layer in range(n_layers):
+            z = np.dot(h, weights[layer][m])
+            b = biases[layer][m]
+            last = layer == n_layers - 1
+            for i in range(z.shape[0]):
+                for j in range(z.shape[1]):
+                    v = z[i, j] + b[j]
+                    if not last and activation == TANH:
+                        v = _tanh(v)
+                    z[i, j] = v
+            if last:
+                out[m] = z
+            elif activation == TANH:
+                h = z
+            else:
+                h = _activate(z, activation)
+
+
+@numba.njit(cache=True)
+def _isolated(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, mask):
+    """soft_step.isolated_solve: ((A, 4) impulses, (A, 2) normal speeds left), on body copies."""
+    n = arb.body1.shape[0]
+    own1 = np.empty(n, dtype=np.int64)
+    own2 = np.empty(n, dtype=np.int64)
+    bodies = np.empty(2 * n, dtype=np.int64)
+    for a in range(n):
+        own1[a], own2[a] = 2 * a, 2 * a + 1
+        bodies[2 * a], bodies[2 * a + 1] = arb.body1[a], arb.body2[a]
+    private = Arbiters(own1, own2, arb.count, arb.friction, arb.normal, arb.position, arb.separation,
+                       arb.feature, arb.pn.copy(), arb.pt.copy(), arb.pnb, arb.mass_n, arb.mass_t,
+                       arb.bias, arb.r1, arb.r2)
+    v = np.empty((2 * n, 2))
+    w = np.empty(2 * n)
+    im = np.empty(2 * n)
+    ii = np.empty(2 * n)
+    for i in range(2 * n):
+        b = bodies[i]
+        v[i, 0], v[i, 1], w[i] = vel[b, 0], vel[b, 1], angvel[b]
+        im[i], ii[i] = inv_mass[b], inv_inertia[b]
+    solve_contacts_kernel(private, stage, v, w, im, ii, use_bias, passes, block_solve, mask)
+    vn = np.empty((n, 2))
+    for a in range(n):
+        nx, ny = arb.normal[a, 0], arb.normal[a, 1]
+        w1, w2 = w[2 * a], w[2 * a + 1]
+        for c in range(2):
+            # soft_step.normal_speeds' expression order, slot by slot.
+            dvx = (v[2 * a + 1, 0] - w2 * arb.r2[a, c, 1]) - (v[2 * a, 0] - w1 * arb.r1[a, c, 1])
+            dvy = (v[2 * a + 1, 1] + w2 * arb.r2[a, c, 0]) - (v[2 * a, 1] + w1 * arb.r1[a, c, 0])
+            vn[a, c] = dvx * nx + dvy * ny
+    return impulses(private), vn
+
+
+@numba.njit(cache=True)
+def soft_features_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve,
+                         mask, g_h, neighbours, rounds, mode, g_vec, n_base, depth):
+    """soft_step.soft_features in one call: (features, p_iso, scale, m_eff, vn_iso masked to the
+    used slots). `depth` is soft_step.stack_depth, constant over a step."""
+    n = arb.body1.shape[0]
+    pre = impulses(arb)
+    p_iso, vn_iso = _isolated(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
+                              block_solve, mask)
+    n_features = n_base + N_ARBITER_EXTRA + 2 * N_SLOT_EXTRA
+    features = np.zeros((n, n_features))
+    ignored = np.empty(n)
+    m_eff = np.empty(n)
+    _extract(arb, vel, angvel, inv_mass, inv_inertia, pre, p_iso, g_h, neighbours, rounds, mode, g_vec,
+             features[:, :n_base], ignored, m_eff)
+    scale = np.empty(n)
+    h, slop, max_push = stage.params[H], stage.params[SLOP], stage.params[MAX_PUSH]
+    for a in range(n):
+        p2 = 0.0
+        for j in range(4):
+            p2 += p_iso[a, j] * p_iso[a, j]
+        s = max(REL_TOL * np.sqrt(p2) + ABS_TOL * m_eff[a] * g_h, 1e-12)
+        scale[a] = s
+        o = n_base
+        features[a, o] = stage.mass_scale[a]
+        features[a, o + 1] = stage.impulse_scale[a]
+        features[a, o + 2] = float(passes)
+        features[a, o + 3] = np.log10(s)
+        features[a, o + 4] = depth[a]
+        for c in range(2):
+            if c >= arb.count[a]:
+                vn_iso[a, c] = 0.0
+                continue
+            sep = stage.separation[a, c]
+            speculative = sep > 0.0
+            # soft_step.soft_bias: speculative s / h, else the soft push-out (none without bias).
+            if speculative:
+                bias = sep / h
+            elif use_bias:
+                bias = max(stage.bias_rate[a] * min(0.0, sep + slop), -max_push)
+            else:
+                bias = 0.0
+            m = arb.mass_n[a, c]
+            b = N_BASE_ARBITER + N_BASE_SLOT * c
+            features[a, b + SEPARATION] = sep
+            features[a, b + BIAS_IMP] = np.arcsinh(bias * m / s)
+            o = n_base + N_ARBITER_EXTRA + N_SLOT_EXTRA * c
+            features[a, o] = 1.0 if speculative else 0.0
+            features[a, o + 1] = np.arcsinh(bias * m / s)
+            features[a, o + 2] = np.arcsinh((p_iso[a, 2 * c] - pre[a, 2 * c]) / s)
+            features[a, o + 3] = np.arcsinh((p_iso[a, 2 * c + 1] - pre[a, 2 * c + 1]) / s)
+            features[a, o + 4] = np.arcsinh(vn_iso[a, c] * m / s)
+    return features, p_iso, scale, m_eff, vn_iso
+
+
+@numba.njit(cache=True)
+def _approaching(arb, mask, tol, vel, angvel, vn_iso):
+    """soft_step.approaching: accepted arbiters a contact of which approaches faster than the
+    isolated solve leaves it by more than tol / mass_n."""
+    n = arb.body1.shape[0]
+    out = np.zeros(n, dtype=np.bool_)
+    for a in range(n):
+        if not mask[a]:
+            continue
+        b1, b2 = arb.body1[a], arb.body2[a]
+        w1, w2 = angvel[b1], angvel[b2]
+        nx, ny = arb.normal[a, 0], arb.normal[a, 1]
+        for c in range(arb.count[a]):
+            dvx = (vel[b2, 0] - w2 * arb.r2[a, c, 1]) - (vel[b1, 0] - w1 * arb.r1[a, c, 1])
+            dvy = (vel[b2, 1] + w2 * arb.r2[a, c, 0]) - (vel[b1, 1] + w1 * arb.r1[a, c, 0])
+            vn = dvx * nx + dvy * ny
+            if vn < vn_iso[a, c] - tol[a] / arb.mass_n[a, c]:
+                out[a] = True
+    return out
+
+
+@numba.njit(cache=True)
+def _hybrid_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, awake,
+                  g_h, neighbours, rounds, mode, g_vec, n_base, depth, use_model, x_mean, x_inv_std,
+                  weights, biases, activation, members, width, lo, hi, threshold, cap, defer_neighbours):
+    """SoftStepHybridSolver.solve's arithmetic for one substep; returns (features, pk, scale,
+    m_eff, codes, accept, label)."""
+    n = arb.body1.shape[0]
+    features, pk, scale, m_eff, vn_iso = soft_features_kernel(
+        arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, awake, g_h,
+        neighbours, rounds, mode, g_vec, n_base, depth)
+    codes = np.full(n, 1, dtype=np.int64)  # gate.OUT_OF_DOMAIN when the model is not used
+    accept = np.zeros(n, dtype=np.bool_)
+    if use_model:
+        out = np.zeros((members, n, 4))
+        _forward(features, x_mean, x_inv_std, weights, biases, activation, members, out)
+        codes, predicted, _ = _decide_kernel(out, features, lo, hi, pk, scale, m_eff, arb.count,
+                                             arb.friction, np.full(n, g_h), threshold, cap)
+        any_accept = False
+        for a in range(n):
+            accept[a] = codes[a] == ACCEPTED and awake[a]
+            any_accept |= accept[a]
+        if defer_neighbours and any_accept:
+            near = touching_deferred(arb, accept | ~awake, inv_mass)
+            for a in range(n):
+                if near[a] and accept[a]:
+                    codes[a] = UNCERTAIN
+                    accept[a] = False
+        any_accept = accept.any()
+        if any_accept:
+            tol = np.empty(n)
+            for a in range(n):
+                p2 = 0.0
+                for j in range(4):
+                    p2 += predicted[a, j] * predicted[a, j]
+                tol[a] = REL_TOL * np.sqrt(p2) + ABS_TOL * m_eff[a] * g_h
+            fallback = impulses(arb)
+            apply_impulses(arb, accept, predicted, vel, angvel, inv_mass, inv_inertia)
+            bad = _approaching(arb, accept, tol, vel, angvel, vn_iso)
+            if bad.any():
+                # Back to the pre-solve impulses: the analytic solve takes them over.
+                apply_impulses(arb, bad, fallback, vel, angvel, inv_mass, inv_inertia)
+                for a in range(n):
+                    if bad[a]:
+                        codes[a] = INADMISSIBLE
+                        accept[a] = False
+    deferred = ~accept & awake
+    solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve,
+                          deferred)
+    return features, pk, scale, m_eff, codes, accept, impulses(arb)
+
+
+@numba.njit(cache=True)
+def hybrid_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, substeps,
+                    use_bias, passes, relax_passes, block_solve, body_awake, arbiter_awake, joint_awake,
+                    g_h, neighbours, rounds, mode, g_vec, n_base, depth, use_model, x_mean, x_inv_std,
+                    weights, biases, activation, members, width, lo, hi, threshold, cap, defer_neighbours):
+    """soft_step.run_substeps with the hybrid contact solve. Per substep (leading axis):
+    features, pk, scale, m_eff, codes, accept, label (the impulses after the deferred solve)."""
+    n = arb.body1.shape[0]
+    n_features = n_base + N_ARBITER_EXTRA + 2 * N_SLOT_EXTRA
+    all_features = np.empty((substeps, n, n_features))
+    all_pk = np.empty((substeps, n, 4))
+    all_label = np.empty((substeps, n, 4))
+    all_scale = np.empty((substeps, n))
+    all_m_eff = np.empty((substeps, n))
+    all_codes = np.empty((substeps, n), dtype=np.int64)
+    all_accept = np.empty((substeps, n), dtype=np.bool_)
+    h = stage.params[H]
+    for k in range(substeps):
+        integrate_forces(vel, inv_mass, h, gx, gy, body_awake)
+        prepare_joints(jt, angle)
+        warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint_awake)
+        solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
+                            use_bias, passes, joint_awake)
+        features, pk, scale, m_eff, codes, accept, label = _hybrid_solve(
+            arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, arbiter_awake,
+            g_h, neighbours, rounds, mode, g_vec, n_base, depth, use_model, x_mean, x_inv_std, weights,
+            biases, activation, members, width, lo, hi, threshold, cap, defer_neighbours)
+        all_features[k] = features
+        all_pk[k] = pk
+        all_label[k] = label
+        all_scale[k] = scale
+        all_m_eff[k] = m_eff
+        all_codes[k] = codes
+        all_accept[k] = accept
+        integrate_velocities(pos, angle, vel, angvel, h)
+        solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
+                            False, relax_passes, joint_awake)
+        update_separations(arb, stage, pos, angle)
+        solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, False, relax_passes,
+                              block_solve, arbiter_awake)
+    return all_features, all_pk, all_scale, all_m_eff, all_codes, all_accept, all_label
+
+
+@numba.njit(cache=True)
+def _learned_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, awake,
+                   g_h, neighbours, rounds, mode, g_vec, n_base, depth, x_mean, x_inv_std, weights, biases,
+                   activation, members, width):
+    """SoftStepLearnedSolver.solve for one substep: the first `members` members' mean, clamped."""
+    n = arb.body1.shape[0]
+    features, pk, scale, _, _ = soft_features_kernel(
+        arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, awake, g_h,
+        neighbours, rounds, mode, g_vec, n_base, depth)
+    out = np.zeros((members, n, 4))
+    _forward(features, x_mean, x_inv_std, weights, biases, activation, members, out)
+    predicted = np.zeros((n, 4))
+    for a in range(n):
+        for c in range(2):
+            if c >= arb.count[a]:
+                continue  # the slot mask: unused slots stay at pk (zero) and are not applied
+            yn = 0.0
+            yt = 0.0
+            for m in range(members):
+                yn += out[m, a, 2 * c]
+                yt += out[m, a, 2 * c + 1]
+            pn = max(pk[a, 2 * c] + scale[a] * (yn / members), 0.0)
+            limit = arb.friction[a] * pn
+            predicted[a, 2 * c] = pn
+            predicted[a, 2 * c + 1] = min(max(pk[a, 2 * c + 1] + scale[a] * (yt / members), -limit), limit)
+    apply_impulses(arb, awake, predicted, vel, angvel, inv_mass, inv_inertia)
+
+
+@numba.njit(cache=True)
+def learned_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, substeps,
+                     use_bias, passes, relax_passes, block_solve, body_awake, arbiter_awake, joint_awake,
+                     g_h, neighbours, rounds, mode, g_vec, n_base, depth, x_mean, x_inv_std, weights,
+                     biases, activation, members, width):
+    """soft_step.run_substeps with the learned contact solve (none when nothing is awake)."""
+    h = stage.params[H]
+    any_awake = arbiter_awake.any()
+    for _ in range(substeps):
+        integrate_forces(vel, inv_mass, h, gx, gy, body_awake)
+        prepare_joints(jt, angle)
+        warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint_awake)
+        solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
+                            use_bias, passes, joint_awake)
+        if any_awake:
+            _learned_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve,
+                           arbiter_awake, g_h, neighbours, rounds, mode, g_vec, n_base, depth, x_mean,
+                           x_inv_std, weights, biases, activation, members, width)
+        integrate_velocities(pos, angle, vel, angvel, h)
+        solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
+                            False, relax_passes, joint_awake)
+        update_separations(arb, stage, pos, angle)
+        solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, False, relax_passes,
+                              block_solve, arbiter_awake)
