@@ -32,36 +32,62 @@ SEPARATION, BIAS_IMP = 4, 13
 N_ARBITER_EXTRA, N_SLOT_EXTRA = 5, 5
 
 
-@numba.njit(cache=True, inline="always")
-def _tanh(x):
-    """tanh from one exp: libm's tanh costs ~16 ns in numba, exp ~5 ns (NumPy's SIMD loop, which
-    the per-substep path used, ~1.4 ns); both are within an ulp of the result's magnitude."""
-    e = np.exp(-2.0 * abs(x))
-    t = (1.0 - e) / (1.0 + e)
-    return t if x >= 0.0 else -t
+# exp(-2|x|) = 2^-k exp(r): Cody-Waite reduction by ln 2 (split in a high and a low part).
+LN2_HI = 6.93147180369123816490e-01
+LN2_LO = 1.90821492927058770002e-10
+TWO_OVER_LN2 = 2.88539008177792681472e+00
+# exp(r) for |r| <= ln2 / 2: Taylor terms 1 / n! up to n = 12 (error below 1e-17).
+EXP_TERMS = (1.0 / 479001600.0, 1.0 / 39916800.0, 1.0 / 3628800.0, 1.0 / 362880.0, 1.0 / 40320.0,
+             1.0 / 5040.0, 1.0 / 720.0, 1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def tanh_inplace(x, bits):
+    """x[:] = tanh(x) (1-d), within 2.3e-16 of NumPy's. numba calls libm's tanh per element
+    (~16 ns; NumPy's SIMD loop, which the per-substep path used, ~1.4 ns): here two loops
+    without calls, which LLVM vectorises (~2 ns), the second reading 2^-k from `bits` (int64,
+    as long as x) as float64. |x| >= 20 gives +-1 (tanh(20) rounds to 1)."""
+    n = x.shape[0]
+    for i in range(n):
+        a = np.minimum(np.abs(x[i]), 20.0)
+        k = np.floor(a * TWO_OVER_LN2 + 0.5)
+        r = (-2.0 * a + k * LN2_HI) + k * LN2_LO
+        p = EXP_TERMS[0]
+        for term in EXP_TERMS[1:]:
+            p = p * r + term
+        bits[i] = (np.int64(1023) - np.int64(k)) << 52  # the float64 bits of 2^-k
+        # x itself is still needed for the sign: keep exp(r) in a second pass's input
+        x[i] = np.copysign(p, x[i]) if x[i] == x[i] else x[i]
+    scale = bits.view(np.float64)
+    for i in range(n):
+        p = x[i]
+        e = np.abs(p) * scale[i]
+        t = (1.0 - e) / (1.0 + e)
+        x[i] = -t if p < 0.0 else (t if p == p else p)  # NaN stays NaN
 
 
 @numba.njit(cache=True)
 def _forward(features, x_mean, x_inv_std, weights, biases, activation, members, out):
-    """fused._forward's math (one BLAS product per layer and member), the bias and activation
-    applied in place and tanh from _tanh: out[m] = member m's outputs (N, 4) for m < members."""
+    """fused._forward's math (one BLAS product per layer and member) with the bias added in
+    place and tanh from tanh_inplace: out[m] = member m's outputs (N, 4) for m < members."""
     x = (features - x_mean) * x_inv_std
     n_layers = len(weights)
+    bits = np.empty(x.shape[0] * max(x.shape[1], 64), dtype=np.int64)
     for m in range(members):
         h = x
         for layer in range(n_layers):
             z = np.dot(h, weights[layer][m])
             b = biases[layer][m]
-            last = layer == n_layers - 1
             for i in range(z.shape[0]):
                 for j in range(z.shape[1]):
-                    v = z[i, j] + b[j]
-                    if not last and activation == TANH:
-                        v = _tanh(v)
-                    z[i, j] = v
-            if last:
+                    z[i, j] += b[j]
+            if layer == n_layers - 1:
                 out[m] = z
             elif activation == TANH:
+                flat = z.reshape(z.size)
+                if bits.shape[0] < flat.shape[0]:
+                    bits = np.empty(flat.shape[0], dtype=np.int64)
+                tanh_inplace(flat, bits[:flat.shape[0]])
                 h = z
             else:
                 h = _activate(z, activation)

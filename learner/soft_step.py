@@ -21,6 +21,7 @@ soft-step one. The hybrid (SoftStepHybridSolver) accepts, per substep, the confi
 admissible predictions and passes the rest to `soft_step.solve_contacts(world, mask)`; relax
 stays analytic. Deferred cases go to the online-training buffer as for box2d-lite.
 """
+import functools
 import time
 from dataclasses import dataclass
 
@@ -392,11 +393,19 @@ def _loop_args(world, relax_passes):
             world.arbiter_awake, world.joint_awake)
 
 
+@functools.lru_cache(maxsize=None)
+def _spec_args(spec):
+    """(neighbours, rounds, compressor code, base size) of a spec (size lists every name)."""
+    base = spec.base
+    return base.neighbours, base.rounds, COMPRESSORS[base.compress], base.size
+
+
 def _feature_args(world, spec):
     """soft_fused.soft_features_kernel's feature arguments (stack depth: constant over a step)."""
-    arb, base = world.arbiters, spec.base
-    return (gravity_h(world), base.neighbours, base.rounds, COMPRESSORS[base.compress],
-            gravity_dt_vector(world), base.size, stack_depth(arb.body1, arb.body2, world.inv_mass))
+    arb = world.arbiters
+    neighbours, rounds, mode, n_base = _spec_args(spec)
+    return (gravity_h(world), neighbours, rounds, mode, gravity_dt_vector(world), n_base,
+            stack_depth(arb.body1, arb.body2, world.inv_mass))
 
 
 def _substep_totals(arb, substeps, learned, reasons):
