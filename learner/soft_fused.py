@@ -172,10 +172,11 @@ def soft_features_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bia
             m = arb.mass_n[a, c]
             b = N_BASE_ARBITER + N_BASE_SLOT * c
             features[a, b + SEPARATION] = sep
-            features[a, b + BIAS_IMP] = np.arcsinh(bias * m / s)
+            bias_imp = np.arcsinh(bias * m / s)  # in the base block and in the soft-step one
+            features[a, b + BIAS_IMP] = bias_imp
             o = n_base + N_ARBITER_EXTRA + N_SLOT_EXTRA * c
             features[a, o] = 1.0 if speculative else 0.0
-            features[a, o + 1] = np.arcsinh(bias * m / s)
+            features[a, o + 1] = bias_imp
             features[a, o + 2] = np.arcsinh((p_iso[a, 2 * c] - pre[a, 2 * c]) / s)
             features[a, o + 3] = np.arcsinh((p_iso[a, 2 * c + 1] - pre[a, 2 * c + 1]) / s)
             features[a, o + 4] = np.arcsinh(vn_iso[a, c] * m / s)
