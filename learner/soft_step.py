@@ -571,17 +571,17 @@ class SoftStepHybridSolver(HybridSolver):
             return self._step_totals(arb, substeps, n_awake, 0, {k: v * substeps for k, v in counts.items()})
 
         model = self.model
-        use_model = reason is None
-        if model is not None:  # unused (use_model False) where the world is out of its domain
-            packed = model.packed
-            threshold = model.threshold if self.threshold is None else self.threshold
-            cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
-            weights = (packed.x_mean, packed.x_inv_std, packed.weights, packed.biases, packed.activation,
-                       packed.members, packed.width, model.domain_lo, model.domain_hi, float(threshold),
-                       float(cap), model.defer_neighbours)
-        else:  # features and labels only, for the buffer: placeholder weights, never read
-            weights = (np.zeros(1), np.zeros(1), (np.zeros((1, 1, 1)),), (np.zeros((1, 1)),), 0, 1, 1,
-                       np.zeros(1), np.zeros(1), 0.0, 0.0, False)
+        if model is None or model.method != METHOD:
+            # No soft-step weights to run the kernel with (rare: a buffer but no soft-step
+            # model): solve() per substep.
+            return method._substep_loop(world, relax_passes)
+        use_model = reason is None  # out of the model's domain: features and labels only
+        packed = model.packed
+        threshold = model.threshold if self.threshold is None else self.threshold
+        cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
+        weights = (packed.x_mean, packed.x_inv_std, packed.weights, packed.biases, packed.activation,
+                   packed.members, packed.width, model.domain_lo, model.domain_hi, float(threshold),
+                   float(cap), model.defer_neighbours)
         features, pk, scale, m_eff, codes, accept, label = soft_fused.hybrid_substeps(
             *_loop_args(world, relax_passes), *_feature_args(world, self.spec), use_model, *weights)
         self.last_decisions = codes[-1].copy()

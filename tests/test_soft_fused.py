@@ -145,3 +145,20 @@ def test_tanh_inplace_is_within_an_ulp_of_numpys():
     nan = np.array([np.nan])
     soft_fused.tanh_inplace(nan, np.empty(1, dtype=np.int64))
     assert np.isnan(nan[0])
+
+
+def test_out_of_the_models_domain_the_fused_hybrid_still_collects_the_same_cases():
+    scene = scene_of("bomb_stack", substeps=4)  # other soft-step options: the whole world defers
+    buffers = [Sink(), Sink()]
+    fused = World(scene, solver=soft_step.SoftStepHybridSolver(scene, shipped(), buffers[0], "s"))
+    reference = World(scene, solver=PerSubstepHybrid(scene, shipped(), buffers[1], "s"))
+    for _ in range(120):
+        stats = fused.step()
+        assert stats == reference.step() and stats.get("learned", 0) == 0
+    # Nothing learned, so the analytic solve throughout: bit for bit.
+    for x, y in ((fused.pos, reference.pos), (fused.vel, reference.vel), (fused.angvel, reference.angvel)):
+        np.testing.assert_array_equal(x, y)
+    got, want = (Cases.concat(b.batches) for b in buffers)
+    assert len(got) == len(want) > 0 and set(got.reason) == {"out_of_domain"}
+    np.testing.assert_array_equal(got.label, want.label)
+    np.testing.assert_allclose(got.features, want.features, rtol=0, atol=1e-12)
