@@ -20,6 +20,10 @@ SoftTeacherRecorder is the analytic substep solve plus a snapshot; the trajector
 soft-step one. The hybrid (SoftStepHybridSolver) accepts, per substep, the confident in-domain
 admissible predictions and passes the rest to `soft_step.solve_contacts(world, mask)`; relax
 stays analytic. Deferred cases go to the online-training buffer as for box2d-lite.
+
+Both solvers step through `run_substeps`: the method's whole substep loop with their solve, in
+one numba call (learner/soft_fused.py); `solve()` is the same solve per substep in NumPy, kept
+as the reference tests/test_soft_fused.py compares the kernels with.
 """
 import functools
 import time
