@@ -258,17 +258,21 @@ def _hybrid_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, pass
 @numba.njit(cache=True)
 def hybrid_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, substeps,
                     use_bias, passes, relax_passes, block_solve, body_awake, arbiter_awake, joint_awake,
-                    g_h, neighbours, rounds, mode, g_vec, n_base, depth, use_model, x_mean, x_inv_std,
-                    weights, biases, activation, members, width, lo, hi, threshold, cap, defer_neighbours):
-    """soft_step.run_substeps with the hybrid contact solve. Per substep (leading axis):
-    features, pk, scale, m_eff, codes, accept, label (the impulses after the deferred solve)."""
+                    g_h, neighbours, rounds, mode, g_vec, n_base, depth, use_model, collect, x_mean,
+                    x_inv_std, weights, biases, activation, members, width, lo, hi, threshold, cap,
+                    defer_neighbours):
+    """soft_step.run_substeps with the hybrid contact solve. Per substep (leading axis): codes and
+    accept, and (collect, else no rows) features, pk, scale, m_eff and label (the impulses after
+    the deferred solve); then tally[code]: the awake arbiters' codes over the step."""
     n = arb.body1.shape[0]
     n_features = n_base + N_ARBITER_EXTRA + 2 * N_SLOT_EXTRA
-    all_features = np.empty((substeps, n, n_features))
-    all_pk = np.empty((substeps, n, 4))
-    all_label = np.empty((substeps, n, 4))
-    all_scale = np.empty((substeps, n))
-    all_m_eff = np.empty((substeps, n))
+    rows = substeps if collect else 0
+    all_features = np.empty((rows, n, n_features))
+    all_pk = np.empty((rows, n, 4))
+    all_label = np.empty((rows, n, 4))
+    all_scale = np.empty((rows, n))
+    all_m_eff = np.empty((rows, n))
+    tally = np.zeros(4, dtype=np.int64)
     all_codes = np.empty((substeps, n), dtype=np.int64)
     all_accept = np.empty((substeps, n), dtype=np.bool_)
     h = stage.params[H]
@@ -282,20 +286,24 @@ def hybrid_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inert
             arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, arbiter_awake,
             g_h, neighbours, rounds, mode, g_vec, n_base, depth, use_model, x_mean, x_inv_std, weights,
             biases, activation, members, width, lo, hi, threshold, cap, defer_neighbours)
-        all_features[k] = features
-        all_pk[k] = pk
-        all_label[k] = label
-        all_scale[k] = scale
-        all_m_eff[k] = m_eff
+        if collect:
+            all_features[k] = features
+            all_pk[k] = pk
+            all_label[k] = label
+            all_scale[k] = scale
+            all_m_eff[k] = m_eff
         all_codes[k] = codes
         all_accept[k] = accept
+        for a in range(n):
+            if arbiter_awake[a]:
+                tally[codes[a]] += 1
         integrate_velocities(pos, angle, vel, angvel, h)
         solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
                             False, relax_passes, joint_awake)
         update_separations(arb, stage, pos, angle)
         solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, False, relax_passes,
                               block_solve, arbiter_awake)
-    return all_features, all_pk, all_scale, all_m_eff, all_codes, all_accept, all_label
+    return all_features, all_pk, all_scale, all_m_eff, all_codes, all_accept, all_label, tally
 
 
 @numba.njit(cache=True)

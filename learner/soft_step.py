@@ -488,8 +488,14 @@ class SoftStepHybridSolver(HybridSolver):
 
     def _whole_world_reason(self, world):
         reason = super()._whole_world_reason(world)
-        if reason is None and teacher_options(world.scene) != self.model.info["soft_step"]["options"]:
-            return "out_of_domain"
+        if reason is None:
+            # The scene never changes under a world: compare its options once per scene and model.
+            checked = getattr(self, "_options_checked", (None, None, False))
+            if checked[0] is not world.scene or checked[1] is not self.model:
+                same = teacher_options(world.scene) == self.model.info["soft_step"]["options"]
+                self._options_checked = checked = (world.scene, self.model, same)
+            if not checked[2]:
+                return "out_of_domain"
         return reason
 
     def deferral_rate(self):
@@ -586,17 +592,17 @@ class SoftStepHybridSolver(HybridSolver):
         weights = (packed.x_mean, packed.x_inv_std, packed.weights, packed.biases, packed.activation,
                    packed.members, packed.width, model.domain_lo, model.domain_hi, float(threshold),
                    float(cap), model.defer_neighbours)
-        features, pk, scale, m_eff, codes, accept, label = soft_fused.hybrid_substeps(
-            *_loop_args(world, relax_passes), *_feature_args(world, self.spec), use_model, *weights)
+        collect = self.buffer is not None
+        features, pk, scale, m_eff, codes, accept, label, tally = soft_fused.hybrid_substeps(
+            *_loop_args(world, relax_passes), *_feature_args(world, self.spec), use_model, collect, *weights)
         self.last_decisions = codes[-1].copy()
-        learned = int(accept.sum())
+        learned = int(tally[gate.ACCEPTED])
         if use_model:
-            tally = np.bincount(codes[:, awake].ravel(), minlength=len(gate.REASONS) + 1)
             counts = {name: int(tally[code]) for code, name in gate.REASONS.items()}
         else:
             counts = {reason: substeps * n_awake}
-        deferred = ~accept & awake[None, :]
-        if self.buffer is not None and deferred.any():
+        deferred = ~accept & awake[None, :] if collect else None
+        if collect and deferred.any():
             names = REASON_NAMES[codes[deferred]] if use_model else np.full(int(deferred.sum()), reason, dtype=object)
             self._pending.append(Cases(
                 features=features[deferred], pk=pk[deferred], label=label[deferred], scale=scale[deferred],
