@@ -14,6 +14,10 @@ The arithmetic is soft_step.py's; only numba's libm (tanh, asinh, log10) differs
 SIMD loops by an ulp here and there (tests/test_soft_fused.py bounds the difference). The
 hybrid kernel returns every substep's features, base predictions, labels and codes so the
 deferred cases go to the buffer in one batch per step.
+
+As for learner/fused.py, numba's on-disk cache keys these kernels on this file only: after a
+change to what they call (features._extract, the engine's soft-step kernels) touch this file or
+clear learner/__pycache__.
 """
 import numba
 import numpy as np
