@@ -9,7 +9,9 @@
 
 For box2d-lite with its own plain or adaptive solve and no sleeping, collide and advance run as
 one numba call (engine/solvers/whole_step.py: the same kernels, bit for bit), and the step's
-arbiters come back flat: `world.arbiters` builds the namedtuple of views on first use.
+arbiters come back flat: `world.arbiters` builds the namedtuple of views on first use. Any other
+box2d-lite solver gets collide and pre-step in one call, then its solve (the learner's solvers
+fold that into their own one call, learner/solvers.py).
 
 Solvers see `arbiter_awake` and `joint_awake`, per-arbiter and per-joint masks of what this
 step solves: all True unless the scene's "solver" block has "sleep": true, and a sleeping
@@ -68,6 +70,9 @@ class World:
         self.sleep = Sleep.from_options(scene.solver, ~static) if scene.solver.get("sleep") else None
         # A method may collide and advance in one call for its own solvers (returns (done, stats)).
         self._whole_step = getattr(self.method, "whole_step", _not_whole)
+        # True: always the separate calls (collide, then advance), which the one-call paths are
+        # tested against bit for bit.
+        self.separate_calls = False
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -235,7 +240,8 @@ class World:
                     self.step_count += 1
                     self.last_stats = self._sleep_stats({})
                     continue
-            done, stats = (False, None) if self.sleep is not None else self._whole_step(self)
+            one_call = self.sleep is None and not self.separate_calls
+            done, stats = self._whole_step(self) if one_call else (False, None)
             if not done:
                 self.collide()
                 stats = self.method.advance(self)

@@ -22,9 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+from engine.integrate import integrate_velocities
 from engine.methods import analytic_solver
 from engine.solvers.box2d_lite import iterate
-from learner import fused, gate
+from learner import fused, gate, one_call
 from learner.buffer import Cases
 from learner.features import FeatureSpec, cheap_iterations, extract, gravity_dt, impulses, tolerance
 from learner.impulses import apply_impulses, penetrating, touching_deferred
@@ -35,8 +36,13 @@ FEATURE_METHOD = "box2d-lite"
 
 
 def step_stats(arb, learned=0, reasons=None):
+    return counted_stats(arb.body1.shape[0], arb.count.sum(), learned, reasons)
+
+
+def counted_stats(n_arbiters, n_contacts, learned=0, reasons=None):
+    """step_stats from the counts (a one-call step holds its arbiters flat)."""
     reasons = {name: int((reasons or {}).get(name, 0)) for name in gate.ALL_REASONS}
-    return {"arbiters": int(arb.body1.shape[0]), "contacts": int(arb.count.sum()),
+    return {"arbiters": int(n_arbiters), "contacts": int(n_contacts),
             "learned": int(learned), "deferred": int(sum(reasons.values())), "deferral_reasons": reasons}
 
 
@@ -89,6 +95,17 @@ class LearnedSolver:
             iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                     remaining, world.accumulate_impulses, none, world.joint_awake)
         return step_stats(arb, learned=int(awake.sum()))
+
+    def one_call_step(self, world, method):
+        """The whole step in one kernel call (learner/one_call.py), for Box2DLiteMethod.whole_step;
+        the same results as collide, pre-step, solve and integrate."""
+        if type(self) is not LearnedSolver:
+            return False, None  # a subclass may solve differently
+        fl, it = one_call.learned_step(method.step_inputs(world), world.iterations,
+                                       one_call.model_args(world, self.spec, self.model.packed), self.members)
+        n = world.set_flat_arbiters(fl, it)
+        world.arbiter_awake = np.ones(n, dtype=np.bool_)
+        return True, counted_stats(n, world.contact_count, learned=n)
 
 
 def apply_accepted(world, codes, accept, predicted, fallback, inadmissible):
@@ -209,21 +226,58 @@ class HybridSolver:
                 world.iterations - k, world.accumulate_impulses, deferred, world.joint_awake)
         self.last_decisions = codes
         if self.buffer is not None and can_featurise and deferred.any():
-            if reason is None:
-                names = REASON_NAMES[codes[deferred]]
-            else:
-                names = np.full(int(deferred.sum()), reason, dtype=object)
-            self._pending.append(Cases(
-                features=features[deferred], pk=pk[deferred], label=impulses(arb)[deferred],
-                scale=scale[deferred], m_eff=m_eff[deferred], count=arb.count[deferred].copy(),
-                friction=arb.friction[deferred].copy(), reason=names, g_dt=g_dt,
-                method=world.scene.method, feature_spec=self.spec.key, scene=self.scene_label,
-                model_version=self.model_version))
+            self._collect(world, arb, deferred, codes, reason, features, pk, impulses(arb), scale, m_eff, g_dt)
+        self._count_step()
+        return step_stats(arb, learned=int(accept.sum()), reasons=counts)
+
+    def _collect(self, world, arb, deferred, codes, reason, features, pk, label, scale, m_eff, g_dt):
+        """Queue the deferred arbiters' cases, labelled with the impulses the analytic passes gave."""
+        if reason is None:
+            names = REASON_NAMES[codes[deferred]]
+        else:
+            names = np.full(int(deferred.sum()), reason, dtype=object)
+        self._pending.append(Cases(
+            features=features[deferred], pk=pk[deferred], label=label[deferred],
+            scale=scale[deferred], m_eff=m_eff[deferred], count=arb.count[deferred].copy(),
+            friction=arb.friction[deferred].copy(), reason=names, g_dt=g_dt,
+            method=world.scene.method, feature_spec=self.spec.key, scene=self.scene_label,
+            model_version=self.model_version))
+
+    def _count_step(self):
+        # Flush every flush_steps steps that left cases pending.
         if self._pending:
             self._unflushed_steps += 1
             if self._unflushed_steps >= self.flush_steps:
                 self.flush()
-        return step_stats(arb, learned=int(accept.sum()), reasons=counts)
+
+    def one_call_step(self, world, method):
+        """The modelled step in one kernel call (learner/one_call.py), for Box2DLiteMethod.whole_step;
+        the same results, decisions and buffer cases as collide, pre-step, solve and integrate.
+        (False, None) when the gate has a whole-world reason to defer (the separate solve)."""
+        if type(self) is not HybridSolver or self._whole_world_reason(world) is not None:
+            return False, None
+        model = self.model
+        threshold = model.threshold if self.threshold is None else self.threshold
+        cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
+        g_dt = gravity_dt(world)
+        (fl, it, solved, codes, learned, tally, features, scale, m_eff, pk, label) = one_call.hybrid_step(
+            method.step_inputs(world), world.iterations, one_call.model_args(world, self.spec, model.packed, g_dt),
+            model.packed.members, model.domain_lo, model.domain_hi, float(threshold), float(cap),
+            model.defer_neighbours, N_CODES)
+        n = world.set_flat_arbiters(fl, it)
+        world.arbiter_awake = np.ones(n, dtype=np.bool_)
+        if not solved:
+            # No arbiters: the separate solve's own case (joints only), then integrate.
+            stats = self.solve(world)
+            integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+            return True, stats
+        self.last_decisions = codes
+        if self.buffer is not None and world.accumulate_impulses and learned < n:
+            deferred = codes != gate.ACCEPTED
+            self._collect(world, world.arbiters, deferred, codes, None, features, pk, label, scale, m_eff, g_dt)
+        self._count_step()
+        reasons = {name: int(tally[code]) for code, name in gate.REASONS.items()}
+        return True, counted_stats(n, world.contact_count, learned=learned, reasons=reasons)
 
 
 class WarmStartSolver:
@@ -264,6 +318,7 @@ class WarmStartSolver:
 
 # Gate code -> reason name (code 0, accepted, never reaches the buffer).
 REASON_NAMES = np.array([""] + [gate.REASONS[c] for c in sorted(gate.REASONS)], dtype=object)
+N_CODES = len(REASON_NAMES)
 
 
 def make_solver(kind, scene, model=None, buffer=None, scene_label=None, **options):

@@ -36,6 +36,7 @@ def variants(name):
 def test_one_call_step_equals_the_separate_calls(name, make):
     for scene in variants(name):
         whole, separate = World(scene, solver=make()), World(scene, solver=PassThrough(make()))
+        separate.separate_calls = True
         for _ in range(120):
             a, b = whole.step(), separate.step()
             assert a == b
@@ -46,6 +47,22 @@ def test_one_call_step_equals_the_separate_calls(name, make):
                 assert np.array_equal(x, y)
             assert np.array_equal(whole.arbiter_awake, separate.arbiter_awake)
         assert separate.solver.calls == 120
+
+
+@pytest.mark.parametrize("name", ["bridge", "bomb_pyramid"])
+def test_the_one_call_collide_phase_equals_the_separate_calls(name):
+    # A solver other than the method's own: collide and pre-step in one call, then its seam.
+    for scene in variants(name):
+        one, separate = World(scene, solver=PassThrough(AdaptiveSolver())), World(scene, solver=PassThrough(AdaptiveSolver()))
+        separate.separate_calls = True
+        for _ in range(120):
+            assert one.step() == separate.step()
+            for x, y in ((one.pos, separate.pos), (one.angle, separate.angle),
+                         (one.vel, separate.vel), (one.angvel, separate.angvel)):
+                assert np.array_equal(x, y)
+            for x, y in zip(one.arbiters, separate.arbiters):
+                assert np.array_equal(x, y)
+        assert one.solver.calls == separate.solver.calls == 120
 
 
 def test_a_wrapped_or_learned_solver_still_gets_its_seam():

@@ -225,18 +225,38 @@ class Box2DLiteMethod:
         # Box2D-Lite creates contacts only for touching or penetrating boxes.
         return self._no_margin
 
-    def whole_step(self, world):
-        """Collide and advance in one kernel call (engine/solvers/whole_step.py) when the
-        solver is exactly this method's plain or adaptive solve; returns (done, stats), and
-        (False, None) leaves the step to World.collide and advance."""
+    def _one_call_kernels(self):
         if self._whole_step is None:
-            # Imported here: the kernel and the adaptive solver build on this module.
+            # Imported here: the kernels and the adaptive solver build on this module.
+            from engine.solvers import whole_step
             from engine.solvers.adaptive import AdaptiveSolver
-            from engine.solvers.whole_step import whole_step
             from engine.world import ALLOWED_PENETRATION, BIAS_FACTOR
 
             self._whole_step, self._adaptive_type = whole_step, AdaptiveSolver
             self._position_constants = BIAS_FACTOR, ALLOWED_PENETRATION
+        return self._whole_step
+
+    def step_inputs(self, world):
+        """What the one-call collide phase reads (whole_step.StepInputs), from the world."""
+        kernels = self._one_call_kernels()
+        bias_factor, allowed_penetration = self._position_constants
+        old_fl, old_it = world.flat_arbiters()
+        return kernels.StepInputs(
+            world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass, world.inv_inertia,
+            world.friction, self._no_margin, old_fl, old_it, world.joints, world.dt, world.gravity[0],
+            world.gravity[1], bias_factor if world.position_correction else 0.0, allowed_penetration,
+            world.warm_starting, world.accumulate_impulses, world.position_correction)
+
+    def whole_step(self, world):
+        """The step without sleeping, in as few kernel calls as the solver allows; returns
+        (done, stats) for World.step.
+
+        The method's own plain or adaptive solve: the whole step in one call
+        (engine/solvers/whole_step.py). A solver with `one_call_step(world, method)` (the
+        learner's) runs its own one-call step, or returns (False, None) to take the path every
+        other solver takes: collide and pre-step in one call, then its solve, then integrate.
+        """
+        kernels = self._one_call_kernels()
         solver = type(world.solver)
         if solver is Box2DLiteSolver:
             adaptive = None
@@ -245,28 +265,37 @@ class Box2DLiteMethod:
             adaptive = world.solver
             iterations = world.iterations if adaptive.max_iterations is None else adaptive.max_iterations
         else:
-            return False, None
-        bias_factor, allowed_penetration = self._position_constants
-        gx, gy = world.gravity[0], world.gravity[1]
+            own = getattr(world.solver, "one_call_step", None)
+            done, stats = (False, None) if own is None else own(world, self)
+            if done:
+                return True, stats
+            self.collide_phase(world)
+            stats = world.solver.solve(world)
+            integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+            return True, stats
         if adaptive is None:
             min_iterations, factor, gravity_dt, check_every, rejoin, relative = 0, 0.0, 0.0, 1, False, 0.0
         else:
             min_iterations, factor, check_every, rejoin, relative = (
                 adaptive.min_iterations, adaptive.tolerance_factor, adaptive.check_every, adaptive.rejoin,
                 adaptive.relative_tolerance)
-            gravity_dt = float(np.hypot(gx, gy)) * world.dt
-        old = world.flat_arbiters()
-        fl, it, passes, frozen = self._whole_step(
-            world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass,
-            world.inv_inertia, world.friction, self._no_margin, old[0], old[1], world.joints,
-            world.dt, gx, gy, bias_factor if world.position_correction else 0.0, allowed_penetration,
-            world.warm_starting, world.accumulate_impulses, world.position_correction, iterations,
-            adaptive is not None, min_iterations, factor, gravity_dt, check_every, rejoin, relative)
+            gravity_dt = float(np.hypot(world.gravity[0], world.gravity[1])) * world.dt
+        fl, it, passes, frozen = kernels.whole_step(
+            self.step_inputs(world), iterations, adaptive is not None, min_iterations, factor, gravity_dt,
+            check_every, rejoin, relative)
         n_arb = world.set_flat_arbiters(fl, it)
         world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
         if adaptive is None:
             return True, None
         return True, adaptive.stats(n_arb, 0, passes, frozen)
+
+    def collide_phase(self, world):
+        """World.collide and World.prestep (no sleeping) in one kernel call; the arbiters are
+        held flat. Returns their count."""
+        fl, it = self._one_call_kernels().collide_phase(self.step_inputs(world))
+        n_arb = world.set_flat_arbiters(fl, it)
+        world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
+        return n_arb
 
     def advance(self, world):
         world.prestep()

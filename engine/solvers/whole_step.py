@@ -1,4 +1,5 @@
-"""The whole `box2d-lite` step in one numba call, for the method's own analytic solves.
+"""The whole `box2d-lite` step in one numba call, for the method's own analytic solves, and the
+collide phase in one call for every other solver.
 
 A step made of separate kernel calls pays numba's dispatch for each: typing and unboxing the
 arbiter and joint namedtuples on the way in and boxing a fresh arbiter store on the way out
@@ -7,10 +8,14 @@ step's phases (broad phase -> collide -> forces -> pre-step -> plain or adaptive
 integrate velocities) are the same kernels called in the same order from inside one kernel, so
 the results are bit for bit those of the step made of separate calls; only the dispatch goes.
 
-World.step takes this path when the scene does not sleep and the solver is exactly the plain
-`Box2DLiteSolver` or the `AdaptiveSolver`; any other solver (a learned one, a wrapper that
-times or records the solve) gets the separate calls and its seam.
+`collide_phase` is the step up to the contact solve (broad phase -> collide -> forces ->
+pre-step), returning the arbiters flat. Box2DLiteMethod.whole_step runs it for any solver
+other than its own (then that solver's solve and integrate), and a solver with its own
+one-call step (learner/solvers.py) calls it from inside its kernel with the same
+`StepInputs`, so its solve runs in the same call.
 """
+from collections import namedtuple
+
 import numba
 import numpy as np
 
@@ -21,39 +26,54 @@ from engine.joints import prestep_joints
 from engine.solvers.adaptive import iterate_adaptive
 from engine.solvers.box2d_lite import iterate
 
+# What the collide phase reads: the world's arrays, the last step's arbiters flat (old_fl,
+# old_it), the joints and the step's constants. One numba argument (a namedtuple).
+StepInputs = namedtuple("StepInputs", [
+    "pos", "angle", "vel", "angvel", "half", "inv_mass", "inv_inertia", "friction", "margin",
+    "old_fl", "old_it", "joints", "dt", "gx", "gy", "bias_factor", "allowed_penetration",
+    "warm_starting", "accumulate_impulses", "position_correction",
+])
+
 
 @numba.njit(cache=True)
-def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, jt,
-               dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
-               position_correction, iterations, adaptive, min_iterations, tolerance_factor,
-               gravity_dt, check_every, rejoin, relative_tolerance):
+def collide_phase(s):
+    """Broad phase -> collide -> forces -> pre-step of contacts and joints, as World.collide and
+    World.prestep do without sleeping; returns this step's arbiters flat (fl, it)."""
+    old = from_flat(s.old_fl, s.old_it)
+    pairs = overlapping_pairs(s.pos, s.angle, s.half, s.inv_mass, s.margin)
+    fl, it = update_arbiters_flat(pairs, s.pos, s.angle, s.half, s.friction, s.margin, old, s.warm_starting)
+    arb = from_flat(fl, it)
+    inv_dt = 1.0 / s.dt
+    integrate_forces(s.vel, s.inv_mass, s.dt, s.gx, s.gy)
+    prestep_contacts(arb, s.pos, s.vel, s.angvel, s.inv_mass, s.inv_inertia, inv_dt, s.bias_factor,
+                     s.allowed_penetration, s.accumulate_impulses)
+    prestep_joints(s.joints, s.pos, s.angle, s.vel, s.angvel, s.inv_mass, s.inv_inertia, inv_dt,
+                   s.position_correction, s.warm_starting)
+    return fl, it
+
+
+@numba.njit(cache=True)
+def whole_step(s, iterations, adaptive, min_iterations, tolerance_factor, gravity_dt, check_every, rejoin,
+               relative_tolerance):
     """One step from the last step's arbiters in flat storage (engine/arbiters.py); returns
     this step's the same way, then the arbiter passes and the arbiters frozen at the end.
 
     `adaptive` (with accumulated impulses) runs iterate_adaptive, else the plain passes.
     """
-    old = from_flat(old_fl, old_it)
-    pairs = overlapping_pairs(pos, angle, half, inv_mass, margin)
-    fl, it = update_arbiters_flat(pairs, pos, angle, half, friction, margin, old, warm_starting)
+    fl, it = collide_phase(s)
     arb = from_flat(fl, it)
-    inv_dt = 1.0 / dt
-    integrate_forces(vel, inv_mass, dt, gx, gy)
-    prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_factor,
-                     allowed_penetration, accumulate_impulses)
-    prestep_joints(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, inv_dt, position_correction,
-                   warm_starting)
     n_arb = arb.body1.shape[0]
     solve_mask = np.ones(n_arb, np.bool_)
-    joint_mask = np.ones(jt.body1.shape[0], np.bool_)
+    joint_mask = np.ones(s.joints.body1.shape[0], np.bool_)
     frozen = 0
-    if adaptive and accumulate_impulses:
-        passes, frozen, _ = iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia,
+    if adaptive and s.accumulate_impulses:
+        passes, frozen, _ = iterate_adaptive(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia,
                                              min(min_iterations, iterations), iterations,
                                              tolerance_factor, gravity_dt, solve_mask, joint_mask,
                                              check_every, rejoin, relative_tolerance)
     else:
-        iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses,
+        iterate(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, iterations, s.accumulate_impulses,
                 solve_mask, joint_mask)
         passes = n_arb * iterations
-    integrate_velocities(pos, angle, vel, angvel, dt)
+    integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
     return fl, it, passes, frozen

@@ -1,0 +1,115 @@
+"""The learned and hybrid box2d-lite steps as one numba call each (no sleeping).
+
+The separate calls (World.collide, the pre-step, the fused kernel, the hybrid's apply and
+penetration checks, the deferred passes, integrate) each pay numba's dispatch, mostly for
+unboxing the 16-array arbiter namedtuple and boxing new stores; on a small scene that costs
+more than the arithmetic. Here the engine's collide phase (engine/solvers/whole_step.py) and
+the solvers' own kernels (learner/fused.py, learner/impulses.py, the engine's passes) run in
+the same order inside one kernel, so the results are bit for bit those of the separate calls;
+only the dispatch goes. What is left in Python is the statistics and, for the hybrid, the
+deferred cases for the buffer (only when something was deferred).
+"""
+import numba
+import numpy as np
+
+from engine.arbiters import from_flat
+from engine.integrate import integrate_velocities
+from engine.solvers.box2d_lite import iterate
+from engine.solvers.whole_step import collide_phase
+from learner.features import ABS_TOL, COMPRESSORS, REL_TOL, gravity_dt, gravity_dt_vector, impulses
+from learner.fused import _hybrid_kernel, _learned_kernel
+from learner.gate import ACCEPTED, INADMISSIBLE, UNCERTAIN
+from learner.impulses import apply_impulses, penetrating, touching_deferred
+
+
+def model_args(world, spec, packed, g_dt=None):
+    """The feature spec's and packed model's arguments of the fused kernels, as one tuple."""
+    g_dt = gravity_dt(world) if g_dt is None else g_dt
+    return (spec.k_iterations, g_dt, spec.neighbours, spec.rounds, COMPRESSORS[spec.compress],
+            gravity_dt_vector(world), spec.size, packed.x_mean, packed.x_inv_std, packed.weights, packed.biases,
+            packed.activation, packed.width)
+
+
+@numba.njit(cache=True)
+def learned_step(s, iterations, model_args, members):
+    """LearnedSolver.solve between the collide phase and integrate; `model_args` as
+    fused.model_args gives them. Returns the arbiters flat (fl, it)."""
+    fl, it = collide_phase(s)
+    arb = from_flat(fl, it)
+    n = arb.body1.shape[0]
+    joint_awake = np.ones(s.joints.body1.shape[0], np.bool_)
+    k, g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, width = \
+        model_args
+    remaining = iterations
+    if n:
+        _learned_kernel(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, k, s.accumulate_impulses,
+                        np.ones(n, np.bool_), joint_awake, g_dt, neighbours, rounds, mode, g_vec, n_features,
+                        x_mean, x_inv_std, weights, biases, activation, members, width)
+        remaining = max(iterations - k, 0)
+    if s.joints.body1.shape[0]:
+        # Joints only: no arbiter is in the mask.
+        iterate(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, remaining, s.accumulate_impulses,
+                np.zeros(n, np.bool_), joint_awake)
+    integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
+    return fl, it
+
+
+@numba.njit(cache=True)
+def _tolerance(p, m_eff, g_dt):
+    # features.tolerance, summed in NumPy's order for a row of four (tested equal).
+    out = np.empty(p.shape[0])
+    for a in range(p.shape[0]):
+        s = p[a, 0] * p[a, 0] + p[a, 1] * p[a, 1] + p[a, 2] * p[a, 2] + p[a, 3] * p[a, 3]
+        out[a] = REL_TOL * np.sqrt(s) + ABS_TOL * m_eff[a] * g_dt
+    return out
+
+
+@numba.njit(cache=True)
+def hybrid_step(s, iterations, model_args, members, lo, hi, threshold, cap, defer_neighbours, n_codes):
+    """HybridSolver.solve's modelled path between the collide phase and integrate.
+
+    Returns (fl, it, solved, codes, accepted count, per-code tally, features, scale, m_eff, pk,
+    impulses after the deferred passes); `solved` False (no arbiters) means only the collide
+    phase ran, and the caller finishes the step.
+    """
+    fl, it = collide_phase(s)
+    arb = from_flat(fl, it)
+    n = arb.body1.shape[0]
+    if n == 0:
+        z = np.zeros((0, 4))
+        return (fl, it, False, np.zeros(0, np.int64), 0, np.zeros(n_codes, np.int64), np.zeros((0, 1)),
+                np.zeros(0), np.zeros(0), z, z)
+    joint_awake = np.ones(s.joints.body1.shape[0], np.bool_)
+    k, g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, width = \
+        model_args
+    features, scale, m_eff, pk, codes, predicted = _hybrid_kernel(
+        arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, k, s.accumulate_impulses, np.ones(n, np.bool_),
+        joint_awake, g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases,
+        activation, members, width, lo, hi, threshold, cap)
+    accept = codes == ACCEPTED
+    if defer_neighbours and accept.any():
+        near = touching_deferred(arb, accept, s.inv_mass)
+        for a in range(n):
+            if near[a]:
+                codes[a] = UNCERTAIN
+                accept[a] = False
+    tol = _tolerance(predicted, m_eff, g_dt)
+    # solvers.apply_accepted: accepted predictions in, any left penetrating back out.
+    if accept.any():
+        apply_impulses(arb, accept, predicted, s.vel, s.angvel, s.inv_mass, s.inv_inertia)
+        bad = penetrating(arb, accept, tol, s.vel, s.angvel)
+        if bad.any():
+            apply_impulses(arb, bad, pk, s.vel, s.angvel, s.inv_mass, s.inv_inertia)
+            for a in range(n):
+                if bad[a]:
+                    codes[a] = INADMISSIBLE
+                    accept[a] = False
+    # The analytic passes the model's K left to do, for the deferred arbiters only.
+    iterate(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, iterations - min(k, iterations),
+            s.accumulate_impulses, ~accept, joint_awake)
+    label = impulses(arb)
+    integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
+    tally = np.zeros(n_codes, np.int64)
+    for a in range(n):
+        tally[codes[a]] += 1
+    return fl, it, True, codes, int(accept.sum()), tally, features, scale, m_eff, pk, label

@@ -1,0 +1,97 @@
+"""The learner's one-call steps (learner/one_call.py, and the collide phase in one call for the
+warm-start solver) give bit for bit the results of the separate calls."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from engine import World, load_scene
+from learner.buffer import DeferralBuffer
+from learner.defaults import default_model_dir
+from learner.features import tolerance
+from learner.model import load_model
+from learner.one_call import _tolerance
+from learner.solvers import make_solver
+
+
+@pytest.fixture(scope="module")
+def model():
+    return load_model(default_model_dir("box2d-lite"))
+
+
+def same_state(a, b):
+    for x, y in ((a.pos, b.pos), (a.angle, b.angle), (a.vel, b.vel), (a.angvel, b.angvel)):
+        assert np.array_equal(x, y)
+    for x, y in zip(a.arbiters, b.arbiters):
+        assert np.array_equal(x, y)
+
+
+def pair(scene, make):
+    one, separate = World(scene, solver=make()), World(scene, solver=make())
+    separate.separate_calls = True
+    return one, separate
+
+
+KINDS = [("learned", {}), ("learned", {"members": 1}), ("hybrid", {}), ("hybrid", {"threshold": 1e9}),
+         ("hybrid", {"velocity_cap": 0.0}), ("warm-start", {}), ("warm-start", {"iterations": 2})]
+
+
+@pytest.mark.parametrize("name", ["bomb_stack", "bomb_pyramid", "bridge"])
+@pytest.mark.parametrize("kind,options", KINDS, ids=[f"{k} {o}" for k, o in KINDS])
+def test_one_call_learned_steps_equal_the_separate_calls(model, name, kind, options):
+    scene = load_scene(name)
+    one, separate = pair(scene, lambda: make_solver(kind, scene, model=model, **options))
+    for _ in range(300 if name != "bridge" else 60):
+        assert one.step() == separate.step()
+        same_state(one, separate)
+        if kind == "hybrid":
+            assert np.array_equal(one.solver.last_decisions, separate.solver.last_decisions)
+
+
+def test_without_accumulated_impulses_or_warm_starting(model):
+    base = load_scene("bomb_stack")
+    for scene in (dataclasses.replace(base, accumulate_impulses=False),
+                  dataclasses.replace(base, warm_starting=False, position_correction=False)):
+        for kind in ("learned", "hybrid"):
+            one, separate = pair(scene, lambda: make_solver(kind, scene, model=model))
+            for _ in range(80):
+                assert one.step() == separate.step()
+                same_state(one, separate)
+
+
+def test_the_hybrid_queues_the_same_deferred_cases(model, tmp_path):
+    scene = load_scene("bomb_pyramid")
+    buffers = [DeferralBuffer(tmp_path / f"{i}.sqlite3") for i in range(2)]
+    one = World(scene, solver=make_solver("hybrid", scene, model=model, buffer=buffers[0], flush_steps=1000))
+    separate = World(scene, solver=make_solver("hybrid", scene, model=model, buffer=buffers[1], flush_steps=1000))
+    separate.separate_calls = True
+    one.step(200)
+    separate.step(200)
+    a, b = one.solver._pending, separate.solver._pending
+    assert len(a) == len(b) and len(a) > 0
+    for x, y in zip(a, b):
+        for field in dataclasses.fields(x):
+            u, v = getattr(x, field.name), getattr(y, field.name)
+            assert np.array_equal(u, v) if isinstance(u, np.ndarray) else u == v
+
+
+def test_the_kernel_tolerance_is_numpys():
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(500, 4)) * 10.0 ** rng.uniform(-6, 3, size=(500, 4))
+    m_eff = rng.uniform(0.01, 20.0, 500)
+    assert np.array_equal(_tolerance(p, m_eff, 0.1635), tolerance(p, m_eff, 0.1635))
+
+
+@pytest.mark.parametrize("kind", ["learned", "hybrid"])
+def test_the_one_call_step_skips_the_solve_seam(model, kind):
+    scene = load_scene("bomb_stack")
+    world = World(scene, solver=make_solver(kind, scene, model=model))
+    calls = []
+    solve = world.solver.solve
+    world.solver.solve = lambda w: calls.append(w.arbiter_count) or solve(w)
+    world.step(50)
+    # Only a step without arbiters (before the first contact) takes the hybrid's own solve.
+    assert world.arbiter_count > 0 and not any(calls)
+    world.separate_calls = True
+    world.step(5)
+    assert len([c for c in calls if c]) == 5
