@@ -30,17 +30,34 @@ def model_args(world, spec, packed, g_dt=None):
             packed.activation, packed.width)
 
 
+class ModelArgs:
+    """model_args and gravity_dt, built again only when the model, gravity or dt changes (a
+    per-step rebuild costs about as much as the collide phase's pre-step on a small scene)."""
+
+    def __init__(self):
+        self._packed = self._spec = self._key = self._value = None
+
+    def get(self, world, spec, packed):
+        """(model_args tuple, g_dt) for this world and model."""
+        key = (float(world.gravity[0]), float(world.gravity[1]), world.dt)
+        if packed is not self._packed or spec is not self._spec or key != self._key:
+            g_dt = gravity_dt(world)
+            self._value = model_args(world, spec, packed, g_dt), g_dt
+            self._packed, self._spec, self._key = packed, spec, key
+        return self._value
+
+
 @numba.njit(cache=True)
 def learned_step(s, iterations, model_args, members):
-    """LearnedSolver.solve between the collide phase and integrate; `model_args` as
-    fused.model_args gives them. Returns the arbiters flat (fl, it)."""
+    """LearnedSolver.solve between the collide phase and integrate (`model_args` as model_args
+    gives them). Returns the arbiters flat (fl, it) and their contact count."""
     fl, it = collide_phase(s)
     arb = from_flat(fl, it)
     n = arb.body1.shape[0]
     joint_awake = np.ones(s.joints.body1.shape[0], np.bool_)
+    remaining = iterations
     k, g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, width = \
         model_args
-    remaining = iterations
     if n:
         _learned_kernel(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, k, s.accumulate_impulses,
                         np.ones(n, np.bool_), joint_awake, g_dt, neighbours, rounds, mode, g_vec, n_features,
@@ -51,7 +68,7 @@ def learned_step(s, iterations, model_args, members):
         iterate(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, remaining, s.accumulate_impulses,
                 np.zeros(n, np.bool_), joint_awake)
     integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
-    return fl, it
+    return fl, it, arb.count.sum()
 
 
 @numba.njit(cache=True)
@@ -68,8 +85,8 @@ def _tolerance(p, m_eff, g_dt):
 def hybrid_step(s, iterations, model_args, members, lo, hi, threshold, cap, defer_neighbours, n_codes):
     """HybridSolver.solve's modelled path between the collide phase and integrate.
 
-    Returns (fl, it, solved, codes, accepted count, per-code tally, features, scale, m_eff, pk,
-    impulses after the deferred passes); `solved` False (no arbiters) means only the collide
+    Returns (fl, it, contact count, solved, codes, accepted count, per-code tally, features,
+    scale, m_eff, pk, impulses after the deferred passes); `solved` False (no arbiters) means only the collide
     phase ran, and the caller finishes the step.
     """
     fl, it = collide_phase(s)
@@ -77,7 +94,7 @@ def hybrid_step(s, iterations, model_args, members, lo, hi, threshold, cap, defe
     n = arb.body1.shape[0]
     if n == 0:
         z = np.zeros((0, 4))
-        return (fl, it, False, np.zeros(0, np.int64), 0, np.zeros(n_codes, np.int64), np.zeros((0, 1)),
+        return (fl, it, 0, False, np.zeros(0, np.int64), 0, np.zeros(n_codes, np.int64), np.zeros((0, 1)),
                 np.zeros(0), np.zeros(0), z, z)
     joint_awake = np.ones(s.joints.body1.shape[0], np.bool_)
     k, g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, width = \
@@ -112,4 +129,4 @@ def hybrid_step(s, iterations, model_args, members, lo, hi, threshold, cap, defe
     tally = np.zeros(n_codes, np.int64)
     for a in range(n):
         tally[codes[a]] += 1
-    return fl, it, True, codes, int(accept.sum()), tally, features, scale, m_eff, pk, label
+    return fl, it, arb.count.sum(), True, codes, int(accept.sum()), tally, features, scale, m_eff, pk, label

@@ -77,6 +77,7 @@ class LearnedSolver:
         if not 1 <= members <= model.members:
             raise ValueError(f"members must be from 1 to {model.members}, got {members}")
         self.members = members
+        self._model_args = one_call.ModelArgs()
 
     def solve(self, world):
         arb = world.arbiters
@@ -101,11 +102,11 @@ class LearnedSolver:
         the same results as collide, pre-step, solve and integrate."""
         if type(self) is not LearnedSolver:
             return False, None  # a subclass may solve differently
-        fl, it = one_call.learned_step(method.step_inputs(world), world.iterations,
-                                       one_call.model_args(world, self.spec, self.model.packed), self.members)
+        args, _ = self._model_args.get(world, self.spec, self.model.packed)
+        fl, it, contacts = one_call.learned_step(method.step_inputs(world), world.iterations, args, self.members)
         n = world.set_flat_arbiters(fl, it)
         world.arbiter_awake = np.ones(n, dtype=np.bool_)
-        return True, counted_stats(n, world.contact_count, learned=n)
+        return True, counted_stats(n, contacts, learned=n)
 
 
 def apply_accepted(world, codes, accept, predicted, fallback, inadmissible):
@@ -158,6 +159,7 @@ class HybridSolver:
         self.flush_steps = max(1, int(flush_steps))
         self._pending = []
         self._unflushed_steps = 0
+        self._model_args = one_call.ModelArgs()
 
     def flush(self):
         """Append the pending deferred cases to the buffer; returns how many were stored."""
@@ -259,10 +261,9 @@ class HybridSolver:
         model = self.model
         threshold = model.threshold if self.threshold is None else self.threshold
         cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
-        g_dt = gravity_dt(world)
-        (fl, it, solved, codes, learned, tally, features, scale, m_eff, pk, label) = one_call.hybrid_step(
-            method.step_inputs(world), world.iterations, one_call.model_args(world, self.spec, model.packed, g_dt),
-            model.packed.members, model.domain_lo, model.domain_hi, float(threshold), float(cap),
+        args, g_dt = self._model_args.get(world, self.spec, model.packed)
+        (fl, it, contacts, solved, codes, learned, tally, features, scale, m_eff, pk, label) = one_call.hybrid_step(
+            method.step_inputs(world), world.iterations, args, model.packed.members, model.domain_lo, model.domain_hi, float(threshold), float(cap),
             model.defer_neighbours, N_CODES)
         n = world.set_flat_arbiters(fl, it)
         world.arbiter_awake = np.ones(n, dtype=np.bool_)
@@ -277,7 +278,7 @@ class HybridSolver:
             self._collect(world, world.arbiters, deferred, codes, None, features, pk, label, scale, m_eff, g_dt)
         self._count_step()
         reasons = {name: int(tally[code]) for code, name in gate.REASONS.items()}
-        return True, counted_stats(n, world.contact_count, learned=learned, reasons=reasons)
+        return True, counted_stats(n, contacts, learned=learned, reasons=reasons)
 
 
 class WarmStartSolver:

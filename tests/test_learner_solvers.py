@@ -100,12 +100,20 @@ def test_free_flight_and_joints_never_call_the_model(kind, monkeypatch):
         inner = getattr(solvers.fused, name)
         monkeypatch.setattr(solvers.fused, name, lambda *a, inner=inner, name=name: calls.append(name) or inner(*a))
     scene = load_scene("pendulum")  # a box on a joint, never touching the ground
+    # The one-call step (its kernel skips the model without arbiters), then the separate calls
+    # (where the spies see every model call).
     plain, other, stats = run_both(scene, make_solver(kind, scene, model), 100)
-    assert calls == [] and all(s["arbiters"] == 0 for s in stats)
-    assert np.array_equal(plain.pos, other.pos)
+    assert all(s["arbiters"] == 0 and s["learned"] == 0 for s in stats)
+    assert np.array_equal(plain.pos, other.pos) and np.array_equal(plain.angvel, other.angvel)
+    separate = World(scene, solver=make_solver(kind, scene, model))
+    separate.separate_calls = True
+    separate.step(100)
+    assert calls == [] and np.array_equal(plain.pos, separate.pos)
     # The same spies see the model called once a contact exists.
     scene = load_scene("bomb_box", {"x": 1.0})
-    World(scene, solver=make_solver(kind, scene, model)).step(80)
+    world = World(scene, solver=make_solver(kind, scene, model))
+    world.separate_calls = True
+    world.step(80)
     assert calls and set(calls) == {"learned_step" if kind == "learned" else "hybrid_decide"}
 
 

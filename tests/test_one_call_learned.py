@@ -95,3 +95,14 @@ def test_the_one_call_step_skips_the_solve_seam(model, kind):
     world.separate_calls = True
     world.step(5)
     assert len([c for c in calls if c]) == 5
+
+
+def test_a_gravity_change_reaches_the_one_call_step(model):
+    scene = load_scene("bomb_stack")
+    one, separate = pair(scene, lambda: make_solver("hybrid", scene, model=model))
+    for w in (one, separate):
+        w.step(60)
+        w.gravity[1] = -4.0  # in place: the cached kernel arguments must follow
+    for _ in range(60):
+        assert one.step() == separate.step()
+        same_state(one, separate)
