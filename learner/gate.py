@@ -53,12 +53,22 @@ def in_domain(model, features):
     return ((features >= model.domain_lo) & (features <= model.domain_hi)).all(axis=1)
 
 
+def _corrections(model, features, count):
+    # (members, N, 4) outputs, zero in unused slots.
+    return model.forward(features) * slot_mask(count)[None]
+
+
 def predict(model, features, pk, scale, count):
     """(mean impulses (N, 4), spread (N, 4)) of the ensemble, in impulse units."""
-    out = model.forward(features) * slot_mask(count)[None]
+    out = _corrections(model, features, count)
     mean = pk + scale[:, None] * out.mean(axis=0)
     spread = scale[:, None] * out.std(axis=0)
     return mean, spread
+
+
+def predict_mean(model, features, pk, scale, count):
+    """predict's mean impulses alone (the spread costs about as much again)."""
+    return pk + scale[:, None] * _corrections(model, features, count).mean(axis=0)
 
 
 def decide(model, features, pk, scale, m_eff, count, friction, g_dt, threshold=None, velocity_cap=None):

@@ -8,6 +8,10 @@ the solvers' own kernels (learner/fused.py, learner/impulses.py, the engine's pa
 the same order inside one kernel, so the results are bit for bit those of the separate calls;
 only the dispatch goes. What is left in Python is the statistics and, for the hybrid, the
 deferred cases for the buffer (only when something was deferred).
+
+The warm-start step takes two calls around the NumPy ensemble (gate.predict_mean, whose
+batched products the kernels' per-member loops match only to rounding): collide phase, K passes
+and features; then the predictions applied, the further passes and integrate.
 """
 import numba
 import numpy as np
@@ -16,8 +20,8 @@ from engine.arbiters import from_flat
 from engine.integrate import integrate_velocities
 from engine.solvers.box2d_lite import iterate
 from engine.solvers.whole_step import collide_phase
-from learner.features import ABS_TOL, COMPRESSORS, REL_TOL, gravity_dt, gravity_dt_vector, impulses
-from learner.fused import _hybrid_kernel, _learned_kernel
+from learner.features import ABS_TOL, COMPRESSORS, REL_TOL, _extract, gravity_dt, gravity_dt_vector, impulses
+from learner.fused import _cheap_iterations, _hybrid_kernel, _learned_kernel
 from learner.gate import ACCEPTED, INADMISSIBLE, UNCERTAIN
 from learner.impulses import apply_impulses, penetrating, touching_deferred
 
@@ -130,3 +134,37 @@ def hybrid_step(s, iterations, model_args, members, lo, hi, threshold, cap, defe
     for a in range(n):
         tally[codes[a]] += 1
     return fl, it, arb.count.sum(), True, codes, int(accept.sum()), tally, features, scale, m_eff, pk, label
+
+
+@numba.njit(cache=True)
+def warm_start_features(s, model_args):
+    """WarmStartSolver.solve's first half after the collide phase: the K cheap passes and the
+    features. Returns (fl, it, features, scale, impulses after the passes, count, friction)."""
+    fl, it = collide_phase(s)
+    arb = from_flat(fl, it)
+    n = arb.body1.shape[0]
+    k, g_dt, neighbours, rounds, mode, g_vec, n_features, _, _, _, _, _, _ = model_args
+    features = np.zeros((n, n_features))
+    scale = np.empty(n)
+    m_eff = np.empty(n)
+    if n:
+        warm, previous = _cheap_iterations(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, k,
+                                           s.accumulate_impulses, np.ones(n, np.bool_),
+                                           np.ones(s.joints.body1.shape[0], np.bool_))
+        _extract(arb, s.vel, s.angvel, s.inv_mass, s.inv_inertia, warm, previous, g_dt, neighbours, rounds, mode,
+                 g_vec, features, scale, m_eff)
+    return fl, it, features, scale, impulses(arb), arb.count, arb.friction
+
+
+@numba.njit(cache=True)
+def warm_start_finish(s, fl, it, predicted, iterations):
+    """The second half: the predictions (A, 4) applied, `iterations` passes over every arbiter
+    and joint, integrate."""
+    arb = from_flat(fl, it)
+    n = arb.body1.shape[0]
+    awake = np.ones(n, np.bool_)
+    if n:
+        apply_impulses(arb, awake, predicted, s.vel, s.angvel, s.inv_mass, s.inv_inertia)
+    iterate(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, iterations, s.accumulate_impulses, awake,
+            np.ones(s.joints.body1.shape[0], np.bool_))
+    integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)

@@ -302,6 +302,7 @@ class WarmStartSolver:
         self.model_version = model.version
         self.spec = model.spec
         self.iterations = int(iterations)
+        self._model_args = one_call.ModelArgs()
 
     def solve(self, world):
         arb = world.arbiters
@@ -315,6 +316,22 @@ class WarmStartSolver:
         iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                 self.iterations, world.accumulate_impulses, awake, world.joint_awake)
         return step_stats(arb, learned=int(awake.sum()))
+
+    def one_call_step(self, world, method):
+        """The step in two kernel calls around the NumPy ensemble (learner/one_call.py), for
+        Box2DLiteMethod.whole_step; the same results as the separate calls."""
+        if type(self) is not WarmStartSolver:
+            return False, None
+        s = method.step_inputs(world)
+        args, _ = self._model_args.get(world, self.spec, self.model.packed)
+        fl, it, features, scale, pk, count, friction = one_call.warm_start_features(s, args)
+        n = world.set_flat_arbiters(fl, it)
+        world.arbiter_awake = np.ones(n, dtype=np.bool_)
+        predicted = pk
+        if n:
+            predicted = gate.clamp(gate.predict_mean(self.model, features, pk, scale, count), friction)
+        one_call.warm_start_finish(s, fl, it, predicted, self.iterations)
+        return True, counted_stats(n, count.sum(), learned=n)
 
 
 # Gate code -> reason name (code 0, accepted, never reaches the buffer).

@@ -52,7 +52,7 @@ def test_without_accumulated_impulses_or_warm_starting(model):
     base = load_scene("bomb_stack")
     for scene in (dataclasses.replace(base, accumulate_impulses=False),
                   dataclasses.replace(base, warm_starting=False, position_correction=False)):
-        for kind in ("learned", "hybrid"):
+        for kind in ("learned", "hybrid", "warm-start"):
             one, separate = pair(scene, lambda: make_solver(kind, scene, model=model))
             for _ in range(80):
                 assert one.step() == separate.step()
@@ -82,7 +82,7 @@ def test_the_kernel_tolerance_is_numpys():
     assert np.array_equal(_tolerance(p, m_eff, 0.1635), tolerance(p, m_eff, 0.1635))
 
 
-@pytest.mark.parametrize("kind", ["learned", "hybrid"])
+@pytest.mark.parametrize("kind", ["learned", "hybrid", "warm-start"])
 def test_the_one_call_step_skips_the_solve_seam(model, kind):
     scene = load_scene("bomb_stack")
     world = World(scene, solver=make_solver(kind, scene, model=model))
