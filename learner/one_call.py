@@ -90,7 +90,8 @@ def hybrid_step(s, iterations, model_args, members, lo, hi, threshold, cap, defe
     """HybridSolver.solve's modelled path between the collide phase and integrate.
 
     Returns (fl, it, contact count, solved, codes, accepted count, per-code tally, features,
-    scale, m_eff, pk, impulses after the deferred passes); `solved` False (no arbiters) means only the collide
+    scale, m_eff, pk, impulses after the deferred passes, count, friction) (the arbiters' count
+    and friction: what the buffer's cases need, without the namedtuple of views); `solved` False (no arbiters) means only the collide
     phase ran, and the caller finishes the step.
     """
     fl, it = collide_phase(s)
@@ -99,7 +100,7 @@ def hybrid_step(s, iterations, model_args, members, lo, hi, threshold, cap, defe
     if n == 0:
         z = np.zeros((0, 4))
         return (fl, it, 0, False, np.zeros(0, np.int64), 0, np.zeros(n_codes, np.int64), np.zeros((0, 1)),
-                np.zeros(0), np.zeros(0), z, z)
+                np.zeros(0), np.zeros(0), z, z, arb.count, arb.friction)
     joint_awake = np.ones(s.joints.body1.shape[0], np.bool_)
     k, g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, width = \
         model_args
@@ -133,7 +134,8 @@ def hybrid_step(s, iterations, model_args, members, lo, hi, threshold, cap, defe
     tally = np.zeros(n_codes, np.int64)
     for a in range(n):
         tally[codes[a]] += 1
-    return fl, it, arb.count.sum(), True, codes, int(accept.sum()), tally, features, scale, m_eff, pk, label
+    return (fl, it, arb.count.sum(), True, codes, int(accept.sum()), tally, features, scale, m_eff, pk, label,
+            arb.count, arb.friction)
 
 
 @numba.njit(cache=True)

@@ -228,11 +228,12 @@ class HybridSolver:
                 world.iterations - k, world.accumulate_impulses, deferred, world.joint_awake)
         self.last_decisions = codes
         if self.buffer is not None and can_featurise and deferred.any():
-            self._collect(world, arb, deferred, codes, reason, features, pk, impulses(arb), scale, m_eff, g_dt)
+            self._collect(world, deferred, codes, reason, features, pk, impulses(arb), scale, m_eff, arb.count,
+                          arb.friction, g_dt)
         self._count_step()
         return step_stats(arb, learned=int(accept.sum()), reasons=counts)
 
-    def _collect(self, world, arb, deferred, codes, reason, features, pk, label, scale, m_eff, g_dt):
+    def _collect(self, world, deferred, codes, reason, features, pk, label, scale, m_eff, count, friction, g_dt):
         """Queue the deferred arbiters' cases, labelled with the impulses the analytic passes gave."""
         if reason is None:
             names = REASON_NAMES[codes[deferred]]
@@ -240,8 +241,8 @@ class HybridSolver:
             names = np.full(int(deferred.sum()), reason, dtype=object)
         self._pending.append(Cases(
             features=features[deferred], pk=pk[deferred], label=label[deferred],
-            scale=scale[deferred], m_eff=m_eff[deferred], count=arb.count[deferred].copy(),
-            friction=arb.friction[deferred].copy(), reason=names, g_dt=g_dt,
+            scale=scale[deferred], m_eff=m_eff[deferred], count=count[deferred].copy(),
+            friction=friction[deferred].copy(), reason=names, g_dt=g_dt,
             method=world.scene.method, feature_spec=self.spec.key, scene=self.scene_label,
             model_version=self.model_version))
 
@@ -262,7 +263,8 @@ class HybridSolver:
         threshold = model.threshold if self.threshold is None else self.threshold
         cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
         args, g_dt = self._model_args.get(world, self.spec, model.packed)
-        (fl, it, contacts, solved, codes, learned, tally, features, scale, m_eff, pk, label) = one_call.hybrid_step(
+        (fl, it, contacts, solved, codes, learned, tally, features, scale, m_eff, pk, label, count,
+         friction) = one_call.hybrid_step(
             method.step_inputs(world), world.iterations, args, model.packed.members, model.domain_lo, model.domain_hi, float(threshold), float(cap),
             model.defer_neighbours, N_CODES)
         n = world.set_flat_arbiters(fl, it)
@@ -275,7 +277,7 @@ class HybridSolver:
         self.last_decisions = codes
         if self.buffer is not None and world.accumulate_impulses and learned < n:
             deferred = codes != gate.ACCEPTED
-            self._collect(world, world.arbiters, deferred, codes, None, features, pk, label, scale, m_eff, g_dt)
+            self._collect(world, deferred, codes, None, features, pk, label, scale, m_eff, count, friction, g_dt)
         self._count_step()
         reasons = {name: int(tally[code]) for code, name in gate.REASONS.items()}
         return True, counted_stats(n, contacts, learned=learned, reasons=reasons)
