@@ -27,11 +27,15 @@ from learner.impulses import apply_impulses, penetrating, touching_deferred
 
 
 def model_args(world, spec, packed, g_dt=None):
-    """The feature spec's and packed model's arguments of the fused kernels, as one tuple."""
+    """The feature spec's and packed model's arguments of the fused kernels, as one tuple (the
+    spec's alone, feature_args, when packed is None)."""
     g_dt = gravity_dt(world) if g_dt is None else g_dt
-    return (spec.k_iterations, g_dt, spec.neighbours, spec.rounds, COMPRESSORS[spec.compress],
-            gravity_dt_vector(world), spec.size, packed.x_mean, packed.x_inv_std, packed.weights, packed.biases,
-            packed.activation, packed.width)
+    features = (spec.k_iterations, g_dt, spec.neighbours, spec.rounds, COMPRESSORS[spec.compress],
+                gravity_dt_vector(world), spec.size)
+    if packed is None:
+        return features
+    return features + (packed.x_mean, packed.x_inv_std, packed.weights, packed.biases, packed.activation,
+                       packed.width)
 
 
 class ModelArgs:
@@ -139,13 +143,14 @@ def hybrid_step(s, iterations, model_args, members, lo, hi, threshold, cap, defe
 
 
 @numba.njit(cache=True)
-def warm_start_features(s, model_args):
+def warm_start_features(s, feature_args):
     """WarmStartSolver.solve's first half after the collide phase: the K cheap passes and the
-    features. Returns (fl, it, features, scale, impulses after the passes, count, friction)."""
+    features (`feature_args`: model_args without a packed model). Returns (fl, it, features,
+    scale, impulses after the passes, count, friction)."""
     fl, it = collide_phase(s)
     arb = from_flat(fl, it)
     n = arb.body1.shape[0]
-    k, g_dt, neighbours, rounds, mode, g_vec, n_features, _, _, _, _, _, _ = model_args
+    k, g_dt, neighbours, rounds, mode, g_vec, n_features = feature_args
     features = np.zeros((n, n_features))
     scale = np.empty(n)
     m_eff = np.empty(n)

@@ -325,7 +325,8 @@ class WarmStartSolver:
         if type(self) is not WarmStartSolver:
             return False, None
         s = method.step_inputs(world)
-        args, _ = self._model_args.get(world, self.spec, self.model.packed)
+        # The ensemble runs in NumPy (model.forward): the kernels need only the feature spec.
+        args, _ = self._model_args.get(world, self.spec, None)
         fl, it, features, scale, pk, count, friction = one_call.warm_start_features(s, args)
         n = world.set_flat_arbiters(fl, it)
         world.arbiter_awake = np.ones(n, dtype=np.bool_)
