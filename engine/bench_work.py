@@ -22,9 +22,9 @@ _clock = time.thread_time
 
 
 class _TimedSolver:
-    """Adds up the time spent in the contact solve. Any wrapper makes the world take the step
-    made of separate kernel calls (the one-call step is for the method's own solvers only), so
-    these rows show that path and the share of it the solve takes."""
+    """Adds up the time spent in the contact solve. Its worlds take the step made of separate
+    kernel calls (World.separate_calls; a wrapper would otherwise get the one-call collide
+    phase), so these rows show that path and the share of it the solve takes."""
 
     name = "analytic"
 
@@ -82,6 +82,8 @@ def _time_rollouts(scene, makers, steps, repeats):
     for repeat in range(repeats + 1):  # the first round warms up (JIT)
         solvers = {k: make() for k, make in makers.items()}
         worlds = {k: World(scene, solver=solver) for k, solver in solvers.items()}
+        for world in worlds.values():
+            world.separate_calls = isinstance(world.solver, _TimedSolver)
         seconds = dict.fromkeys(makers, 0.0)
         total = dict.fromkeys(makers, 0)
         names = list(worlds)
