@@ -6,8 +6,10 @@ unboxing the 16-array arbiter namedtuple and boxing new stores; on a small scene
 more than the arithmetic. Here the engine's collide phase (engine/solvers/whole_step.py) and
 the solvers' own kernels (learner/fused.py, learner/impulses.py, the engine's passes) run in
 the same order inside one kernel, so the results are bit for bit those of the separate calls;
-only the dispatch goes. What is left in Python is the statistics and, for the hybrid, the
-deferred cases for the buffer (only when something was deferred).
+only the dispatch goes. Each kernel takes the step's inputs as the flat tuple that
+Box2DLiteMethod.step_inputs makes (whole_step.unpack). What is left in Python is the
+statistics and, for the hybrid, the deferred cases for the buffer (only when something was
+deferred).
 
 The warm-start step takes two calls around the NumPy ensemble (gate.predict_mean, whose
 batched products the kernels' per-member loops match only to rounding): collide phase, K passes
@@ -19,7 +21,7 @@ import numpy as np
 from engine.arbiters import from_flat
 from engine.integrate import integrate_velocities
 from engine.solvers.box2d_lite import iterate
-from engine.solvers.whole_step import collide_phase
+from engine.solvers.whole_step import collide_phase, unpack
 from learner.features import ABS_TOL, COMPRESSORS, REL_TOL, _extract, gravity_dt, gravity_dt_vector, impulses
 from learner.fused import _cheap_iterations, _hybrid_kernel, _learned_kernel
 from learner.gate import ACCEPTED, INADMISSIBLE, UNCERTAIN
@@ -56,9 +58,10 @@ class ModelArgs:
 
 
 @numba.njit(cache=True)
-def learned_step(s, iterations, model_args, members):
+def learned_step(t, iterations, model_args, members):
     """LearnedSolver.solve between the collide phase and integrate (`model_args` as model_args
     gives them). Returns the arbiters flat (fl, it) and their contact count."""
+    s = unpack(t)
     fl, it = collide_phase(s)
     arb = from_flat(fl, it)
     n = arb.body1.shape[0]
@@ -90,7 +93,7 @@ def _tolerance(p, m_eff, g_dt):
 
 
 @numba.njit(cache=True)
-def hybrid_step(s, iterations, model_args, members, lo, hi, threshold, cap, defer_neighbours, n_codes):
+def hybrid_step(t, iterations, model_args, members, lo, hi, threshold, cap, defer_neighbours, n_codes):
     """HybridSolver.solve's modelled path between the collide phase and integrate.
 
     Returns (fl, it, contact count, solved, codes, accepted count, per-code tally, features,
@@ -98,6 +101,7 @@ def hybrid_step(s, iterations, model_args, members, lo, hi, threshold, cap, defe
     and friction: what the buffer's cases need, without the namedtuple of views); `solved` False (no arbiters) means only the collide
     phase ran, and the caller finishes the step.
     """
+    s = unpack(t)
     fl, it = collide_phase(s)
     arb = from_flat(fl, it)
     n = arb.body1.shape[0]
@@ -143,10 +147,11 @@ def hybrid_step(s, iterations, model_args, members, lo, hi, threshold, cap, defe
 
 
 @numba.njit(cache=True)
-def warm_start_features(s, feature_args):
+def warm_start_features(t, feature_args):
     """WarmStartSolver.solve's first half after the collide phase: the K cheap passes and the
     features (`feature_args`: model_args without a packed model). Returns (fl, it, features,
     scale, impulses after the passes, count, friction)."""
+    s = unpack(t)
     fl, it = collide_phase(s)
     arb = from_flat(fl, it)
     n = arb.body1.shape[0]
@@ -164,9 +169,10 @@ def warm_start_features(s, feature_args):
 
 
 @numba.njit(cache=True)
-def warm_start_finish(s, fl, it, predicted, iterations):
+def warm_start_finish(t, fl, it, predicted, iterations):
     """The second half: the predictions (A, 4) applied, `iterations` passes over every arbiter
     and joint, integrate."""
+    s = unpack(t)
     arb = from_flat(fl, it)
     n = arb.body1.shape[0]
     awake = np.ones(n, np.bool_)

@@ -237,15 +237,15 @@ class Box2DLiteMethod:
         return self._whole_step
 
     def step_inputs(self, world):
-        """What the one-call collide phase reads (whole_step.StepInputs), from the world."""
-        kernels = self._one_call_kernels()
+        """What the one-call collide phase reads, from the world: whole_step.StepInputs as the
+        flat tuple the kernels take (whole_step.flat_inputs; they unpack it inside)."""
+        self._one_call_kernels()
         bias_factor, allowed_penetration = self._position_constants
         old_fl, old_it = world.flat_arbiters()
-        return kernels.StepInputs(
-            world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass, world.inv_inertia,
-            world.friction, self._no_margin, old_fl, old_it, world.joints, world.dt, world.gravity[0],
-            world.gravity[1], bias_factor if world.position_correction else 0.0, allowed_penetration,
-            world.warm_starting, world.accumulate_impulses, world.position_correction)
+        return ((world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass, world.inv_inertia,
+                 world.friction, self._no_margin, old_fl, old_it) + tuple(world.joints)
+                + (world.dt, world.gravity[0], world.gravity[1], bias_factor if world.position_correction else 0.0,
+                   allowed_penetration, world.warm_starting, world.accumulate_impulses, world.position_correction))
 
     def whole_step(self, world):
         """The step without sleeping, in as few kernel calls as the solver allows; returns
@@ -292,7 +292,7 @@ class Box2DLiteMethod:
     def collide_phase(self, world):
         """World.collide and World.prestep (no sleeping) in one kernel call; the arbiters are
         held flat. Returns their count."""
-        fl, it = self._one_call_kernels().collide_phase(self.step_inputs(world))
+        fl, it = self._one_call_kernels().collide(self.step_inputs(world))
         n_arb = world.set_flat_arbiters(fl, it)
         world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
         return n_arb

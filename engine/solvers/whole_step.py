@@ -11,8 +11,12 @@ the results are bit for bit those of the step made of separate calls; only the d
 `collide_phase` is the step up to the contact solve (broad phase -> collide -> forces ->
 pre-step), returning the arbiters flat. Box2DLiteMethod.whole_step runs it for any solver
 other than its own (then that solver's solve and integrate), and a solver with its own
-one-call step (learner/solvers.py) calls it from inside its kernel with the same
-`StepInputs`, so its solve runs in the same call.
+one-call step (learner/solvers.py) calls it from inside its kernel, so its solve runs in the
+same call.
+
+The kernels take the step's inputs as one flat tuple (Box2DLiteMethod.step_inputs) and
+`unpack` it into `StepInputs` inside: numba types a namedtuple argument field by field in
+Python, so passing StepInputs (with the Joints namedtuple in it) costs about twice as much.
 """
 from collections import namedtuple
 
@@ -22,7 +26,7 @@ import numpy as np
 from engine.arbiters import from_flat, prestep_contacts, update_arbiters_flat
 from engine.broadphase import overlapping_pairs
 from engine.integrate import integrate_forces, integrate_velocities
-from engine.joints import prestep_joints
+from engine.joints import Joints, prestep_joints
 from engine.solvers.adaptive import iterate_adaptive
 from engine.solvers.box2d_lite import iterate
 
@@ -33,6 +37,16 @@ StepInputs = namedtuple("StepInputs", [
     "old_fl", "old_it", "joints", "dt", "gx", "gy", "bias_factor", "allowed_penetration",
     "warm_starting", "accumulate_impulses", "position_correction",
 ])
+# The flat tuple: StepInputs' fields in order, the joints' arrays spread where `joints` is.
+assert StepInputs._fields.index("joints") == 11 and len(Joints._fields) == 11 and len(StepInputs._fields) == 20
+
+
+@numba.njit(cache=True)
+def unpack(t):
+    """StepInputs from the flat tuple (Box2DLiteMethod.step_inputs)."""
+    joints = Joints(t[11], t[12], t[13], t[14], t[15], t[16], t[17], t[18], t[19], t[20], t[21])
+    return StepInputs(t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8], t[9], t[10], joints,
+                      t[22], t[23], t[24], t[25], t[26], t[27], t[28], t[29])
 
 
 @numba.njit(cache=True)
@@ -53,13 +67,21 @@ def collide_phase(s):
 
 
 @numba.njit(cache=True)
-def whole_step(s, iterations, adaptive, min_iterations, tolerance_factor, gravity_dt, check_every, rejoin,
+def collide(t):
+    """collide_phase called from Python, with the flat tuple."""
+    return collide_phase(unpack(t))
+
+
+@numba.njit(cache=True)
+def whole_step(t, iterations, adaptive, min_iterations, tolerance_factor, gravity_dt, check_every, rejoin,
                relative_tolerance):
     """One step from the last step's arbiters in flat storage (engine/arbiters.py); returns
     this step's the same way, then the arbiter passes and the arbiters frozen at the end.
 
     `adaptive` (with accumulated impulses) runs iterate_adaptive, else the plain passes.
+    `t`: the step's inputs as the flat tuple.
     """
+    s = unpack(t)
     fl, it = collide_phase(s)
     arb = from_flat(fl, it)
     n_arb = arb.body1.shape[0]
