@@ -21,7 +21,7 @@ import numpy as np
 from engine.arbiters import from_flat
 from engine.integrate import integrate_velocities
 from engine.solvers.box2d_lite import iterate
-from engine.solvers.whole_step import collide_phase, unpack
+from engine.solvers.whole_step import collide_inputs, unpack
 from learner.features import ABS_TOL, COMPRESSORS, REL_TOL, _extract, gravity_dt, gravity_dt_vector, impulses
 from learner.fused import _cheap_iterations, _hybrid_kernel, _learned_kernel
 from learner.gate import ACCEPTED, INADMISSIBLE, UNCERTAIN
@@ -62,7 +62,7 @@ def learned_step(t, iterations, model_args, members):
     """LearnedSolver.solve between the collide phase and integrate (`model_args` as model_args
     gives them). Returns the arbiters flat (fl, it) and their contact count."""
     s = unpack(t)
-    fl, it = collide_phase(s)
+    fl, it = collide_inputs(s)
     arb = from_flat(fl, it)
     n = arb.body1.shape[0]
     joint_awake = np.ones(s.joints.body1.shape[0], np.bool_)
@@ -102,7 +102,7 @@ def hybrid_step(t, iterations, model_args, members, lo, hi, threshold, cap, defe
     phase ran, and the caller finishes the step.
     """
     s = unpack(t)
-    fl, it = collide_phase(s)
+    fl, it = collide_inputs(s)
     arb = from_flat(fl, it)
     n = arb.body1.shape[0]
     if n == 0:
@@ -152,7 +152,7 @@ def warm_start_features(t, feature_args):
     features (`feature_args`: model_args without a packed model). Returns (fl, it, features,
     scale, impulses after the passes, count, friction)."""
     s = unpack(t)
-    fl, it = collide_phase(s)
+    fl, it = collide_inputs(s)
     arb = from_flat(fl, it)
     n = arb.body1.shape[0]
     k, g_dt, neighbours, rounds, mode, g_vec, n_features = feature_args

@@ -280,9 +280,14 @@ class Box2DLiteMethod:
                 adaptive.min_iterations, adaptive.tolerance_factor, adaptive.check_every, adaptive.rejoin,
                 adaptive.relative_tolerance)
             gravity_dt = float(np.hypot(world.gravity[0], world.gravity[1])) * world.dt
+        bias_factor, allowed_penetration = self._position_constants
+        old = world.flat_arbiters()
         fl, it, passes, frozen = kernels.whole_step(
-            self.step_inputs(world), iterations, adaptive is not None, min_iterations, factor, gravity_dt,
-            check_every, rejoin, relative)
+            world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass,
+            world.inv_inertia, world.friction, self._no_margin, old[0], old[1], world.joints,
+            world.dt, world.gravity[0], world.gravity[1], bias_factor if world.position_correction else 0.0,
+            allowed_penetration, world.warm_starting, world.accumulate_impulses, world.position_correction,
+            iterations, adaptive is not None, min_iterations, factor, gravity_dt, check_every, rejoin, relative)
         n_arb = world.set_flat_arbiters(fl, it)
         world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
         if adaptive is None:

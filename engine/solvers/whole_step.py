@@ -14,9 +14,10 @@ other than its own (then that solver's solve and integrate), and a solver with i
 one-call step (learner/solvers.py) calls it from inside its kernel, so its solve runs in the
 same call.
 
-The kernels take the step's inputs as one flat tuple (Box2DLiteMethod.step_inputs) and
-`unpack` it into `StepInputs` inside: numba types a namedtuple argument field by field in
-Python, so passing StepInputs (with the Joints namedtuple in it) costs about twice as much.
+Kernels called with a solver's one-call step take the step's inputs as one flat tuple
+(Box2DLiteMethod.step_inputs) and `unpack` it into `StepInputs` inside: numba types a
+namedtuple argument field by field in Python, so passing StepInputs (with the Joints namedtuple
+in it) costs about twice as much.
 """
 from collections import namedtuple
 
@@ -50,52 +51,65 @@ def unpack(t):
 
 
 @numba.njit(cache=True)
-def collide_phase(s):
+def collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, jt,
+                  dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+                  position_correction):
     """Broad phase -> collide -> forces -> pre-step of contacts and joints, as World.collide and
     World.prestep do without sleeping; returns this step's arbiters flat (fl, it)."""
-    old = from_flat(s.old_fl, s.old_it)
-    pairs = overlapping_pairs(s.pos, s.angle, s.half, s.inv_mass, s.margin)
-    fl, it = update_arbiters_flat(pairs, s.pos, s.angle, s.half, s.friction, s.margin, old, s.warm_starting)
+    old = from_flat(old_fl, old_it)
+    pairs = overlapping_pairs(pos, angle, half, inv_mass, margin)
+    fl, it = update_arbiters_flat(pairs, pos, angle, half, friction, margin, old, warm_starting)
     arb = from_flat(fl, it)
-    inv_dt = 1.0 / s.dt
-    integrate_forces(s.vel, s.inv_mass, s.dt, s.gx, s.gy)
-    prestep_contacts(arb, s.pos, s.vel, s.angvel, s.inv_mass, s.inv_inertia, inv_dt, s.bias_factor,
-                     s.allowed_penetration, s.accumulate_impulses)
-    prestep_joints(s.joints, s.pos, s.angle, s.vel, s.angvel, s.inv_mass, s.inv_inertia, inv_dt,
-                   s.position_correction, s.warm_starting)
+    inv_dt = 1.0 / dt
+    integrate_forces(vel, inv_mass, dt, gx, gy)
+    prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_factor, allowed_penetration,
+                     accumulate_impulses)
+    prestep_joints(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, inv_dt, position_correction, warm_starting)
     return fl, it
+
+
+@numba.njit(cache=True)
+def collide_inputs(s):
+    """collide_phase on a StepInputs (inside a kernel)."""
+    return collide_phase(s.pos, s.angle, s.vel, s.angvel, s.half, s.inv_mass, s.inv_inertia, s.friction, s.margin,
+                         s.old_fl, s.old_it, s.joints, s.dt, s.gx, s.gy, s.bias_factor, s.allowed_penetration,
+                         s.warm_starting, s.accumulate_impulses, s.position_correction)
 
 
 @numba.njit(cache=True)
 def collide(t):
     """collide_phase called from Python, with the flat tuple."""
-    return collide_phase(unpack(t))
+    return collide_inputs(unpack(t))
 
 
 @numba.njit(cache=True)
-def whole_step(t, iterations, adaptive, min_iterations, tolerance_factor, gravity_dt, check_every, rejoin,
-               relative_tolerance):
+def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, jt,
+               dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+               position_correction, iterations, adaptive, min_iterations, tolerance_factor,
+               gravity_dt, check_every, rejoin, relative_tolerance):
     """One step from the last step's arbiters in flat storage (engine/arbiters.py); returns
     this step's the same way, then the arbiter passes and the arbiters frozen at the end.
 
     `adaptive` (with accumulated impulses) runs iterate_adaptive, else the plain passes.
-    `t`: the step's inputs as the flat tuple.
+    (Plain arguments, not the flat tuple: unpacking StepInputs inside costs a reference count
+    per array, ~1 us a step, more than the tuple saves on the way in.)
     """
-    s = unpack(t)
-    fl, it = collide_phase(s)
+    fl, it = collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it,
+                           jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+                           position_correction)
     arb = from_flat(fl, it)
     n_arb = arb.body1.shape[0]
     solve_mask = np.ones(n_arb, np.bool_)
-    joint_mask = np.ones(s.joints.body1.shape[0], np.bool_)
+    joint_mask = np.ones(jt.body1.shape[0], np.bool_)
     frozen = 0
-    if adaptive and s.accumulate_impulses:
-        passes, frozen, _ = iterate_adaptive(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia,
+    if adaptive and accumulate_impulses:
+        passes, frozen, _ = iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia,
                                              min(min_iterations, iterations), iterations,
                                              tolerance_factor, gravity_dt, solve_mask, joint_mask,
                                              check_every, rejoin, relative_tolerance)
     else:
-        iterate(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, iterations, s.accumulate_impulses,
+        iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses,
                 solve_mask, joint_mask)
         passes = n_arb * iterations
-    integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
+    integrate_velocities(pos, angle, vel, angvel, dt)
     return fl, it, passes, frozen
