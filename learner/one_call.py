@@ -45,16 +45,19 @@ class ModelArgs:
     per-step rebuild costs about as much as the collide phase's pre-step on a small scene)."""
 
     def __init__(self):
-        self._packed = self._spec = self._key = self._value = None
+        # (packed, spec, (gx, gy, dt), value) in one attribute: read and replaced whole, so a
+        # solver stepped from two threads never pairs one world's key with another's value.
+        self._cached = (None, None, None, None)
 
     def get(self, world, spec, packed):
         """(model_args tuple, g_dt) for this world and model."""
         key = (float(world.gravity[0]), float(world.gravity[1]), world.dt)
-        if packed is not self._packed or spec is not self._spec or key != self._key:
+        cached_packed, cached_spec, cached_key, value = self._cached
+        if packed is not cached_packed or spec is not cached_spec or key != cached_key:
             g_dt = gravity_dt(world)
-            self._value = model_args(world, spec, packed, g_dt), g_dt
-            self._packed, self._spec, self._key = packed, spec, key
-        return self._value
+            value = model_args(world, spec, packed, g_dt), g_dt
+            self._cached = (packed, spec, key, value)
+        return value
 
 
 @numba.njit(cache=True)
