@@ -100,9 +100,9 @@ def hybrid_step(t, iterations, model_args, members, lo, hi, threshold, cap, defe
     """HybridSolver.solve's modelled path between the collide phase and integrate.
 
     Returns (fl, it, contact count, solved, codes, accepted count, per-code tally, features,
-    scale, m_eff, pk, impulses after the deferred passes, count, friction) (the arbiters' count
-    and friction: what the buffer's cases need, without the namedtuple of views); `solved` False (no arbiters) means only the collide
-    phase ran, and the caller finishes the step.
+    scale, m_eff, pk, impulses after the deferred passes, count, friction); the arbiters' count
+    and friction are what the buffer's cases need, without the namedtuple of views. `solved`
+    False (no arbiters): only the collide phase ran, and the caller finishes the step.
     """
     s = unpack(t)
     fl, it = collide_inputs(s)

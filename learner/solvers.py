@@ -265,8 +265,8 @@ class HybridSolver:
         args, g_dt = self._model_args.get(world, self.spec, model.packed)
         (fl, it, contacts, solved, codes, learned, tally, features, scale, m_eff, pk, label, count,
          friction) = one_call.hybrid_step(
-            method.step_inputs(world), world.iterations, args, model.packed.members, model.domain_lo, model.domain_hi, float(threshold), float(cap),
-            model.defer_neighbours, N_CODES)
+            method.step_inputs(world), world.iterations, args, model.packed.members, model.domain_lo,
+            model.domain_hi, float(threshold), float(cap), model.defer_neighbours, N_CODES)
         n = world.set_flat_arbiters(fl, it)
         world.arbiter_awake = np.ones(n, dtype=np.bool_)
         if not solved:

@@ -53,7 +53,7 @@ def test_one_call_step_equals_the_separate_calls(name, make):
 def test_the_one_call_collide_phase_equals_the_separate_calls(name):
     # A solver other than the method's own: collide and pre-step in one call, then its seam.
     for scene in variants(name):
-        one, separate = World(scene, solver=PassThrough(AdaptiveSolver())), World(scene, solver=PassThrough(AdaptiveSolver()))
+        one, separate = (World(scene, solver=PassThrough(AdaptiveSolver())) for _ in range(2))
         separate.separate_calls = True
         for _ in range(120):
             assert one.step() == separate.step()

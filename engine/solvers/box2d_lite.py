@@ -206,7 +206,7 @@ class Box2DLiteMethod:
     def __init__(self, scene):
         self._no_margin = np.zeros(len(scene.bodies))
         self._options = scene.solver
-        self._whole_step = None
+        self._kernels = None  # engine/solvers/whole_step.py, imported on first use
 
     def default_solver(self):
         if self._options.get("adaptive"):
@@ -226,19 +226,19 @@ class Box2DLiteMethod:
         return self._no_margin
 
     def _one_call_kernels(self):
-        if self._whole_step is None:
+        if self._kernels is None:
             # Imported here: the kernels and the adaptive solver build on this module.
             from engine.solvers import whole_step
             from engine.solvers.adaptive import AdaptiveSolver
             from engine.world import ALLOWED_PENETRATION, BIAS_FACTOR
 
-            self._whole_step, self._adaptive_type = whole_step, AdaptiveSolver
+            self._kernels, self._adaptive_type = whole_step, AdaptiveSolver
             self._position_constants = BIAS_FACTOR, ALLOWED_PENETRATION
-        return self._whole_step
+        return self._kernels
 
     def step_inputs(self, world):
         """What the one-call collide phase reads, from the world: whole_step.StepInputs as the
-        flat tuple the kernels take (whole_step.flat_inputs; they unpack it inside)."""
+        flat tuple the kernels take, the joints' arrays spread (whole_step.unpack)."""
         self._one_call_kernels()
         bias_factor, allowed_penetration = self._position_constants
         old_fl, old_it = world.flat_arbiters()
