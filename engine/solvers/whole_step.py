@@ -1,4 +1,5 @@
-"""The whole `box2d-lite` step in one numba call, for the method's own analytic solves.
+"""The whole `box2d-lite` step in one numba call, for the method's own analytic solves, and the
+collide phase in one call for every other solver.
 
 A step made of separate kernel calls pays numba's dispatch for each: typing and unboxing the
 arbiter and joint namedtuples on the way in and boxing a fresh arbiter store on the way out
@@ -7,19 +8,78 @@ step's phases (broad phase -> collide -> forces -> pre-step -> plain or adaptive
 integrate velocities) are the same kernels called in the same order from inside one kernel, so
 the results are bit for bit those of the step made of separate calls; only the dispatch goes.
 
-World.step takes this path when the scene does not sleep and the solver is exactly the plain
-`Box2DLiteSolver` or the `AdaptiveSolver`; any other solver (a learned one, a wrapper that
-times or records the solve) gets the separate calls and its seam.
+`collide_phase` is the step up to the contact solve (broad phase -> collide -> forces ->
+pre-step), returning the arbiters flat. Box2DLiteMethod.whole_step runs it for any solver
+other than its own (then that solver's solve and integrate), and a solver with its own
+one-call step (learner/solvers.py) calls it from inside its kernel, so its solve runs in the
+same call.
+
+Kernels called with a solver's one-call step take the step's inputs as one flat tuple
+(Box2DLiteMethod.step_inputs) and `unpack` it into `StepInputs` inside: numba types a
+namedtuple argument field by field in Python, so passing StepInputs (with the Joints namedtuple
+in it) costs about twice as much.
 """
+from collections import namedtuple
+
 import numba
 import numpy as np
 
 from engine.arbiters import from_flat, prestep_contacts, update_arbiters_flat
 from engine.broadphase import overlapping_pairs
 from engine.integrate import integrate_forces, integrate_velocities
-from engine.joints import prestep_joints
+from engine.joints import Joints, prestep_joints
 from engine.solvers.adaptive import iterate_adaptive
 from engine.solvers.box2d_lite import iterate
+
+# What the collide phase reads: the world's arrays, the last step's arbiters flat (old_fl,
+# old_it), the joints and the step's constants. One numba argument (a namedtuple).
+StepInputs = namedtuple("StepInputs", [
+    "pos", "angle", "vel", "angvel", "half", "inv_mass", "inv_inertia", "friction", "margin",
+    "old_fl", "old_it", "joints", "dt", "gx", "gy", "bias_factor", "allowed_penetration",
+    "warm_starting", "accumulate_impulses", "position_correction",
+])
+# The flat tuple: StepInputs' fields in order, the joints' arrays spread where `joints` is.
+assert StepInputs._fields.index("joints") == 11 and len(Joints._fields) == 11 and len(StepInputs._fields) == 20
+
+
+@numba.njit(cache=True)
+def unpack(t):
+    """StepInputs from the flat tuple (Box2DLiteMethod.step_inputs)."""
+    joints = Joints(t[11], t[12], t[13], t[14], t[15], t[16], t[17], t[18], t[19], t[20], t[21])
+    return StepInputs(t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8], t[9], t[10], joints,
+                      t[22], t[23], t[24], t[25], t[26], t[27], t[28], t[29])
+
+
+@numba.njit(cache=True)
+def collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, jt,
+                  dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+                  position_correction):
+    """Broad phase -> collide -> forces -> pre-step of contacts and joints, as World.collide and
+    World.prestep do without sleeping; returns this step's arbiters flat (fl, it)."""
+    old = from_flat(old_fl, old_it)
+    pairs = overlapping_pairs(pos, angle, half, inv_mass, margin)
+    fl, it = update_arbiters_flat(pairs, pos, angle, half, friction, margin, old, warm_starting)
+    arb = from_flat(fl, it)
+    inv_dt = 1.0 / dt
+    integrate_forces(vel, inv_mass, dt, gx, gy)
+    prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_factor, allowed_penetration,
+                     accumulate_impulses)
+    prestep_joints(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, inv_dt, position_correction, warm_starting)
+    return fl, it
+
+
+@numba.njit(cache=True)
+def collide_inputs(s):
+    """collide_phase on a StepInputs (inside a kernel)."""
+    return collide_phase(s.pos, s.angle, s.vel, s.angvel, s.half, s.inv_mass, s.inv_inertia, s.friction, s.margin,
+                         s.old_fl, s.old_it, s.joints, s.dt, s.gx, s.gy, s.bias_factor, s.allowed_penetration,
+                         s.warm_starting, s.accumulate_impulses, s.position_correction)
+
+
+@numba.njit(cache=True)
+def collide(t):
+    """collide_phase called from Python, with the flat tuple."""
+    return collide_inputs(unpack(t))
 
 
 @numba.njit(cache=True)
@@ -31,17 +91,13 @@ def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, m
     this step's the same way, then the arbiter passes and the arbiters frozen at the end.
 
     `adaptive` (with accumulated impulses) runs iterate_adaptive, else the plain passes.
+    (Plain arguments, not the flat tuple: unpacking StepInputs inside costs a reference count
+    per array, ~1 us a step, more than the tuple saves on the way in.)
     """
-    old = from_flat(old_fl, old_it)
-    pairs = overlapping_pairs(pos, angle, half, inv_mass, margin)
-    fl, it = update_arbiters_flat(pairs, pos, angle, half, friction, margin, old, warm_starting)
+    fl, it = collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it,
+                           jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+                           position_correction)
     arb = from_flat(fl, it)
-    inv_dt = 1.0 / dt
-    integrate_forces(vel, inv_mass, dt, gx, gy)
-    prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_factor,
-                     allowed_penetration, accumulate_impulses)
-    prestep_joints(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, inv_dt, position_correction,
-                   warm_starting)
     n_arb = arb.body1.shape[0]
     solve_mask = np.ones(n_arb, np.bool_)
     joint_mask = np.ones(jt.body1.shape[0], np.bool_)
