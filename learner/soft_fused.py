@@ -23,9 +23,7 @@ import numba
 import numpy as np
 
 from engine.arbiters import Arbiters
-from engine.integrate import integrate_forces, integrate_velocities
-from engine.solvers.soft_step import (H, MAX_PUSH, SLOP, prepare_joints, solve_contacts_kernel,
-                                      solve_joints_kernel, update_separations, warm_start)
+from engine.solvers.soft_step import H, MAX_PUSH, SLOP, solve_contacts_kernel, substep_begin, substep_end
 from learner.features import ABS_TOL, REL_TOL, _extract, impulses
 from learner.fused import TANH, _activate
 from learner.gate import ACCEPTED, INADMISSIBLE, UNCERTAIN, _decide_kernel
@@ -279,13 +277,9 @@ def hybrid_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inert
     tally = np.zeros(4, dtype=np.int64)
     all_codes = np.empty((substeps, n), dtype=np.int64)
     all_accept = np.empty((substeps, n), dtype=np.bool_)
-    h = stage.params[H]
     for k in range(substeps):
-        integrate_forces(vel, inv_mass, h, gx, gy, body_awake)
-        prepare_joints(jt, angle)
-        warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint_awake)
-        solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
-                            use_bias, passes, joint_awake)
+        substep_begin(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, use_bias,
+                      passes, body_awake, arbiter_awake, joint_awake)
         features, pk, scale, m_eff, codes, accept, label = _hybrid_solve(
             arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, arbiter_awake,
             g_h, neighbours, rounds, mode, g_vec, n_base, depth, use_model, x_mean, x_inv_std, weights,
@@ -301,12 +295,8 @@ def hybrid_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inert
         for a in range(n):
             if arbiter_awake[a]:
                 tally[codes[a]] += 1
-        integrate_velocities(pos, angle, vel, angvel, h)
-        solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
-                            False, relax_passes, joint_awake)
-        update_separations(arb, stage, pos, angle)
-        solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, False, relax_passes,
-                              block_solve, arbiter_awake)
+        substep_end(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, relax_passes,
+                    block_solve, arbiter_awake, joint_awake)
     return all_features, all_pk, all_scale, all_m_eff, all_codes, all_accept, all_label, tally
 
 
@@ -344,21 +334,13 @@ def learned_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_iner
                      g_h, neighbours, rounds, mode, g_vec, n_base, depth, x_mean, x_inv_std, weights,
                      biases, activation, members, width):
     """soft_step.run_substeps with the learned contact solve (none when nothing is awake)."""
-    h = stage.params[H]
     any_awake = arbiter_awake.any()
     for _ in range(substeps):
-        integrate_forces(vel, inv_mass, h, gx, gy, body_awake)
-        prepare_joints(jt, angle)
-        warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint_awake)
-        solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
-                            use_bias, passes, joint_awake)
+        substep_begin(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, use_bias,
+                      passes, body_awake, arbiter_awake, joint_awake)
         if any_awake:
             _learned_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve,
                            arbiter_awake, g_h, neighbours, rounds, mode, g_vec, n_base, depth, x_mean,
                            x_inv_std, weights, biases, activation, members, width)
-        integrate_velocities(pos, angle, vel, angvel, h)
-        solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
-                            False, relax_passes, joint_awake)
-        update_separations(arb, stage, pos, angle)
-        solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, False, relax_passes,
-                              block_solve, arbiter_awake)
+        substep_end(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, relax_passes,
+                    block_solve, arbiter_awake, joint_awake)

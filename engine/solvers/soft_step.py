@@ -380,6 +380,34 @@ def solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, join
 
 
 @numba.njit(cache=True)
+def substep_begin(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, use_bias, passes,
+                  body_awake, arbiter_awake, joint_awake):
+    """A substep's stages before its contact solve: forces, joints prepared, warm start, joints.
+
+    Every substep loop (this method's and the learner's) runs substep_begin -> its contact
+    solve -> substep_end, so the stages around the contacts live in one place.
+    """
+    h = stage.params[H]
+    integrate_forces(vel, inv_mass, h, gx, gy, body_awake)
+    prepare_joints(jt, angle)
+    warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint_awake)
+    solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
+                        use_bias, passes, joint_awake)
+
+
+@numba.njit(cache=True)
+def substep_end(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, relax_passes, block_solve,
+                arbiter_awake, joint_awake):
+    """A substep's stages after its contact solve: integrate, then relax joints and contacts."""
+    integrate_velocities(pos, angle, vel, angvel, stage.params[H])
+    solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
+                        False, relax_passes, joint_awake)
+    update_separations(arb, stage, pos, angle)
+    solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, False, relax_passes,
+                          block_solve, arbiter_awake)
+
+
+@numba.njit(cache=True)
 def run_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy,
                  substeps, use_bias, passes, relax_passes, block_solve, body_awake, arbiter_awake,
                  joint_awake):
@@ -387,22 +415,14 @@ def run_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia,
 
     Stage for stage the same as SoftStepMethod._substep_loop, which calls a replaceable solver.
     """
-    h = stage.params[H]
     for _ in range(substeps):
-        integrate_forces(vel, inv_mass, h, gx, gy, body_awake)
-        prepare_joints(jt, angle)
-        warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint_awake)
-        solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
-                            use_bias, passes, joint_awake)
+        substep_begin(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, use_bias,
+                      passes, body_awake, arbiter_awake, joint_awake)
         # Separations are current: positions last moved before the previous substep's relax.
         solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
                               block_solve, arbiter_awake)
-        integrate_velocities(pos, angle, vel, angvel, h)
-        solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
-                            False, relax_passes, joint_awake)
-        update_separations(arb, stage, pos, angle)
-        solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, False, relax_passes,
-                              block_solve, arbiter_awake)
+        substep_end(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, relax_passes,
+                    block_solve, arbiter_awake, joint_awake)
 
 
 # ------------------------------------------------------------------ method and solver
@@ -500,25 +520,16 @@ class SoftStepMethod:
 
     def _substep_loop(self, world, relax_passes):
         """run_substeps stage for stage, with the contact solve left to world.solver."""
-        arb, jt, stage, h = world.arbiters, world.joints, self.stage, self.h
+        arb, jt, stage = world.arbiters, world.joints, self.stage
         body_awake, arbiter_awake, joint_awake = _body_awake(world), world.arbiter_awake, world.joint_awake
+        state = world.pos, world.angle, world.vel, world.angvel, world.inv_mass, world.inv_inertia
         totals = {}
         for substep in range(self.substeps):
             self.substep = substep
-            integrate_forces(world.vel, world.inv_mass, h, world.gravity[0], world.gravity[1], body_awake)
-            prepare_joints(jt, world.angle)
-            warm_start(arb, jt, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                       arbiter_awake, joint_awake)
-            solve_joints_kernel(jt, world.pos, world.angle, world.vel, world.angvel, world.inv_mass,
-                                world.inv_inertia, stage.joint_soft, self.use_bias, self.passes,
-                                joint_awake)
+            substep_begin(arb, jt, stage, *state, world.gravity[0], world.gravity[1], self.use_bias,
+                          self.passes, body_awake, arbiter_awake, joint_awake)
             _add_stats(totals, world.solver.solve(world))
-            integrate_velocities(world.pos, world.angle, world.vel, world.angvel, h)
-            solve_joints_kernel(jt, world.pos, world.angle, world.vel, world.angvel, world.inv_mass,
-                                world.inv_inertia, stage.joint_soft, False, relax_passes, joint_awake)
-            update_separations(arb, stage, world.pos, world.angle)
-            solve_contacts_kernel(arb, stage, world.vel, world.angvel, world.inv_mass,
-                                  world.inv_inertia, False, relax_passes, self.block_solve, arbiter_awake)
+            substep_end(arb, jt, stage, *state, relax_passes, self.block_solve, arbiter_awake, joint_awake)
         return totals
 
 
