@@ -2,9 +2,9 @@
 (learner/soft_fused.py) against the per-substep path (solve() each substep), interleaved, median
 of the repeats, as ratios to soft-step itself (8 substeps).
 
-    python -m learner.soft_fused_bench [steps] [repeats]
+    python -m learner.soft_fused_bench [--steps 60] [--repeats 7]
 """
-import sys
+import argparse
 import time
 
 import numpy as np
@@ -64,5 +64,16 @@ def main(steps=60, repeats=7):
               flush=True)
 
 
+def _positive(text):
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError("must be at least 1")
+    return value
+
+
 if __name__ == "__main__":
-    main(*(int(a) for a in sys.argv[1:3]))
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=_positive, default=60, help="timed steps per repeat (default 60)")
+    parser.add_argument("--repeats", type=_positive, default=7, help="interleaved repeats; the median is shown (default 7)")
+    args = parser.parse_args()
+    main(args.steps, args.repeats)
