@@ -15,17 +15,18 @@ from pathlib import Path
 from learner.atomic import fsync_dir, publish_dir, staging_dir
 
 DEFAULT_MODELS = Path(__file__).resolve().parent / "default_models"
-# The shipped model (docs/RESEARCH-NOTES.md: the best measured): K = 6 cheap passes with the
+# The shipped model (docs/RESEARCH-NOTES.md: the best measured): K = 8 cheap passes with the
 # neighbour features, relu members (numba's tanh costs more than a member's matrix products),
 # trained to convergence (it still improves at epoch 40), two rounds of contact-graph features
 # (the balance and second-hop features: notes section 7), the "quarter" compressor (notes
-# section 10: its saving pays for the sixth pass, and the sixth pass buys 4-11 points of
-# prediction rate in the stacks). learner.train.CONFIG plus these.
-DEFAULT_FEATURES = {"k_iterations": 6, "neighbours": True, "rounds": 2, "compress": "quarter"}
+# section 10). Each pass from 5 to 8 buys points of prediction rate in the stacks; at K = 8 the
+# learned rate meets issue 7's goals on held-out launches, and with the velocity cap below its
+# hybrid keeps the rollouts the K = 6 model kept (notes section 15). learner.train.CONFIG plus these.
+DEFAULT_FEATURES = {"k_iterations": 8, "neighbours": True, "rounds": 2, "compress": "quarter"}
 DEFAULT_CONFIG = {"activation": "relu", "max_epochs": 100, "patience": 8,
-                  # A tighter velocity cap than CONFIG's 0.003: at 0.003 this model's accepted stack
-                  # impulses drift a chaotic scenario-2 rollout to 1.6x its envelope (notes).
-                  "velocity_cap": 0.001}
+                  # A tighter velocity cap than CONFIG's 0.003: looser caps let accepted stack
+                  # impulses drift a chaotic scenario-2 rollout out of its envelope (notes 4, 13, 15).
+                  "velocity_cap": 0.0005}
 
 
 def default_model_dir(method="box2d-lite"):

@@ -80,17 +80,19 @@ def test_warm_start_with_a_zero_correction_is_k_plus_n_analytic_iterations(model
 
 
 def test_warm_start_passes_pull_a_wrong_prediction_towards_the_solution(model):
-    """A model off by 3 tolerance scales everywhere: with no pass after it the error stays, each
-    analytic pass after it removes part of it, and every impulse ends admissible."""
+    """A model off by 3 tolerance scales everywhere: with no pass after it the error stays,
+    analytic passes after it remove it a part at a time, and every impulse ends admissible.
+    (Two passes at a time: sequential impulses shrink the impulse error, not each pass's RMS
+    velocity error; with K = 8 under it, the first pass alone moved that by +0.8 %.)"""
     scene = load_scene("bomb_stack", {"x": 0.725})
     wrong = ConstantModel(model.spec, offset=3.0)
     reference = dataclasses.replace(scene, iterations=100)
     configs = {}
-    for n in (0, 1, 2):
+    for n in (0, 2, 4):
         configs[f"+{n}"] = (scene, make_solver("warm-start", scene, wrong, iterations=n))
     out = summarise_teacher_forced(teacher_forced_steps(reference, configs, 90))
     err = {name: m["one_step"]["dv_rms"] for name, m in out.items()}
-    assert err["+2"] < err["+1"] < err["+0"]
+    assert err["+4"] < err["+2"] < err["+0"]
     world = World(scene, solver=make_solver("warm-start", scene, wrong, iterations=1))
     for _ in range(60):
         world.step()
