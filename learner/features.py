@@ -155,6 +155,39 @@ def extract(world, warm, previous, spec, g_dt=None):
     return out, scale, m_eff
 
 
+# The compressed quantities of an arbiter, rows of _extract's scratch array (the division by the
+# tolerance scale and the compressor run over each row at once, vectorised, then are scattered
+# to the feature columns): 9 per contact slot, 2 per side for the neighbours, 3 per side for round 2.
+N_SQUASHED_SLOT = 9
+N_SQUASHED = 2 * N_SQUASHED_SLOT + 4 + 6
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _squash_rows(raw, rows, scale, mode):
+    """raw[k, a] = _squash(raw[k, a] / scale[a], mode) for k < rows, one compressor per loop.
+
+    The same IEEE operations in the same order as _squash on each element (square roots and
+    divisions are correctly rounded in vector registers too), so the results are bit for bit
+    the scalar ones; the numpy error model drops the zero-division branch (scale > 0) that kept
+    the loops scalar, and per row the arbiters are contiguous.
+    """
+    n = scale.shape[0]
+    for k in range(rows):
+        row = raw[k]
+        if mode == 0:
+            for a in range(n):
+                row[a] = np.arcsinh(row[a] / scale[a])
+        elif mode == 1:
+            for a in range(n):
+                x = row[a] / scale[a]
+                row[a] = x / np.sqrt(1.0 + abs(x))
+        else:
+            for a in range(n):
+                x = row[a] / scale[a]
+                r = np.sqrt(1.0 + abs(x))
+                row[a] = x / (r * np.sqrt(r))
+
+
 @numba.njit(cache=True)
 def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds,
              mode, g_vec, out, scale, m_eff):
@@ -166,6 +199,9 @@ def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neig
     body_n = np.zeros(inv_mass.shape[0])
     own_p = np.empty(n_arb)
     own_dp = np.empty(n_arb)
+    # The quantities to compress, before their division by the scale (zero where a slot or side
+    # has none: 0 / s compresses to 0, which the feature columns hold there).
+    raw = np.zeros((N_SQUASHED, n_arb))
     for a in range(n_arb):
         b1, b2 = arb.body1[a], arb.body2[a]
         im1, im2 = inv_mass[b1], inv_mass[b2]
@@ -202,6 +238,7 @@ def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neig
         tx, ty = ny, -nx
         for c in range(arb.count[a]):
             o = n_arb_feats + 14 * c
+            q = N_SQUASHED_SLOT * c
             r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
             r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
             out[a, o + 0] = r1x * nx + r1y * ny
@@ -210,42 +247,66 @@ def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neig
             out[a, o + 3] = r2x * tx + r2y * ty
             out[a, o + 4] = arb.separation[a, c]
             pn, pt = arb.pn[a, c], arb.pt[a, c]
-            out[a, o + 5] = _squash(pn / s, mode)
-            out[a, o + 6] = _squash(pt / s, mode)
-            out[a, o + 7] = _squash((pn - previous[a, 2 * c]) / s, mode)
-            out[a, o + 8] = _squash((pt - previous[a, 2 * c + 1]) / s, mode)
-            out[a, o + 9] = _squash((pn - warm[a, 2 * c]) / s, mode)
-            out[a, o + 10] = _squash((pt - warm[a, 2 * c + 1]) / s, mode)
+            raw[q + 0, a] = pn
+            raw[q + 1, a] = pt
+            raw[q + 2, a] = pn - previous[a, 2 * c]
+            raw[q + 3, a] = pt - previous[a, 2 * c + 1]
+            raw[q + 4, a] = pn - warm[a, 2 * c]
+            raw[q + 5, a] = pt - warm[a, 2 * c + 1]
             # Relative velocity at the contact after the cheap iterations, as the impulse that
             # would cancel it, in tolerances.
             dvx = vel[b2, 0] - angvel[b2] * r2y - vel[b1, 0] + angvel[b1] * r1y
             dvy = vel[b2, 1] + angvel[b2] * r2x - vel[b1, 1] - angvel[b1] * r1x
             vn = dvx * nx + dvy * ny
             vt = dvx * tx + dvy * ty
-            out[a, o + 11] = _squash(vn * arb.mass_n[a, c] / s, mode)
-            out[a, o + 12] = _squash(vt * arb.mass_t[a, c] / s, mode)
-            out[a, o + 13] = _squash(arb.bias[a, c] * arb.mass_n[a, c] / s, mode)
+            raw[q + 6, a] = vn * arb.mass_n[a, c]
+            raw[q + 7, a] = vt * arb.mass_t[a, c]
+            raw[q + 8, a] = arb.bias[a, c] * arb.mass_n[a, c]
 
+    rows = 2 * N_SQUASHED_SLOT
     if neighbours:
+        q = rows
         o = n_arb_feats + 28
         for a in range(n_arb):
-            s = scale[a]
             for side in range(2):
                 b = arb.body1[a] if side == 0 else arb.body2[a]
                 # A static body (the ground) touches everything: its neighbours say nothing.
                 if inv_mass[b] == 0.0:
                     continue
-                out[a, o + 3 * side + 0] = _squash((body_p[b] - own_p[a]) / s, mode)
-                out[a, o + 3 * side + 1] = _squash((body_dp[b] - own_dp[a]) / s, mode)
+                raw[q + 2 * side + 0, a] = body_p[b] - own_p[a]
+                raw[q + 2 * side + 1, a] = body_dp[b] - own_dp[a]
                 out[a, o + 3 * side + 2] = body_n[b] - 1.0
+        rows += 4
+        if rounds == 2:
+            _second_round(arb, inv_mass, g_vec, own_p, body_p, rows, raw)
+            rows += 6
 
-    if neighbours and rounds == 2:
-        _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, n_arb_feats + 28 + 6, mode, out)
+    _squash_rows(raw, rows, scale, mode)
+    for a in range(n_arb):
+        for c in range(arb.count[a]):
+            o = n_arb_feats + 14 * c + 5
+            q = N_SQUASHED_SLOT * c
+            for i in range(N_SQUASHED_SLOT):
+                out[a, o + i] = raw[q + i, a]
+    if neighbours:
+        q = 2 * N_SQUASHED_SLOT
+        o = n_arb_feats + 28
+        for a in range(n_arb):
+            for side in range(2):
+                out[a, o + 3 * side + 0] = raw[q + 2 * side + 0, a]
+                out[a, o + 3 * side + 1] = raw[q + 2 * side + 1, a]
+        if rounds == 2:
+            q += 4
+            o += 6
+            for a in range(n_arb):
+                for i in range(6):
+                    out[a, o + i] = raw[q + i, a]
 
 
 @numba.njit(cache=True)
-def _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, o, mode, out):
-    """The round-2 features (ROUND2_NAMES) into out[:, o:o + 6]."""
+def _second_round(arb, inv_mass, g_vec, own_p, body_p, q, raw):
+    """The round-2 features (ROUND2_NAMES), before their division by the scale and compression,
+    into raw[q:q + 6] (one row per feature, as _extract's scratch array)."""
     n_arb = arb.body1.shape[0]
     n_bodies = inv_mass.shape[0]
     # Per body: the weight over the step plus every contact's impulse on it (a vector), and the
@@ -277,7 +338,6 @@ def _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, o, mode, out):
         if inv_mass[b1] != 0.0:
             hop[b2] += body_p[b1] - own_p[a]
     for a in range(n_arb):
-        s = scale[a]
         nx, ny = arb.normal[a, 0], arb.normal[a, 1]
         b1, b2 = arb.body1[a], arb.body2[a]
         for side in range(2):
@@ -293,9 +353,9 @@ def _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, o, mode, out):
             rest_y = push[b, 1] - sign_own * own[a, 1]
             need_x = sign * rest_x
             need_y = sign * rest_y
-            out[a, o + 3 * side + 0] = _squash((need_x * nx + need_y * ny) / s, mode)
-            out[a, o + 3 * side + 1] = _squash((need_x * ny - need_y * nx) / s, mode)
+            raw[q + 3 * side + 0, a] = need_x * nx + need_y * ny
+            raw[q + 3 * side + 1, a] = need_x * ny - need_y * nx
             h = hop[b]
             if inv_mass[other] != 0.0:
                 h -= body_p[other] - own_p[a]
-            out[a, o + 3 * side + 2] = _squash(h / s, mode)
+            raw[q + 3 * side + 2, a] = h

@@ -35,7 +35,14 @@ ACTIVATION_CODES = {"tanh": TANH, "relu": RELU, "softsign": SOFTSIGN}
 
 
 class PackedModel:
-    """A model's weights in the layout the kernels read (tuples of float64 arrays, contiguous)."""
+    """A model's weights in the layout the kernels read (tuples of float64 arrays, contiguous).
+
+    `weights` and `biases` are the model's own (soft_fused's forward standardises its features
+    first); `layers` and `layer_biases` have the standardisation folded into the first layer,
+    W0' = diag(1 / std) W0 and b0' = b0 - (mean / std) W0, and are what this module's forward
+    reads: the same sums up to rounding (the shipped model's means are within ~10 standard
+    deviations of zero, so little cancels), and one pass over the features fewer.
+    """
 
     def __init__(self, model):
         # Tuples, not typed Lists: a call unboxes a tuple of arrays faster and indexing it inside
@@ -44,29 +51,66 @@ class PackedModel:
         self.biases = tuple(np.ascontiguousarray(b, dtype=np.float64) for b in model.biases)
         self.x_mean = np.ascontiguousarray(model.x_mean)
         self.x_inv_std = np.ascontiguousarray(model.x_inv_std)
+        first = self.weights[0]
+        shift = self.x_mean * self.x_inv_std
+        self.layers = (np.ascontiguousarray(first * self.x_inv_std[None, :, None]),) + self.weights[1:]
+        self.layer_biases = ((np.ascontiguousarray(self.biases[0] - np.einsum("i,mij->mj", shift, first)),)
+                             + self.biases[1:])
         self.activation = ACTIVATION_CODES[model.info["architecture"]["activation"]]
         self.width = max(max(w.shape[1], w.shape[2]) for w in model.weights)
         self.members = model.members
 
 
 @numba.njit(cache=True)
-def _forward(features, x_mean, x_inv_std, weights, biases, activation, members, width, out):
+def _forward(features, layers, layer_biases, activation, members, width, out):
     """out[m] = member m's outputs (N, 4) for m < members: EnsembleModel.forward's math, one
-    small matrix product per layer and member (BLAS, no per-call overhead inside the kernel)."""
-    x = (features - x_mean) * x_inv_std
-    n_layers = len(weights)
+    matrix product per layer and member (BLAS) into scratch made once per call, the bias and
+    the activation added in place (`layers`: PackedModel.layers, the standardisation folded in)."""
+    n = features.shape[0]
+    n_layers = len(layers)
+    scratch = (np.empty(n * width), np.empty(n * width))
     for m in range(members):
-        h = x
+        h = features
         for layer in range(n_layers):
-            z = np.dot(h, weights[layer][m]) + biases[layer][m]
-            if layer < n_layers - 1:
-                h = _activate(z, activation)
+            w = layers[layer][m]
+            b = layer_biases[layer][m]
+            k = w.shape[1]
+            if layer == n_layers - 1:
+                z = out[m]
+                np.dot(h, w, z)
+                for a in range(n):
+                    for j in range(k):
+                        z[a, j] += b[j]
             else:
-                out[m] = z
+                z = scratch[layer % 2][:n * k].reshape(n, k)
+                np.dot(h, w, z)
+                _bias_activate(z, b, activation)
+            h = z
+
+
+@numba.njit(cache=True)
+def _bias_activate(z, b, activation):
+    """z = activation(z + b) in place (model.ACTIVATIONS)."""
+    n, k = z.shape
+    if activation == RELU:
+        for a in range(n):
+            for j in range(k):
+                v = z[a, j] + b[j]
+                z[a, j] = 0.0 if v < 0.0 else v  # NaN stays NaN, as np.maximum
+    elif activation == TANH:
+        for a in range(n):
+            for j in range(k):
+                z[a, j] = np.tanh(z[a, j] + b[j])
+    else:
+        for a in range(n):
+            for j in range(k):
+                v = z[a, j] + b[j]
+                z[a, j] = v / (1.0 + abs(v))  # softsign
 
 
 @numba.njit(cache=True)
 def _activate(z, activation):
+    """activation(z) as a new array (soft_fused's forward; this module's works in place)."""
     if activation == TANH:
         return np.tanh(z)
     if activation == RELU:
@@ -79,8 +123,8 @@ def forward(packed, features, members=None):
     members = packed.members if members is None else members
     out = np.zeros((members, features.shape[0], 4))
     if features.shape[0]:
-        _forward(np.ascontiguousarray(features, dtype=np.float64), packed.x_mean, packed.x_inv_std,
-                 packed.weights, packed.biases, packed.activation, members, packed.width, out)
+        _forward(np.ascontiguousarray(features, dtype=np.float64), packed.layers, packed.layer_biases,
+                 packed.activation, members, packed.width, out)
     return out
 
 
@@ -109,7 +153,7 @@ def _cheap_iterations(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate
 
 @numba.njit(cache=True)
 def _featurise_and_forward(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake,
-                           g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases,
+                           g_dt, neighbours, rounds, mode, g_vec, n_features, layers, layer_biases,
                            activation, members, width):
     warm, previous = _cheap_iterations(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake,
                                        joint_awake)
@@ -120,17 +164,17 @@ def _featurise_and_forward(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accum
     _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds, mode, g_vec, features,
              scale, m_eff)
     out = np.zeros((members, n, 4))
-    _forward(features, x_mean, x_inv_std, weights, biases, activation, members, width, out)
+    _forward(features, layers, layer_biases, activation, members, width, out)
     return features, scale, m_eff, out
 
 
 @numba.njit(cache=True)
 def _learned_kernel(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake,
-                    g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation,
+                    g_dt, neighbours, rounds, mode, g_vec, n_features, layers, layer_biases, activation,
                     members, width):
     features, scale, m_eff, out = _featurise_and_forward(
         arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake, g_dt, neighbours,
-        rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, members, width)
+        rounds, mode, g_vec, n_features, layers, layer_biases, activation, members, width)
     n = arb.body1.shape[0]
     predicted = np.zeros((n, 4))
     for a in range(n):
@@ -158,17 +202,16 @@ def learned_step(world, packed, spec, g_dt, members):
     _learned_kernel(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                     spec.k_iterations, world.accumulate_impulses, world.arbiter_awake, world.joint_awake,
                     g_dt, spec.neighbours, spec.rounds, COMPRESSORS[spec.compress], gravity_dt_vector(world),
-                    spec.size, packed.x_mean, packed.x_inv_std, packed.weights, packed.biases, packed.activation,
-                    members, packed.width)
+                    spec.size, packed.layers, packed.layer_biases, packed.activation, members, packed.width)
 
 
 @numba.njit(cache=True)
 def _hybrid_kernel(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake,
-                   g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation,
+                   g_dt, neighbours, rounds, mode, g_vec, n_features, layers, layer_biases, activation,
                    members, width, lo, hi, threshold, cap):
     features, scale, m_eff, out = _featurise_and_forward(
         arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake, g_dt, neighbours,
-        rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, members, width)
+        rounds, mode, g_vec, n_features, layers, layer_biases, activation, members, width)
     pk = impulses(arb)
     g = np.full(pk.shape[0], g_dt)
     codes, predicted, uncertainty = _decide_kernel(out, features, lo, hi, pk, scale, m_eff, arb.count,
@@ -186,6 +229,6 @@ def hybrid_decide(world, model, packed, g_dt, threshold=None, velocity_cap=None)
     return _hybrid_kernel(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass,
                           world.inv_inertia, spec.k_iterations, world.accumulate_impulses, world.arbiter_awake,
                           world.joint_awake, g_dt, spec.neighbours, spec.rounds, COMPRESSORS[spec.compress],
-                          gravity_dt_vector(world), spec.size, packed.x_mean, packed.x_inv_std,
-                          packed.weights, packed.biases, packed.activation, packed.members, packed.width,
+                          gravity_dt_vector(world), spec.size, packed.layers, packed.layer_biases,
+                          packed.activation, packed.members, packed.width,
                           model.domain_lo, model.domain_hi, float(threshold), float(velocity_cap))

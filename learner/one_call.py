@@ -36,8 +36,7 @@ def model_args(world, spec, packed, g_dt=None):
                 gravity_dt_vector(world), spec.size)
     if packed is None:
         return features
-    return features + (packed.x_mean, packed.x_inv_std, packed.weights, packed.biases, packed.activation,
-                       packed.width)
+    return features + (packed.layers, packed.layer_biases, packed.activation, packed.width)
 
 
 class ModelArgs:
@@ -70,12 +69,11 @@ def learned_step(t, iterations, model_args, members):
     n = arb.body1.shape[0]
     joint_awake = np.ones(s.joints.body1.shape[0], np.bool_)
     remaining = iterations
-    k, g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, width = \
-        model_args
+    k, g_dt, neighbours, rounds, mode, g_vec, n_features, layers, layer_biases, activation, width = model_args
     if n:
         _learned_kernel(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, k, s.accumulate_impulses,
                         np.ones(n, np.bool_), joint_awake, g_dt, neighbours, rounds, mode, g_vec, n_features,
-                        x_mean, x_inv_std, weights, biases, activation, members, width)
+                        layers, layer_biases, activation, members, width)
         remaining = max(iterations - k, 0)
     if s.joints.body1.shape[0]:
         # Joints only: no arbiter is in the mask.
@@ -113,12 +111,11 @@ def hybrid_step(t, iterations, model_args, members, lo, hi, threshold, cap, defe
         return (fl, it, 0, False, np.zeros(0, np.int64), 0, np.zeros(n_codes, np.int64), np.zeros((0, 1)),
                 np.zeros(0), np.zeros(0), z, z, arb.count, arb.friction)
     joint_awake = np.ones(s.joints.body1.shape[0], np.bool_)
-    k, g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases, activation, width = \
-        model_args
+    k, g_dt, neighbours, rounds, mode, g_vec, n_features, layers, layer_biases, activation, width = model_args
     features, scale, m_eff, pk, codes, predicted = _hybrid_kernel(
         arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, k, s.accumulate_impulses, np.ones(n, np.bool_),
-        joint_awake, g_dt, neighbours, rounds, mode, g_vec, n_features, x_mean, x_inv_std, weights, biases,
-        activation, members, width, lo, hi, threshold, cap)
+        joint_awake, g_dt, neighbours, rounds, mode, g_vec, n_features, layers, layer_biases, activation, members,
+        width, lo, hi, threshold, cap)
     accept = codes == ACCEPTED
     if defer_neighbours and accept.any():
         near = touching_deferred(arb, accept, s.inv_mass)
