@@ -170,3 +170,29 @@ def test_a_cheaper_compressor_changes_only_how_the_impulse_ratios_are_squashed(c
     assert np.array_equal(b["features"][:, plain], a["features"][:, plain])
     assert np.abs(b["features"][:, compressed]).max() > 3.0  # some ratios are large enough to tell apart
 
+
+
+@pytest.mark.parametrize("mode", [0, 1, 2])
+def test_the_vectorised_compressor_is_the_scalar_one_bit_for_bit(mode):
+    # features._extract divides and compresses a whole row of arbiters at once (_squash_rows):
+    # the same operations as _squash on each element, so the same bits.
+    import numba
+
+    from learner.features import _squash, _squash_rows
+
+    @numba.njit
+    def scalar(raw, scale, mode):
+        out = np.empty_like(raw)
+        for k in range(raw.shape[0]):
+            for a in range(raw.shape[1]):
+                out[k, a] = _squash(raw[k, a] / scale[a], mode)
+        return out
+
+    rng = np.random.default_rng(mode)
+    raw = rng.standard_normal((7, 67)) * 10.0 ** rng.uniform(-6, 6, (7, 67))
+    raw[0, :5] = (0.0, -0.0, 1e-300, -1e300, 3.0)
+    scale = 10.0 ** rng.uniform(-3, 3, 67)
+    expected = scalar(raw, scale, mode)
+    _squash_rows(raw, 6, scale, mode)
+    assert np.array_equal(raw[:6].view(np.int64), expected[:6].view(np.int64))
+    assert not np.array_equal(raw[6], expected[6])  # only the rows asked for
