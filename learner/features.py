@@ -33,16 +33,26 @@ NEIGHBOUR_NAMES = ("nb1_p", "nb1_dp", "nb1_count", "nb2_p", "nb2_dp", "nb2_count
 ROUND2_NAMES = ("nb1_need_n", "nb1_need_t", "nb1_hop2", "nb2_need_n", "nb2_need_t", "nb2_hop2")
 N_SLOT = len(SLOT_NAMES)
 N_OUT = 4  # (Pn, Pt) of two contact slots
-COMPRESSORS = {"asinh": 0, "sqrt": 1, "quarter": 2}
+COMPRESSORS = {"asinh": 0, "sqrt": 1, "quarter": 2, "quarter32": 3}
+# quarter32's largest 1 + |x| in float32 (beyond it the feature keeps growing, like x / 1.3e28,
+# and stays far out of any training domain instead of overflowing to zero).
+QUARTER32_CAP = 3e38
 
 
 @numba.njit(cache=True, inline="always")
 def _squash(x, mode):
-    """The compressor: asinh (mode 0), x / sqrt(1 + |x|) (mode 1) or x / (1 + |x|)^(3/4) (mode 2)."""
+    """The compressor: asinh (mode 0), x / sqrt(1 + |x|) (mode 1), x / (1 + |x|)^(3/4) (mode 2) or
+    the same in float32 (mode 3, "quarter32")."""
     if mode == 0:
         return np.arcsinh(x)
     if mode == 1:
         return x / np.sqrt(1.0 + abs(x))
+    if mode == 3:
+        # quarter in float32: (1 + |x|)^(-3/4) from float32 square roots and division, times
+        # x in float64 (relative error ~2e-7, under the float32 the buffer keeps features in).
+        u = 1.0 + abs(x)
+        r = np.sqrt(np.float32(QUARTER32_CAP if u > QUARTER32_CAP else u))  # NaN stays NaN
+        return x * np.float64(np.float32(1.0) / (r * np.sqrt(r)))
     # Grows like |x|^(1/4): closer to asinh's log over the ratios' range (up to ~1e4) than
     # sqrt's |x|^(1/2), and still only square roots and a division (no libm call).
     r = np.sqrt(1.0 + abs(x))
@@ -56,7 +66,8 @@ class FeatureSpec:
     rounds: int = 1  # rounds of contact-graph aggregation (2: balance and second-hop features)
     # How impulse ratios are compressed: "asinh" (log-like, ~8 ns in numba) or "sqrt",
     # x / sqrt(1 + |x|) (~3 ns; grows like sqrt(|x|) instead of log(|x|)), or "quarter",
-    # x / (1 + |x|)^(3/4) (two square roots; grows like |x|^(1/4)).
+    # x / (1 + |x|)^(3/4) (two square roots; grows like |x|^(1/4)), or "quarter32", quarter's
+    # square roots and division in float32 (a third of its cost on pyramid_11: notes section 12).
     compress: str = "asinh"
 
     def __post_init__(self):
@@ -169,9 +180,11 @@ def _squash_rows(raw, rows, scale, mode):
     The same IEEE operations in the same order as _squash on each element (square roots and
     divisions are correctly rounded in vector registers too), so the results are bit for bit
     the scalar ones; the numpy error model drops the zero-division branch (scale > 0) that kept
-    the loops scalar, and per row the arbiters are contiguous.
+    the loops scalar, and per row the arbiters are contiguous. Mode 3 multiplies by 1 / scale
+    (one division per arbiter): the same bits as _squash(raw[k, a] * (1 / scale[a]), 3).
     """
     n = scale.shape[0]
+    inv = 1.0 / scale
     for k in range(rows):
         row = raw[k]
         if mode == 0:
@@ -181,11 +194,17 @@ def _squash_rows(raw, rows, scale, mode):
             for a in range(n):
                 x = row[a] / scale[a]
                 row[a] = x / np.sqrt(1.0 + abs(x))
-        else:
+        elif mode == 2:
             for a in range(n):
                 x = row[a] / scale[a]
                 r = np.sqrt(1.0 + abs(x))
                 row[a] = x / (r * np.sqrt(r))
+        else:
+            for a in range(n):
+                x = row[a] * inv[a]
+                u = 1.0 + abs(x)
+                r = np.sqrt(np.float32(QUARTER32_CAP if u > QUARTER32_CAP else u))
+                row[a] = x * np.float64(np.float32(1.0) / (r * np.sqrt(r)))
 
 
 @numba.njit(cache=True)

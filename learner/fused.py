@@ -13,10 +13,10 @@ kernel; only the forward pass is re-written as loops (tests check it against
 EnsembleModel.forward). `members` < the model's members evaluates only the first ones (the
 learned solver needs no spread; one member is the cheap configuration).
 
-numba's on-disk cache keys these kernels on this file only: they inline features._squash and
-_extract, so a change there (a new compressor) needs this file touched or learner/__pycache__
+numba's on-disk cache keys these kernels on this file only: they inline features._extract and
+_squash_rows, so a change there (a new compressor) needs this file touched or learner/__pycache__
 cleared, or a stale kernel computes the old features (seen: a "quarter" model evaluated with
-the sqrt compressor).
+the sqrt compressor; touched again for "quarter32", notes section 12).
 """
 import numba
 import numpy as np

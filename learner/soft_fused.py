@@ -17,7 +17,8 @@ deferred cases go to the buffer in one batch per step.
 
 As for learner/fused.py, numba's on-disk cache keys these kernels on this file only: after a
 change to what they call (features._extract, the engine's soft-step kernels) touch this file or
-clear learner/__pycache__.
+clear learner/__pycache__ (touched for features._extract's vectorised compressor and the
+quarter32 mode, notes section 12).
 """
 import numba
 import numpy as np

@@ -172,10 +172,11 @@ def test_a_cheaper_compressor_changes_only_how_the_impulse_ratios_are_squashed(c
 
 
 
-@pytest.mark.parametrize("mode", [0, 1, 2])
+@pytest.mark.parametrize("mode", [0, 1, 2, 3])
 def test_the_vectorised_compressor_is_the_scalar_one_bit_for_bit(mode):
     # features._extract divides and compresses a whole row of arbiters at once (_squash_rows):
-    # the same operations as _squash on each element, so the same bits.
+    # the same operations as _squash on each element, so the same bits (quarter32 multiplies by
+    # the scale's reciprocal).
     import numba
 
     from learner.features import _squash, _squash_rows
@@ -185,14 +186,38 @@ def test_the_vectorised_compressor_is_the_scalar_one_bit_for_bit(mode):
         out = np.empty_like(raw)
         for k in range(raw.shape[0]):
             for a in range(raw.shape[1]):
-                out[k, a] = _squash(raw[k, a] / scale[a], mode)
+                x = raw[k, a] * (1.0 / scale[a]) if mode == 3 else raw[k, a] / scale[a]
+                out[k, a] = _squash(x, mode)
         return out
 
     rng = np.random.default_rng(mode)
     raw = rng.standard_normal((7, 67)) * 10.0 ** rng.uniform(-6, 6, (7, 67))
-    raw[0, :5] = (0.0, -0.0, 1e-300, -1e300, 3.0)
+    raw[0, :7] = (0.0, -0.0, 1e-300, -1e300, 3.0, np.nan, np.inf)
     scale = 10.0 ** rng.uniform(-3, 3, 67)
     expected = scalar(raw, scale, mode)
     _squash_rows(raw, 6, scale, mode)
     assert np.array_equal(raw[:6].view(np.int64), expected[:6].view(np.int64))
+    assert np.isnan(raw[0, 5])
+    if mode == 3:
+        assert abs(raw[0, 3]) > 1e200  # no overflow to zero in float32
     assert not np.array_equal(raw[6], expected[6])  # only the rows asked for
+
+
+def test_quarter32_is_quarter_to_float32_rounding():
+    from learner.features import _squash
+
+    import numba
+
+    @numba.njit
+    def both(x):
+        out = np.empty((2, x.shape[0]))
+        for i in range(x.shape[0]):
+            out[0, i] = _squash(x[i], 2)
+            out[1, i] = _squash(x[i], 3)
+        return out
+
+    x = np.concatenate([-np.logspace(-8, 12, 500), [0.0], np.logspace(-8, 12, 500)])
+    quarter, quarter32 = both(x)
+    assert np.allclose(quarter32, quarter, rtol=5e-7, atol=0.0)
+    assert np.array_equal(np.sign(quarter32), np.sign(x))
+    assert FeatureSpec(compress="quarter32").key.endswith("-quarter32-v1")

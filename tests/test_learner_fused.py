@@ -32,7 +32,7 @@ def test_fused_forward_equals_the_numpy_forward(activation):
 
 
 @pytest.mark.parametrize("members,rounds,compress", [(1, 1, "asinh"), (5, 1, "asinh"), (5, 2, "asinh"),
-                                                    (5, 2, "sqrt"), (1, 2, "quarter")])
+                                                    (5, 2, "sqrt"), (1, 2, "quarter"), (5, 2, "quarter32")])
 def test_the_fused_learned_step_equals_the_numpy_learned_step(members, rounds, compress):
     model = tiny_model(rounds=rounds, compress=compress)
     assert model.spec.rounds == rounds and model.spec.compress == compress
