@@ -106,6 +106,8 @@ def main(argv=None):
     parser.add_argument("--calls", type=int, default=1000)
     parser.add_argument("--repeats", type=int, default=9)
     args = parser.parse_args(argv)
+    if args.steps < 0 or args.calls < 1 or args.repeats < 1:
+        parser.error("--steps must be >= 0, --calls and --repeats >= 1")
     model = load_model(args.model or default_model_dir("box2d-lite"))
     med, n = measure(model, args.scene, args.steps, args.calls, args.repeats)
     base = med[ROWS[0]]

@@ -70,3 +70,13 @@ def test_the_fused_gate_equals_gate_decide(rounds):
     assert np.array_equal(codes, codes2) and np.allclose(predicted, predicted2, atol=1e-12)
     assert np.allclose(features, f2) and np.allclose(pk, pk2) and np.allclose(scale, s2)
     assert (codes == gate.ACCEPTED).any() and (codes != gate.ACCEPTED).any()
+
+
+def test_the_kernel_bench_times_every_part_and_checks_its_arguments():
+    from learner import kernel_bench
+
+    med, n = kernel_bench.measure(tiny_model(rounds=2, compress="quarter"), steps=30, calls=2, repeats=1)
+    assert n > 5 and list(med) == list(kernel_bench.ROWS)
+    assert all(np.isfinite(us) for us in med.values())
+    with pytest.raises(SystemExit):
+        kernel_bench.main(["--calls", "0"])
