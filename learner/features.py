@@ -33,16 +33,26 @@ NEIGHBOUR_NAMES = ("nb1_p", "nb1_dp", "nb1_count", "nb2_p", "nb2_dp", "nb2_count
 ROUND2_NAMES = ("nb1_need_n", "nb1_need_t", "nb1_hop2", "nb2_need_n", "nb2_need_t", "nb2_hop2")
 N_SLOT = len(SLOT_NAMES)
 N_OUT = 4  # (Pn, Pt) of two contact slots
-COMPRESSORS = {"asinh": 0, "sqrt": 1, "quarter": 2}
+COMPRESSORS = {"asinh": 0, "sqrt": 1, "quarter": 2, "quarter32": 3}
+# quarter32's largest 1 + |x| in float32 (beyond it the feature keeps growing, like x / 1.3e28,
+# and stays far out of any training domain instead of overflowing to zero).
+QUARTER32_CAP = 3e38
 
 
 @numba.njit(cache=True, inline="always")
 def _squash(x, mode):
-    """The compressor: asinh (mode 0), x / sqrt(1 + |x|) (mode 1) or x / (1 + |x|)^(3/4) (mode 2)."""
+    """The compressor: asinh (mode 0), x / sqrt(1 + |x|) (mode 1), x / (1 + |x|)^(3/4) (mode 2) or
+    the same in float32 (mode 3, "quarter32")."""
     if mode == 0:
         return np.arcsinh(x)
     if mode == 1:
         return x / np.sqrt(1.0 + abs(x))
+    if mode == 3:
+        # quarter in float32: (1 + |x|)^(-3/4) from float32 square roots and division, times
+        # x in float64 (relative error ~2e-7, under the float32 the buffer keeps features in).
+        u = 1.0 + abs(x)
+        r = np.sqrt(np.float32(QUARTER32_CAP if u > QUARTER32_CAP else u))  # NaN stays NaN
+        return x * np.float64(np.float32(1.0) / (r * np.sqrt(r)))
     # Grows like |x|^(1/4): closer to asinh's log over the ratios' range (up to ~1e4) than
     # sqrt's |x|^(1/2), and still only square roots and a division (no libm call).
     r = np.sqrt(1.0 + abs(x))
@@ -56,7 +66,8 @@ class FeatureSpec:
     rounds: int = 1  # rounds of contact-graph aggregation (2: balance and second-hop features)
     # How impulse ratios are compressed: "asinh" (log-like, ~8 ns in numba) or "sqrt",
     # x / sqrt(1 + |x|) (~3 ns; grows like sqrt(|x|) instead of log(|x|)), or "quarter",
-    # x / (1 + |x|)^(3/4) (two square roots; grows like |x|^(1/4)).
+    # x / (1 + |x|)^(3/4) (two square roots; grows like |x|^(1/4)), or "quarter32", quarter's
+    # square roots and division in float32 (a third of its cost on pyramid_11: notes section 12).
     compress: str = "asinh"
 
     def __post_init__(self):
@@ -155,6 +166,47 @@ def extract(world, warm, previous, spec, g_dt=None):
     return out, scale, m_eff
 
 
+# The compressed quantities of an arbiter, rows of _extract's scratch array (the division by the
+# tolerance scale and the compressor run over each row at once, vectorised, then are scattered
+# to the feature columns): 9 per contact slot, 2 per side for the neighbours, 3 per side for round 2.
+N_SQUASHED_SLOT = 9
+N_SQUASHED = 2 * N_SQUASHED_SLOT + 4 + 6
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _squash_rows(raw, rows, scale, mode):
+    """raw[k, a] = _squash(raw[k, a] / scale[a], mode) for k < rows, one compressor per loop.
+
+    The same IEEE operations in the same order as _squash on each element (square roots and
+    divisions are correctly rounded in vector registers too), so the results are bit for bit
+    the scalar ones; the numpy error model drops the zero-division branch (scale > 0) that kept
+    the loops scalar, and per row the arbiters are contiguous. Mode 3 multiplies by 1 / scale
+    (one division per arbiter): the same bits as _squash(raw[k, a] * (1 / scale[a]), 3).
+    """
+    n = scale.shape[0]
+    inv = 1.0 / scale
+    for k in range(rows):
+        row = raw[k]
+        if mode == 0:
+            for a in range(n):
+                row[a] = np.arcsinh(row[a] / scale[a])
+        elif mode == 1:
+            for a in range(n):
+                x = row[a] / scale[a]
+                row[a] = x / np.sqrt(1.0 + abs(x))
+        elif mode == 2:
+            for a in range(n):
+                x = row[a] / scale[a]
+                r = np.sqrt(1.0 + abs(x))
+                row[a] = x / (r * np.sqrt(r))
+        else:
+            for a in range(n):
+                x = row[a] * inv[a]
+                u = 1.0 + abs(x)
+                r = np.sqrt(np.float32(QUARTER32_CAP if u > QUARTER32_CAP else u))
+                row[a] = x * np.float64(np.float32(1.0) / (r * np.sqrt(r)))
+
+
 @numba.njit(cache=True)
 def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds,
              mode, g_vec, out, scale, m_eff):
@@ -166,6 +218,9 @@ def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neig
     body_n = np.zeros(inv_mass.shape[0])
     own_p = np.empty(n_arb)
     own_dp = np.empty(n_arb)
+    # The quantities to compress, before their division by the scale (zero where a slot or side
+    # has none: 0 / s compresses to 0, which the feature columns hold there).
+    raw = np.zeros((N_SQUASHED, n_arb))
     for a in range(n_arb):
         b1, b2 = arb.body1[a], arb.body2[a]
         im1, im2 = inv_mass[b1], inv_mass[b2]
@@ -202,6 +257,7 @@ def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neig
         tx, ty = ny, -nx
         for c in range(arb.count[a]):
             o = n_arb_feats + 14 * c
+            q = N_SQUASHED_SLOT * c
             r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
             r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
             out[a, o + 0] = r1x * nx + r1y * ny
@@ -210,42 +266,66 @@ def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neig
             out[a, o + 3] = r2x * tx + r2y * ty
             out[a, o + 4] = arb.separation[a, c]
             pn, pt = arb.pn[a, c], arb.pt[a, c]
-            out[a, o + 5] = _squash(pn / s, mode)
-            out[a, o + 6] = _squash(pt / s, mode)
-            out[a, o + 7] = _squash((pn - previous[a, 2 * c]) / s, mode)
-            out[a, o + 8] = _squash((pt - previous[a, 2 * c + 1]) / s, mode)
-            out[a, o + 9] = _squash((pn - warm[a, 2 * c]) / s, mode)
-            out[a, o + 10] = _squash((pt - warm[a, 2 * c + 1]) / s, mode)
+            raw[q + 0, a] = pn
+            raw[q + 1, a] = pt
+            raw[q + 2, a] = pn - previous[a, 2 * c]
+            raw[q + 3, a] = pt - previous[a, 2 * c + 1]
+            raw[q + 4, a] = pn - warm[a, 2 * c]
+            raw[q + 5, a] = pt - warm[a, 2 * c + 1]
             # Relative velocity at the contact after the cheap iterations, as the impulse that
             # would cancel it, in tolerances.
             dvx = vel[b2, 0] - angvel[b2] * r2y - vel[b1, 0] + angvel[b1] * r1y
             dvy = vel[b2, 1] + angvel[b2] * r2x - vel[b1, 1] - angvel[b1] * r1x
             vn = dvx * nx + dvy * ny
             vt = dvx * tx + dvy * ty
-            out[a, o + 11] = _squash(vn * arb.mass_n[a, c] / s, mode)
-            out[a, o + 12] = _squash(vt * arb.mass_t[a, c] / s, mode)
-            out[a, o + 13] = _squash(arb.bias[a, c] * arb.mass_n[a, c] / s, mode)
+            raw[q + 6, a] = vn * arb.mass_n[a, c]
+            raw[q + 7, a] = vt * arb.mass_t[a, c]
+            raw[q + 8, a] = arb.bias[a, c] * arb.mass_n[a, c]
 
+    rows = 2 * N_SQUASHED_SLOT
     if neighbours:
+        q = rows
         o = n_arb_feats + 28
         for a in range(n_arb):
-            s = scale[a]
             for side in range(2):
                 b = arb.body1[a] if side == 0 else arb.body2[a]
                 # A static body (the ground) touches everything: its neighbours say nothing.
                 if inv_mass[b] == 0.0:
                     continue
-                out[a, o + 3 * side + 0] = _squash((body_p[b] - own_p[a]) / s, mode)
-                out[a, o + 3 * side + 1] = _squash((body_dp[b] - own_dp[a]) / s, mode)
+                raw[q + 2 * side + 0, a] = body_p[b] - own_p[a]
+                raw[q + 2 * side + 1, a] = body_dp[b] - own_dp[a]
                 out[a, o + 3 * side + 2] = body_n[b] - 1.0
+        rows += 4
+        if rounds == 2:
+            _second_round(arb, inv_mass, g_vec, own_p, body_p, rows, raw)
+            rows += 6
 
-    if neighbours and rounds == 2:
-        _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, n_arb_feats + 28 + 6, mode, out)
+    _squash_rows(raw, rows, scale, mode)
+    for a in range(n_arb):
+        for c in range(arb.count[a]):
+            o = n_arb_feats + 14 * c + 5
+            q = N_SQUASHED_SLOT * c
+            for i in range(N_SQUASHED_SLOT):
+                out[a, o + i] = raw[q + i, a]
+    if neighbours:
+        q = 2 * N_SQUASHED_SLOT
+        o = n_arb_feats + 28
+        for a in range(n_arb):
+            for side in range(2):
+                out[a, o + 3 * side + 0] = raw[q + 2 * side + 0, a]
+                out[a, o + 3 * side + 1] = raw[q + 2 * side + 1, a]
+        if rounds == 2:
+            q += 4
+            o += 6
+            for a in range(n_arb):
+                for i in range(6):
+                    out[a, o + i] = raw[q + i, a]
 
 
 @numba.njit(cache=True)
-def _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, o, mode, out):
-    """The round-2 features (ROUND2_NAMES) into out[:, o:o + 6]."""
+def _second_round(arb, inv_mass, g_vec, own_p, body_p, q, raw):
+    """The round-2 features (ROUND2_NAMES), before their division by the scale and compression,
+    into raw[q:q + 6] (one row per feature, as _extract's scratch array)."""
     n_arb = arb.body1.shape[0]
     n_bodies = inv_mass.shape[0]
     # Per body: the weight over the step plus every contact's impulse on it (a vector), and the
@@ -277,7 +357,6 @@ def _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, o, mode, out):
         if inv_mass[b1] != 0.0:
             hop[b2] += body_p[b1] - own_p[a]
     for a in range(n_arb):
-        s = scale[a]
         nx, ny = arb.normal[a, 0], arb.normal[a, 1]
         b1, b2 = arb.body1[a], arb.body2[a]
         for side in range(2):
@@ -293,9 +372,9 @@ def _second_round(arb, inv_mass, g_vec, scale, own_p, body_p, o, mode, out):
             rest_y = push[b, 1] - sign_own * own[a, 1]
             need_x = sign * rest_x
             need_y = sign * rest_y
-            out[a, o + 3 * side + 0] = _squash((need_x * nx + need_y * ny) / s, mode)
-            out[a, o + 3 * side + 1] = _squash((need_x * ny - need_y * nx) / s, mode)
+            raw[q + 3 * side + 0, a] = need_x * nx + need_y * ny
+            raw[q + 3 * side + 1, a] = need_x * ny - need_y * nx
             h = hop[b]
             if inv_mass[other] != 0.0:
                 h -= body_p[other] - own_p[a]
-            out[a, o + 3 * side + 2] = _squash(h / s, mode)
+            raw[q + 3 * side + 2, a] = h
