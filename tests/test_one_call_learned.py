@@ -89,7 +89,9 @@ def test_the_one_call_step_skips_the_solve_seam(model, kind):
     calls = []
     solve = world.solver.solve
     world.solver.solve = lambda w: calls.append(w.arbiter_count) or solve(w)
-    world.step(50)
+    # 20 steps: the stack has settled into contact and the bomb has not scattered it yet (how
+    # many contacts survive the impact depends on the model: the scene is chaotic).
+    world.step(20)
     # Only a step without arbiters (before the first contact) takes the hybrid's own solve.
     assert world.arbiter_count > 0 and not any(calls)
     world.separate_calls = True
