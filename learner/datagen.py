@@ -18,7 +18,7 @@ from engine.progress import progress
 from engine.solvers.box2d_lite import iterate
 from learner.dataset import Dataset, concat
 from learner.metrics import restore, snapshot
-from learner.features import FeatureSpec, cheap_iterations, extract, gravity_dt, impulses
+from learner.features import COMPRESSORS, FeatureSpec, cheap_iterations, extract, gravity_dt, impulses
 from learner.sweeps import FAMILIES, training_launches
 
 # Recipes: what each family contributes. `stride` thins the x grid, `count` is the number of
@@ -196,6 +196,9 @@ def add_arguments(parser):
     parser.add_argument("--no-neighbours", action="store_true", help="leave out the contact-graph features")
     parser.add_argument("--rounds", type=int, default=1, choices=(1, 2),
                         help="rounds of contact-graph aggregation (2: balance and second-hop features)")
+    parser.add_argument("--compress", default="asinh", choices=sorted(COMPRESSORS),
+                        help="how features are compressed before standardising (default asinh; the shipped "
+                             "model's: quarter32)")
     parser.add_argument("--out", required=True, help="dataset directory to create")
 
 
@@ -204,7 +207,8 @@ def run(args):
         print("error: --k must be >= 0, --steps and --stride >= 1")
         return 2
     recipe = recipe_from_args(args)
-    spec = FeatureSpec(k_iterations=args.k, neighbours=not args.no_neighbours, rounds=args.rounds)
+    spec = FeatureSpec(k_iterations=args.k, neighbours=not args.no_neighbours, rounds=args.rounds,
+                       compress=args.compress)
     data = generate(recipe, spec)
     data.save(args.out)
     families = data.families()

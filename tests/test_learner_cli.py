@@ -33,8 +33,30 @@ def test_datagen_train_evaluate(tmp_path, capsys):
     assert "warm_start" in capsys.readouterr().out
 
 
+def test_datagen_records_the_features_it_is_asked_for(tmp_path):
+    """The shipped model's feature spec is reachable from the command line (the notes' K and
+    compressor experiments are datagen -> train with these flags)."""
+    data = tmp_path / "data"
+    assert main(["datagen", "--preset", "tiny", "--steps", "30", "--k", "8", "--rounds", "2",
+                 "--compress", "quarter32", "--out", str(data)]) == 0
+    manifest = json.loads((data / "manifest.json").read_text())
+    assert manifest["features"] == {"k_iterations": 8, "neighbours": True, "rounds": 2, "compress": "quarter32"}
+    from learner.dataset import load_dataset
+    from learner.features import FeatureSpec
+
+    features = load_dataset(data)["features"]
+    assert features.shape == (manifest["rows"], len(FeatureSpec(8, True, 2, "quarter32").names))
+    assert manifest["rows"] > 0
+
+
 def test_bad_arguments_are_refused(tmp_path, capsys):
     assert main(["datagen", "--preset", "tiny", "--k", "-1", "--out", str(tmp_path / "d")]) == 2
+    try:
+        main(["datagen", "--preset", "tiny", "--compress", "zip", "--out", str(tmp_path / "d")])
+    except SystemExit as exc:  # argparse names the field and the choices
+        assert exc.code == 2 and "--compress" in capsys.readouterr().err
+    else:
+        raise AssertionError("an unknown --compress was accepted")
     assert main(["train", "--config", "{not json"]) == 2
     assert main(["train", "--config", '{"nope": 1}']) == 2
     assert main(["evaluate", "--model", str(tmp_path / "missing")]) == 2
