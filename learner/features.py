@@ -175,13 +175,14 @@ N_SQUASHED = 2 * N_SQUASHED_SLOT + 4 + 6
 
 @numba.njit(cache=True, error_model="numpy")
 def _squash_rows(raw, rows, scale, mode):
-    """raw[k, a] = _squash(raw[k, a] / scale[a], mode) for k < rows, one compressor per loop.
+    """raw[k, a] = _squash(raw[k, a] / scale[a], mode) for k < rows, one loop per compressor.
 
-    The same IEEE operations in the same order as _squash on each element (square roots and
-    divisions are correctly rounded in vector registers too), so the results are bit for bit
-    the scalar ones; the numpy error model drops the zero-division branch (scale > 0) that kept
-    the loops scalar, and per row the arbiters are contiguous. Mode 3 multiplies by 1 / scale
-    (one division per arbiter): the same bits as _squash(raw[k, a] * (1 / scale[a]), 3).
+    Each loop calls _squash with its mode as a constant, so the compiler drops the other modes'
+    branches and can vectorise over the arbiters (contiguous per row); the numpy error model
+    drops the zero-division branch (scale > 0) that kept the loops scalar. Square roots and
+    divisions are correctly rounded in vector registers too, so the results are the scalar
+    ones bit for bit. Mode 3 multiplies by 1 / scale (one division per arbiter): the same bits
+    as _squash(raw[k, a] * (1 / scale[a]), 3).
     """
     n = scale.shape[0]
     inv = 1.0 / scale
@@ -189,22 +190,16 @@ def _squash_rows(raw, rows, scale, mode):
         row = raw[k]
         if mode == 0:
             for a in range(n):
-                row[a] = np.arcsinh(row[a] / scale[a])
+                row[a] = _squash(row[a] / scale[a], 0)
         elif mode == 1:
             for a in range(n):
-                x = row[a] / scale[a]
-                row[a] = x / np.sqrt(1.0 + abs(x))
+                row[a] = _squash(row[a] / scale[a], 1)
         elif mode == 2:
             for a in range(n):
-                x = row[a] / scale[a]
-                r = np.sqrt(1.0 + abs(x))
-                row[a] = x / (r * np.sqrt(r))
+                row[a] = _squash(row[a] / scale[a], 2)
         else:
             for a in range(n):
-                x = row[a] * inv[a]
-                u = 1.0 + abs(x)
-                r = np.sqrt(np.float32(QUARTER32_CAP if u > QUARTER32_CAP else u))
-                row[a] = x * np.float64(np.float32(1.0) / (r * np.sqrt(r)))
+                row[a] = _squash(row[a] * inv[a], 3)
 
 
 @numba.njit(cache=True)
