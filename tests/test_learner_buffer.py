@@ -78,6 +78,19 @@ def test_buffer_takes_appends_from_many_threads(tmp_path):
     assert buffer.size() == 4 * 5 * 10
 
 
+def run_queued_behind_a_commit(buffer, writer, n):
+    """writer(0) .. writer(n - 1) in threads, all started while the connection lock is held (a
+    commit in progress), so each queues its append; returns once they have all finished."""
+    with buffer._lock:
+        threads = [threading.Thread(target=writer, args=(k,)) for k in range(n)]
+        for t in threads:
+            t.start()
+        while len(buffer._queue) < n:
+            threading.Event().wait(0.001)
+    for t in threads:
+        t.join()
+
+
 def test_appends_waiting_on_a_commit_share_the_next_one(tmp_path):
     buffer = DeferralBuffer(tmp_path / "b.sqlite")
     statements = []
@@ -88,14 +101,7 @@ def test_appends_waiting_on_a_commit_share_the_next_one(tmp_path):
         results[k] = buffer.append(make_cases(100 * k, 10 - k))
 
     # While a commit is in progress (the connection lock held), three appends queue up.
-    with buffer._lock:
-        threads = [threading.Thread(target=writer, args=(k,)) for k in range(3)]
-        for t in threads:
-            t.start()
-        while len(buffer._queue) < 3:
-            threading.Event().wait(0.001)
-    for t in threads:
-        t.join()
+    run_queued_behind_a_commit(buffer, writer, 3)
     # Each learns its own count, all are stored, and one transaction committed them.
     assert results == {0: 10, 1: 9, 2: 8}
     assert buffer.size() == 27
@@ -115,14 +121,7 @@ def test_a_failed_group_commit_stores_nothing_and_every_writer_hears_it(tmp_path
         except Exception as exc:
             errors[k] = str(exc)
 
-    with buffer._lock:
-        threads = [threading.Thread(target=writer, args=(k,)) for k in range(2)]
-        for t in threads:
-            t.start()
-        while len(buffer._queue) < 2:
-            threading.Event().wait(0.001)
-    for t in threads:
-        t.join()
+    run_queued_behind_a_commit(buffer, writer, 2)
     assert errors == {0: "disk says no", 1: "disk says no"}
     assert buffer.size() == 3
     assert not buffer._queue

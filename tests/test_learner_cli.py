@@ -1,6 +1,8 @@
 """The learner's commands, end to end on a tiny sweep: datagen -> train -> evaluate."""
 import json
 
+import pytest
+
 from learner.registry import ModelRegistry
 from service.cli import main
 
@@ -51,12 +53,9 @@ def test_datagen_records_the_features_it_is_asked_for(tmp_path):
 
 def test_bad_arguments_are_refused(tmp_path, capsys):
     assert main(["datagen", "--preset", "tiny", "--k", "-1", "--out", str(tmp_path / "d")]) == 2
-    try:
+    with pytest.raises(SystemExit) as exc:  # argparse: exit 2, naming the field and the choices
         main(["datagen", "--preset", "tiny", "--compress", "zip", "--out", str(tmp_path / "d")])
-    except SystemExit as exc:  # argparse names the field and the choices
-        assert exc.code == 2 and "--compress" in capsys.readouterr().err
-    else:
-        raise AssertionError("an unknown --compress was accepted")
+    assert exc.value.code == 2 and "--compress" in capsys.readouterr().err
     assert main(["train", "--config", "{not json"]) == 2
     assert main(["train", "--config", '{"nope": 1}']) == 2
     assert main(["evaluate", "--model", str(tmp_path / "missing")]) == 2
