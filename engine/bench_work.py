@@ -108,6 +108,40 @@ def _time_rollouts(scene, makers, steps, repeats):
             {k: statistics.median(v) for k, v in solve_us.items() if v}, passes)
 
 
+def _copy_state(src, dst):
+    """dst takes src's bodies, joints and arbiters (copies), so that its next step starts
+    from the same state."""
+    for name in ("pos", "angle", "vel", "angvel"):
+        getattr(dst, name)[:] = getattr(src, name)
+    for mine, theirs in zip(dst.joints, src.joints):
+        mine[:] = theirs
+    fl, it = src.flat_arbiters()
+    dst.set_flat_arbiters(fl.copy(), it.copy())
+
+
+def fixed_part(scene, steps, repeats):
+    """The share of the plain one-call step that no contact solve can save: on each state of
+    the plain rollout, the step with zero passes (broad phase, collide, forces, pre-step,
+    integrate, the call and its Python) beside the plain step itself, both timed on the same
+    states. Returns (plain us, zero-pass us), medians of repeats."""
+    plain_us, fixed_us = [], []
+    for repeat in range(repeats + 1):  # the first round warms up (JIT)
+        plain, probe = World(scene), World(scene, solver=Box2DLiteSolver(0))
+        seconds = [0.0, 0.0]
+        for _ in range(steps):
+            _copy_state(plain, probe)
+            start = _clock()
+            probe.step()
+            seconds[1] += _clock() - start
+            start = _clock()
+            plain.step()
+            seconds[0] += _clock() - start
+        if repeat:
+            plain_us.append(seconds[0] / steps * 1e6)
+            fixed_us.append(seconds[1] / steps * 1e6)
+    return statistics.median(plain_us), statistics.median(fixed_us)
+
+
 def adaptive_rows(steps=300, repeats=5, launches=LAUNCHES):
     """bomb_pyramid: plain against each adaptive configuration over a `steps`-step rollout, the
     same through the separate calls (with the solve's share), and the tracking verdicts on
@@ -126,6 +160,7 @@ def adaptive_rows(steps=300, repeats=5, launches=LAUNCHES):
         step[name] = step2[name] * scale
         solve[name] = solve2[name] * scale
         passes[name] = passes2[name]
+    plain_us, fixed_us = fixed_part(scene, steps, repeats)
     judged = {k: v for k, v in configs.items() if k != "plain"}
     verdicts = []
     for x in launches:
@@ -139,7 +174,7 @@ def adaptive_rows(steps=300, repeats=5, launches=LAUNCHES):
             row[name] = {"metrics": tracks(ref, test, env), "robust": tracks(ref, test, robust)}
         verdicts.append(row)
     return {"step_us": step, "solve_us": solve, "passes_per_step": passes, "verdicts": verdicts,
-            "judged": list(judged)}
+            "judged": list(judged), "fixed": {"plain_us": plain_us, "zero_pass_us": fixed_us}}
 
 
 def _with_side_box(rows, sleep, iterations=10):
@@ -218,6 +253,15 @@ def print_rows(adaptive, sleep):
               f"{a['passes_per_step'][k] / a['passes_per_step'][base]:>10.2f}")
     print("(target: adaptive step <= 0.60x plain, and tracking; the solve's own time shows only "
           "through the separate calls, the one-call step times the whole step)")
+    f = a["fixed"]["zero_pass_us"] / a["fixed"]["plain_us"]
+    print(f"the step with zero passes, on the plain rollout's states: {a['fixed']['zero_pass_us']:.1f} us "
+          f"against {a['fixed']['plain_us']:.1f} us plain, {f:.2f}x: a solve running a share q of the plain "
+          f"passes at the plain kernel's cost per pass costs at least {f:.2f} + {1 - f:.2f} q of the step, "
+          f"so 0.60x needs q <= {max(0.0, (0.6 - f) / (1 - f)):.2f}")
+    print(f"{'config':<26}{'passes x':>10}{'floor x':>9}{'step x':>8}")
+    for k in a["step_us"]:
+        q = a["passes_per_step"][k] / a["passes_per_step"][base]
+        print(f"{k:<26}{q:>10.2f}{f + (1 - f) * q:>9.2f}{a['step_us'][k] / a['step_us'][base]:>8.2f}")
     n = len(a["verdicts"])
     print(f"tracking on {n} held-out launches (METRICS.md §3; 'robust': 5 perturbation seeds, 9 and 11 "
           "iterations): step x, launches tracked, worst error/limit per launch:")

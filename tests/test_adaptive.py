@@ -205,3 +205,19 @@ def test_default_tracks_the_plain_rollout_like_one_more_iteration_for_fewer_pass
         tracked["adaptive"] += tracks(reference, rollout(scene, 300, solver=AdaptiveSolver()), env).tracks
     assert tracked["adaptive"] >= tracked["plain 11"]
     assert passes <= 0.5 * plain_passes
+
+
+def test_the_zero_pass_probe_starts_each_step_from_the_plain_worlds_state():
+    # engine/bench_work.fixed_part times a probe world on the plain rollout's states: copied
+    # in, the probe's next step must be the plain world's, bit for bit.
+    from engine.bench_work import _copy_state
+
+    scene = load_scene("bomb_pyramid")
+    plain, probe = World(scene), World(scene)
+    plain.step(40)
+    _copy_state(plain, probe)
+    plain.step()
+    probe.step()
+    for name in ("pos", "angle", "vel", "angvel"):
+        assert np.array_equal(getattr(plain, name), getattr(probe, name)), name
+    assert all(np.array_equal(a, b) for a, b in zip(plain.flat_arbiters(), probe.flat_arbiters()))
