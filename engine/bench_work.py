@@ -257,7 +257,8 @@ def print_rows(adaptive, sleep):
     print(f"the step with zero passes, on the plain rollout's states: {a['fixed']['zero_pass_us']:.1f} us "
           f"against {a['fixed']['plain_us']:.1f} us plain, {f:.2f}x: a solve running a share q of the plain "
           f"passes at the plain kernel's cost per pass costs at least {f:.2f} + {1 - f:.2f} q of the step, "
-          f"so 0.60x needs q <= {max(0.0, (0.6 - f) / (1 - f)):.2f}")
+          + (f"so 0.60x needs q <= {(0.6 - f) / (1 - f):.2f}" if f < 0.6 else
+             "so 0.60x is below what the step costs with no passes at all"))
     print(f"{'config':<26}{'passes x':>10}{'floor x':>9}{'step x':>8}")
     for k in a["step_us"]:
         q = a["passes_per_step"][k] / a["passes_per_step"][base]
