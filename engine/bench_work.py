@@ -108,7 +108,7 @@ def _time_rollouts(scene, makers, steps, repeats):
             {k: statistics.median(v) for k, v in solve_us.items() if v}, passes)
 
 
-def _copy_state(src, dst):
+def copy_state(src, dst):
     """dst takes src's bodies, joints and arbiters (copies), so that its next step starts
     from the same state."""
     for name in ("pos", "angle", "vel", "angvel"):
@@ -129,7 +129,7 @@ def fixed_part(scene, steps, repeats):
         plain, probe = World(scene), World(scene, solver=Box2DLiteSolver(0))
         seconds = [0.0, 0.0]
         for _ in range(steps):
-            _copy_state(plain, probe)
+            copy_state(plain, probe)
             start = _clock()
             probe.step()
             seconds[1] += _clock() - start

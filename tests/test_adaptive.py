@@ -8,6 +8,7 @@ from engine import SceneError, World, load_scene, scene_from_dict
 from engine.catalog import scene_dict
 from engine.scene import read_json
 from engine import arbiters as arbiter_store
+from engine.bench_work import copy_state
 from engine.solvers.adaptive import DEFAULT_MIN_ITERATIONS, PROTOTYPE, AdaptiveSolver, iterate_adaptive
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from engine.world import integrate_velocities
@@ -210,12 +211,10 @@ def test_default_tracks_the_plain_rollout_like_one_more_iteration_for_fewer_pass
 def test_the_zero_pass_probe_starts_each_step_from_the_plain_worlds_state():
     # engine/bench_work.fixed_part times a probe world on the plain rollout's states: copied
     # in, the probe's next step must be the plain world's, bit for bit.
-    from engine.bench_work import _copy_state
-
     scene = load_scene("bomb_pyramid")
     plain, probe = World(scene), World(scene)
     plain.step(40)
-    _copy_state(plain, probe)
+    copy_state(plain, probe)
     plain.step()
     probe.step()
     for name in ("pos", "angle", "vel", "angvel"):
