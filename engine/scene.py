@@ -232,10 +232,8 @@ WORK_OPTIONS = {
 }
 # A threshold without its switch would silently do nothing: name it instead.
 WORK_OPTION_SWITCH = {key: key.split("_")[0] for key in WORK_OPTIONS if "_" in key}
-for _method, _options in SOLVER_OPTIONS.items():
-    # Adaptive iterations are a box2d-lite solver; soft-step takes sleeping only.
-    _options.update({k: v for k, v in WORK_OPTIONS.items()
-                     if _method == "box2d-lite" or not k.startswith("adaptive")})
+for _options in SOLVER_OPTIONS.values():
+    _options.update(WORK_OPTIONS)
 
 
 def _solver_block(data):

@@ -20,6 +20,7 @@ import numpy as np
 
 from engine.arbiters import from_flat
 from engine.integrate import integrate_velocities
+from engine.solvers.adaptive import masked_passes
 from engine.solvers.box2d_lite import iterate
 from engine.solvers.whole_step import collide_inputs, unpack
 from learner.features import ABS_TOL, COMPRESSORS, REL_TOL, _extract, gravity_dt, gravity_dt_vector, impulses
@@ -94,13 +95,15 @@ def _tolerance(p, m_eff, g_dt):
 
 
 @numba.njit(cache=True)
-def hybrid_step(t, iterations, model_args, members, lo, hi, threshold, cap, defer_neighbours, n_codes):
-    """HybridSolver.solve's modelled path between the collide phase and integrate.
+def hybrid_step(t, iterations, model_args, members, lo, hi, threshold, cap, defer_neighbours, n_codes, adaptive):
+    """HybridSolver.solve's modelled path between the collide phase and integrate (`adaptive`:
+    the deferred passes' masked_passes argument).
 
     Returns (fl, it, contact count, solved, codes, accepted count, per-code tally, features,
-    scale, m_eff, pk, impulses after the deferred passes, count, friction); the arbiters' count
-    and friction are what the buffer's cases need, without the namedtuple of views. `solved`
-    False (no arbiters): only the collide phase ran, and the caller finishes the step.
+    scale, m_eff, pk, impulses after the deferred passes, count, friction, arbiters frozen);
+    the arbiters' count and friction are what the buffer's cases need, without the namedtuple
+    of views. `solved` False (no arbiters): only the collide phase ran, and the caller finishes
+    the step.
     """
     s = unpack(t)
     fl, it = collide_inputs(s)
@@ -109,7 +112,7 @@ def hybrid_step(t, iterations, model_args, members, lo, hi, threshold, cap, defe
     if n == 0:
         z = np.zeros((0, 4))
         return (fl, it, 0, False, np.zeros(0, np.int64), 0, np.zeros(n_codes, np.int64), np.zeros((0, 1)),
-                np.zeros(0), np.zeros(0), z, z, arb.count, arb.friction)
+                np.zeros(0), np.zeros(0), z, z, arb.count, arb.friction, 0)
     joint_awake = np.ones(s.joints.body1.shape[0], np.bool_)
     k, g_dt, neighbours, rounds, mode, g_vec, n_features, layers, layer_biases, activation, width = model_args
     features, scale, m_eff, pk, codes, predicted = _hybrid_kernel(
@@ -135,15 +138,15 @@ def hybrid_step(t, iterations, model_args, members, lo, hi, threshold, cap, defe
                     codes[a] = INADMISSIBLE
                     accept[a] = False
     # The analytic passes the model's K left to do, for the deferred arbiters only.
-    iterate(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, iterations - min(k, iterations),
-            s.accumulate_impulses, ~accept, joint_awake)
+    _, frozen = masked_passes(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia,
+                              iterations - min(k, iterations), s.accumulate_impulses, ~accept, joint_awake, adaptive)
     label = impulses(arb)
     integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
     tally = np.zeros(n_codes, np.int64)
     for a in range(n):
         tally[codes[a]] += 1
     return (fl, it, arb.count.sum(), True, codes, int(accept.sum()), tally, features, scale, m_eff, pk, label,
-            arb.count, arb.friction)
+            arb.count, arb.friction, frozen)
 
 
 @numba.njit(cache=True)

@@ -24,7 +24,8 @@ import numba
 import numpy as np
 
 from engine.arbiters import Arbiters
-from engine.solvers.soft_step import H, MAX_PUSH, SLOP, solve_contacts_kernel, substep_begin, substep_end
+from engine.solvers.soft_step import (H, MAX_PUSH, SLOP, plain_contact_passes, solve_contacts_kernel,
+                                      substep_begin, substep_end)
 from learner.features import ABS_TOL, REL_TOL, _extract, impulses
 from learner.fused import TANH, _activate
 from learner.gate import ACCEPTED, INADMISSIBLE, UNCERTAIN, _decide_kernel
@@ -117,7 +118,7 @@ def _isolated(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, 
         b = bodies[i]
         v[i, 0], v[i, 1], w[i] = vel[b, 0], vel[b, 1], angvel[b]
         im[i], ii[i] = inv_mass[b], inv_inertia[b]
-    solve_contacts_kernel(private, stage, v, w, im, ii, use_bias, passes, block_solve, mask)
+    plain_contact_passes(private, stage, v, w, im, ii, use_bias, passes, block_solve, mask)
     vn = np.empty((n, 2))
     for a in range(n):
         nx, ny = arb.normal[a, 0], arb.normal[a, 1]

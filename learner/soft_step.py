@@ -122,9 +122,9 @@ def isolated_solve(world, mask):
     bodies = np.empty(2 * n, dtype=np.int64)
     bodies[0::2], bodies[1::2] = arb.body1, arb.body2
     vel, angvel = world.vel[bodies], world.angvel[bodies]
-    soft_step.solve_contacts_kernel(private, method.stage, vel, angvel, world.inv_mass[bodies],
-                                    world.inv_inertia[bodies], method.use_bias, method.passes,
-                                    method.block_solve, mask)
+    soft_step.plain_contact_passes(private, method.stage, vel, angvel, world.inv_mass[bodies],
+                                   world.inv_inertia[bodies], method.use_bias, method.passes,
+                                   method.block_solve, mask)
     return impulses(private), normal_speeds(private, vel, angvel)
 
 

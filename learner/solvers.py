@@ -24,6 +24,7 @@ import numpy as np
 
 from engine.integrate import integrate_velocities
 from engine.methods import analytic_solver
+from engine.solvers.adaptive import NOT_ADAPTIVE, AdaptiveSolver, masked_passes
 from engine.solvers.box2d_lite import iterate
 from learner import fused, gate, one_call
 from learner.buffer import Cases
@@ -153,6 +154,9 @@ class HybridSolver:
         self.buffer = buffer
         self.scene_label = scene_label if scene_label is not None else scene.name
         self.analytic = analytic_solver(scene)
+        # With the scene's adaptive iterations the deferred arbiters' remaining passes freeze
+        # as the analytic solve's would; the K cheap passes stay plain (the model's features).
+        self._adaptive = self.analytic if isinstance(self.analytic, AdaptiveSolver) else None
         self.last_decisions = None  # per-arbiter gate codes of the last step, for measurement
         self._scene_checked = None
         self._scene_ok = False
@@ -194,9 +198,10 @@ class HybridSolver:
         can_featurise = world.scene.method == FEATURE_METHOD and world.accumulate_impulses
         if n_awake == 0 or (reason is not None and (self.buffer is None or not can_featurise)):
             # Nothing to model, or nothing to learn from: the plain analytic step.
-            self.analytic.solve(world)
+            inner = self.analytic.solve(world) or {}
             self.last_decisions = np.full(n, gate.OUT_OF_DOMAIN, dtype=np.int64)
-            return step_stats(arb, reasons={reason: n_awake} if n_awake else None)
+            return self._frozen_stats(step_stats(arb, reasons={reason: n_awake} if n_awake else None),
+                                      inner.get("frozen", 0))
 
         k = min(self.spec.k_iterations, world.iterations)
         g_dt = gravity_dt(world)
@@ -224,14 +229,25 @@ class HybridSolver:
             counts = {reason: n_awake}
 
         deferred = ~accept & awake
-        iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                world.iterations - k, world.accumulate_impulses, deferred, world.joint_awake)
+        _, frozen = masked_passes(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                                  world.iterations - k, world.accumulate_impulses, deferred, world.joint_awake,
+                                  self._pass_args(world, k))
         self.last_decisions = codes
         if self.buffer is not None and can_featurise and deferred.any():
             self._collect(world, deferred, codes, reason, features, pk, impulses(arb), scale, m_eff, arb.count,
                           arb.friction, g_dt)
         self._count_step()
-        return step_stats(arb, learned=int(accept.sum()), reasons=counts)
+        return self._frozen_stats(step_stats(arb, learned=int(accept.sum()), reasons=counts), frozen)
+
+    def _pass_args(self, world, done):
+        """masked_passes' `adaptive` argument for the deferred passes, after `done` cheap ones."""
+        return NOT_ADAPTIVE if self._adaptive is None else self._adaptive.pass_args(world, done)
+
+    def _frozen_stats(self, stats, frozen):
+        # Adaptive scenes also report the deferred arbiters frozen before the last pass.
+        if self._adaptive is not None:
+            stats["frozen"] = int(frozen)
+        return stats
 
     def _collect(self, world, deferred, codes, reason, features, pk, label, scale, m_eff, count, friction, g_dt):
         """Queue the deferred arbiters' cases, labelled with the impulses the analytic passes gave."""
@@ -263,10 +279,12 @@ class HybridSolver:
         threshold = model.threshold if self.threshold is None else self.threshold
         cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
         args, g_dt = self._model_args.get(world, self.spec, model.packed)
+        k = min(self.spec.k_iterations, world.iterations)
         (fl, it, contacts, solved, codes, learned, tally, features, scale, m_eff, pk, label, count,
-         friction) = one_call.hybrid_step(
+         friction, frozen) = one_call.hybrid_step(
             method.step_inputs(world), world.iterations, args, model.packed.members, model.domain_lo,
-            model.domain_hi, float(threshold), float(cap), model.defer_neighbours, N_CODES)
+            model.domain_hi, float(threshold), float(cap), model.defer_neighbours, N_CODES,
+            self._pass_args(world, k))
         n = world.set_flat_arbiters(fl, it)
         world.arbiter_awake = np.ones(n, dtype=np.bool_)
         if not solved:
@@ -280,7 +298,7 @@ class HybridSolver:
             self._collect(world, deferred, codes, None, features, pk, label, scale, m_eff, count, friction, g_dt)
         self._count_step()
         reasons = {name: int(tally[code]) for code, name in gate.REASONS.items()}
-        return True, counted_stats(n, contacts, learned=learned, reasons=reasons)
+        return True, self._frozen_stats(counted_stats(n, contacts, learned=learned, reasons=reasons), frozen)
 
 
 class WarmStartSolver:

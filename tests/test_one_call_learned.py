@@ -5,7 +5,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from engine import World, load_scene
+from engine import World, load_scene, scene_from_dict
+from engine.catalog import scene_dict
 from learner.buffer import DeferralBuffer
 from learner.defaults import default_model_dir
 from learner.features import tolerance
@@ -108,3 +109,31 @@ def test_a_gravity_change_reaches_the_one_call_step(model):
     for _ in range(60):
         assert one.step() == separate.step()
         same_state(one, separate)
+
+
+def _adaptive_scene(name, **options):
+    data = scene_dict(name)
+    data["solver"] = {"method": "box2d-lite", "adaptive": True, **options}
+    return scene_from_dict(data)
+
+
+def test_the_hybrid_honours_adaptive_iterations_in_both_paths(model):
+    # The deferred arbiters' remaining passes freeze as the scene's adaptive solve would, the
+    # one-call step equal to the separate calls; with a zero tolerance nothing freezes and the
+    # hybrid is the plain scene's hybrid bit for bit.
+    adaptive = _adaptive_scene("bomb_pyramid")
+    one, separate = pair(adaptive, lambda: make_solver("hybrid", adaptive, model=model))
+    frozen = 0
+    for _ in range(200):
+        stats = one.step()
+        assert stats == separate.step()
+        same_state(one, separate)
+        frozen += stats["frozen"]
+    assert frozen > 0
+    plain_scene, never = load_scene("bomb_pyramid"), _adaptive_scene("bomb_pyramid", adaptive_tolerance_factor=0.0)
+    plain, zero = World(plain_scene, solver=make_solver("hybrid", plain_scene, model=model)), \
+        World(never, solver=make_solver("hybrid", never, model=model))
+    for _ in range(200):
+        assert zero.step()["frozen"] == 0
+        plain.step()
+        same_state(plain, zero)

@@ -57,9 +57,11 @@ def assert_close_states(a, b, atol):
 
 # bomb_stack: the bomb lands and the gate accepts and defers in the same substeps; the two hard
 # cases: a trained 20-box column, and a 100:1 mass ratio (three biased passes per substep).
-@pytest.mark.parametrize("name", ["bomb_stack", "tall_stack_20", "heavy_on_light_100"])
-def test_the_fused_hybrid_steps_like_the_per_substep_hybrid(name):
-    scene = scene_of(name)
+@pytest.mark.parametrize("name,options", [("bomb_stack", {}), ("tall_stack_20", {}), ("heavy_on_light_100", {}),
+                                          ("bomb_stack", {"adaptive": True})])
+def test_the_fused_hybrid_steps_like_the_per_substep_hybrid(name, options):
+    # (adaptive: the deferred and relax solves freeze converged arbiters on both paths)
+    scene = scene_of(name, **options)
     buffers = [Sink(), Sink()]
     fused = World(scene, solver=soft_step.SoftStepHybridSolver(scene, shipped(), buffers[0], "s"))
     reference = World(scene, solver=PerSubstepHybrid(scene, shipped(), buffers[1], "s"))

@@ -164,10 +164,40 @@ def test_soft_step_sleeps_and_a_bomb_wakes_the_island():
     assert world.sleep.any_awake and not np.array_equal(world.pos, resting)
 
 
-def test_adaptive_iterations_are_box2d_lite_only():
+def test_adaptive_options_are_checked_and_name_the_field():
     with pytest.raises(SceneError) as err:
-        soft_scene("single_box", adaptive=True)
-    assert err.value.field == "solver.adaptive"
+        soft_scene("single_box", adaptive=True, adaptive_tolerance_factor=-1.0)
+    assert err.value.field == "solver.adaptive_tolerance_factor"
+    with pytest.raises(SceneError) as err:
+        soft_scene("single_box", adaptive_min_iterations=2)  # a threshold without its switch
+    assert err.value.field == "solver.adaptive_min_iterations"
+
+
+def test_adaptive_iterations_with_a_zero_tolerance_are_the_plain_method_bit_for_bit():
+    plain = World(soft_scene("pyramid_5"))
+    zero = World(soft_scene("pyramid_5", adaptive=True, adaptive_tolerance_factor=0.0))
+    for _ in range(120):
+        assert "frozen" not in plain.step()  # the plain method reports no freezing
+        assert zero.step()["frozen"] == 0
+    for a, b in ((plain.pos, zero.pos), (plain.angle, zero.angle), (plain.vel, zero.vel)):
+        assert np.array_equal(a, b)
+
+
+def test_adaptive_iterations_freeze_the_converged_contacts_of_a_resting_stack():
+    # Every substep's biased and relax solves freeze what has converged: a settled 20-box
+    # column runs about 0.7 of the contact passes and stays where the plain method keeps it.
+    plain = World(soft_scene("tall_stack_20"))
+    adaptive = World(soft_scene("tall_stack_20", adaptive=True))
+    every = World(soft_scene("tall_stack_20", adaptive=True, adaptive_tolerance_factor=0.0))
+    passes = all_passes = frozen = 0
+    for _ in range(300):
+        plain.step()
+        stats = adaptive.step()
+        passes += stats["arbiter_passes"]
+        frozen += stats["frozen"]
+        all_passes += every.step()["arbiter_passes"]
+    assert frozen > 0 and passes < 0.8 * all_passes
+    assert np.abs(adaptive.pos - plain.pos).max() < 1e-6
 
 
 def test_block_and_sequential_solves_hold_a_resting_box_alike():

@@ -55,7 +55,8 @@ What the solver sees for the substep:
 
 The teacher target is `(pn, pt)` after the analytic soft solve of the substep,
 `soft_step.solve_contacts(world)`: `world.method.passes` passes (the `iterations` option, plus
-`heavy_iterations` in a world with a high mass ratio) with the two-point block solve. To record
+`heavy_iterations` in a world with a high mass ratio) with the two-point block solve (and, when
+the scene asks for adaptive iterations, `stage.adaptive`, freezing what has converged). To record
 it, run a world with a solver that snapshots the state above, calls `solve_contacts(world)` and
 snapshots `(pn, pt)`: the method then steps exactly as with its own solver (tested bit for bit).
 Deferred arbiters: `soft_step.solve_contacts(world, solve_mask)`; its default mask is

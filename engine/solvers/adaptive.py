@@ -226,6 +226,27 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
     return arbiter_passes, frozen, passes
 
 
+@numba.njit(cache=True)
+def masked_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses, solve_mask,
+                  joint_mask, adaptive):
+    """`iterations` passes over the arbiters in solve_mask and the joints in joint_mask: the
+    plain ones, or iterate_adaptive's when `adaptive` (AdaptiveSolver.pass_args, or
+    NOT_ADAPTIVE) says so and impulses accumulate. Returns (arbiter passes, arbiters frozen)."""
+    enabled, min_iterations, tolerance_factor, gravity_dt, check_every, rejoin, relative_tolerance = adaptive
+    if enabled and accumulate_impulses:
+        passes, frozen, _ = iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia,
+                                             min(min_iterations, iterations), iterations, tolerance_factor,
+                                             gravity_dt, solve_mask, joint_mask, check_every, rejoin,
+                                             relative_tolerance)
+        return passes, frozen
+    iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses, solve_mask, joint_mask)
+    return iterations * np.count_nonzero(solve_mask), 0
+
+
+# masked_passes' `adaptive` argument for the plain passes.
+NOT_ADAPTIVE = (False, 0, 0.0, 0.0, 1, False, 0.0)
+
+
 def _check_number(value, name):
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
         raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
@@ -274,19 +295,19 @@ class AdaptiveSolver:
         arbiter_mask, joint_mask = world.arbiter_awake, world.joint_awake
         n_arb = arb.body1.shape[0]
         asleep = int(n_arb - np.count_nonzero(arbiter_mask))
-        iterated = n_arb - asleep
-        if not world.accumulate_impulses:
-            # Without accumulated impulses there is no increment to judge: plain passes.
-            iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                    max_iterations, False, arbiter_mask, joint_mask)
-            passes, frozen = iterated * max_iterations, 0
-        else:
-            gravity_dt = float(np.hypot(*world.gravity)) * world.dt
-            passes, frozen, _ = iterate_adaptive(
-                arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                min(self.min_iterations, max_iterations), max_iterations, self.tolerance_factor,
-                gravity_dt, arbiter_mask, joint_mask, self.check_every, self.rejoin, self.relative_tolerance)
+        # Without accumulated impulses there is no increment to judge: plain passes.
+        passes, frozen = masked_passes(arb, world.joints, world.vel, world.angvel, world.inv_mass,
+                                       world.inv_inertia, max_iterations, world.accumulate_impulses,
+                                       arbiter_mask, joint_mask, self.pass_args(world))
         return self.stats(n_arb, asleep, passes, frozen)
+
+    def pass_args(self, world, done=0):
+        """masked_passes' `adaptive` argument for this solver in `world`, after `done` passes
+        over every arbiter have run elsewhere (a learned solver's cheap passes): those count
+        towards the minimum, and judging starts no earlier than the first pass run here."""
+        gravity_dt = float(np.hypot(world.gravity[0], world.gravity[1])) * world.dt
+        return (True, max(1, self.min_iterations - done), self.tolerance_factor, gravity_dt, self.check_every,
+                self.rejoin, self.relative_tolerance)
 
     @staticmethod
     def stats(n_arb, asleep, passes, frozen):

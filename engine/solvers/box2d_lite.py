@@ -229,10 +229,10 @@ class Box2DLiteMethod:
         if self._kernels is None:
             # Imported here: the kernels and the adaptive solver build on this module.
             from engine.solvers import whole_step
-            from engine.solvers.adaptive import AdaptiveSolver
+            from engine.solvers.adaptive import NOT_ADAPTIVE, AdaptiveSolver
             from engine.world import ALLOWED_PENETRATION, BIAS_FACTOR
 
-            self._kernels, self._adaptive_type = whole_step, AdaptiveSolver
+            self._kernels, self._adaptive_type, self._not_adaptive = whole_step, AdaptiveSolver, NOT_ADAPTIVE
             self._position_constants = BIAS_FACTOR, ALLOWED_PENETRATION
         return self._kernels
 
@@ -273,13 +273,7 @@ class Box2DLiteMethod:
             stats = world.solver.solve(world)
             integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
             return True, stats
-        if adaptive is None:
-            min_iterations, factor, gravity_dt, check_every, rejoin, relative = 0, 0.0, 0.0, 1, False, 0.0
-        else:
-            min_iterations, factor, check_every, rejoin, relative = (
-                adaptive.min_iterations, adaptive.tolerance_factor, adaptive.check_every, adaptive.rejoin,
-                adaptive.relative_tolerance)
-            gravity_dt = float(np.hypot(world.gravity[0], world.gravity[1])) * world.dt
+        pass_args = self._not_adaptive if adaptive is None else adaptive.pass_args(world)
         bias_factor, allowed_penetration = self._position_constants
         old = world.flat_arbiters()
         fl, it, passes, frozen = kernels.whole_step(
@@ -287,7 +281,7 @@ class Box2DLiteMethod:
             world.inv_inertia, world.friction, self._no_margin, old[0], old[1], world.joints,
             world.dt, world.gravity[0], world.gravity[1], bias_factor if world.position_correction else 0.0,
             allowed_penetration, world.warm_starting, world.accumulate_impulses, world.position_correction,
-            iterations, adaptive is not None, min_iterations, factor, gravity_dt, check_every, rejoin, relative)
+            iterations, pass_args)
         n_arb = world.set_flat_arbiters(fl, it)
         world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
         if adaptive is None:

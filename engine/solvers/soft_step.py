@@ -35,6 +35,8 @@ from engine.integrate import apply_impulse, integrate_forces, integrate_velociti
 # Box2D-Lite's scalar helpers: plain-select max/min, and an impulse on two bodies' velocities.
 from engine.solvers.box2d_lite import _apply as _push
 from engine.solvers.box2d_lite import _max, _min
+from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TOLERANCE, DEFAULT_TOLERANCE_FACTOR,
+                                     GRAVITY_TOL, _below)
 
 # Option defaults; every one can be set in the scene's "solver" block (engine/scene.py checks them).
 DEFAULTS = {
@@ -78,6 +80,7 @@ Stage = namedtuple(
         "bias_rate", "mass_scale", "impulse_scale",  # (A,) soft coefficients per arbiter
         "params",                # (3,) h, max_push, linear_slop
         "joint_soft",            # (3,) joint bias_rate, mass_scale, impulse_scale
+        "adaptive",              # (5,) adaptive iterations (adaptive_parameters), [0] = 0: off
     ],
 )
 H, MAX_PUSH, SLOP = 0, 1, 2
@@ -251,8 +254,8 @@ def _block(p1, p2, e1, e2, k11, k12, k22, ms1, ms2):
 
 
 @numba.njit(cache=True)
-def solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
-                          block_solve, solve_mask):
+def plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
+                         block_solve, solve_mask):
     """`passes` soft passes over the arbiters in solve_mask, in body-index order: each
     arbiter's normal impulses (together where it can), then its friction.
 
@@ -333,6 +336,73 @@ def solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bi
             vel[b2, 0], vel[b2, 1], angvel[b2] = v2x, v2y, w2
 
 
+def adaptive_parameters(options, gravity, h):
+    """Stage.adaptive from the scene's solver options: (on, minimum passes, tolerance factor,
+    |g| h, relative tolerance); all zero, off, unless "adaptive" is set."""
+    if not options.get("adaptive"):
+        return np.zeros(5)
+    return np.array([1.0, options.get("adaptive_min_iterations", DEFAULT_MIN_ITERATIONS),
+                     options.get("adaptive_tolerance_factor", DEFAULT_TOLERANCE_FACTOR),
+                     float(np.hypot(gravity[0], gravity[1])) * h,
+                     options.get("adaptive_relative_tolerance", DEFAULT_RELATIVE_TOLERANCE)])
+
+
+@numba.njit(cache=True)
+def solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
+                          block_solve, solve_mask):
+    """plain_contact_passes, or with the scene's adaptive iterations (stage.adaptive): after the
+    minimum, an arbiter whose last pass changed its impulses by less than its tolerance
+    (engine/solvers/adaptive.py's, with a substep of gravity) sits the next passes out, unless
+    an arbiter that had not converged moved one of its bodies in that pass. Returns (arbiter
+    passes, arbiters frozen at the end)."""
+    n = arb.body1.shape[0]
+    settings = stage.adaptive
+    min_passes = int(settings[1])
+    if settings[0] == 0.0 or passes <= min_passes:
+        plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve,
+                             solve_mask)
+        return passes * np.count_nonzero(solve_mask), 0
+    factor, g_h, relative = settings[2], settings[3], settings[4]
+    gravity_tol = np.empty(n)
+    for a in range(n):
+        im = inv_mass[arb.body1[a]] + inv_mass[arb.body2[a]]
+        gravity_tol[a] = factor * GRAVITY_TOL * g_h / im if im > 0.0 else 0.0
+    active = solve_mask.copy()
+    touched = np.zeros(vel.shape[0], np.bool_)
+    arbiter_passes = 0
+    for it in range(passes):
+        pn0 = arb.pn.copy()
+        pt0 = arb.pt.copy()
+        plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, 1, block_solve, active)
+        arbiter_passes += np.count_nonzero(active)
+        if it + 1 < min_passes or it + 1 == passes:
+            continue
+        touched[:] = False
+        for a in range(n):
+            if not active[a]:
+                continue
+            inc2 = 0.0
+            p2 = 0.0
+            for c in range(arb.count[a]):
+                dn = arb.pn[a, c] - pn0[a, c]
+                dt = arb.pt[a, c] - pt0[a, c]
+                inc2 += dn * dn + dt * dt
+                p2 += arb.pn[a, c] * arb.pn[a, c] + arb.pt[a, c] * arb.pt[a, c]
+            if _below(inc2, p2, factor * relative, gravity_tol[a]):
+                active[a] = False
+            else:
+                touched[arb.body1[a]] = inv_mass[arb.body1[a]] != 0.0
+                touched[arb.body2[a]] = inv_mass[arb.body2[a]] != 0.0
+        # A frozen arbiter whose body a solve that had not converged moved comes back.
+        for a in range(n):
+            if solve_mask[a] and not active[a] and (touched[arb.body1[a]] or touched[arb.body2[a]]):
+                active[a] = True
+    frozen = 0
+    for a in range(n):
+        frozen += solve_mask[a] and not active[a]
+    return arbiter_passes, frozen
+
+
 @numba.njit(cache=True)
 def prepare_joints(jt, angle):
     """World-frame lever arms from the bodies' current rotations."""
@@ -398,13 +468,14 @@ def substep_begin(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia
 @numba.njit(cache=True)
 def substep_end(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, relax_passes, block_solve,
                 arbiter_awake, joint_awake):
-    """A substep's stages after its contact solve: integrate, then relax joints and contacts."""
+    """A substep's stages after its contact solve: integrate, then relax joints and contacts.
+    Returns the relax solve's (arbiter passes, arbiters frozen)."""
     integrate_velocities(pos, angle, vel, angvel, stage.params[H])
     solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
                         False, relax_passes, joint_awake)
     update_separations(arb, stage, pos, angle)
-    solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, False, relax_passes,
-                          block_solve, arbiter_awake)
+    return solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, False, relax_passes,
+                                 block_solve, arbiter_awake)
 
 
 @numba.njit(cache=True)
@@ -414,15 +485,21 @@ def run_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia,
     """The whole substep loop in one kernel, for the analytic solve (no Python between stages).
 
     Stage for stage the same as SoftStepMethod._substep_loop, which calls a replaceable solver.
+    Returns the contact solves' (arbiter passes, arbiters frozen), summed over the step.
     """
+    total_passes = 0
+    total_frozen = 0
     for _ in range(substeps):
         substep_begin(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, use_bias,
                       passes, body_awake, arbiter_awake, joint_awake)
         # Separations are current: positions last moved before the previous substep's relax.
-        solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
-                              block_solve, arbiter_awake)
-        substep_end(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, relax_passes,
-                    block_solve, arbiter_awake, joint_awake)
+        solved, frozen = solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
+                                               block_solve, arbiter_awake)
+        relaxed, relax_frozen = substep_end(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia,
+                                            relax_passes, block_solve, arbiter_awake, joint_awake)
+        total_passes += solved + relaxed
+        total_frozen += frozen + relax_frozen
+    return total_passes, total_frozen
 
 
 # ------------------------------------------------------------------ method and solver
@@ -434,9 +511,9 @@ def solve_contacts(world, solve_mask=None):
     method = world.method
     if solve_mask is None:
         solve_mask = world.arbiter_awake
-    solve_contacts_kernel(world.arbiters, method.stage, world.vel, world.angvel, world.inv_mass,
-                          world.inv_inertia, method.use_bias, method.passes, method.block_solve,
-                          solve_mask)
+    return solve_contacts_kernel(world.arbiters, method.stage, world.vel, world.angvel, world.inv_mass,
+                                 world.inv_inertia, method.use_bias, method.passes, method.block_solve,
+                                 solve_mask)
 
 
 class SoftStepSolver:
@@ -498,6 +575,7 @@ class SoftStepMethod:
         self.stage = Stage(
             world.pos.copy(), world.angle.copy(), np.zeros((n_arb, 2)), np.zeros((n_arb, 2)),
             np.zeros(n_arb), np.zeros(n_arb), np.zeros(n_arb), self.params, self.joint_soft,
+            adaptive_parameters(self.options, world.gravity, self.h),
         )
         worst_ratio = prepare_contacts(arb, self.stage, world.pos, world.inv_mass,
                                        world.inv_inertia, self.contact_soft, self.static_soft)
@@ -506,17 +584,25 @@ class SoftStepMethod:
         relax_passes = self.options["relax_iterations"] + (
             self.options["heavy_relax_iterations"] if heavy else 0)
         if type(world.solver) is SoftStepSolver:
-            run_substeps(arb, world.joints, self.stage, world.pos, world.angle, world.vel,
-                         world.angvel, world.inv_mass, world.inv_inertia, world.gravity[0],
-                         world.gravity[1], self.substeps, self.use_bias, self.passes, relax_passes,
-                         self.block_solve, _body_awake(world), world.arbiter_awake, world.joint_awake)
-            return None
+            passes, frozen = run_substeps(
+                arb, world.joints, self.stage, world.pos, world.angle, world.vel, world.angvel, world.inv_mass,
+                world.inv_inertia, world.gravity[0], world.gravity[1], self.substeps, self.use_bias, self.passes,
+                relax_passes, self.block_solve, _body_awake(world), world.arbiter_awake, world.joint_awake)
+            return self.adaptive_stats(world, passes, frozen)
         # A solver may run the whole loop in one call (learner/soft_fused.py); absent or None:
         # it is called per substep.
         whole = getattr(world.solver, "run_substeps", None)
         if whole is not None:
             return whole(world, relax_passes)
         return self._substep_loop(world, relax_passes)
+
+    def adaptive_stats(self, world, passes, frozen):
+        """With adaptive iterations, a step reports its contact solves' work (every substep's
+        biased and relax solves): arbiter passes, and arbiters frozen at the end of each solve,
+        summed; None without (the plain method reports nothing)."""
+        if not self.options.get("adaptive"):
+            return None
+        return {"arbiter_passes": int(passes), "frozen": int(frozen)}
 
     def _substep_loop(self, world, relax_passes):
         """run_substeps stage for stage, with the contact solve left to world.solver."""

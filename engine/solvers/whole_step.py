@@ -28,8 +28,7 @@ from engine.arbiters import from_flat, prestep_contacts, update_arbiters_flat
 from engine.broadphase import overlapping_pairs
 from engine.integrate import integrate_forces, integrate_velocities
 from engine.joints import Joints, prestep_joints
-from engine.solvers.adaptive import iterate_adaptive
-from engine.solvers.box2d_lite import iterate
+from engine.solvers.adaptive import masked_passes
 
 # What the collide phase reads: the world's arrays, the last step's arbiters flat (old_fl,
 # old_it), the joints and the step's constants. One numba argument (a namedtuple).
@@ -85,12 +84,11 @@ def collide(t):
 @numba.njit(cache=True)
 def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, jt,
                dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
-               position_correction, iterations, adaptive, min_iterations, tolerance_factor,
-               gravity_dt, check_every, rejoin, relative_tolerance):
+               position_correction, iterations, adaptive):
     """One step from the last step's arbiters in flat storage (engine/arbiters.py); returns
     this step's the same way, then the arbiter passes and the arbiters frozen at the end.
 
-    `adaptive` (with accumulated impulses) runs iterate_adaptive, else the plain passes.
+    `adaptive` is masked_passes' argument (AdaptiveSolver.pass_args, or NOT_ADAPTIVE).
     (Plain arguments, not the flat tuple: unpacking StepInputs inside costs a reference count
     per array, ~1 us a step, more than the tuple saves on the way in.)
     """
@@ -101,15 +99,7 @@ def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, m
     n_arb = arb.body1.shape[0]
     solve_mask = np.ones(n_arb, np.bool_)
     joint_mask = np.ones(jt.body1.shape[0], np.bool_)
-    frozen = 0
-    if adaptive and accumulate_impulses:
-        passes, frozen, _ = iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia,
-                                             min(min_iterations, iterations), iterations,
-                                             tolerance_factor, gravity_dt, solve_mask, joint_mask,
-                                             check_every, rejoin, relative_tolerance)
-    else:
-        iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses,
-                solve_mask, joint_mask)
-        passes = n_arb * iterations
+    passes, frozen = masked_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses,
+                                   solve_mask, joint_mask, adaptive)
     integrate_velocities(pos, angle, vel, angvel, dt)
     return fl, it, passes, frozen
