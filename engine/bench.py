@@ -97,4 +97,5 @@ def run(args):
 
         bench_work.print_rows(bench_work.adaptive_rows(repeats=args.repeats),
                               bench_work.sleep_rows(repeats=args.repeats))
+        bench_work.print_soft_rows(bench_work.soft_adaptive_rows(repeats=args.repeats))
     return 0

@@ -177,6 +177,41 @@ def adaptive_rows(steps=300, repeats=5, launches=LAUNCHES):
             "judged": list(judged), "fixed": {"plain_us": plain_us, "zero_pass_us": fixed_us}}
 
 
+def _soft_scene(name, **options):
+    data = scene_dict(name)
+    data["solver"] = {"method": "soft-step", **options}
+    return scene_from_dict(data)
+
+
+def soft_adaptive_rows(names=("tall_stack_20", "pyramid_11"), steps=300, repeats=5):
+    """soft-step with adaptive iterations beside the plain method (and the same with a zero
+    tolerance, which freezes nothing, for the pass count): us per step, the share of contact
+    passes run, and how far the bodies end from the plain rollout's."""
+    rows = []
+    for name in names:
+        makers = {"plain": lambda: World(_soft_scene(name)),
+                  "adaptive": lambda: World(_soft_scene(name, adaptive=True)),
+                  "every pass": lambda: World(_soft_scene(name, adaptive=True, adaptive_tolerance_factor=0.0))}
+        step_us = {k: [] for k in makers}
+        for repeat in range(repeats + 1):  # the first round warms up (JIT)
+            worlds = {k: make() for k, make in makers.items()}
+            seconds = dict.fromkeys(makers, 0.0)
+            passes = dict.fromkeys(makers, 0)
+            for _ in range(steps):
+                for k, world in worlds.items():
+                    start = _clock()
+                    stats = world.step()
+                    seconds[k] += _clock() - start
+                    passes[k] += stats.get("arbiter_passes", 0)
+            if repeat:
+                for k in makers:
+                    step_us[k].append(seconds[k] / steps * 1e6)
+        rows.append({"scene": name, "step_us": {k: statistics.median(v) for k, v in step_us.items()},
+                     "passes_x": passes["adaptive"] / max(passes["every pass"], 1),
+                     "max_distance": float(np.abs(worlds["adaptive"].pos - worlds["plain"].pos).max())})
+    return rows
+
+
 def _with_side_box(rows, sleep, iterations=10):
     """pyramid_N plus a 50 kg box resting far to the side: the bomb, launched later by hand."""
     data = scene_dict(f"pyramid_{rows}")
@@ -239,6 +274,15 @@ OUTCOME_TOLERANCE = 0.02
 
 def _worst(verdict):
     return max(verdict.errors[c] / verdict.limits[c] for c in verdict.errors)
+
+
+def print_soft_rows(rows):
+    print("\nsoft-step with adaptive iterations (300 steps, median of repeats):")
+    print(f"{'scene':<16}{'plain us':>10}{'adaptive us':>13}{'step x':>8}{'passes x':>10}{'end distance m':>16}")
+    for r in rows:
+        us = r["step_us"]
+        print(f"{r['scene']:<16}{us['plain']:>10.1f}{us['adaptive']:>13.1f}{us['adaptive'] / us['plain']:>8.2f}"
+              f"{r['passes_x']:>10.2f}{r['max_distance']:>16.2g}")
 
 
 def print_rows(adaptive, sleep):
