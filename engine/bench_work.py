@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from engine import World, load_scene, scene_from_dict
-from engine.catalog import scene_dict
+from engine.catalog import scene_dict, solver_scene
 from engine.solvers.adaptive import DEFAULT_TOLERANCE_FACTOR, PROTOTYPE, AdaptiveSolver
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from engine.tracking import envelope, kinetic_energy, rollout, tracks
@@ -177,21 +177,15 @@ def adaptive_rows(steps=300, repeats=5, launches=LAUNCHES):
             "judged": list(judged), "fixed": {"plain_us": plain_us, "zero_pass_us": fixed_us}}
 
 
-def _soft_scene(name, **options):
-    data = scene_dict(name)
-    data["solver"] = {"method": "soft-step", **options}
-    return scene_from_dict(data)
-
-
 def soft_adaptive_rows(names=("tall_stack_20", "pyramid_11"), steps=300, repeats=5):
     """soft-step with adaptive iterations beside the plain method (and the same with a zero
     tolerance, which freezes nothing, for the pass count): us per step, the share of contact
     passes run, and how far the bodies end from the plain rollout's."""
     rows = []
     for name in names:
-        makers = {"plain": lambda: World(_soft_scene(name)),
-                  "adaptive": lambda: World(_soft_scene(name, adaptive=True)),
-                  "every pass": lambda: World(_soft_scene(name, adaptive=True, adaptive_tolerance_factor=0.0))}
+        options = {"plain": {}, "adaptive": {"adaptive": True},
+                   "every pass": {"adaptive": True, "adaptive_tolerance_factor": 0.0}}
+        makers = {k: (lambda o=o: World(solver_scene(name, "soft-step", o))) for k, o in options.items()}
         step_us = {k: [] for k in makers}
         for repeat in range(repeats + 1):  # the first round warms up (JIT)
             worlds = {k: make() for k, make in makers.items()}
@@ -206,7 +200,7 @@ def soft_adaptive_rows(names=("tall_stack_20", "pyramid_11"), steps=300, repeats
             if repeat:
                 for k in makers:
                     step_us[k].append(seconds[k] / steps * 1e6)
-        rows.append({"scene": name, "step_us": {k: statistics.median(v) for k, v in step_us.items()},
+        rows.append({"scene": name, "steps": steps, "step_us": {k: statistics.median(v) for k, v in step_us.items()},
                      "passes_x": passes["adaptive"] / max(passes["every pass"], 1),
                      "max_distance": float(np.abs(worlds["adaptive"].pos - worlds["plain"].pos).max())})
     return rows
@@ -277,7 +271,7 @@ def _worst(verdict):
 
 
 def print_soft_rows(rows):
-    print("\nsoft-step with adaptive iterations (300 steps, median of repeats):")
+    print(f"\nsoft-step with adaptive iterations ({rows[0]['steps'] if rows else 0} steps, median of repeats):")
     print(f"{'scene':<16}{'plain us':>10}{'adaptive us':>13}{'step x':>8}{'passes x':>10}{'end distance m':>16}")
     for r in rows:
         us = r["step_us"]

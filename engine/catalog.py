@@ -330,3 +330,10 @@ def scene_dict(name, params=None):
 
 def build_scene(name, params=None):
     return scene_from_dict(scene_dict(name, params))
+
+
+def solver_scene(name, method, options=None, params=None):
+    """A built-in scene with the given method (and its solver options) in its solver block."""
+    data = scene_dict(name, params)
+    data["solver"] = {"method": method, **(options or {})}
+    return scene_from_dict(data)

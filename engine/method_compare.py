@@ -24,8 +24,7 @@ Pure engine: no learner import.
 """
 import numpy as np
 
-from engine.catalog import scene_dict
-from engine.scene import scene_from_dict
+from engine.catalog import solver_scene
 from engine.stability import measure, run_case
 from engine.tracking import ERROR_FLOOR, one_notch_fewer, one_notch_more, perturbed
 
@@ -41,17 +40,11 @@ def category(name):
     return "impact" if name.startswith("bomb_") else "pyramid"
 
 
-def _scene(name, method, options=None):
-    data = scene_dict(name)
-    data["solver"] = {"method": method, **(options or {})}
-    return scene_from_dict(data)
-
-
 def variants(name, soft_options=None):
     """label -> scene of every rollout the comparison runs (see the module docstring);
     `soft_options` go into soft-step's solver block (its defaults where absent)."""
-    lite = _scene(name, "box2d-lite")
-    soft = _scene(name, "soft-step", soft_options)
+    lite = solver_scene(name, "box2d-lite")
+    soft = solver_scene(name, "soft-step", soft_options)
     return {"lite": lite, "lite9": one_notch_fewer(lite), "rounding": perturbed(lite),
             "lite11": one_notch_more(lite), "soft": soft, "soft_fewer": one_notch_fewer(soft)}
 
@@ -119,7 +112,7 @@ def compare_scene(name, steps=STEPS, checkpoints=CHECKPOINTS, soft_options=None)
     one substep fewer), nearest (soft vs the closest of lite, lite9, lite11), within (diff <=
     max(0.05 m, envelope))]}.
     """
-    dt = _scene(name, "box2d-lite").dt
+    dt = solver_scene(name, "box2d-lite").dt
     runs = {label: run_case(scene, steps * dt) for label, scene in variants(name, soft_options).items()}
     verdicts = {label: stable(run, name) for label, run in runs.items()}
     (lite_ok, lite_checks), (soft_ok, soft_checks) = verdicts["lite"], verdicts["soft"]

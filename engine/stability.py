@@ -25,8 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from engine.catalog import scene_dict
-from engine.scene import scene_from_dict
+from engine.catalog import solver_scene
 from engine.world import World
 
 SECONDS = 20.0
@@ -94,9 +93,7 @@ Run = namedtuple("Run", [
 
 def case_scene(case, method="box2d-lite", options=None):
     """The case's scene with the given method (and its options) in the solver block."""
-    data = scene_dict(case.name, case.params)
-    data["solver"] = {"method": method, **(options or {})}
-    return scene_from_dict(data)
+    return solver_scene(case.name, method, options, case.params)
 
 
 def _energy(world):

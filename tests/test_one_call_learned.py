@@ -5,8 +5,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from engine import World, load_scene, scene_from_dict
-from engine.catalog import scene_dict
+from engine import World, load_scene
+from engine.catalog import solver_scene
 from learner.buffer import DeferralBuffer
 from learner.defaults import default_model_dir
 from learner.features import tolerance
@@ -112,9 +112,7 @@ def test_a_gravity_change_reaches_the_one_call_step(model):
 
 
 def _adaptive_scene(name, **options):
-    data = scene_dict(name)
-    data["solver"] = {"method": "box2d-lite", "adaptive": True, **options}
-    return scene_from_dict(data)
+    return solver_scene(name, "box2d-lite", {"adaptive": True, **options})
 
 
 def test_the_hybrid_honours_adaptive_iterations_in_both_paths(model):

@@ -88,6 +88,12 @@ def test_the_fused_hybrid_steps_like_the_per_substep_hybrid(name, options):
     # Features divide impulse and velocity differences by the tolerance scale: 1e-12 of state
     # difference shows as up to ~1e-9 there.
     np.testing.assert_allclose(got.features, want.features, rtol=0, atol=1e-7)
+    if options.get("adaptive"):
+        # ...and the option took effect: the deferred and relax solves froze something.
+        plain = scene_of(name)
+        without = World(plain, solver=soft_step.SoftStepHybridSolver(plain, shipped(), Sink(), "s"))
+        without.step(300)
+        assert not np.array_equal(without.pos, fused.pos)
 
 
 @pytest.mark.parametrize("name", ["bomb_box", "tall_stack_20"])

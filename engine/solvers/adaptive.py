@@ -107,6 +107,18 @@ def _below(inc2, p2, relative_tol, gravity_tol):
 
 
 @numba.njit(cache=True)
+def gravity_tolerances(arb, inv_mass, tolerance_factor, gravity_impulse):
+    """Each arbiter's absolute tolerance: tolerance_factor x GRAVITY_TOL of `gravity_impulse`
+    (|g| times the step, or a soft-step substep) on its effective mass; 0 between static bodies."""
+    n = arb.body1.shape[0]
+    out = np.empty(n)
+    for a in range(n):
+        im = inv_mass[arb.body1[a]] + inv_mass[arb.body2[a]]
+        out[a] = tolerance_factor * GRAVITY_TOL * gravity_impulse / im if im > 0.0 else 0.0
+    return out
+
+
+@numba.njit(cache=True)
 def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations, max_iterations,
                      tolerance_factor, gravity_dt, solve_mask, joint_mask, check_every=1, rejoin=True,
                      relative_tolerance=RELATIVE_TOL):
@@ -142,10 +154,7 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
         moved2[a] = b2 if inv_mass[b2] != 0.0 else vel.shape[0]
     # The tolerance's parts: relative to ||P||, and each arbiter's share of a step of gravity.
     relative_tol = tolerance_factor * relative_tolerance
-    gravity_tol = np.empty(n_arb)
-    for a in range(n_arb):
-        im = inv_mass[arb.body1[a]] + inv_mass[arb.body2[a]]
-        gravity_tol[a] = tolerance_factor * GRAVITY_TOL * gravity_dt / im if im > 0.0 else 0.0
+    gravity_tol = gravity_tolerances(arb, inv_mass, tolerance_factor, gravity_dt)
     todo = np.empty(n_arb, np.int64)
     todo_starts = np.empty(starts.shape[0], np.int64)
     arbiter_passes = 0

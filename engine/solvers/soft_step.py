@@ -36,7 +36,7 @@ from engine.integrate import apply_impulse, integrate_forces, integrate_velociti
 from engine.solvers.box2d_lite import _apply as _push
 from engine.solvers.box2d_lite import _max, _min
 from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TOLERANCE, DEFAULT_TOLERANCE_FACTOR,
-                                     GRAVITY_TOL, _below)
+                                     _below, gravity_tolerances)
 
 # Option defaults; every one can be set in the scene's "solver" block (engine/scene.py checks them).
 DEFAULTS = {
@@ -363,10 +363,7 @@ def solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bi
                              solve_mask)
         return passes * np.count_nonzero(solve_mask), 0
     factor, g_h, relative = settings[2], settings[3], settings[4]
-    gravity_tol = np.empty(n)
-    for a in range(n):
-        im = inv_mass[arb.body1[a]] + inv_mass[arb.body2[a]]
-        gravity_tol[a] = factor * GRAVITY_TOL * g_h / im if im > 0.0 else 0.0
+    gravity_tol = gravity_tolerances(arb, inv_mass, factor, g_h)
     active = solve_mask.copy()
     touched = np.zeros(vel.shape[0], np.bool_)
     arbiter_passes = 0
@@ -588,7 +585,7 @@ class SoftStepMethod:
                 arb, world.joints, self.stage, world.pos, world.angle, world.vel, world.angvel, world.inv_mass,
                 world.inv_inertia, world.gravity[0], world.gravity[1], self.substeps, self.use_bias, self.passes,
                 relax_passes, self.block_solve, _body_awake(world), world.arbiter_awake, world.joint_awake)
-            return self.adaptive_stats(world, passes, frozen)
+            return self.adaptive_stats(passes, frozen)
         # A solver may run the whole loop in one call (learner/soft_fused.py); absent or None:
         # it is called per substep.
         whole = getattr(world.solver, "run_substeps", None)
@@ -596,7 +593,7 @@ class SoftStepMethod:
             return whole(world, relax_passes)
         return self._substep_loop(world, relax_passes)
 
-    def adaptive_stats(self, world, passes, frozen):
+    def adaptive_stats(self, passes, frozen):
         """With adaptive iterations, a step reports its contact solves' work (every substep's
         biased and relax solves): arbiter passes, and arbiters frozen at the end of each solve,
         summed; None without (the plain method reports nothing)."""
