@@ -1,14 +1,6 @@
-"""Run a scene and write its trajectory as impulse-scene/1, one frame per step.
-
-    python -m engine.replay pyramid_11 --steps 600 --out pyramid.json.gz
-"""
-import argparse
-import json
-import sys
-
-from engine import World, load_scene
+"""A scene's trajectory as impulse-scene/1, one frame per step (`hybrid-impulse replay` writes it)."""
 from engine.progress import progress
-from engine.scene import SceneError, write_json
+from engine.world import World
 
 
 def frame(world, stats):
@@ -31,62 +23,3 @@ def replay(scene, steps, solver=None, show_progress=False):
     data["steps"] = steps
     data["frames"] = frames
     return data
-
-
-def add_arguments(parser):
-    parser.add_argument("scene", help="a built-in scene name (e.g. pyramid_11) or a scene file")
-    parser.add_argument("--steps", type=int, default=600, help="steps to run (default 600)")
-    parser.add_argument("--out", help="write the trajectory here (.json or .json.gz); default: a summary on stdout")
-    parser.add_argument("--params", default=None, help='JSON object of scene parameters, e.g. \'{"x": -2.5}\'')
-    add_solver_arguments(parser)
-
-
-def add_solver_arguments(parser):
-    """Solver choice; the learned and hybrid solvers come from the learner package."""
-    parser.add_argument("--solver", choices=["analytic", "learned", "hybrid"], default="analytic")
-    parser.add_argument("--model", default=None, help="model directory (default: the shipped default model)")
-
-
-def make_solver(args, scene):
-    if args.solver == "analytic":
-        return None
-    # The engine never depends on the learner; only this command-line entry reaches for it.
-    from learner.solvers import solver_for_cli
-
-    return solver_for_cli(args.solver, scene, args.model)
-
-
-def run(args):
-    if args.steps < 0:
-        print("--steps: must be at least 0", file=sys.stderr)
-        return 2
-    try:
-        params = json.loads(args.params) if args.params else None
-        scene = load_scene(args.scene, params)
-    except (SceneError, json.JSONDecodeError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    data = replay(scene, args.steps, make_solver(args, scene), show_progress=True)
-    if args.out:
-        write_json(data, args.out)
-        print(f"wrote {args.steps} frames of {scene.name} to {args.out}")
-    else:
-        last = data["frames"][-1] if data["frames"] else None
-        print(json.dumps({"scene": scene.name, "steps": args.steps,
-                          "contacts": last["contacts"] if last else 0,
-                          "finite": all(map(_finite, last["position"])) if last else True}))
-    return 0
-
-
-def _finite(xy):
-    return all(v == v and abs(v) != float("inf") for v in xy)
-
-
-def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m engine.replay", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return run(parser.parse_args(argv))
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -2,11 +2,11 @@
 
 Rebuild the box2d-lite one (data generation and training, seed 0, about a minute or two):
 
-    python -m service.cli train --rebuild-default
+    python -m cli.main train --rebuild-default
 
 and the soft-step one (learner/soft_step.py: recording per substep and training, about 30 s):
 
-    python -m service.cli train --rebuild-default --method soft-step
+    python -m cli.main train --rebuild-default --method soft-step
 """
 import os
 import shutil

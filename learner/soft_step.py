@@ -36,7 +36,7 @@ from engine.arbiters import Arbiters
 from engine.catalog import scene_dict
 from engine.scene import scene_from_dict
 from engine.solvers import soft_step
-from engine.stability import SUITE, case_scene
+from engine.hard_cases import SUITE, case_scene
 from engine.world import World
 from learner import gate, soft_fused
 from learner.buffer import Cases
@@ -377,7 +377,7 @@ def rebuild_default(config=None, seed=0):
     model = train(data, {**DEFAULT_CONFIG, **(config or {})}, seed=seed)
     model.info["version"] = "soft-step-default"
     model.info["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-    model.info["rebuild"] = "python -m service.cli train --rebuild-default --method soft-step"
+    model.info["rebuild"] = "python -m cli.main train --rebuild-default --method soft-step"
     return model, install_default_model(model, METHOD)
 
 

@@ -389,7 +389,7 @@ def make_solver(kind, scene, model=None, buffer=None, scene_label=None, **option
 
 
 def solver_for_cli(kind, scene, model_path=None):
-    """For `engine.replay --solver learned|hybrid`: the model at model_path or the shipped one."""
+    """For `hybrid-impulse replay --solver learned|hybrid`: the model at model_path or the shipped one."""
     from learner.defaults import default_model_dir
     from learner.model import load_model
 

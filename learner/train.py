@@ -297,7 +297,7 @@ def run(args):
         model = train_on_dataset(data, {**DEFAULT_CONFIG, **config}, seed=args.seed)
         model.info["version"] = "box2d-lite-default"
         model.info["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        model.info["rebuild"] = "python -m service.cli train --rebuild-default"
+        model.info["rebuild"] = "python -m cli.main train --rebuild-default"
         path = install_default_model(model)
     else:
         if not args.data:

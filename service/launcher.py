@@ -15,7 +15,7 @@ def start_server(data_dir, log_path, *args, env=None, timeout_s=120):
     """(process, base URL) once the server answers /healthz; its output goes to `log_path`."""
     with open(log_path, "w") as log:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", "0",
+            [sys.executable, "-m", "cli.main", "serve", "--host", "127.0.0.1", "--port", "0",
              "--data-dir", str(data_dir), *args],
             cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
     deadline = time.monotonic() + timeout_s

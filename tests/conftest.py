@@ -4,7 +4,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-REFERENCE_DIR = ROOT.parent / "shared" / "reference" / "box2d-lite"
+# The C++ Box2D-Lite recordings, copied into the repository (tests/data/REFERENCE.md).
+REFERENCE_DIR = ROOT / "tests" / "data" / "box2d-lite"
 IN_CI = os.environ.get("CI") == "true"
 
 
@@ -14,8 +15,6 @@ def reference_files():
 
 @pytest.fixture(scope="session")
 def reference_dir():
-    if not REFERENCE_DIR.is_dir():
-        if IN_CI:
-            pytest.fail(f"reference recordings missing at {REFERENCE_DIR} (required under CI=true)")
-        pytest.skip(f"reference recordings not found at {REFERENCE_DIR} (checkout outside the project layout)")
+    if not reference_files():
+        pytest.fail(f"reference recordings missing at {REFERENCE_DIR}")
     return REFERENCE_DIR

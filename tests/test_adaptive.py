@@ -8,7 +8,7 @@ from engine import SceneError, World, load_scene, scene_from_dict
 from engine.catalog import scene_dict
 from engine.scene import read_json
 from engine import arbiters as arbiter_store
-from engine.bench_work import copy_state
+from bench.engine_work import copy_state
 from engine.solvers.adaptive import DEFAULT_MIN_ITERATIONS, PROTOTYPE, AdaptiveSolver, iterate_adaptive
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from engine.world import integrate_velocities

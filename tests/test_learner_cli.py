@@ -4,7 +4,7 @@ import json
 import pytest
 
 from learner.registry import ModelRegistry
-from service.cli import main
+from cli.main import main
 
 
 def test_datagen_train_evaluate(tmp_path, capsys):

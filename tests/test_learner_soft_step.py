@@ -7,7 +7,7 @@ import pytest
 from engine import World
 from engine.catalog import scene_dict
 from engine.scene import scene_from_dict
-from engine.stability import SUITE, case_scene, measure, run_case
+from engine.hard_cases import SUITE, case_scene, measure, run_case
 from learner import gate, soft_step
 from learner.buffer import DeferralBuffer
 from learner.defaults import default_model_dir

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from engine import World, load_scene
-from engine.replay import main as replay_main
+from cli.main import main as cli_main
 from learner import gate
 from learner.buffer import DeferralBuffer
 from learner.solvers import make_solver
@@ -119,11 +119,11 @@ def test_free_flight_and_joints_never_call_the_model(kind, monkeypatch):
 
 def test_replay_runs_the_hybrid_with_the_shipped_model(tmp_path, capsys):
     out = tmp_path / "run.json"
-    assert replay_main(["bomb_box", "--steps", "40", "--solver", "hybrid", "--out", str(out)]) == 0
+    assert cli_main(["replay", "bomb_box", "--steps", "40", "--solver", "hybrid", "--out", str(out)]) == 0
     frames = json.loads(out.read_text())["frames"]
     assert len(frames) == 40 and all("learned" in f and "deferred" in f for f in frames)
     assert sum(f["learned"] for f in frames) > 0
-    assert replay_main(["bomb_box", "--steps", "10", "--solver", "learned"]) == 0
+    assert cli_main(["replay", "bomb_box", "--steps", "10", "--solver", "learned"]) == 0
 
 
 def test_unknown_solver_kind_is_refused():

@@ -1,7 +1,7 @@
 """The engine against the recordings of the original C++ Box2D-Lite (float64 build).
 
 Every position must match within 1e-6 m and every rotation within 1e-6 rad at every step up
-to the scene's horizon (../shared/reference/README.md); past it the scenes are chaotic.
+to the scene's horizon (tests/data/REFERENCE.md); past it the scenes are chaotic.
 """
 import numpy as np
 import pytest

@@ -9,7 +9,7 @@ from engine.scene import read_json
 
 def test_replay_writes_one_frame_per_step(tmp_path):
     out = tmp_path / "bomb.json.gz"
-    result = subprocess.run([sys.executable, "-m", "engine.replay", "bomb_box", "--steps", "40",
+    result = subprocess.run([sys.executable, "-m", "cli.main", "replay", "bomb_box", "--steps", "40",
                              "--params", json.dumps({"x": -2.5}), "--out", str(out)],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
@@ -22,7 +22,7 @@ def test_replay_writes_one_frame_per_step(tmp_path):
 
 
 def test_replay_rejects_bad_scene_with_a_clear_error():
-    result = subprocess.run([sys.executable, "-m", "engine.replay", "nowhere_scene", "--steps", "5"],
+    result = subprocess.run([sys.executable, "-m", "cli.main", "replay", "nowhere_scene", "--steps", "5"],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2
     assert "scene" in result.stderr and "Traceback" not in result.stderr

@@ -9,7 +9,7 @@ import pytest
 
 from engine import World, load_scene
 from engine.solvers.box2d_lite import Box2DLiteSolver
-from learner import report
+from bench import report
 from learner.defaults import default_model_dir
 from learner.metrics import summarise_teacher_forced, teacher_forced, teacher_forced_steps
 from learner.model import load_model

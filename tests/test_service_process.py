@@ -118,7 +118,7 @@ def test_a_long_step_blocks_neither_other_worlds_nor_shows_half_a_step(tmp_path)
 
 def test_bench_service_runs_end_to_end(tmp_path):
     # A smoke run of `hybrid-impulse bench service` (tiny load); its numbers are for the command.
-    from service.cli import main
+    from cli.main import main
 
     out = tmp_path / "bench.json"
     assert main(["bench", "service", "--clients", "2", "--duration", "0.5", "--repeats", "1",

@@ -42,7 +42,7 @@ def test_bad_settings_name_the_setting(env, message):
 
 
 def test_serve_refuses_bad_flags_before_starting(capsys):
-    from service.cli import main
+    from cli.main import main
 
     assert main(["serve", "--max-worlds", "0", "--data-dir", "/nonexistent/never-created"]) == 2
     assert "max_worlds" in capsys.readouterr().err

@@ -9,7 +9,7 @@ import pytest
 from engine import World
 from engine.catalog import scene_dict
 from engine.scene import scene_from_dict
-from engine.stability import SUITE, case_scene
+from engine.hard_cases import SUITE, case_scene
 from learner import soft_fused, soft_step
 from learner.buffer import Cases
 from learner.defaults import default_model_dir

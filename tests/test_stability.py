@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from engine import load_scene
-from engine.method_compare import compare_scene
-from engine.stability import CATEGORIES, CRITERIA_OF, SUITE, HardCase, evaluate_case, settled_heights
+from bench.method_compare import compare_scene
+from engine.hard_cases import CATEGORIES, CRITERIA_OF, SUITE, HardCase, evaluate_case, settled_heights
 
 # A few seconds each at most, every category but the 20-row pyramid (the bench runs it).
 FAST = ["tall_stack_30", "heavy_on_light_1000", "heavy_plank_200", "bullet_200", "overlap_25",
@@ -72,7 +72,7 @@ def test_a_comparison_counts_only_where_both_are_stable():
 
 
 def test_the_compare_bench_prints_checkpoints_and_the_verdict(capsys):
-    from learner import stability
+    from bench import stability_table as stability
 
     parser = argparse.ArgumentParser()
     stability.add_arguments(parser)
@@ -91,7 +91,7 @@ def test_the_compare_bench_prints_checkpoints_and_the_verdict(capsys):
 
 
 def test_the_bench_prints_a_row_per_case_and_method(capsys):
-    from learner import stability
+    from bench import stability_table as stability
 
     parser = argparse.ArgumentParser()
     stability.add_arguments(parser)
@@ -109,7 +109,7 @@ def test_a_jittered_tall_stack_holds_with_eight_substeps():
 
 def test_contact_stiffness_follows_the_substeps():
     from engine import World
-    from engine.stability import case_scene
+    from engine.hard_cases import case_scene
     from engine.solvers.soft_step import soft_coefficients
 
     for substeps in (4, 8):

@@ -36,7 +36,7 @@ GRAVITY_TOL = 0.01
 # large absolute errors, and a body's velocity error is the absolute impulse error over its
 # mass: on bomb_pyramid launches the prototype's setting below (2 passes, 0.1 x the full
 # tolerance) ran 0.68-0.83 of the plain passes and tracked fewer launches than this one at
-# 0.4-0.5 (engine/bench_work.py has the curve).
+# 0.4-0.5 (bench/engine_work.py has the curve).
 DEFAULT_MIN_ITERATIONS = 1
 DEFAULT_TOLERANCE_FACTOR = 10.0
 DEFAULT_RELATIVE_TOLERANCE = 0.0

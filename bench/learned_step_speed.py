@@ -1,6 +1,6 @@
 """The one-call learned steps against the separate calls, side by side in one process.
 
-    python -m learner.one_call_bench [scenes] [--repeats 7] [--steps 300] [--buffer]
+    python -m bench.learned_step_speed [scenes] [--repeats 7] [--steps 300] [--buffer]
 
 Every world steps `steps` steps from its reset state, in turns (the order rotated each repeat
 so neither caches nor other processes favour a row); CPU time, median of the repeats. Ratios

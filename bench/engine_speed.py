@@ -74,7 +74,7 @@ def add_arguments(parser):
     parser.add_argument("--scenes", nargs="+", default=list(SCENES))
     parser.add_argument("--json", action="store_true", help="print the rows as JSON")
     parser.add_argument("--no-work", action="store_true",
-                        help="skip the adaptive-iteration and sleeping rows (engine/bench_work.py)")
+                        help="skip the adaptive-iteration and sleeping rows (bench/engine_work.py)")
 
 
 def run(args):
@@ -93,7 +93,7 @@ def run(args):
         print(f"pyramid_40 / pyramid_20 (ours): {scale:.2f}x for "
               f"{by_name['pyramid_40']['bodies'] / by_name['pyramid_20']['bodies']:.2f}x the bodies")
     if not args.no_work:
-        from engine import bench_work
+        from bench import engine_work as bench_work
 
         bench_work.print_rows(bench_work.adaptive_rows(repeats=args.repeats),
                               bench_work.sleep_rows(repeats=args.repeats))

@@ -1,6 +1,6 @@
 """`hybrid-impulse bench stability`: the hard-case suite with every method, as a table.
 
-Each case of engine.stability.SUITE runs for 20 s of simulated time (METRICS.md section 5)
+Each case of engine.hard_cases.SUITE runs for 20 s of simulated time (METRICS.md section 5)
 with each configuration in CONFIGURATIONS; a configuration is (label, method, solver factory),
 the factory building the contact solver for a scene or returning None for the method's own
 analytic solve. The hybrid row over soft-step is added by registering a factory:
@@ -14,7 +14,7 @@ with the count per reason.
 import sys
 import time
 
-from engine.stability import CRITERIA, SECONDS, SUITE, case_scene, measure, run_case
+from engine.hard_cases import CRITERIA, SECONDS, SUITE, case_scene, measure, run_case
 
 # (label, method, solver factory or None)
 CONFIGURATIONS = [
@@ -79,8 +79,8 @@ def _cell(value):
 
 def compare(scenes=None, soft_options=None):
     """soft-step vs box2d-lite per scene and checkpoint beside box2d-lite's own envelope
-    (engine/method_compare.py says what is run and what 'stable' means)."""
-    from engine.method_compare import SCENES, compare_scene  # noqa: PLC0415 (only this command)
+    (bench/method_compare.py says what is run and what 'stable' means)."""
+    from bench.method_compare import SCENES, compare_scene  # noqa: PLC0415 (only this command)
 
     print("max body distance (m) of soft-step from box2d-lite, beside box2d-lite's envelope "
           "(METRICS.md 3: the larger of 9 iterations and 1e-7 m moves); 20 s each")
@@ -244,7 +244,7 @@ def run(args):
 def table_rows(cases=SUITE, seconds=SECONDS, include_hybrid=True, soft_options=None):
     """The table's rows, one per case and configuration, as they are measured (a generator):
     {"case", "category", "method", "checks": {criterion: bool or None}, "passed",
-    "measures": engine.stability.measure's numbers, "wall_s"}."""
+    "measures": engine.hard_cases.measure's numbers, "wall_s"}."""
     for case in cases:
         for label, method, factory in configurations(include_hybrid):
             scene = case_scene(case, method, soft_options if method == "soft-step" else None)

@@ -1,6 +1,6 @@
 """The learned contact solve at one state, by part, inside compiled loops (notes section 10.1's protocol).
 
-    python -m learner.kernel_bench [--scene pyramid_11] [--steps 60] [--calls 1000] [--repeats 9]
+    python -m bench.kernels [--scene pyramid_11] [--steps 60] [--calls 1000] [--repeats 9]
 
 The scene steps `steps` analytic steps, then collides and pre-steps once; that state (the
 impulses and velocities a contact solve changes) is restored before every call. Each row runs

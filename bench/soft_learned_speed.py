@@ -2,7 +2,7 @@
 (learner/soft_fused.py) against the per-substep path (solve() each substep), interleaved, median
 of the repeats, as ratios to soft-step itself (8 substeps).
 
-    python -m learner.soft_fused_bench [--steps 60] [--repeats 7]
+    python -m bench.soft_learned_speed [--steps 60] [--repeats 7]
 """
 import argparse
 import time
@@ -11,7 +11,7 @@ import numpy as np
 
 from engine.catalog import scene_dict
 from engine.scene import scene_from_dict
-from engine.stability import SUITE, case_scene
+from engine.hard_cases import SUITE, case_scene
 from engine.world import World
 from learner import soft_step
 from learner.defaults import default_model_dir

@@ -9,7 +9,7 @@ import sys
 
 # command -> (module, one-line help)
 COMMANDS = {
-    "replay": ("engine.replay", "run a scene and write its trajectory (impulse-scene/1)"),
+    "replay": ("cli.replay", "run a scene and write its trajectory (impulse-scene/1)"),
     "datagen": ("learner.datagen", "record teacher impulses from scene sweeps"),
     "train": ("learner.train", "train a model ensemble and register it"),
     "evaluate": ("learner.evaluate", "measure a model on held-out launches (METRICS.md)"),
@@ -17,10 +17,10 @@ COMMANDS = {
 }
 # bench target -> (module, one-line help)
 BENCHES = {
-    "engine": ("engine.bench", "microseconds per step beside pymunk (Chipmunk2D)"),
-    "stability": ("learner.stability", "the hard-case suite with every method"),
-    "service": ("service.bench", "concurrent HTTP clients stepping worlds"),
-    "speed-vs-error": ("learner.report", "the speed-against-error report"),
+    "engine": ("bench.engine_speed", "microseconds per step beside pymunk (Chipmunk2D)"),
+    "stability": ("bench.stability_table", "the hard-case suite with every method"),
+    "service": ("bench.service_load", "concurrent HTTP clients stepping worlds"),
+    "speed-vs-error": ("bench.report", "the speed-against-error report"),
 }
 
 

@@ -1,0 +1,1 @@
+"""Benchmarks, the speed-against-error report and research tools; `hybrid-impulse bench` loads them."""
