@@ -22,6 +22,11 @@ import numpy as np
 
 DEFAULT_MAX_CASES = 200_000
 
+
+class BufferUnavailable(OSError):
+    """The buffer cannot be opened or a commit failed (disk full, read-only directory): nothing
+    of the failed append is stored, and the caller keeps its cases to retry."""
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS cases (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -95,18 +100,21 @@ class _Queued:
 class DeferralBuffer:
     def __init__(self, path, max_cases=DEFAULT_MAX_CASES):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         if max_cases < 1:
             raise ValueError("max_cases must be at least 1")
         self.max_cases = int(max_cases)
         self._lock = threading.Lock()  # the connection
         self._queue_lock = threading.Lock()  # appends waiting for a commit
         self._queue = []
-        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None,
-                                   timeout=30.0)
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=FULL")
-        self._db.execute(SCHEMA)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None,
+                                       timeout=30.0)
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=FULL")
+            self._db.execute(SCHEMA)
+        except (OSError, sqlite3.Error) as exc:
+            raise BufferUnavailable(f"cannot open the deferral buffer at {self.path}: {exc}") from exc
 
     # ------------------------------------------------------------------ writing
 
@@ -123,6 +131,8 @@ class DeferralBuffer:
                     group, self._queue = self._queue, []
                 self._commit(group)
         if entry.error is not None:
+            if isinstance(entry.error, (OSError, sqlite3.Error)):
+                raise BufferUnavailable(f"deferral buffer commit failed: {entry.error}") from entry.error
             raise entry.error
         return entry.stored
 

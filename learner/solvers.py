@@ -170,9 +170,12 @@ class HybridSolver:
         if not self._pending or self.buffer is None:
             self._pending = []
             return 0
-        batch, self._pending = Cases.concat(self._pending), []
+        batch = Cases.concat(self._pending)
+        # On a failed commit (buffer.BufferUnavailable) the cases stay pending for the next flush.
+        stored = self.buffer.append(batch)
+        self._pending = []
         self._unflushed_steps = 0
-        return self.buffer.append(batch)
+        return stored
 
     def reset(self, world):
         self.flush()
