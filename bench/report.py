@@ -50,7 +50,7 @@ from engine.solvers.box2d_lite import Box2DLiteSolver  # noqa: E402
 from engine.hard_cases import SUITE  # noqa: E402
 from learner.metrics import (merge_teacher_forced, reference_rollouts, rollout_verdict,  # noqa: E402
                              summarise_teacher_forced, teacher_forced_steps)
-from learner.solvers import make_solver  # noqa: E402
+from learner.factory import make_solver  # noqa: E402
 from learner.sweeps import heldout_launches  # noqa: E402
 
 SOLVER_KINDS = ("analytic", "soft-step", "learned", "hybrid", "warm-start")

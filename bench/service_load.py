@@ -112,7 +112,7 @@ def _direct_solver(kind, scene, data_dir):
         return None, None
     from learner.buffer import DeferralBuffer
     from learner.registry import ModelRegistry
-    from learner.solvers import make_solver
+    from learner.factory import make_solver
     from service.learning import FLUSH_STEPS
 
     registry = ModelRegistry(Path(data_dir) / "models")

@@ -26,7 +26,7 @@ CONFIGURATIONS = [
 def hybrid_factory():
     """The hybrid over soft-step, or None while the learner provides none (issue 3)."""
     try:
-        from learner.solvers import solver_for_cli  # noqa: PLC0415 (optional until issue 3 lands)
+        from learner.factory import solver_for_cli  # noqa: PLC0415 (optional until issue 3 lands)
     except ImportError:
         return None
     return lambda scene: solver_for_cli("hybrid", scene, None)

@@ -11,7 +11,7 @@ import sys
 COMMANDS = {
     "replay": ("cli.replay", "run a scene and write its trajectory (impulse-scene/1)"),
     "datagen": ("learner.datagen", "record teacher impulses from scene sweeps"),
-    "train": ("learner.train", "train a model ensemble and register it"),
+    "train": ("cli.train", "train a model ensemble and register it"),
     "evaluate": ("learner.evaluate", "measure a model on held-out launches (METRICS.md)"),
     "serve": ("service.server", "start the HTTP service"),
 }

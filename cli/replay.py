@@ -27,7 +27,7 @@ def add_solver_arguments(parser):
 def make_solver(args, scene):
     if args.solver == "analytic":
         return None
-    from learner.solvers import solver_for_cli
+    from learner.factory import solver_for_cli
 
     return solver_for_cli(args.solver, scene, args.model)
 

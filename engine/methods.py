@@ -4,7 +4,7 @@ A method owns the step after collide (`advance(world)`), says how far ahead cont
 created (`contact_margins(world)`) and provides its analytic contact solve
 (`default_solver()`), the part a learned solver may replace (engine/solvers/__init__.py).
 """
-from engine.solvers.box2d_lite import Box2DLiteMethod
+from engine.solvers.box2d_lite_method import Box2DLiteMethod
 from engine.solvers.soft_step import SoftStepMethod
 
 METHODS = {

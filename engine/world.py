@@ -7,11 +7,10 @@
                   solver) -> integrate velocities -> relax   (engine/solvers/soft_step.py)
     -> sleeping islands (when the scene sleeps)
 
-For box2d-lite with its own plain or adaptive solve and no sleeping, collide and advance run as
-one numba call (engine/solvers/whole_step.py: the same kernels, bit for bit), and the step's
-arbiters come back flat: `world.arbiters` builds the namedtuple of views on first use. Any other
-box2d-lite solver gets collide and pre-step in one call, then its solve (the learner's solvers
-fold that into their own one call, learner/solvers.py).
+Without sleeping, a method that is a `WholeStepMethod` (box2d-lite) runs the whole step in as
+few numba calls as its solver allows (engine/solvers/box2d_lite_method.py: the same kernels,
+bit for bit), and the step's arbiters come back flat: `world.arbiters` builds the namedtuple of
+views on first use.
 
 Solvers see `arbiter_awake` and `joint_awake`, per-arbiter and per-joint masks of what this
 step solves: all True unless the scene's "solver" block has "sleep": true, and a sleeping
@@ -26,16 +25,9 @@ from engine.integrate import integrate_forces, integrate_velocities  # noqa: F40
 from engine.islands import Sleep
 from engine.joints import make_joints, prestep_joints
 from engine.methods import method_for
+from engine.protocols import WholeStepMethod
 from engine.scene import SceneError, check_number, check_vector
-
-# Box2D-Lite's position correction: fraction of penetration removed per step, and the
-# penetration allowed before it kicks in (keeps resting contacts from jittering).
-BIAS_FACTOR = 0.2
-ALLOWED_PENETRATION = 0.01
-
-
-def _not_whole(world):
-    return False, None
+from engine.solvers.box2d_lite_method import ALLOWED_PENETRATION, BIAS_FACTOR
 
 
 class World:
@@ -68,8 +60,8 @@ class World:
             self.inv_inertia = np.where(static, 0.0, 1.0 / inertia)
         self.friction = np.array([b.friction for b in bodies], dtype=np.float64)
         self.sleep = Sleep.from_options(scene.solver, ~static) if scene.solver.get("sleep") else None
-        # A method may collide and advance in one call for its own solvers (returns (done, stats)).
-        self._whole_step = getattr(self.method, "whole_step", _not_whole)
+        # A method may collide and advance in as few kernel calls as its solver allows.
+        self._whole_step = self.method.whole_step if isinstance(self.method, WholeStepMethod) else None
         # True: always the separate calls (collide, then advance), which the one-call paths are
         # tested against bit for bit.
         self.separate_calls = False
@@ -240,9 +232,9 @@ class World:
                     self.step_count += 1
                     self.last_stats = self._sleep_stats({})
                     continue
-            one_call = self.sleep is None and not self.separate_calls
-            done, stats = self._whole_step(self) if one_call else (False, None)
-            if not done:
+            if self.sleep is None and not self.separate_calls and self._whole_step is not None:
+                stats = self._whole_step(self)
+            else:
                 self.collide()
                 stats = self.method.advance(self)
             if self.sleep is not None:

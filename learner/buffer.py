@@ -11,10 +11,13 @@
 - Group commit: appends that arrive while another is committing queue up, and the next writer
   commits all of them in one transaction. Each commit is an fsync of several milliseconds; many
   worlds deferring at once would otherwise wait in line for one fsync each.
+- Off the step's path: `submit` appends on the buffer's writer thread and returns a Future, so a
+  stepping world does not wait for the fsync; whoever acknowledges the cases waits for it.
 """
 import sqlite3
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,6 +83,13 @@ class Cases:
         return cls(**arrays, g_dt=first.g_dt, method=first.method, feature_spec=first.feature_spec,
                    scene=first.scene, model_version=first.model_version)
 
+    def subset(self, index):
+        """The rows at `index`, as a batch of the same world."""
+        arrays = {name: getattr(self, name)[index]
+                  for name in ("features", "pk", "label", "scale", "m_eff", "count", "friction", "reason")}
+        return Cases(**arrays, g_dt=self.g_dt, method=self.method, feature_spec=self.feature_spec,
+                     scene=self.scene, model_version=self.model_version)
+
     def keys(self):
         """Near-duplicate keys: features rounded to float16, prefixed by the spec."""
         q = np.ascontiguousarray(np.clip(self.features, -6e4, 6e4).astype(np.float16))
@@ -106,6 +116,7 @@ class DeferralBuffer:
         self._lock = threading.Lock()  # the connection
         self._queue_lock = threading.Lock()  # appends waiting for a commit
         self._queue = []
+        self._writer = None  # the thread `submit` appends on, started on first use
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None,
@@ -135,6 +146,14 @@ class DeferralBuffer:
                 raise BufferUnavailable(f"deferral buffer commit failed: {entry.error}") from entry.error
             raise entry.error
         return entry.stored
+
+    def submit(self, cases):
+        """append() on the buffer's writer thread; returns a Future of the count stored."""
+        with self._queue_lock:
+            if self._writer is None:
+                self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="buffer-writer")
+            writer = self._writer
+        return writer.submit(self.append, cases)
 
     def _rows(self, cases):
         now = time.time()
@@ -219,6 +238,10 @@ class DeferralBuffer:
         return out
 
     def close(self):
+        with self._queue_lock:
+            writer, self._writer = self._writer, None
+        if writer is not None:
+            writer.shutdown(wait=True)
         with self._lock:
             self._db.close()
 

@@ -18,7 +18,8 @@ from engine.progress import progress
 from engine.solvers.box2d_lite import iterate
 from learner.dataset import Dataset, concat
 from learner.metrics import restore, snapshot
-from learner.features import COMPRESSORS, FeatureSpec, cheap_iterations, extract, gravity_dt, impulses
+from learner.features import COMPRESSORS, FeatureSpec, feature_args, gravity_dt, impulses
+from learner.learned_step import cheap_passes, featurise
 from learner.sweeps import FAMILIES, training_launches
 
 # Recipes: what each family contributes. `stride` thins the x grid, `count` is the number of
@@ -69,8 +70,10 @@ class TeacherRecorder:
                     world.iterations, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
             return None
         k = self.spec.k_iterations
-        warm, previous = cheap_iterations(world, k)
-        features, scale, m_eff = extract(world, warm, previous, self.spec)
+        warm, previous = cheap_passes(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                                      k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
+        features, scale, m_eff = featurise(arb, world.vel, world.angvel, world.inv_mass, world.inv_inertia, warm,
+                                           previous, feature_args(world, self.spec))
         pk = impulses(arb)
         label = None
         if self.teacher_iterations is not None and self.teacher_iterations != world.iterations:

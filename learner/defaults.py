@@ -4,7 +4,7 @@ Rebuild the box2d-lite one (data generation and training, seed 0, about a minute
 
     python -m cli.main train --rebuild-default
 
-and the soft-step one (learner/soft_step.py: recording per substep and training, about 30 s):
+and the soft-step one (learner/soft_data.py: recording per substep and training, about 30 s):
 
     python -m cli.main train --rebuild-default --method soft-step
 """

@@ -32,7 +32,7 @@ from engine.solvers.box2d_lite import Box2DLiteSolver  # noqa: E402
 from learner.metrics import (WarmStartOnly, merge_teacher_forced, reference_rollouts,  # noqa: E402
                              rollout_verdict, summarise_teacher_forced, teacher_forced)
 from learner.model import load_model  # noqa: E402
-from learner.solvers import make_solver  # noqa: E402
+from learner.factory import make_solver  # noqa: E402
 from learner.sweeps import heldout_launches  # noqa: E402
 
 DEFAULT_FAMILIES = ("scenario1", "scenario2", "scenario3")

@@ -20,11 +20,7 @@ from dataclasses import asdict, dataclass
 import numba
 import numpy as np
 
-from engine.solvers.box2d_lite import iterate
-
-# METRICS.md §1: tol = REL_TOL * ||P_ref|| + ABS_TOL * m_eff * |g| * dt.
-REL_TOL = 0.05
-ABS_TOL = 0.01
+from engine.tolerance import tolerance as tolerance_of
 
 SLOT_NAMES = ("rn1", "rt1", "rn2", "rt2", "separation", "pk_n", "pk_t", "dpk_n", "dpk_t",
               "moved_n", "moved_t", "vn_imp", "vt_imp", "bias_imp")
@@ -120,7 +116,7 @@ def impulses(arb):
 
 def tolerance(p, m_eff, g_dt):
     """METRICS.md §1 tolerance per arbiter for impulses p (N, 4)."""
-    return REL_TOL * np.sqrt((p * p).sum(axis=1)) + ABS_TOL * m_eff * g_dt
+    return tolerance_of(np.sqrt((p * p).sum(axis=1)), m_eff, g_dt)
 
 
 def gravity_dt(world):
@@ -132,41 +128,30 @@ def gravity_dt_vector(world):
     return np.ascontiguousarray(np.asarray(world.gravity, dtype=np.float64) * world.dt)
 
 
-def cheap_iterations(world, k):
-    """Run the first k analytic iterations; returns (warm start, impulses after k - 1), (A, 4) each.
-
-    Split as k - 1 passes, a snapshot, one pass, so that together with the remaining
-    `iterations - k` passes the sequence is exactly the analytic solve. Only the awake
-    arbiters and joints are iterated (all of them unless the scene sleeps).
-    """
-    arb = world.arbiters
-    warm = impulses(arb)
-    if k == 0:
-        return warm, warm
-    iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-            k - 1, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
-    previous = impulses(arb)
-    iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-            1, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
-    return warm, previous
+def feature_args(world, spec):
+    """The feature kernels' arguments for a world and spec, as one tuple."""
+    return (spec.k_iterations, gravity_dt(world), spec.neighbours, spec.rounds, COMPRESSORS[spec.compress],
+            gravity_dt_vector(world), spec.size)
 
 
-def extract(world, warm, previous, spec, g_dt=None):
-    """(features (A, F), scale (A,), m_eff (A,)) for every arbiter, after the cheap iterations."""
-    arb = world.arbiters
-    g_dt = gravity_dt(world) if g_dt is None else g_dt
-    n = arb.body1.shape[0]
-    out = np.zeros((n, spec.size))
-    scale = np.empty(n)
-    m_eff = np.empty(n)
-    if n:
-        _extract(arb, world.vel, world.angvel, world.inv_mass, world.inv_inertia, warm, previous,
-                 g_dt, spec.neighbours, spec.rounds, COMPRESSORS[spec.compress], gravity_dt_vector(world), out,
-                 scale, m_eff)
-    return out, scale, m_eff
+class FeatureArgs:
+    """feature_args, built again only when the spec, gravity or dt changes (a per-step rebuild
+    costs about as much as a small scene's pre-step). Read and replaced as one tuple, so a
+    solver stepped from two threads never pairs one world's key with another's value."""
+
+    def __init__(self):
+        self._cached = (None, None, None)
+
+    def get(self, world, spec):
+        key = (float(world.gravity[0]), float(world.gravity[1]), world.dt)
+        cached_spec, cached_key, value = self._cached
+        if spec is not cached_spec or key != cached_key:
+            value = feature_args(world, spec)
+            self._cached = (spec, key, value)
+        return value
 
 
-# The compressed quantities of an arbiter, rows of _extract's scratch array (the division by the
+# The compressed quantities of an arbiter, rows of extract_into's scratch array (the division by the
 # tolerance scale and the compressor run over each row at once, vectorised, then are scattered
 # to the feature columns): 9 per contact slot, 2 per side for the neighbours, 3 per side for round 2.
 N_SQUASHED_SLOT = 9
@@ -203,7 +188,7 @@ def _squash_rows(raw, rows, scale, mode):
 
 
 @numba.njit(cache=True)
-def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds,
+def extract_into(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds,
              mode, g_vec, out, scale, m_eff):
     n_arb = arb.body1.shape[0]
     n_arb_feats = 7
@@ -228,7 +213,7 @@ def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neig
             dn = pn - previous[a, 2 * c]
             dt = pt - previous[a, 2 * c + 1]
             dp2 += dn * dn + dt * dt
-        s = REL_TOL * np.sqrt(p2) + ABS_TOL * m_eff[a] * g_dt
+        s = tolerance_of(np.sqrt(p2), m_eff[a], g_dt)
         if s <= 0.0:
             s = 1e-12
         scale[a] = s
@@ -320,7 +305,7 @@ def _extract(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neig
 @numba.njit(cache=True)
 def _second_round(arb, inv_mass, g_vec, own_p, body_p, q, raw):
     """The round-2 features (ROUND2_NAMES), before their division by the scale and compression,
-    into raw[q:q + 6] (one row per feature, as _extract's scratch array)."""
+    into raw[q:q + 6] (one row per feature, as extract_into's scratch array)."""
     n_arb = arb.body1.shape[0]
     n_bodies = inv_mass.shape[0]
     # Per body: the weight over the step plus every contact's impulse on it (a vector), and the

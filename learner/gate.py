@@ -1,6 +1,11 @@
-"""The hybrid's gate: which predictions to accept, and why the others are deferred.
+"""The hybrid's gate: the codes of its decisions, and the checks on a prediction's own row.
 
-Per arbiter, in this order (the first failing check names the reason):
+In the step (learner/learned_step.py) an answer is kept only with a physical certificate:
+`converged` (the cheap passes' answer) or `accepted` (the network's, counted as learned).
+Deferral reasons: `uncertified` (a candidate answer failed the certificate), `skipped` (an
+island whose network answers keep failing skipped the call), and the row checks below, which
+run on the network's rows before the certificate and alone on recorded rows (calibration,
+evaluation, retraining). Per row, in this order (the first failing check names the reason):
   out_of_domain  a feature lies outside the box spanned by the training data (plus a margin);
   uncertain      the ensemble's spread, in units of the tolerance, exceeds the threshold that
                  was calibrated on validation data to reach the target acceptance precision,
@@ -14,11 +19,22 @@ The same code decides on recorded rows (calibration, evaluation, retraining) and
 import numba
 import numpy as np
 
-from learner.features import ABS_TOL, REL_TOL
+from engine.tolerance import tolerance
 
-ACCEPTED, OUT_OF_DOMAIN, UNCERTAIN, INADMISSIBLE = 0, 1, 2, 3
-REASONS = {OUT_OF_DOMAIN: "out_of_domain", UNCERTAIN: "uncertain", INADMISSIBLE: "inadmissible"}
-ALL_REASONS = ("no_model", "method_mismatch", "out_of_domain", "uncertain", "inadmissible")
+ACCEPTED, OUT_OF_DOMAIN, UNCERTAIN, INADMISSIBLE, UNCERTIFIED, SKIPPED, CONVERGED = range(7)
+REASONS = {OUT_OF_DOMAIN: "out_of_domain", UNCERTAIN: "uncertain", INADMISSIBLE: "inadmissible",
+           UNCERTIFIED: "uncertified", SKIPPED: "skipped"}
+ALL_REASONS = ("no_model", "method_mismatch", "out_of_domain", "uncertain", "inadmissible", "uncertified",
+               "skipped")
+
+
+def kept(codes):
+    """Which decisions kept an answer (the network's or the cheap passes'), as a mask."""
+    return (codes == ACCEPTED) | (codes == CONVERGED)
+
+
+# Gate code -> reason name ("" for the two kept answers, which never reach the buffer).
+CODE_NAMES = [REASONS.get(code, "") for code in range(7)]
 
 # Margin around the training box, as a fraction of each feature's range: held-out launches of a
 # trained family stray a little past the extremes they were trained on.
@@ -53,22 +69,12 @@ def in_domain(model, features):
     return ((features >= model.domain_lo) & (features <= model.domain_hi)).all(axis=1)
 
 
-def _corrections(model, features, count):
-    # (members, N, 4) outputs, zero in unused slots.
-    return model.forward(features) * slot_mask(count)[None]
-
-
 def predict(model, features, pk, scale, count):
     """(mean impulses (N, 4), spread (N, 4)) of the ensemble, in impulse units."""
-    out = _corrections(model, features, count)
+    out = model.forward(features) * slot_mask(count)[None]
     mean = pk + scale[:, None] * out.mean(axis=0)
     spread = scale[:, None] * out.std(axis=0)
     return mean, spread
-
-
-def predict_mean(model, features, pk, scale, count):
-    """predict's mean impulses alone (the spread costs about as much again)."""
-    return pk + scale[:, None] * _corrections(model, features, count).mean(axis=0)
 
 
 def decide(model, features, pk, scale, m_eff, count, friction, g_dt, threshold=None, velocity_cap=None):
@@ -88,12 +94,12 @@ def decide(model, features, pk, scale, m_eff, count, friction, g_dt, threshold=N
     limit = model.threshold if threshold is None else threshold
     cap = model.velocity_cap if velocity_cap is None else velocity_cap
     g = np.full(n, g_dt) if np.ndim(g_dt) == 0 else np.ascontiguousarray(g_dt, dtype=np.float64)
-    return _decide_kernel(out, features, model.domain_lo, model.domain_hi, pk, scale, m_eff,
-                          count, friction, g, float(limit), float(cap))
+    return decide_kernel(out, features, model.domain_lo, model.domain_hi, pk, scale, m_eff,
+                         count, friction, g, float(limit), float(cap))
 
 
 @numba.njit(cache=True)
-def _decide_kernel(out, features, lo, hi, pk, scale, m_eff, count, friction, g_dt, threshold, cap):
+def decide_kernel(out, features, lo, hi, pk, scale, m_eff, count, friction, g_dt, threshold, cap):
     members, n = out.shape[0], out.shape[1]
     codes = np.empty(n, dtype=np.int64)
     predicted = pk.copy()
@@ -139,7 +145,7 @@ def _decide_kernel(out, features, lo, hi, pk, scale, m_eff, count, friction, g_d
             predicted[a, c + 1] = pt
         for j in range(slots, 4):
             predicted[a, j] = 0.0
-        tol = REL_TOL * np.sqrt(p2) + ABS_TOL * m_eff[a] * g_dt[a]
+        tol = tolerance(np.sqrt(p2), m_eff[a], g_dt[a])
         spread = np.sqrt(var)
         u = spread / tol
         uncertainty[a] = u

@@ -10,6 +10,7 @@ from engine import World
 from engine import tracking as engine_tracking
 from learner import gate
 from learner.features import tolerance
+from learner.learned_step import residuals
 
 # ---------------------------------------------------------------- §1, on rows
 
@@ -148,7 +149,7 @@ def teacher_forced(scene, solvers, steps, teacher=None):
     analytic = world.solver
     teacher = analytic if teacher is None else teacher
     acc = {name: {"arbiters": 0, "correct": 0, "dv": [], "dw": [], "accepted": 0, "accepted_correct": 0,
-                  "reasons": {name: 0 for name in gate.ALL_REASONS}} for name in solvers}
+                  "accepted_sound": 0, "reasons": {name: 0 for name in gate.ALL_REASONS}} for name in solvers}
     for _ in range(steps):
         world.collide()
         world.prestep()
@@ -158,10 +159,11 @@ def teacher_forced(scene, solvers, steps, teacher=None):
             restore(world, before)
             stats = solver.solve(world) or {}
             results[name] = (impulses_of(world), world.vel.copy(), world.angvel.copy(), stats,
-                             getattr(solver, "last_decisions", None))
+                             getattr(solver, "last_decisions", None), contact_residuals(world))
         restore(world, before)
         teacher.solve(world)
         p_ref = impulses_of(world)
+        ref_residual = contact_residuals(world)
         ref_vel, ref_angvel = world.vel.copy(), world.angvel.copy()
         if teacher is not analytic:
             restore(world, before)
@@ -172,17 +174,20 @@ def teacher_forced(scene, solvers, steps, teacher=None):
             m_eff = 1.0 / (world.inv_mass[arb.body1] + world.inv_mass[arb.body2])
             g_dt = float(np.hypot(*world.gravity) * world.dt)
             dynamic = world.inv_mass > 0
-            for name, (p, vel, angvel, stats, decisions) in results.items():
+            for name, (p, vel, angvel, stats, decisions, residual) in results.items():
                 a = acc[name]
                 ok = correct(p, p_ref, m_eff, g_dt)
+                # Never worse than the teacher's answer: it satisfies its contacts at least as well.
+                sound = ok | (residual <= ref_residual)
                 a["arbiters"] += n
                 a["correct"] += int(ok.sum())
                 a["dv"].append(np.sqrt(((vel - ref_vel) ** 2).sum(axis=1))[dynamic])
                 a["dw"].append(np.abs(angvel - ref_angvel)[dynamic])
                 if decisions is not None and len(decisions) == n:
-                    accepted = decisions == gate.ACCEPTED
+                    accepted = gate.kept(decisions)
                     a["accepted"] += int(accepted.sum())
                     a["accepted_correct"] += int((accepted & ok).sum())
+                    a["accepted_sound"] += int((accepted & sound).sum())
                 for reason, count in stats.get("deferral_reasons", {}).items():
                     a["reasons"][reason] += count
         integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
@@ -218,12 +223,12 @@ def teacher_forced_steps(reference_scene, configs, steps, compare_impulses=True)
     `teacher_forced` (the pre-solve state is a function of the state before the step), but it
     also compares methods whose step is not one solve (soft-step with another substep count).
     Returns {name: measures} in `teacher_forced`'s form, plus "solves" (arbiter solves the
-    solver reported: learned + deferred) so the deferral rate counts substeps too.
+    solver reported: learned + converged + deferred) so the deferral rate counts substeps too.
     """
     reference = World(reference_scene)
     worlds = {name: World(scene, solver=solver) for name, (scene, solver) in configs.items()}
     acc = {name: {"arbiters": 0, "correct": 0, "dv": [], "dw": [], "accepted": 0, "accepted_correct": 0,
-                  "solves": 0, "impulse_steps": 0,
+                  "accepted_sound": 0, "solves": 0, "impulse_steps": 0,
                   "reasons": {name: 0 for name in gate.ALL_REASONS}} for name in configs}
     dynamic = reference.inv_mass > 0
     g_dt = float(np.hypot(*reference.gravity) * reference.dt)
@@ -233,15 +238,16 @@ def teacher_forced_steps(reference_scene, configs, steps, compare_impulses=True)
             copy_state(reference, world)
             stats = world.step() or {}
             results[name] = (impulses_of(world), world.vel.copy(), world.angvel.copy(), stats,
-                             getattr(world.solver, "last_decisions", None))
+                             getattr(world.solver, "last_decisions", None), contact_residuals(world))
         reference.step()
         p_ref = impulses_of(reference)
+        ref_residual = contact_residuals(reference)
         n = p_ref.shape[0]
         arb = reference.arbiters
         m_eff = 1.0 / (reference.inv_mass[arb.body1] + reference.inv_mass[arb.body2])
-        for name, (p, vel, angvel, stats, decisions) in results.items():
+        for name, (p, vel, angvel, stats, decisions, residual) in results.items():
             a = acc[name]
-            a["solves"] += int(stats.get("learned", 0)) + int(stats.get("deferred", 0))
+            a["solves"] += int(stats.get("learned", 0)) + int(stats.get("converged", 0)) + int(stats.get("deferred", 0))
             for reason, count in stats.get("deferral_reasons", {}).items():
                 a["reasons"][reason] += count
             if not n:
@@ -255,10 +261,19 @@ def teacher_forced_steps(reference_scene, configs, steps, compare_impulses=True)
                 a["correct"] += int(ok.sum())
                 a["impulse_steps"] += n
                 if decisions is not None and len(decisions) == n:
-                    accepted = decisions == gate.ACCEPTED
+                    accepted = gate.kept(decisions)
                     a["accepted"] += int(accepted.sum())
                     a["accepted_correct"] += int((accepted & ok).sum())
+                    a["accepted_sound"] += int((accepted & (ok | (residual <= ref_residual))).sum())
     return acc
+
+
+def contact_residuals(world):
+    """(A,) how far one more solve of each arbiter, alone, would move its impulses
+    (learned_step.residuals: the certificate's measure) in the world's current state."""
+    arb = world.arbiters
+    return residuals(arb, np.ones(arb.body1.shape[0], np.bool_), world.vel, world.angvel, world.inv_mass,
+                     world.inv_inertia)
 
 
 def impulses_of(world):
@@ -288,6 +303,7 @@ def summarise_teacher_forced(acc):
             entry["hybrid"] = {
                 "accepted": a["accepted"],
                 "acceptance_precision": a["accepted_correct"] / a["accepted"] if a["accepted"] else None,
+                "sound_precision": a.get("accepted_sound", 0) / a["accepted"] if a["accepted"] else None,
                 "deferral_rate": (deferred / a["solves"] if a.get("solves")
                                   else deferred / n if n else None),
                 "deferral_reasons": {k: v for k, v in a["reasons"].items()},
@@ -302,7 +318,7 @@ def merge_teacher_forced(total, acc):
             total[name] = a
             continue
         t = total[name]
-        for key in ("arbiters", "correct", "accepted", "accepted_correct", "solves", "impulse_steps"):
+        for key in ("arbiters", "correct", "accepted", "accepted_correct", "accepted_sound", "solves", "impulse_steps"):
             if key in a:
                 t[key] = t.get(key, 0) + a[key]
         t["dv"] += a["dv"]

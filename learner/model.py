@@ -1,9 +1,9 @@
-"""The model: an ensemble of small MLPs, evaluated in NumPy, and its directory on disk.
+"""The model: an ensemble of small MLPs, its metadata, and its directory on disk.
 
 Every member maps standardised contact-frame features to a correction, in tolerance scales,
 of the impulses after the cheap iterations: P = P_K + s * y. The members' weights are stacked
-(members, in, out) so the whole ensemble runs over all arbiters of a step as one batched
-matmul per layer. Training (torch) lives in learner/train.py; nothing here imports torch.
+(members, in, out); learner/forward.py evaluates them. Training (torch) lives in
+learner/train.py; nothing here imports torch.
 
 A model directory holds `model.json` (everything needed to use and to rebuild the model:
 feature spec, standardisation, training domain, gate threshold, teacher method, data recipe,
@@ -16,13 +16,9 @@ import numpy as np
 
 from learner.atomic import publish_dir, staging_dir
 from learner.features import FeatureSpec
+from learner.forward import PackedModel, forward
 
 FORMAT = "hybrid-impulse-model/1"
-ACTIVATIONS = {
-    "tanh": np.tanh,
-    "relu": lambda x: np.maximum(x, 0.0),
-    "softsign": lambda x: x / (1.0 + np.abs(x)),
-}
 
 
 class EnsembleModel:
@@ -39,7 +35,8 @@ class EnsembleModel:
         domain = info["domain"]
         self.domain_lo = np.asarray(domain["lo"], dtype=np.float64)
         self.domain_hi = np.asarray(domain["hi"], dtype=np.float64)
-        self.activation = ACTIVATIONS[info["architecture"]["activation"]]
+        self.packed = PackedModel(self.weights, self.biases, self.x_mean, self.x_inv_std,
+                                  info["architecture"]["activation"])
 
     # ------------------------------------------------------------------ metadata
 
@@ -76,15 +73,6 @@ class EnsembleModel:
         return int(self.info.get("learned_members") or self.members)
 
     @property
-    def packed(self):
-        """The weights laid out for the fused kernels (learner/fused.py), built once."""
-        if getattr(self, "_packed", None) is None:
-            from learner.fused import PackedModel
-
-            self._packed = PackedModel(self)
-        return self._packed
-
-    @property
     def target_precision(self):
         return float(self.info["gate"]["target_precision"])
 
@@ -100,13 +88,7 @@ class EnsembleModel:
 
     def forward(self, features):
         """(members, N, 4) corrections in tolerance scales for features (N, F)."""
-        h = (features - self.x_mean) * self.x_inv_std
-        last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            h = np.matmul(h, w) + b[:, None, :]
-            if i < last:
-                h = self.activation(h)
-        return h
+        return forward(self.packed, features)
 
     # -------------------------------------------------------------------- on disk
 

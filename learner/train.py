@@ -6,10 +6,7 @@ The loss is in units of METRICS.md's tolerance: per arbiter e = ||P - P_ref|| / 
 loss = log(1 + e^2), so a resting contact (0.08 N s) and an impact (1660 N s) weigh alike and
 e <= 1 is exactly "correct". Training stops when the validation loss has not improved for
 `patience` epochs and keeps the best epoch. Runs are reproducible from the seed.
-
-    hybrid-impulse train --data data/default --registry data/registry
-    hybrid-impulse train --rebuild-default        # regenerates the shipped default model
-    hybrid-impulse train --rebuild-default --method soft-step   # and the soft-step one
+`hybrid-impulse train` (cli/train.py) runs it from the command line.
 """
 import json
 import time
@@ -257,67 +254,3 @@ def print_summary(model):
         hybrid = report.get("hybrid", {})
         print(f"  {family:<13} rows {report['arbiters']:6d}  rate {rates}  hybrid precision "
               f"{hybrid.get('acceptance_precision')} deferral {hybrid.get('deferral_rate')}")
-
-
-def add_arguments(parser):
-    parser.add_argument("--data", help="dataset directory from `hybrid-impulse datagen`")
-    parser.add_argument("--registry", default="data/registry", help="register the model here (default data/registry)")
-    parser.add_argument("--activate", action="store_true", help="make it the registry's active model")
-    parser.add_argument("--out", help="write the model directory here instead of into a registry")
-    parser.add_argument("--config", default=None, help=f"JSON overrides of {json.dumps(CONFIG)}")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--rebuild-default", action="store_true",
-                        help="regenerate the default data and rebuild learner/default_models/<--method>")
-    parser.add_argument("--method", choices=("box2d-lite", "soft-step"), default="box2d-lite",
-                        help="with --rebuild-default: which shipped model (soft-step: learner/soft_step.py)")
-
-
-def run(args):
-    from learner.datagen import PRESETS, generate
-    from learner.dataset import load_dataset
-    from learner.defaults import DEFAULT_CONFIG, DEFAULT_FEATURES, install_default_model
-    from learner.features import FeatureSpec
-
-    try:
-        config = json.loads(args.config) if args.config else {}
-    except json.JSONDecodeError as exc:
-        print(f"--config: not JSON ({exc})")
-        return 2
-    unknown = set(config) - set(CONFIG)
-    if unknown:
-        print(f"--config: unknown keys {sorted(unknown)} (known: {sorted(CONFIG)})")
-        return 2
-    started = time.time()
-    if args.rebuild_default and args.method == "soft-step":
-        from learner.soft_step import rebuild_default
-
-        model, path = rebuild_default(config, seed=args.seed)
-    elif args.rebuild_default:
-        data = generate(PRESETS["default"], FeatureSpec.from_dict(DEFAULT_FEATURES))
-        model = train_on_dataset(data, {**DEFAULT_CONFIG, **config}, seed=args.seed)
-        model.info["version"] = "box2d-lite-default"
-        model.info["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-        model.info["rebuild"] = "python -m cli.main train --rebuild-default"
-        path = install_default_model(model)
-    else:
-        if not args.data:
-            print("--data is required (or --rebuild-default)")
-            return 2
-        model = train_on_dataset(load_dataset(args.data), config, seed=args.seed)
-        if args.out:
-            model.info["version"] = Path(args.out).name
-            path = model.save(Path(args.out).parent, Path(args.out).name)
-        else:
-            from learner.registry import ModelRegistry
-
-            registry = ModelRegistry(Path(args.registry))
-            version = registry.register(model)
-            if args.activate:
-                registry.activate(version)
-            path = registry.path(version)
-    print_curve(model)
-    print_summary(model)
-    size = sum(f.stat().st_size for f in Path(path).iterdir())
-    print(f"wrote {path} ({size / 1024:.0f} KiB) in {time.time() - started:.0f} s")
-    return 0
-

@@ -85,7 +85,7 @@ def open_learner(settings):
     try:
         from learner.buffer import DeferralBuffer
         from learner.registry import ModelRegistry
-        from learner.solvers import make_solver
+        from learner.factory import make_solver
         import learner.retrain  # noqa: F401  (fail now, not at the first training request)
     except ImportError as exc:
         raise LearnerUnavailable(f"the learner is not installed ({exc})") from exc

@@ -122,7 +122,7 @@ def test_a_failed_group_commit_stores_nothing_and_every_writer_hears_it(tmp_path
             errors[k] = str(exc)
 
     run_queued_behind_a_commit(buffer, writer, 2)
-    assert errors == {0: "disk says no", 1: "disk says no"}
+    assert errors == {0: "deferral buffer commit failed: disk says no", 1: "deferral buffer commit failed: disk says no"}
     assert buffer.size() == 3
     assert not buffer._queue
 

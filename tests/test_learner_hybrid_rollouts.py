@@ -13,7 +13,7 @@ import pytest
 from learner.defaults import default_model_dir
 from learner.metrics import rollout_verdict
 from learner.model import load_model
-from learner.solvers import make_solver
+from learner.factory import make_solver
 from learner.sweeps import heldout_launches
 
 STEPS = 180

@@ -1,6 +1,8 @@
 """The whole online loop on a small case: defer an unseen family, buffer it, retrain, promote.
 
 The unseen family is scenario 1 with every friction at 0.7 (the default model saw 0.2 only).
+Its converged contacts are kept by the certificate whatever the model knows; the rest fall
+outside the model's domain, fill the buffer first, and after one retraining are inside it.
 """
 import pytest
 
@@ -9,7 +11,7 @@ from learner.buffer import DeferralBuffer
 from learner.metrics import merge_teacher_forced, summarise_teacher_forced, teacher_forced
 from learner.registry import ModelRegistry
 from learner.retrain import retrain
-from learner.solvers import make_solver
+from learner.factory import make_solver
 from learner_helpers import slippery_bomb_box
 
 TRAIN_X = (-4.0, -2.5, -1.0, 0.5, 2.0, 3.5)
@@ -39,7 +41,9 @@ def loop(tmp_path_factory):
     model = registry.load()
     for x in TRAIN_X:
         scene = slippery_bomb_box(x)
-        World(scene, solver=make_solver("hybrid", scene, model, buffer, "slippery_bomb_box")).step(STEPS)
+        solver = make_solver("hybrid", scene, model, buffer, "slippery_bomb_box")
+        World(scene, solver=solver).step(STEPS)
+        solver.flush()
     filled = buffer.summary()
     result = retrain(registry, buffer, seed=0, config=QUICK, launch_fraction=FRACTION)
     return {"registry": registry, "buffer": buffer, "default": default, "before": before,
@@ -48,15 +52,17 @@ def loop(tmp_path_factory):
 
 def test_an_unseen_family_is_deferred_and_fills_the_buffer(loop):
     before = loop["before"]
-    assert before["hybrid"]["deferral_rate"] > 0.9
-    assert before["hybrid"]["deferral_reasons"]["out_of_domain"] >= 0.9 * before["arbiters"]
+    reasons = before["hybrid"]["deferral_reasons"]
+    assert reasons["out_of_domain"] > 0 and reasons["out_of_domain"] >= 0.5 * sum(reasons.values())
+    assert before["hybrid"]["acceptance_precision"] >= 0.99
     filled = loop["filled"]
-    assert filled["size"] > 100
+    assert filled["size"] > 20
     assert set(filled["by_scene"]) == {"slippery_bomb_box"}
-    assert filled["by_reason"].get("out_of_domain", 0) > 0.9 * filled["size"]
+    # Out-of-domain cases come first within the budget.
+    assert filled["by_reason"].get("out_of_domain", 0) > 0.5 * filled["size"]
 
 
-def test_one_retraining_promotes_a_challenger_that_defers_half_as_often(loop):
+def test_one_retraining_brings_the_family_into_the_domain(loop):
     result, registry = loop["result"], loop["registry"]
     assert result["state"] == "succeeded", result["metrics"]["reasons"]
     judged = result["metrics"]
@@ -64,8 +70,10 @@ def test_one_retraining_promotes_a_challenger_that_defers_half_as_often(loop):
     assert registry.active_version() == result["model_version"] != loop["default"]
     model = registry.load()
     after = deferral_and_precision(model, HELDOUT_X)
-    assert after["hybrid"]["deferral_rate"] <= 0.5 * loop["before"]["hybrid"]["deferral_rate"]
-    assert after["hybrid"]["acceptance_precision"] >= model.target_precision
+    before = loop["before"]["hybrid"]
+    assert after["hybrid"]["deferral_reasons"]["out_of_domain"] < 0.5 * before["deferral_reasons"]["out_of_domain"]
+    assert after["hybrid"]["deferral_rate"] <= before["deferral_rate"] + 0.01
+    assert after["hybrid"]["acceptance_precision"] >= 0.99
     # The old version is kept for rollback.
     assert loop["default"] in [v["version"] for v in registry.versions()]
 

@@ -8,12 +8,13 @@ from engine import World
 from engine.catalog import scene_dict
 from engine.scene import scene_from_dict
 from engine.hard_cases import SUITE, case_scene, measure, run_case
-from learner import gate, soft_step
+from engine.solvers import soft_step as soft_method
+from learner import gate, soft_data, soft_features, soft_solvers
 from learner.buffer import DeferralBuffer
 from learner.defaults import default_model_dir
 from learner.model import load_model
 from learner.registry import ModelRegistry
-from learner.solvers import make_solver, solver_for_cli
+from learner.factory import make_solver, solver_for_cli
 from learner_helpers import fresh_copy
 
 
@@ -42,14 +43,14 @@ def same_state(a, b):
 
 def test_recording_the_teacher_leaves_the_trajectory_alone():
     scene = soft("bomb_stack", {"x": 0.7})
-    recorder = soft_step.SoftTeacherRecorder(soft_step.SoftFeatureSpec())
+    recorder = soft_data.SoftTeacherRecorder(soft_features.SoftFeatureSpec())
     plain, recorded, _ = run_both(scene, recorder, 90)
     assert same_state(plain, recorded)
     rows = recorder.rows
     assert len(rows) > 4 * 60  # one batch per substep once the bomb lands
     features = np.concatenate([r["features"] for r in rows])
     labels = np.concatenate([r["p_ref"] for r in rows])
-    assert features.shape[1] == soft_step.SoftFeatureSpec().size and np.isfinite(features).all()
+    assert features.shape[1] == soft_features.SoftFeatureSpec().size and np.isfinite(features).all()
     assert (labels[:, [0, 2]] >= 0).all()  # the soft solve's impulses are admissible
     # The isolated solve is the teacher exactly for an arbiter that shares no body: the ground
     # contact of the lone box before the bomb arrives.
@@ -75,9 +76,9 @@ def test_the_hybrid_deferring_everything_steps_bit_for_bit_like_soft_step(tmp_pa
         assert s["deferred"] == sum(s["deferral_reasons"].values())
         assert s["deferral_reasons"]["inadmissible"] == s["deferral_reasons"]["method_mismatch"] == 0
         assert s["deferred"] == s["arbiters"] - substeps * s.get("asleep", 0)
-    cases = buffer.load("soft-step", soft_step.SoftFeatureSpec().key)
+    cases = buffer.load("soft-step", soft_features.SoftFeatureSpec().key)
     assert len(cases["id"]) > 0 and "uncertain" in set(cases["reason"]) <= {"uncertain", "out_of_domain"}
-    assert (cases["label"][:, [0, 2]] >= 0).all() and cases["features"].shape[1] == soft_step.SoftFeatureSpec().size
+    assert (cases["label"][:, [0, 2]] >= 0).all() and cases["features"].shape[1] == soft_features.SoftFeatureSpec().size
     if sleep:
         assert any(s.get("asleep") for s in stats), "the stack should fall asleep"
 
@@ -107,7 +108,7 @@ def test_the_soft_step_model_is_never_used_on_a_box2d_lite_world():
 def test_other_soft_step_options_are_out_of_the_models_domain():
     model = fresh_copy(shipped("soft-step"))
     model.forward = None
-    scene = soft("bomb_box", {"x": 1.0}, substeps=soft_step.soft_step.DEFAULTS["substeps"] // 2)
+    scene = soft("bomb_box", {"x": 1.0}, substeps=soft_method.DEFAULTS["substeps"] // 2)
     plain, hybrid, stats = run_both(scene, make_solver("hybrid", scene, model), 40)
     assert same_state(plain, hybrid)
     assert sum(s["deferral_reasons"]["out_of_domain"] for s in stats) == sum(s["arbiters"] for s in stats) > 0
@@ -116,7 +117,7 @@ def test_other_soft_step_options_are_out_of_the_models_domain():
 def test_the_shipped_soft_step_model_is_installed_loaded_and_used(tmp_path):
     assert (default_model_dir("soft-step") / "weights.npz").stat().st_size < 200_000
     model = shipped("soft-step")
-    assert model.method == "soft-step" and soft_step.spec_of(model) == soft_step.SoftFeatureSpec()
+    assert model.method == "soft-step" and soft_features.spec_of(model) == soft_features.SoftFeatureSpec()
     registry = ModelRegistry(tmp_path / "registry")
     registry.ensure_default()
     assert registry.active_version() == "v0000-box2d-lite-default"
@@ -124,7 +125,7 @@ def test_the_shipped_soft_step_model_is_installed_loaded_and_used(tmp_path):
     assert registry.load_for_method("box2d-lite").version == "v0000-box2d-lite-default"
     scene = soft("bomb_box", {"x": 1.5})
     solver = make_solver("hybrid", scene, registry)  # the registry's model for the scene's method
-    assert isinstance(solver, soft_step.SoftStepHybridSolver) and solver.model_version == "v0000-soft-step-default"
+    assert isinstance(solver, soft_solvers.SoftStepHybridSolver) and solver.model_version == "v0000-soft-step-default"
     world = World(scene, solver=solver)
     learned = sum(world.step()["learned"] for _ in range(120))
     assert learned > 0 and world.is_finite()
@@ -145,11 +146,11 @@ def test_stack_depth_counts_the_tallest_column_of_each_island():
     world = World(soft("tall_stack_30", {"gap": 0.0}))
     world.step()
     arb = world.arbiters
-    assert (soft_step.stack_depth(arb.body1, arb.body2, world.inv_mass) == 30).all()
+    assert (soft_features.stack_depth(arb.body1, arb.body2, world.inv_mass) == 30).all()
     world = World(soft("pyramid_5"))
     world.step(60)
     arb = world.arbiters
-    assert soft_step.stack_depth(arb.body1, arb.body2, world.inv_mass).max() == 5
+    assert soft_features.stack_depth(arb.body1, arb.body2, world.inv_mass).max() == 5
 
 
 # Every category of the suite but the slow 20-row pyramid; bullet_200 is one the hybrid learns in.
@@ -170,10 +171,10 @@ def test_the_hybrid_over_soft_step_passes_the_hard_case(name):
 
 
 def test_a_tiny_soft_step_dataset_trains_a_soft_step_model():
-    data = soft_step.generate(soft_step.PRESETS["tiny"])
+    data = soft_data.generate(soft_data.PRESETS["tiny"])
     assert data.manifest["method"] == "soft-step" and set(data.families()) >= {"scenario1", "hard"}
-    model = soft_step.train(data, {"max_epochs": 2, "hidden": [8]}, show_progress=False)
-    assert model.method == "soft-step" and model.info["soft_step"]["options"]["substeps"] == soft_step.soft_step.DEFAULTS["substeps"]
+    model = soft_data.train(data, {"max_epochs": 2, "hidden": [8]}, show_progress=False)
+    assert model.method == "soft-step" and model.info["soft_step"]["options"]["substeps"] == soft_method.DEFAULTS["substeps"]
     assert model.info["features"]["kind"] == "soft-step"
     assert model.forward(data["features"][:5]).shape == (5, 5, 4) and 0.0 <= model.threshold
 
@@ -183,5 +184,5 @@ def test_the_chaos_envelope_of_soft_step_takes_one_substep_away():
 
     scene = soft("bomb_box", substeps=6)
     assert one_notch_fewer(scene).solver == {"method": "soft-step", "substeps": 5}
-    default = soft_step.soft_step.DEFAULTS["substeps"]
+    default = soft_method.DEFAULTS["substeps"]
     assert one_notch_more(soft("bomb_box")).solver["substeps"] == default + 1

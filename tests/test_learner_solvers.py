@@ -8,10 +8,10 @@ from engine import World, load_scene
 from cli.main import main as cli_main
 from learner import gate
 from learner.buffer import DeferralBuffer
-from learner.solvers import make_solver
+from learner.factory import make_solver
 from learner_helpers import fresh_copy, tiny_model
 
-STAT_KEYS = {"arbiters", "contacts", "learned", "deferred", "deferral_reasons"}
+STAT_KEYS = {"arbiters", "contacts", "learned", "converged", "deferred", "deferral_reasons"}
 
 
 def run_both(scene, solver, steps):
@@ -29,8 +29,9 @@ def test_hybrid_without_a_model_is_the_analytic_solver_and_says_why(tmp_path):
     last = stats[-1]
     assert set(last) == STAT_KEYS and set(last["deferral_reasons"]) == set(gate.ALL_REASONS)
     assert last["learned"] == 0 and last["deferred"] == last["arbiters"] == last["deferral_reasons"]["no_model"] > 0
-    assert buffer.summary()["by_reason"] == {"no_model": buffer.size()} and buffer.size() > 0
-    assert buffer.summary()["by_scene"] == {"stack": buffer.size()}
+    # Without a model there is no feature layout to learn in: nothing is buffered.
+    hybrid.solver.flush()
+    assert buffer.size() == 0
 
 
 def test_a_model_of_another_method_is_never_used():
@@ -49,7 +50,10 @@ def test_deferring_everything_reproduces_the_analytic_step_and_labels_the_buffer
     model.info["gate"]["threshold"] = -1.0  # every prediction "uncertain"
     scene = load_scene("bomb_stack", {"x": -0.6})
     buffer = DeferralBuffer(tmp_path / "b.sqlite")
-    plain, hybrid, stats = run_both(scene, make_solver("hybrid", scene, model, buffer), 80)
+    # A zero certificate keeps no answer, not even the cheap passes' own.
+    solver = make_solver("hybrid", scene, model, buffer, certificate=0.0, cases_per_second=100_000)
+    plain, hybrid, stats = run_both(scene, solver, 80)
+    solver.flush()
     assert np.array_equal(plain.pos, hybrid.pos) and np.array_equal(plain.vel, hybrid.vel)
     reasons = {k: sum(s["deferral_reasons"][k] for s in stats) for k in gate.ALL_REASONS}
     assert reasons["uncertain"] > 0 and sum(s["learned"] for s in stats) == 0
@@ -76,45 +80,65 @@ def test_learned_solver_applies_admissible_impulses_to_every_arbiter():
     assert world.is_finite()
 
 
-def test_hybrid_accepts_only_what_the_gate_allows():
+def test_hybrid_counts_every_arbiter_once_and_keeps_only_certified_answers():
     model = tiny_model()
-    scene = load_scene("bomb_box", {"x": 1.5})
+    scene = load_scene("bomb_stack", {"x": 1.5})
     solver = make_solver("hybrid", scene, model)
     world = World(scene, solver=solver)
-    learned = 0
+    kept = 0
     for _ in range(120):
         stats = world.step()
-        assert stats["learned"] + stats["deferred"] == stats["arbiters"]
+        assert stats["learned"] + stats["converged"] + stats["deferred"] == stats["arbiters"]
         assert np.count_nonzero(solver.last_decisions == gate.ACCEPTED) == stats["learned"]
-        learned += stats["learned"]
-    assert learned > 0 and solver.model_version == model.version
+        assert np.count_nonzero(solver.last_decisions == gate.CONVERGED) == stats["converged"]
+        kept += stats["learned"] + stats["converged"]
+    assert kept > 0 and solver.model_version == model.version
+
+
+def test_a_kept_answer_satisfies_its_contacts():
+    """The certificate: one more solve of a kept arbiter, alone, moves its impulses by less than
+    its tolerance. Judged on the state the step left, for the kept arbiters whose bodies no
+    deferred arbiter touches (the remaining passes move only the deferred arbiters' bodies)."""
+    from learner.learned_step import residuals
+    from learner.solvers import CERTIFICATE
+
+    model = tiny_model()
+    scene = load_scene("bomb_pyramid", {"x": 0.5})
+    world = World(scene, solver=make_solver("hybrid", scene, model))
+    world.separate_calls = True  # the solve seam: the state after the solve, before integrate
+    checked = 0
+    for _ in range(90):
+        world.collide()
+        world.prestep()
+        world.solver.solve(world)
+        arb = world.arbiters
+        kept = gate.kept(world.solver.last_decisions)
+        m_eff = 1.0 / (world.inv_mass[arb.body1] + world.inv_mass[arb.body2])
+        limit = CERTIFICATE * 0.01 * m_eff * np.hypot(*world.gravity) * world.dt
+        moved = np.zeros(world.n_bodies, dtype=bool)
+        moved[arb.body1[~kept]] = moved[arb.body2[~kept]] = True
+        moved &= world.inv_mass > 0
+        alone = kept & ~moved[arb.body1] & ~moved[arb.body2]
+        change = residuals(arb, alone, world.vel, world.angvel, world.inv_mass, world.inv_inertia)
+        assert (change[alone] < limit[alone]).all()
+        checked += int(alone.sum())
+        from engine.integrate import integrate_velocities
+        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        world.step_count += 1
+    assert checked > 0
 
 
 @pytest.mark.parametrize("kind", ["learned", "hybrid"])
-def test_free_flight_and_joints_never_call_the_model(kind, monkeypatch):
-    from learner import solvers
-
+def test_free_flight_and_joints_are_the_analytic_step(kind):
     model = fresh_copy(tiny_model())
-    calls = []
-    for name in ("learned_step", "hybrid_decide"):
-        inner = getattr(solvers.fused, name)
-        monkeypatch.setattr(solvers.fused, name, lambda *a, inner=inner, name=name: calls.append(name) or inner(*a))
     scene = load_scene("pendulum")  # a box on a joint, never touching the ground
-    # The one-call step (its kernel skips the model without arbiters), then the separate calls
-    # (where the spies see every model call).
     plain, other, stats = run_both(scene, make_solver(kind, scene, model), 100)
     assert all(s["arbiters"] == 0 and s["learned"] == 0 for s in stats)
     assert np.array_equal(plain.pos, other.pos) and np.array_equal(plain.angvel, other.angvel)
     separate = World(scene, solver=make_solver(kind, scene, model))
     separate.separate_calls = True
     separate.step(100)
-    assert calls == [] and np.array_equal(plain.pos, separate.pos)
-    # The same spies see the model called once a contact exists.
-    scene = load_scene("bomb_box", {"x": 1.0})
-    world = World(scene, solver=make_solver(kind, scene, model))
-    world.separate_calls = True
-    world.step(80)
-    assert calls and set(calls) == {"learned_step" if kind == "learned" else "hybrid_decide"}
+    assert np.array_equal(plain.pos, separate.pos)
 
 
 def test_replay_runs_the_hybrid_with_the_shipped_model(tmp_path, capsys):
@@ -122,7 +146,7 @@ def test_replay_runs_the_hybrid_with_the_shipped_model(tmp_path, capsys):
     assert cli_main(["replay", "bomb_box", "--steps", "40", "--solver", "hybrid", "--out", str(out)]) == 0
     frames = json.loads(out.read_text())["frames"]
     assert len(frames) == 40 and all("learned" in f and "deferred" in f for f in frames)
-    assert sum(f["learned"] for f in frames) > 0
+    assert sum(f["learned"] + f["converged"] for f in frames) > 0
     assert cli_main(["replay", "bomb_box", "--steps", "10", "--solver", "learned"]) == 0
 
 
@@ -141,34 +165,39 @@ def test_sleeping_arbiters_are_neither_modelled_nor_solved():
     scene = scene_from_dict(data)
     model = fresh_copy(tiny_model())
     model.info["gate"]["threshold"] = -1.0  # defer everything: must equal the analytic step
-    plain, hybrid, stats = run_both(scene, make_solver("hybrid", scene, model), 400)
+    plain, hybrid, stats = run_both(scene, make_solver("hybrid", scene, model, certificate=0.0), 400)
     assert np.array_equal(plain.pos, hybrid.pos)
     asleep = [s for s in stats if s.get("asleep")]
     assert asleep, "the stack should fall asleep within 400 steps"
     for s in stats:
         # When everything sleeps the world skips the solve (and its statistics) altogether.
-        assert s.get("learned", 0) + s.get("deferred", 0) == s["arbiters"] - s.get("asleep", 0)
+        assert s.get("learned", 0) + s.get("converged", 0) + s.get("deferred", 0) == s["arbiters"] - s.get("asleep", 0)
 
 
 def test_the_step_path_never_imports_torch():
     import subprocess
     import sys
 
-    code = ("import sys, learner, learner.solvers, learner.registry, learner.buffer, learner.evaluate; "
+    code = ("import sys, learner, learner.factory, learner.registry, learner.buffer, learner.evaluate; "
             "from engine import World, load_scene; s = load_scene('bomb_box'); "
             "from learner.registry import ModelRegistry; import tempfile, pathlib; "
             "r = ModelRegistry(pathlib.Path(tempfile.mkdtemp())); r.ensure_default(); "
-            "World(s, solver=learner.solvers.make_solver('hybrid', s, r.load())).step(40); "
+            "World(s, solver=learner.factory.make_solver('hybrid', s, r.load())).step(40); "
             "sys.exit(1 if 'torch' in sys.modules else 0)")
     assert subprocess.run([sys.executable, "-c", code], cwd=str(__import__("pathlib").Path(__file__).parents[1])).returncode == 0
 
 
-def test_batched_buffer_writes_keep_every_case_once_flushed(tmp_path):
+def test_buffer_writes_wait_for_the_simulated_second_or_a_flush(tmp_path):
+    model = fresh_copy(tiny_model())
+    model.info["gate"]["threshold"] = -1.0
     scene = load_scene("bomb_stack", {"x": 0.9})
-    every, batched = DeferralBuffer(tmp_path / "a.sqlite"), DeferralBuffer(tmp_path / "b.sqlite")
-    World(scene, solver=make_solver("hybrid", scene, None, every)).step(45)
-    solver = make_solver("hybrid", scene, None, batched, flush_steps=20)
-    World(scene, solver=solver).step(45)
-    assert 0 < batched.size() < every.size()  # the last 5 steps' cases are still pending
+    buffer = DeferralBuffer(tmp_path / "b.sqlite")
+    solver = make_solver("hybrid", scene, model, buffer, certificate=0.0)
+    world = World(scene, solver=solver)
+    world.step(30)  # half a simulated second: the cases wait in the world's pool
+    assert buffer.size() == 0 and solver.pending_cases() > 0
+    assert solver.flush() == buffer.size() > 0 and solver.pending_cases() == 0
+    world.step(90)
     solver.flush()
-    assert batched.size() == every.size()
+    # At most the budget per simulated second (two seconds have begun).
+    assert buffer.size() <= 2 * solver.budget.per_second

@@ -1,5 +1,6 @@
-"""The learner's one-call steps (learner/one_call.py, and the collide phase in one call for the
-warm-start solver) give bit for bit the results of the separate calls."""
+"""The learner's whole-step kernels (learner/learned_step.py: collide phase, solve and integrate in
+one call) give bit for bit the results of the step made of separate calls, which calls the same
+solve functions after the world's collide and pre-step."""
 import dataclasses
 
 import numpy as np
@@ -9,10 +10,8 @@ from engine import World, load_scene
 from engine.catalog import solver_scene
 from learner.buffer import DeferralBuffer
 from learner.defaults import default_model_dir
-from learner.features import tolerance
 from learner.model import load_model
-from learner.one_call import _tolerance
-from learner.solvers import make_solver
+from learner.factory import make_solver
 
 
 @pytest.fixture(scope="module")
@@ -60,27 +59,20 @@ def test_without_accumulated_impulses_or_warm_starting(model):
                 same_state(one, separate)
 
 
-def test_the_hybrid_queues_the_same_deferred_cases(model, tmp_path):
+def test_the_hybrid_buffers_the_same_deferred_cases(model, tmp_path):
     scene = load_scene("bomb_pyramid")
     buffers = [DeferralBuffer(tmp_path / f"{i}.sqlite3") for i in range(2)]
-    one = World(scene, solver=make_solver("hybrid", scene, model=model, buffer=buffers[0], flush_steps=1000))
-    separate = World(scene, solver=make_solver("hybrid", scene, model=model, buffer=buffers[1], flush_steps=1000))
+    one = World(scene, solver=make_solver("hybrid", scene, model=model, buffer=buffers[0]))
+    separate = World(scene, solver=make_solver("hybrid", scene, model=model, buffer=buffers[1]))
     separate.separate_calls = True
     one.step(200)
     separate.step(200)
-    a, b = one.solver._pending, separate.solver._pending
-    assert len(a) == len(b) and len(a) > 0
-    for x, y in zip(a, b):
-        for field in dataclasses.fields(x):
-            u, v = getattr(x, field.name), getattr(y, field.name)
-            assert np.array_equal(u, v) if isinstance(u, np.ndarray) else u == v
-
-
-def test_the_kernel_tolerance_is_numpys():
-    rng = np.random.default_rng(3)
-    p = rng.normal(size=(500, 4)) * 10.0 ** rng.uniform(-6, 3, size=(500, 4))
-    m_eff = rng.uniform(0.01, 20.0, 500)
-    assert np.array_equal(_tolerance(p, m_eff, 0.1635), tolerance(p, m_eff, 0.1635))
+    one.solver.flush()
+    separate.solver.flush()
+    a, b = (buffer.load("box2d-lite", model.spec.key) for buffer in buffers)
+    assert len(a["id"]) == len(b["id"]) > 0
+    for key in ("features", "pk", "label", "reason"):
+        assert np.array_equal(a[key], b[key])
 
 
 @pytest.mark.parametrize("kind", ["learned", "hybrid", "warm-start"])
@@ -93,8 +85,7 @@ def test_the_one_call_step_skips_the_solve_seam(model, kind):
     # 20 steps: the stack has settled into contact and the bomb has not scattered it yet (how
     # many contacts survive the impact depends on the model: the scene is chaotic).
     world.step(20)
-    # Only a step without arbiters (before the first contact) takes the hybrid's own solve.
-    assert world.arbiter_count > 0 and not any(calls)
+    assert world.arbiter_count > 0 and not calls
     world.separate_calls = True
     world.step(5)
     assert len([c for c in calls if c]) == 5

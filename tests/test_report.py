@@ -1,6 +1,7 @@
 """`bench speed-vs-error`: the Pareto front, the warm-start solver, whole-step teacher forcing,
 the hybrid's threshold, and the report's JSON shape and coverage on a tiny run (no timings
 are asserted)."""
+import copy
 import dataclasses
 import json
 
@@ -12,8 +13,8 @@ from engine.solvers.box2d_lite import Box2DLiteSolver
 from bench import report
 from learner.defaults import default_model_dir
 from learner.metrics import summarise_teacher_forced, teacher_forced, teacher_forced_steps
-from learner.model import load_model
-from learner.solvers import make_solver
+from learner.model import EnsembleModel, load_model
+from learner.factory import make_solver
 
 
 @pytest.fixture(scope="module")
@@ -21,19 +22,14 @@ def model():
     return load_model(default_model_dir("box2d-lite"))
 
 
-class ConstantModel:
-    """Stands in for an ensemble: every member predicts `offset` tolerance scales over the
-    K-iteration impulses (0: the K-iteration impulses themselves)."""
-
-    method = "box2d-lite"
-    version = "constant"
-
-    def __init__(self, spec, offset=0.0):
-        self.spec = spec
-        self.offset = offset
-
-    def forward(self, features):
-        return np.full((3, features.shape[0], 4), self.offset)
+def constant_model(model, offset=0.0, members=3):
+    """A real ensemble whose every member predicts `offset` tolerance scales over the K-pass
+    impulses (0: the K-pass impulses themselves): zero weights, the offset as the bias."""
+    n_features = model.spec.size
+    info = copy.deepcopy(model.info)
+    info["architecture"]["activation"] = "relu"
+    info["version"] = "constant"
+    return EnsembleModel([np.zeros((members, n_features, 4))], [np.full((members, 4), float(offset))], info)
 
 
 # ------------------------------------------------------------------------ Pareto
@@ -67,7 +63,7 @@ def test_warm_start_with_a_zero_correction_is_k_plus_n_analytic_iterations(model
     """The prediction is the warm start of the extra passes: predicting the K-iteration impulses
     leaves exactly the analytic solve with K + n iterations, bit for bit."""
     scene = load_scene("bomb_stack", {"x": 0.725})
-    zero = ConstantModel(model.spec)
+    zero = constant_model(model)
     for n in (1, 2):
         plain = World(scene, solver=Box2DLiteSolver(iterations=model.spec.k_iterations + n))
         warm = World(scene, solver=make_solver("warm-start", scene, zero, iterations=n))
@@ -85,7 +81,7 @@ def test_warm_start_passes_pull_a_wrong_prediction_towards_the_solution(model):
     (Two passes at a time: sequential impulses shrink the impulse error, not each pass's RMS
     velocity error; with K = 8 under it, the first pass alone moved that by +0.8 %.)"""
     scene = load_scene("bomb_stack", {"x": 0.725})
-    wrong = ConstantModel(model.spec, offset=3.0)
+    wrong = constant_model(model, offset=3.0)
     reference = dataclasses.replace(scene, iterations=100)
     configs = {}
     for n in (0, 2, 4):
@@ -108,8 +104,8 @@ def test_warm_start_rejects_what_it_cannot_run(model):
         make_solver("warm-start", scene, None)
     with pytest.raises(ValueError, match="iterations"):
         make_solver("warm-start", scene, model, iterations=-1)
-    soft = ConstantModel(model.spec)
-    soft.method = "soft-step"
+    soft = constant_model(model)
+    soft.info["method"] = "soft-step"
     with pytest.raises(ValueError, match="soft-step"):
         make_solver("warm-start", scene, soft)
 
@@ -149,20 +145,22 @@ def test_soft_step_configurations_compare_velocities_against_more_substeps():
 def test_hybrid_threshold_moves_the_gate(model):
     scene = load_scene("bomb_stack", {"x": 0.725})
     plain = World(scene)
-    shut = World(scene, solver=make_solver("hybrid", scene, model, threshold=0.0))
-    deferred = {}
+    # A threshold of zero trusts no prediction and a zero certificate keeps no answer: exactly
+    # the analytic step.
+    shut = World(scene, solver=make_solver("hybrid", scene, model, threshold=0.0, certificate=0.0))
+    uncertain = {}
     for factor in (None, 100.0):
         options = {} if factor is None else {"threshold": factor * model.threshold,
                                              "velocity_cap": factor * model.velocity_cap}
         world = World(scene, solver=make_solver("hybrid", scene, model, **options))
-        deferred[factor] = sum(world.step()["deferred"] for _ in range(90))
+        uncertain[factor] = sum(world.step()["deferral_reasons"]["uncertain"] for _ in range(90))
     for _ in range(90):
         plain.step()
         stats = shut.step()
-        assert stats["learned"] == 0
-    # A threshold of zero trusts nothing: exactly the analytic step.
+        assert stats["learned"] == stats["converged"] == 0
     assert np.array_equal(plain.pos, shut.pos) and np.array_equal(plain.vel, shut.vel)
-    assert deferred[100.0] < deferred[None]
+    # A looser gate sends more predictions on to the certificate.
+    assert uncertain[100.0] < uncertain[None]
     with pytest.raises(ValueError, match="threshold"):
         make_solver("hybrid", scene, model, threshold=-1.0)
     with pytest.raises(ValueError, match="velocity_cap"):

@@ -22,26 +22,20 @@ import numpy as np
 
 from engine.joints import apply_joint_impulse
 # The plain kernel's per-arbiter solves, so both kernels share one arithmetic.
-from engine.solvers.box2d_lite import (BIAS, MASS_N, MASS_T, R1X, R1Y, R2X, R2Y, _load, pack_points,
-                                       _point, _store, iterate)
+from engine.solvers.box2d_lite import (BIAS, MASS_N, MASS_T, R1X, R1Y, R2X, R2Y, iterate, load_pair,
+                                       pack_points, point_impulses, store_pair)
 from engine.solvers.schedule import level_order
-
-# METRICS.md §1: relative and absolute (gravity impulse over one step) parts of the tolerance.
-RELATIVE_TOL = 0.05
-GRAVITY_TOL = 0.01
+from engine.tolerance import ABSOLUTE, RELATIVE
 
 # Defaults: one pass for all, then an arbiter freezes once a pass changes its impulses by less
 # than a tenth of a step of gravity on its effective mass (10 x the absolute part, none of the
-# relative one). The relative part lets the heavily loaded arbiters of a stack freeze with
-# large absolute errors, and a body's velocity error is the absolute impulse error over its
-# mass: on bomb_pyramid launches the prototype's setting below (2 passes, 0.1 x the full
-# tolerance) ran 0.68-0.83 of the plain passes and tracked fewer launches than this one at
-# 0.4-0.5 (bench/engine_work.py has the curve).
+# relative one: that part lets a stack's heavily loaded arbiters freeze with large absolute
+# errors, and a body's velocity error is the absolute impulse error over its mass).
 DEFAULT_MIN_ITERATIONS = 1
 DEFAULT_TOLERANCE_FACTOR = 10.0
 DEFAULT_RELATIVE_TOLERANCE = 0.0
 # The prototype's "convergence freeze" (LEARNING-NOTES.md), as AdaptiveSolver keywords.
-PROTOTYPE = {"min_iterations": 2, "tolerance_factor": 0.1, "relative_tolerance": RELATIVE_TOL}
+PROTOTYPE = {"min_iterations": 2, "tolerance_factor": 0.1, "relative_tolerance": RELATIVE}
 
 
 @numba.njit(inline="always")
@@ -51,7 +45,7 @@ def _tracked_point(v, a, c, im1, ii1, im2, ii2, arb, packed):
     q = packed[a, c]
     pn0 = arb.pn[a, c]
     pt0 = arb.pt[a, c]
-    out = _point(v[0], v[1], v[2], v[3], v[4], v[5], im1, ii1, im2, ii2,
+    out = point_impulses(v[0], v[1], v[2], v[3], v[4], v[5], im1, ii1, im2, ii2,
                  arb.normal[a, 0], arb.normal[a, 1], q[R1X], q[R1Y], q[R2X], q[R2Y],
                  q[MASS_N], q[MASS_T], q[BIAS], pn0, pt0, arb.friction[a], True)
     pn, pt = out[6], out[7]
@@ -67,14 +61,14 @@ def _tracked_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia):
     """One pass over arbiter a's points; returns its squared increment and squared impulse."""
     b1, b2 = arb.body1[a], arb.body2[a]
     im1, ii1, im2, ii2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
-    v = _load(vel, angvel, b1, b2)
+    v = load_pair(vel, angvel, b1, b2)
     inc2 = 0.0
     p2 = 0.0
     for c in range(arb.count[a]):
         v, dinc, dp = _tracked_point(v, a, c, im1, ii1, im2, ii2, arb, packed)
         inc2 += dinc
         p2 += dp
-    _store(vel, angvel, b1, b2, v)
+    store_pair(vel, angvel, b1, b2, v)
     return inc2, p2
 
 
@@ -85,19 +79,19 @@ def _tracked_two(a, b, arb, packed, vel, angvel, inv_mass, inv_inertia):
     a1, a2, b1, b2 = arb.body1[a], arb.body2[a], arb.body1[b], arb.body2[b]
     ima1, iia1, ima2, iia2 = inv_mass[a1], inv_inertia[a1], inv_mass[a2], inv_inertia[a2]
     imb1, iib1, imb2, iib2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
-    va = _load(vel, angvel, a1, a2)
-    vb = _load(vel, angvel, b1, b2)
+    va = load_pair(vel, angvel, a1, a2)
+    vb = load_pair(vel, angvel, b1, b2)
     va, inc_a0, p_a0 = _tracked_point(va, a, 0, ima1, iia1, ima2, iia2, arb, packed)
     vb, inc_b0, p_b0 = _tracked_point(vb, b, 0, imb1, iib1, imb2, iib2, arb, packed)
     va, inc_a1, p_a1 = _tracked_point(va, a, 1, ima1, iia1, ima2, iia2, arb, packed)
     vb, inc_b1, p_b1 = _tracked_point(vb, b, 1, imb1, iib1, imb2, iib2, arb, packed)
-    _store(vel, angvel, a1, a2, va)
-    _store(vel, angvel, b1, b2, vb)
+    store_pair(vel, angvel, a1, a2, va)
+    store_pair(vel, angvel, b1, b2, vb)
     return inc_a0 + inc_a1, p_a0 + p_a1, inc_b0 + inc_b1, p_b0 + p_b1
 
 
 @numba.njit(inline="always")
-def _below(inc2, p2, relative_tol, gravity_tol):
+def below_tolerance(inc2, p2, relative_tol, gravity_tol):
     """Is an increment (squared norm inc2) below the tolerance of an impulse (squared norm p2)?
 
     Scalars only: an inlined helper taking arrays, with branches, would keep numba's reference
@@ -108,20 +102,20 @@ def _below(inc2, p2, relative_tol, gravity_tol):
 
 @numba.njit(cache=True)
 def gravity_tolerances(arb, inv_mass, tolerance_factor, gravity_impulse):
-    """Each arbiter's absolute tolerance: tolerance_factor x GRAVITY_TOL of `gravity_impulse`
+    """Each arbiter's absolute tolerance: tolerance_factor x ABSOLUTE of `gravity_impulse`
     (|g| times the step, or a soft-step substep) on its effective mass; 0 between static bodies."""
     n = arb.body1.shape[0]
     out = np.empty(n)
     for a in range(n):
         im = inv_mass[arb.body1[a]] + inv_mass[arb.body2[a]]
-        out[a] = tolerance_factor * GRAVITY_TOL * gravity_impulse / im if im > 0.0 else 0.0
+        out[a] = tolerance_factor * ABSOLUTE * gravity_impulse / im if im > 0.0 else 0.0
     return out
 
 
 @numba.njit(cache=True)
 def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations, max_iterations,
                      tolerance_factor, gravity_dt, solve_mask, joint_mask, check_every=1, rejoin=True,
-                     relative_tolerance=RELATIVE_TOL):
+                     relative_tolerance=RELATIVE):
     """Up to `max_iterations` passes over the arbiters in solve_mask that have not converged.
 
     Joints in joint_mask get every pass (they are few; freezing them drifts soft chains).
@@ -144,6 +138,7 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
     # iterating); touched[b]: the last solve that had not converged and moved body b.
     frozen_at = np.full(n_arb, -1, np.int64)
     touched = np.full(vel.shape[0] + 1, -1, np.int64)
+
     # The bodies whose touches make an arbiter stale: a static body never moves, so it reads
     # the extra slot past the bodies, which no solve writes.
     moved1 = np.empty(n_arb, np.int64)
@@ -202,14 +197,14 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
                                                           inv_inertia)
                     if judge:
                         seq += 1
-                        if _below(inc_a, p_a, relative_tol, gravity_tol[a]):
+                        if below_tolerance(inc_a, p_a, relative_tol, gravity_tol[a]):
                             frozen_at[a] = seq
                             frozen += 1
                         else:
                             touched[arb.body1[a]] = seq
                             touched[arb.body2[a]] = seq
                         seq += 1
-                        if _below(inc_b, p_b, relative_tol, gravity_tol[b]):
+                        if below_tolerance(inc_b, p_b, relative_tol, gravity_tol[b]):
                             frozen_at[b] = seq
                             frozen += 1
                         else:
@@ -222,7 +217,7 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
                     inc_a, p_a = _tracked_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia)
                     seq += 1
                     if judge:
-                        if _below(inc_a, p_a, relative_tol, gravity_tol[a]):
+                        if below_tolerance(inc_a, p_a, relative_tol, gravity_tol[a]):
                             frozen_at[a] = seq
                             frozen += 1
                         else:
@@ -309,6 +304,12 @@ class AdaptiveSolver:
                                        world.inv_inertia, max_iterations, world.accumulate_impulses,
                                        arbiter_mask, joint_mask, self.pass_args(world))
         return self.stats(n_arb, asleep, passes, frozen)
+
+    def whole_step(self, world, method):
+        """The step in one kernel call (Box2DLiteMethod.plain_step), with these passes."""
+        max_iterations = world.iterations if self.max_iterations is None else self.max_iterations
+        n_arb, passes, frozen = method.plain_step(world, max_iterations, self.pass_args(world))
+        return self.stats(n_arb, 0, passes, frozen)
 
     def pass_args(self, world, done=0):
         """masked_passes' `adaptive` argument for this solver in `world`, after `done` passes

@@ -9,32 +9,31 @@ side so the processor can overlap their long chains of dependent arithmetic.
 import numba
 import numpy as np
 
-from engine.integrate import integrate_velocities
 from engine.joints import apply_joint_impulse
 from engine.solvers.schedule import masked_levels
 
 
 
 @numba.njit(inline="always")
-def _max(a, b):
+def max_of(a, b):
     # Box2D-Lite's Max and Min; plain selects, without Python's NaN handling.
     return a if a > b else b
 
 
 @numba.njit(inline="always")
-def _min(a, b):
+def min_of(a, b):
     return a if a < b else b
 
 
 @numba.njit(inline="always")
-def _apply(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, r1x, r1y, r2x, r2y, px, py):
+def apply_pair(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, r1x, r1y, r2x, r2y, px, py):
     """Impulse P at the contact: -P on body 1, +P on body 2 (momentum is conserved)."""
     return (v1x - im1 * px, v1y - im1 * py, w1 - ii1 * (r1x * py - r1y * px),
             v2x + im2 * px, v2y + im2 * py, w2 + ii2 * (r2x * py - r2y * px))
 
 
 @numba.njit(inline="always")
-def _point(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, nx, ny, r1x, r1y, r2x, r2y,
+def point_impulses(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, nx, ny, r1x, r1y, r2x, r2y,
            mass_n, mass_t, bias, pn, pt, mu, accumulate_impulses):
     """One contact point: the normal impulse, then friction; returns the new body velocities
     and accumulated impulses."""
@@ -46,11 +45,11 @@ def _point(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, nx, ny, r1x, r1y, r2x
     dpn = mass_n * (-vn + bias)
     if accumulate_impulses:
         pn0 = pn
-        pn = _max(pn0 + dpn, 0.0)
+        pn = max_of(pn0 + dpn, 0.0)
         dpn = pn - pn0
     else:
-        dpn = _max(dpn, 0.0)
-    v1x, v1y, w1, v2x, v2y, w2 = _apply(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
+        dpn = max_of(dpn, 0.0)
+    v1x, v1y, w1, v2x, v2y, w2 = apply_pair(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
                                         r1x, r1y, r2x, r2y, dpn * nx, dpn * ny)
 
     dvx = ((v2x - w2 * r2y) - v1x) + w1 * r1y
@@ -60,12 +59,12 @@ def _point(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, nx, ny, r1x, r1y, r2x
     if accumulate_impulses:
         max_pt = mu * pn
         pt0 = pt
-        pt = _max(-max_pt, _min(pt0 + dpt, max_pt))
+        pt = max_of(-max_pt, min_of(pt0 + dpt, max_pt))
         dpt = pt - pt0
     else:
         max_pt = mu * dpn
-        dpt = _max(-max_pt, _min(dpt, max_pt))
-    v1x, v1y, w1, v2x, v2y, w2 = _apply(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
+        dpt = max_of(-max_pt, min_of(dpt, max_pt))
+    v1x, v1y, w1, v2x, v2y, w2 = apply_pair(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
                                         r1x, r1y, r2x, r2y, dpt * tx, dpt * ty)
     return v1x, v1y, w1, v2x, v2y, w2, pn, pt
 
@@ -93,9 +92,9 @@ def pack_points(arb):
 
 @numba.njit(inline="always")
 def _solve_packed_point(v, a, c, im1, ii1, im2, ii2, arb, packed, accumulate_impulses):
-    """_point for point c of arbiter a; v = (v1x, v1y, w1, v2x, v2y, w2)."""
+    """point_impulses for point c of arbiter a; v = (v1x, v1y, w1, v2x, v2y, w2)."""
     q = packed[a, c]
-    out = _point(v[0], v[1], v[2], v[3], v[4], v[5], im1, ii1, im2, ii2,
+    out = point_impulses(v[0], v[1], v[2], v[3], v[4], v[5], im1, ii1, im2, ii2,
                  arb.normal[a, 0], arb.normal[a, 1], q[R1X], q[R1Y], q[R2X], q[R2Y],
                  q[MASS_N], q[MASS_T], q[BIAS], arb.pn[a, c], arb.pt[a, c], arb.friction[a],
                  accumulate_impulses)
@@ -105,12 +104,12 @@ def _solve_packed_point(v, a, c, im1, ii1, im2, ii2, arb, packed, accumulate_imp
 
 
 @numba.njit(inline="always")
-def _load(vel, angvel, b1, b2):
+def load_pair(vel, angvel, b1, b2):
     return vel[b1, 0], vel[b1, 1], angvel[b1], vel[b2, 0], vel[b2, 1], angvel[b2]
 
 
 @numba.njit(inline="always")
-def _store(vel, angvel, b1, b2, v):
+def store_pair(vel, angvel, b1, b2, v):
     vel[b1, 0], vel[b1, 1], angvel[b1] = v[0], v[1], v[2]
     vel[b2, 0], vel[b2, 1], angvel[b2] = v[3], v[4], v[5]
 
@@ -120,10 +119,10 @@ def _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_im
     """One pass over the points of arbiter a."""
     b1, b2 = arb.body1[a], arb.body2[a]
     im1, ii1, im2, ii2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
-    v = _load(vel, angvel, b1, b2)
+    v = load_pair(vel, angvel, b1, b2)
     for c in range(arb.count[a]):
         v = _solve_packed_point(v, a, c, im1, ii1, im2, ii2, arb, packed, accumulate_impulses)
-    _store(vel, angvel, b1, b2, v)
+    store_pair(vel, angvel, b1, b2, v)
 
 
 @numba.njit(inline="always")
@@ -134,13 +133,13 @@ def _solve_two(a, b, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate
     a1, a2, b1, b2 = arb.body1[a], arb.body2[a], arb.body1[b], arb.body2[b]
     ima1, iia1, ima2, iia2 = inv_mass[a1], inv_inertia[a1], inv_mass[a2], inv_inertia[a2]
     imb1, iib1, imb2, iib2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
-    va = _load(vel, angvel, a1, a2)
-    vb = _load(vel, angvel, b1, b2)
+    va = load_pair(vel, angvel, a1, a2)
+    vb = load_pair(vel, angvel, b1, b2)
     for c in range(2):
         va = _solve_packed_point(va, a, c, ima1, iia1, ima2, iia2, arb, packed, accumulate_impulses)
         vb = _solve_packed_point(vb, b, c, imb1, iib1, imb2, iib2, arb, packed, accumulate_impulses)
-    _store(vel, angvel, a1, a2, va)
-    _store(vel, angvel, b1, b2, vb)
+    store_pair(vel, angvel, a1, a2, va)
+    store_pair(vel, angvel, b1, b2, vb)
 
 
 @numba.njit(cache=True)
@@ -197,107 +196,7 @@ class Box2DLiteSolver:
                 world.joint_awake)
         return None
 
-
-class Box2DLiteMethod:
-    """The `box2d-lite` method after collide: pre-step -> contact solve -> integrate velocities."""
-
-    name = "box2d-lite"
-
-    def __init__(self, scene):
-        self._no_margin = np.zeros(len(scene.bodies))
-        self._options = scene.solver
-        self._kernels = None  # engine/solvers/whole_step.py, imported on first use
-
-    def default_solver(self):
-        if self._options.get("adaptive"):
-            # Imported here: the adaptive solver builds on this module's kernels.
-            from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TOLERANCE,
-                                                 DEFAULT_TOLERANCE_FACTOR, AdaptiveSolver)
-
-            return AdaptiveSolver(
-                min_iterations=self._options.get("adaptive_min_iterations", DEFAULT_MIN_ITERATIONS),
-                tolerance_factor=self._options.get("adaptive_tolerance_factor", DEFAULT_TOLERANCE_FACTOR),
-                relative_tolerance=self._options.get("adaptive_relative_tolerance", DEFAULT_RELATIVE_TOLERANCE),
-            )
-        return Box2DLiteSolver()
-
-    def contact_margins(self, world):
-        # Box2D-Lite creates contacts only for touching or penetrating boxes.
-        return self._no_margin
-
-    def _one_call_kernels(self):
-        if self._kernels is None:
-            # Imported here: the kernels and the adaptive solver build on this module.
-            from engine.solvers import whole_step
-            from engine.solvers.adaptive import NOT_ADAPTIVE, AdaptiveSolver
-            from engine.world import ALLOWED_PENETRATION, BIAS_FACTOR
-
-            self._kernels, self._adaptive_type, self._not_adaptive = whole_step, AdaptiveSolver, NOT_ADAPTIVE
-            self._position_constants = BIAS_FACTOR, ALLOWED_PENETRATION
-        return self._kernels
-
-    def step_inputs(self, world):
-        """What the one-call collide phase reads, from the world: whole_step.StepInputs as the
-        flat tuple the kernels take, the joints' arrays spread (whole_step.unpack)."""
-        self._one_call_kernels()
-        bias_factor, allowed_penetration = self._position_constants
-        old_fl, old_it = world.flat_arbiters()
-        return ((world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass, world.inv_inertia,
-                 world.friction, self._no_margin, old_fl, old_it) + tuple(world.joints)
-                + (world.dt, world.gravity[0], world.gravity[1], bias_factor if world.position_correction else 0.0,
-                   allowed_penetration, world.warm_starting, world.accumulate_impulses, world.position_correction))
-
-    def whole_step(self, world):
-        """The step without sleeping, in as few kernel calls as the solver allows; returns
-        (done, stats) for World.step.
-
-        The method's own plain or adaptive solve: the whole step in one call
-        (engine/solvers/whole_step.py). A solver with `one_call_step(world, method)` (the
-        learner's) runs its own one-call step, or returns (False, None) to take the path every
-        other solver takes: collide and pre-step in one call, then its solve, then integrate.
-        """
-        kernels = self._one_call_kernels()
-        solver = type(world.solver)
-        if solver is Box2DLiteSolver:
-            adaptive = None
-            iterations = world.iterations if world.solver.iterations is None else world.solver.iterations
-        elif solver is self._adaptive_type:
-            adaptive = world.solver
-            iterations = world.iterations if adaptive.max_iterations is None else adaptive.max_iterations
-        else:
-            own = getattr(world.solver, "one_call_step", None)
-            done, stats = (False, None) if own is None else own(world, self)
-            if done:
-                return True, stats
-            self.collide_phase(world)
-            stats = world.solver.solve(world)
-            integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
-            return True, stats
-        pass_args = self._not_adaptive if adaptive is None else adaptive.pass_args(world)
-        bias_factor, allowed_penetration = self._position_constants
-        old = world.flat_arbiters()
-        fl, it, passes, frozen = kernels.whole_step(
-            world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass,
-            world.inv_inertia, world.friction, self._no_margin, old[0], old[1], world.joints,
-            world.dt, world.gravity[0], world.gravity[1], bias_factor if world.position_correction else 0.0,
-            allowed_penetration, world.warm_starting, world.accumulate_impulses, world.position_correction,
-            iterations, pass_args)
-        n_arb = world.set_flat_arbiters(fl, it)
-        world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
-        if adaptive is None:
-            return True, None
-        return True, adaptive.stats(n_arb, 0, passes, frozen)
-
-    def collide_phase(self, world):
-        """World.collide and World.prestep (no sleeping) in one kernel call; the arbiters are
-        held flat. Returns their count."""
-        fl, it = self._one_call_kernels().collide(self.step_inputs(world))
-        n_arb = world.set_flat_arbiters(fl, it)
-        world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
-        return n_arb
-
-    def advance(self, world):
-        world.prestep()
-        stats = world.solver.solve(world)
-        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
-        return stats
+    def whole_step(self, world, method):
+        """The step in one kernel call (Box2DLiteMethod.plain_step)."""
+        method.plain_step(world, world.iterations if self.iterations is None else self.iterations, None)
+        return None

@@ -33,10 +33,11 @@ import numpy as np
 
 from engine.integrate import apply_impulse, integrate_forces, integrate_velocities
 # Box2D-Lite's scalar helpers: plain-select max/min, and an impulse on two bodies' velocities.
-from engine.solvers.box2d_lite import _apply as _push
-from engine.solvers.box2d_lite import _max, _min
+from engine.solvers.box2d_lite import apply_pair as _push
+from engine.solvers.box2d_lite import max_of as _max
+from engine.solvers.box2d_lite import min_of as _min
 from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TOLERANCE, DEFAULT_TOLERANCE_FACTOR,
-                                     _below, gravity_tolerances)
+                                     below_tolerance, gravity_tolerances)
 
 # Option defaults; every one can be set in the scene's "solver" block (engine/scene.py checks them).
 DEFAULTS = {
@@ -385,7 +386,7 @@ def solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bi
                 dt = arb.pt[a, c] - pt0[a, c]
                 inc2 += dn * dn + dt * dt
                 p2 += arb.pn[a, c] * arb.pn[a, c] + arb.pt[a, c] * arb.pt[a, c]
-            if _below(inc2, p2, factor * relative, gravity_tol[a]):
+            if below_tolerance(inc2, p2, factor * relative, gravity_tol[a]):
                 active[a] = False
             else:
                 touched[arb.body1[a]] = inv_mass[arb.body1[a]] != 0.0

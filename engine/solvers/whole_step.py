@@ -10,14 +10,10 @@ the results are bit for bit those of the step made of separate calls; only the d
 
 `collide_phase` is the step up to the contact solve (broad phase -> collide -> forces ->
 pre-step), returning the arbiters flat. Box2DLiteMethod.whole_step runs it for any solver
-other than its own (then that solver's solve and integrate), and a solver with its own
-one-call step (learner/solvers.py) calls it from inside its kernel, so its solve runs in the
-same call.
-
-Kernels called with a solver's one-call step take the step's inputs as one flat tuple
-(Box2DLiteMethod.step_inputs) and `unpack` it into `StepInputs` inside: numba types a
-namedtuple argument field by field in Python, so passing StepInputs (with the Joints namedtuple
-in it) costs about twice as much.
+other than its own (then that solver's solve and integrate), and a WholeStepSolver (the
+learner's) calls it from inside its own kernel, so its solve runs in the same call. Those
+kernels take the step's inputs as one StepInputs (Box2DLiteMethod.step_inputs) and `unpack`
+it into a Step inside.
 """
 from collections import namedtuple
 
@@ -31,22 +27,30 @@ from engine.joints import Joints, prestep_joints
 from engine.solvers.adaptive import masked_passes
 
 # What the collide phase reads: the world's arrays, the last step's arbiters flat (old_fl,
-# old_it), the joints and the step's constants. One numba argument (a namedtuple).
+# old_it), the joints' arrays (Joints' fields, prefixed) and the step's constants; flat, since
+# numba types a nested namedtuple argument field by field in Python, at twice the cost.
+JOINT_FIELDS = tuple(f"joint_{name}" for name in Joints._fields)
 StepInputs = namedtuple("StepInputs", [
+    "pos", "angle", "vel", "angvel", "half", "inv_mass", "inv_inertia", "friction", "margin",
+    "old_fl", "old_it", *JOINT_FIELDS, "dt", "gx", "gy", "bias_factor", "allowed_penetration",
+    "warm_starting", "accumulate_impulses", "position_correction",
+])
+# The same with the joints as one Joints, as the kernels read it.
+Step = namedtuple("Step", [
     "pos", "angle", "vel", "angvel", "half", "inv_mass", "inv_inertia", "friction", "margin",
     "old_fl", "old_it", "joints", "dt", "gx", "gy", "bias_factor", "allowed_penetration",
     "warm_starting", "accumulate_impulses", "position_correction",
 ])
-# The flat tuple: StepInputs' fields in order, the joints' arrays spread where `joints` is.
-assert StepInputs._fields.index("joints") == 11 and len(Joints._fields) == 11 and len(StepInputs._fields) == 20
 
 
 @numba.njit(cache=True)
 def unpack(t):
-    """StepInputs from the flat tuple (Box2DLiteMethod.step_inputs)."""
-    joints = Joints(t[11], t[12], t[13], t[14], t[15], t[16], t[17], t[18], t[19], t[20], t[21])
-    return StepInputs(t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8], t[9], t[10], joints,
-                      t[22], t[23], t[24], t[25], t[26], t[27], t[28], t[29])
+    """Step from StepInputs (Box2DLiteMethod.step_inputs), inside a kernel."""
+    joints = Joints(t.joint_body1, t.joint_body2, t.joint_local1, t.joint_local2, t.joint_softness,
+                    t.joint_bias_factor, t.joint_p, t.joint_r1, t.joint_r2, t.joint_mass, t.joint_bias)
+    return Step(t.pos, t.angle, t.vel, t.angvel, t.half, t.inv_mass, t.inv_inertia, t.friction, t.margin,
+                t.old_fl, t.old_it, joints, t.dt, t.gx, t.gy, t.bias_factor, t.allowed_penetration,
+                t.warm_starting, t.accumulate_impulses, t.position_correction)
 
 
 @numba.njit(cache=True)
@@ -69,19 +73,19 @@ def collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction
 
 @numba.njit(cache=True)
 def collide_inputs(s):
-    """collide_phase on a StepInputs (inside a kernel)."""
+    """collide_phase on a Step (inside a kernel)."""
     return collide_phase(s.pos, s.angle, s.vel, s.angvel, s.half, s.inv_mass, s.inv_inertia, s.friction, s.margin,
                          s.old_fl, s.old_it, s.joints, s.dt, s.gx, s.gy, s.bias_factor, s.allowed_penetration,
                          s.warm_starting, s.accumulate_impulses, s.position_correction)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def collide(t):
-    """collide_phase called from Python, with the flat tuple."""
+    """collide_phase called from Python, with StepInputs."""
     return collide_inputs(unpack(t))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, jt,
                dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
                position_correction, iterations, adaptive):

@@ -1,0 +1,96 @@
+"""The `box2d-lite` method: collide -> pre-step -> contact solve -> integrate velocities.
+
+Without sleeping a step runs in as few numba calls as its solver allows
+(engine/solvers/whole_step.py composes the same kernels in the same order, so the results are
+those of the separate calls bit for bit): the method's own plain or adaptive solve and any
+`WholeStepSolver` (the learner's) run the whole step in one call; any other solver gets the
+collide phase in one call, then its solve, then integrate.
+"""
+import numpy as np
+
+from engine.integrate import integrate_velocities
+from engine.protocols import WholeStepSolver
+from engine.solvers import whole_step as kernels
+from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TOLERANCE, DEFAULT_TOLERANCE_FACTOR,
+                                     NOT_ADAPTIVE, AdaptiveSolver)
+from engine.solvers.box2d_lite import Box2DLiteSolver
+
+# Box2D-Lite's position correction: fraction of penetration removed per step, and the
+# penetration allowed before it kicks in (keeps resting contacts from jittering).
+BIAS_FACTOR = 0.2
+ALLOWED_PENETRATION = 0.01
+
+
+class Box2DLiteMethod:
+    """The `box2d-lite` method after collide: pre-step -> contact solve -> integrate velocities."""
+
+    name = "box2d-lite"
+
+    def __init__(self, scene):
+        self._no_margin = np.zeros(len(scene.bodies))
+        self._options = scene.solver
+        self._checked = None  # the solver last checked for WholeStepSolver, and the answer
+        self._solver_whole = False
+
+    def default_solver(self):
+        if self._options.get("adaptive"):
+            return AdaptiveSolver(
+                min_iterations=self._options.get("adaptive_min_iterations", DEFAULT_MIN_ITERATIONS),
+                tolerance_factor=self._options.get("adaptive_tolerance_factor", DEFAULT_TOLERANCE_FACTOR),
+                relative_tolerance=self._options.get("adaptive_relative_tolerance", DEFAULT_RELATIVE_TOLERANCE),
+            )
+        return Box2DLiteSolver()
+
+    def contact_margins(self, world):
+        # Box2D-Lite creates contacts only for touching or penetrating boxes.
+        return self._no_margin
+
+    def step_inputs(self, world):
+        """What the one-call collide phase reads, from the world (whole_step.StepInputs)."""
+        old_fl, old_it = world.flat_arbiters()
+        return kernels.StepInputs(
+            world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass, world.inv_inertia,
+            world.friction, self._no_margin, old_fl, old_it, *world.joints, world.dt, world.gravity[0],
+            world.gravity[1], BIAS_FACTOR if world.position_correction else 0.0, ALLOWED_PENETRATION,
+            world.warm_starting, world.accumulate_impulses, world.position_correction)
+
+    def whole_step(self, world):
+        """The step without sleeping (see the module docstring); returns the stats."""
+        solver = world.solver
+        if solver is not self._checked:
+            self._checked, self._solver_whole = solver, isinstance(solver, WholeStepSolver)
+        if self._solver_whole:
+            return solver.whole_step(world, self)
+        self.collide_phase(world)
+        stats = solver.solve(world)
+        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        return stats
+
+    def plain_step(self, world, iterations, adaptive):
+        """The whole step with the method's own passes in one kernel call (`adaptive`:
+        AdaptiveSolver.pass_args, or None for the plain passes); returns (arbiters, arbiter
+        passes, arbiters frozen)."""
+        old_fl, old_it = world.flat_arbiters()
+        fl, it, passes, frozen = kernels.whole_step(
+            world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass,
+            world.inv_inertia, world.friction, self._no_margin, old_fl, old_it, world.joints,
+            world.dt, world.gravity[0], world.gravity[1], BIAS_FACTOR if world.position_correction else 0.0,
+            ALLOWED_PENETRATION, world.warm_starting, world.accumulate_impulses, world.position_correction,
+            iterations, NOT_ADAPTIVE if adaptive is None else adaptive)
+        n_arb = world.set_flat_arbiters(fl, it)
+        world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
+        return n_arb, passes, frozen
+
+    def collide_phase(self, world):
+        """World.collide and World.prestep (no sleeping) in one kernel call; the arbiters are
+        held flat. Returns their count."""
+        fl, it = kernels.collide(self.step_inputs(world))
+        n_arb = world.set_flat_arbiters(fl, it)
+        world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
+        return n_arb
+
+    def advance(self, world):
+        world.prestep()
+        stats = world.solver.solve(world)
+        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        return stats

@@ -1,0 +1,42 @@
+"""The solver for a kind ("analytic", "learned", "hybrid", "warm-start") and a scene."""
+from pathlib import Path
+
+from learner.defaults import default_model_dir
+from learner.model import load_model
+from learner.soft_solvers import SoftStepHybridSolver, SoftStepLearnedSolver
+from learner.solvers import KINDS, HybridSolver, LearnedSolver, WarmStartSolver
+
+
+def make_solver(kind, scene, model=None, buffer=None, scene_label=None, **options):
+    """A solver for World(scene, solver=...), or None for "analytic" (the world's own).
+
+    `model` may be a ModelRegistry: the registry's model for the scene's method is used. A
+    soft-step scene gets the soft-step solvers (learner/soft_solvers.py).
+
+    `options` go to the solver: the hybrid's flush_steps (e.g. 30 to batch buffer writes; then
+    call its flush() when a request is done) and threshold / velocity_cap (to move its gate), the
+    learned solver's members, the warm-start solver's iterations (e.g. 2)."""
+    if kind == "analytic":
+        return None
+    if hasattr(model, "load_for_method"):  # a ModelRegistry: its model for the scene's method
+        model = model.load_for_method(scene.method)
+    if scene.method == "soft-step" and kind in ("learned", "hybrid"):
+        if kind == "learned":
+            return SoftStepLearnedSolver(scene, model, **options)
+        return SoftStepHybridSolver(scene, model, buffer=buffer, scene_label=scene_label, **options)
+    if kind == "learned":
+        return LearnedSolver(scene, model, **options)
+    if kind == "hybrid":
+        return HybridSolver(scene, model, buffer=buffer, scene_label=scene_label, **options)
+    if kind == "warm-start":
+        return WarmStartSolver(scene, model, **options)
+    raise ValueError(f"unknown solver kind {kind!r} (known: {', '.join(KINDS)})")
+
+
+def solver_for_cli(kind, scene, model_path=None):
+    """For `hybrid-impulse replay --solver learned|hybrid`: the model at model_path or the shipped one."""
+    path = Path(model_path) if model_path else default_model_dir(scene.method)
+    model = load_model(path) if path is not None and path.exists() else None
+    if kind == "learned" and model is None:
+        raise SystemExit(f"no model for method {scene.method!r}" + (f" at {path}" if path else ""))
+    return make_solver(kind, scene, model=model)

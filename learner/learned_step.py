@@ -1,0 +1,311 @@
+"""The learned, hybrid and warm-start contact solves of box2d-lite, each one numba function.
+
+Every solve starts with the model's K cheap passes (the engine's own pass) and takes the
+contact-frame features after them; then
+
+- `learned_solve`: every awake arbiter gets the ensemble's mean prediction, clamped;
+- `hybrid_solve`: an arbiter keeps an answer only with a physical certificate: one more solve of
+  the arbiter alone, from the state with the candidate answers applied, would change its impulses
+  by less than the certificate tolerance. The cheap passes' own answer is the first candidate
+  (`converged`, no network call); the network's prediction is the second (`learned`); everything
+  else gets the remaining analytic passes (`deferred`), continuing from the prediction where the
+  gate's row checks passed it, else from the cheap passes' answer;
+- `warm_start_solve`: the prediction as the start of a few analytic passes over every arbiter.
+
+A solver's `solve(world)` calls these after the world's collide and pre-step (scenes that
+sleep), and its whole step (`*_step`) runs the engine's collide phase, the solve and integrate
+in one kernel call; there is one implementation of each solve either way.
+"""
+import numba
+import numpy as np
+
+from engine.arbiters import from_flat
+from engine.integrate import integrate_velocities
+from engine.joints import apply_joint_impulse
+from engine.solvers.adaptive import masked_passes
+from engine.solvers.box2d_lite import contact_pass, iterate, load_pair, pack_points, point_impulses
+from engine.solvers.schedule import masked_levels
+from engine.solvers.whole_step import collide_inputs, unpack
+from engine.tolerance import ABSOLUTE, tolerance
+from learner.features import extract_into, impulses
+from learner.forward import forward_into, mean_prediction
+from learner.gate import ACCEPTED, CONVERGED, OUT_OF_DOMAIN, SKIPPED, UNCERTIFIED, decide_kernel
+from learner.impulses import apply_impulses, touching_deferred
+
+
+@numba.njit(cache=True)
+def cheap_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake):
+    """The model's K passes over the awake arbiters and joints; returns (warm start, impulses
+    before the last pass), the features' two snapshots. With the remaining `iterations - K`
+    passes the sequence is exactly the analytic solve."""
+    warm = impulses(arb)
+    if k == 0:
+        return warm, warm.copy()
+    todo, starts = masked_levels(arb.body1, arb.body2, inv_mass, vel.shape[0], awake)
+    packed = pack_points(arb)
+    previous = warm
+    for it in range(k):
+        if it == k - 1:
+            previous = impulses(arb)
+        contact_pass(todo, starts, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate)
+        for j in range(jt.body1.shape[0]):
+            if joint_awake[j]:
+                apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
+    return warm, previous
+
+
+@numba.njit(cache=True)
+def featurise(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, feature_args):
+    """(features, scale, m_eff) of every arbiter; `feature_args` as solvers.feature_args makes them."""
+    k, g_dt, neighbours, rounds, mode, g_vec, n_features = feature_args
+    n = arb.body1.shape[0]
+    features = np.zeros((n, n_features))
+    scale = np.empty(n)
+    m_eff = np.empty(n)
+    if n:
+        extract_into(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds, mode,
+                     g_vec, features, scale, m_eff)
+    return features, scale, m_eff
+
+
+@numba.njit(cache=True)
+def residuals(arb, mask, vel, angvel, inv_mass, inv_inertia):
+    """(A,) the certificate's measure: how far one more solve of each masked arbiter, alone, from
+    the current state would move its accumulated impulses (the norm over its slots). Nothing
+    is written; arbiters outside the mask get 0."""
+    n = arb.body1.shape[0]
+    out = np.zeros(n)
+    for a in range(n):
+        if not mask[a]:
+            continue
+        b1, b2 = arb.body1[a], arb.body2[a]
+        im1, ii1, im2, ii2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
+        v = load_pair(vel, angvel, b1, b2)
+        change2 = 0.0
+        for c in range(arb.count[a]):
+            pn, pt = arb.pn[a, c], arb.pt[a, c]
+            got = point_impulses(v[0], v[1], v[2], v[3], v[4], v[5], im1, ii1, im2, ii2,
+                                 arb.normal[a, 0], arb.normal[a, 1], arb.r1[a, c, 0], arb.r1[a, c, 1],
+                                 arb.r2[a, c, 0], arb.r2[a, c, 1], arb.mass_n[a, c], arb.mass_t[a, c],
+                                 arb.bias[a, c], pn, pt, arb.friction[a], True)
+            v = got[:6]
+            dn = got[6] - pn
+            dt = got[7] - pt
+            change2 += dn * dn + dt * dt
+        out[a] = np.sqrt(change2)
+    return out
+
+
+@numba.njit(cache=True)
+def learned_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate, awake, joint_awake,
+                  feature_args, model, members):
+    """The learned solver: K passes, then every awake arbiter's prediction applied; joints get the
+    rest of the scene's passes."""
+    k = feature_args[0]
+    warm, previous = cheap_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake)
+    n = arb.body1.shape[0]
+    if n:
+        features, scale, _ = featurise(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, feature_args)
+        out = np.zeros((members, n, 4))
+        forward_into(features, model, members, out)
+        predicted = mean_prediction(out, members, impulses(arb), scale, arb.count, arb.friction, awake)
+        apply_impulses(arb, awake, predicted, vel, angvel, inv_mass, inv_inertia)
+    iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, max(iterations - k, 0), accumulate,
+            np.zeros(n, np.bool_), joint_awake)
+
+
+@numba.njit(cache=True)
+def warm_start_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, passes, accumulate, awake, joint_awake,
+                     feature_args, model, members):
+    """The warm-start solver: the learned solve's prediction, then `passes` analytic passes over
+    every awake arbiter and joint (K + passes in all)."""
+    learned_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, feature_args[0], accumulate, awake, joint_awake,
+                  feature_args, model, members)
+    iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, passes, accumulate, awake, joint_awake)
+
+
+@numba.njit(cache=True)
+def _find(parent, b):
+    while parent[b] != b:
+        parent[b] = parent[parent[b]]
+        b = parent[b]
+    return b
+
+
+@numba.njit(cache=True)
+def island_roots(arb, inv_mass, n_bodies):
+    """(A,) each arbiter's island, named by its smallest dynamic body (static bodies link nothing)."""
+    parent = np.arange(n_bodies)
+    for a in range(arb.body1.shape[0]):
+        b1, b2 = arb.body1[a], arb.body2[a]
+        if inv_mass[b1] != 0.0 and inv_mass[b2] != 0.0:
+            r1, r2 = _find(parent, b1), _find(parent, b2)
+            if r1 != r2:
+                parent[max(r1, r2)] = min(r1, r2)
+    out = np.empty(arb.body1.shape[0], np.int64)
+    for a in range(arb.body1.shape[0]):
+        b = arb.body1[a] if inv_mass[arb.body1[a]] != 0.0 else arb.body2[a]
+        out[a] = _find(parent, b)
+    return out
+
+
+@numba.njit(cache=True)
+def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate, awake, joint_awake,
+                 feature_args, model, gate, islands, adaptive):
+    """The hybrid's contact solve (see the module docstring).
+
+    `gate` = (use_model, members, domain lo, domain hi, uncertainty threshold, velocity cap,
+    certificate factor, skip_after, retry_every): with use_model False (a
+    world outside the model's scene-wide domain) only the cheap passes' certificate runs.
+    `islands` = (streak, arbiters) per body, the skip state carried between steps: an island
+    whose network answers failed the certificate `skip_after` steps in a row, with the same
+    arbiters, skips the network (reason skipped), retrying every `retry_every` steps.
+
+    Returns (codes, features, scale, m_eff, pk, label, priority, frozen): codes per arbiter
+    (gate.ACCEPTED for learned, gate.CONVERGED, or the deferral reason), the features and
+    K-pass impulses the buffer's cases need, the impulses the deferred ended with (their label),
+    each deferred arbiter's priority for the buffer (its certificate residual in tolerances, +inf
+    outside the domain) and the arbiters frozen at the end of the remaining passes.
+    """
+    use_model, members, lo, hi, threshold, cap, certificate, skip_after, retry_every = gate
+    streak, island_size = islands
+    k = min(feature_args[0], iterations)
+    g_dt = feature_args[1]
+    warm, previous = cheap_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake)
+    n = arb.body1.shape[0]
+    pk = impulses(arb)
+    # The certificate's tolerance: a multiple of METRICS.md's absolute part on the arbiter.
+    limit = np.empty(n)
+    for a in range(n):
+        limit[a] = certificate * tolerance(0.0, 1.0 / (inv_mass[arb.body1[a]] + inv_mass[arb.body2[a]]), g_dt)
+    codes = np.full(n, CONVERGED, np.int64)
+    priority = np.zeros(n)
+    residual = residuals(arb, awake, vel, angvel, inv_mass, inv_inertia)
+    need = awake & (residual >= limit)
+    # Features only when something is left to predict or to buffer (a resting scene needs none).
+    if need.any():
+        features, scale, m_eff = featurise(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, feature_args)
+    else:
+        features, scale, m_eff = np.zeros((n, feature_args[6])), np.ones(n), np.ones(n)
+
+    # Islands that keep failing skip the network (their arbiters go straight to the passes).
+    root = island_roots(arb, inv_mass, vel.shape[0])
+    size = np.zeros(vel.shape[0], np.int64)
+    for a in range(n):
+        size[root[a]] += 1
+    skip = np.zeros(n, np.bool_)
+    for a in range(n):
+        r = root[a]
+        if need[a] and streak[r] >= skip_after and island_size[r] == size[r] and streak[r] % retry_every != 0:
+            skip[a] = True
+            codes[a] = SKIPPED
+    ask = need & ~skip
+    rows = np.flatnonzero(ask)
+    candidate = np.zeros(n, np.bool_)
+    if rows.shape[0] and use_model:
+        f = features[rows]
+        out = np.zeros((members, rows.shape[0], 4))
+        forward_into(f, model, members, out)
+        row_codes, row_predicted, _ = decide_kernel(out, f, lo, hi, pk[rows], scale[rows], m_eff[rows],
+                                                    arb.count[rows], arb.friction[rows],
+                                                    np.full(rows.shape[0], g_dt), threshold, cap)
+        predicted = pk.copy()
+        for i in range(rows.shape[0]):
+            a = rows[i]
+            codes[a] = row_codes[i]
+            predicted[a] = row_predicted[i]
+            candidate[a] = row_codes[i] == ACCEPTED
+        apply_impulses(arb, candidate, predicted, vel, angvel, inv_mass, inv_inertia)
+    else:
+        for a in rows:
+            codes[a] = OUT_OF_DOMAIN
+    # The certificate, on the state with every candidate answer in place.
+    if rows.shape[0]:
+        residual = residuals(arb, awake, vel, angvel, inv_mass, inv_inertia)
+    accept = np.zeros(n, np.bool_)
+    for a in range(n):
+        if not awake[a]:
+            continue
+        kept = (codes[a] == CONVERGED or candidate[a]) and residual[a] < limit[a]
+        if kept:
+            accept[a] = True
+        elif codes[a] == CONVERGED or candidate[a]:
+            codes[a] = UNCERTIFIED
+        priority[a] = residual[a] / limit[a] if limit[a] > 0.0 else np.inf
+        if codes[a] == OUT_OF_DOMAIN:
+            priority[a] = np.inf
+    # The island's skip state: network answers that all fail lengthen its streak; a certified
+    # one, a new arbiter set or no network call ends it.
+    failed = np.zeros(vel.shape[0], np.bool_)
+    passed = np.zeros(vel.shape[0], np.bool_)
+    for a in range(n):
+        if skip[a] or (ask[a] and not accept[a]):
+            failed[root[a]] = True
+        elif ask[a]:
+            passed[root[a]] = True
+    for a in range(n):
+        r = root[a]
+        if island_size[r] < 0:
+            continue  # this island is done
+        same = island_size[r] == size[r]
+        streak[r] = streak[r] + 1 if same and failed[r] and not passed[r] else 0
+        island_size[r] = -1
+    for a in range(n):
+        island_size[root[a]] = size[root[a]]
+    # A kept answer next to a deferred one is deferred too: the remaining passes move the
+    # bodies they share, and a kept answer would not follow.
+    near = touching_deferred(arb, accept | ~awake, inv_mass)
+    for a in range(n):
+        if near[a] and accept[a]:
+            accept[a] = False
+            codes[a] = UNCERTIFIED
+    deferred = awake & ~accept
+    _, frozen = masked_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations - k, accumulate, deferred,
+                              joint_awake, adaptive)
+    return codes, features, scale, m_eff, pk, impulses(arb), priority, frozen
+
+
+# ------------------------------------------------------------------ whole steps (no sleeping)
+
+
+@numba.njit(cache=True, nogil=True)
+def learned_step(t, iterations, feature_args, model, members):
+    """Collide phase, learned_solve and integrate in one call; returns (fl, it, contacts)."""
+    s = unpack(t)
+    fl, it = collide_inputs(s)
+    arb = from_flat(fl, it)
+    n = arb.body1.shape[0]
+    learned_solve(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, iterations, s.accumulate_impulses,
+                  np.ones(n, np.bool_), np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, members)
+    integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
+    return fl, it, arb.count.sum()
+
+
+@numba.njit(cache=True, nogil=True)
+def warm_start_step(t, passes, feature_args, model, members):
+    """Collide phase, warm_start_solve and integrate in one call; returns (fl, it, contacts)."""
+    s = unpack(t)
+    fl, it = collide_inputs(s)
+    arb = from_flat(fl, it)
+    n = arb.body1.shape[0]
+    warm_start_solve(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, passes, s.accumulate_impulses,
+                     np.ones(n, np.bool_), np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model,
+                     members)
+    integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
+    return fl, it, arb.count.sum()
+
+
+@numba.njit(cache=True, nogil=True)
+def hybrid_step(t, iterations, feature_args, model, gate, islands, adaptive):
+    """Collide phase, hybrid_solve and integrate in one call; returns (fl, it, count, friction)
+    followed by hybrid_solve's results."""
+    s = unpack(t)
+    fl, it = collide_inputs(s)
+    arb = from_flat(fl, it)
+    n = arb.body1.shape[0]
+    codes, features, scale, m_eff, pk, label, priority, frozen = hybrid_solve(
+        arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, iterations, s.accumulate_impulses,
+        np.ones(n, np.bool_), np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, gate, islands,
+        adaptive)
+    integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
+    return fl, it, arb.count, arb.friction, codes, features, scale, m_eff, pk, label, priority, frozen

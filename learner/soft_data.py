@@ -1,0 +1,159 @@
+"""Teacher data and training for the `soft-step` learner (`hybrid-impulse train --rebuild-default
+--method soft-step` records and trains the shipped model).
+
+SoftTeacherRecorder is the analytic substep solve plus a snapshot of every awake arbiter's
+features (learner/soft_features.py) and of the impulses the solve gave; the trajectory is the
+plain soft-step one.
+"""
+import time
+
+import numpy as np
+
+from engine.catalog import scene_dict
+from engine.hard_cases import SUITE, case_scene
+from engine.progress import progress
+from engine.scene import scene_from_dict
+from engine.solvers import soft_step
+from engine.world import World
+from learner.dataset import concat
+from learner.datagen import launch_rows
+from learner.defaults import install_default_model
+from learner.features import impulses
+from learner.metrics import report_by_family
+from learner.soft_features import METHOD, SoftFeatureSpec, gravity_h, soft_features, teacher_options
+from learner.sweeps import training_launches
+from learner.train import dataset_rows, train_ensemble
+
+
+class SoftTeacherRecorder:
+    """The analytic soft solve of each substep, recording every awake arbiter as it goes."""
+
+    name = "soft-teacher-recorder"
+
+    def __init__(self, spec):
+        self.spec = spec
+        self.rows = []
+
+    def solve(self, world):
+        arb, awake = world.arbiters, world.arbiter_awake
+        if not awake.any():
+            soft_step.solve_contacts(world)
+            return None
+        features, pk, scale, m_eff, _ = soft_features(world, self.spec, awake)
+        warm = impulses(arb)
+        soft_step.solve_contacts(world)
+        keep = np.flatnonzero(awake)
+        self.rows.append({
+            "features": features[keep], "pk": pk[keep], "p_ref": impulses(arb)[keep],
+            "warm": warm[keep], "scale": scale[keep], "m_eff": m_eff[keep],
+            "friction": arb.friction[keep].copy(), "count": arb.count[keep].copy(),
+            "step": np.full(keep.size, world.step_count + 1, dtype=np.int64),
+            "g_dt": np.full(keep.size, gravity_h(world)),
+        })
+        return None
+
+
+# Hard cases the default data includes (the rest of the suite stays held out).
+TRAINED_HARD_CASES = ("tall_stack_20", "heavy_on_light_100", "heavy_plank_200", "bullet_50",
+                      "overlap_25", "plates_5")
+
+PRESETS = {
+    # The shipped default soft-step model's data: about a minute to record.
+    "default": {
+        "steps": 180, "seed": 0, "max_rows": 1200,
+        "families": {"scenario1": {"stride": 10}, "scenario2": {"stride": 20},
+                     "scenario3": {"stride": 7}, "random_box": {"count": 6},
+                     "random_stack": {"count": 6}},
+        "hard_cases": list(TRAINED_HARD_CASES), "hard_steps": 300,
+    },
+    # A few launches, for tests.
+    "tiny": {
+        "steps": 60, "seed": 0, "max_rows": 400,
+        "families": {"scenario1": {"stride": 40}, "scenario2": {"stride": 80}},
+        "hard_cases": ["tall_stack_20"], "hard_steps": 60,
+    },
+}
+
+
+def soft_launch_scene(launch, options=None):
+    """A sweep launch (learner/sweeps.py) with the soft-step method."""
+    data = scene_dict(launch.scene, dict(launch.params) or None)
+    data["solver"] = {"method": METHOD, **(options or {})}
+    return scene_from_dict(data)
+
+
+def record(scene, steps, spec, launch_index, max_rows, rng):
+    """The rows of one soft-step launch, subsampled (seeded) to at most max_rows."""
+    recorder = SoftTeacherRecorder(spec)
+    World(scene, solver=recorder).step(steps)
+    if not recorder.rows:
+        raise ValueError(f"{scene.name}: no contacts to record")
+    return launch_rows(recorder.rows, launch_index, max_rows, rng)
+
+
+def generate(recipe, spec=None, show_progress=False):
+    """A Dataset (learner/dataset.py) of soft-step teacher rows from a recipe (see PRESETS)."""
+    spec = spec or SoftFeatureSpec()
+    started = time.time()
+    jobs = []  # (launch description, scene, steps)
+    for family, options in recipe["families"].items():
+        for launch in training_launches(family, stride=options.get("stride", 1),
+                                        count=options.get("count", 0), seed=recipe["seed"]):
+            jobs.append((launch.to_dict(), soft_launch_scene(launch), recipe["steps"]))
+    by_label = {case.label: case for case in SUITE}
+    for label in recipe.get("hard_cases", ()):
+        case = by_label[label]
+        jobs.append(({"family": "hard", "scene": label, "params": dict(case.params)},
+                     case_scene(case, METHOD), recipe["hard_steps"]))
+    rng = np.random.default_rng(recipe["seed"])
+    parts, world = [], None
+    for index, (_, scene, steps) in enumerate(progress(jobs, desc="datagen soft-step", enabled=show_progress)):
+        constants = {"method": METHOD, "dt": scene.dt, "gravity": list(scene.gravity),
+                     "iterations": scene.iterations, "soft_step": teacher_options(scene)}
+        if world is not None and constants != world:
+            raise ValueError(f"{scene.name}: world constants differ from the other launches")
+        world = constants
+        parts.append(record(scene, steps, spec, index, recipe.get("max_rows"), rng))
+    manifest = {
+        "format": "hybrid-impulse-dataset/1", "recipe": recipe, "launch_fraction": 1.0,
+        "features": spec.to_dict(), "feature_names": spec.names, "method": METHOD, "world": world,
+        "launches": [job[0] for job in jobs],
+        "rows": int(sum(p["features"].shape[0] for p in parts)),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "seconds": round(time.time() - started, 1),
+    }
+    return concat(parts, manifest)
+
+
+def train(data, config=None, seed=0, show_progress=True):
+    """A soft-step model from a soft-step Dataset: learner/train.py's loop, gate calibration and
+    per-family report, with the soft-step feature spec and teacher options recorded."""
+    spec = SoftFeatureSpec.from_dict(data.manifest["features"])
+    world = data.manifest["world"]
+    train_idx, val_idx, test_idx = (data.rows(s, seed) for s in ("train", "val", "test"))
+    info = {"data": {"recipe": data.manifest["recipe"], "rows": len(data),
+                     "launches": len(data.manifest["launches"]), "split_seed": seed,
+                     "created": data.manifest.get("created")},
+            "soft_step": {"options": world["soft_step"], "tolerance": "absolute term |g| h (substep)",
+                          "base": "isolated solve of each arbiter"}}
+    model = train_ensemble(dataset_rows(data, train_idx), dataset_rows(data, val_idx), spec, config,
+                           seed, show_progress=show_progress, info=info,
+                           world={k: world[k] for k in ("method", "dt", "gravity", "iterations")})
+    model.info["metrics"] = {"test_rows": report_by_family(model, dataset_rows(data, test_idx),
+                                                           data.families()[test_idx])}
+    return model
+
+
+def rebuild_default(config=None, seed=0):
+    """Regenerate the default data and rebuild learner/default_models/soft-step; returns
+    (model, directory)."""
+    data = generate(PRESETS["default"], show_progress=True)
+    model = train(data, {**DEFAULT_CONFIG, **(config or {})}, seed=seed)
+    model.info["version"] = "soft-step-default"
+    model.info["created"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    model.info["rebuild"] = "python -m cli.main train --rebuild-default --method soft-step"
+    return model, install_default_model(model, METHOD)
+
+
+# The shipped soft-step model's training configuration (learner.train.CONFIG plus these).
+DEFAULT_CONFIG = {"hidden": [16, 16], "max_epochs": 25}

@@ -1,0 +1,254 @@
+"""The features of the `soft-step` learner, taken per substep before its contact solve.
+
+soft-step calls its contact solver once per substep (engine/solvers/__init__.py): the biased
+soft solve of `world.method.passes` Gauss-Seidel passes. There is no pass to spare for
+box2d-lite's K cheap passes, so the base the model corrects is the **isolated solve**: each
+arbiter's own soft solve, in the analytic kernel, as if no other arbiter shared its bodies
+(every arbiter gets private copies of its two bodies, so the batch is one kernel call). Where
+arbiters do not interact it is the teacher exactly; in stacks the model learns what the
+neighbours solved before it change (Gauss-Seidel order).
+
+Features (SoftFeatureSpec): learner/features.py's contact-frame block taken from the pre-solve
+state, with `warm` = the impulses before the solve and `previous` = the isolated solve (so its
+`dpk` columns hold pre-solve minus isolated impulses, `nb*_dp` the neighbours' isolated
+changes, and `moved` is zero), its `separation` column replaced by the current separation and
+its `bias_imp` column by the soft bias; then the soft-step columns below. Impulses are per
+substep, so the tolerance's absolute term uses |g| h (h the substep) in place of |g| dt.
+"""
+import functools
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from engine.arbiters import Arbiters
+from engine.solvers import soft_step
+from engine.solvers.soft_step import H, MAX_PUSH, SLOP, plain_contact_passes
+from engine.tolerance import tolerance
+from learner.features import COMPRESSORS, FeatureSpec, extract_into, gravity_dt_vector, impulses
+
+METHOD = "soft-step"
+# The options a model's teacher depends on (and the position correction): a world whose
+# soft-step options differ is out of the model's domain as a whole.
+TEACHER_OPTIONS = tuple(k for k in soft_step.DEFAULTS if k not in ("speculative_distance", "speed_margin"))
+
+ARBITER_EXTRA = ("mass_scale", "impulse_scale", "passes", "log10_soft_scale", "stack_depth")
+SLOT_EXTRA = ("speculative", "soft_bias_imp", "iso_dn", "iso_dt", "iso_vn_imp")
+N_BASE_ARBITER = 7    # features.py: arbiter block, then 14 per slot
+N_BASE_SLOT = 14
+SEPARATION, BIAS_IMP = 4, 13  # features.py slot columns replaced here
+N_ARBITER_EXTRA, N_SLOT_EXTRA = len(ARBITER_EXTRA), len(SLOT_EXTRA)
+
+
+@dataclass(frozen=True)
+class SoftFeatureSpec:
+    """The soft-step feature layout. `k_iterations` is box2d-lite's field, always 0 here (kept
+    so a model directory reads like any other: learner/model.py parses it)."""
+
+    neighbours: bool = True
+    k_iterations: int = 0
+
+    @property
+    def base(self):
+        return FeatureSpec(k_iterations=0, neighbours=self.neighbours)
+
+    @property
+    def key(self):
+        return f"soft-nb{int(self.neighbours)}-v1"
+
+    @property
+    def names(self):
+        return (self.base.names + list(ARBITER_EXTRA)
+                + [f"{name}[{c}]" for c in range(2) for name in SLOT_EXTRA])
+
+    @property
+    def size(self):
+        return self.base.size + len(ARBITER_EXTRA) + 2 * len(SLOT_EXTRA)
+
+    def to_dict(self):
+        return {"kind": METHOD, "k_iterations": 0, "neighbours": self.neighbours}
+
+    @classmethod
+    def from_dict(cls, data):
+        if data.get("kind") != METHOD:
+            raise ValueError("not a soft-step feature spec")
+        return cls(neighbours=bool(data["neighbours"]))
+
+
+def gravity_h(world):
+    """|g| h: the tolerance's absolute term for impulses of one substep."""
+    return float(np.hypot(world.gravity[0], world.gravity[1]) * world.method.h)
+
+
+@numba.njit(cache=True)
+def stack_depth(body1, body2, inv_mass):
+    """(A,) the tallest stack in each arbiter's island: the most contacts between a body and a
+    static one (graph distance through arbiters), maximised over the bodies the island
+    connects; a group touching nothing static counts 1.
+
+    The gate needs it: soft-step at 4 substeps holds a 30-box column only while it is exactly
+    symmetric (0.1 mm of sideways offset topples it), so no prediction error is small enough
+    there; a model knows columns only as tall as it was trained on, and defers taller ones.
+    """
+    n, n_arb = inv_mass.shape[0], body1.shape[0]
+    far = n + 1
+    depth = np.full(n, far, dtype=np.int64)
+    for i in range(n):
+        if inv_mass[i] == 0.0:
+            depth[i] = 0
+    changed = True
+    while changed:  # shortest paths from the static bodies (at most n rounds)
+        changed = False
+        for a in range(n_arb):
+            b1, b2 = body1[a], body2[a]
+            if depth[b1] + 1 < depth[b2]:
+                depth[b2] = depth[b1] + 1
+                changed = True
+            if depth[b2] + 1 < depth[b1]:
+                depth[b1] = depth[b2] + 1
+                changed = True
+    for i in range(n):
+        if depth[i] == far:
+            depth[i] = 1
+    changed = True
+    while changed:  # each island's largest depth, through its dynamic bodies
+        changed = False
+        for a in range(n_arb):
+            b1, b2 = body1[a], body2[a]
+            if inv_mass[b1] != 0.0 and inv_mass[b2] != 0.0 and depth[b1] != depth[b2]:
+                depth[b1] = depth[b2] = max(depth[b1], depth[b2])
+                changed = True
+    out = np.empty(n_arb)
+    for a in range(n_arb):
+        b1, b2 = body1[a], body2[a]
+        d1 = depth[b1] if inv_mass[b1] != 0.0 else 0
+        d2 = depth[b2] if inv_mass[b2] != 0.0 else 0
+        out[a] = max(d1, d2)
+    return out
+
+
+def teacher_options(scene):
+    """The soft-step options (defaults filled in) and position correction the teacher used."""
+    options = dict(soft_step.DEFAULTS)
+    options.update({k: v for k, v in scene.solver.items() if k in soft_step.DEFAULTS})
+    out = {k: options[k] for k in TEACHER_OPTIONS}
+    out["position_correction"] = bool(scene.position_correction)
+    return out
+
+
+def spec_of(model):
+    return SoftFeatureSpec.from_dict(model.info["features"])
+
+
+@numba.njit(cache=True)
+def isolated_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, mask):
+    """Each masked arbiter's soft solve of this substep alone, on private copies of its two bodies:
+    ((A, 4) impulses, (A, 2) normal speeds it leaves). The world is not touched."""
+    n = arb.body1.shape[0]
+    own1 = np.empty(n, dtype=np.int64)
+    own2 = np.empty(n, dtype=np.int64)
+    bodies = np.empty(2 * n, dtype=np.int64)
+    for a in range(n):
+        own1[a], own2[a] = 2 * a, 2 * a + 1
+        bodies[2 * a], bodies[2 * a + 1] = arb.body1[a], arb.body2[a]
+    private = Arbiters(own1, own2, arb.count, arb.friction, arb.normal, arb.position, arb.separation,
+                       arb.feature, arb.pn.copy(), arb.pt.copy(), arb.pnb, arb.mass_n, arb.mass_t,
+                       arb.bias, arb.r1, arb.r2)
+    v = np.empty((2 * n, 2))
+    w = np.empty(2 * n)
+    im = np.empty(2 * n)
+    ii = np.empty(2 * n)
+    for i in range(2 * n):
+        b = bodies[i]
+        v[i, 0], v[i, 1], w[i] = vel[b, 0], vel[b, 1], angvel[b]
+        im[i], ii[i] = inv_mass[b], inv_inertia[b]
+    plain_contact_passes(private, stage, v, w, im, ii, use_bias, passes, block_solve, mask)
+    vn = np.empty((n, 2))
+    for a in range(n):
+        nx, ny = arb.normal[a, 0], arb.normal[a, 1]
+        w1, w2 = w[2 * a], w[2 * a + 1]
+        for c in range(2):
+            dvx = (v[2 * a + 1, 0] - w2 * arb.r2[a, c, 1]) - (v[2 * a, 0] - w1 * arb.r1[a, c, 1])
+            dvy = (v[2 * a + 1, 1] + w2 * arb.r2[a, c, 0]) - (v[2 * a, 1] + w1 * arb.r1[a, c, 0])
+            vn[a, c] = dvx * nx + dvy * ny
+    return impulses(private), vn
+
+
+@numba.njit(cache=True)
+def soft_features_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve,
+                         mask, g_h, neighbours, rounds, mode, g_vec, n_base, depth):
+    """(features, base prediction p_iso, scale, m_eff, isolated normal speeds vn_iso masked to the
+    used slots) of every arbiter for this substep's solve; masked arbiters only are solved.
+    `depth` is stack_depth, constant over a step."""
+    n = arb.body1.shape[0]
+    pre = impulses(arb)
+    p_iso, vn_iso = isolated_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
+                              block_solve, mask)
+    n_features = n_base + N_ARBITER_EXTRA + 2 * N_SLOT_EXTRA
+    features = np.zeros((n, n_features))
+    ignored = np.empty(n)
+    m_eff = np.empty(n)
+    extract_into(arb, vel, angvel, inv_mass, inv_inertia, pre, p_iso, g_h, neighbours, rounds, mode, g_vec,
+             features[:, :n_base], ignored, m_eff)
+    scale = np.empty(n)
+    h, slop, max_push = stage.params[H], stage.params[SLOP], stage.params[MAX_PUSH]
+    for a in range(n):
+        p2 = 0.0
+        for j in range(4):
+            p2 += p_iso[a, j] * p_iso[a, j]
+        s = max(tolerance(np.sqrt(p2), m_eff[a], g_h), 1e-12)
+        scale[a] = s
+        o = n_base
+        features[a, o] = stage.mass_scale[a]
+        features[a, o + 1] = stage.impulse_scale[a]
+        features[a, o + 2] = float(passes)
+        features[a, o + 3] = np.log10(s)
+        features[a, o + 4] = depth[a]
+        for c in range(2):
+            if c >= arb.count[a]:
+                vn_iso[a, c] = 0.0
+                continue
+            sep = stage.separation[a, c]
+            speculative = sep > 0.0
+            # The biased pass's velocity target: speculative s / h, else the soft push-out.
+            if speculative:
+                bias = sep / h
+            elif use_bias:
+                bias = max(stage.bias_rate[a] * min(0.0, sep + slop), -max_push)
+            else:
+                bias = 0.0
+            m = arb.mass_n[a, c]
+            b = N_BASE_ARBITER + N_BASE_SLOT * c
+            features[a, b + SEPARATION] = sep
+            bias_imp = np.arcsinh(bias * m / s)  # in the base block and in the soft-step one
+            features[a, b + BIAS_IMP] = bias_imp
+            o = n_base + N_ARBITER_EXTRA + N_SLOT_EXTRA * c
+            features[a, o] = 1.0 if speculative else 0.0
+            features[a, o + 1] = bias_imp
+            features[a, o + 2] = np.arcsinh((p_iso[a, 2 * c] - pre[a, 2 * c]) / s)
+            features[a, o + 3] = np.arcsinh((p_iso[a, 2 * c + 1] - pre[a, 2 * c + 1]) / s)
+            features[a, o + 4] = np.arcsinh(vn_iso[a, c] * m / s)
+    return features, p_iso, scale, m_eff, vn_iso
+
+
+@functools.lru_cache(maxsize=None)
+def _spec_args(spec):
+    """(neighbours, rounds, compressor code, base size) of a spec (size lists every name)."""
+    base = spec.base
+    return base.neighbours, base.rounds, COMPRESSORS[base.compress], base.size
+
+
+def feature_args(world, spec):
+    """soft_features_kernel's feature arguments (stack depth: constant over a step)."""
+    arb = world.arbiters
+    neighbours, rounds, mode, n_base = _spec_args(spec)
+    return (gravity_h(world), neighbours, rounds, mode, gravity_dt_vector(world), n_base,
+            stack_depth(arb.body1, arb.body2, world.inv_mass))
+
+
+def soft_features(world, spec, mask):
+    """soft_features_kernel for a world in its current substep, from Python."""
+    method = world.method
+    return soft_features_kernel(world.arbiters, method.stage, world.vel, world.angvel, world.inv_mass,
+                                world.inv_inertia, method.use_bias, method.passes, method.block_solve, mask,
+                                *feature_args(world, spec))

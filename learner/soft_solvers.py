@@ -1,0 +1,138 @@
+"""The learned and hybrid solvers over `soft-step`.
+
+Both run the method's whole substep loop with their contact solve in one kernel call
+(learner/soft_kernels.py; engine/protocols.SubstepSolver). The hybrid accepts, per substep, the
+confident in-domain admissible predictions and passes the rest to the analytic soft solve; relax
+stays analytic. Statistics count arbiter solves (one per arbiter per substep) and add up over the
+substeps of a step; deferred cases go to the buffer within the world's budget, as for box2d-lite.
+"""
+import numpy as np
+
+from engine.solvers import soft_step
+from learner import gate
+from learner.buffer import Cases
+from learner.case_budget import DEFAULT_PER_SECOND
+from learner.soft_features import METHOD, SoftFeatureSpec, feature_args, gravity_h, spec_of, teacher_options
+from learner.soft_kernels import hybrid_substeps, learned_substeps
+from learner.solvers import HybridSolver, step_stats
+
+
+def loop_args(world, relax_passes):
+    """run_substeps' arguments, as SoftStepMethod.advance passes them."""
+    method = world.method
+    body_awake = np.ones(world.n_bodies, dtype=np.bool_) if world.sleep is None else world.sleep.awake
+    return (world.arbiters, world.joints, method.stage, world.pos, world.angle, world.vel, world.angvel,
+            world.inv_mass, world.inv_inertia, world.gravity[0], world.gravity[1], method.substeps,
+            method.use_bias, method.passes, relax_passes, method.block_solve, body_awake,
+            world.arbiter_awake, world.joint_awake)
+
+
+def substep_totals(world, learned=0, reasons=None):
+    """A step's statistics, counted in arbiter solves (one per arbiter per substep)."""
+    arb, substeps = world.arbiters, world.method.substeps
+    return step_stats(substeps * arb.body1.shape[0], substeps * arb.count.sum(), learned=learned, reasons=reasons)
+
+
+def _check_model(model):
+    if model is not None and model.method == METHOD:
+        spec_of(model)  # a soft-step model must carry the soft-step feature layout
+
+
+class SoftStepLearnedSolver:
+    """Every awake arbiter's substep impulses from the model, clamped; for measurement only."""
+
+    kind = name = "learned"
+
+    def __init__(self, scene, model, members=None):
+        """`members`: how many of the ensemble's members to average (default: the model's
+        `learned_members`, else all), as for box2d-lite's learned solver."""
+        if model is None or model.method != METHOD:
+            raise ValueError("the learned solver over soft-step needs a soft-step model")
+        _check_model(model)
+        self.model, self.model_version, self.spec = model, model.version, spec_of(model)
+        members = model.learned_members if members is None else int(members)
+        if not 1 <= members <= model.members:
+            raise ValueError(f"members must be from 1 to {model.members}, got {members}")
+        self.members = members
+
+    def run_substeps(self, world, relax_passes):
+        learned_substeps(*loop_args(world, relax_passes), *feature_args(world, self.spec),
+                         self.model.packed.args(), self.members)
+        method = world.method
+        method.substep = method.substeps - 1
+        return substep_totals(world, learned=method.substeps * int(world.arbiter_awake.sum()))
+
+
+class SoftStepHybridSolver(HybridSolver):
+    """Per substep: learned where the gate trusts the model, the analytic soft solve for the rest
+    (with the accepted impulses in place); relax stays the method's."""
+
+    def __init__(self, scene, model=None, buffer=None, scene_label=None, flush_steps=None, threshold=None,
+                 velocity_cap=None, cases_per_second=DEFAULT_PER_SECOND):
+        super().__init__(scene, model, buffer=buffer, scene_label=scene_label, flush_steps=flush_steps,
+                         threshold=threshold, velocity_cap=velocity_cap, cases_per_second=cases_per_second)
+        _check_model(model)
+        self.spec = spec_of(model) if model is not None and model.method == METHOD else SoftFeatureSpec()
+        self._options_checked = (None, None, False)
+
+    def _whole_world_reason(self, world):
+        if world.scene.method != METHOD:
+            return "method_mismatch"
+        reason = super()._whole_world_reason(world)
+        if reason is None:
+            # The scene never changes under a world: compare its options once per scene and model.
+            checked = self._options_checked
+            if checked[0] is not world.scene or checked[1] is not self.model:
+                same = teacher_options(world.scene) == self.model.info["soft_step"]["options"]
+                self._options_checked = checked = (world.scene, self.model, same)
+            if not checked[2]:
+                return "out_of_domain"
+        return reason
+
+    def run_substeps(self, world, relax_passes):
+        method = world.method
+        substeps = method.substeps
+        awake = world.arbiter_awake
+        n_awake = int(awake.sum())
+        reason = self._whole_world_reason(world)
+        method.substep = substeps - 1
+        if n_awake == 0 or reason in ("no_model", "method_mismatch") or (reason and self.buffer is None):
+            # Nothing to model, or nothing to learn from: the plain analytic loop.
+            soft_step.run_substeps(*loop_args(world, relax_passes))
+            self.last_decisions = np.full(awake.shape[0], gate.OUT_OF_DOMAIN, dtype=np.int64)
+            reasons = {reason: substeps * n_awake} if n_awake and reason else {}
+            self._count(substeps * n_awake, 0, 0, reasons)
+            self._end_step()
+            return substep_totals(world, reasons=reasons)
+
+        model = self.model
+        use_model = reason is None  # out of the model's domain: features and labels only
+        threshold = model.threshold if self.threshold is None else self.threshold
+        cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
+        collect = self.buffer is not None
+        features, pk, scale, m_eff, codes, accept, label, tally = hybrid_substeps(
+            *loop_args(world, relax_passes), *feature_args(world, self.spec), use_model, collect,
+            model.packed.args(), model.packed.members, model.domain_lo, model.domain_hi, float(threshold),
+            float(cap), model.defer_neighbours)
+        self.last_decisions = codes[-1].copy()
+        learned = int(tally[gate.ACCEPTED])
+        if use_model:
+            reasons = {name: int(tally[code]) for code, name in gate.REASONS.items() if code < tally.shape[0]}
+        else:
+            reasons = {reason: substeps * n_awake}
+        self._count(substeps * n_awake, learned, 0, reasons)
+        if collect:
+            deferred = ~accept & awake[None, :]
+            if deferred.any():
+                arb = world.arbiters
+                names = np.array(gate.CODE_NAMES, dtype=object)[codes[deferred]] if use_model \
+                    else np.full(int(deferred.sum()), reason, dtype=object)
+                priority = np.where(codes[deferred] == gate.OUT_OF_DOMAIN, np.inf, 1.0)
+                self.budget.offer(Cases(
+                    features=features[deferred], pk=pk[deferred], label=label[deferred], scale=scale[deferred],
+                    m_eff=m_eff[deferred], count=np.broadcast_to(arb.count, deferred.shape)[deferred].copy(),
+                    friction=np.broadcast_to(arb.friction, deferred.shape)[deferred].copy(), reason=names,
+                    g_dt=gravity_h(world), method=METHOD, feature_spec=self.spec.key, scene=self.scene_label,
+                    model_version=self.model_version), priority)
+        self._end_step()
+        return substep_totals(world, learned=learned, reasons=reasons)
