@@ -68,23 +68,22 @@ def tanh_inplace(x, bits):
 
 @numba.njit(cache=True)
 def _bias_activate(z, b, activation, bits):
-    """z = activation(z + b) in place."""
+    """z = activation(z + b) in place (`bits`: tanh_inplace's scratch)."""
     n, k = z.shape
-    for a in range(n):
-        for j in range(k):
-            z[a, j] += b[j]
     if activation == RELU:
         for a in range(n):
             for j in range(k):
-                v = z[a, j]
+                v = z[a, j] + b[j]
                 z[a, j] = 0.0 if v < 0.0 else v  # NaN stays NaN, as np.maximum
     elif activation == TANH:
-        flat = z.reshape(n * k)
-        tanh_inplace(flat, bits[:n * k])
+        for a in range(n):
+            for j in range(k):
+                z[a, j] += b[j]
+        tanh_inplace(z.reshape(n * k), bits[:n * k])
     else:
         for a in range(n):
             for j in range(k):
-                v = z[a, j]
+                v = z[a, j] + b[j]
                 z[a, j] = v / (1.0 + abs(v))  # softsign
 
 
@@ -96,7 +95,7 @@ def forward_into(features, model, members, out):
     n = features.shape[0]
     n_layers = len(layers)
     scratch = (np.empty(n * width), np.empty(n * width))
-    bits = np.empty(n * width, dtype=np.int64)
+    bits = np.empty(n * width if activation == TANH else 0, dtype=np.int64)
     for m in range(members):
         h = features
         for layer in range(n_layers):

@@ -110,8 +110,10 @@ def learned_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accum
         forward_into(features, model, members, out)
         predicted = mean_prediction(out, members, impulses(arb), scale, arb.count, arb.friction, awake)
         apply_impulses(arb, awake, predicted, vel, angvel, inv_mass, inv_inertia)
-    iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, max(iterations - k, 0), accumulate,
-            np.zeros(n, np.bool_), joint_awake)
+    if jt.body1.shape[0] and iterations > k:
+        # Joints only: no arbiter is in the mask.
+        iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations - k, accumulate, np.zeros(n, np.bool_),
+                joint_awake)
 
 
 @numba.njit(cache=True)
@@ -203,7 +205,7 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
     rows = np.flatnonzero(ask)
     candidate = np.zeros(n, np.bool_)
     if rows.shape[0] and use_model:
-        f = features[rows]
+        f = features if rows.shape[0] == n else features[rows]
         out = np.zeros((members, rows.shape[0], 4))
         forward_into(f, model, members, out)
         row_codes, row_predicted, _ = decide_kernel(out, f, lo, hi, pk[rows], scale[rows], m_eff[rows],

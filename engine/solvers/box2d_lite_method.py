@@ -46,13 +46,13 @@ class Box2DLiteMethod:
         return self._no_margin
 
     def step_inputs(self, world):
-        """What the one-call collide phase reads, from the world (whole_step.StepInputs)."""
+        """What the one-call collide phase reads, from the world: (arrays, joints, constants) in
+        whole_step.StepArrays', Joints' and StepConstants' orders."""
         old_fl, old_it = world.flat_arbiters()
-        return kernels.StepInputs(
-            world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass, world.inv_inertia,
-            world.friction, self._no_margin, old_fl, old_it, *world.joints, world.dt, world.gravity[0],
-            world.gravity[1], BIAS_FACTOR if world.position_correction else 0.0, ALLOWED_PENETRATION,
-            world.warm_starting, world.accumulate_impulses, world.position_correction)
+        return ((world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass, world.inv_inertia,
+                 world.friction, self._no_margin, old_fl, old_it), tuple(world.joints),
+                (world.dt, world.gravity[0], world.gravity[1], BIAS_FACTOR if world.position_correction else 0.0,
+                 ALLOWED_PENETRATION, world.warm_starting, world.accumulate_impulses, world.position_correction))
 
     def whole_step(self, world):
         """The step without sleeping (see the module docstring); returns the stats."""

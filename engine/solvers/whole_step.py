@@ -12,8 +12,8 @@ the results are bit for bit those of the step made of separate calls; only the d
 pre-step), returning the arbiters flat. Box2DLiteMethod.whole_step runs it for any solver
 other than its own (then that solver's solve and integrate), and a WholeStepSolver (the
 learner's) calls it from inside its own kernel, so its solve runs in the same call. Those
-kernels take the step's inputs as one StepInputs (Box2DLiteMethod.step_inputs) and `unpack`
-it into a Step inside.
+kernels take the step's inputs as Box2DLiteMethod.step_inputs builds them and `unpack` them
+into a Step inside.
 """
 from collections import namedtuple
 
@@ -26,31 +26,27 @@ from engine.integrate import integrate_forces, integrate_velocities
 from engine.joints import Joints, prestep_joints
 from engine.solvers.adaptive import masked_passes
 
-# What the collide phase reads: the world's arrays, the last step's arbiters flat (old_fl,
-# old_it), the joints' arrays (Joints' fields, prefixed) and the step's constants; flat, since
-# numba types a nested namedtuple argument field by field in Python, at twice the cost.
-JOINT_FIELDS = tuple(f"joint_{name}" for name in Joints._fields)
-StepInputs = namedtuple("StepInputs", [
-    "pos", "angle", "vel", "angvel", "half", "inv_mass", "inv_inertia", "friction", "margin",
-    "old_fl", "old_it", *JOINT_FIELDS, "dt", "gx", "gy", "bias_factor", "allowed_penetration",
-    "warm_starting", "accumulate_impulses", "position_correction",
-])
-# The same with the joints as one Joints, as the kernels read it.
-Step = namedtuple("Step", [
-    "pos", "angle", "vel", "angvel", "half", "inv_mass", "inv_inertia", "friction", "margin",
-    "old_fl", "old_it", "joints", "dt", "gx", "gy", "bias_factor", "allowed_penetration",
-    "warm_starting", "accumulate_impulses", "position_correction",
-])
+# What the collide phase reads, as three plain tuples (a namedtuple argument costs numba's
+# dispatch about 2 us more per call): the world's arrays and the last step's arbiters flat, the
+# joints' arrays (Joints' order), and the step's constants. Box2DLiteMethod.step_inputs builds
+# (arrays, joints, constants) in these orders; `unpack` names them inside a kernel.
+StepArrays = namedtuple("StepArrays", ["pos", "angle", "vel", "angvel", "half", "inv_mass", "inv_inertia",
+                                       "friction", "margin", "old_fl", "old_it"])
+StepConstants = namedtuple("StepConstants", ["dt", "gx", "gy", "bias_factor", "allowed_penetration",
+                                             "warm_starting", "accumulate_impulses", "position_correction"])
+# All of them by name, with the joints as one Joints, as the kernels read them.
+Step = namedtuple("Step", [*StepArrays._fields, "joints", *StepConstants._fields])
 
 
 @numba.njit(cache=True)
 def unpack(t):
-    """Step from StepInputs (Box2DLiteMethod.step_inputs), inside a kernel."""
-    joints = Joints(t.joint_body1, t.joint_body2, t.joint_local1, t.joint_local2, t.joint_softness,
-                    t.joint_bias_factor, t.joint_p, t.joint_r1, t.joint_r2, t.joint_mass, t.joint_bias)
-    return Step(t.pos, t.angle, t.vel, t.angvel, t.half, t.inv_mass, t.inv_inertia, t.friction, t.margin,
-                t.old_fl, t.old_it, joints, t.dt, t.gx, t.gy, t.bias_factor, t.allowed_penetration,
-                t.warm_starting, t.accumulate_impulses, t.position_correction)
+    """Step from Box2DLiteMethod.step_inputs' (arrays, joints, constants), inside a kernel."""
+    arrays, joints, constants = t
+    pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it = arrays
+    dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses, position_correction = constants
+    return Step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it,
+                Joints(*joints), dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+                position_correction)
 
 
 @numba.njit(cache=True)
@@ -81,7 +77,7 @@ def collide_inputs(s):
 
 @numba.njit(cache=True, nogil=True)
 def collide(t):
-    """collide_phase called from Python, with StepInputs."""
+    """collide_phase called from Python, with Box2DLiteMethod.step_inputs."""
     return collide_inputs(unpack(t))
 
 
