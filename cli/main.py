@@ -21,6 +21,7 @@ BENCHES = {
     "stability": ("bench.stability_table", "the hard-case suite with every method"),
     "service": ("bench.service_load", "concurrent HTTP clients stepping worlds"),
     "speed-vs-error": ("bench.report", "the speed-against-error report"),
+    "online": ("bench.online_loop", "the hybrid's deferral, buffer cost and retraining loop"),
 }
 
 

@@ -90,11 +90,16 @@ class Cases:
         return Cases(**arrays, g_dt=self.g_dt, method=self.method, feature_spec=self.feature_spec,
                      scene=self.scene, model_version=self.model_version)
 
+    def rounded(self):
+        """Each row's features rounded to float16 (about three significant digits), as one void
+        value per row: equal values are near-duplicates."""
+        q = np.ascontiguousarray(np.clip(self.features, -6e4, 6e4).astype(np.float16))
+        return q.view(np.dtype((np.void, q.shape[1] * q.itemsize))).ravel()
+
     def keys(self):
         """Near-duplicate keys: features rounded to float16, prefixed by the spec."""
-        q = np.ascontiguousarray(np.clip(self.features, -6e4, 6e4).astype(np.float16))
         prefix = f"{self.method}|{self.feature_spec}|".encode()
-        return [prefix + row.tobytes() for row in q]
+        return [prefix + row.tobytes() for row in self.rounded()]
 
 
 @dataclass(eq=False)

@@ -74,7 +74,7 @@ class FeatureSpec:
         if self.rounds == 2 and not self.neighbours:
             raise ValueError("rounds = 2 needs the neighbour features")
 
-    @property
+    @functools.cached_property
     def key(self):
         """Identifies features that are comparable: the buffer only mixes cases of one key."""
         rounds = "" if self.rounds == 1 else f"r{self.rounds}"

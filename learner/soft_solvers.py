@@ -10,7 +10,6 @@ import numpy as np
 
 from engine.solvers import soft_step
 from learner import gate
-from learner.buffer import Cases
 from learner.case_budget import DEFAULT_PER_SECOND
 from learner.soft_features import METHOD, SoftFeatureSpec, feature_args, gravity_h, spec_of, teacher_options
 from learner.soft_kernels import hybrid_substeps, learned_substeps
@@ -128,11 +127,10 @@ class SoftStepHybridSolver(HybridSolver):
                 names = np.array(gate.CODE_NAMES, dtype=object)[codes[deferred]] if use_model \
                     else np.full(int(deferred.sum()), reason, dtype=object)
                 priority = np.where(codes[deferred] == gate.OUT_OF_DOMAIN, np.inf, 1.0)
-                self.budget.offer(Cases(
-                    features=features[deferred], pk=pk[deferred], label=label[deferred], scale=scale[deferred],
-                    m_eff=m_eff[deferred], count=np.broadcast_to(arb.count, deferred.shape)[deferred].copy(),
-                    friction=np.broadcast_to(arb.friction, deferred.shape)[deferred].copy(), reason=names,
-                    g_dt=gravity_h(world), method=METHOD, feature_spec=self.spec.key, scene=self.scene_label,
-                    model_version=self.model_version), priority)
+                arrays = (features[deferred], pk[deferred], label[deferred], scale[deferred], m_eff[deferred],
+                          np.broadcast_to(arb.count, deferred.shape)[deferred],
+                          np.broadcast_to(arb.friction, deferred.shape)[deferred], names)
+                self.budget.offer(np.arange(priority.shape[0]), arrays, priority,
+                                  (gravity_h(world), METHOD, self.spec.key, self.scene_label, self.model_version))
         self._end_step()
         return substep_totals(world, learned=learned, reasons=reasons)

@@ -24,9 +24,8 @@ from engine.integrate import integrate_velocities
 from engine.methods import analytic_solver
 from engine.solvers.adaptive import NOT_ADAPTIVE, AdaptiveSolver
 from learner import gate
-from learner.buffer import Cases
 from learner.case_budget import DEFAULT_PER_SECOND, CaseBudget
-from learner.features import FeatureArgs, FeatureSpec, gravity_dt
+from learner.features import FeatureArgs, FeatureSpec
 from learner.learned_step import hybrid_solve, hybrid_step, learned_solve, learned_step, warm_start_step
 
 KINDS = ("analytic", "learned", "hybrid", "warm-start")
@@ -43,6 +42,7 @@ CERTIFICATE = 1.0
 # same arbiters, skips the network; it tries again every RETRY_EVERY steps.
 SKIP_AFTER = 8
 RETRY_EVERY = 30
+CODE_NAMES = np.array(gate.CODE_NAMES, dtype=object)
 
 
 def step_stats(n_arbiters, n_contacts, learned=0, converged=0, reasons=None):
@@ -184,6 +184,8 @@ class HybridSolver:
         self._scene_ok = False
         self._features = FeatureArgs()
         self._islands = None
+        self._meta = None
+        self._gates = {}
 
     # ---------------------------------------------------------------- buffer
 
@@ -235,11 +237,14 @@ class HybridSolver:
         return None if self._scene_ok else "out_of_domain"
 
     def _gate(self, use_model):
-        model = self.model
-        threshold = model.threshold if self.threshold is None else self.threshold
-        cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
-        return (use_model, model.packed.members, model.domain_lo, model.domain_hi, float(threshold), float(cap),
-                self.certificate, SKIP_AFTER, RETRY_EVERY)
+        """hybrid_solve's `gate` argument (built once per setting)."""
+        if use_model not in self._gates:
+            model = self.model
+            threshold = model.threshold if self.threshold is None else self.threshold
+            cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
+            self._gates[use_model] = (use_model, model.packed.members, model.domain_lo, model.domain_hi,
+                                      float(threshold), float(cap), self.certificate, SKIP_AFTER, RETRY_EVERY)
+        return self._gates[use_model]
 
     def _island_state(self, world):
         if self._islands is None or self._islands[0].shape[0] != world.n_bodies:
@@ -301,19 +306,22 @@ class HybridSolver:
             # Outside the model's scene-wide domain the network never ran: one reason for all.
             reasons = {reason: sum(reasons.values())}
         self._count(int(awake.sum()), learned, converged, reasons)
-        deferred = awake & (codes != gate.ACCEPTED) & (codes != gate.CONVERGED)
-        if self.buffer is not None and deferred.any():
-            names = np.array(gate.CODE_NAMES, dtype=object)[codes[deferred]]
-            if reason is not None:
-                names = np.full(names.shape[0], reason, dtype=object)
-            self.budget.offer(Cases(
-                features=features[deferred], pk=pk[deferred], label=label[deferred], scale=scale[deferred],
-                m_eff=m_eff[deferred], count=count[deferred].copy(), friction=friction[deferred].copy(),
-                reason=names, g_dt=gravity_dt(world), method=world.scene.method, feature_spec=self.spec.key,
-                scene=self.scene_label, model_version=self.model_version), priority[deferred])
+        if self.buffer is not None and learned + converged < awake.shape[0]:
+            rows = np.flatnonzero(awake & (codes != gate.ACCEPTED) & (codes != gate.CONVERGED)
+                                  & self.budget.worth(priority))
+            names = CODE_NAMES[codes] if reason is None else np.full(codes.shape[0], reason, dtype=object)
+            self.budget.offer(rows, (features, pk, label, scale, m_eff, count, friction, names), priority[rows],
+                              self._case_meta(world))
         self._end_step()
         return self._with_frozen(step_stats(n, contacts, learned=learned, converged=converged, reasons=reasons),
                                  frozen)
+
+    def _case_meta(self, world):
+        """The Cases metadata of this world's deferred cases (budget.offer's `meta`)."""
+        g_dt = self._features.get(world, self.spec)[1]
+        if self._meta is None or self._meta[0] != g_dt:
+            self._meta = (g_dt, world.scene.method, self.spec.key, self.scene_label, self.model_version)
+        return self._meta
 
     def _end_step(self):
         due = self.budget.end_step()
