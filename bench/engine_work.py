@@ -4,7 +4,7 @@ Each configuration runs beside the plain method in the same process, repeats int
 machine noise hits both alike; the figures are medians and the ratios are what to quote
 (METRICS.md §4). The adaptive rows count the thread's CPU time (time.thread_time): on a shared
 machine the wall clock also counts the time other processes hold the core, which swamps a
-difference of microseconds. Tracking verdicts use engine/tracking.py (METRICS.md §3).
+difference of microseconds. Tracking verdicts use bench/tracking.py (METRICS.md §3).
 """
 import statistics
 import time
@@ -15,7 +15,7 @@ from engine import World, load_scene, scene_from_dict
 from engine.catalog import scene_dict, solver_scene
 from engine.solvers.adaptive import DEFAULT_TOLERANCE_FACTOR, PROTOTYPE, AdaptiveSolver
 from engine.solvers.box2d_lite import Box2DLiteSolver
-from engine.tracking import envelope, kinetic_energy, rollout, tracks
+from bench.tracking import envelope, kinetic_energy, rollout, tracks
 
 LAUNCHES = (-5.0, -2.5, 0.0, 2.5, 5.0)
 _clock = time.thread_time
@@ -50,7 +50,7 @@ ADAPTIVE_CONFIGS = {
 CURVE_FACTORS = (3.0, 10.0, 30.0, 100.0)
 # Controls judged by the same verdicts: the plain solve one iteration dearer and two cheaper.
 CONTROLS = {"plain 11 it": 11, "plain 8 it": 8}
-# The better-posed verdict (engine/tracking.py options): five perturbation seeds and the
+# The better-posed verdict (bench/tracking.py options): five perturbation seeds and the
 # solver's sensitivity on both sides (9 and 11 iterations).
 ROBUST_SEEDS = (0, 1, 2, 3, 4)
 
@@ -108,17 +108,6 @@ def _time_rollouts(scene, makers, steps, repeats):
             {k: statistics.median(v) for k, v in solve_us.items() if v}, passes)
 
 
-def copy_state(src, dst):
-    """dst takes src's bodies, joints and arbiters (copies), so that its next step starts
-    from the same state."""
-    for name in ("pos", "angle", "vel", "angvel"):
-        getattr(dst, name)[:] = getattr(src, name)
-    for mine, theirs in zip(dst.joints, src.joints):
-        mine[:] = theirs
-    fl, it = src.flat_arbiters()
-    dst.set_flat_arbiters(fl.copy(), it.copy())
-
-
 def fixed_part(scene, steps, repeats):
     """The share of the plain one-call step that no contact solve can save: on each state of
     the plain rollout, the step with zero passes (broad phase, collide, forces, pre-step,
@@ -129,7 +118,7 @@ def fixed_part(scene, steps, repeats):
         plain, probe = World(scene), World(scene, solver=Box2DLiteSolver(0))
         seconds = [0.0, 0.0]
         for _ in range(steps):
-            copy_state(plain, probe)
+            probe.copy_state_from(plain)
             start = _clock()
             probe.step()
             seconds[1] += _clock() - start

@@ -1,5 +1,5 @@
 """soft-step against box2d-lite on the 11-row pyramid and the bomb scenes (issue 4), measured as
-../shared/docs/METRICS.md asks: the difference at several checkpoints beside box2d-lite's own
+docs/METRICS.md asks: the difference at several checkpoints beside box2d-lite's own
 envelope (section 3), and only where both methods are stable (section 5).
 
 Per scene, 20 s (1200 steps) of each rollout, all from the catalog scene:
@@ -26,7 +26,7 @@ import numpy as np
 
 from engine.catalog import solver_scene
 from engine.hard_cases import measure, run_case
-from engine.tracking import ERROR_FLOOR, one_notch_fewer, one_notch_more, perturbed
+from bench.tracking import ERROR_FLOOR, one_notch_fewer, one_notch_more, perturbed
 
 STEPS = 1200                      # 20 s at 60 Hz, as section 5's criteria ask
 CHECKPOINTS = (60, 180, 600, 1200)

@@ -204,11 +204,12 @@ def family_deferral(model, family):
 
 def loop(families):
     print(f"the loop: held-out deferral before and after one retraining on a buffer of {len(TRAIN_X)} launches")
+    root = Path(tempfile.mkdtemp(prefix="bench-loop-"))
+    registry = ModelRegistry(root / "registry")  # one registry: its base data is generated once
+    default = registry.ensure_default()
     for family in families:
-        root = Path(tempfile.mkdtemp(prefix=f"bench-loop-{family}-"))
-        registry = ModelRegistry(root / "registry")
-        registry.ensure_default()
-        buffer = DeferralBuffer(root / "buffer.sqlite3")
+        registry.activate(default)
+        buffer = DeferralBuffer(root / f"{family}.sqlite3")
         before, reasons = family_deferral(registry.load(), family)
         model = registry.load()
         for x in TRAIN_X:

@@ -14,7 +14,7 @@ case) every configuration below is measured side by side in one run:
 
 Each is measured against a converged reference of its own method (box2d-lite: 100 iterations;
 soft-step: 16 substeps), with METRICS.md's definitions implemented in learner/metrics.py and
-engine/tracking.py: §1 prediction rate and §2 one-step velocity error (whole-step teacher
+bench/tracking.py: §1 prediction rate and §2 one-step velocity error (whole-step teacher
 forcing, `metrics.teacher_forced_steps`), §3 rollout tracking beside the chaos envelope, §4
 microseconds per step (every configuration of a family in turns, median of the repeats after a
 warm-up, one thread). The stability table of `hybrid-impulse bench stability` goes in the same
@@ -48,7 +48,7 @@ from engine.scene import scene_from_dict  # noqa: E402
 from engine.solvers.adaptive import PROTOTYPE, AdaptiveSolver  # noqa: E402
 from engine.solvers.box2d_lite import Box2DLiteSolver  # noqa: E402
 from engine.hard_cases import SUITE  # noqa: E402
-from learner.metrics import (merge_teacher_forced, reference_rollouts, rollout_verdict,  # noqa: E402
+from bench.teacher_forcing import (merge_teacher_forced, reference_rollouts, rollout_verdict,  # noqa: E402
                              summarise_teacher_forced, teacher_forced_steps)
 from learner.factory import make_solver  # noqa: E402
 from learner.sweeps import heldout_launches  # noqa: E402

@@ -12,7 +12,7 @@ COMMANDS = {
     "replay": ("cli.replay", "run a scene and write its trajectory (impulse-scene/1)"),
     "datagen": ("learner.datagen", "record teacher impulses from scene sweeps"),
     "train": ("cli.train", "train a model ensemble and register it"),
-    "evaluate": ("learner.evaluate", "measure a model on held-out launches (METRICS.md)"),
+    "evaluate": ("bench.evaluate", "measure a model on held-out launches (METRICS.md)"),
     "serve": ("service.server", "start the HTTP service"),
 }
 # bench target -> (module, one-line help)

@@ -1,4 +1,4 @@
-"""The hard-case suite and the stability criteria of ../shared/docs/METRICS.md section 5.
+"""The hard-case suite and the stability criteria of docs/METRICS.md section 5.
 
 One implementation of the criteria, used by `hybrid-impulse bench stability` and the tests:
 

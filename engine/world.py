@@ -178,6 +178,36 @@ class World:
             raise SceneError("body", f"must be a body index from 0 to {self.n_bodies - 1}, got {body!r}")
         return int(body)
 
+    def solve_state(self):
+        """Copies of what a contact solve changes (velocities, accumulated impulses), to put
+        back with set_solve_state: a solve tried and undone (teacher forcing)."""
+        arb = self.arbiters
+        return (self.vel.copy(), self.angvel.copy(), arb.pn.copy(), arb.pt.copy(), self.joints.p.copy())
+
+    def set_solve_state(self, state):
+        vel, angvel, pn, pt, joint_p = state
+        arb = self.arbiters
+        self.vel[:] = vel
+        self.angvel[:] = angvel
+        arb.pn[:] = pn
+        arb.pt[:] = pt
+        self.joints.p[:] = joint_p
+
+    def copy_state_from(self, source):
+        """Take `source`'s state (bodies, arbiters with their warm starts, joints, step count):
+        the next step starts from exactly the state `source.step()` would start from. The two
+        worlds hold the same bodies; their methods and solvers may differ."""
+        if source.sleep is not None or self.sleep is not None:
+            raise ValueError("copy_state_from: scenes that sleep are not supported")
+        for name in ("pos", "angle", "vel", "angvel"):
+            getattr(self, name)[:] = getattr(source, name)
+        fl, it = source.flat_arbiters()
+        self.set_flat_arbiters(fl.copy(), it.copy())
+        self.joints = type(source.joints)(*(a.copy() for a in source.joints))
+        self.arbiter_awake = source.arbiter_awake.copy()
+        self.joint_awake = source.joint_awake.copy()
+        self.step_count = source.step_count
+
     def is_finite(self):
         return bool(np.isfinite(self.pos).all() and np.isfinite(self.angle).all()
                     and np.isfinite(self.vel).all() and np.isfinite(self.angvel).all())

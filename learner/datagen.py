@@ -17,7 +17,6 @@ from engine import World
 from engine.progress import progress
 from engine.solvers.box2d_lite import iterate
 from learner.dataset import Dataset, concat
-from learner.metrics import restore, snapshot
 from learner.features import COMPRESSORS, FeatureSpec, feature_args, gravity_dt, impulses
 from learner.learned_step import cheap_passes, featurise
 from learner.sweeps import FAMILIES, training_launches
@@ -77,11 +76,11 @@ class TeacherRecorder:
         pk = impulses(arb)
         label = None
         if self.teacher_iterations is not None and self.teacher_iterations != world.iterations:
-            saved = snapshot(world)
+            saved = world.solve_state()
             iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                     self.teacher_iterations - k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
             label = impulses(arb)
-            restore(world, saved)
+            world.set_solve_state(saved)
         iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                 world.iterations - k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
         self.rows.append({

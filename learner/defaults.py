@@ -15,18 +15,13 @@ from pathlib import Path
 from learner.atomic import fsync_dir, publish_dir, staging_dir
 
 DEFAULT_MODELS = Path(__file__).resolve().parent / "default_models"
-# The shipped model (docs/RESEARCH-NOTES.md: the best measured): K = 8 cheap passes with the
-# neighbour features, relu members (numba's tanh costs more than a member's matrix products),
-# trained to convergence (it still improves at epoch 40), two rounds of contact-graph features
-# (the balance and second-hop features: notes section 7), the "quarter" compressor computed in
-# float32 (notes sections 10 and 12: cheaper, the same rates). Each pass from 5 to 8 buys points
-# of prediction rate in the stacks; at K = 8 the learned rate meets issue 7's goals on held-out
-# launches, and with the velocity cap below every hybrid rollout of 8 held-out launches per
-# scenario tracks (notes section 15). learner.train.CONFIG plus these.
+# The shipped model: K = 8 cheap passes with two rounds of contact-graph features, relu members
+# (cheaper in the kernels than tanh), trained to convergence, the "quarter" compressor computed
+# in float32; docs/DESIGN.md says why each. learner.train.CONFIG plus these.
 DEFAULT_FEATURES = {"k_iterations": 8, "neighbours": True, "rounds": 2, "compress": "quarter32"}
 DEFAULT_CONFIG = {"activation": "relu", "max_epochs": 100, "patience": 8,
-                  # A tighter velocity cap than CONFIG's 0.003: looser caps let accepted stack
-                  # impulses drift a chaotic scenario-2 rollout out of its envelope (notes 4, 13, 15).
+                  # A tighter velocity cap than CONFIG's: looser ones let accepted stack impulses
+                  # drift a chaotic scenario-2 rollout out of its envelope.
                   "velocity_cap": 0.0005}
 
 

@@ -60,10 +60,9 @@ class FeatureSpec:
     k_iterations: int = 2
     neighbours: bool = True
     rounds: int = 1  # rounds of contact-graph aggregation (2: balance and second-hop features)
-    # How impulse ratios are compressed: "asinh" (log-like, ~8 ns in numba) or "sqrt",
-    # x / sqrt(1 + |x|) (~3 ns; grows like sqrt(|x|) instead of log(|x|)), or "quarter",
-    # x / (1 + |x|)^(3/4) (two square roots; grows like |x|^(1/4)), or "quarter32", quarter's
-    # square roots and division in float32 (a third of its cost on pyramid_11: notes section 12).
+    # How impulse ratios are compressed: "asinh" (log-like), "sqrt", x / sqrt(1 + |x|), "quarter",
+    # x / (1 + |x|)^(3/4) (square roots only, grows like |x|^(1/4)), or "quarter32", quarter's
+    # square roots and division in float32 (cheaper still).
     compress: str = "asinh"
 
     def __post_init__(self):
@@ -89,7 +88,7 @@ class FeatureSpec:
 
     @functools.cached_property
     def size(self):
-        # Cached: the fused kernels take it every step, and building the names costs ~4 us.
+        # Cached: the kernels take it every step, and building the names is slow.
         return len(self.names)
 
     def to_dict(self):

@@ -8,7 +8,6 @@ from engine import SceneError, World, load_scene, scene_from_dict
 from engine.catalog import scene_dict
 from engine.scene import read_json
 from engine import arbiters as arbiter_store
-from bench.engine_work import copy_state
 from engine.solvers.adaptive import DEFAULT_MIN_ITERATIONS, PROTOTYPE, AdaptiveSolver, iterate_adaptive
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from engine.world import integrate_velocities
@@ -190,7 +189,7 @@ def test_solver_parameters_are_checked(kwargs):
 def test_default_tracks_the_plain_rollout_like_one_more_iteration_for_fewer_passes():
     """METRICS.md §3 on bomb_pyramid launches (chaotic: 11 plain iterations track 2 of these 5):
     the default tracks at least as many in under half the plain passes."""
-    from engine.tracking import envelope, rollout, tracks
+    from bench.tracking import envelope, rollout, tracks
 
     tracked = {"adaptive": 0, "plain 11": 0}
     passes = plain_passes = 0
@@ -214,7 +213,7 @@ def test_the_zero_pass_probe_starts_each_step_from_the_plain_worlds_state():
     scene = load_scene("bomb_pyramid")
     plain, probe = World(scene), World(scene)
     plain.step(40)
-    copy_state(plain, probe)
+    probe.copy_state_from(plain)
     plain.step()
     probe.step()
     for name in ("pos", "angle", "vel", "angvel"):

@@ -65,7 +65,6 @@ def test_teacher_rows_are_the_impulses_after_all_iterations():
 def test_a_converged_teacher_labels_with_more_passes_and_keeps_the_trajectory():
     from engine.integrate import integrate_velocities
     from engine.solvers.box2d_lite import Box2DLiteSolver
-    from learner.metrics import restore, snapshot
 
     scene = load_scene("bomb_stack", {"x": 0.7})
     plain = World(scene)
@@ -74,11 +73,11 @@ def test_a_converged_teacher_labels_with_more_passes_and_keeps_the_trajectory():
     for _ in range(25):
         plain.collide()
         plain.prestep()
-        saved = snapshot(plain)
+        saved = plain.solve_state()
         Box2DLiteSolver(iterations=60).solve(plain)
         expected = np.stack((plain.arbiters.pn[:, 0], plain.arbiters.pt[:, 0], plain.arbiters.pn[:, 1],
                              plain.arbiters.pt[:, 1]), axis=1)
-        restore(plain, saved)
+        plain.set_solve_state(saved)
         plain.solver.solve(plain)
         integrate_velocities(plain.pos, plain.angle, plain.vel, plain.angvel, plain.dt)
         plain.step_count += 1

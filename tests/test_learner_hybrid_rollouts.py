@@ -11,7 +11,7 @@ import functools
 import pytest
 
 from learner.defaults import default_model_dir
-from learner.metrics import rollout_verdict
+from bench.teacher_forcing import rollout_verdict
 from learner.model import load_model
 from learner.factory import make_solver
 from learner.sweeps import heldout_launches
@@ -50,7 +50,7 @@ def test_hybrid_rollouts_never_explode_and_stay_near_the_envelope(family):
 
 
 def test_the_gate_meets_its_target_precision_on_held_out_launches():
-    from learner.metrics import merge_teacher_forced, summarise_teacher_forced, teacher_forced
+    from bench.teacher_forcing import merge_teacher_forced, summarise_teacher_forced, teacher_forced
 
     model = shipped()
     for family in ("scenario1", "scenario2", "scenario3"):

@@ -8,7 +8,7 @@ import pytest
 
 from engine import World
 from learner.buffer import DeferralBuffer
-from learner.metrics import merge_teacher_forced, summarise_teacher_forced, teacher_forced
+from bench.teacher_forcing import merge_teacher_forced, summarise_teacher_forced, teacher_forced
 from learner.registry import ModelRegistry
 from learner.retrain import retrain
 from learner.factory import make_solver

@@ -180,7 +180,7 @@ def test_a_tiny_soft_step_dataset_trains_a_soft_step_model():
 
 
 def test_the_chaos_envelope_of_soft_step_takes_one_substep_away():
-    from engine.tracking import one_notch_fewer, one_notch_more
+    from bench.tracking import one_notch_fewer, one_notch_more
 
     scene = soft("bomb_box", substeps=6)
     assert one_notch_fewer(scene).solver == {"method": "soft-step", "substeps": 5}

@@ -12,7 +12,7 @@ from engine import World, load_scene
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from bench import report
 from learner.defaults import default_model_dir
-from learner.metrics import summarise_teacher_forced, teacher_forced, teacher_forced_steps
+from bench.teacher_forcing import summarise_teacher_forced, teacher_forced, teacher_forced_steps
 from learner.model import EnsembleModel, load_model
 from learner.factory import make_solver
 

@@ -6,7 +6,7 @@ import pytest
 
 from engine import load_scene
 from engine.solvers.box2d_lite import Box2DLiteSolver
-from engine.tracking import (CHECKPOINTS, ERROR_FLOOR, Trajectory, envelope, one_notch_fewer,
+from bench.tracking import (CHECKPOINTS, ERROR_FLOOR, Trajectory, envelope, one_notch_fewer,
                              perturbed, rollout, rollout_error, tracks)
 
 

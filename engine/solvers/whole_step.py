@@ -89,8 +89,8 @@ def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, m
     this step's the same way, then the arbiter passes and the arbiters frozen at the end.
 
     `adaptive` is masked_passes' argument (AdaptiveSolver.pass_args, or NOT_ADAPTIVE).
-    (Plain arguments, not the flat tuple: unpacking StepInputs inside costs a reference count
-    per array, ~1 us a step, more than the tuple saves on the way in.)
+    (Plain arguments, not step_inputs' tuples: unpacking them inside costs a reference count per
+    array, more than the tuples save on the way in.)
     """
     fl, it = collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it,
                            jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,

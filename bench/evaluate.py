@@ -29,7 +29,7 @@ from engine import World, load_scene  # noqa: E402
 from engine.progress import progress  # noqa: E402
 from engine.solvers.adaptive import AdaptiveSolver  # noqa: E402
 from engine.solvers.box2d_lite import Box2DLiteSolver  # noqa: E402
-from learner.metrics import (WarmStartOnly, merge_teacher_forced, reference_rollouts,  # noqa: E402
+from bench.teacher_forcing import (WarmStartOnly, merge_teacher_forced, reference_rollouts,  # noqa: E402
                              rollout_verdict, summarise_teacher_forced, teacher_forced)
 from learner.model import load_model  # noqa: E402
 from learner.factory import make_solver  # noqa: E402
