@@ -1,8 +1,8 @@
 """The interfaces between the world, its method and its contact solver.
 
 A scene's method (engine/methods.py) owns the step after collide; a contact solver replaces
-only the method's contact solve. The learner implements `ContactSolver` (and, for box2d-lite,
-`WholeStepSolver`); the engine never imports the learner.
+only the method's contact solve. The learner implements `ContactSolver`, `WholeStepSolver`
+(box2d-lite) and `SubstepSolver` (soft-step); the engine never imports the learner.
 """
 from typing import Protocol, runtime_checkable
 
@@ -23,6 +23,14 @@ class WholeStepSolver(Protocol):
     def whole_step(self, world, method):
         """Collide phase (method.step_inputs(world)), solve and integrate; the step's arbiters
         held flat on the world (world.set_flat_arbiters). Returns the stats dict or None."""
+
+
+@runtime_checkable
+class SubstepSolver(Protocol):
+    """A soft-step solver that runs the method's whole substep loop with its contact solve."""
+
+    def run_substeps(self, world, relax_passes):
+        """The step's substeps (the method's Stage prepared); returns the stats dict or None."""
 
 
 class Method(Protocol):

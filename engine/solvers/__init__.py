@@ -2,27 +2,24 @@
 
 A scene's method (engine/methods.py) owns the step after collide. It calls
 `world.solver.solve(world)` where the contact solve happens; `World(scene, solver=...)` swaps
-that one call and nothing else. Every solver has
+that one call and nothing else. The interfaces are engine/protocols.py:
 
-    name              a short label ("analytic", "learned", "hybrid", ...)
-    solve(world)      the contact solve (below); returns a stats dict or None
-    reset(world)      optional: called by World.reset()
-    one_call_step(world, method)
-                      optional, box2d-lite without sleeping: the whole step (collide phase,
-                      solve, integrate) in the solver's own kernel call, returning (True,
-                      stats), or (False, None) to take the seam below for this step
+    ContactSolver     name; solve(world) -> stats dict or None; optional reset(world)
+    WholeStepSolver   box2d-lite without sleeping: whole_step(world, method), the collide phase
+                      (method.step_inputs(world)), its solve and integrate in its own kernel call
+    SubstepSolver     soft-step: run_substeps(world, relax_passes), the method's whole substep
+                      loop with its contact solve in one kernel call
 
-Kernel calls per box2d-lite step without sleeping (engine/solvers/whole_step.py; the same
-kernels in the same order as the separate calls, so the same results bit for bit):
+Kernel calls per box2d-lite step without sleeping (engine/solvers/whole_step.py composes the same
+kernels in the same order as the separate calls, so the results are the same bit for bit):
   - the method's own plain or adaptive solve: one call for the whole step;
-  - a solver with `one_call_step` (the learner's learned, hybrid, warm-start): its own call(s),
-    which run `whole_step.collide_phase(method.step_inputs(world))` inside;
+  - a WholeStepSolver (the learner's learned, hybrid, warm-start): its own call;
   - any other solver, a wrapper included: the collide phase (broad phase, collide, forces,
     pre-step) in one call, then `solve(world)`, then integrate.
-With sleeping, for soft-step, or with `world.separate_calls = True` (what the one-call paths are
-tested against): World.collide, World.prestep, solve, integrate as separate calls.
+With sleeping, for soft-step, or with `world.separate_calls = True`: World.collide,
+World.prestep, solve, integrate as separate calls.
 
-and must leave `world.arbiters.pn` / `pt` holding each contact's accumulated impulses and
+A solve must leave `world.arbiters.pn` / `pt` holding each contact's accumulated impulses and
 `world.vel` / `angvel` changed by exactly the impulses it added on top of those already applied
 (equal and opposite on the two bodies, so momentum is conserved). Arbiters it does not handle it
 passes to the method's analytic kernel with a boolean `solve_mask` of the arbiters to solve; the
