@@ -201,3 +201,18 @@ def test_buffer_writes_wait_for_the_simulated_second_or_a_flush(tmp_path):
     solver.flush()
     # At most the budget per simulated second (two seconds have begun).
     assert buffer.size() <= 2 * solver.budget.per_second
+
+
+def test_an_island_that_keeps_failing_skips_the_network_and_retries():
+    from learner.solvers import RETRY_EVERY, SKIP_AFTER
+
+    model = fresh_copy(tiny_model())
+    scene = load_scene("vertical_stack")
+    # A zero certificate keeps nothing, so every network answer fails it.
+    world = World(scene, solver=make_solver("hybrid", scene, model, certificate=0.0))
+    world.step(60)  # the stack has landed: one island, the same arbiters from step to step
+    reasons = [world.step()["deferral_reasons"] for _ in range(2 * RETRY_EVERY)]
+    skipped = [r["skipped"] > 0 for r in reasons]
+    asked = [r["uncertified"] + r["uncertain"] + r["inadmissible"] + r["out_of_domain"] > 0 for r in reasons]
+    assert sum(skipped) >= 2 * RETRY_EVERY - 2 * (SKIP_AFTER + 2)
+    assert any(asked) and all(a or s for a, s in zip(asked, skipped))
