@@ -1,14 +1,48 @@
 """The service's settings in one place: defaults, overridden by environment variables, then by flags.
 
-Every limit the service enforces lives here, so an operator can see and tune them together:
+Every limit and budget the service enforces lives here, so an operator can see and tune them
+together (the README's table lists each with its flag, variable, default and status):
 
     HYBRID_IMPULSE_MAX_WORLDS=64 hybrid-impulse serve --max-steps 500
+
+pydantic-settings reads `HYBRID_IMPULSE_<NAME>` (empty values are ignored); a bad value is
+reported as a ValueError naming the setting, its variable and its flag.
 """
 import os
-from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Annotated
+
+from pydantic import Field, ValidationError, field_validator
+from pydantic_settings import BaseSettings, EnvSettingsSource, NoDecode, SettingsConfigDict
 
 ENV_PREFIX = "HYBRID_IMPULSE_"
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+
+# Setting -> (flag, help); every setting but the token has a flag.
+FLAGS = {
+    "host": ("--host", "address to listen on (default 127.0.0.1: loopback only)"),
+    "port": ("--port", "port (default 8000; 0 picks a free one)"),
+    "data_dir": ("--data-dir", "buffer and models live here (default $XDG_DATA_HOME/hybrid-impulse)"),
+    "max_worlds": ("--max-worlds", "live worlds at most (default 256)"),
+    "max_bodies": ("--max-bodies", "bodies per world at most (default 2000)"),
+    "max_pairs": ("--max-pairs", "candidate body pairs (overlapping bounds) per world at most (default 10000)"),
+    "max_step_work": ("--max-step-work", "pairs x solver passes in one step of a world at most (default 500000)"),
+    "max_request_work": ("--max-request-work",
+                         "pair-passes one step request may spend before it stops, truncated (default 50000000)"),
+    "max_steps": ("--max-steps", "steps per request at most (default 10000)"),
+    "max_body_bytes": ("--max-body-bytes", "request body size at most (default 1 MiB)"),
+    "max_drain_bytes": ("--max-drain-bytes", "an oversized body is read and dropped up to this size so the "
+                                             "client sees its 413 (default 64 MiB)"),
+    "world_ttl_s": ("--world-ttl", "seconds before an untouched world is deleted (default 3600)"),
+    "step_workers": ("--step-workers", "threads that step worlds (default 2)"),
+    "cheap_workers": ("--cheap-workers", "threads for scene lookups, world creation, models and buffer (default 4)"),
+    "torch_threads": ("--torch-threads", "torch and BLAS threads (default 1)"),
+    "buffer_max_cases": ("--buffer-max-cases", "deferral buffer capacity (default 200000)"),
+    "max_jobs": ("--max-jobs", "finished training jobs kept in memory (default 100)"),
+    "max_rejected_models": ("--max-rejected-models", "rejected challengers kept in the registry (default 10)"),
+    "allowed_hosts": ("--allowed-hosts", "comma-separated Host names the server answers (default loopback "
+                                         "names; * for any)"),
+}
 
 
 def default_data_dir():
@@ -17,33 +51,71 @@ def default_data_dir():
     return Path(base) / "hybrid-impulse"
 
 
-@dataclass(frozen=True)
-class Settings:
-    host: str = "127.0.0.1"  # loopback unless the operator opens it up
-    port: int = 8000
-    data_dir: Path = None  # None: default_data_dir()
-    max_worlds: int = 256
-    max_bodies: int = 2000  # per world; pyramid_40 has 821
-    max_steps: int = 10_000  # per step request
-    max_body_bytes: int = 1_048_576  # request body; larger gets 413
-    world_ttl_s: float = 3600.0  # a world nobody touched for this long is deleted
-    step_workers: int = 8  # threads stepping worlds (the event loop never steps); more overlap the buffer's fsyncs
-    torch_threads: int = 1  # intra-op threads for torch (and BLAS through OMP_NUM_THREADS)
-    buffer_max_cases: int = 200_000
-    learner_token: str = None  # when set, the learner's mutating routes need `Authorization: Bearer ...`
+def _split_hosts(value):
+    if isinstance(value, str):
+        value = [part for part in (p.strip() for p in value.split(",")) if part]
+    return [str(h).strip().lower().strip("[]") for h in value]
 
-    def __post_init__(self):
-        object.__setattr__(self, "data_dir", Path(self.data_dir) if self.data_dir else default_data_dir())
-        for name in ("max_worlds", "max_bodies", "max_steps", "max_body_bytes", "step_workers",
-                     "torch_threads", "buffer_max_cases"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}: must be at least 1, got {getattr(self, name)}")
-        if not 0 <= self.port <= 65535:
-            raise ValueError(f"port: must be within 0..65535, got {self.port}")
-        if not self.world_ttl_s > 0:
-            raise ValueError(f"world_ttl_s: must be positive, got {self.world_ttl_s}")
-        if self.learner_token == "":
-            object.__setattr__(self, "learner_token", None)
+
+class _MappingEnv(EnvSettingsSource):
+    """The environment source reading a given mapping instead of os.environ (tests, from_env)."""
+
+    def __init__(self, settings_cls, environ):
+        self._mapping = environ
+        super().__init__(settings_cls)
+
+    def _load_env_vars(self):
+        # Names compare case-insensitively and empty values count as unset, as for os.environ.
+        return {name.lower(): value for name, value in self._mapping.items() if value != ""}
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, env_ignore_empty=True, frozen=True, extra="forbid",
+                                      validate_default=True)
+
+    host: str = "127.0.0.1"  # loopback unless the operator opens it up
+    port: int = Field(8000, ge=0, le=65535)
+    data_dir: Path | None = None  # None: default_data_dir()
+    max_worlds: int = Field(256, ge=1)
+    max_bodies: int = Field(2000, ge=1)  # per world; pyramid_40 has 821
+    max_pairs: int = Field(10_000, ge=1)  # candidate pairs per world; pyramid_40 settles at about 1400
+    max_step_work: int = Field(500_000, ge=1)  # pairs x passes in one step: bounds how long one step holds a worker
+    max_request_work: int = Field(50_000_000, ge=1)  # pair-passes per step request, then it stops (truncated)
+    max_steps: int = Field(10_000, ge=1)  # per step request
+    max_body_bytes: int = Field(1_048_576, ge=1)  # request body; larger gets 413
+    max_drain_bytes: int = Field(64 * 1_048_576, ge=0)  # read and dropped so the client reads its 413
+    world_ttl_s: float = Field(3600.0, gt=0)  # a world nobody touched for this long is deleted
+    step_workers: int = Field(2, ge=1)  # threads stepping worlds (the event loop never steps)
+    cheap_workers: int = Field(4, ge=1)  # threads for the routes that must never wait behind steps
+    torch_threads: int = Field(1, ge=1)  # intra-op threads for torch (and BLAS through OMP_NUM_THREADS)
+    buffer_max_cases: int = Field(200_000, ge=1)
+    max_jobs: int = Field(100, ge=1)  # finished training jobs remembered
+    max_rejected_models: int = Field(10, ge=0)  # rejected challengers kept on disk
+    allowed_hosts: Annotated[tuple[str, ...], NoDecode] = LOOPBACK_HOSTS
+    learner_token: str | None = None  # when set, the learner's mutating routes need `Authorization: Bearer ...`
+
+    @field_validator("data_dir", mode="after")
+    @classmethod
+    def _data_dir(cls, value):
+        return Path(value) if value else default_data_dir()
+
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _hosts(cls, value):
+        hosts = _split_hosts(value)
+        if not hosts:
+            raise ValueError("must name at least one host (or *)")
+        return tuple(hosts)
+
+    @field_validator("learner_token", mode="after")
+    @classmethod
+    def _token(cls, value):
+        return value or None
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
+                                   file_secret_settings):
+        return init_settings, env_settings  # no .env files or secrets directories
 
     @property
     def models_dir(self):
@@ -55,45 +127,34 @@ class Settings:
 
     @classmethod
     def from_env(cls, environ=None, **overrides):
-        """Defaults, then HYBRID_IMPULSE_<NAME> variables, then `overrides` that are not None."""
-        environ = os.environ if environ is None else environ
-        values = {}
-        for f in fields(cls):
-            raw = environ.get(ENV_PREFIX + f.name.upper())
-            if raw is None or raw == "":
-                continue
-            values[f.name] = _parse(f.name, raw, f.type)
-        values.update({k: v for k, v in overrides.items() if v is not None})
-        return cls(**values)
+        """Defaults, then HYBRID_IMPULSE_<NAME> variables (of `environ`, default os.environ), then
+        `overrides` that are not None; ValueError naming the setting otherwise."""
+        given = {k: v for k, v in overrides.items() if v is not None}
+        try:
+            if environ is None:
+                return cls(**given)
+            return cls.model_validate({**_MappingEnv(cls, environ)(), **given})
+        except ValidationError as exc:
+            raise ValueError(describe_errors(exc)) from None
 
 
-def _parse(name, raw, kind):
-    try:
-        if kind is int:
-            return int(raw)
-        if kind is float:
-            return float(raw)
-    except ValueError:
-        raise ValueError(f"{ENV_PREFIX}{name.upper()}: expected a number, got {raw!r}") from None
-    return raw
+def describe_errors(exc):
+    """'max_steps (HYBRID_IMPULSE_MAX_STEPS, --max-steps): must be >= 1, got 0; ...'"""
+    parts = []
+    for err in exc.errors():
+        name = str(err["loc"][0]) if err.get("loc") else "settings"
+        where = [f"{ENV_PREFIX}{name.upper()}"] + ([FLAGS[name][0]] if name in FLAGS else [])
+        message = err.get("msg", "invalid").removeprefix("Value error, ")
+        parts.append(f"{name} ({', '.join(where)}): {message}, got {err.get('input')!r}")
+    return "; ".join(parts)
 
 
 def add_arguments(parser):
     """Flags for every setting; each defaults to None so the environment (or default) applies."""
-    parser.add_argument("--host", help="address to listen on (default 127.0.0.1: loopback only)")
-    parser.add_argument("--port", type=int, help="port (default 8000; 0 picks a free one)")
-    parser.add_argument("--data-dir", type=Path, help=f"buffer and models live here (default {default_data_dir()})")
-    parser.add_argument("--max-worlds", type=int, help="live worlds at most (default 256)")
-    parser.add_argument("--max-bodies", type=int, help="bodies per world at most (default 2000)")
-    parser.add_argument("--max-steps", type=int, help="steps per request at most (default 10000)")
-    parser.add_argument("--max-body-bytes", type=int, help="request body size at most (default 1 MiB)")
-    parser.add_argument("--world-ttl", dest="world_ttl_s", type=float,
-                        help="seconds before an untouched world is deleted (default 3600)")
-    parser.add_argument("--step-workers", type=int, help="threads that step worlds (default 8)")
-    parser.add_argument("--torch-threads", type=int, help="torch and BLAS threads (default 1)")
-    parser.add_argument("--buffer-max-cases", type=int, help="deferral buffer capacity (default 200000)")
+    kinds = {"port": int, "data_dir": Path, "world_ttl_s": float, "host": str, "allowed_hosts": str}
+    for name, (flag, text) in FLAGS.items():
+        parser.add_argument(flag, dest=name, type=kinds.get(name, int), help=text)
 
 
 def from_args(args, environ=None):
-    names = {f.name for f in fields(Settings)} - {"learner_token"}  # the token only by environment
-    return Settings.from_env(environ, **{n: getattr(args, n, None) for n in names})
+    return Settings.from_env(environ, **{n: getattr(args, n, None) for n in FLAGS})  # the token only by environment

@@ -5,8 +5,9 @@ from pathlib import Path
 import pytest
 
 from service import settings as service_settings
-from service.metrics import Counter, Histogram, ServiceMetrics
 from service.settings import Settings
+from service.telemetry import ServiceMetrics
+from service_helpers import metric
 
 
 def _args(argv):
@@ -49,39 +50,26 @@ def test_serve_refuses_bad_flags_before_starting(capsys):
     assert not Path("/nonexistent/never-created").exists()
 
 
-def test_prometheus_text_format():
-    c = Counter("x_total", "things", ("kind",))
-    c.inc(kind='a"b\\c')
-    c.inc(2, kind="plain")
-    h = Histogram("lat_seconds", "latency", ("route",), buckets=(0.1, 1.0))
-    for v in (0.05, 0.5, 5.0):
-        h.observe(v, route="/r")
-    lines = c.render() + h.render()
-    assert lines[:2] == ["# HELP x_total things", "# TYPE x_total counter"]
-    assert 'x_total{kind="a\\"b\\\\c"} 1' in lines and 'x_total{kind="plain"} 2' in lines
-    assert 'lat_seconds_bucket{route="/r",le="0.1"} 1' in lines
-    assert 'lat_seconds_bucket{route="/r",le="1"} 2' in lines
-    assert 'lat_seconds_bucket{route="/r",le="+Inf"} 3' in lines
-    assert 'lat_seconds_count{route="/r"} 3' in lines and 'lat_seconds_sum{route="/r"} 5.55' in lines
-    with pytest.raises(ValueError):
-        c.inc(wrong="label")
-
-
-def test_histogram_bounds_are_inclusive_and_labels_exact():
-    h = Histogram("lat_seconds", "latency", ("method", "route"), buckets=(0.1, 1.0))
-    for v in (0.1, 1.0, 1.0000001):
-        h.observe(v, method="GET", route="/r")
-    lines = h.render()
-    assert 'lat_seconds_bucket{method="GET",route="/r",le="0.1"} 1' in lines
-    assert 'lat_seconds_bucket{method="GET",route="/r",le="1"} 2' in lines
-    assert 'lat_seconds_bucket{method="GET",route="/r",le="+Inf"} 3' in lines
-    for labels in ({"method": "GET"}, {"method": "GET", "path": "/r"}, {"method": "GET", "route": "/r", "x": 1}):
-        with pytest.raises(ValueError):
-            h.observe(0.5, **labels)
+def test_exposition_keeps_names_labels_and_inclusive_buckets():
+    m = ServiceMetrics()
+    for seconds in (0.001, 0.5, 50.0):
+        m.observe_request("GET", "/r", 200, seconds)
+    m.record_steps("hybrid", {"steps": 3, "arbiters": 4, "learned": 1, "deferral_reasons": {'a"b\\c': 2}})
+    text = m.render(worlds=2, buffer_cases=7, model_version="v1", jobs={"running": 1}).decode()
+    assert metric(text, "hybrid_impulse_http_requests_total", method="GET", route="/r", status="200") == 3
+    assert metric(text, "hybrid_impulse_http_request_duration_seconds_bucket", method="GET", route="/r", le="0.001") == 1
+    assert metric(text, "hybrid_impulse_http_request_duration_seconds_bucket", method="GET", route="/r", le="+Inf") == 3
+    assert metric(text, "hybrid_impulse_arbiters_deferred_total", solver="hybrid", reason='a"b\\c') == 2
+    assert (metric(text, "hybrid_impulse_worlds"), metric(text, "hybrid_impulse_buffer_cases")) == (2, 7)
+    assert metric(text, "hybrid_impulse_active_model_info", version="v1") == 1
+    assert metric(text, "hybrid_impulse_training_jobs", state="running") == 1
+    later = m.render(worlds=0, model_version=None).decode()
+    assert metric(later, "hybrid_impulse_active_model_info", version="v1") is None  # no active model: no sample
+    assert "_created" not in later
 
 
 def test_every_metric_family_is_exposed():
-    text = ServiceMetrics().render()
+    text = ServiceMetrics().render(worlds=0).decode()
     for name in ("http_requests_total", "http_request_duration_seconds", "steps_total", "arbiter_solves_total",
                  "arbiters_learned_total", "arbiters_deferred_total", "worlds", "worlds_expired_total",
                  "buffer_cases", "active_model_info", "training_jobs"):
