@@ -16,6 +16,7 @@ from fastapi import HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 log = logging.getLogger("hybrid_impulse.service")
 
@@ -24,27 +25,31 @@ STATUS_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: 
                 405: "method_not_allowed", 409: "conflict", 413: "body_too_large", 415: "unsupported_media_type",
                 422: "validation_error", 429: "too_many_worlds", 503: "unavailable"}
 
+# Python floats end near 1.8e308: an integer literal beyond that cannot become a number here.
+FLOAT_MAX_INT = 2 ** 1024
+
 
 class ApiError(Exception):
     """An error the client can act on: status, short code, message and the field it concerns."""
 
-    def __init__(self, status, message, *, code=None, field=None, headers=None):
+    def __init__(self, status, message, *, code=None, field=None, headers=None, extra=None):
         super().__init__(message)
         self.status = status
         self.code = code or STATUS_CODES.get(status, "error")
         self.message = message
         self.field = field
         self.headers = headers
+        self.extra = extra  # more keys for the body (e.g. how far a world got), after the usual four
 
 
-def error_content(code, detail, field=None, errors=None):
+def error_content(code, detail, field=None, errors=None, extra=None):
     if errors is None:
         errors = [{"field": field, "message": detail, "type": code}] if field else []
-    return {"error": code, "detail": detail, "field": field, "errors": list(errors)}
+    return {"error": code, "detail": detail, "field": field, "errors": list(errors), **(extra or {})}
 
 
-def error_response(status, code, detail, field=None, errors=None, headers=None):
-    return JSONResponse(error_content(code, detail, field, errors), status_code=status, headers=headers)
+def error_response(status, code, detail, field=None, errors=None, headers=None, extra=None):
+    return JSONResponse(error_content(code, detail, field, errors, extra), status_code=status, headers=headers)
 
 
 class BodyTooLarge(HTTPException):
@@ -52,8 +57,9 @@ class BodyTooLarge(HTTPException):
 
     field = "body"
 
-    def __init__(self, limit):
-        super().__init__(413, f"the request body is over the limit of {limit} bytes")
+    def __init__(self, limit, close=False):
+        super().__init__(413, f"the request body is over the limit of {limit} bytes",
+                         headers={"connection": "close"} if close else None)
 
 
 def field_path(loc):
@@ -75,12 +81,18 @@ def field_path(loc):
 # ---------------------------------------------------------------- strict JSON bodies
 
 
-def _first_non_finite(data):
-    """The location (tuple) of the first NaN or infinite number in parsed JSON, or None."""
+def _out_of_range(value):
+    if isinstance(value, float):
+        return not math.isfinite(value)
+    return isinstance(value, int) and not isinstance(value, bool) and abs(value) >= FLOAT_MAX_INT
+
+
+def _first_out_of_range(data):
+    """The location (tuple) of the first NaN, infinite or float-overflowing number, or None."""
     stack = [((), data)]
     while stack:
         where, value = stack.pop()
-        if isinstance(value, float) and not math.isfinite(value):
+        if _out_of_range(value):
             return where
         if isinstance(value, dict):
             stack.extend(((*where, k), v) for k, v in reversed(list(value.items())))
@@ -105,11 +117,18 @@ def parse_json_body(raw):
             saw_non_finite = True
         return value
 
+    def parse_int(text):  # 10**400 is an exact int, but no float (every numeric field) can hold it
+        nonlocal saw_non_finite
+        value = int(text)
+        if len(text) > 300 and abs(value) >= FLOAT_MAX_INT:
+            saw_non_finite = True
+        return value
+
     def invalid(message, loc=("body",), kind="json_invalid"):
         return RequestValidationError([{"type": kind, "loc": loc, "msg": message}])
 
     try:
-        data = json.loads(raw, parse_constant=note_constant, parse_float=parse_float)
+        data = json.loads(raw, parse_constant=note_constant, parse_float=parse_float, parse_int=parse_int)
     except json.JSONDecodeError as exc:
         raise invalid(f"invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
     except UnicodeDecodeError:
@@ -119,13 +138,14 @@ def parse_json_body(raw):
     except RecursionError:
         raise invalid("invalid JSON: nested too deeply") from None
     if saw_non_finite:
-        where = _first_non_finite(data)
-        raise invalid("must be a finite number (NaN, Infinity and out-of-range literals such as 1e999 "
-                      "are not JSON numbers)", ("body", *where), "finite_number")
+        where = _first_out_of_range(data)
+        raise invalid("must be a finite number within the float range (NaN, Infinity and out-of-range "
+                      "literals such as 1e999 or a 400-digit integer are refused)", ("body", *where),
+                      "finite_number")
     return data
 
 
-def _is_json(content_type):
+def is_json_media_type(content_type):
     if not content_type:
         return False
     media = content_type.split(";", 1)[0].strip().lower()
@@ -139,7 +159,7 @@ class StrictJSONRoute(APIRoute):
         handler = super().get_route_handler()
 
         async def strict_handler(request: Request):
-            if _is_json(request.headers.get("content-type")):
+            if is_json_media_type(request.headers.get("content-type")):
                 raw = await request.body()
                 if raw:
                     # Starlette caches the parsed body here; FastAPI then reads it without reparsing.
@@ -154,7 +174,8 @@ class StrictJSONRoute(APIRoute):
 
 async def _api_error(request, exc: ApiError):
     return error_response(exc.status, exc.code, f"{exc.field}: {exc.message}" if exc.field else exc.message,
-                          exc.field, [{"field": exc.field, "message": exc.message, "type": exc.code}], exc.headers)
+                          exc.field, [{"field": exc.field, "message": exc.message, "type": exc.code}], exc.headers,
+                          exc.extra)
 
 
 async def _validation_error(request, exc: RequestValidationError):
@@ -183,8 +204,6 @@ async def _unexpected(request, exc: Exception):
 
 
 def install_handlers(app):
-    from starlette.exceptions import HTTPException as StarletteHTTPException
-
     app.add_exception_handler(ApiError, _api_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
