@@ -1,6 +1,6 @@
 """The FastAPI app: `create_app(settings)` wires settings, the learner, the routes and the error handlers.
 
-    uvicorn's view:  RequestMetrics -> BodyLimit -> FastAPI (errors -> routes -> engine / learner)
+    uvicorn's view:  RequestMetrics -> BodyLimit -> RequestGuard -> FastAPI (errors -> routes -> engine / learner)
 
 The lifespan opens the learner on the data directory (installing the shipped model on a first
 start), and closes the buffer on the way out. `GET /` is left for the browser viewer.
@@ -13,11 +13,11 @@ from fastapi import FastAPI
 
 from service import learning
 from service.errors import install_handlers
-from service.metrics import ServiceMetrics
-from service.middleware import BodyLimitMiddleware, RequestMetricsMiddleware
+from service.middleware import BodyLimitMiddleware, RequestGuardMiddleware, RequestMetricsMiddleware
 from service.routes import health, learner, scenes, viewer, worlds
 from service.settings import Settings
 from service.state import ServiceState
+from service.telemetry import ServiceMetrics
 from service.threads import set_torch_threads
 from service.training import TrainingJobs
 from service.world_store import WorldStore
@@ -39,12 +39,13 @@ def create_app(settings=None, *, open_learner=learning.open_learner):
         except learning.LearnerUnavailable as exc:
             log.warning("serving analytic worlds only: %s", exc)
             learner_handle, learner_error = None, str(exc)
-        jobs = TrainingJobs(learner_handle.train) if learner_handle is not None else None
+        jobs = TrainingJobs(learner_handle.train, settings.max_jobs) if learner_handle is not None else None
         app.state.service = ServiceState(
             settings=settings, metrics=metrics,
-            worlds=WorldStore(settings.max_worlds, settings.world_ttl_s, on_expire=metrics.worlds_expired.inc),
+            worlds=WorldStore(settings.max_worlds, settings.world_ttl_s, on_expire=metrics.expired),
             learner=learner_handle, learner_error=learner_error, jobs=jobs,
             step_limiter=anyio.CapacityLimiter(settings.step_workers),
+            cheap_limiter=anyio.CapacityLimiter(settings.cheap_workers),
         )
         try:
             yield
@@ -63,7 +64,8 @@ def create_app(settings=None, *, open_learner=learning.open_learner):
     install_handlers(app)
     for module in (health, scenes, worlds, learner, viewer):
         app.include_router(module.router)
-    # Added last runs first: metrics see every request, 413s included.
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    # Added last runs first: metrics see every request, 413s and refused hosts included.
+    app.add_middleware(RequestGuardMiddleware, allowed_hosts=settings.allowed_hosts)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, drain_bytes=settings.max_drain_bytes)
     app.add_middleware(RequestMetricsMiddleware, metrics=metrics)
     return app

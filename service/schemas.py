@@ -9,7 +9,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 SolverKind = Literal["analytic", "learned", "hybrid"]
-JobState = Literal["queued", "running", "succeeded", "rejected", "failed"]
+JobState = Literal["queued", "running", "succeeded", "rejected", "superseded", "failed"]
 
 FiniteNumber = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 # Catalog names are lowercase words with an optional numeric suffix (`pyramid_20`, `bomb_box_-25`):
@@ -38,6 +38,10 @@ class ErrorResponse(BaseModel):
     detail: str = Field(description="what went wrong, for a person")
     field: str | None = Field(None, description="the first offending field, if any")
     errors: list[ErrorItem] = Field(default_factory=list)
+    # buffer_unavailable only: how far the world got before its cases could not be stored.
+    world_id: str | None = Field(None, description="buffer_unavailable: the world stepped")
+    step: int | None = Field(None, description="buffer_unavailable: the world's step count now")
+    steps_done: int | None = Field(None, description="buffer_unavailable: steps this request advanced")
 
 
 # Every router documents these in place of FastAPI's default 422 shape, which this API does not use.
@@ -117,6 +121,7 @@ class StepStats(BaseModel):
     deferred: int = Field(description="arbiter solves deferred to the analytic solver")
     deferral_reasons: dict[str, int]
     elapsed_ms: float = Field(description="time spent stepping, excluding HTTP")
+    work: int = Field(0, description="work spent: bodies plus arbiters x solver passes, summed over the steps")
 
 
 class ContactPoint(BaseModel):
@@ -128,6 +133,11 @@ class WorldStepped(WorldDetail):
     stats: StepStats
     contact_points: list[ContactPoint] | None = Field(
         None, description="with include_contacts: the last step's contact points")
+    truncated: bool = Field(False, description="true when the request stopped before all its steps: "
+                                               "`stats.steps` were made, and the state is where they led")
+    truncated_reason: Literal["request_work", "world_budget", "client_gone"] | None = Field(
+        None, description="request_work: the per-request work budget (max_request_work) ran out; "
+                          "world_budget: a step left the world over max_pairs or max_step_work")
 
 
 class WorldList(BaseModel):

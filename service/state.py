@@ -1,13 +1,21 @@
-"""What the routes share: settings, metrics, the worlds, the learner and the training jobs.
+"""What the routes share: settings, metrics, the worlds, the learner, the training jobs, and the
+three thread pools that keep slow work apart from cheap work.
 
 Built by the app's lifespan and handed to each route through the `service_state` dependency.
+
+    steps     world stepping, one slice at a time (`step_workers` threads, first come first served)
+    cheap     scene lookups, world creation, resets, models, the buffer's summary (`cheap_workers`)
+    buffer    the deferral buffer's commits, so that an fsync never holds a stepping thread
 """
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import anyio
 from fastapi import Request
 
 from service.errors import ApiError
+
+# Writers that may wait on the buffer's commit at once (they share one group commit).
+BUFFER_WRITERS = 8
 
 
 @dataclass
@@ -19,14 +27,23 @@ class ServiceState:
     learner_error: str | None  # why the learner is unavailable
     jobs: object  # TrainingJobs, or None without a learner
     step_limiter: anyio.CapacityLimiter
+    cheap_limiter: anyio.CapacityLimiter
+    buffer_limiter: anyio.CapacityLimiter = field(default_factory=lambda: anyio.CapacityLimiter(BUFFER_WRITERS))
 
-    async def in_worker(self, fn, *args):
-        """Run blocking work (stepping, scene building, model loading) off the event loop.
+    # Not cancellable once started: a client that hangs up cannot leave a world half-stepped
+    # while its lock is released.
 
-        Not cancellable once started: a client that hangs up mid-step cannot leave a world
-        half-stepped while its lock is released.
-        """
+    async def in_step_worker(self, fn, *args):
+        """Blocking stepping work, off the event loop."""
         return await anyio.to_thread.run_sync(fn, *args, limiter=self.step_limiter)
+
+    async def in_cheap_worker(self, fn, *args):
+        """Short blocking work (scene building, model loading, registry reads), never queued behind steps."""
+        return await anyio.to_thread.run_sync(fn, *args, limiter=self.cheap_limiter)
+
+    async def in_buffer_writer(self, fn, *args):
+        """A deferral-buffer commit (an fsync), off the stepping threads."""
+        return await anyio.to_thread.run_sync(fn, *args, limiter=self.buffer_limiter)
 
     def require_learner(self):
         if self.learner is None:

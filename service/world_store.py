@@ -1,16 +1,20 @@
-"""The live worlds: who they are, their limits, idle expiry, and stepping one with its totals.
+"""The live worlds: who they are, their limits, idle expiry, and stepping one in slices with its totals.
 
 The store is touched only from the event loop. A world itself is touched only while its
-entry's `lock` is held: the loop takes the lock, then hands the stepping to a worker thread,
-so requests for one world queue in order without tying up threads, and requests for other
-worlds go on.
+entry's `lock` is held: the loop takes the lock, then hands the stepping to worker threads one
+slice at a time, so requests for one world queue in order without tying up threads, and
+requests for other worlds take turns with it. What `GET /v1/worlds` shows of a world is the
+summary its last slice left (`listed`), never read from a world in mid-step.
 """
 import asyncio
 import math
 import time
 import uuid
+from collections import deque
 from dataclasses import dataclass, field
 
+# Worlds dropped (deleted or expired) whose solver may still hold cases a failed flush kept.
+MAX_DROPPED = 1024
 
 
 @dataclass(eq=False)
@@ -20,16 +24,30 @@ class WorldEntry:
     scene: str  # the catalog name, or `inline:<name>` for a spec sent in the request
     solver: str  # analytic | learned | hybrid
     model_version: str | None
+    passes: int = 1  # solver passes per step over each arbiter (service.admission)
     last_used: float = field(default_factory=time.monotonic)
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    listed: dict | None = None
+    unflushed: bool = False  # a flush failed: the solver holds cases still to be written
+
+    def __post_init__(self):
+        self.refresh()
 
     def summary(self):
+        """Read from the world: only by whoever holds the lock (or the worker it handed the world to)."""
         world = self.world
         return {
             "world_id": self.world_id, "scene": self.scene, "solver": self.solver,
             "model_version": self.model_version, "step": world.step_count, "time": world.time,
             "bodies": world.n_bodies, "contacts": world.contact_count, "finite": world.is_finite(),
         }
+
+    def refresh(self):
+        """Publish the summary for the list (one reference swap, so a reader sees old or new)."""
+        self.listed = self.summary()
+
+    def touch(self):
+        self.last_used = time.monotonic()
 
     def detail(self):
         out = self.summary()
@@ -58,6 +76,7 @@ class WorldStore:
         self._entries = {}
         self._on_expire = on_expire  # called with the number of worlds expired
         self._next_sweep = 0.0
+        self.dropped = deque(maxlen=MAX_DROPPED)  # solvers of removed worlds, flushed later
 
     def __len__(self):
         return len(self._entries)
@@ -68,9 +87,9 @@ class WorldStore:
         if len(self._entries) >= self.max_worlds:
             raise WorldLimitReached(self.max_worlds)
 
-    def add(self, world, scene, solver, model_version):
+    def add(self, world, scene, solver, model_version, passes=1):
         self.check_room()
-        entry = WorldEntry(uuid.uuid4().hex, world, scene, solver, model_version)
+        entry = WorldEntry(uuid.uuid4().hex, world, scene, solver, model_version, passes)
         self._entries[entry.world_id] = entry
         return entry
 
@@ -79,18 +98,22 @@ class WorldStore:
         self.expire_idle()
         entry = self._entries.get(world_id)
         if entry is not None:
-            entry.last_used = time.monotonic()
+            entry.touch()
         return entry
 
     def remove(self, world_id):
-        return self._entries.pop(world_id, None) is not None
+        entry = self._entries.pop(world_id, None)
+        if entry is not None:
+            self._drop(entry)
+        return entry is not None
 
     def entries(self):
         self.expire_idle()
         return list(self._entries.values())
 
     def expire_idle(self, force=False):
-        """Delete worlds idle for longer than the TTL; sweeps at most a few times per TTL."""
+        """Delete worlds idle for longer than the TTL; sweeps at most a few times per TTL.
+        A world in the middle of a request (its lock held) is never idle."""
         now = time.monotonic()
         if not force and now < self._next_sweep:
             return 0
@@ -98,40 +121,125 @@ class WorldStore:
         stale = [wid for wid, e in self._entries.items()
                  if now - e.last_used > self.ttl_s and not e.lock.locked()]
         for wid in stale:
-            del self._entries[wid]
+            self._drop(self._entries.pop(wid))
         if stale and self._on_expire:
             self._on_expire(len(stale))
         return len(stale)
 
+    def _drop(self, entry):
+        if hasattr(entry.world.solver, "flush"):
+            self.dropped.append(entry.world.solver)
 
-def step_world(world, steps):
-    """Advance `steps` steps; the per-request totals of the solver's statistics (StepStats).
+    def take_dropped(self):
+        """The dropped worlds' solvers, to flush (the caller puts back those whose flush fails)."""
+        out = list(self.dropped)
+        self.dropped.clear()
+        return out
 
-    A solver that batches its buffer writes (the hybrid's `flush`) writes the rest here.
+
+# ---------------------------------------------------------------- stepping
+
+
+class StepRun:
+    """One step request, advanced in slices (`advance`), with its totals, its work and why it stopped.
+
+    Work is counted as bodies plus arbiters x passes per step. The run stops early, with the
+    state it reached, once its work reaches `max_request_work` ("request_work") or a step leaves
+    the world over its per-world budgets ("world_budget"). A solver that buffers cases (the
+    hybrid's `flush`) is flushed between steps, every `flush_every` steps, by the caller.
     """
-    arbiters = contacts = learned = deferred = 0
-    reasons = {}
-    start = time.perf_counter()
-    for _ in range(steps):
-        stats = world.step()
+
+    def __init__(self, world, steps, *, passes=1, max_pairs=None, max_step_work=None, max_request_work=None,
+                 flush_every=60):
+        self.world = world
+        self.steps = steps
+        self.passes = passes
+        self.max_pairs = math.inf if max_pairs is None else max_pairs
+        self.max_step_work = math.inf if max_step_work is None else max_step_work
+        self.max_request_work = math.inf if max_request_work is None else max_request_work
+        self.flush_every = flush_every
+        self.flushable = hasattr(world.solver, "flush")
+        self.done = 0
+        self.work = 0
+        self.stopped = None
+        self.seconds = 0.0
+        self._since_flush = 0
+        self._arbiters = self._contacts = self._learned = self._deferred = 0
+        self._reasons = {}
+
+    @property
+    def finished(self):
+        return self.stopped is not None or self.done >= self.steps
+
+    @property
+    def truncated(self):
+        return self.done < self.steps
+
+    @property
+    def flush_due(self):
+        return self.flushable and self._since_flush >= self.flush_every
+
+    def advance(self, seconds=math.inf):
+        """Step until `seconds` have passed, a flush is due or the run ends (in a worker thread)."""
+        start = time.perf_counter()
+        world = self.world
+        while not self.finished and not self.flush_due:
+            self._count(world, world.step())
+            self.done += 1
+            self._since_flush += 1
+            arbiters = world.arbiter_count
+            self.work += world.n_bodies + arbiters * self.passes
+            if arbiters > self.max_pairs or arbiters * self.passes > self.max_step_work:
+                self.stopped = "world_budget"
+            elif self.work >= self.max_request_work and self.done < self.steps:
+                self.stopped = "request_work"
+            if time.perf_counter() - start >= seconds:
+                break
+        self.seconds += time.perf_counter() - start
+
+    def flush(self):
+        """Write the solver's pending cases (OSError, e.g. BufferUnavailable, keeps them pending)."""
+        if not self.flushable:
+            return 0
+        start = time.perf_counter()
+        try:
+            stored = self.world.solver.flush()
+        finally:
+            self.seconds += time.perf_counter() - start
+        self._since_flush = 0
+        return stored
+
+    def _count(self, world, stats):
         if not stats:  # the plain analytic solver reports nothing: count what it solved
             # arbiter_count / contact_count read the one-call step's flat store; going through
             # world.arbiters would build its namedtuple of views every step.
-            arbiters += world.arbiter_count
-            contacts += world.contact_count
-            continue
-        arbiters += stats.get("arbiters", 0)
-        contacts += stats.get("contacts", 0)
-        learned += stats.get("learned", 0)
-        deferred += stats.get("deferred", 0)
+            self._arbiters += world.arbiter_count
+            self._contacts += world.contact_count
+            return
+        self._arbiters += stats.get("arbiters", 0)
+        self._contacts += stats.get("contacts", 0)
+        self._learned += stats.get("learned", 0)
+        self._deferred += stats.get("deferred", 0)
         for reason, n in stats.get("deferral_reasons", {}).items():
-            reasons[reason] = reasons.get(reason, 0) + n
-    flush = getattr(world.solver, "flush", None)
-    if flush is not None:
-        flush()  # the deferred cases are durable before the request is answered
-    elapsed_ms = (time.perf_counter() - start) * 1e3
-    unexplained = deferred - sum(reasons.values())
-    if unexplained > 0:
-        reasons["unspecified"] = unexplained
-    return {"steps": steps, "arbiters": arbiters, "contacts": contacts, "learned": learned,
-            "deferred": deferred, "deferral_reasons": reasons, "elapsed_ms": elapsed_ms}
+            self._reasons[reason] = self._reasons.get(reason, 0) + n
+
+    def stats(self):
+        """The request's totals (StepStats)."""
+        reasons = dict(self._reasons)
+        unexplained = self._deferred - sum(reasons.values())
+        if unexplained > 0:
+            reasons["unspecified"] = unexplained
+        return {"steps": self.done, "arbiters": self._arbiters, "contacts": self._contacts,
+                "learned": self._learned, "deferred": self._deferred, "deferral_reasons": reasons,
+                "elapsed_ms": self.seconds * 1e3, "work": self.work}
+
+
+def step_world(world, steps):
+    """Advance `steps` steps in one go, then flush; the totals (StepStats). No budgets: for callers
+    that bound the work themselves."""
+    run = StepRun(world, steps)
+    while not run.finished:
+        run.advance()
+        run.flush()
+    run.flush()
+    return run.stats()

@@ -1,10 +1,11 @@
 """Liveness, readiness and the Prometheus scrape."""
 from fastapi import APIRouter, Depends
-from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from service.errors import StrictJSONRoute
 from service.schemas import ERROR_RESPONSES, Health, Readiness
 from service.state import ServiceState, service_state
+from service.telemetry import CONTENT_TYPE
 
 router = APIRouter(route_class=StrictJSONRoute, responses=ERROR_RESPONSES, tags=["health"])
 
@@ -32,12 +33,10 @@ async def readyz(svc: ServiceState = Depends(service_state)):
 
 @router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics (text format 0.0.4)")
 async def metrics(svc: ServiceState = Depends(service_state)):
-    m = svc.metrics
-    m.worlds.set(len(svc.worlds.entries()))
-    if svc.learner is not None:
-        m.buffer_cases.set(svc.learner.buffer.size())
-        version = svc.learner.model_version
-        m.model.replace({(version,): 1} if version is not None else {})
-    if svc.jobs is not None:
-        m.jobs.replace({(state,): n for state, n in svc.jobs.counts_by_state().items()})
-    return PlainTextResponse(m.render(), media_type="text/plain; version=0.0.4; charset=utf-8")
+    learner = svc.learner
+    # The buffer's count waits for its commit lock: on a cheap thread, never on the event loop.
+    cases = await svc.in_cheap_worker(learner.buffer.size) if learner is not None else None
+    text = svc.metrics.render(worlds=len(svc.worlds.entries()), buffer_cases=cases,
+                              model_version=learner.model_version if learner is not None else None,
+                              jobs=svc.jobs.counts_by_state() if svc.jobs is not None else None)
+    return Response(text, media_type=CONTENT_TYPE)

@@ -67,7 +67,7 @@ async def get_job(job_id: str = Path(max_length=64), svc: ServiceState = Depends
 @router.get("/models", response_model=ModelList, summary="the registered model versions and the active one")
 async def list_models(svc: ServiceState = Depends(service_state)):
     learner = svc.require_learner()
-    versions, active = await svc.in_worker(learner.versions)
+    versions, active = await svc.in_cheap_worker(learner.versions)
     return {"active": active, "versions": versions}
 
 
@@ -77,7 +77,7 @@ async def list_models(svc: ServiceState = Depends(service_state)):
 async def activate(version: str = Path(max_length=128), svc: ServiceState = Depends(service_state)):
     learner = svc.require_learner()
     try:
-        active = await svc.in_worker(learner.activate, version)
+        active = await svc.in_cheap_worker(learner.activate, version)
     except KeyError:
         raise ApiError(404, f"no model version {version!r} (GET /v1/learner/models lists them)",
                        field="version") from None
@@ -87,4 +87,4 @@ async def activate(version: str = Path(max_length=128), svc: ServiceState = Depe
 @router.get("/buffer", response_model=BufferSummary, summary="the deferred cases collected for retraining")
 async def buffer(svc: ServiceState = Depends(service_state)):
     learner = svc.require_learner()
-    return await svc.in_worker(learner.buffer_summary)
+    return await svc.in_cheap_worker(learner.buffer_summary)

@@ -22,4 +22,4 @@ async def list_scenes():
             responses={404: {"model": ErrorResponse}, 422: {"model": ErrorResponse}})
 async def get_scene(name: str = Path(max_length=64, pattern=SCENE_NAME, examples=["pyramid_11"]),
                     svc: ServiceState = Depends(service_state)):
-    return await svc.in_worker(lambda: builtin_scene_dict(name, field="name", max_bodies=svc.settings.max_bodies))
+    return await svc.in_cheap_worker(lambda: builtin_scene_dict(name, field="name", max_bodies=svc.settings.max_bodies))

@@ -1,15 +1,36 @@
-"""Worlds: create from a scene, inspect, step, reset, delete."""
-from fastapi import APIRouter, Body, Depends, Path, Response
+"""Worlds: create from a scene, inspect, step, reset, delete.
+
+A step request runs in slices of about SLICE_S on the stepping threads, taking turns with every
+other request in arrival order, so a small request waits for a few slices, never for a whole
+long request. It stops early, with `truncated: true` and the state it reached, at the
+per-request work budget (`max_request_work`) or when a step leaves the world over its per-world
+budgets; a world over them is refused further steps (409) until it is reset. A hybrid world's
+deferred cases are written between steps; when the buffer cannot take them (disk full,
+read-only) the request ends with 503 `buffer_unavailable`, saying how far the world got, and
+the cases stay in memory to be written by the next request.
+"""
+import logging
+
+from fastapi import APIRouter, Body, Depends, Path, Request, Response
 
 from engine import World
+from service.admission import candidate_pairs, over_budget, passes_per_step
+from service.contact_view import contact_points
 from service.errors import ApiError, StrictJSONRoute
+from service.learning import FLUSH_STEPS
 from service.responses import json_bytes_response
 from service.scene_source import scene_for_request
-from service.contact_view import contact_points
 from service.schemas import (ERROR_RESPONSES, CreateWorld, ErrorResponse, StepRequest, WorldDetail, WorldList,
                              WorldStepped)
 from service.state import ServiceState, service_state
-from service.world_store import WorldLimitReached, step_world
+from service.world_store import StepRun, WorldLimitReached
+
+log = logging.getLogger("hybrid_impulse.service")
+
+# Seconds of stepping a request gets on a stepping thread before it queues again behind the others.
+SLICE_S = 0.02
+UNAVAILABLE = {503: {"model": ErrorResponse, "description": "the deferral buffer cannot store cases "
+                                                            "(`buffer_unavailable`); the body says how far the world got"}}
 
 router = APIRouter(prefix="/v1/worlds", route_class=StrictJSONRoute, responses=ERROR_RESPONSES,
                    tags=["worlds"])
@@ -30,9 +51,22 @@ def _too_many_worlds(svc):
                          "delete one (DELETE /v1/worlds/{id}) or wait for idle ones to expire", code="too_many_worlds")
 
 
+def _admit(svc, world, field):
+    """ApiError(422, over_budget) unless the world's pairs and pair-passes fit the budgets."""
+    s = svc.settings
+    passes = passes_per_step(world)
+    pairs = candidate_pairs(world, min(s.max_pairs, s.max_step_work // passes))
+    reason = over_budget(pairs, passes, s.max_pairs, s.max_step_work)
+    if reason is not None:
+        raise ApiError(422, reason, field=field, code="over_budget")
+    return passes
+
+
 @router.post("", status_code=201, response_model=WorldDetail, summary="create a world",
              responses={404: {"model": ErrorResponse}, 409: {"model": ErrorResponse},
-                        422: {"model": ErrorResponse}, 429: {"model": ErrorResponse}})
+                        422: {"model": ErrorResponse, "description": "invalid scene, or over a budget "
+                                                                     "(`over_budget`: max_pairs, max_step_work)"},
+                        429: {"model": ErrorResponse}})
 async def create_world(request: CreateWorld, response: Response, svc: ServiceState = Depends(service_state)):
     max_bodies = svc.settings.max_bodies
     try:
@@ -42,18 +76,19 @@ async def create_world(request: CreateWorld, response: Response, svc: ServiceSta
 
     def build():
         scene, label = scene_for_request(request.scene, request.params, request.spec, max_bodies=max_bodies)
+        passes = _admit(svc, World(scene), "scene" if request.scene is not None else "spec")
         if request.solver == "analytic":
-            return World(scene), label, None
+            return World(scene), label, None, passes
         learner = svc.require_learner()
         if request.solver == "learned" and learner.model is None:
             raise ApiError(409, "the learned solver needs an active model, and there is none "
                                 "(POST /v1/learner/train, or use solver 'hybrid')", field="solver")
         solver = learner.make_solver(request.solver, scene, label)
-        return World(scene, solver=solver), label, getattr(solver, "model_version", None)
+        return World(scene, solver=solver), label, getattr(solver, "model_version", None), passes
 
-    world, label, model_version = await svc.in_worker(build)
+    world, label, model_version, passes = await svc.in_cheap_worker(build)
     try:
-        entry = svc.worlds.add(world, label, request.solver, model_version)
+        entry = svc.worlds.add(world, label, request.solver, model_version, passes)
     except WorldLimitReached:
         raise _too_many_worlds(svc) from None
     response.headers["Location"] = f"/v1/worlds/{entry.world_id}"
@@ -63,7 +98,7 @@ async def create_world(request: CreateWorld, response: Response, svc: ServiceSta
 @router.get("", response_model=WorldList,
             summary="the live worlds (a world being stepped shows its step count as it goes)")
 async def list_worlds(svc: ServiceState = Depends(service_state)):
-    return {"worlds": [e.summary() for e in svc.worlds.entries()], "max_worlds": svc.settings.max_worlds}
+    return {"worlds": [e.listed for e in svc.worlds.entries()], "max_worlds": svc.settings.max_worlds}
 
 
 @router.get("/{world_id}", response_model=WorldDetail, responses=NOT_FOUND, summary="a world and its state")
@@ -73,37 +108,106 @@ async def get_world(world_id: str = WorldId, svc: ServiceState = Depends(service
         return entry.detail()
 
 
+def _buffer_unavailable(entry, run, exc):
+    step = entry.world.step_count
+    done = run.done if run is not None else 0
+    log.warning("deferral buffer unavailable (world %s at step %d): %s", entry.world_id, step, exc)
+    return ApiError(503, f"the deferral buffer cannot store this world's deferred cases ({exc}); the world "
+                         f"advanced {done} steps of this request and is at step {step}; its cases are kept "
+                         "in memory and written by its next request", code="buffer_unavailable",
+                    extra={"world_id": entry.world_id, "step": step, "steps_done": done})
+
+
+def _slice(run, entry):
+    """One slice of a request on a stepping thread; the list then shows the step it reached."""
+    run.advance(SLICE_S)
+    entry.refresh()
+
+
+async def _flush(svc, entry, run):
+    if not run.flushable:
+        return
+    try:
+        await svc.in_buffer_writer(run.flush)
+    except OSError as exc:  # learner.buffer.BufferUnavailable is an OSError
+        entry.unflushed = True
+        raise _buffer_unavailable(entry, run, exc) from None
+    entry.unflushed = False
+
+
+async def _flush_dropped(svc):
+    """Write what removed worlds' solvers still hold; those that fail stay for the next time."""
+    for solver in svc.worlds.take_dropped():
+        try:
+            await svc.in_buffer_writer(solver.flush)
+        except OSError:
+            svc.worlds.dropped.append(solver)
+            return
+
+
 @router.post("/{world_id}/step", response_model=WorldStepped, summary="advance a world",
-             responses={**NOT_FOUND, 409: {"model": ErrorResponse, "description": "the state is not finite"},
+             responses={**NOT_FOUND, **UNAVAILABLE,
+                        409: {"model": ErrorResponse, "description": "the state is not finite, or the world "
+                                                                    "is over its budgets (`over_budget`)"},
                         422: {"model": ErrorResponse}})
-async def step(world_id: str = WorldId, request: StepRequest | None = Body(None),
+async def step(http: Request, world_id: str = WorldId, request: StepRequest | None = Body(None),
                svc: ServiceState = Depends(service_state)):
     request = request or StepRequest()
+    s = svc.settings
     steps = request.steps
-    if steps > svc.settings.max_steps:
-        raise ApiError(422, f"must be at most {svc.settings.max_steps} per request", field="steps",
+    if steps > s.max_steps:
+        raise ApiError(422, f"must be at most {s.max_steps} per request", field="steps",
                        code="validation_error")
     entry = _entry(svc, world_id)
     async with entry.lock:
-        if not entry.world.is_finite():
+        world = entry.world
+        if not world.is_finite():
             raise ApiError(409, "the world's state is no longer finite; GET it to inspect, reset or delete it",
                            code="non_finite_state")
-        stats = await svc.in_worker(step_world, entry.world, steps)
-        svc.metrics.record_steps(entry.solver, stats)
+        reason = over_budget(world.arbiter_count, entry.passes, s.max_pairs, s.max_step_work)
+        if reason is not None:
+            raise ApiError(409, f"the world is over its budget: {reason}; reset or delete it", code="over_budget")
+        run = StepRun(world, steps, passes=entry.passes, max_pairs=s.max_pairs, max_step_work=s.max_step_work,
+                      max_request_work=s.max_request_work, flush_every=FLUSH_STEPS)
+        try:
+            if entry.unflushed:
+                await _flush(svc, entry, run)  # the cases a failed flush kept: written first, or no step
+            while not run.finished:
+                await svc.in_step_worker(_slice, run, entry)
+                if run.flush_due:
+                    await _flush(svc, entry, run)
+                if not run.finished and await http.is_disconnected():
+                    run.stopped = "client_gone"  # nobody will read the answer: free the thread
+            await _flush(svc, entry, run)
+        finally:
+            entry.touch()  # idle from the end of the request, not its start
+            entry.refresh()
+            if run.done:
+                svc.metrics.record_steps(entry.solver, run.stats())
+        if svc.worlds.dropped:
+            await _flush_dropped(svc)
+        stats = run.stats()
         out = entry.detail()
-        contacts = contact_points(entry.world) if request.include_contacts else None
+        contacts = contact_points(world) if request.include_contacts else None
     # Keys in WorldStepped's order; serialised once (service/responses.py).
     out["stats"] = stats
     out["contact_points"] = contacts
+    out["truncated"] = run.truncated
+    out["truncated_reason"] = run.stopped if run.truncated else None
     return json_bytes_response(out)
 
 
-@router.post("/{world_id}/reset", response_model=WorldDetail, responses=NOT_FOUND,
+@router.post("/{world_id}/reset", response_model=WorldDetail, responses={**NOT_FOUND, **UNAVAILABLE},
              summary="back to step 0 (stepping again repeats bit for bit)")
 async def reset(world_id: str = WorldId, svc: ServiceState = Depends(service_state)):
     entry = _entry(svc, world_id)
     async with entry.lock:
-        await svc.in_worker(entry.world.reset)
+        await _flush(svc, entry, StepRun(entry.world, 0))  # the pending cases first: a failure resets nothing
+        try:
+            await svc.in_cheap_worker(entry.world.reset)
+        finally:
+            entry.touch()
+            entry.refresh()
         return entry.detail()
 
 
