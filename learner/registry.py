@@ -2,14 +2,21 @@
 
     root/models/<version>/   a model directory (learner/model.py), written atomically
     root/ACTIVE              the active version's name, replaced atomically (os.replace)
+    root/.lock               taken (flock) around every change of ACTIVE, by every process
 
-Versions are never modified or deleted, so a rollback is `activate(older_version)`.
-Directories still being written (".tmp-*") are ignored.
+Versions are never modified, so a rollback is `activate(older_version)`; the only ones ever
+deleted are rejected challengers beyond the newest few (`prune_rejected`), never the active one.
+Directories still being written (".tmp-*") are ignored, and removed by `clean_staging`.
+`activate(version, expected=...)` is a compare-and-set: a retrain promotes its challenger only
+if the model it started from is still the active one.
 """
+import fcntl
 import json
+import os
 import shutil
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from learner.atomic import TEMP_PREFIX, publish_dir, staging_dir, write_text
@@ -17,6 +24,20 @@ from learner.defaults import DEFAULT_MODELS, shipped_methods
 from learner.model import load_model
 
 ACTIVE_FILE = "ACTIVE"
+LOCK_FILE = ".lock"
+# `activate`'s default `expected`: activate whatever is active now.
+ANY_VERSION = object()
+
+
+@contextmanager
+def _registry_lock(path):
+    """An exclusive lock on `path` shared with every process using the registry."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # closing releases the lock
 
 
 def _now():
@@ -78,11 +99,16 @@ class ModelRegistry:
         versions = [v["version"] for v in self.versions() if v["method"] == method]
         return self.load(versions[-1]) if versions else None
 
-    def activate(self, version):
+    def activate(self, version, expected=ANY_VERSION):
+        """Make `version` active; with `expected`, only if the active version is still `expected`
+        (None: no active one). Returns whether it did; KeyError for an unknown version."""
         if not self._is_version(self.path(version)):
             raise KeyError(version)
-        with self._lock:
+        with self._lock, _registry_lock(self.root / LOCK_FILE):
+            if expected is not ANY_VERSION and self.active_version() != expected:
+                return False
             write_text(self.root / ACTIVE_FILE, version + "\n")
+        return True
 
     def _next_version(self, method):
         taken = [p.name for p in self.models.iterdir() if not p.name.startswith(TEMP_PREFIX)]
@@ -103,13 +129,18 @@ class ModelRegistry:
         return version
 
     def ensure_default(self):
-        """On an empty registry, install the shipped default model(s); activate box2d-lite's."""
+        """With no active model, install the shipped default model(s) not yet installed and activate
+        box2d-lite's. A process killed between publishing the defaults and activating one leaves
+        them without an active model: the next start completes the job."""
         with self._lock:
-            if any(self._is_version(p) for p in self.models.iterdir()):
+            if self.active_version() is not None:
                 return self.active_version()
             installed = {}
             for method in shipped_methods():
                 version = f"v0000-{method}-default"
+                if self._is_version(self.path(version)):
+                    installed[method] = version
+                    continue
                 with staging_dir(self.models) as tmp:
                     for item in (DEFAULT_MODELS / method).iterdir():
                         shutil.copy2(item, tmp / item.name)
@@ -121,11 +152,36 @@ class ModelRegistry:
                     publish_dir(tmp, self.path(version))
                 installed[method] = version
         if "box2d-lite" in installed:
-            self.activate(installed["box2d-lite"])
+            self.activate(installed["box2d-lite"], expected=None)
         return self.active_version()
 
     def clean_staging(self):
-        """Remove directories left by a write that crashed before its rename."""
-        for path in self.models.iterdir():
-            if path.name.startswith(TEMP_PREFIX):
-                shutil.rmtree(path, ignore_errors=True)
+        """Remove directories and files left by a write that crashed before its rename (call it
+        when no other process is writing to the registry, e.g. at start-up)."""
+        for folder in (self.models, self.root):
+            for path in folder.iterdir():
+                if not path.name.startswith(TEMP_PREFIX):
+                    continue
+                if path.is_dir():
+                    shutil.rmtree(path, ignore_errors=True)
+                else:
+                    path.unlink(missing_ok=True)
+
+    def prune_rejected(self, keep):
+        """Delete rejected retrain challengers (never promoted, not active) beyond the newest `keep`;
+        returns the versions deleted. Each goes by one rename out of sight, then removal."""
+        active = self.active_version()
+        rejected = [v["version"] for v in self.versions()
+                    if v["origin"] == "retrain" and v["version"] != active
+                    and (v["metrics"].get("retrain") or {}).get("promoted") is False]
+        deleted = []
+        for version in rejected[:max(0, len(rejected) - keep)]:
+            hidden = self.models / f"{TEMP_PREFIX}pruned-{version}"
+            with self._lock, _registry_lock(self.root / LOCK_FILE):
+                if self.active_version() == version:  # activated since we looked
+                    continue
+                os.rename(self.path(version), hidden)
+            self._cache.pop(version, None)
+            shutil.rmtree(hidden, ignore_errors=True)
+            deleted.append(version)
+        return deleted

@@ -4,17 +4,24 @@ Everything here calls the learner's public API (learner.registry, learner.buffer
 learner.solvers, learner.retrain); the service itself trains nothing and solves nothing.
 Retraining runs in a child process, so the model fit never holds the stepping threads' GIL.
 """
+import ctypes
 import logging
 import multiprocessing
 import signal
 import threading
+from pathlib import Path
+
+from service.threads import limit_blas_threads, set_torch_threads
 
 log = logging.getLogger("hybrid_impulse.service")
 
 # A hybrid world writes its deferred cases to the buffer every this many steps, and always at the
-# end of a step request (service.world_store.step_world), before the request is answered: one
-# durable transaction per request or per second of simulated time, not one per step.
+# end of a step request, before the request is answered: one durable transaction per request or
+# per second of simulated time, not one per step. The service does the writing, between steps
+# (service.routes.worlds); the solver itself never flushes, so a failed write never interrupts a
+# step half way.
 FLUSH_STEPS = 60
+SOLVER_NEVER_FLUSHES = 2 ** 62
 
 
 class LearnerUnavailable(RuntimeError):
@@ -24,11 +31,12 @@ class LearnerUnavailable(RuntimeError):
 class Learner:
     """The registry and buffer under the data directory, and the model new worlds get."""
 
-    def __init__(self, registry, buffer, make_solver, train):
+    def __init__(self, registry, buffer, make_solver, train, keep_rejected=None):
         self.registry = registry
         self.buffer = buffer
         self._make_solver = make_solver
         self._train = train  # train(seed, progress) -> retrain's result dict
+        self._keep_rejected = keep_rejected  # rejected challengers kept on disk (None: all)
         self._lock = threading.Lock()
         self.model = None
         self.model_version = None
@@ -48,7 +56,7 @@ class Learner:
             # The active model learned from another method: use this method's own, if any
             # (a soft-step world gets the soft-step model; none means `method_mismatch`).
             model = self.registry.load_for_method(scene.method) or model
-        options = {"flush_steps": FLUSH_STEPS} if kind == "hybrid" else {}
+        options = {"flush_steps": SOLVER_NEVER_FLUSHES} if kind == "hybrid" else {}
         return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label, **options)
 
     def versions(self):
@@ -68,6 +76,12 @@ class Learner:
         result = self._train(seed, progress)
         if result.get("state") == "succeeded":
             self.reload_model()
+        prune = getattr(self.registry, "prune_rejected", None)
+        if prune is not None and self._keep_rejected is not None:
+            try:
+                prune(self._keep_rejected)
+            except OSError as exc:  # a full or read-only disk: the job's result stands
+                log.warning("could not prune rejected models: %s", exc)
         return result
 
     def buffer_summary(self):
@@ -82,19 +96,24 @@ class Learner:
 
 def open_learner(settings):
     """The learner on `settings.data_dir`: install the shipped model on first start, load the active one."""
-    try:
+    try:  # the learner is optional: without it the service serves analytic worlds
         from learner.buffer import DeferralBuffer
         from learner.registry import ModelRegistry
         from learner.solvers import make_solver
         import learner.retrain  # noqa: F401  (fail now, not at the first training request)
     except ImportError as exc:
         raise LearnerUnavailable(f"the learner is not installed ({exc})") from exc
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
-    registry = ModelRegistry(settings.models_dir)
-    registry.ensure_default()
-    buffer = DeferralBuffer(settings.buffer_path, max_cases=settings.buffer_max_cases)
-
-    return Learner(registry, buffer, make_solver, ChildProcessTraining(settings))
+    try:
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        registry = ModelRegistry(settings.models_dir)
+        registry.clean_staging()  # staging left by a process killed mid-write (none runs yet)
+        registry.ensure_default()
+        buffer = DeferralBuffer(settings.buffer_path, max_cases=settings.buffer_max_cases)
+    except OSError as exc:  # includes learner.buffer.BufferUnavailable
+        raise LearnerUnavailable(f"the data directory {settings.data_dir} cannot hold the learner's files: {exc}") \
+            from None
+    return Learner(registry, buffer, make_solver, ChildProcessTraining(settings),
+                   keep_rejected=settings.max_rejected_models)
 
 
 # ---------------------------------------------------------------- retraining in a child process
@@ -149,12 +168,9 @@ class ChildProcessTraining:
 def _retrain_child(send, models_dir, buffer_path, max_cases, seed, threads):
     _die_with_parent()
     try:
-        from pathlib import Path
-
-        from service.threads import limit_blas_threads, set_torch_threads
-
         limit_blas_threads(threads)
         set_torch_threads(threads)
+        # Only now: BLAS reads its thread count when NumPy (imported by the learner) loads.
         from learner.buffer import DeferralBuffer
         from learner.registry import ModelRegistry
         from learner.retrain import retrain
@@ -164,9 +180,12 @@ def _retrain_child(send, models_dir, buffer_path, max_cases, seed, threads):
             def progress(fraction, message):
                 send.send(("progress", (float(fraction), str(message))))
 
-            result = retrain(ModelRegistry(Path(models_dir)), buffer, seed=seed, progress=progress)
+            guard = ChampionGuard(ModelRegistry(Path(models_dir)))
+            result = retrain(guard, buffer, seed=seed, progress=progress)
         finally:
             buffer.close()
+        if guard.superseded:
+            result = {**result, "state": "superseded"}
         send.send(("ok", result))
     except Exception as exc:  # reported to the job, which fails; nothing was activated
         send.send(("error", f"{type(exc).__name__}: {exc}"))
@@ -174,12 +193,42 @@ def _retrain_child(send, models_dir, buffer_path, max_cases, seed, threads):
         send.close()
 
 
+class ChampionGuard:
+    """The registry as a retrain sees it, except that `activate` is a compare-and-set against the
+    model the retrain started from: an operator's activation made meanwhile wins, and the job
+    finishes `superseded` (its challenger registered, not active)."""
+
+    def __init__(self, registry):
+        self._registry = registry
+        self.champion = registry.active_version()
+        self.superseded = False
+
+    def __getattr__(self, name):
+        return getattr(self._registry, name)
+
+    def load(self, version=None):
+        if version is None:
+            # The retrain's champion is whatever is active when it first loads it.
+            self.champion = self._registry.active_version()
+        return self._registry.load(version)
+
+    def ensure_default(self):
+        version = self._registry.ensure_default()
+        self.champion = version
+        return version
+
+    def activate(self, version):
+        if not self._registry.activate(version, expected=self.champion):
+            self.superseded = True
+            log.info("retrain: %s not activated, the active model changed while it ran", version)
+            return False
+        return True
+
+
 def _die_with_parent():
     """If the server is killed, the training process goes too (Linux), rather than activating a
     model for a service that no longer knows about the job."""
     try:
-        import ctypes
-
         PR_SET_PDEATHSIG = 1
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
     except (OSError, AttributeError):

@@ -4,7 +4,9 @@ Every flag can also be set by an environment variable (HYBRID_IMPULSE_PORT, ...;
 service/settings.py); HYBRID_IMPULSE_LEARNER_TOKEN protects the learner's mutating routes.
 """
 import logging
+import os
 import sys
+import tempfile
 
 from service import settings as service_settings
 from service.threads import limit_blas_threads
@@ -25,6 +27,19 @@ def http_parser():
     return "httptools"
 
 
+def data_dir_problem(path):
+    """Why the data directory cannot hold the buffer and the models (a sentence), or None."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".tmp-probe-", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        return (f"the data directory {path} is not writable ({exc.strerror or exc}); choose another with "
+                "--data-dir or HYBRID_IMPULSE_DATA_DIR, or make it writable")
+    return None
+
+
 def run(args):
     try:
         settings = service_settings.from_args(args)
@@ -37,8 +52,11 @@ def run(args):
 
     from service.app import create_app
 
+    problem = data_dir_problem(settings.data_dir)
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
     parser = http_parser()
     print(f"hybrid-impulse: data directory {settings.data_dir}, HTTP parser {parser}", flush=True)
     config = uvicorn.Config(create_app(settings), host=settings.host, port=settings.port, http=parser,

@@ -1,9 +1,11 @@
 """Training jobs: one at a time, run by a background worker, their states kept for the API.
 
-    queued -> running -> succeeded | rejected | failed
+    queued -> running -> succeeded | rejected | superseded | failed
 
 `rejected` is retrain's verdict that the challenger did not beat the current model (which stays
-active); `failed` is an exception, after which the active model and the buffer are as they were.
+active); `superseded`: the challenger won, but an operator activated another model while the job
+ran, and that activation stands; `failed` is an exception, after which the active model and the
+buffer are as they were. Only the newest `max_jobs` finished jobs are remembered.
 """
 import logging
 import math
@@ -15,7 +17,8 @@ from dataclasses import asdict, dataclass
 
 log = logging.getLogger("hybrid_impulse.service")
 
-STATES = ("queued", "running", "succeeded", "rejected", "failed")
+STATES = ("queued", "running", "succeeded", "rejected", "superseded", "failed")
+FINISHED = ("succeeded", "rejected", "superseded", "failed")
 
 
 @dataclass
@@ -43,9 +46,10 @@ class JobAlreadyRunning(Exception):
 
 
 class TrainingJobs:
-    def __init__(self, train):
+    def __init__(self, train, max_jobs=100):
         self._train = train  # train(seed, progress) -> {"state", "metrics", "model_version"}
-        self._jobs = {}
+        self.max_jobs = max_jobs
+        self._jobs = {}  # in submission order
         self._lock = threading.Lock()
         self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="training")
 
@@ -57,6 +61,9 @@ class TrainingJobs:
                     raise JobAlreadyRunning(job.job_id)
             job = Job(uuid.uuid4().hex, seed, created=time.time())
             self._jobs[job.job_id] = job
+            finished = [j.job_id for j in self._jobs.values() if j.state in FINISHED]
+            for job_id in finished[:max(0, len(finished) - self.max_jobs)]:
+                del self._jobs[job_id]
         self._worker.submit(self._run, job)
         return job
 
@@ -69,7 +76,7 @@ class TrainingJobs:
         try:
             result = self._train(job.seed, progress)
             state = result.get("state")
-            if state not in ("succeeded", "rejected"):
+            if state not in ("succeeded", "rejected", "superseded"):
                 raise RuntimeError(f"retrain returned state {state!r}")
             job.metrics = _json_safe(result.get("metrics") or {})
             job.model_version = result.get("model_version")
@@ -81,7 +88,8 @@ class TrainingJobs:
             job.finished = time.time()
 
     def get(self, job_id):
-        return self._jobs.get(job_id)
+        with self._lock:
+            return self._jobs.get(job_id)
 
     def jobs(self):
         with self._lock:

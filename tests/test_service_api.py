@@ -6,7 +6,8 @@ import pytest
 
 from engine import World, load_scene
 from learner_doubles import ControlledTraining, MemoryRegistry, double_learner
-from service_helpers import service_client
+from prometheus_client.parser import text_string_to_metric_families
+from service_helpers import JSON, metric, service_client
 
 
 @pytest.fixture
@@ -146,7 +147,7 @@ def test_idle_worlds_expire(tmp_path):
             assert c.get(f"/v1/worlds/{kept['world_id']}").status_code == 200
         assert c.get(f"/v1/worlds/{world['world_id']}").status_code == 404
         assert [w["world_id"] for w in c.get("/v1/worlds").json()["worlds"]] == [kept["world_id"]]
-        assert "hybrid_impulse_worlds_expired_total 1" in c.get("/metrics").text
+        assert metric(c.get("/metrics").text, "hybrid_impulse_worlds_expired_total") == 1
 
 
 def test_list_get_step_reset_delete(client):
@@ -168,13 +169,13 @@ def test_list_get_step_reset_delete(client):
     got = client.get(url).json()
     assert got["step"] == 60 and got["state"] == body["state"]
 
-    assert client.post(f"{url}/step").json()["step"] == 61  # no body: one step
-    reset = client.post(f"{url}/reset").json()
+    assert client.post(f"{url}/step", headers=JSON).json()["step"] == 61  # no body: one step
+    reset = client.post(f"{url}/reset", headers=JSON).json()
     assert reset["step"] == 0 and reset["state"] == a["state"]
 
     assert client.delete(url).status_code == 204
     for method, path in (("get", url), ("post", f"{url}/step"), ("post", f"{url}/reset"), ("delete", url)):
-        r = getattr(client, method)(path)
+        r = getattr(client, method)(path, headers=JSON)
         assert r.status_code == 404, (method, path)
         assert r.json()["field"] == "world_id"
 
@@ -183,7 +184,7 @@ def test_reset_then_step_repeats_bit_for_bit(client):
     world = create(client, scene="bomb_stack_50", solver="hybrid")
     url = f"/v1/worlds/{world['world_id']}"
     first = [client.post(f"{url}/step", json={"steps": 7}).json()["state"] for _ in range(5)]
-    client.post(f"{url}/reset")
+    client.post(f"{url}/reset", headers=JSON)
     again = [client.post(f"{url}/step", json={"steps": 7}).json()["state"] for _ in range(5)]
     assert first == again  # JSON floats round-trip exactly: equality here is bitwise
 
@@ -197,10 +198,10 @@ def test_hybrid_stats_and_buffer(client):
     assert summary == {"size": stats["deferred"], "by_reason": {"uncertain": stats["deferred"]},
                        "by_scene": {"bomb_box_0": stats["deferred"]}}
     metrics = client.get("/metrics").text
-    assert 'hybrid_impulse_steps_total{solver="hybrid"} 90' in metrics
-    deferred = f'hybrid_impulse_arbiters_deferred_total{{solver="hybrid",reason="uncertain"}} {stats["deferred"]}'
-    assert deferred in metrics
-    assert f"hybrid_impulse_buffer_cases {stats['deferred']}" in metrics
+    assert metric(metrics, "hybrid_impulse_steps_total", solver="hybrid") == 90
+    assert metric(metrics, "hybrid_impulse_arbiters_deferred_total", solver="hybrid", reason="uncertain") \
+        == stats["deferred"]
+    assert metric(metrics, "hybrid_impulse_buffer_cases") == stats["deferred"]
 
 
 def test_learned_solver_without_a_model_is_a_conflict(tmp_path):
@@ -225,7 +226,7 @@ def test_a_world_that_blows_up_says_so_and_stays_inspectable(client):
     assert again.status_code == 409 and again.json()["error"] == "non_finite_state"
     inspected = client.get(url)
     assert inspected.status_code == 200 and inspected.json()["finite"] is False and inspected.json()["step"] == 3
-    assert client.post(f"{url}/reset").json()["finite"] is True
+    assert client.post(f"{url}/reset", headers=JSON).json()["finite"] is True
 
 
 @pytest.mark.parametrize("scene, solver, contacts", [
@@ -262,13 +263,13 @@ def test_models_list_and_activate(client):
     client.learner.registry.register("m0")
     r = client.get("/v1/learner/models").json()
     assert r["active"] == "m1" and {v["version"] for v in r["versions"]} == {"m0", "m1"}
-    assert client.post("/v1/learner/models/m0/activate").json() == {"active": "m0"}
+    assert client.post("/v1/learner/models/m0/activate", headers=JSON).json() == {"active": "m0"}
     assert client.get("/v1/learner/models").json()["active"] == "m0"
     world = client.post("/v1/worlds", json={"scene": "single_box"}).json()
     assert world["model_version"] == "m0"
-    assert 'hybrid_impulse_active_model_info{version="m0"} 1' in client.get("/metrics").text
+    assert metric(client.get("/metrics").text, "hybrid_impulse_active_model_info", version="m0") == 1
     for bad in ("nope", "..", "m1%2F..", "%2E%2E"):
-        r = client.post(f"/v1/learner/models/{bad}/activate")
+        r = client.post(f"/v1/learner/models/{bad}/activate", headers=JSON)
         assert r.status_code == 404, (bad, r.text)
     assert client.get("/v1/learner/models").json()["active"] == "m0"
 
@@ -294,7 +295,7 @@ def test_training_job_lifecycle_and_conflict(tmp_path):
         assert training.started.wait(5)
         running = c.get(url).json()
         assert running["state"] == "running" and running["progress"] == 0.5 and running["stage"] == "halfway"
-        conflict = c.post("/v1/learner/train")
+        conflict = c.post("/v1/learner/train", headers=JSON)
         assert conflict.status_code == 409 and job_id in conflict.json()["detail"]
 
         # Stepping goes on while the job runs.
@@ -310,7 +311,7 @@ def test_training_job_lifecycle_and_conflict(tmp_path):
         assert c.get("/v1/learner/models").json()["active"] == "m2"
         assert c.post("/v1/worlds", json={"scene": "single_box"}).json()["model_version"] == "m2"
         assert [j["job_id"] for j in c.get("/v1/learner/jobs").json()["jobs"]] == [job_id]
-        assert 'hybrid_impulse_training_jobs{state="succeeded"} 1' in c.get("/metrics").text
+        assert metric(c.get("/metrics").text, "hybrid_impulse_training_jobs", state="succeeded") == 1
         assert c.get("/v1/learner/jobs/nope").status_code == 404
 
 
@@ -320,13 +321,13 @@ def test_rejected_or_failed_training_keeps_the_active_model(tmp_path, outcome):
     training = ControlledTraining(registry, outcome)
     training.release()
     with service_client(tmp_path, double_learner(registry, training)) as c:
-        url = c.post("/v1/learner/train").json()["status_url"]
+        url = c.post("/v1/learner/train", headers=JSON).json()["status_url"]
         job = _wait_for_job(c, url)
         assert job["state"] == outcome
         assert (job["error"] is not None) == (outcome == "failed")
         assert c.get("/v1/learner/models").json()["active"] == "m1"
         assert c.post("/v1/worlds", json={"scene": "single_box"}).json()["model_version"] == "m1"
-        assert c.post("/v1/learner/train").status_code == 202  # the next job may start
+        assert c.post("/v1/learner/train", headers=JSON).status_code == 202  # the next job may start
 
 
 def test_learner_token_guards_mutating_routes_only(tmp_path, monkeypatch):
@@ -340,12 +341,12 @@ def test_learner_token_guards_mutating_routes_only(tmp_path, monkeypatch):
     with service_client(tmp_path, double_learner(registry, training), learner_token=token) as c:
         for headers in ({}, {"authorization": "Bearer wrong"}, {"authorization": "Basic czNjcmV0"}):
             for url in ("/v1/learner/train", "/v1/learner/models/m0/activate"):
-                r = c.post(url, headers=headers)
+                r = c.post(url, headers={**JSON, **headers})
                 assert r.status_code in (401, 403), (url, headers, r.text)
         assert c.get("/v1/learner/models").json()["active"] == "m1"
         ok = {"authorization": "Bearer s3cret"}
-        assert c.post("/v1/learner/models/m0/activate", headers=ok).status_code == 200
-        assert c.post("/v1/learner/train", headers=ok).status_code == 202
+        assert c.post("/v1/learner/models/m0/activate", headers={**JSON, **ok}).status_code == 200
+        assert c.post("/v1/learner/train", headers={**JSON, **ok}).status_code == 202
         for url in ("/v1/learner/models", "/v1/learner/buffer", "/v1/learner/jobs"):
             assert c.get(url).status_code == 200
 
@@ -360,7 +361,7 @@ def test_learner_unavailable_serves_analytic_worlds(tmp_path):
     def missing(_settings):
         raise LearnerUnavailable("the learner is not installed (test)")
 
-    with TestClient(create_app(Settings(data_dir=tmp_path), open_learner=missing)) as c:
+    with TestClient(create_app(Settings(data_dir=tmp_path), open_learner=missing), base_url="http://127.0.0.1") as c:
         assert c.post("/v1/worlds", json={"scene": "single_box", "solver": "analytic"}).status_code == 201
         r = c.post("/v1/worlds", json={"scene": "single_box"})
         assert r.status_code == 503 and "not installed" in r.json()["detail"]
@@ -376,13 +377,15 @@ def test_metrics_label_routes_by_template_never_by_world_id(client):
     client.request("BREW", "/v1/worlds")
     text = client.get("/metrics").text
     assert world["world_id"] not in text and "not-a-world" not in text and "BREW" not in text
-    assert 'route="/v1/worlds/{world_id}/step",status="200"} 1' in text
-    assert 'hybrid_impulse_steps_total{solver="analytic"} 2' in text
-    assert 'hybrid_impulse_worlds 1' in text
+    assert metric(text, "hybrid_impulse_http_requests_total", method="POST", route="/v1/worlds/{world_id}/step",
+                  status=200) == 1
+    assert metric(text, "hybrid_impulse_steps_total", solver="analytic") == 2
+    assert metric(text, "hybrid_impulse_worlds") == 1
     counts = {}
-    for line in text.splitlines():
-        if line.startswith("hybrid_impulse_http_request_duration_seconds_bucket") and "/step" in line:
-            counts[line.split('le="')[1].split('"')[0]] = int(line.rsplit(" ", 1)[1])
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.name.endswith("_bucket") and sample.labels.get("route", "").endswith("/step"):
+                counts[sample.labels["le"]] = sample.value
     assert counts["+Inf"] == 1 and list(counts.values()) == sorted(counts.values())
 
 

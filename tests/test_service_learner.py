@@ -10,13 +10,14 @@ from fastapi.testclient import TestClient
 pytest.importorskip("learner.retrain", reason="needs the learner package (learner/retrain.py and friends)")
 
 from server_process import running_server  # noqa: E402
+from service_helpers import JSON, metric  # noqa: E402
 from service.app import create_app  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
-    with TestClient(create_app(Settings(data_dir=tmp_path_factory.mktemp("data")))) as c:
+    with TestClient(create_app(Settings(data_dir=tmp_path_factory.mktemp("data"))), base_url="http://127.0.0.1") as c:
         yield c
 
 
@@ -26,7 +27,7 @@ def test_first_start_installs_and_activates_the_shipped_model(client):
     models = client.get("/v1/learner/models").json()
     assert models["active"] == ready["model_version"]
     assert models["active"] in {v["version"] for v in models["versions"]}
-    assert client.post("/v1/learner/models/no-such-version/activate").status_code == 404
+    assert client.post("/v1/learner/models/no-such-version/activate", headers=JSON).status_code == 404
 
 
 def test_hybrid_world_learns_defers_and_fills_the_buffer(client):
@@ -40,15 +41,15 @@ def test_hybrid_world_learns_defers_and_fills_the_buffer(client):
     if stats["deferred"]:
         assert buffer["size"] > before and buffer["by_scene"].get("bomb_stack_0", 0) > 0
     metrics = client.get("/metrics").text
-    assert f'hybrid_impulse_buffer_cases {buffer["size"]}' in metrics
-    assert f'hybrid_impulse_arbiters_learned_total{{solver="hybrid"}} {stats["learned"]}' in metrics
+    assert metric(metrics, "hybrid_impulse_buffer_cases") == buffer["size"]
+    assert metric(metrics, "hybrid_impulse_arbiters_learned_total", solver="hybrid") == stats["learned"]
 
 
 def test_hybrid_reset_repeats_bit_for_bit(client):
     world = client.post("/v1/worlds", json={"scene": "bomb_box_25"}).json()
     url = f"/v1/worlds/{world['world_id']}"
     first = [client.post(f"{url}/step", json={"steps": 15}).json() for _ in range(4)]
-    client.post(f"{url}/reset")
+    client.post(f"{url}/reset", headers=JSON)
     again = [client.post(f"{url}/step", json={"steps": 15}).json() for _ in range(4)]
     assert [f["state"] for f in first] == [a["state"] for a in again]
     assert [f["stats"]["learned"] for f in first] == [a["stats"]["learned"] for a in again]
@@ -64,7 +65,7 @@ def test_retraining_through_the_api_and_the_active_model_after_restart(tmp_path)
             champion = http.get("/v1/learner/models").json()["active"]
             accepted = http.post("/v1/learner/train", json={"seed": 1})
             assert accepted.status_code == 202
-            assert http.post("/v1/learner/train").status_code == 409
+            assert http.post("/v1/learner/train", headers=JSON).status_code == 409
             # Stepping goes on while the model trains in its own process.
             assert http.post(f"/v1/worlds/{world['world_id']}/step", json={"steps": 5}).status_code == 200
             deadline = time.monotonic() + 240
@@ -94,7 +95,7 @@ def test_a_soft_step_world_gets_the_soft_step_model(tmp_path):
 
     spec = scene_dict("bomb_box", {"x": 1.0})
     spec["solver"] = {"method": "soft-step"}
-    with TestClient(create_app(Settings(data_dir=tmp_path / "data"))) as client:
+    with TestClient(create_app(Settings(data_dir=tmp_path / "data")), base_url="http://127.0.0.1") as client:
         created = client.post("/v1/worlds", json={"spec": spec, "solver": "hybrid"})
         assert created.status_code == 201, created.text
         assert created.json()["model_version"].endswith("soft-step-default")
