@@ -59,11 +59,11 @@ class TrainingJobs:
             for job in self._jobs.values():
                 if job.state in ("queued", "running"):
                     raise JobAlreadyRunning(job.job_id)
+            finished = [j.job_id for j in self._jobs.values() if j.state in FINISHED]
+            for job_id in finished[:max(0, len(finished) - self.max_jobs + 1)]:  # room for the new one
+                del self._jobs[job_id]
             job = Job(uuid.uuid4().hex, seed, created=time.time())
             self._jobs[job.job_id] = job
-            finished = [j.job_id for j in self._jobs.values() if j.state in FINISHED]
-            for job_id in finished[:max(0, len(finished) - self.max_jobs)]:
-                del self._jobs[job_id]
         self._worker.submit(self._run, job)
         return job
 

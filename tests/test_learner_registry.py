@@ -57,3 +57,48 @@ def test_a_half_written_version_is_invisible(tmp_path):
         registry.activate(".tmp-crashed")
     registry.clean_staging()
     assert not leftover.exists()
+
+
+def test_activate_with_expected_is_a_compare_and_set(tmp_path):
+    registry = ModelRegistry(tmp_path)
+    first = registry.ensure_default()
+    model = tiny_model()
+    second = registry.register(fresh_copy(model))
+    third = registry.register(fresh_copy(model))
+    assert registry.activate(second, expected=first) is True
+    assert registry.activate(third, expected=first) is False  # someone moved it on meanwhile
+    assert registry.active_version() == second
+
+
+def test_a_kill_between_publishing_the_default_and_activating_it_heals_on_restart(tmp_path):
+    registry = ModelRegistry(tmp_path)
+    version = registry.ensure_default()
+    (tmp_path / "ACTIVE").unlink()  # what a kill right after the publishing renames leaves
+    assert ModelRegistry(tmp_path).active_version() is None
+    restarted = ModelRegistry(tmp_path)
+    assert restarted.ensure_default() == version and restarted.active_version() == version
+    assert sorted(v["version"] for v in restarted.versions()) == [f"v0000-{m}-default" for m in shipped_methods()]
+
+
+def test_staging_leftovers_are_cleaned_and_rejected_challengers_pruned(tmp_path):
+    registry = ModelRegistry(tmp_path)
+    active = registry.ensure_default()
+    (registry.models / ".tmp-crashed").mkdir()
+    (tmp_path / ".tmp-half-written-active").write_text("v0001")
+    registry.clean_staging()
+    assert not any(p.name.startswith(".tmp-") for p in [*registry.models.iterdir(), *tmp_path.iterdir()])
+    rejected = []
+    trained = tiny_model()
+    for promoted in (False, False, True, False, False):
+        model = fresh_copy(trained)
+        model.info.update(origin="retrain", metrics={"retrain": {"promoted": promoted}})
+        rejected.append((registry.register(model), promoted))
+    kept_promoted = [v for v, p in rejected if p]
+    operator_pick = rejected[0][0]
+    registry.activate(operator_pick)  # a rejected challenger an operator chose is never pruned
+    deleted = registry.prune_rejected(keep=1)
+    left = {v["version"] for v in registry.versions()}
+    assert set(deleted) == {rejected[1][0], rejected[3][0]}
+    assert {operator_pick, rejected[4][0], active, *kept_promoted} <= left
+    assert not left & set(deleted)
+    assert not any(p.name.startswith(".tmp-") for p in registry.models.iterdir())
