@@ -12,6 +12,10 @@ trip as the floor any request pays.
 Load: each client owns one world and posts `{"steps": 1}` to it as fast as answers come back, on
 its own keep-alive connection; requests per second, p50 and p99 latency (as the client sees
 it) and errors.
+Mixed load: the same 16 clients while 2 more run maximal admitted steps (a 40-row pyramid at 100
+iterations, `{"steps": max_steps}`, each request running into the per-request work budget) and
+one more polls `GET /healthz`; once on a fresh server with 1 step worker, once with 2, side by
+side: p99 of the small steps and of /healthz, small requests per second and heavy steps per second.
 """
 import asyncio
 import json
@@ -34,6 +38,9 @@ def add_arguments(parser):
     parser.add_argument("--scene", default="bomb_stack", help="scene of the load worlds (default bomb_stack)")
     parser.add_argument("--solver", default="hybrid", choices=["analytic", "learned", "hybrid"])
     parser.add_argument("--repeats", type=int, default=41, help="repeats of the overhead measurement (default 41)")
+    parser.add_argument("--mixed-workers", default="1,2",
+                        help="step-worker counts of the mixed-load row, one fresh server each (default 1,2; "
+                             "empty: skip the row)")
     parser.add_argument("--out", help="also write the results here as JSON")
 
 
@@ -52,7 +59,12 @@ class _Connection:
         self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
 
     async def post(self, path, body):
-        self.writer.write(f"POST {path} HTTP/1.1\r\nHost: {self.host}\r\nContent-Type: application/json\r\n"
+        status, _ = await self.request("POST", path, body)
+        return status
+
+    async def request(self, method, path, body=b""):
+        """(status, body bytes) of one request on the connection."""
+        self.writer.write(f"{method} {path} HTTP/1.1\r\nHost: {self.host}\r\nContent-Type: application/json\r\n"
                           f"Content-Length: {len(body)}\r\n\r\n".encode() + body)
         status_line = await self.reader.readline()
         length = 0
@@ -60,8 +72,8 @@ class _Connection:
             name, _, value = line.partition(b":")
             if name.strip().lower() == b"content-length":
                 length = int(value)
-        await self.reader.readexactly(length)
-        return int(status_line.split()[1])
+        data = await self.reader.readexactly(length)
+        return int(status_line.split()[1]), data
 
     async def close(self):
         self.writer.close()
@@ -97,6 +109,93 @@ async def _load(url, world_ids, duration, warmup=3):
     for conn in conns:
         await conn.close()
     return latencies, errors, wall
+
+# ---------------------------------------------------------------- mixed load
+
+
+def heavy_spec():
+    """The maximal admitted step of the mixed row: a 40-row pyramid at the most iterations a
+    scene may ask for (about 1400 touching pairs x 100 passes a step once it has settled)."""
+    from engine.catalog import scene_dict
+
+    spec = scene_dict("pyramid_40")
+    spec["iterations"] = 100
+    return spec
+
+
+async def _heavy_client(conn, world_id, steps, stop_at, done):
+    body = json.dumps({"steps": steps}).encode()
+    while time.perf_counter() < stop_at:
+        status, data = await conn.request("POST", f"/v1/worlds/{world_id}/step", body)
+        if status == 200 and time.perf_counter() <= stop_at + 60:
+            done.append(json.loads(data)["stats"]["steps"])
+
+
+async def _healthz_client(conn, stop_at, latencies):
+    while time.perf_counter() < stop_at:
+        start = time.perf_counter()
+        await conn.request("GET", "/healthz")
+        latencies.append(time.perf_counter() - start)
+        await asyncio.sleep(0.01)
+
+
+async def _mixed(url, small_ids, heavy_ids, max_steps, duration):
+    host, port = url.split("//", 1)[1].split(":")
+    small = [_Connection(host, int(port)) for _ in small_ids]
+    heavy = [_Connection(host, int(port)) for _ in heavy_ids]
+    probe = _Connection(host, int(port))
+    for conn in (*small, *heavy, probe):
+        await conn.open()
+    for conn, world_id in zip(small, small_ids):
+        await conn.post(f"/v1/worlds/{world_id}/step", b'{"steps": 1}')
+    latencies, errors, heavy_steps, healthz = [], [], [], []
+    start = time.perf_counter()
+    stop_at = start + duration
+    heavy_tasks = [asyncio.ensure_future(_heavy_client(c, w, max_steps, stop_at, heavy_steps))
+                   for c, w in zip(heavy, heavy_ids)]
+    await asyncio.gather(*(_client(c, w, stop_at, latencies, errors) for c, w in zip(small, small_ids)),
+                         _healthz_client(probe, stop_at, healthz))
+    wall = time.perf_counter() - start
+    await asyncio.gather(*heavy_tasks)  # the heavy requests in flight finish (within their budget)
+    heavy_wall = time.perf_counter() - start
+    for conn in (*small, *heavy, probe):
+        await conn.close()
+    return {"requests": len(latencies), "requests_per_s": len(latencies) / wall,
+            "small_p50_ms": _percentile(latencies, 50) * 1e3, "small_p99_ms": _percentile(latencies, 99) * 1e3,
+            "healthz_p99_ms": _percentile(healthz, 99) * 1e3, "healthz_max_ms": max(healthz) * 1e3,
+            "heavy_requests": len(heavy_steps), "heavy_steps_per_s": sum(heavy_steps) / heavy_wall,
+            "errors": len(errors), "error_kinds": sorted({str(e) for e in errors}), "duration_s": wall}
+
+
+def mixed_row(workers, clients, scene, solver, duration, heavy_clients=2):
+    """The mixed load on a fresh server with `workers` step workers."""
+    root = Path(tempfile.mkdtemp(prefix="hybrid-impulse-bench-mixed-"))
+    proc, url = start_server(root / "data", root / "server.log", "--step-workers", str(workers))
+    http = _Client(url)
+    try:
+        _, ready = http.request("GET", "/readyz", ok=(200, 503))
+        kind = solver if ready["model_version"] is not None else "analytic"
+        small_ids = [http.post("/v1/worlds", {"scene": scene, "solver": kind})[1]["world_id"] for _ in range(clients)]
+        heavy_ids = [http.post("/v1/worlds", {"spec": heavy_spec(), "solver": "analytic"})[1]["world_id"]
+                     for _ in range(heavy_clients)]
+        max_steps = 10_000
+        row = asyncio.run(_mixed(url, small_ids, heavy_ids, max_steps, duration))
+        row.update(step_workers=workers, clients=clients, heavy_clients=heavy_clients, scene=scene, solver=kind)
+        return row
+    finally:
+        http.close()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(30)
+
+
+def _print_mixed(rows):
+    print(f"  {'step workers':>12} {'small req/s':>11} {'small p50':>10} {'small p99':>10} {'healthz p99':>12} "
+          f"{'healthz max':>12} {'heavy steps/s':>14} {'errors':>7}")
+    for r in rows:
+        print(f"  {r['step_workers']:>12} {r['requests_per_s']:>11.0f} {r['small_p50_ms']:>8.1f}ms "
+              f"{r['small_p99_ms']:>8.1f}ms {r['healthz_p99_ms']:>10.1f}ms {r['healthz_max_ms']:>10.1f}ms "
+              f"{r['heavy_steps_per_s']:>14.0f} {r['errors']:>7}")
+
 
 def _percentile(values, q):
     ordered = sorted(values)
@@ -291,6 +390,14 @@ def run(args):
         if proc is not None:
             proc.send_signal(signal.SIGTERM)
             proc.wait(30)
+    mixed = []
+    workers = [int(w) for w in args.mixed_workers.split(",") if w.strip()]
+    if workers and args.url is None:
+        print(f"mixed load: {args.clients} clients stepping {args.scene} ({{\"steps\": 1}}) while 2 clients run "
+              f"maximal steps (pyramid_40 at 100 iterations, {{\"steps\": 10000}}, cut at the work budget) and "
+              f"one polls /healthz, {args.duration:g} s, a fresh server per row")
+        mixed = [mixed_row(w, args.clients, args.scene, args.solver, args.duration) for w in workers]
+        _print_mixed(mixed)
     if args.out:
-        Path(args.out).write_text(json.dumps({"load": load, "overhead": overhead}, indent=2))
-    return 0 if not errors else 1
+        Path(args.out).write_text(json.dumps({"load": load, "overhead": overhead, "mixed": mixed}, indent=2))
+    return 0 if not errors and not any(r["errors"] for r in mixed) else 1

@@ -128,3 +128,8 @@ def test_bench_service_runs_end_to_end(tmp_path):
     overhead = result["overhead"]
     assert overhead["http_ms"] > 0 and overhead["direct_ms"] > 0 and overhead["healthz_ms"] > 0
     assert len(overhead["pair_overhead_quartiles"]) == 3 and overhead["server_step_ms"] > 0
+    mixed = result["mixed"]
+    assert [row["step_workers"] for row in mixed] == [1, 2]
+    for row in mixed:
+        assert row["errors"] == 0 and row["requests"] > 0 and row["heavy_requests"] > 0
+        assert row["small_p99_ms"] > 0 and row["healthz_p99_ms"] > 0 and row["heavy_steps_per_s"] > 0
