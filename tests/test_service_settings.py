@@ -87,3 +87,15 @@ def test_child_process_training_reports_a_failure_and_leaves_the_data_alone(tmp_
         ChildProcessTraining(settings)(seed=0)
     assert str(failure.value)  # the child's error, passed on as text
     assert blocker.read_text() == "not a directory"
+
+
+def test_the_readme_table_lists_every_limit_with_its_flag_and_variable():
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    table = readme.split("### Limits and budgets", 1)[1].split("\n\n`--host`", 1)[0]
+    for name, (flag, _) in service_settings.FLAGS.items():
+        if name in ("host", "port", "data_dir"):
+            assert flag in readme
+            continue
+        row = next((line for line in table.splitlines() if f"`{flag}`" in line), None)
+        assert row is not None, flag
+        assert f"`HYBRID_IMPULSE_{name.upper()}`" in row, name
