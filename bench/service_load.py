@@ -38,6 +38,7 @@ def add_arguments(parser):
     parser.add_argument("--scene", default="bomb_stack", help="scene of the load worlds (default bomb_stack)")
     parser.add_argument("--solver", default="hybrid", choices=["analytic", "learned", "hybrid"])
     parser.add_argument("--repeats", type=int, default=41, help="repeats of the overhead measurement (default 41)")
+    parser.add_argument("--server-args", default="", help="extra `serve` flags for the server the bench starts")
     parser.add_argument("--mixed-workers", default="1,2",
                         help="step-worker counts of the mixed-load row, one fresh server each (default 1,2; "
                              "empty: skip the row)")
@@ -348,7 +349,7 @@ def run(args):
     if args.url is None:
         root = Path(tempfile.mkdtemp(prefix="hybrid-impulse-bench-"))
         data_dir = root / "data"
-        proc, url = start_server(data_dir, root / "server.log")
+        proc, url = start_server(data_dir, root / "server.log", *args.server_args.split())
         parser = re.search(r"HTTP parser (\w+)", (root / "server.log").read_text())
         print(f"server: {url} (data {data_dir}; HTTP parser {parser.group(1) if parser else 'unknown'})")
     else:

@@ -6,6 +6,7 @@ The lifespan opens the learner on the data directory (installing the shipped mod
 start), and closes the buffer on the way out. `GET /` is left for the browser viewer.
 """
 import logging
+import threading
 from contextlib import asynccontextmanager
 
 import anyio
@@ -16,7 +17,7 @@ from service.errors import install_handlers
 from service.middleware import BodyLimitMiddleware, RequestGuardMiddleware, RequestMetricsMiddleware
 from service.routes import health, learner, scenes, viewer, worlds
 from service.settings import Settings
-from service.state import ServiceState
+from service.state import BUFFER_WRITERS, ServiceState
 from service.telemetry import ServiceMetrics
 from service.threads import set_torch_threads
 from service.training import TrainingJobs
@@ -44,8 +45,9 @@ def create_app(settings=None, *, open_learner=learning.open_learner):
             settings=settings, metrics=metrics,
             worlds=WorldStore(settings.max_worlds, settings.world_ttl_s, on_expire=metrics.expired),
             learner=learner_handle, learner_error=learner_error, jobs=jobs,
-            step_limiter=anyio.CapacityLimiter(settings.step_workers),
+            step_limiter=anyio.CapacityLimiter(settings.step_workers + BUFFER_WRITERS),
             cheap_limiter=anyio.CapacityLimiter(settings.cheap_workers),
+            step_gate=threading.BoundedSemaphore(settings.step_workers),
         )
         try:
             yield

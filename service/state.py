@@ -3,10 +3,14 @@ three thread pools that keep slow work apart from cheap work.
 
 Built by the app's lifespan and handed to each route through the `service_state` dependency.
 
-    steps     world stepping, one slice at a time (`step_workers` threads, first come first served)
+    steps     world stepping, one slice at a time, first come first served: `step_workers` threads
+              step at once (`step_gate`); a slice that ends its request then writes the request's
+              cases on the same thread, outside the gate, so fsyncs overlap without holding a
+              stepping slot and without another thread hop
     cheap     scene lookups, world creation, resets, models, the buffer's summary (`cheap_workers`)
-    buffer    the deferral buffer's commits, so that an fsync never holds a stepping thread
+    buffer    the deferral buffer's other commits (every 60 steps of a long request)
 """
+import threading
 from dataclasses import dataclass, field
 
 import anyio
@@ -26,8 +30,9 @@ class ServiceState:
     learner: object  # Learner, or None when it is unavailable
     learner_error: str | None  # why the learner is unavailable
     jobs: object  # TrainingJobs, or None without a learner
-    step_limiter: anyio.CapacityLimiter
+    step_limiter: anyio.CapacityLimiter  # threads for slices: step_workers + BUFFER_WRITERS
     cheap_limiter: anyio.CapacityLimiter
+    step_gate: threading.BoundedSemaphore  # step_workers: the threads stepping at once
     buffer_limiter: anyio.CapacityLimiter = field(default_factory=lambda: anyio.CapacityLimiter(BUFFER_WRITERS))
 
     # Not cancellable once started: a client that hangs up cannot leave a world half-stepped

@@ -49,8 +49,9 @@ class WorldEntry:
     def touch(self):
         self.last_used = time.monotonic()
 
-    def detail(self):
-        out = self.summary()
+    def detail(self, summary=None):
+        """The summary (given, or read now) and the state."""
+        out = dict(summary) if summary is not None else self.summary()
         state = self.world.state()
         if not out["finite"]:
             state = {key: _nulls_for_non_finite(value) for key, value in state.items()}

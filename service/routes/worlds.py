@@ -118,10 +118,14 @@ def _buffer_unavailable(entry, run, exc):
                     extra={"world_id": entry.world_id, "step": step, "steps_done": done})
 
 
-def _slice(run, entry):
-    """One slice of a request on a stepping thread; the list then shows the step it reached."""
-    run.advance(SLICE_S)
-    entry.refresh()
+def _slice(run, entry, gate):
+    """One slice of a request on a stepping thread, within the gate; the list then shows the step
+    it reached. A run that ends here writes its last cases on this thread, past the gate."""
+    with gate:
+        run.advance(SLICE_S)
+        entry.refresh()
+    if run.finished:
+        run.flush()
 
 
 async def _flush(svc, entry, run):
@@ -173,21 +177,29 @@ async def step(http: Request, world_id: str = WorldId, request: StepRequest | No
             if entry.unflushed:
                 await _flush(svc, entry, run)  # the cases a failed flush kept: written first, or no step
             while not run.finished:
-                await svc.in_step_worker(_slice, run, entry)
-                if run.flush_due:
+                try:
+                    await svc.in_step_worker(_slice, run, entry, svc.step_gate)
+                except OSError as exc:  # the last write, made on the stepping thread
+                    entry.unflushed = True
+                    raise _buffer_unavailable(entry, run, exc) from None
+                if run.flush_due and not run.finished:
                     await _flush(svc, entry, run)
                 if not run.finished and await http.is_disconnected():
                     run.stopped = "client_gone"  # nobody will read the answer: free the thread
-            await _flush(svc, entry, run)
+            if run.flush_due or run.stopped == "client_gone":
+                await _flush(svc, entry, run)
+            entry.unflushed = False
+        except BaseException:
+            entry.refresh()  # a slice may not have published its last steps
+            raise
         finally:
             entry.touch()  # idle from the end of the request, not its start
-            entry.refresh()
+            stats = run.stats()
             if run.done:
-                svc.metrics.record_steps(entry.solver, run.stats())
+                svc.metrics.record_steps(entry.solver, stats)
         if svc.worlds.dropped:
             await _flush_dropped(svc)
-        stats = run.stats()
-        out = entry.detail()
+        out = entry.detail(entry.listed)  # the summary the last slice published, after its last step
         contacts = contact_points(world) if request.include_contacts else None
     # Keys in WorldStepped's order; serialised once (service/responses.py).
     out["stats"] = stats
