@@ -128,7 +128,7 @@ class WorldStore:
         return len(stale)
 
     def _drop(self, entry):
-        if hasattr(entry.world.solver, "flush"):
+        if entry.unflushed:  # a failed flush left cases in its solver: written by a later request
             self.dropped.append(entry.world.solver)
 
     def take_dropped(self):

@@ -176,3 +176,19 @@ def test_a_13_mb_body_gets_its_413_in_urllib_and_httpx(server):
     r = httpx.post(f"{server}/v1/worlds", content=chunks(), headers=JSON, timeout=60)
     assert r.status_code == 413
     assert httpx.get(f"{server}/healthz").status_code == 200
+
+
+def test_a_client_that_hangs_up_frees_its_step(tmp_path):
+    with running_server(tmp_path / "data", tmp_path / "server.log") as (_, url):
+        with httpx.Client(base_url=url, timeout=60) as http:
+            world = http.post("/v1/worlds", json={"spec": sustained_spec(), "solver": "analytic"}).json()
+            step_url = f"{url}/v1/worlds/{world['world_id']}/step"
+            with pytest.raises(httpx.TimeoutException):
+                httpx.post(step_url, json={"steps": 10_000}, timeout=1.0)
+            start = time.perf_counter()
+            seen = http.get(f"/v1/worlds/{world['world_id']}").json()  # waits for the world's request to end
+            waited = time.perf_counter() - start
+            # Left alone, the request would run to its work budget: hundreds of steps more.
+            later = http.get(f"/v1/worlds/{world['world_id']}").json()
+    assert waited < 3.0 and later["step"] == seen["step"]
+    assert 0 < seen["step"] < Settings().max_request_work // (1400 * 100)

@@ -214,7 +214,8 @@ async def step(http: Request, world_id: str = WorldId, request: StepRequest | No
 async def reset(world_id: str = WorldId, svc: ServiceState = Depends(service_state)):
     entry = _entry(svc, world_id)
     async with entry.lock:
-        await _flush(svc, entry, StepRun(entry.world, 0))  # the pending cases first: a failure resets nothing
+        if entry.unflushed:
+            await _flush(svc, entry, StepRun(entry.world, 0))  # the kept cases first: a failure resets nothing
         try:
             await svc.in_cheap_worker(entry.world.reset)
         finally:
