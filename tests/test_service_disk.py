@@ -24,6 +24,7 @@ from learner.registry import ModelRegistry  # noqa: E402
 from learner.solvers import make_solver  # noqa: E402
 
 SCENE = "pyramid_11"
+OTHER_SCENE = "bomb_pyramid"
 STEPS = 20
 
 
@@ -58,16 +59,18 @@ def fill(directory):
     return filler
 
 
-def direct_buffer_summary(models_dir, tmp_path, steps):
-    """The buffer a world on a healthy disk fills with the same scene, model and steps."""
+def direct_buffer_summary(models_dir, path, runs):
+    """The buffer worlds on a healthy disk fill with the same scenes, model and steps, written in
+    the same order ((scene, steps) after another: a case one world wrote first is not stored again)."""
     registry = ModelRegistry(models_dir)
-    buffer = DeferralBuffer(tmp_path / "direct.sqlite3")
+    buffer = DeferralBuffer(path)
     try:
-        scene = load_scene(SCENE)
-        world = World(scene, solver=make_solver("hybrid", scene, model=registry.load(), buffer=buffer,
-                                                scene_label=SCENE))
-        world.step(steps)
-        world.solver.flush()
+        for name, steps in runs:
+            scene = load_scene(name)
+            world = World(scene, solver=make_solver("hybrid", scene, model=registry.load(), buffer=buffer,
+                                                    scene_label=name))
+            world.step(steps)
+            world.solver.flush()
         return buffer.summary()
     finally:
         buffer.close()
@@ -101,13 +104,21 @@ def test_full_disk_is_a_503_with_the_world_consistent_and_nothing_lost(tmp_path)
                 assert again.json()["step"] == reached
                 assert http.get("/healthz").status_code == 200
                 assert http.get("/v1/learner/buffer").status_code == 200
+                # A world deleted while its cases wait: they are written by a later request.
+                other = http.post("/v1/worlds", json={"scene": OTHER_SCENE, "solver": "hybrid"}).json()
+                lost = http.post(f"/v1/worlds/{other['world_id']}/step", json={"steps": STEPS})
+                assert lost.status_code == 503 and lost.json()["steps_done"] == STEPS
+                assert http.delete(f"/v1/worlds/{other['world_id']}").status_code == 204
                 filler.unlink()
                 after = http.post(step_url, json={"steps": STEPS})
                 assert after.status_code == 200, after.text
                 assert after.json()["step"] == reached + STEPS
                 stored = http.get("/v1/learner/buffer").json()
-        expected = direct_buffer_summary(data / "models", tmp_path, reached + STEPS)
-    assert stored == {**expected, "by_scene": {SCENE: expected["by_scene"][SCENE]}}
+        # The server wrote the first world's cases (its kept ones, then its new steps), then the
+        # deleted world's.
+        expected = direct_buffer_summary(data / "models", tmp_path / "direct.sqlite3",
+                                         [(SCENE, reached + STEPS), (OTHER_SCENE, STEPS)])
+    assert stored == expected and set(stored["by_scene"]) == {SCENE, OTHER_SCENE}
     assert "Traceback" not in (tmp_path / "server.log").read_text()
 
 
