@@ -59,6 +59,9 @@ def run(args):
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     parser = http_parser()
     print(f"hybrid-impulse: data directory {settings.data_dir}, HTTP parser {parser}", flush=True)
+    if settings.host not in service_settings.LOOPBACK_HOSTS and "*" not in settings.allowed_hosts:
+        print(f"hybrid-impulse: listening on {settings.host}, answering only the Host names "
+              f"{', '.join(settings.allowed_hosts)} (--allowed-hosts, HYBRID_IMPULSE_ALLOWED_HOSTS)", flush=True)
     config = uvicorn.Config(create_app(settings), host=settings.host, port=settings.port, http=parser,
                             log_level=args.log_level, access_log=args.access_log, timeout_graceful_shutdown=10)
     uvicorn.Server(config).run()
