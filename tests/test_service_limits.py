@@ -5,6 +5,7 @@ import time
 
 import pytest
 
+from engine import World
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from learner.registry import ModelRegistry
 from learner_doubles import ControlledTraining, MemoryBuffer, MemoryRegistry, double_learner, make_solver
@@ -59,17 +60,20 @@ def test_a_world_that_grows_over_its_budget_stops_and_is_refused_until_reset(tmp
 
 
 def test_a_step_longer_than_the_ttl_leaves_the_world_alive(tmp_path):
-    with service_client(tmp_path, world_ttl_s=0.3) as client:
+    ttl = 0.2
+    with service_client(tmp_path, world_ttl_s=ttl) as client:
         world = client.post("/v1/worlds", json={"scene": "pyramid_20", "solver": "analytic"}).json()
         url = f"/v1/worlds/{world['world_id']}"
-        start = time.monotonic()
-        steps = 0
-        while time.monotonic() - start < 0.6:  # requests, back to back, outlasting the TTL
-            r = client.post(f"{url}/step", json={"steps": 400})
-            assert r.status_code == 200
-            steps += 400
-        assert client.get(url).json()["step"] == steps
-        time.sleep(0.5)
+        steps = 500
+        while True:  # one request that outlasts the TTL on this machine
+            client.post(f"{url}/reset", headers=JSON)
+            body = client.post(f"{url}/step", json={"steps": steps}).json()
+            if body["stats"]["elapsed_ms"] > 2 * ttl * 1e3 or steps >= 10_000:
+                break
+            steps *= 2
+        assert body["stats"]["elapsed_ms"] > ttl * 1e3
+        assert client.get(url).json()["step"] == steps  # idle only from the end of the request
+        time.sleep(2 * ttl + 0.1)
         assert client.get(url).status_code == 404  # idle for longer than the TTL: gone
 
 
@@ -123,7 +127,7 @@ class BlockingSolver(Box2DLiteSolver):
         return super().solve(world)
 
 
-def test_the_list_answers_from_published_summaries_during_a_step(tmp_path):
+def test_the_list_answers_from_published_summaries_during_a_step(tmp_path, monkeypatch):
     registry = MemoryRegistry()
     solvers = []
 
@@ -142,8 +146,15 @@ def test_the_list_answers_from_published_summaries_during_a_step(tmp_path):
         stepping = threading.Thread(target=lambda: client.post(f"{url}/step", json={"steps": 1}))
         stepping.start()
         assert solver.inside.wait(10)  # the world is in the middle of a step
-        listed = client.get("/v1/worlds").json()["worlds"]
+        with monkeypatch.context() as patch:  # reading the world now would be reading half a step
+            patch.setattr(World, "contact_count", property(lambda w: (_ for _ in ()).throw(
+                AssertionError("the list read a world in mid-step"))))
+            patch.setattr(World, "is_finite", lambda w: (_ for _ in ()).throw(
+                AssertionError("the list read a world in mid-step")))
+            response = client.get("/v1/worlds")
         solver.gate.set()
+        assert response.status_code == 200, response.text
+        listed = response.json()["worlds"]
         stepping.join(10)
         assert [w["step"] for w in listed] == [3]  # the last published summary, read without the world
         assert client.get("/v1/worlds").json()["worlds"][0]["step"] == 4
