@@ -1,13 +1,25 @@
-"""What the routes share: settings, metrics, the worlds, the learner and the training jobs.
+"""What the routes share: settings, metrics, the worlds, the learner, the training jobs, and the
+three thread pools that keep slow work apart from cheap work.
 
 Built by the app's lifespan and handed to each route through the `service_state` dependency.
+
+    steps     world stepping, one slice at a time, first come first served: `step_workers` threads
+              step at once (`step_gate`); a slice that ends its request then writes the request's
+              cases on the same thread, outside the gate, so fsyncs overlap without holding a
+              stepping slot and without another thread hop
+    cheap     scene lookups, world creation, resets, models, the buffer's summary (`cheap_workers`)
+    buffer    the deferral buffer's other commits (every 60 steps of a long request)
 """
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, field
 
 import anyio
 from fastapi import Request
 
 from service.errors import ApiError
+
+# Writers that may wait on the buffer's commit at once (they share one group commit).
+BUFFER_WRITERS = 8
 
 
 @dataclass
@@ -18,15 +30,25 @@ class ServiceState:
     learner: object  # Learner, or None when it is unavailable
     learner_error: str | None  # why the learner is unavailable
     jobs: object  # TrainingJobs, or None without a learner
-    step_limiter: anyio.CapacityLimiter
+    step_limiter: anyio.CapacityLimiter  # threads for slices: step_workers + BUFFER_WRITERS
+    cheap_limiter: anyio.CapacityLimiter
+    step_gate: threading.BoundedSemaphore  # step_workers: the threads stepping at once
+    buffer_limiter: anyio.CapacityLimiter = field(default_factory=lambda: anyio.CapacityLimiter(BUFFER_WRITERS))
 
-    async def in_worker(self, fn, *args):
-        """Run blocking work (stepping, scene building, model loading) off the event loop.
+    # Not cancellable once started: a client that hangs up cannot leave a world half-stepped
+    # while its lock is released.
 
-        Not cancellable once started: a client that hangs up mid-step cannot leave a world
-        half-stepped while its lock is released.
-        """
+    async def in_step_worker(self, fn, *args):
+        """Blocking stepping work, off the event loop."""
         return await anyio.to_thread.run_sync(fn, *args, limiter=self.step_limiter)
+
+    async def in_cheap_worker(self, fn, *args):
+        """Short blocking work (scene building, model loading, registry reads), never queued behind steps."""
+        return await anyio.to_thread.run_sync(fn, *args, limiter=self.cheap_limiter)
+
+    async def in_buffer_writer(self, fn, *args):
+        """A deferral-buffer commit (an fsync), off the stepping threads."""
+        return await anyio.to_thread.run_sync(fn, *args, limiter=self.buffer_limiter)
 
     def require_learner(self):
         if self.learner is None:
