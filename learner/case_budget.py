@@ -19,6 +19,8 @@ DEFAULT_PER_SECOND = 128
 SEEN_KEYS = 65536
 # Pooled rows beyond this many budgets are pruned to the best two budgets, by priority alone.
 POOL_BUDGETS = 4
+POLICY = ("per world and simulated second: out of the model's domain first, then by certificate residual; "
+          "near-duplicates (features rounded to float16) once; cases a world wrote before not again")
 FIELDS = ("features", "pk", "label", "scale", "m_eff", "count", "friction", "reason")
 
 

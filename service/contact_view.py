@@ -1,19 +1,20 @@
 """Where a world's contact points are, and who solved each: for the viewer's colouring."""
 import numpy as np
 
-# Gate code the hybrid records for an arbiter whose prediction it accepted (learner/gate.py).
-ACCEPTED = 0
+from learner.gate import ACCEPTED, CONVERGED
 
 
 def contact_points(world):
-    """[{"position": [x, y], "kind": analytic | learned | deferred | asleep}] of the last step."""
+    """[{"position": [x, y], "kind": analytic | learned | converged | deferred | asleep}] of the last step."""
     arb = world.arbiters
     n = arb.body1.shape[0]
     solver_kind = getattr(world.solver, "kind", "analytic")
     kinds = np.full(n, "learned" if solver_kind == "learned" else "analytic", dtype=object)
     decisions = getattr(world.solver, "last_decisions", None)
     if solver_kind == "hybrid" and decisions is not None and len(decisions) == n:
-        kinds = np.where(np.asarray(decisions) == ACCEPTED, "learned", "deferred").astype(object)
+        decisions = np.asarray(decisions)
+        kinds = np.where(decisions == ACCEPTED, "learned",
+                         np.where(decisions == CONVERGED, "converged", "deferred")).astype(object)
     awake = getattr(world, "arbiter_awake", None)
     if awake is not None and len(awake) == n:
         kinds[~awake] = "asleep"

@@ -31,12 +31,13 @@ class LearnerUnavailable(RuntimeError):
 class Learner:
     """The registry and buffer under the data directory, and the model new worlds get."""
 
-    def __init__(self, registry, buffer, make_solver, train, keep_rejected=None):
+    def __init__(self, registry, buffer, make_solver, train, keep_rejected=None, cases_per_second=None):
         self.registry = registry
         self.buffer = buffer
         self._make_solver = make_solver
         self._train = train  # train(seed, progress) -> retrain's result dict
         self._keep_rejected = keep_rejected  # rejected challengers kept on disk (None: all)
+        self.cases_per_second = cases_per_second  # each hybrid world's buffer budget (None: the learner's)
         self._lock = threading.Lock()
         self.model = None
         self.model_version = None
@@ -57,6 +58,8 @@ class Learner:
             # (a soft-step world gets the soft-step model; none means `method_mismatch`).
             model = self.registry.load_for_method(scene.method) or model
         options = {"flush_steps": SOLVER_NEVER_FLUSHES} if kind == "hybrid" else {}
+        if kind == "hybrid" and self.cases_per_second is not None:
+            options["cases_per_second"] = self.cases_per_second
         return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label, **options)
 
     def versions(self):
@@ -84,8 +87,19 @@ class Learner:
                 log.warning("could not prune rejected models: %s", exc)
         return result
 
+    def buffer_budget(self):
+        """Each hybrid world's buffer budget, cases per simulated second."""
+        from learner.case_budget import DEFAULT_PER_SECOND
+
+        return DEFAULT_PER_SECOND if self.cases_per_second is None else self.cases_per_second
+
     def buffer_summary(self):
-        return self.buffer.summary()
+        from learner.case_budget import POLICY
+
+        summary = self.buffer.summary()
+        summary["cases_per_second"] = self.buffer_budget()
+        summary["policy"] = POLICY
+        return summary
 
     def close(self):
         stop = getattr(self._train, "stop", None)
@@ -113,7 +127,7 @@ def open_learner(settings):
         raise LearnerUnavailable(f"the data directory {settings.data_dir} cannot hold the learner's files: {exc}") \
             from None
     return Learner(registry, buffer, make_solver, ChildProcessTraining(settings),
-                   keep_rejected=settings.max_rejected_models)
+                   keep_rejected=settings.max_rejected_models, cases_per_second=settings.buffer_cases_per_second)
 
 
 # ---------------------------------------------------------------- retraining in a child process

@@ -117,7 +117,9 @@ class StepStats(BaseModel):
     steps: int
     arbiters: int = Field(description="arbiter solves: touching body pairs, summed over the steps")
     contacts: int = Field(description="contact points solved, summed over the steps")
-    learned: int = Field(description="arbiter solves the model answered")
+    learned: int = Field(description="arbiter solves the model answered, with a certificate")
+    converged: int = Field(0, description="arbiter solves the cheap passes had already converged, with a "
+                                          "certificate and no network call")
     deferred: int = Field(description="arbiter solves deferred to the analytic solver")
     deferral_reasons: dict[str, int]
     elapsed_ms: float = Field(description="time spent stepping, excluding HTTP")
@@ -126,7 +128,7 @@ class StepStats(BaseModel):
 
 class ContactPoint(BaseModel):
     position: list[Number]
-    kind: Literal["analytic", "learned", "deferred", "asleep"]
+    kind: Literal["analytic", "learned", "converged", "deferred", "asleep"]
 
 
 class WorldStepped(WorldDetail):
@@ -188,6 +190,9 @@ class BufferSummary(BaseModel):
     size: int
     by_reason: dict[str, int]
     by_scene: dict[str, int]
+    cases_per_second: int = Field(description="each hybrid world's budget of cases per simulated second "
+                                              "(buffer_cases_per_second)")
+    policy: str = Field(description="how a world spends its budget")
 
 
 # ------------------------------------------------------------------ health

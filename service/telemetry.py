@@ -32,12 +32,17 @@ class ServiceMetrics:
                                 registry=registry)
         self.learned = Counter(f"{p}_arbiters_learned_total", "arbiter solves answered by the model", ("solver",),
                                registry=registry)
+        self.converged = Counter(f"{p}_arbiters_converged_total",
+                                 "arbiter solves the cheap passes had converged (no network call)", ("solver",),
+                                 registry=registry)
         self.deferred = Counter(f"{p}_arbiters_deferred_total", "arbiter solves deferred to the analytic solver",
                                 ("solver", "reason"), registry=registry)
         self.worlds = Gauge(f"{p}_worlds", "live worlds", registry=registry)
         self.worlds_expired = Counter(f"{p}_worlds_expired_total", "worlds deleted after sitting idle",
                                       registry=registry)
         self.buffer_cases = Gauge(f"{p}_buffer_cases", "cases in the deferral buffer", registry=registry)
+        self.buffer_budget = Gauge(f"{p}_buffer_cases_per_second",
+                                   "each hybrid world's budget of buffer cases per simulated second", registry=registry)
         self.model = Gauge(f"{p}_active_model_info", "the active model version (value 1)", ("version",),
                            registry=registry)
         self.jobs = Gauge(f"{p}_training_jobs", "training jobs since start, by state", ("state",), registry=registry)
@@ -55,15 +60,18 @@ class ServiceMetrics:
         self.steps.labels(solver).inc(stats["steps"])
         self.arbiters.labels(solver).inc(stats["arbiters"])
         self.learned.labels(solver).inc(stats["learned"])
+        self.converged.labels(solver).inc(stats.get("converged", 0))
         for reason, count in stats["deferral_reasons"].items():
             self.deferred.labels(solver, reason).inc(count)
 
-    def render(self, *, worlds, buffer_cases=None, model_version=None, jobs=None):
+    def render(self, *, worlds, buffer_cases=None, buffer_budget=None, model_version=None, jobs=None):
         """The exposition text, with the gauges set to the values the scrape passes in."""
         with self._scrape:
             self.worlds.set(worlds)
             if buffer_cases is not None:
                 self.buffer_cases.set(buffer_cases)
+            if buffer_budget is not None:
+                self.buffer_budget.set(buffer_budget)
             self.model.clear()
             if model_version is not None:
                 self.model.labels(model_version).set(1)

@@ -165,7 +165,7 @@ class StepRun:
         self.stopped = None
         self.seconds = 0.0
         self._since_flush = 0
-        self._arbiters = self._contacts = self._learned = self._deferred = 0
+        self._arbiters = self._contacts = self._learned = self._converged = self._deferred = 0
         self._reasons = {}
 
     @property
@@ -220,6 +220,7 @@ class StepRun:
         self._arbiters += stats.get("arbiters", 0)
         self._contacts += stats.get("contacts", 0)
         self._learned += stats.get("learned", 0)
+        self._converged += stats.get("converged", 0)
         self._deferred += stats.get("deferred", 0)
         for reason, n in stats.get("deferral_reasons", {}).items():
             self._reasons[reason] = self._reasons.get(reason, 0) + n
@@ -231,7 +232,8 @@ class StepRun:
         if unexplained > 0:
             reasons["unspecified"] = unexplained
         return {"steps": self.done, "arbiters": self._arbiters, "contacts": self._contacts,
-                "learned": self._learned, "deferred": self._deferred, "deferral_reasons": reasons,
+                "learned": self._learned, "converged": self._converged, "deferred": self._deferred,
+                "deferral_reasons": reasons,
                 "elapsed_ms": self.seconds * 1e3, "work": self.work}
 
 

@@ -195,8 +195,9 @@ def test_hybrid_stats_and_buffer(client):
     assert stats["deferred"] == stats["arbiters"] > 0
     assert stats["deferral_reasons"] == {"uncertain": stats["deferred"]}
     summary = client.get("/v1/learner/buffer").json()
-    assert summary == {"size": stats["deferred"], "by_reason": {"uncertain": stats["deferred"]},
-                       "by_scene": {"bomb_box_0": stats["deferred"]}}
+    assert {k: summary[k] for k in ("size", "by_reason", "by_scene")} == {
+        "size": stats["deferred"], "by_reason": {"uncertain": stats["deferred"]}, "by_scene": {"bomb_box_0": stats["deferred"]}}
+    assert summary["cases_per_second"] >= 0 and summary["policy"]
     metrics = client.get("/metrics").text
     assert metric(metrics, "hybrid_impulse_steps_total", solver="hybrid") == 90
     assert metric(metrics, "hybrid_impulse_arbiters_deferred_total", solver="hybrid", reason="uncertain") \

@@ -35,14 +35,17 @@ def test_hybrid_world_learns_defers_and_fills_the_buffer(client):
     world = client.post("/v1/worlds", json={"scene": "bomb_stack_0"}).json()
     assert world["solver"] == "hybrid" and world["model_version"] == client.get("/readyz").json()["model_version"]
     stats = client.post(f"/v1/worlds/{world['world_id']}/step", json={"steps": 90}).json()["stats"]
-    assert stats["learned"] + stats["deferred"] == stats["arbiters"] > 0
-    assert sum(stats["deferral_reasons"].values()) == stats["deferred"]
+    assert stats["learned"] + stats["converged"] + stats["deferred"] == stats["arbiters"] > 0
+    assert stats["converged"] > 0 and sum(stats["deferral_reasons"].values()) == stats["deferred"]
     buffer = client.get("/v1/learner/buffer").json()
     if stats["deferred"]:
         assert buffer["size"] > before and buffer["by_scene"].get("bomb_stack_0", 0) > 0
+    assert buffer["cases_per_second"] == 128 and "out of the model's domain first" in buffer["policy"]
     metrics = client.get("/metrics").text
     assert metric(metrics, "hybrid_impulse_buffer_cases") == buffer["size"]
+    assert metric(metrics, "hybrid_impulse_buffer_cases_per_second") == 128
     assert metric(metrics, "hybrid_impulse_arbiters_learned_total", solver="hybrid") == stats["learned"]
+    assert metric(metrics, "hybrid_impulse_arbiters_converged_total", solver="hybrid") == stats["converged"]
 
 
 def test_hybrid_reset_repeats_bit_for_bit(client):

@@ -36,7 +36,8 @@ async def metrics(svc: ServiceState = Depends(service_state)):
     learner = svc.learner
     # The buffer's count waits for its commit lock: on a cheap thread, never on the event loop.
     cases = await svc.in_cheap_worker(learner.buffer.size) if learner is not None else None
-    text = svc.metrics.render(worlds=len(svc.worlds.entries()), buffer_cases=cases,
+    budget = learner.buffer_budget() if learner is not None else None
+    text = svc.metrics.render(worlds=len(svc.worlds.entries()), buffer_cases=cases, buffer_budget=budget,
                               model_version=learner.model_version if learner is not None else None,
                               jobs=svc.jobs.counts_by_state() if svc.jobs is not None else None)
     return Response(text, media_type=CONTENT_TYPE)
