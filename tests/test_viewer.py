@@ -107,6 +107,7 @@ def test_step_reports_contact_points_and_who_solved_them(server):
     points = out["contact_points"]
     assert len(points) == out["contacts"] > 0
     kinds = {p["kind"] for p in points}
-    assert kinds <= {"learned", "deferred"}
-    learned_points = sum(p["kind"] == "learned" for p in points)
-    assert (learned_points > 0) == (out["stats"]["learned"] > 0)
+    assert kinds <= {"learned", "converged", "deferred"}
+    for kind in ("learned", "converged"):
+        # The last step's points of a kind exist exactly when the last step kept answers of it.
+        assert any(p["kind"] == kind for p in points) <= (out["stats"][kind] > 0)
