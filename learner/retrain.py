@@ -11,7 +11,8 @@
    The challenger is promoted only if (PROMOTION below) it accepts more cases correctly on the
    buffer slice, is no worse on the base launches, and keeps its precision at target.
 Every challenger is registered (kept for inspection and rollback); only a promoted one becomes
-active. An exception anywhere (including from `progress`) leaves the registry's active model and
+active, and only if the champion is still active then (a compare-and-set): an operator's
+activation made while the retrain ran wins, and the retrain ends `superseded`. An exception anywhere (including from `progress`) leaves the registry's active model and
 the buffer as they were: nothing is activated until the very end, the buffer is only read.
 """
 import hashlib
@@ -109,10 +110,11 @@ def retrain(registry, buffer, *, seed=0, progress=None, config=None, launch_frac
         if progress is not None:
             progress(fraction, message)
 
-    champion = registry.load()
+    champion_version = registry.active_version()
+    champion = registry.load(champion_version) if champion_version is not None else None
     if champion is None:
-        registry.ensure_default()
-        champion = registry.load()
+        champion_version = registry.ensure_default()
+        champion = registry.load(champion_version)
     if champion is None:
         raise RuntimeError("no model to retrain from: the registry is empty and no default ships")
     report(0.0, "base data")
@@ -150,7 +152,8 @@ def retrain(registry, buffer, *, seed=0, progress=None, config=None, launch_frac
     metrics = {**judged, "promoted": promote, "reasons": why, "champion_version": champion.version}
     challenger.info["metrics"] = {"retrain": metrics}
     version = registry.register(challenger)
+    state = "rejected"
     if promote:
-        registry.activate(version)
-    report(1.0, "promoted" if promote else "rejected")
-    return {"state": "succeeded" if promote else "rejected", "metrics": metrics, "model_version": version}
+        state = "succeeded" if registry.activate(version, expected=champion_version) else "superseded"
+    report(1.0, {"succeeded": "promoted"}.get(state, state))
+    return {"state": state, "metrics": metrics, "model_version": version}

@@ -194,49 +194,14 @@ def _retrain_child(send, models_dir, buffer_path, max_cases, seed, threads):
             def progress(fraction, message):
                 send.send(("progress", (float(fraction), str(message))))
 
-            guard = ChampionGuard(ModelRegistry(Path(models_dir)))
-            result = retrain(guard, buffer, seed=seed, progress=progress)
+            result = retrain(ModelRegistry(Path(models_dir)), buffer, seed=seed, progress=progress)
         finally:
             buffer.close()
-        if guard.superseded:
-            result = {**result, "state": "superseded"}
         send.send(("ok", result))
     except Exception as exc:  # reported to the job, which fails; nothing was activated
         send.send(("error", f"{type(exc).__name__}: {exc}"))
     finally:
         send.close()
-
-
-class ChampionGuard:
-    """The registry as a retrain sees it, except that `activate` is a compare-and-set against the
-    model the retrain started from: an operator's activation made meanwhile wins, and the job
-    finishes `superseded` (its challenger registered, not active)."""
-
-    def __init__(self, registry):
-        self._registry = registry
-        self.champion = registry.active_version()
-        self.superseded = False
-
-    def __getattr__(self, name):
-        return getattr(self._registry, name)
-
-    def load(self, version=None):
-        if version is None:
-            # The retrain's champion is whatever is active when it first loads it.
-            self.champion = self._registry.active_version()
-        return self._registry.load(version)
-
-    def ensure_default(self):
-        version = self._registry.ensure_default()
-        self.champion = version
-        return version
-
-    def activate(self, version):
-        if not self._registry.activate(version, expected=self.champion):
-            self.superseded = True
-            log.info("retrain: %s not activated, the active model changed while it ran", version)
-            return False
-        return True
 
 
 def _die_with_parent():

@@ -103,3 +103,22 @@ def test_a_crash_mid_training_leaves_model_and_buffer_intact(loop):
     assert registry.versions() == versions
     assert buffer.size() == size and buffer.summary() == buffer.summary()
     assert registry.load() is not None
+
+
+def test_an_activation_made_while_a_retrain_runs_wins(loop, monkeypatch):
+    import learner.retrain
+
+    registry, buffer = loop["registry"], loop["buffer"]
+    started_from = registry.active_version()
+    # The challenger would be promoted: only the compare-and-set stands in its way.
+    monkeypatch.setattr(learner.retrain, "promotion", lambda *args: (True, []))
+
+    def operator(fraction, message):
+        if message == "judging":  # the operator rolls back while the challenger is judged
+            registry.activate(loop["default"])
+
+    result = retrain(registry, buffer, seed=3, config=QUICK, progress=operator, launch_fraction=FRACTION)
+    assert started_from != loop["default"]
+    assert result["state"] == "superseded"
+    assert registry.active_version() == loop["default"] != result["model_version"]
+    registry.activate(started_from)

@@ -10,7 +10,7 @@ from engine.solvers.box2d_lite import Box2DLiteSolver
 from learner.registry import ModelRegistry
 from learner_doubles import ControlledTraining, MemoryBuffer, MemoryRegistry, double_learner, make_solver
 from learner_helpers import fresh_copy, tiny_model
-from service.learning import ChampionGuard, Learner
+from service.learning import Learner
 from service.training import TrainingJobs
 from service_helpers import JSON, post_json, service_client
 
@@ -109,13 +109,14 @@ def test_metrics_counts_the_buffer_off_the_event_loop(tmp_path):
     assert waited < 1.0 and got["r"].status_code == 200
 
 
-class BlockingSolver(Box2DLiteSolver):
-    """The analytic solve, holding its step at `gate` when asked to."""
+class BlockingSolver:
+    """The analytic solve (a plain ContactSolver, so the step calls its solve), holding its step
+    at `gate` when asked to."""
 
-    kind = "hybrid"
+    kind = name = "hybrid"
 
     def __init__(self):
-        super().__init__()
+        self.inner = Box2DLiteSolver()
         self.gate = threading.Event()
         self.gate.set()
         self.inside = threading.Event()
@@ -124,7 +125,7 @@ class BlockingSolver(Box2DLiteSolver):
     def solve(self, world):
         self.inside.set()
         self.gate.wait(10)
-        return super().solve(world)
+        return self.inner.solve(world)
 
 
 def test_the_list_answers_from_published_summaries_during_a_step(tmp_path, monkeypatch):
@@ -201,18 +202,3 @@ def test_an_activation_during_a_retrain_survives_it(tmp_path):
             time.sleep(0.02)
         assert job["state"] == "superseded" and job["model_version"] == "m2"
         assert client.get("/v1/learner/models").json()["active"] == "m0"
-
-
-def test_the_retrain_guard_promotes_only_over_the_model_it_started_from(tmp_path):
-    registry = ModelRegistry(tmp_path)
-    first = registry.ensure_default()
-    model = tiny_model()
-    rollback, challenger, later = (registry.register(fresh_copy(model)) for _ in range(3))
-    guard = ChampionGuard(ModelRegistry(tmp_path))  # the retrain process's own view
-    assert guard.load().version == first and guard.champion == first
-    registry.activate(rollback)  # the operator, while the retrain runs
-    assert guard.activate(challenger) is False and guard.superseded
-    assert registry.active_version() == rollback
-    unguarded = ChampionGuard(ModelRegistry(tmp_path))
-    unguarded.load()
-    assert unguarded.activate(later) is True and registry.active_version() == later
