@@ -93,7 +93,7 @@ def hybrid_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passe
     return features, pk, scale, m_eff, codes, accept, impulses(arb)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def hybrid_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, substeps,
                     use_bias, passes, relax_passes, block_solve, body_awake, arbiter_awake, joint_awake,
                     g_h, neighbours, rounds, mode, g_vec, n_base, depth, use_model, collect, model,
@@ -150,7 +150,7 @@ def learned_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, pass
     apply_impulses(arb, awake, predicted, vel, angvel, inv_mass, inv_inertia)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def learned_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, substeps,
                      use_bias, passes, relax_passes, block_solve, body_awake, arbiter_awake, joint_awake,
                      g_h, neighbours, rounds, mode, g_vec, n_base, depth, model, members):
