@@ -152,6 +152,38 @@ def island_roots(arb, inv_mass, n_bodies):
 
 
 @numba.njit(cache=True)
+def skipping(root, size, streak, island_size, skip_after, retry_every):
+    """(A,) arbiters whose island skips the network this step: it failed `skip_after` steps in a
+    row with the same number of arbiters, and this is not one of its retries."""
+    out = np.zeros(root.shape[0], np.bool_)
+    for a in range(root.shape[0]):
+        r = root[a]
+        out[a] = streak[r] >= skip_after and island_size[r] == size[r] and streak[r] % retry_every != 0
+    return out
+
+
+@numba.njit(cache=True)
+def update_streaks(root, size, streak, island_size, failed, passed):
+    """Carry each island's skip state to the next step: an island all of whose network answers
+    failed (or were skipped) lengthens its streak; a certified answer, another arbiter count or
+    no network call ends it."""
+    any_failed = np.zeros(streak.shape[0], np.bool_)
+    any_passed = np.zeros(streak.shape[0], np.bool_)
+    for a in range(root.shape[0]):
+        any_failed[root[a]] |= failed[a]
+        any_passed[root[a]] |= passed[a]
+    seen = np.zeros(streak.shape[0], np.bool_)
+    for a in range(root.shape[0]):
+        r = root[a]
+        if seen[r]:
+            continue
+        seen[r] = True
+        same = island_size[r] == size[r]
+        streak[r] = streak[r] + 1 if same and any_failed[r] and not any_passed[r] else 0
+        island_size[r] = size[r]
+
+
+@numba.njit(cache=True)
 def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate, awake, joint_awake,
                  feature_args, model, gate, islands, adaptive):
     """The hybrid's contact solve (see the module docstring).
@@ -195,12 +227,8 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
     size = np.zeros(vel.shape[0], np.int64)
     for a in range(n):
         size[root[a]] += 1
-    skip = np.zeros(n, np.bool_)
-    for a in range(n):
-        r = root[a]
-        if need[a] and streak[r] >= skip_after and island_size[r] == size[r] and streak[r] % retry_every != 0:
-            skip[a] = True
-            codes[a] = SKIPPED
+    skip = need & skipping(root, size, streak, island_size, skip_after, retry_every)
+    codes[skip] = SKIPPED
     ask = need & ~skip
     rows = np.flatnonzero(ask)
     candidate = np.zeros(n, np.bool_)
@@ -236,24 +264,7 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
         priority[a] = residual[a] / limit[a] if limit[a] > 0.0 else np.inf
         if codes[a] == OUT_OF_DOMAIN:
             priority[a] = np.inf
-    # The island's skip state: network answers that all fail lengthen its streak; a certified
-    # one, a new arbiter set or no network call ends it.
-    failed = np.zeros(vel.shape[0], np.bool_)
-    passed = np.zeros(vel.shape[0], np.bool_)
-    for a in range(n):
-        if skip[a] or (ask[a] and not accept[a]):
-            failed[root[a]] = True
-        elif ask[a]:
-            passed[root[a]] = True
-    for a in range(n):
-        r = root[a]
-        if island_size[r] < 0:
-            continue  # this island is done
-        same = island_size[r] == size[r]
-        streak[r] = streak[r] + 1 if same and failed[r] and not passed[r] else 0
-        island_size[r] = -1
-    for a in range(n):
-        island_size[root[a]] = size[root[a]]
+    update_streaks(root, size, streak, island_size, skip | (ask & ~accept), ask & accept)
     # A kept answer next to a deferred one is deferred too: the remaining passes move the
     # bodies they share, and a kept answer would not follow.
     near = touching_deferred(arb, accept | ~awake, inv_mass)

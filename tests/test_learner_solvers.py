@@ -178,7 +178,7 @@ def test_the_step_path_never_imports_torch():
     import subprocess
     import sys
 
-    code = ("import sys, learner, learner.factory, learner.registry, learner.buffer, learner.evaluate; "
+    code = ("import sys, learner, learner.factory, learner.registry, learner.buffer, bench.evaluate; "
             "from engine import World, load_scene; s = load_scene('bomb_box'); "
             "from learner.registry import ModelRegistry; import tempfile, pathlib; "
             "r = ModelRegistry(pathlib.Path(tempfile.mkdtemp())); r.ensure_default(); "

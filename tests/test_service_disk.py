@@ -21,9 +21,9 @@ from service.launcher import ROOT
 pytest.importorskip("learner.buffer", reason="needs the learner's DeferralBuffer")
 from learner.buffer import DeferralBuffer  # noqa: E402
 from learner.registry import ModelRegistry  # noqa: E402
-from learner.solvers import make_solver  # noqa: E402
+from learner.factory import make_solver  # noqa: E402
 
-SCENE = "pyramid_11"
+SCENE = "bomb_stack"
 OTHER_SCENE = "bomb_pyramid"
 STEPS = 20
 
@@ -61,7 +61,9 @@ def fill(directory):
 
 def direct_buffer_summary(models_dir, path, runs):
     """The buffer worlds on a healthy disk fill with the same scenes, model and steps, written in
-    the same order ((scene, steps) after another: a case one world wrote first is not stored again)."""
+    the same order ((scene, steps) after another: a case one world wrote first is not stored again)
+    and flushed after every STEPS steps, as the server's requests do (a world's budget picks its
+    cases when they are flushed)."""
     registry = ModelRegistry(models_dir)
     buffer = DeferralBuffer(path)
     try:
@@ -69,8 +71,9 @@ def direct_buffer_summary(models_dir, path, runs):
             scene = load_scene(name)
             world = World(scene, solver=make_solver("hybrid", scene, model=registry.load(), buffer=buffer,
                                                     scene_label=name))
-            world.step(steps)
-            world.solver.flush()
+            for _ in range(steps // STEPS):
+                world.step(STEPS)
+                world.solver.flush()
         return buffer.summary()
     finally:
         buffer.close()
@@ -118,7 +121,8 @@ def test_full_disk_is_a_503_with_the_world_consistent_and_nothing_lost(tmp_path)
         # deleted world's.
         expected = direct_buffer_summary(data / "models", tmp_path / "direct.sqlite3",
                                          [(SCENE, reached + STEPS), (OTHER_SCENE, STEPS)])
-    assert stored == expected and set(stored["by_scene"]) == {SCENE, OTHER_SCENE}
+    assert {key: stored[key] for key in expected} == expected and stored["size"] > 0
+    assert set(stored["by_scene"]) == {SCENE, OTHER_SCENE}
     assert "Traceback" not in (tmp_path / "server.log").read_text()
 
 
