@@ -6,22 +6,28 @@ the certificate residual in tolerances (how far the answer kept was from satisfy
 contacts). Within each second of simulated time a world keeps at most `per_second` cases,
 the highest priorities first, and near-duplicates (the buffer's key: features rounded to
 float16) count once, so a resting or repeating scene adds almost nothing after its first
-second. A step hands over its arrays and the rows it defers, nothing is copied until the second
-is settled; `take()` then returns what is due (the caller writes it durably in one
-transaction), and cases whose write failed are given back with `keep()` and go first next time.
+second. A step's best few deferred rows are copied into the world's pool (preallocated arrays);
+at the end of each simulated second `take()` returns what is due (the caller writes it durably in
+one transaction), and cases whose write failed are given back with `keep()` and go first.
 """
 import numpy as np
 
 from learner.buffer import Cases
+from learner.gate import CODE_NAMES
 
-DEFAULT_PER_SECOND = 128
+REASON_NAMES = np.array(CODE_NAMES, dtype=object)
+
+DEFAULT_PER_SECOND = 64
 # Keys already written by this world, remembered so a repeating state is not offered again.
 SEEN_KEYS = 65536
 # Pooled rows beyond this many budgets are pruned to the best two budgets, by priority alone.
 POOL_BUDGETS = 4
+# A step offers at most this many times its even share of the second's budget (its best rows).
+STEP_SHARE = 4
 POLICY = ("per world and simulated second: out of the model's domain first, then by certificate residual; "
           "near-duplicates (features rounded to float16) once; cases a world wrote before not again")
-FIELDS = ("features", "pk", "label", "scale", "m_eff", "count", "friction", "reason")
+# A step's arrays, in this order; `codes` are the gate's codes (named when the cases are made).
+FIELDS = ("features", "pk", "label", "scale", "m_eff", "count", "friction", "codes")
 
 
 class CaseBudget:
@@ -34,8 +40,13 @@ class CaseBudget:
         self.spent = 0
         self.offered = 0
         self.dropped = 0
-        self._pool = []  # (rows, arrays in FIELDS order, priorities of the rows, meta)
-        self._pool_rows = 0
+        self._step_room = max(1, -(-STEP_SHARE * self.per_second // self.window_steps))
+        self._capacity = POOL_BUDGETS * self.per_second + self._step_room
+        self._pool = None  # FIELDS' arrays, `_capacity` rows each, made on the first offer
+        self._priority = np.empty(self._capacity)
+        self._meta_of = np.empty(self._capacity, np.int64)  # each row's index into _metas
+        self._metas = []
+        self._n = 0
         self._retry = []
         self._seen = set()
         self._floor = -np.inf  # priorities at or below this cannot make this second's cut
@@ -45,20 +56,31 @@ class CaseBudget:
         return priority > self._floor
 
     def offer(self, rows, arrays, priority, meta):
-        """A step's deferred `rows` of its `arrays` (FIELDS' order, whole step; kept by reference,
-        so they must not change afterwards), their priorities, and the Cases metadata
-        (g_dt, method, feature_spec, scene, model_version)."""
+        """A step's deferred `rows` of its `arrays` (FIELDS' order, whole step), their priorities,
+        and the Cases metadata (g_dt, method, feature_spec, scene, model_version, and a reason for
+        every row or None for the codes' own). The step's best rows are copied into the pool."""
         self.offered += rows.shape[0]
         if rows.shape[0] == 0:
             return
         if self.per_second == 0:
             self.dropped += rows.shape[0]
             return
-        self._pool.append((rows, arrays, priority, meta))
-        self._pool_rows += rows.shape[0]
-        if self._pool_rows > POOL_BUDGETS * self.per_second:
-            self._pool = [self._gathered(self._best(2 * (self.per_second - self.spent), None))]
-            self._pool_rows = len(self._pool[0][0])
+        if rows.shape[0] > self._step_room:
+            best = np.argpartition(-priority, self._step_room - 1)[:self._step_room]
+            self.dropped += rows.shape[0] - best.shape[0]
+            rows, priority = rows[best], priority[best]
+        if self._pool is None:
+            self._pool = tuple(np.empty((self._capacity,) + a.shape[1:], a.dtype) for a in arrays)
+        if self._n + rows.shape[0] > self._capacity:
+            self._compact(self._best(2 * (self.per_second - self.spent), None))
+        n, k = self._n, rows.shape[0]
+        for pool, values in zip(self._pool, arrays):
+            pool[n:n + k] = values[rows]
+        self._priority[n:n + k] = priority
+        if not self._metas or self._metas[-1] != meta:
+            self._metas.append(meta)
+        self._meta_of[n:n + k] = len(self._metas) - 1
+        self._n += k
 
     def end_step(self):
         """Count a step; at the end of a simulated second the pool is settled and a new budget
@@ -84,75 +106,68 @@ class CaseBudget:
             self._retry.append(cases)
 
     def pending(self):
-        return sum(len(c) for c in self._retry) + self._pool_rows
+        return sum(len(c) for c in self._retry) + self._n
 
     def _settle(self):
         """Move the pool's best (within budget, near-duplicates merged, none written before) to
         the due list."""
-        if self._pool:
+        if self._n:
             chosen = self._cases(self._best(self.per_second - self.spent, self._seen))
             if chosen is not None:
                 self._retry.append(chosen)
                 self.spent += len(chosen)
-            self._pool, self._pool_rows = [], 0
+            self._n = 0
+            self._metas = []
         self._floor = -np.inf
         return bool(self._retry)
 
     def _best(self, room, seen):
-        """(entry, row) pairs of the pool's `room` highest priorities. With `seen` (a set of keys
+        """Pool rows of the `room` highest priorities, in pool order. With `seen` (a set of keys
         it extends), near-duplicates count once and keys already in it are skipped."""
         room = max(room, 0)
-        entry = np.concatenate([np.full(p[2].shape[0], i) for i, p in enumerate(self._pool)])
-        row = np.concatenate([p[0] for p in self._pool])
-        priority = np.concatenate([p[2] for p in self._pool])
+        priority = self._priority[:self._n]
         order = np.argsort(-priority, kind="stable")
         if seen is None:
             keep = order[:room]
             if keep.shape[0] == room and room:
                 self._floor = max(self._floor, float(priority[keep[-1]]))
         else:
-            # Keys only for the best few: enough candidates to fill the room after merging.
             candidates = order[:4 * room + 64]
-            features = np.concatenate([self._pool[entry[i]][1][0][row[i]][None] for i in candidates]) \
-                if candidates.shape[0] else np.zeros((0, 1))
-            q = np.ascontiguousarray(np.clip(features, -6e4, 6e4).astype(np.float16))
+            q = np.ascontiguousarray(np.clip(self._pool[0][candidates], -6e4, 6e4).astype(np.float16))
             rounded = q.view(np.dtype((np.void, q.shape[1] * q.itemsize))).ravel()
-            _, first = np.unique(rounded, return_index=True)
-            keep = []
-            for i in np.sort(first):
+            keep, picked = [], set()
+            for i in range(candidates.shape[0]):
                 if len(keep) >= room:
                     break
                 key = rounded[i].tobytes()
-                if key not in seen:
+                if key not in picked and key not in seen:
+                    picked.add(key)
                     keep.append(candidates[i])
-                    seen.add(key)
+            seen |= picked
             if len(seen) > SEEN_KEYS:
                 seen.clear()
             keep = np.asarray(keep, dtype=np.int64)
-        self.dropped += priority.shape[0] - keep.shape[0]
-        keep = np.sort(keep)
-        return entry[keep], row[keep], priority[keep]
+        self.dropped += self._n - keep.shape[0]
+        return np.sort(keep)
 
-    def _gathered(self, picked):
-        """The picked pairs as one pool entry (rows 0..n-1 of gathered arrays)."""
-        entries, rows, priority = picked
-        cases = self._cases(picked)
-        if cases is None:
-            return np.zeros(0, np.int64), tuple(np.zeros(0) for _ in FIELDS), priority, None
-        arrays = tuple(getattr(cases, name) for name in FIELDS)
-        meta = (cases.g_dt, cases.method, cases.feature_spec, cases.scene, cases.model_version)
-        return np.arange(len(cases)), arrays, priority, meta
+    def _compact(self, index):
+        """Keep only the pool rows at `index`, moved to the front."""
+        for pool in self._pool:
+            pool[:index.shape[0]] = pool[index]
+        self._priority[:index.shape[0]] = self._priority[index]
+        self._meta_of[:index.shape[0]] = self._meta_of[index]
+        self._n = index.shape[0]
 
-    def _cases(self, picked):
-        """The picked pairs as one Cases batch (or None)."""
-        entries, rows, _ = picked
-        if entries.shape[0] == 0:
+    def _cases(self, index):
+        """The pool rows at `index` as one Cases batch (or None)."""
+        if index.shape[0] == 0:
             return None
         parts = []
-        for i in np.unique(entries):
-            index = rows[entries == i]
-            _, arrays, _, meta = self._pool[i]
-            g_dt, method, feature_spec, scene, model_version = meta
-            parts.append(Cases(*(a[index] for a in arrays), g_dt=g_dt, method=method, feature_spec=feature_spec,
-                               scene=scene, model_version=model_version))
+        for m in np.unique(self._meta_of[index]):
+            mine = index[self._meta_of[index] == m]
+            g_dt, method, feature_spec, scene, model_version, reason = self._metas[m]
+            *values, codes = (pool[mine] for pool in self._pool)
+            names = REASON_NAMES[codes] if reason is None else np.full(mine.shape[0], reason, dtype=object)
+            parts.append(Cases(*values, names, g_dt=g_dt, method=method, feature_spec=feature_spec, scene=scene,
+                               model_version=model_version))
         return Cases.concat(parts)

@@ -124,13 +124,12 @@ class SoftStepHybridSolver(HybridSolver):
             deferred = ~accept & awake[None, :]
             if deferred.any():
                 arb = world.arbiters
-                names = np.array(gate.CODE_NAMES, dtype=object)[codes[deferred]] if use_model \
-                    else np.full(int(deferred.sum()), reason, dtype=object)
                 priority = np.where(codes[deferred] == gate.OUT_OF_DOMAIN, np.inf, 1.0)
                 arrays = (features[deferred], pk[deferred], label[deferred], scale[deferred], m_eff[deferred],
                           np.broadcast_to(arb.count, deferred.shape)[deferred],
-                          np.broadcast_to(arb.friction, deferred.shape)[deferred], names)
+                          np.broadcast_to(arb.friction, deferred.shape)[deferred], codes[deferred])
                 self.budget.offer(np.arange(priority.shape[0]), arrays, priority,
-                                  (gravity_h(world), METHOD, self.spec.key, self.scene_label, self.model_version))
+                                  (gravity_h(world), METHOD, self.spec.key, self.scene_label, self.model_version,
+                                   None if use_model else reason))
         self._end_step()
         return substep_totals(world, learned=learned, reasons=reasons)

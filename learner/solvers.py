@@ -42,7 +42,6 @@ CERTIFICATE = 1.0
 # same arbiters, skips the network; it tries again every RETRY_EVERY steps.
 SKIP_AFTER = 8
 RETRY_EVERY = 30
-CODE_NAMES = np.array(gate.CODE_NAMES, dtype=object)
 
 
 def step_stats(n_arbiters, n_contacts, learned=0, converged=0, reasons=None):
@@ -309,18 +308,17 @@ class HybridSolver:
         if self.buffer is not None and learned + converged < awake.shape[0]:
             rows = np.flatnonzero(awake & (codes != gate.ACCEPTED) & (codes != gate.CONVERGED)
                                   & self.budget.worth(priority))
-            names = CODE_NAMES[codes] if reason is None else np.full(codes.shape[0], reason, dtype=object)
-            self.budget.offer(rows, (features, pk, label, scale, m_eff, count, friction, names), priority[rows],
-                              self._case_meta(world))
+            self.budget.offer(rows, (features, pk, label, scale, m_eff, count, friction, codes), priority[rows],
+                              self._case_meta(world, reason))
         self._end_step()
         return self._with_frozen(step_stats(n, contacts, learned=learned, converged=converged, reasons=reasons),
                                  frozen)
 
-    def _case_meta(self, world):
+    def _case_meta(self, world, reason=None):
         """The Cases metadata of this world's deferred cases (budget.offer's `meta`)."""
         g_dt = self._features.get(world, self.spec)[1]
-        if self._meta is None or self._meta[0] != g_dt:
-            self._meta = (g_dt, world.scene.method, self.spec.key, self.scene_label, self.model_version)
+        if self._meta is None or self._meta[0] != g_dt or self._meta[5] != reason:
+            self._meta = (g_dt, world.scene.method, self.spec.key, self.scene_label, self.model_version, reason)
         return self._meta
 
     def _end_step(self):

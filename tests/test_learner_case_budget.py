@@ -8,13 +8,13 @@ from learner.case_budget import CaseBudget
 from learner.factory import make_solver
 from learner_helpers import fresh_copy, tiny_model
 
-META = (0.1635, "box2d-lite", "spec", "scene", "v1")
+META = (0.1635, "box2d-lite", "spec", "scene", "v1", None)
 
 
 def step_arrays(features):
     n = features.shape[0]
     return (features, np.zeros((n, 4)), np.ones((n, 4)), np.ones(n), np.ones(n), np.full(n, 2),
-            np.full(n, 0.2), np.full(n, "uncertified", dtype=object))
+            np.full(n, 0.2), np.full(n, 4))  # gate code 4: uncertified
 
 
 def offer(budget, features, priority):
@@ -34,6 +34,7 @@ def test_a_second_keeps_its_budget_best_first():
     assert due
     cases = budget.take()
     assert len(cases) == 3 and cases.scene == "scene" and cases.g_dt == META[0]
+    assert set(cases.reason) == {"uncertified"}
     assert np.allclose(np.sort(cases.features[:, 0]), np.sort(np.concatenate(priorities))[-3:], rtol=1e-3)
     assert budget.dropped == 17 and budget.offered == 20
     assert budget.take() is None
