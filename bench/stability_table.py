@@ -50,6 +50,13 @@ def add_arguments(parser):
     parser.add_argument("--soft", action="append", default=[], metavar="KEY=VALUE",
                         help="a soft-step option for every soft-step row (a key of its solver block, a JSON "
                              "value, e.g. linear_slop=0.003); repeatable")
+    parser.add_argument("--random", type=int, default=None, metavar="N",
+                        help="instead: N seeded random variants of every category (bench/hard_case_variants.py), "
+                             "the pass rate per category and the failing seeds")
+    parser.add_argument("--seed", type=int, default=0, help="with --random: the first seed (default 0)")
+    parser.add_argument("--categories", nargs="*", default=None,
+                        help="with --random: only these categories (e.g. 'tall stack' overlap)")
+    parser.add_argument("--verbose", action="store_true", help="with --random: a row per variant")
     parser.add_argument("--cost", action="store_true",
                         help="instead: microseconds per step of soft-step vs box2d-lite on pyramid_20, side by side")
     parser.add_argument("--compare", action="store_true",
@@ -203,6 +210,16 @@ def run(args):
         return 2
     if args.cost:
         return cost(soft_options=soft_options)
+    if args.random is not None:
+        from engine.hard_cases import CATEGORIES  # noqa: PLC0415
+
+        unknown = set(args.categories or ()) - set(CATEGORIES)
+        if args.random < 1 or unknown or args.seconds <= 0:
+            print("--random: N must be at least 1, --seconds positive, --categories among "
+                  f"{', '.join(CATEGORIES)}", file=sys.stderr)
+            return 2
+        return random_table(args.random, args.seed, args.categories or CATEGORIES, args.seconds,
+                            not args.no_hybrid, soft_options, args.verbose)
     if args.compare:
         from engine.catalog import scene_dict  # noqa: PLC0415
         from engine.scene import SceneError  # noqa: PLC0415
@@ -238,6 +255,56 @@ def run(args):
     print()
     for label, results in passed.items():
         print(f"{label}: {sum(results)} of {len(results)} hard cases pass")
+    return 0
+
+
+def random_rows(count, seed=0, categories=None, seconds=SECONDS, include_hybrid=True, soft_options=None):
+    """One row per variant (seeds seed .. seed + count - 1 of each category) and configuration,
+    as measured (a generator): {"category", "seed", "kind", "method", "checks", "passed",
+    "measures", "wall_s"}."""
+    from bench.hard_case_variants import evaluate_variant, variant  # noqa: PLC0415
+    from engine.hard_cases import CATEGORIES  # noqa: PLC0415
+
+    rows = configurations(include_hybrid)
+    for category in categories or CATEGORIES:
+        for s in range(seed, seed + count):
+            v = variant(category, s)
+            for label, method, factory in rows:
+                start = time.perf_counter()
+                checks, out = evaluate_variant(v, method, soft_options if method == "soft-step" else None,
+                                               seconds, factory)
+                yield {"category": category, "seed": s, "kind": v.kind, "method": label, "checks": checks,
+                       "passed": all(checks.values()), "measures": out, "wall_s": time.perf_counter() - start}
+
+
+def random_table(count, seed, categories, seconds=SECONDS, include_hybrid=True, soft_options=None,
+                 verbose=False):
+    """Pass rates per category and configuration over seeded variants, with the failing seeds
+    (replay one: --random 1 --seed S --categories CATEGORY --verbose)."""
+    results = {}  # (method, category) -> [(seed, passed, failed criteria)]
+    print(f"{count} seeded variants per category (seeds {seed}..{seed + count - 1}), {seconds:g} s each"
+          + (f", soft-step options {soft_options}" if soft_options else ""), flush=True)
+    for row in random_rows(count, seed, categories, seconds, include_hybrid, soft_options):
+        failed = [c for c, ok in row["checks"].items() if not ok]
+        results.setdefault((row["method"], row["category"]), []).append((row["seed"], row["passed"], failed))
+        if verbose or not row["passed"]:
+            out = row["measures"]
+            print(f"  {row['category']:<12} seed {row['seed']:<5} {row['method']:<17} "
+                  f"{'pass' if row['passed'] else 'FAIL ' + ','.join(failed):<22} {row['kind']:<40} "
+                  f"h lost {out['height_lost']:7.3f}  sideways {out.get('sideways', 0.0):6.3f}  "
+                  f"peak {out['peak_speed']:7.2f}  final {out['final_speed']:6.3f}  "
+                  f"pen {out['max_penetration']:.4f}  {row['wall_s']:5.1f} s", flush=True)
+    print()
+    print(f"{'method':<18}{'category':<13}{'passed':>8}{'rate':>8}  failing seeds")
+    for method in dict.fromkeys(m for m, _ in results):
+        total = passed = 0
+        for category in categories:
+            rows = results.get((method, category), [])
+            ok = sum(p for _, p, _ in rows)
+            total, passed = total + len(rows), passed + ok
+            failing = " ".join(f"{s}({','.join(f)})" for s, p, f in rows if not p)
+            print(f"{method:<18}{category:<13}{ok:>4}/{len(rows):<3}{ok / max(1, len(rows)):>8.0%}  {failing or '-'}")
+        print(f"{method:<18}{'overall':<13}{passed:>4}/{total:<3}{passed / max(1, total):>8.1%}")
     return 0
 
 

@@ -6,11 +6,17 @@ One implementation of the criteria, used by `hybrid-impulse bench stability` and
     stack       (stacks) the top body ends at most 0.3 m below its settled height and no box
                 ever moves more than 0.3 m sideways from where it started
     heavy       (mass ratios) the heavy body ends within 0.1 m of where it should rest
-    no_tunnel   (bullets) the bullet never gets past the centre of the box it hits
+    no_tunnel   (bullets) the bullet never gets past the centre of the box it hits (the box
+                nearest its line of flight): it never crosses the box's centre line, across
+                its direction of flight, within the box's extent along that line
     separate    (overlap) no body ever exceeds 10 m/s, and no contact penetrates more than 0.02 m
                 at the end
+    gentle      (overlap) no body ever moves (its velocity, or its displacement over a step) faster
+                than 3 m/s (Box2D v3's push-out limit) plus what gravity gave it: sqrt(2 g d)
+                for a body d below the highest it has been, and one step of gravity
     thickness   (plates) no contact ever penetrates more than a quarter of the plate thickness,
-                and the plates keep their order
+                and the plates keep their order (every plate that starts a plate's thickness
+                or more below another ends below it)
     chain       (joint chains) the load ends at most 0.3 m below where it started
     at_rest     every body (its centre, and its fastest point) is slower than 0.5 m/s at the end
 
@@ -33,6 +39,7 @@ FALL_LIMIT = 0.3          # m: a stack's top may lose this much height, a box mo
 HEAVY_LIMIT = 0.1         # m: a heavy body ends this close to where it should rest
 OVERLAP_SPEED_LIMIT = 10.0  # m/s
 OVERLAP_END_PENETRATION = 0.02  # m
+PUSH_SPEED_LIMIT = 3.0    # m/s: the most an overlap's push-out may move a body (Box2D v3's default)
 PLATE_PENETRATION = 0.25  # fraction of the plate thickness
 REST_SPEED = 0.5          # m/s
 
@@ -54,12 +61,12 @@ CRITERIA_OF = {
     "tall stack": ("finite", "stack", "at_rest"),
     "mass ratio": ("finite", "stack", "heavy", "at_rest"),
     "bullet": ("finite", "no_tunnel", "at_rest"),
-    "overlap": ("finite", "separate", "at_rest"),
+    "overlap": ("finite", "separate", "gentle", "at_rest"),
     "plates": ("finite", "stack", "thickness", "at_rest"),
     "pyramid": ("finite", "stack", "at_rest"),
     "joint chain": ("finite", "chain", "at_rest"),
 }
-CRITERIA = ("finite", "stack", "heavy", "no_tunnel", "separate", "thickness", "chain", "at_rest")
+CRITERIA = ("finite", "stack", "heavy", "no_tunnel", "separate", "gentle", "thickness", "chain", "at_rest")
 
 # Every category of METRICS.md section 5, at both ends of its range where it has one.
 SUITE = (
@@ -216,19 +223,19 @@ def measure(run, category, wanted=None):
         where = np.array([run.pos[0, heavy, 0], settled[heavy]])
         checks["heavy"] = bool(np.hypot(*(final_pos[heavy] - where)) <= HEAVY_LIMIT)
     if "no_tunnel" in wanted:
-        bullet = _smallest_moving(scene)
-        direction = np.array(scene.bodies[bullet].velocity) / np.hypot(*scene.bodies[bullet].velocity)
-        others = [i for i in np.flatnonzero(dyn) if i != bullet]
-        target = min(others, key=lambda i: abs(run.pos[0, i, 1] - run.pos[0, bullet, 1]))
-        ahead = (run.pos[:, bullet] - run.pos[:, target]) @ direction
-        checks["no_tunnel"] = bool(ahead.max() < 0.0)
+        checks["no_tunnel"] = not _tunnelled(run, dyn)
     if "separate" in wanted:
         checks["separate"] = (out["peak_speed"] <= OVERLAP_SPEED_LIMIT
                               and run.penetration[-1] <= OVERLAP_END_PENETRATION)
+    if "gentle" in wanted:
+        out["push_excess"] = _push_excess(run, dyn)
+        checks["gentle"] = out["push_excess"] <= 0.0
     if "thickness" in wanted:
         plates = np.flatnonzero(dyn)
         thickness = min(min(scene.bodies[i].size) for i in plates)
-        order_kept = np.array_equal(np.argsort(run.pos[0, plates, 1]), np.argsort(final_pos[plates, 1]))
+        start, end = run.pos[0, plates, 1], final_pos[plates, 1]
+        below = start[:, None] <= start[None, :] - thickness  # [i, j]: plate i starts under plate j
+        order_kept = bool(np.all(end[:, None] < end[None, :], where=below))
         checks["thickness"] = bool(out["max_penetration"] <= PLATE_PENETRATION * thickness and order_kept)
     if "chain" in wanted:
         load = _heaviest(scene)
@@ -236,6 +243,50 @@ def measure(run, category, wanted=None):
         out["height_lost"] = float(run.pos[0, load, 1] - final_pos[load, 1])
     checks["at_rest"] = bool(out["final_speed"] < REST_SPEED and run.point_speed[-1][dyn].max() < REST_SPEED)
     return {c: bool(checks[c]) for c in wanted}, out
+
+
+def _tunnelled(run, dyn):
+    """Whether the bullet (the fastest body at the start) crossed the centre line of the box
+    nearest its line of flight, within that box's extent along the line."""
+    scene = run.scene
+    bullet = _smallest_moving(scene)
+    direction = np.array(scene.bodies[bullet].velocity) / np.hypot(*scene.bodies[bullet].velocity)
+    across = np.array([-direction[1], direction[0]])
+    others = [i for i in np.flatnonzero(dyn) if i != bullet]
+    start = run.pos[0, others] - run.pos[0, bullet]
+    lateral = np.abs(start @ across)
+    lateral[start @ direction <= 0.0] = np.inf  # only boxes ahead of it
+    target = others[int(np.argmin(lateral))]
+    offset = run.pos[:, bullet] - run.pos[:, target]
+    ahead, side = offset @ direction, offset @ across
+    # The box's half extent across the line of flight, at each step's rotation.
+    w, h = scene.bodies[target].size[0] / 2, scene.bodies[target].size[1] / 2
+    theta = run.angle[:, target]
+    reach = (np.abs(np.cos(theta) * across[0] + np.sin(theta) * across[1]) * w
+             + np.abs(-np.sin(theta) * across[0] + np.cos(theta) * across[1]) * h)
+    reach += max(scene.bodies[bullet].size) / 2
+    if ahead[0] >= 0.0:
+        return True
+    for k in np.flatnonzero((ahead[:-1] < 0.0) & (ahead[1:] >= 0.0)):
+        t = -ahead[k] / (ahead[k + 1] - ahead[k])
+        if abs(side[k] + t * (side[k + 1] - side[k])) <= max(reach[k], reach[k + 1]):
+            return True
+    return False
+
+
+def _push_excess(run, dyn):
+    """The most any dynamic body's speed (its velocity, or its displacement over one step)
+    exceeds PUSH_SPEED_LIMIT plus what gravity gave it: sqrt(2 g d) for d the drop below the
+    highest it has been so far, and one step of gravity. At most 0 passes."""
+    g = float(np.hypot(*run.scene.gravity))
+    dt = run.scene.dt
+    y = run.pos[:, dyn, 1]
+    drop = np.maximum.accumulate(y, axis=0) - y
+    allowed = PUSH_SPEED_LIMIT + np.sqrt(2.0 * g * drop) + g * dt
+    moved = np.hypot(*np.moveaxis(np.diff(run.pos[:, dyn], axis=0), -1, 0)) / dt
+    excess = max(float((run.speed[1:, dyn] - allowed[1:]).max(initial=-np.inf)),
+                 float((moved - np.maximum(allowed[1:], allowed[:-1])).max(initial=-np.inf)))
+    return excess
 
 
 def _energy_drift(run):
