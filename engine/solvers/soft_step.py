@@ -81,6 +81,7 @@ Stage = namedtuple(
         "params",                # (3,) h, max_push, linear_slop
         "joint_soft",            # (3,) joint bias_rate, mass_scale, impulse_scale
         "adaptive",              # (5,) adaptive iterations (adaptive_parameters), [0] = 0: off
+        "push",                  # (A,) each arbiter's push-out speed limit (island_push_limits)
     ],
 )
 H, MAX_PUSH, SLOP = 0, 1, 2
@@ -115,6 +116,58 @@ def speculative_margins(vel, angvel, half, inv_mass, base, dt, gravity_dv):
             speed = np.hypot(vel[i, 0], vel[i, 1]) + gravity_dv + abs(angvel[i]) * radius
             out[i] += speed * dt
     return out
+
+
+@numba.njit(cache=True)
+def island_push_limits(body1, body2, inv_mass, max_push, out):
+    """Each arbiter's push-out speed limit (into `out`): max_push over the depth of its island,
+    the most contacts between one of its dynamic bodies and a static body (1 for an island
+    that touches nothing static).
+
+    A contact's push-out is a relative speed and the push-outs down a stack add up, so dividing
+    by the depth keeps the top of a column of overlapping boxes at about max_push.
+    """
+    n, n_arb = inv_mass.shape[0], body1.shape[0]
+    far = n + 1
+    depth = np.full(n, far, dtype=np.int64)
+    for i in range(n):
+        if inv_mass[i] == 0.0:
+            depth[i] = 0
+    changed = True
+    while changed:  # shortest contact paths from the static bodies (at most n sweeps)
+        changed = False
+        for a in range(n_arb):
+            b1, b2 = body1[a], body2[a]
+            if depth[b1] + 1 < depth[b2]:
+                depth[b2] = depth[b1] + 1
+                changed = True
+            if depth[b2] + 1 < depth[b1]:
+                depth[b1] = depth[b2] + 1
+                changed = True
+    # Islands of dynamic bodies joined by arbiters (union-find), each with its deepest body.
+    root = np.arange(n)
+    for a in range(n_arb):
+        b1, b2 = body1[a], body2[a]
+        if inv_mass[b1] == 0.0 or inv_mass[b2] == 0.0:
+            continue
+        r1, r2 = b1, b2
+        while root[r1] != r1:
+            r1 = root[r1]
+        while root[r2] != r2:
+            r2 = root[r2]
+        if r1 != r2:
+            root[max(r1, r2)] = min(r1, r2)
+    deepest = np.ones(n, dtype=np.int64)
+    for i in range(n):
+        r = i
+        while root[r] != r:
+            r = root[r]
+        root[i] = r
+        if inv_mass[i] != 0.0 and depth[i] != far:
+            deepest[r] = max(deepest[r], depth[i])
+    for a in range(n_arb):
+        b = body1[a] if inv_mass[body1[a]] != 0.0 else body2[a]
+        out[a] = max_push / deepest[root[b]]
 
 
 @numba.njit(cache=True)
@@ -262,11 +315,12 @@ def plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bia
     Straight-line code over scalars: the two bodies' velocities stay in registers for the
     whole arbiter.
     """
-    h, slop, max_push = stage.params[H], stage.params[SLOP], stage.params[MAX_PUSH]
+    h, slop = stage.params[H], stage.params[SLOP]
     for _ in range(passes):
         for a in range(arb.body1.shape[0]):
             if not solve_mask[a]:
                 continue
+            max_push = stage.push[a]
             b1, b2 = arb.body1[a], arb.body2[a]
             im1, ii1, im2, ii2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
             v1x, v1y, w1 = vel[b1, 0], vel[b1, 1], angvel[b1]
@@ -572,8 +626,9 @@ class SoftStepMethod:
         self.stage = Stage(
             world.pos.copy(), world.angle.copy(), np.zeros((n_arb, 2)), np.zeros((n_arb, 2)),
             np.zeros(n_arb), np.zeros(n_arb), np.zeros(n_arb), self.params, self.joint_soft,
-            adaptive_parameters(self.options, world.gravity, self.h),
+            adaptive_parameters(self.options, world.gravity, self.h), np.empty(n_arb),
         )
+        island_push_limits(arb.body1, arb.body2, world.inv_mass, self.params[MAX_PUSH], self.stage.push)
         worst_ratio = prepare_contacts(arb, self.stage, world.pos, world.inv_mass,
                                        world.inv_inertia, self.contact_soft, self.static_soft)
         heavy = max(worst_ratio, self.joint_mass_ratio) >= self.options["heavy_mass_ratio"]
