@@ -262,7 +262,7 @@ def random_rows(count, seed=0, categories=None, seconds=SECONDS, include_hybrid=
     """One row per variant (seeds seed .. seed + count - 1 of each category) and configuration,
     as measured (a generator): {"category", "seed", "kind", "method", "checks", "passed",
     "measures", "wall_s"}."""
-    from bench.hard_case_variants import evaluate_variant, variant  # noqa: PLC0415
+    from bench.hard_case_variants import variant, variant_scene  # noqa: PLC0415
     from engine.hard_cases import CATEGORIES  # noqa: PLC0415
 
     rows = configurations(include_hybrid)
@@ -270,11 +270,13 @@ def random_rows(count, seed=0, categories=None, seconds=SECONDS, include_hybrid=
         for s in range(seed, seed + count):
             v = variant(category, s)
             for label, method, factory in rows:
+                scene = variant_scene(v, method, soft_options if method == "soft-step" else None)
+                solver = factory(scene) if factory else None
                 start = time.perf_counter()
-                checks, out = evaluate_variant(v, method, soft_options if method == "soft-step" else None,
-                                               seconds, factory)
+                checks, out = measure(run_case(scene, seconds, solver=solver), category)
                 yield {"category": category, "seed": s, "kind": v.kind, "method": label, "checks": checks,
-                       "passed": all(checks.values()), "measures": out, "wall_s": time.perf_counter() - start}
+                       "passed": all(checks.values()), "measures": out, "wall_s": time.perf_counter() - start,
+                       "deferral": _deferral(solver)}
 
 
 def random_table(count, seed, categories, seconds=SECONDS, include_hybrid=True, soft_options=None,
@@ -282,20 +284,26 @@ def random_table(count, seed, categories, seconds=SECONDS, include_hybrid=True, 
     """Pass rates per category and configuration over seeded variants, with the failing seeds
     (replay one: --random 1 --seed S --categories CATEGORY --verbose)."""
     results = {}  # (method, category) -> [(seed, passed, failed criteria)]
+    deferred = {}  # (method, category) -> [deferred solves, solves]
     print(f"{count} seeded variants per category (seeds {seed}..{seed + count - 1}), {seconds:g} s each"
           + (f", soft-step options {soft_options}" if soft_options else ""), flush=True)
     for row in random_rows(count, seed, categories, seconds, include_hybrid, soft_options):
         failed = [c for c, ok in row["checks"].items() if not ok]
         results.setdefault((row["method"], row["category"]), []).append((row["seed"], row["passed"], failed))
+        if row["deferral"] is not None:
+            tally = deferred.setdefault((row["method"], row["category"]), [0.0, 0])
+            tally[0] += row["deferral"]["rate"] * row["deferral"]["solves"]
+            tally[1] += row["deferral"]["solves"]
         if verbose or not row["passed"]:
             out = row["measures"]
             print(f"  {row['category']:<12} seed {row['seed']:<5} {row['method']:<17} "
                   f"{'pass' if row['passed'] else 'FAIL ' + ','.join(failed):<22} {row['kind']:<40} "
                   f"h lost {out['height_lost']:7.3f}  sideways {out.get('sideways', 0.0):6.3f}  "
                   f"peak {out['peak_speed']:7.2f}  final {out['final_speed']:6.3f}  "
-                  f"pen {out['max_penetration']:.4f}  {row['wall_s']:5.1f} s", flush=True)
+                  f"pen {out['max_penetration']:.4f}  {row['wall_s']:5.1f} s"
+                  + (f"  deferred {row['deferral']['rate']:.1%}" if row["deferral"] else ""), flush=True)
     print()
-    print(f"{'method':<18}{'category':<13}{'passed':>8}{'rate':>8}  failing seeds")
+    print(f"{'method':<18}{'category':<13}{'passed':>8}{'rate':>8}{'deferred':>10}  failing seeds")
     for method in dict.fromkeys(m for m, _ in results):
         total = passed = 0
         for category in categories:
@@ -303,7 +311,10 @@ def random_table(count, seed, categories, seconds=SECONDS, include_hybrid=True, 
             ok = sum(p for _, p, _ in rows)
             total, passed = total + len(rows), passed + ok
             failing = " ".join(f"{s}({','.join(f)})" for s, p, f in rows if not p)
-            print(f"{method:<18}{category:<13}{ok:>4}/{len(rows):<3}{ok / max(1, len(rows)):>8.0%}  {failing or '-'}")
+            tally = deferred.get((method, category))
+            share = f"{tally[0] / max(1, tally[1]):.1%}" if tally else ""
+            print(f"{method:<18}{category:<13}{ok:>4}/{len(rows):<3}{ok / max(1, len(rows)):>8.0%}{share:>10}  "
+                  f"{failing or '-'}")
         print(f"{method:<18}{'overall':<13}{passed:>4}/{total:<3}{passed / max(1, total):>8.1%}")
     return 0
 
