@@ -1,0 +1,102 @@
+"""Issue 17: seeded hard-case variants of every METRICS.md section 5 category, a fast subset."""
+import argparse
+
+import numpy as np
+import pytest
+
+from bench.hard_case_variants import JITTER, evaluate_variant, variant, variant_scene
+from engine.hard_cases import CATEGORIES, CRITERIA_OF, PUSH_SPEED_LIMIT
+from engine.solvers.soft_step import island_push_limits
+
+SEEDS = range(3)
+# Columns of 20-60 boxes and heavy boxes on towers of light ones are beyond soft-step's
+# contact stiffness at its default 8 substeps in about a third to a half of the seeds
+# (docs/notes/2026-12-17-soft-step-variants.md); their seeds run but may fail.
+KNOWN_SHORT = {"tall stack", "mass ratio"}
+
+
+def _dynamic(v):
+    return [b for b in v.data["bodies"] if b["mass"] is not None]
+
+
+def test_a_seed_always_builds_the_same_scene_and_seeds_differ():
+    for category in CATEGORIES:
+        assert variant(category, 7).data == variant(category, 7).data
+        assert variant(category, 7).data != variant(category, 8).data
+        variant_scene(variant(category, 7))  # a valid impulse-scene/1 scene
+    with pytest.raises(ValueError):
+        variant("nope", 0)
+
+
+def test_the_variants_span_the_ranges_of_issue_17():
+    columns, ratios, speeds, plates, rows, loads = [], [], [], [], [], []
+    for seed in range(50):
+        stack = _dynamic(variant("tall stack", seed))
+        columns.append(len(stack))
+        assert all(0.5 <= s <= 2.0 for b in stack for s in b["size"])
+        assert all(abs(b["position"][0]) <= JITTER for b in stack)
+        masses = [b["mass"] for b in _dynamic(variant("mass ratio", seed))]
+        ratios.append(max(masses) / min(masses))
+        bullet = max(_dynamic(variant("bullet", seed)), key=lambda b: np.hypot(*b["velocity"]))
+        speeds.append(np.hypot(*bullet["velocity"]))
+        plates.append(min(min(b["size"]) for b in _dynamic(variant("plates", seed))))
+        rows.append(int((np.sqrt(8 * len(_dynamic(variant("pyramid", seed))) + 1) - 1) / 2))
+        chain = _dynamic(variant("joint chain", seed))
+        loads.append(chain[-1]["mass"] / chain[0]["mass"])
+    assert 20 <= min(columns) and max(columns) <= 60 and max(columns) - min(columns) > 25
+    assert 10 <= min(ratios) * 1.0001 and max(ratios) <= 1000 * 1.0001 and max(ratios) > 300
+    assert 50 <= min(speeds) and max(speeds) <= 300 and max(speeds) > 250
+    assert 0.02 <= min(plates) and max(plates) <= 0.05
+    assert 20 <= min(rows) and max(rows) <= 30
+    assert 10 <= min(loads) * 1.0001 and max(loads) <= 300 * 1.0001
+    kinds = {variant("overlap", s).kind.split()[0] for s in range(50)}
+    assert kinds == {"column", "pile"}
+
+
+@pytest.mark.parametrize("category", CATEGORIES)
+def test_soft_step_holds_a_fast_seeded_subset(category):
+    passed = []
+    for seed in SEEDS:
+        checks, out = evaluate_variant(variant(category, seed), "soft-step", seconds=10.0)
+        assert set(checks) == set(CRITERIA_OF[category])
+        assert checks["finite"], (seed, out)
+        passed.append(all(checks.values()))
+    if category in KNOWN_SHORT:
+        assert any(passed)
+    else:
+        assert all(passed), passed
+
+
+def test_overlapping_columns_separate_gently_and_the_criterion_bites():
+    v = next(variant("overlap", s) for s in range(50) if variant("overlap", s).kind.startswith("column of 9"))
+    checks, out = evaluate_variant(v, "soft-step")
+    assert checks["gentle"] and checks["separate"] and checks["at_rest"], out
+    assert out["peak_speed"] <= PUSH_SPEED_LIMIT
+    # Without a push-out limit the column's push-outs add up: its top flies off.
+    checks, out = evaluate_variant(v, "soft-step", {"max_push_speed": 1000.0}, seconds=5.0)
+    assert not checks["gentle"] and out["push_excess"] > 1.0
+
+
+def test_push_limits_divide_by_the_island_depth():
+    # ground 0, a column 1-2-3 on it, a free pair 4-5 touching nothing static
+    body1 = np.array([0, 1, 2, 4])
+    body2 = np.array([1, 2, 3, 5])
+    inv_mass = np.array([0.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    out = np.empty(4)
+    island_push_limits(body1, body2, inv_mass, 3.0, out)
+    np.testing.assert_allclose(out, [1.0, 1.0, 1.0, 3.0])
+
+
+def test_the_random_bench_prints_rates_and_failing_seeds(capsys):
+    from bench import stability_table as stability
+
+    parser = argparse.ArgumentParser()
+    stability.add_arguments(parser)
+    args = ["--random", "2", "--seed", "5", "--categories", "overlap", "--seconds", "2", "--no-hybrid"]
+    assert stability.run(parser.parse_args(args)) == 0
+    out = capsys.readouterr().out
+    lines = [line.split() for line in out.splitlines() if line.startswith("box2d-lite") or line.startswith("soft-step")]
+    assert ["soft-step", "overlap", "2/2", "100%", "-"] in lines
+    assert any(row[:2] == ["box2d-lite", "overlap"] and row[2] != "2/2" and "5(" in " ".join(row) for row in lines)
+    for bad in (["--random", "0"], ["--random", "1", "--categories", "nope"]):
+        assert stability.run(parser.parse_args(bad)) == 2
