@@ -162,6 +162,7 @@ SOLVER_OPTIONS = {
     "box2d-lite": {},
     "soft-step": {
         "substeps": _option(_integer, minimum=1, maximum=64),
+        "max_substeps": _option(_integer, minimum=1, maximum=64),
         "iterations": _option(_integer, minimum=1, maximum=100),
         "relax_iterations": _option(_integer, minimum=0, maximum=100),
         # A spring faster than the substep rate is no longer soft; 0 means rigid.

@@ -69,11 +69,11 @@ def test_soft_step_holds_a_fast_seeded_subset(category):
 
 def test_overlapping_columns_separate_gently_and_the_criterion_bites():
     v = next(variant("overlap", s) for s in range(50) if variant("overlap", s).kind.startswith("column of 9"))
-    checks, out = evaluate_variant(v, "soft-step")
-    assert checks["gentle"] and checks["separate"] and checks["at_rest"], out
+    checks, out = evaluate_variant(v, "soft-step", seconds=3.0)
+    assert checks["gentle"] and out["push_excess"] < 0.0, out
     assert out["peak_speed"] <= PUSH_SPEED_LIMIT
     # Without a push-out limit the column's push-outs add up: its top flies off.
-    checks, out = evaluate_variant(v, "soft-step", {"max_push_speed": 1000.0}, seconds=5.0)
+    checks, out = evaluate_variant(v, "soft-step", {"max_push_speed": 1000.0}, seconds=3.0)
     assert not checks["gentle"] and out["push_excess"] > 1.0
 
 

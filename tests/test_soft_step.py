@@ -67,13 +67,15 @@ def test_the_solver_seam_reproduces_the_fused_kernel_bit_for_bit(name):
     fused = World(soft_scene(name))
     solver = DelegatingSolver()
     seam = World(soft_scene(name), solver=solver)
+    total = 0
     for _ in range(90):
         fused.step()
         stats = seam.step()
         assert np.array_equal(fused.pos, seam.pos) and np.array_equal(fused.angvel, seam.angvel)
-    substeps = soft_step.DEFAULTS["substeps"]
-    assert stats == {"solves": substeps}  # summed over the substeps
-    assert solver.calls == 90 * substeps
+        assert fused.method.substeps == seam.method.substeps >= soft_step.DEFAULTS["substeps"]
+        total += seam.method.substeps
+        assert stats == {"solves": seam.method.substeps}  # summed over the substeps
+    assert solver.calls == total
 
 
 class SkipFirstArbiter:

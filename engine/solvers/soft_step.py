@@ -21,9 +21,13 @@ bodies' motion since the step began. Past Box2D v3's defaults, for the hard case
   - springs as stiff as the substeps allow (a soft contact sags by F / (m_eff omega^2) under a
     load F, so stacks sink and, where loads are uneven, lean), and a 1 mm slop.
 
-Known limit: the sag grows with load over effective mass, and omega is capped by the substep
-rate. At 4 substeps a 30-box stack with boxes shifted by up to 5 cm leans over; 8 substeps
-(stiffer springs, `relax_iterations: 1`) hold it.
+  - a soft contact resists a tilt with a stiffness set by its bodies' inertia, not by the load
+    it carries, and omega is capped by the substep rate: a tall column buckles, and a heavy box
+    crushes a tower of light ones, once the load outgrows the springs. Each step takes the
+    fewest substeps from `substeps` to `max_substeps` whose springs hold the stacks it has
+    (required_stiffness), so only scenes with such stacks pay for more;
+  - overlap push-out (`max_push_speed`) is divided by the depth of the island, since the
+    push-outs down a stack add up (island_push_limits).
 """
 import math
 from collections import namedtuple
@@ -40,11 +44,11 @@ from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TO
 
 # Option defaults; every one can be set in the scene's "solver" block (engine/scene.py checks them).
 DEFAULTS = {
-    # 8, not Box2D v3's 4: at 4 a 30-box column with 5 cm of jitter tilts over, a 500 kg box
-    # crushes a stack of five light ones and a 40-link chain under a 300:1 load stretches 0.45 m;
-    # at 8 all of those hold (`hybrid-impulse bench stability`). "substeps": 4 stays available
-    # and costs under 2x box2d-lite per step.
-    "substeps": 8,
+    # Box2D v3's 4 at least, up to max_substeps in a step whose stacks need stiffer contacts
+    # than 4 give (required_stiffness: tall columns, heavy boxes on light towers, thin plates);
+    # a scene without such stacks (the 20-row pyramid) costs under 2x a box2d-lite step.
+    "substeps": 4,
+    "max_substeps": 64,
     "iterations": 1,             # biased passes per substep (Box2D v3: 1)
     # Past Box2D v3's defaults (30 Hz contacts, 60 Hz / 2 joints, 1 relax pass, 5 mm slop):
     # a soft contact sags under a load F by F / (m_eff omega^2) and every contact keeps its slop,
@@ -52,7 +56,7 @@ DEFAULTS = {
     # that, and a 1 mm slop keep tall stacks and a chain under a 100:1 load within 0.3 m, a
     # second relax pass keeps the 20-row pyramid from spreading (`hybrid-impulse bench stability`).
     "relax_iterations": 2,       # unbiased passes per substep
-    "contact_hertz": None,       # None: a quarter of the substep rate (120 Hz at 8 x 60 Hz), the most
+    "contact_hertz": None,       # None: a quarter of the substep rate (60 Hz at 4 x 60 Hz), the most
     "contact_damping_ratio": 10.0,
     "joint_hertz": None,         # None: twice the contact stiffness
     "joint_damping_ratio": 10.0,
@@ -65,6 +69,12 @@ DEFAULTS = {
     "heavy_iterations": 2,
     "heavy_relax_iterations": 4,
 }
+
+# The margin on required_stiffness's estimates: a column's Rayleigh bound is not its exact
+# buckling load, and a contact sinking to the slop and the sag limit must stay shallow.
+STIFFNESS_SAFETY = 4.0
+SAG_FRACTION = 0.1
+NEED_DECAY = 0.99  # per step: a need falls to a third in 110 steps (1.8 s at 60 Hz)
 
 # Box2D 2.x's guard on the 2x2 block solve: beyond this condition number the two points are
 # nearly the same constraint and are solved one at a time instead.
@@ -116,6 +126,87 @@ def speculative_margins(vel, angvel, half, inv_mass, base, dt, gravity_dv):
             speed = np.hypot(vel[i, 0], vel[i, 1]) + gravity_dv + abs(angvel[i]) * radius
             out[i] += speed * dt
     return out
+
+
+@numba.njit(cache=True)
+def required_stiffness(body1, body2, count, normal, pn, half, angle, inv_mass, inv_inertia, h, g, sag_fraction):
+    """The contact stiffness omega^2 (1/s^2) this step's stacks need, from the normal impulses
+    of the last substep (length h) and the weights (gravity g): the larger of two bounds.
+
+    Columns: a soft contact resists a tilt with omega^2 I (I = 1 / (ii1 + ii2), four times that
+    against a static body), whatever its load, so a column of single supports buckles once the
+    weight it carries outgrows that. Tilting every joint k of a chain (k from the base) by theta
+    lowers the load F_k it carries by about h_k (k theta)^2 / 2 (h_k the height of the body on
+    it), so it stands while omega^2 sum(I_k) > sum(h_k k^2 F_k) (a Rayleigh estimate); F_k is
+    the joint's impulse over h (at most the weight of all dynamic bodies: an impact is no
+    resting load), or the weight of the chain above it where that is more.
+    Sag: a contact carrying F sinks by F / (m omega^2) (m = 1 / (im1 + im2)); it stays below
+    sag_fraction of the thinner body's thickness.
+    """
+    n = inv_mass.shape[0]
+    supports = np.zeros(n, dtype=np.int64)
+    support = np.full(n, -1, dtype=np.int64)
+    load = np.zeros(body1.shape[0])
+    need = 0.0
+    # A resting load is at most the weight of every dynamic body; an impact's is not resting.
+    heaviest_load = 0.0
+    for b in range(n):
+        if inv_mass[b] != 0.0:
+            heaviest_load += g / inv_mass[b]
+    for a in range(body1.shape[0]):
+        ny = normal[a, 1]
+        if count[a] == 0 or abs(ny) < 0.7:
+            continue
+        upper, lower = (body2[a], body1[a]) if ny > 0.0 else (body1[a], body2[a])
+        if inv_mass[upper] == 0.0:
+            continue
+        total = 0.0
+        for c in range(count[a]):
+            total += pn[a, c]
+        load[a] = min(total / h * abs(ny), heaviest_load)
+        supports[upper] += 1
+        support[upper] = a
+        thinner = 1e9
+        for b in (upper, lower):
+            if inv_mass[b] != 0.0:
+                thinner = min(thinner, 2.0 * min(half[b, 0], half[b, 1]))
+        stiff = 4.0 if inv_mass[lower] == 0.0 else 1.0
+        need = max(need, load[a] * (inv_mass[upper] + inv_mass[lower]) / (stiff * sag_fraction * thinner))
+    top = supports == 1
+    for b in range(n):
+        if supports[b] == 1:
+            a = support[b]
+            below = body1[a] if body2[a] == b else body2[a]
+            top[below] = False
+    for b in range(n):
+        if not top[b]:
+            continue
+        # Walk the chain of single supports down from this top; k counts joints from the base.
+        length = 0
+        j = b
+        while supports[j] == 1 and length < n:
+            a = support[j]
+            j = body1[a] if body2[a] == j else body2[a]
+            length += 1
+            if inv_mass[j] == 0.0:
+                break
+        num = 0.0
+        den = 0.0
+        weight = 0.0  # of the chain's bodies above the joint, in case the impulses lag
+        j = b
+        for k in range(length, 0, -1):
+            a = support[j]
+            below = body1[a] if body2[a] == j else body2[a]
+            c, s = abs(np.cos(angle[j])), abs(np.sin(angle[j]))
+            height = 2.0 * (c * half[j, 1] + s * half[j, 0])
+            weight += g / inv_mass[j]
+            num += height * k * k * max(load[a], weight)
+            ii = inv_inertia[j] + inv_inertia[below]
+            den += (4.0 if inv_mass[below] == 0.0 else 1.0) / ii
+            j = below
+        if den > 0.0:
+            need = max(need, num / den)
+    return need
 
 
 @numba.njit(cache=True)
@@ -586,30 +677,67 @@ class SoftStepMethod:
         options = dict(DEFAULTS)
         options.update({k: v for k, v in scene.solver.items() if k != "method"})
         self.options = options
-        self.substeps = options["substeps"]
+        self.dt = scene.dt
         self.block_solve = options["block_solve"]
         self.use_bias = scene.position_correction
-        self.h = scene.dt / self.substeps
-        # Box2D v3 keeps the contact spring at most a quarter of the substep rate, and makes
-        # contacts against static bodies twice as stiff.
-        hertz = 0.25 / self.h if options["contact_hertz"] is None else min(options["contact_hertz"], 0.25 / self.h)
-        zeta = options["contact_damping_ratio"]
-        self.contact_soft = np.array(soft_coefficients(hertz, zeta, self.h))
-        self.static_soft = np.array(soft_coefficients(2.0 * hertz, zeta, self.h))
-        joint_hertz = 2.0 * hertz if options["joint_hertz"] is None else options["joint_hertz"]
-        joint_soft = soft_coefficients(joint_hertz, options["joint_damping_ratio"], self.h)
-        self.joint_soft = np.array(joint_soft)
-        self.params = np.array([self.h, options["max_push_speed"], options["linear_slop"]])
+        self.max_substeps = max(options["substeps"], options["max_substeps"])
+        self.need = 0.0  # the contact stiffness the stacks need (omega^2), fading (_choose_substeps)
+        self._set_substeps(options["substeps"])
         self.stage = None  # this step's Stage, built after collide
         self.substep = 0   # index of the substep being solved
         self.passes = options["iterations"]
         self.joint_mass_ratio = _joint_mass_ratio(scene)
+
+    def _contact_hertz(self, substeps):
+        """The contact spring's frequency at `substeps`: Box2D v3 keeps it at most a quarter
+        of the substep rate."""
+        rate = 0.25 * substeps / self.dt
+        hertz = self.options["contact_hertz"]
+        return rate if hertz is None else min(hertz, rate)
+
+    def _set_substeps(self, substeps):
+        """The substep count and everything that follows from it (h, the soft coefficients)."""
+        options = self.options
+        self.substeps = substeps
+        self.h = self.dt / substeps
+        hertz = self._contact_hertz(substeps)
+        zeta = options["contact_damping_ratio"]
+        # Contacts against static bodies are twice as stiff (Box2D v3).
+        self.contact_soft = np.array(soft_coefficients(hertz, zeta, self.h))
+        self.static_soft = np.array(soft_coefficients(2.0 * hertz, zeta, self.h))
+        joint_hertz = 2.0 * hertz if options["joint_hertz"] is None else options["joint_hertz"]
+        self.joint_soft = np.array(soft_coefficients(joint_hertz, options["joint_damping_ratio"], self.h))
+        self.params = np.array([self.h, options["max_push_speed"], options["linear_slop"]])
+
+    def _choose_substeps(self, world):
+        """The fewest substeps from `substeps` to `max_substeps` whose contact springs hold this
+        step's stacks (required_stiffness, from last step's impulses); warm-start impulses are
+        rescaled to the new substep length."""
+        if self.max_substeps == self.options["substeps"]:
+            return
+        arb = world.arbiters
+        need = STIFFNESS_SAFETY * required_stiffness(
+            arb.body1, arb.body2, arb.count, arb.normal, arb.pn, world.half, world.angle, world.inv_mass,
+            world.inv_inertia, self.h, float(np.hypot(*world.gravity)), SAG_FRACTION)
+        # A need fades over seconds, so a stack's substeps do not flicker with its impulses.
+        need = self.need = max(need, NEED_DECAY * self.need)
+        substeps = self.options["substeps"]
+        while substeps < self.max_substeps and (2.0 * math.pi * self._contact_hertz(substeps)) ** 2 < need:
+            substeps += 1
+        if substeps != self.substeps:
+            scale = self.substeps / substeps  # impulses per substep scale with its length
+            arb.pn[:] *= scale
+            arb.pt[:] *= scale
+            world.joints.p[:] *= scale
+            self._set_substeps(substeps)
 
     def default_solver(self):
         return SoftStepSolver()
 
     def reset(self, world):
         self.stage = None
+        self.need = 0.0
+        self._set_substeps(self.options["substeps"])
 
     def contact_margins(self, world):
         """Half the speculative distance per body, plus (speed_margin) its reach in one step."""
@@ -623,6 +751,7 @@ class SoftStepMethod:
         n_arb = arb.body1.shape[0]
         if not world.warm_starting:
             world.joints.p[:] = 0.0
+        self._choose_substeps(world)
         self.stage = Stage(
             world.pos.copy(), world.angle.copy(), np.zeros((n_arb, 2)), np.zeros((n_arb, 2)),
             np.zeros(n_arb), np.zeros(n_arb), np.zeros(n_arb), self.params, self.joint_soft,
