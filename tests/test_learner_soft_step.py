@@ -65,16 +65,20 @@ def test_the_hybrid_deferring_everything_steps_bit_for_bit_like_soft_step(tmp_pa
     buffer = DeferralBuffer(tmp_path / "b.sqlite")
     steps = 300 if sleep else 80
     solver = make_solver("hybrid", scene, model, buffer, "soft stack")
-    plain, hybrid, stats = run_both(scene, solver, steps)
+    plain, hybrid = World(scene), World(scene, solver=solver)
+    stats, substeps = [], []  # a step's substeps follow its stacks (soft_step.required_stiffness)
+    for _ in range(steps):
+        stats.append(hybrid.step())
+        substeps.append(hybrid.method.substeps)
+    plain.step(steps)
     assert same_state(plain, hybrid)
-    substeps = hybrid.method.substeps
-    awake = [s for s in stats if "learned" in s]
-    assert awake and sum(s["learned"] for s in awake) == 0
-    for s in awake:
+    awake = [(s, n) for s, n in zip(stats, substeps) if "learned" in s]
+    assert awake and sum(s["learned"] for s, _ in awake) == 0
+    for s, n in awake:
         # Counts are arbiter solves, summed over the substeps; the reasons are the step's.
         assert s["deferred"] == sum(s["deferral_reasons"].values())
         assert s["deferral_reasons"]["inadmissible"] == s["deferral_reasons"]["method_mismatch"] == 0
-        assert s["deferred"] == s["arbiters"] - substeps * s.get("asleep", 0)
+        assert s["deferred"] == s["arbiters"] - n * s.get("asleep", 0)
     cases = buffer.load("soft-step", soft_step.SoftFeatureSpec().key)
     assert len(cases["id"]) > 0 and "uncertain" in set(cases["reason"]) <= {"uncertain", "out_of_domain"}
     assert (cases["label"][:, [0, 2]] >= 0).all() and cases["features"].shape[1] == soft_step.SoftFeatureSpec().size

@@ -156,7 +156,7 @@ def test_tanh_inplace_is_within_an_ulp_of_numpys():
 
 
 def test_out_of_the_models_domain_the_fused_hybrid_still_collects_the_same_cases():
-    scene = scene_of("bomb_stack", substeps=4)  # other soft-step options: the whole world defers
+    scene = scene_of("bomb_stack", substeps=5)  # other soft-step options: the whole world defers
     buffers = [Sink(), Sink()]
     fused = World(scene, solver=soft_step.SoftStepHybridSolver(scene, shipped(), buffers[0], "s"))
     reference = World(scene, solver=PerSubstepHybrid(scene, shipped(), buffers[1], "s"))
