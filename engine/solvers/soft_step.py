@@ -137,7 +137,8 @@ def required_stiffness(body1, body2, count, normal, pn, half, angle, inv_mass, i
     against a static body), whatever its load, so a column of single supports buckles once the
     weight it carries outgrows that. Tilting every joint k of a chain (k from the base) by theta
     lowers the load F_k it carries by about h_k (k theta)^2 / 2 (h_k the height of the body on
-    it), so it stands while omega^2 sum(I_k) > sum(h_k k^2 F_k) (a Rayleigh estimate); F_k is
+    it), so it stands while omega^2 sum(I_k) > sum(h_k k^2 F_k) (a Rayleigh estimate); the
+    same over every run of joints, with the chain above the run rigid, finds a weak joint. F_k is
     the joint's impulse over h (at most the weight of all dynamic bodies: an impact is no
     resting load), or the weight of the chain above it where that is more.
     Sag: a contact carrying F sinks by F / (m omega^2) (m = 1 / (im1 + im2)); it stays below
@@ -190,22 +191,33 @@ def required_stiffness(body1, body2, count, normal, pn, half, angle, inv_mass, i
             length += 1
             if inv_mass[j] == 0.0:
                 break
-        num = 0.0
-        den = 0.0
+        # Per joint from the base: the height of the body on it, its load, its tilt stiffness.
+        height = np.empty(length)
+        force = np.empty(length)
+        stiffness = np.empty(length)
         weight = 0.0  # of the chain's bodies above the joint, in case the impulses lag
         j = b
-        for k in range(length, 0, -1):
+        for k in range(length - 1, -1, -1):
             a = support[j]
             below = body1[a] if body2[a] == j else body2[a]
             c, s = abs(np.cos(angle[j])), abs(np.sin(angle[j]))
-            height = 2.0 * (c * half[j, 1] + s * half[j, 0])
+            height[k] = 2.0 * (c * half[j, 1] + s * half[j, 0])
             weight += g / inv_mass[j]
-            num += height * k * k * max(load[a], weight)
-            ii = inv_inertia[j] + inv_inertia[below]
-            den += (4.0 if inv_mass[below] == 0.0 else 1.0) / ii
+            force[k] = height[k] * max(load[a], weight)
+            stiffness[k] = (4.0 if inv_mass[below] == 0.0 else 1.0) / (inv_inertia[j] + inv_inertia[below])
             j = below
-        if den > 0.0:
-            need = max(need, num / den)
+        # Trial modes: joints first..last tilt by theta each, the chain above `last` rigid.
+        above = np.zeros(length + 1)  # above[m]: sum of h_k F_k over joints k >= m
+        for k in range(length - 1, -1, -1):
+            above[k] = above[k + 1] + force[k]
+        for first in range(length):
+            lowered = 0.0
+            den = 0.0
+            for last in range(first, length):
+                turns = last - first + 1
+                lowered += force[last] * turns * turns
+                den += stiffness[last]
+                need = max(need, (lowered + turns * turns * above[last + 1]) / den)
     return need
 
 
