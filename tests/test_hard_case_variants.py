@@ -100,3 +100,41 @@ def test_the_random_bench_prints_rates_and_failing_seeds(capsys):
     assert any(row[:2] == ["box2d-lite", "overlap"] and row[2] != "2/2" and "5(" in " ".join(row) for row in lines)
     for bad in (["--random", "0"], ["--random", "1", "--categories", "nope"]):
         assert stability.run(parser.parse_args(bad)) == 2
+
+
+def test_substeps_follow_what_the_stacks_need():
+    from engine import World
+    from engine.catalog import solver_scene
+    from engine.solvers import soft_step
+
+    base = soft_step.DEFAULTS["substeps"]
+    pyramid = World(solver_scene("pyramid_20", "soft-step"))
+    pyramid.step(60)
+    assert pyramid.method.substeps == base  # no column of single supports: the cost stays
+    used = []
+    for boxes in (10, 40):
+        column = World(solver_scene(f"tall_stack_{boxes}", "soft-step", None, {"gap": 0.0}))
+        column.step(5)
+        used.append(column.method.substeps)
+    assert base <= used[0] < used[1] <= soft_step.DEFAULTS["max_substeps"]
+    # The limit holds, and a max_substeps at the base turns the adaptation off.
+    for options, most in (({"max_substeps": 6}, 6), ({"max_substeps": base}, base)):
+        column = World(solver_scene("tall_stack_40", "soft-step", options, {"gap": 0.0}))
+        column.step(5)
+        assert column.method.substeps == most
+
+
+def test_required_stiffness_grows_with_a_column_s_height():
+    from engine import World
+    from engine.catalog import solver_scene
+    from engine.solvers.soft_step import required_stiffness
+
+    need = []
+    for boxes in (10, 20, 40):
+        w = World(solver_scene(f"tall_stack_{boxes}", "soft-step", None, {"gap": 0.0}))
+        w.step(1)
+        a = w.arbiters
+        need.append(required_stiffness(a.body1, a.body2, a.count, a.normal, a.pn, w.half, w.angle, w.inv_mass,
+                                       w.inv_inertia, w.method.h, 10.0, 0.1))
+    # About N^3 for a column of N unit boxes (g N^3 / s, as Greenhill's law of a column).
+    assert 6.0 < need[1] / need[0] < 10.0 and 6.0 < need[2] / need[1] < 10.0
