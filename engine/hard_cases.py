@@ -74,8 +74,8 @@ SUITE = (
     HardCase("tall_stack_30", "tall stack", {"gap": 0.0}),
     HardCase("tall_stack_40", "tall stack", {"gap": 0.0}),
     HardCase("tall_stack_50", "tall stack", {"gap": 0.0}),
-    # Boxes shifted by up to 5 cm: each contact carries its load unevenly. Holds with 8 substeps
-    # (stiffer springs); with the default 4 the soft contacts' uneven sag tilts it over.
+    # Boxes shifted by up to 5 cm: each contact carries its load unevenly, and soft contacts
+    # too weak for the column's weight let it buckle (soft-step stiffens them with substeps).
     HardCase("tall_stack_30", "tall stack", {"gap": 0.0, "jitter": 0.05}, tag="jitter"),
     HardCase("heavy_on_light_100", "mass ratio"),
     HardCase("heavy_on_light_1000", "mass ratio"),
