@@ -74,6 +74,7 @@ DEFAULTS = {
 # buckling load, and a contact sinking to the slop and the sag limit must stay shallow.
 STIFFNESS_SAFETY = 4.0
 SAG_FRACTION = 0.1
+JOINT_STRETCH = 0.05  # m: the most all joints together may stretch under their loads
 NEED_DECAY = 0.99  # per step: a need falls to a third in 110 steps (1.8 s at 60 Hz)
 
 # Box2D 2.x's guard on the 2x2 block solve: beyond this condition number the two points are
@@ -219,6 +220,17 @@ def required_stiffness(body1, body2, count, normal, pn, half, angle, inv_mass, i
                 den += stiffness[last]
                 need = max(need, (lowered + turns * turns * above[last + 1]) / den)
     return need
+
+
+@numba.njit(cache=True)
+def joint_stretch_stiffness(body1, body2, p, inv_mass, h, stretch):
+    """The joint stiffness omega^2 (1/s^2) that keeps the joints' springs, all together,
+    stretched less than `stretch` under the loads of the last substep (length h): a joint
+    carrying F stretches by F / (m omega^2) (m = 1 / (im1 + im2))."""
+    total = 0.0
+    for j in range(body1.shape[0]):
+        total += np.hypot(p[j, 0], p[j, 1]) / h * (inv_mass[body1[j]] + inv_mass[body2[j]])
+    return total / stretch
 
 
 @numba.njit(cache=True)
@@ -731,6 +743,11 @@ class SoftStepMethod:
         need = STIFFNESS_SAFETY * required_stiffness(
             arb.body1, arb.body2, arb.count, arb.normal, arb.pn, world.half, world.angle, world.inv_mass,
             world.inv_inertia, self.h, float(np.hypot(*world.gravity)), SAG_FRACTION)
+        if self.options["joint_hertz"] is None and world.joints.body1.shape[0]:
+            # Joints are twice as stiff as contacts: omega^2 four times.
+            jt = world.joints
+            need = max(need, 0.25 * joint_stretch_stiffness(jt.body1, jt.body2, jt.p, world.inv_mass, self.h,
+                                                            JOINT_STRETCH))
         # A need fades over seconds, so a stack's substeps do not flicker with its impulses.
         need = self.need = max(need, NEED_DECAY * self.need)
         substeps = self.options["substeps"]
