@@ -25,7 +25,8 @@ bodies' motion since the step began. Past Box2D v3's defaults, for the hard case
     it carries, and omega is capped by the substep rate: a tall column buckles, and a heavy box
     crushes a tower of light ones, once the load outgrows the springs. Each step takes the
     fewest substeps from `substeps` to `max_substeps` whose springs hold the stacks it has
-    (required_stiffness), so only scenes with such stacks pay for more;
+    (required_stiffness) and keep its joints from stretching (joint_stretch_stiffness), so only
+    scenes with such stacks or chains pay for more;
   - overlap push-out (`max_push_speed`) is divided by the depth of the island, since the
     push-outs down a stack add up (island_push_limits).
 """
