@@ -21,9 +21,14 @@ bodies' motion since the step began. Past Box2D v3's defaults, for the hard case
   - springs as stiff as the substeps allow (a soft contact sags by F / (m_eff omega^2) under a
     load F, so stacks sink and, where loads are uneven, lean), and a 1 mm slop.
 
-Known limit: the sag grows with load over effective mass, and omega is capped by the substep
-rate. At 4 substeps a 30-box stack with boxes shifted by up to 5 cm leans over; 8 substeps
-(stiffer springs, `relax_iterations: 1`) hold it.
+  - a soft contact resists a tilt with a stiffness set by its bodies' inertia, not by the load
+    it carries, and omega is capped by the substep rate: a tall column buckles, and a heavy box
+    crushes a tower of light ones, once the load outgrows the springs. Each step takes the
+    fewest substeps from `substeps` to `max_substeps` whose springs hold the stacks it has
+    (required_stiffness) and keep its joints from stretching (joint_stretch_stiffness), so only
+    scenes with such stacks or chains pay for more;
+  - overlap push-out (`max_push_speed`) is divided by the depth of the island, since the
+    push-outs down a stack add up (island_push_limits).
 """
 import math
 from collections import namedtuple
@@ -41,11 +46,11 @@ from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TO
 
 # Option defaults; every one can be set in the scene's "solver" block (engine/scene.py checks them).
 DEFAULTS = {
-    # 8, not Box2D v3's 4: at 4 a 30-box column with 5 cm of jitter tilts over, a 500 kg box
-    # crushes a stack of five light ones and a 40-link chain under a 300:1 load stretches 0.45 m;
-    # at 8 all of those hold (`hybrid-impulse bench stability`). "substeps": 4 stays available
-    # and costs under 2x box2d-lite per step.
-    "substeps": 8,
+    # Box2D v3's 4 at least, up to max_substeps in a step whose stacks need stiffer contacts
+    # than 4 give (required_stiffness: tall columns, heavy boxes on light towers, thin plates);
+    # a scene without such stacks (the 20-row pyramid) costs under 2x a box2d-lite step.
+    "substeps": 4,
+    "max_substeps": 64,
     "iterations": 1,             # biased passes per substep (Box2D v3: 1)
     # Past Box2D v3's defaults (30 Hz contacts, 60 Hz / 2 joints, 1 relax pass, 5 mm slop):
     # a soft contact sags under a load F by F / (m_eff omega^2) and every contact keeps its slop,
@@ -53,7 +58,7 @@ DEFAULTS = {
     # that, and a 1 mm slop keep tall stacks and a chain under a 100:1 load within 0.3 m, a
     # second relax pass keeps the 20-row pyramid from spreading (`hybrid-impulse bench stability`).
     "relax_iterations": 2,       # unbiased passes per substep
-    "contact_hertz": None,       # None: a quarter of the substep rate (120 Hz at 8 x 60 Hz), the most
+    "contact_hertz": None,       # None: a quarter of the substep rate (60 Hz at 4 x 60 Hz), the most
     "contact_damping_ratio": 10.0,
     "joint_hertz": None,         # None: twice the contact stiffness
     "joint_damping_ratio": 10.0,
@@ -66,6 +71,13 @@ DEFAULTS = {
     "heavy_iterations": 2,
     "heavy_relax_iterations": 4,
 }
+
+# The margin on required_stiffness's estimates: a column's Rayleigh bound is not its exact
+# buckling load, and a contact sinking to the slop and the sag limit must stay shallow.
+STIFFNESS_SAFETY = 4.0
+SAG_FRACTION = 0.1
+JOINT_STRETCH = 0.05  # m: the most all joints together may stretch under their loads
+NEED_DECAY = 0.99  # per step: a need falls to a third in 110 steps (1.8 s at 60 Hz)
 
 # Box2D 2.x's guard on the 2x2 block solve: beyond this condition number the two points are
 # nearly the same constraint and are solved one at a time instead.
@@ -82,6 +94,7 @@ Stage = namedtuple(
         "params",                # (3,) h, max_push, linear_slop
         "joint_soft",            # (3,) joint bias_rate, mass_scale, impulse_scale
         "adaptive",              # (5,) adaptive iterations (adaptive_parameters), [0] = 0: off
+        "push",                  # (A,) each arbiter's push-out speed limit (island_push_limits)
     ],
 )
 H, MAX_PUSH, SLOP = 0, 1, 2
@@ -116,6 +129,162 @@ def speculative_margins(vel, angvel, half, inv_mass, base, dt, gravity_dv):
             speed = np.hypot(vel[i, 0], vel[i, 1]) + gravity_dv + abs(angvel[i]) * radius
             out[i] += speed * dt
     return out
+
+
+@numba.njit(cache=True)
+def required_stiffness(body1, body2, count, normal, pn, half, angle, inv_mass, inv_inertia, h, g, sag_fraction):
+    """The contact stiffness omega^2 (1/s^2) this step's stacks need, from the normal impulses
+    of the last substep (length h) and the weights (gravity g): the larger of two bounds.
+
+    Columns: a soft contact resists a tilt with omega^2 I (I = 1 / (ii1 + ii2), four times that
+    against a static body), whatever its load, so a column of single supports buckles once the
+    weight it carries outgrows that. Tilting every joint k of a chain (k from the base) by theta
+    lowers the load F_k it carries by about h_k (k theta)^2 / 2 (h_k the height of the body on
+    it), so it stands while omega^2 sum(I_k) > sum(h_k k^2 F_k) (a Rayleigh estimate); the
+    same over every run of joints, with the chain above the run rigid, finds a weak joint. F_k is
+    the joint's impulse over h (at most the weight of all dynamic bodies: an impact is no
+    resting load), or the weight of the chain above it where that is more.
+    Sag: a contact carrying F sinks by F / (m omega^2) (m = 1 / (im1 + im2)); it stays below
+    sag_fraction of the thinner body's thickness.
+    """
+    n = inv_mass.shape[0]
+    supports = np.zeros(n, dtype=np.int64)
+    support = np.full(n, -1, dtype=np.int64)
+    load = np.zeros(body1.shape[0])
+    need = 0.0
+    # A resting load is at most the weight of every dynamic body; an impact's is not resting.
+    heaviest_load = 0.0
+    for b in range(n):
+        if inv_mass[b] != 0.0:
+            heaviest_load += g / inv_mass[b]
+    for a in range(body1.shape[0]):
+        ny = normal[a, 1]
+        if count[a] == 0 or abs(ny) < 0.7:
+            continue
+        upper, lower = (body2[a], body1[a]) if ny > 0.0 else (body1[a], body2[a])
+        if inv_mass[upper] == 0.0:
+            continue
+        total = 0.0
+        for c in range(count[a]):
+            total += pn[a, c]
+        load[a] = min(total / h * abs(ny), heaviest_load)
+        supports[upper] += 1
+        support[upper] = a
+        thinner = 1e9
+        for b in (upper, lower):
+            if inv_mass[b] != 0.0:
+                thinner = min(thinner, 2.0 * min(half[b, 0], half[b, 1]))
+        stiff = 4.0 if inv_mass[lower] == 0.0 else 1.0
+        need = max(need, load[a] * (inv_mass[upper] + inv_mass[lower]) / (stiff * sag_fraction * thinner))
+    top = supports == 1
+    for b in range(n):
+        if supports[b] == 1:
+            a = support[b]
+            below = body1[a] if body2[a] == b else body2[a]
+            top[below] = False
+    for b in range(n):
+        if not top[b]:
+            continue
+        # Walk the chain of single supports down from this top; k counts joints from the base.
+        length = 0
+        j = b
+        while supports[j] == 1 and length < n:
+            a = support[j]
+            j = body1[a] if body2[a] == j else body2[a]
+            length += 1
+            if inv_mass[j] == 0.0:
+                break
+        # Per joint from the base: the height of the body on it, its load, its tilt stiffness.
+        height = np.empty(length)
+        force = np.empty(length)
+        stiffness = np.empty(length)
+        weight = 0.0  # of the chain's bodies above the joint, in case the impulses lag
+        j = b
+        for k in range(length - 1, -1, -1):
+            a = support[j]
+            below = body1[a] if body2[a] == j else body2[a]
+            c, s = abs(np.cos(angle[j])), abs(np.sin(angle[j]))
+            height[k] = 2.0 * (c * half[j, 1] + s * half[j, 0])
+            weight += g / inv_mass[j]
+            force[k] = height[k] * max(load[a], weight)
+            stiffness[k] = (4.0 if inv_mass[below] == 0.0 else 1.0) / (inv_inertia[j] + inv_inertia[below])
+            j = below
+        # Trial modes: joints first..last tilt by theta each, the chain above `last` rigid.
+        above = np.zeros(length + 1)  # above[m]: sum of h_k F_k over joints k >= m
+        for k in range(length - 1, -1, -1):
+            above[k] = above[k + 1] + force[k]
+        for first in range(length):
+            lowered = 0.0
+            den = 0.0
+            for last in range(first, length):
+                turns = last - first + 1
+                lowered += force[last] * turns * turns
+                den += stiffness[last]
+                need = max(need, (lowered + turns * turns * above[last + 1]) / den)
+    return need
+
+
+@numba.njit(cache=True)
+def joint_stretch_stiffness(body1, body2, p, inv_mass, h, stretch):
+    """The joint stiffness omega^2 (1/s^2) that keeps the joints' springs, all together,
+    stretched less than `stretch` under the loads of the last substep (length h): a joint
+    carrying F stretches by F / (m omega^2) (m = 1 / (im1 + im2))."""
+    total = 0.0
+    for j in range(body1.shape[0]):
+        total += np.hypot(p[j, 0], p[j, 1]) / h * (inv_mass[body1[j]] + inv_mass[body2[j]])
+    return total / stretch
+
+
+@numba.njit(cache=True)
+def island_push_limits(body1, body2, inv_mass, max_push, out):
+    """Each arbiter's push-out speed limit (into `out`): max_push over the depth of its island,
+    the most contacts between one of its dynamic bodies and a static body (1 for an island
+    that touches nothing static).
+
+    A contact's push-out is a relative speed and the push-outs down a stack add up, so dividing
+    by the depth keeps the top of a column of overlapping boxes at about max_push.
+    """
+    n, n_arb = inv_mass.shape[0], body1.shape[0]
+    far = n + 1
+    depth = np.full(n, far, dtype=np.int64)
+    for i in range(n):
+        if inv_mass[i] == 0.0:
+            depth[i] = 0
+    changed = True
+    while changed:  # shortest contact paths from the static bodies (at most n sweeps)
+        changed = False
+        for a in range(n_arb):
+            b1, b2 = body1[a], body2[a]
+            if depth[b1] + 1 < depth[b2]:
+                depth[b2] = depth[b1] + 1
+                changed = True
+            if depth[b2] + 1 < depth[b1]:
+                depth[b1] = depth[b2] + 1
+                changed = True
+    # Islands of dynamic bodies joined by arbiters (union-find), each with its deepest body.
+    root = np.arange(n)
+    for a in range(n_arb):
+        b1, b2 = body1[a], body2[a]
+        if inv_mass[b1] == 0.0 or inv_mass[b2] == 0.0:
+            continue
+        r1, r2 = b1, b2
+        while root[r1] != r1:
+            r1 = root[r1]
+        while root[r2] != r2:
+            r2 = root[r2]
+        if r1 != r2:
+            root[max(r1, r2)] = min(r1, r2)
+    deepest = np.ones(n, dtype=np.int64)
+    for i in range(n):
+        r = i
+        while root[r] != r:
+            r = root[r]
+        root[i] = r
+        if inv_mass[i] != 0.0 and depth[i] != far:
+            deepest[r] = max(deepest[r], depth[i])
+    for a in range(n_arb):
+        b = body1[a] if inv_mass[body1[a]] != 0.0 else body2[a]
+        out[a] = max_push / deepest[root[b]]
 
 
 @numba.njit(cache=True)
@@ -263,11 +432,12 @@ def plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bia
     Straight-line code over scalars: the two bodies' velocities stay in registers for the
     whole arbiter.
     """
-    h, slop, max_push = stage.params[H], stage.params[SLOP], stage.params[MAX_PUSH]
+    h, slop = stage.params[H], stage.params[SLOP]
     for _ in range(passes):
         for a in range(arb.body1.shape[0]):
             if not solve_mask[a]:
                 continue
+            max_push = stage.push[a]
             b1, b2 = arb.body1[a], arb.body2[a]
             im1, ii1, im2, ii2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
             v1x, v1y, w1 = vel[b1, 0], vel[b1, 1], angvel[b1]
@@ -533,30 +703,72 @@ class SoftStepMethod:
         options = dict(DEFAULTS)
         options.update({k: v for k, v in scene.solver.items() if k != "method"})
         self.options = options
-        self.substeps = options["substeps"]
+        self.dt = scene.dt
         self.block_solve = options["block_solve"]
         self.use_bias = scene.position_correction
-        self.h = scene.dt / self.substeps
-        # Box2D v3 keeps the contact spring at most a quarter of the substep rate, and makes
-        # contacts against static bodies twice as stiff.
-        hertz = 0.25 / self.h if options["contact_hertz"] is None else min(options["contact_hertz"], 0.25 / self.h)
-        zeta = options["contact_damping_ratio"]
-        self.contact_soft = np.array(soft_coefficients(hertz, zeta, self.h))
-        self.static_soft = np.array(soft_coefficients(2.0 * hertz, zeta, self.h))
-        joint_hertz = 2.0 * hertz if options["joint_hertz"] is None else options["joint_hertz"]
-        joint_soft = soft_coefficients(joint_hertz, options["joint_damping_ratio"], self.h)
-        self.joint_soft = np.array(joint_soft)
-        self.params = np.array([self.h, options["max_push_speed"], options["linear_slop"]])
+        self.max_substeps = max(options["substeps"], options["max_substeps"])
+        self.need = 0.0  # the contact stiffness the stacks need (omega^2), fading (_choose_substeps)
+        self._set_substeps(options["substeps"])
         self.stage = None  # this step's Stage, built after collide
         self.substep = 0   # index of the substep being solved
         self.passes = options["iterations"]
         self.joint_mass_ratio = _joint_mass_ratio(scene)
+
+    def _contact_hertz(self, substeps):
+        """The contact spring's frequency at `substeps`: Box2D v3 keeps it at most a quarter
+        of the substep rate."""
+        rate = 0.25 * substeps / self.dt
+        hertz = self.options["contact_hertz"]
+        return rate if hertz is None else min(hertz, rate)
+
+    def _set_substeps(self, substeps):
+        """The substep count and everything that follows from it (h, the soft coefficients)."""
+        options = self.options
+        self.substeps = substeps
+        self.h = self.dt / substeps
+        hertz = self._contact_hertz(substeps)
+        zeta = options["contact_damping_ratio"]
+        # Contacts against static bodies are twice as stiff (Box2D v3).
+        self.contact_soft = np.array(soft_coefficients(hertz, zeta, self.h))
+        self.static_soft = np.array(soft_coefficients(2.0 * hertz, zeta, self.h))
+        joint_hertz = 2.0 * hertz if options["joint_hertz"] is None else options["joint_hertz"]
+        self.joint_soft = np.array(soft_coefficients(joint_hertz, options["joint_damping_ratio"], self.h))
+        self.params = np.array([self.h, options["max_push_speed"], options["linear_slop"]])
+
+    def _choose_substeps(self, world):
+        """The fewest substeps from `substeps` to `max_substeps` whose contact springs hold this
+        step's stacks (required_stiffness, from last step's impulses); warm-start impulses are
+        rescaled to the new substep length."""
+        if self.max_substeps == self.options["substeps"]:
+            return
+        arb = world.arbiters
+        need = STIFFNESS_SAFETY * required_stiffness(
+            arb.body1, arb.body2, arb.count, arb.normal, arb.pn, world.half, world.angle, world.inv_mass,
+            world.inv_inertia, self.h, float(np.hypot(*world.gravity)), SAG_FRACTION)
+        if self.options["joint_hertz"] is None and world.joints.body1.shape[0]:
+            # Joints are twice as stiff as contacts: omega^2 four times.
+            jt = world.joints
+            need = max(need, 0.25 * joint_stretch_stiffness(jt.body1, jt.body2, jt.p, world.inv_mass, self.h,
+                                                            JOINT_STRETCH))
+        # A need fades over seconds, so a stack's substeps do not flicker with its impulses.
+        need = self.need = max(need, NEED_DECAY * self.need)
+        substeps = self.options["substeps"]
+        while substeps < self.max_substeps and (2.0 * math.pi * self._contact_hertz(substeps)) ** 2 < need:
+            substeps += 1
+        if substeps != self.substeps:
+            scale = self.substeps / substeps  # impulses per substep scale with its length
+            arb.pn[:] *= scale
+            arb.pt[:] *= scale
+            world.joints.p[:] *= scale
+            self._set_substeps(substeps)
 
     def default_solver(self):
         return SoftStepSolver()
 
     def reset(self, world):
         self.stage = None
+        self.need = 0.0
+        self._set_substeps(self.options["substeps"])
 
     def contact_margins(self, world):
         """Half the speculative distance per body, plus (speed_margin) its reach in one step."""
@@ -570,11 +782,13 @@ class SoftStepMethod:
         n_arb = arb.body1.shape[0]
         if not world.warm_starting:
             world.joints.p[:] = 0.0
+        self._choose_substeps(world)
         self.stage = Stage(
             world.pos.copy(), world.angle.copy(), np.zeros((n_arb, 2)), np.zeros((n_arb, 2)),
             np.zeros(n_arb), np.zeros(n_arb), np.zeros(n_arb), self.params, self.joint_soft,
-            adaptive_parameters(self.options, world.gravity, self.h),
+            adaptive_parameters(self.options, world.gravity, self.h), np.empty(n_arb),
         )
+        island_push_limits(arb.body1, arb.body2, world.inv_mass, self.params[MAX_PUSH], self.stage.push)
         worst_ratio = prepare_contacts(arb, self.stage, world.pos, world.inv_mass,
                                        world.inv_inertia, self.contact_soft, self.static_soft)
         heavy = max(worst_ratio, self.joint_mass_ratio) >= self.options["heavy_mass_ratio"]
