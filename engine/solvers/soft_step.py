@@ -1,6 +1,6 @@
 """The `soft-step` method: substeps, soft contacts and joints, warm starting, relax.
 
-Box2D v3's solver (../shared/docs/SOLVERS.md), one step of length dt after collide:
+Box2D v3's solver (docs/SOLVERS.md), one step of length dt after collide:
 
     prepare:  lever arms, effective masses, base separations, soft coefficients
     substeps times, h = dt / substeps:
@@ -37,6 +37,7 @@ import numba
 import numpy as np
 
 from engine.integrate import apply_impulse, integrate_forces, integrate_velocities
+from engine.protocols import SubstepSolver
 # Box2D-Lite's scalar helpers: plain-select max/min, and an impulse on two bodies' velocities.
 from engine.solvers.box2d_lite import apply_pair as _push
 from engine.solvers.box2d_lite import max_of as _max
@@ -646,7 +647,7 @@ def substep_end(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, 
                                  block_solve, arbiter_awake)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def run_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy,
                  substeps, use_bias, passes, relax_passes, block_solve, body_awake, arbiter_awake,
                  joint_awake):
@@ -692,6 +693,16 @@ class SoftStepSolver:
     def solve(self, world):
         solve_contacts(world)
         return None
+
+    def run_substeps(self, world, relax_passes):
+        """The step's substep loop with this solve, in one kernel call."""
+        method = world.method
+        passes, frozen = run_substeps(
+            world.arbiters, world.joints, method.stage, world.pos, world.angle, world.vel, world.angvel,
+            world.inv_mass, world.inv_inertia, world.gravity[0], world.gravity[1], method.substeps,
+            method.use_bias, method.passes, relax_passes, method.block_solve, _body_awake(world),
+            world.arbiter_awake, world.joint_awake)
+        return method.adaptive_stats(passes, frozen)
 
 
 class SoftStepMethod:
@@ -795,17 +806,10 @@ class SoftStepMethod:
         self.passes = self.options["iterations"] + (self.options["heavy_iterations"] if heavy else 0)
         relax_passes = self.options["relax_iterations"] + (
             self.options["heavy_relax_iterations"] if heavy else 0)
-        if type(world.solver) is SoftStepSolver:
-            passes, frozen = run_substeps(
-                arb, world.joints, self.stage, world.pos, world.angle, world.vel, world.angvel, world.inv_mass,
-                world.inv_inertia, world.gravity[0], world.gravity[1], self.substeps, self.use_bias, self.passes,
-                relax_passes, self.block_solve, _body_awake(world), world.arbiter_awake, world.joint_awake)
-            return self.adaptive_stats(passes, frozen)
-        # A solver may run the whole loop in one call (learner/soft_fused.py); absent or None:
-        # it is called per substep.
-        whole = getattr(world.solver, "run_substeps", None)
-        if whole is not None:
-            return whole(world, relax_passes)
+        # A SubstepSolver (the method's own, the learner's) runs the whole loop in one call;
+        # any other solver is called per substep.
+        if isinstance(world.solver, SubstepSolver):
+            return world.solver.run_substeps(world, relax_passes)
         return self._substep_loop(world, relax_passes)
 
     def adaptive_stats(self, passes, frozen):
