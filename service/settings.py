@@ -39,7 +39,7 @@ FLAGS = {
     "torch_threads": ("--torch-threads", "torch and BLAS threads (default 1)"),
     "buffer_max_cases": ("--buffer-max-cases", "deferral buffer capacity (default 200000)"),
     "buffer_cases_per_second": ("--buffer-cases-per-second", "deferred cases each hybrid world may add to the "
-                                                             "buffer per simulated second (default 128; 0: none)"),
+                                                             "buffer per simulated second (default 64; 0: none)"),
     "max_jobs": ("--max-jobs", "finished training jobs kept in memory (default 100)"),
     "max_rejected_models": ("--max-rejected-models", "rejected challengers kept in the registry (default 10)"),
     "allowed_hosts": ("--allowed-hosts", "comma-separated Host names the server answers (default loopback "
@@ -91,7 +91,7 @@ class Settings(BaseSettings):
     cheap_workers: int = Field(4, ge=1)  # threads for the routes that must never wait behind steps
     torch_threads: int = Field(1, ge=1)  # intra-op threads for torch (and BLAS through OMP_NUM_THREADS)
     buffer_max_cases: int = Field(200_000, ge=1)
-    buffer_cases_per_second: int = Field(128, ge=0)  # per hybrid world, the most informative first
+    buffer_cases_per_second: int = Field(64, ge=0)  # per hybrid world, the most informative first
     max_jobs: int = Field(100, ge=1)  # finished training jobs remembered
     max_rejected_models: int = Field(10, ge=0)  # rejected challengers kept on disk
     allowed_hosts: Annotated[tuple[str, ...], NoDecode] = LOOPBACK_HOSTS

@@ -40,10 +40,10 @@ def test_hybrid_world_learns_defers_and_fills_the_buffer(client):
     buffer = client.get("/v1/learner/buffer").json()
     if stats["deferred"]:
         assert buffer["size"] > before and buffer["by_scene"].get("bomb_stack_0", 0) > 0
-    assert buffer["cases_per_second"] == 128 and "out of the model's domain first" in buffer["policy"]
+    assert buffer["cases_per_second"] == 64 and "out of the model's domain first" in buffer["policy"]
     metrics = client.get("/metrics").text
     assert metric(metrics, "hybrid_impulse_buffer_cases") == buffer["size"]
-    assert metric(metrics, "hybrid_impulse_buffer_cases_per_second") == 128
+    assert metric(metrics, "hybrid_impulse_buffer_cases_per_second") == 64
     assert metric(metrics, "hybrid_impulse_arbiters_learned_total", solver="hybrid") == stats["learned"]
     assert metric(metrics, "hybrid_impulse_arbiters_converged_total", solver="hybrid") == stats["converged"]
 
