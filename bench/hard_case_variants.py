@@ -1,9 +1,9 @@
 """Seeded random variants of every hard-case category of METRICS.md section 5 (issue 17).
 
-The suite in engine/hard_cases.py is a handful of fixed scenes; a user brings other sizes and
+The suite in bench/hard_cases.py is a handful of fixed scenes; a user brings other sizes and
 arrangements. `variant(category, seed)` builds one scene of a category from its seed, varying
 what a user would vary, and `evaluate_variant` judges it with the suite's own criteria
-(engine.hard_cases.measure), so a failing seed replays exactly:
+(bench.hard_cases.measure), so a failing seed replays exactly:
 
     tall stack   columns of 20-60 boxes, sizes 0.5-2 m, mixed masses, jitter up to 2 cm
     mass ratio   10:1 to 1000:1, a heavy box on a tower of light ones or a heavy plank on light boxes
@@ -20,7 +20,7 @@ import random
 from collections import namedtuple
 
 from engine.catalog import DT
-from engine.hard_cases import CATEGORIES, SECONDS, measure, run_case
+from bench.hard_cases import CATEGORIES, SECONDS, measure, run_case
 from engine.scene import scene_from_dict
 
 Variant = namedtuple("Variant", ["category", "seed", "kind", "data"])

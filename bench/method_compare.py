@@ -25,7 +25,7 @@ Pure engine: no learner import.
 import numpy as np
 
 from engine.catalog import solver_scene
-from engine.hard_cases import measure, run_case
+from bench.hard_cases import measure, run_case
 from bench.tracking import ERROR_FLOOR, one_notch_fewer, one_notch_more, perturbed
 
 STEPS = 1200                      # 20 s at 60 Hz, as section 5's criteria ask
@@ -68,7 +68,7 @@ def energy_speeds(run):
     body spinning after a glancing hit is not counted faster than its energy allows."""
     size = np.array([b.size for b in run.scene.bodies])
     radius = np.hypot(size[:, 0], size[:, 1]) / 2.0
-    spin = (run.point_speed - run.speed) / radius  # point speed = |v| + |w| r (engine/hard_cases.py)
+    spin = (run.point_speed - run.speed) / radius  # point speed = |v| + |w| r (bench/hard_cases.py)
     return np.sqrt(run.speed ** 2 + spin ** 2 * _inertia_per_mass(size.T))
 
 

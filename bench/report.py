@@ -47,7 +47,7 @@ from engine.progress import progress  # noqa: E402
 from engine.scene import scene_from_dict  # noqa: E402
 from engine.solvers.adaptive import PROTOTYPE, AdaptiveSolver  # noqa: E402
 from engine.solvers.box2d_lite import Box2DLiteSolver  # noqa: E402
-from engine.hard_cases import SUITE  # noqa: E402
+from bench.hard_cases import SUITE  # noqa: E402
 from bench.teacher_forcing import (merge_teacher_forced, reference_rollouts, rollout_verdict,  # noqa: E402
                              summarise_teacher_forced, teacher_forced_steps)
 from learner.factory import make_solver  # noqa: E402
@@ -455,7 +455,7 @@ def markdown(result):
 def stability_markdown(stability):
     if stability is None:
         return []
-    from engine.hard_cases import CRITERIA
+    from bench.hard_cases import CRITERIA
 
     out = ["## Stability (`hybrid-impulse bench stability`)", "",
            f"{stability['seconds']:g} s of simulated time per case"

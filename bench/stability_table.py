@@ -1,6 +1,6 @@
 """`hybrid-impulse bench stability`: the hard-case suite with every method, as a table.
 
-Each case of engine.hard_cases.SUITE runs for 20 s of simulated time (METRICS.md section 5)
+Each case of bench.hard_cases.SUITE runs for 20 s of simulated time (METRICS.md section 5)
 with each configuration in CONFIGURATIONS; a configuration is (label, method, solver factory),
 the factory building the contact solver for a scene or returning None for the method's own
 analytic solve. The hybrid row over soft-step is added by registering a factory:
@@ -14,7 +14,7 @@ with the count per reason.
 import sys
 import time
 
-from engine.hard_cases import CRITERIA, SECONDS, SUITE, case_scene, measure, run_case
+from bench.hard_cases import CRITERIA, SECONDS, SUITE, case_scene, measure, run_case
 
 # (label, method, solver factory or None)
 CONFIGURATIONS = [
@@ -211,7 +211,7 @@ def run(args):
     if args.cost:
         return cost(soft_options=soft_options)
     if args.random is not None:
-        from engine.hard_cases import CATEGORIES  # noqa: PLC0415
+        from bench.hard_cases import CATEGORIES  # noqa: PLC0415
 
         unknown = set(args.categories or ()) - set(CATEGORIES)
         if args.random < 1 or unknown or args.seconds <= 0:
@@ -263,7 +263,7 @@ def random_rows(count, seed=0, categories=None, seconds=SECONDS, include_hybrid=
     as measured (a generator): {"category", "seed", "kind", "method", "checks", "passed",
     "measures", "wall_s"}."""
     from bench.hard_case_variants import variant, variant_scene  # noqa: PLC0415
-    from engine.hard_cases import CATEGORIES  # noqa: PLC0415
+    from bench.hard_cases import CATEGORIES  # noqa: PLC0415
 
     rows = configurations(include_hybrid)
     for category in categories or CATEGORIES:
@@ -322,7 +322,7 @@ def random_table(count, seed, categories, seconds=SECONDS, include_hybrid=True, 
 def table_rows(cases=SUITE, seconds=SECONDS, include_hybrid=True, soft_options=None):
     """The table's rows, one per case and configuration, as they are measured (a generator):
     {"case", "category", "method", "checks": {criterion: bool or None}, "passed",
-    "measures": engine.hard_cases.measure's numbers, "wall_s"}."""
+    "measures": bench.hard_cases.measure's numbers, "wall_s"}."""
     for case in cases:
         for label, method, factory in configurations(include_hybrid):
             scene = case_scene(case, method, soft_options if method == "soft-step" else None)

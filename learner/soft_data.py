@@ -9,8 +9,7 @@ import time
 
 import numpy as np
 
-from engine.catalog import scene_dict
-from engine.hard_cases import SUITE, case_scene
+from engine.catalog import scene_dict, solver_scene
 from engine.progress import progress
 from engine.scene import scene_from_dict
 from engine.solvers import soft_step
@@ -53,9 +52,10 @@ class SoftTeacherRecorder:
         return None
 
 
-# Hard cases the default data includes (the rest of the suite stays held out).
-TRAINED_HARD_CASES = ("tall_stack_20", "heavy_on_light_100", "heavy_plank_200", "bullet_50",
-                      "overlap_25", "plates_5")
+# Hard cases the default data includes, as catalog scenes and their parameters (the rest of
+# bench/hard_cases.py's suite stays held out).
+TRAINED_HARD_CASES = {"tall_stack_20": {"gap": 0.0}, "heavy_on_light_100": {}, "heavy_plank_200": {},
+                      "bullet_50": {}, "overlap_25": {}, "plates_5": {}}
 
 PRESETS = {
     # The shipped default soft-step model's data: about a minute to record.
@@ -100,11 +100,10 @@ def generate(recipe, spec=None, show_progress=False):
         for launch in training_launches(family, stride=options.get("stride", 1),
                                         count=options.get("count", 0), seed=recipe["seed"]):
             jobs.append((launch.to_dict(), soft_launch_scene(launch), recipe["steps"]))
-    by_label = {case.label: case for case in SUITE}
     for label in recipe.get("hard_cases", ()):
-        case = by_label[label]
-        jobs.append(({"family": "hard", "scene": label, "params": dict(case.params)},
-                     case_scene(case, METHOD), recipe["hard_steps"]))
+        params = TRAINED_HARD_CASES[label]
+        jobs.append(({"family": "hard", "scene": label, "params": dict(params)},
+                     solver_scene(label, METHOD, None, params), recipe["hard_steps"]))
     rng = np.random.default_rng(recipe["seed"])
     parts, world = [], None
     for index, (_, scene, steps) in enumerate(progress(jobs, desc="datagen soft-step", enabled=show_progress)):

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from bench.hard_case_variants import JITTER, evaluate_variant, variant, variant_scene
-from engine.hard_cases import CATEGORIES, CRITERIA_OF, PUSH_SPEED_LIMIT
+from bench.hard_cases import CATEGORIES, CRITERIA_OF, PUSH_SPEED_LIMIT
 from engine.solvers.soft_step import island_push_limits
 
 SEEDS = range(3)

@@ -7,7 +7,7 @@ import pytest
 from engine import World
 from engine.catalog import scene_dict
 from engine.scene import scene_from_dict
-from engine.hard_cases import SUITE, case_scene, measure, run_case
+from bench.hard_cases import SUITE, case_scene, measure, run_case
 from engine.solvers import soft_step as soft_method
 from learner import gate, soft_data, soft_features, soft_solvers
 from learner.buffer import DeferralBuffer

@@ -137,7 +137,7 @@ def test_speculative_margins_cover_a_fast_body_s_reach():
 
 def test_without_speed_margins_the_bullet_tunnels():
     """The speed-widened margin is what stops it (the criterion can fail)."""
-    from engine.hard_cases import HardCase, evaluate_case
+    from bench.hard_cases import HardCase, evaluate_case
 
     checks, _ = evaluate_case(HardCase("bullet_200", "bullet"), "soft-step", {"speed_margin": False},
                               seconds=1.0)

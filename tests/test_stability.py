@@ -6,7 +6,7 @@ import pytest
 
 from engine import load_scene
 from bench.method_compare import compare_scene
-from engine.hard_cases import CATEGORIES, CRITERIA_OF, SUITE, HardCase, evaluate_case, settled_heights
+from bench.hard_cases import CATEGORIES, CRITERIA_OF, SUITE, HardCase, evaluate_case, settled_heights
 
 # A few seconds each at most, every category but the 20-row pyramid (the bench runs it).
 FAST = ["tall_stack_30", "heavy_on_light_1000", "heavy_plank_200", "bullet_200", "overlap_25",
@@ -109,7 +109,7 @@ def test_a_jittered_tall_stack_holds_with_eight_substeps():
 
 def test_contact_stiffness_follows_the_substeps():
     from engine import World
-    from engine.hard_cases import case_scene
+    from bench.hard_cases import case_scene
     from engine.solvers.soft_step import soft_coefficients
 
     for substeps in (4, 8):
