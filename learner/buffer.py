@@ -99,7 +99,7 @@ class Cases:
     def keys(self):
         """Near-duplicate keys: features rounded to float16, prefixed by the spec."""
         prefix = f"{self.method}|{self.feature_spec}|".encode()
-        return [prefix + row.tobytes() for row in self.rounded()]
+        return [prefix + row for row in self.rounded().tolist()]
 
 
 @dataclass(eq=False)
@@ -161,17 +161,21 @@ class DeferralBuffer:
         return writer.submit(self.append, cases)
 
     def _rows(self, cases):
-        now = time.time()
-        f32 = cases.features.astype(np.float32)
-        pk = cases.pk.astype(np.float64)
-        label = cases.label.astype(np.float64)
-        return [
-            (key, now, cases.scene, str(cases.reason[i]), cases.model_version, cases.method,
-             cases.feature_spec, f32.shape[1], f32[i].tobytes(), pk[i].tobytes(), label[i].tobytes(),
-             float(cases.scale[i]), float(cases.m_eff[i]), float(cases.g_dt), int(cases.count[i]),
-             float(cases.friction[i]))
-            for i, key in enumerate(cases.keys())
-        ]
+        """The table's rows for a batch; each column converted at once (a void view's tolist()
+        gives one bytes object per row)."""
+        f32 = np.ascontiguousarray(cases.features, dtype=np.float32)
+        blobs = [np.ascontiguousarray(a).view(np.dtype((np.void, a.shape[1] * a.itemsize))).ravel().tolist()
+                 for a in (f32, np.asarray(cases.pk, np.float64), np.asarray(cases.label, np.float64))]
+        now, scene, version, method, spec, width = (time.time(), cases.scene, cases.model_version, cases.method,
+                                                    cases.feature_spec, f32.shape[1])
+        reasons = [str(r) for r in cases.reason.tolist()]
+        columns = (cases.keys(), reasons, *blobs, np.asarray(cases.scale, np.float64).tolist(),
+                   np.asarray(cases.m_eff, np.float64).tolist(), np.asarray(cases.count, np.int64).tolist(),
+                   np.asarray(cases.friction, np.float64).tolist())
+        g_dt = float(cases.g_dt)
+        return [(key, now, scene, reason, version, method, spec, width, features, pk, label, scale, m_eff, g_dt,
+                 count, friction)
+                for key, reason, features, pk, label, scale, m_eff, count, friction in zip(*columns)]
 
     def _commit(self, group):
         """One transaction for a group of queued appends (the connection lock is held).

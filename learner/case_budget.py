@@ -136,10 +136,9 @@ class CaseBudget:
             q = np.ascontiguousarray(np.clip(self._pool[0][candidates], -6e4, 6e4).astype(np.float16))
             rounded = q.view(np.dtype((np.void, q.shape[1] * q.itemsize))).ravel()
             keep, picked = [], set()
-            for i in range(candidates.shape[0]):
+            for i, key in enumerate(rounded.tolist()):
                 if len(keep) >= room:
                     break
-                key = rounded[i].tobytes()
                 if key not in picked and key not in seen:
                     picked.add(key)
                     keep.append(candidates[i])
