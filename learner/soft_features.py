@@ -80,51 +80,13 @@ def gravity_h(world):
     return float(np.hypot(world.gravity[0], world.gravity[1]) * world.method.h)
 
 
-@numba.njit(cache=True)
 def stack_depth(body1, body2, inv_mass):
-    """(A,) the tallest stack in each arbiter's island: the most contacts between a body and a
-    static one (graph distance through arbiters), maximised over the bodies the island
-    connects; a group touching nothing static counts 1.
+    """(A,) the tallest stack in each arbiter's island (soft_step.island_depths), as a feature.
 
-    The gate needs it: soft-step at 4 substeps holds a 30-box column only while it is exactly
-    symmetric (0.1 mm of sideways offset topples it), so no prediction error is small enough
-    there; a model knows columns only as tall as it was trained on, and defers taller ones.
+    The gate needs it: a model knows columns only as tall as it was trained on, and defers
+    taller ones.
     """
-    n, n_arb = inv_mass.shape[0], body1.shape[0]
-    far = n + 1
-    depth = np.full(n, far, dtype=np.int64)
-    for i in range(n):
-        if inv_mass[i] == 0.0:
-            depth[i] = 0
-    changed = True
-    while changed:  # shortest paths from the static bodies (at most n rounds)
-        changed = False
-        for a in range(n_arb):
-            b1, b2 = body1[a], body2[a]
-            if depth[b1] + 1 < depth[b2]:
-                depth[b2] = depth[b1] + 1
-                changed = True
-            if depth[b2] + 1 < depth[b1]:
-                depth[b1] = depth[b2] + 1
-                changed = True
-    for i in range(n):
-        if depth[i] == far:
-            depth[i] = 1
-    changed = True
-    while changed:  # each island's largest depth, through its dynamic bodies
-        changed = False
-        for a in range(n_arb):
-            b1, b2 = body1[a], body2[a]
-            if inv_mass[b1] != 0.0 and inv_mass[b2] != 0.0 and depth[b1] != depth[b2]:
-                depth[b1] = depth[b2] = max(depth[b1], depth[b2])
-                changed = True
-    out = np.empty(n_arb)
-    for a in range(n_arb):
-        b1, b2 = body1[a], body2[a]
-        d1 = depth[b1] if inv_mass[b1] != 0.0 else 0
-        d2 = depth[b2] if inv_mass[b2] != 0.0 else 0
-        out[a] = max(d1, d2)
-    return out
+    return soft_step.island_depths(body1, body2, inv_mass).astype(np.float64)
 
 
 def teacher_options(scene):

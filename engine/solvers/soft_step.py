@@ -237,14 +237,9 @@ def joint_stretch_stiffness(body1, body2, p, inv_mass, h, stretch):
 
 
 @numba.njit(cache=True)
-def island_push_limits(body1, body2, inv_mass, max_push, out):
-    """Each arbiter's push-out speed limit (into `out`): max_push over the depth of its island,
-    the most contacts between one of its dynamic bodies and a static body (1 for an island
-    that touches nothing static).
-
-    A contact's push-out is a relative speed and the push-outs down a stack add up, so dividing
-    by the depth keeps the top of a column of overlapping boxes at about max_push.
-    """
+def island_depths(body1, body2, inv_mass):
+    """(A,) the depth of each arbiter's island: the most contacts between one of its dynamic
+    bodies and a static body (1 for an island that touches nothing static)."""
     n, n_arb = inv_mass.shape[0], body1.shape[0]
     far = n + 1
     depth = np.full(n, far, dtype=np.int64)
@@ -283,9 +278,23 @@ def island_push_limits(body1, body2, inv_mass, max_push, out):
         root[i] = r
         if inv_mass[i] != 0.0 and depth[i] != far:
             deepest[r] = max(deepest[r], depth[i])
+    out = np.empty(n_arb, dtype=np.int64)
     for a in range(n_arb):
         b = body1[a] if inv_mass[body1[a]] != 0.0 else body2[a]
-        out[a] = max_push / deepest[root[b]]
+        out[a] = deepest[root[b]]
+    return out
+
+
+@numba.njit(cache=True)
+def island_push_limits(body1, body2, inv_mass, max_push, out):
+    """Each arbiter's push-out speed limit (into `out`): max_push over the depth of its island.
+
+    A contact's push-out is a relative speed and the push-outs down a stack add up, so dividing
+    by the depth keeps the top of a column of overlapping boxes at about max_push.
+    """
+    depth = island_depths(body1, body2, inv_mass)
+    for a in range(body1.shape[0]):
+        out[a] = max_push / depth[a]
 
 
 @numba.njit(cache=True)
