@@ -10,7 +10,8 @@ contact-frame features after them; then
   (`converged`, no network call); the network's prediction is the second (`learned`); everything
   else gets the remaining analytic passes (`deferred`), continuing from the prediction where the
   gate's row checks passed it, else from the cheap passes' answer;
-- `warm_start_solve`: the prediction as the start of a few analytic passes over every arbiter.
+- the warm-start solver: `learned_solve`'s prediction as the start of a few analytic passes over
+  every arbiter.
 
 A solver's `solve(world)` calls these after the world's collide and pre-step (scenes that
 sleep), and its whole step (`*_step`) runs the engine's collide phase, the solve and integrate
@@ -98,9 +99,10 @@ def residuals(arb, mask, vel, angvel, inv_mass, inv_inertia):
 
 @numba.njit(cache=True)
 def learned_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate, awake, joint_awake,
-                  feature_args, model, members):
+                  feature_args, model, members, passes_after):
     """The learned solver: K passes, then every awake arbiter's prediction applied; joints get the
-    rest of the scene's passes."""
+    rest of the scene's `iterations`. With `passes_after` (the warm-start solver: `iterations` is
+    then K), that many analytic passes over every awake arbiter and joint follow."""
     k = feature_args[0]
     warm, previous = cheap_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake)
     n = arb.body1.shape[0]
@@ -114,16 +116,8 @@ def learned_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accum
         # Joints only: no arbiter is in the mask.
         iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations - k, accumulate, np.zeros(n, np.bool_),
                 joint_awake)
-
-
-@numba.njit(cache=True)
-def warm_start_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, passes, accumulate, awake, joint_awake,
-                     feature_args, model, members):
-    """The warm-start solver: the learned solve's prediction, then `passes` analytic passes over
-    every awake arbiter and joint (K + passes in all)."""
-    learned_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, feature_args[0], accumulate, awake, joint_awake,
-                  feature_args, model, members)
-    iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, passes, accumulate, awake, joint_awake)
+    if passes_after:
+        iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, passes_after, accumulate, awake, joint_awake)
 
 
 @numba.njit(cache=True)
@@ -282,28 +276,15 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
 
 
 @numba.njit(cache=True, nogil=True)
-def learned_step(t, iterations, feature_args, model, members):
+def learned_step(t, iterations, feature_args, model, members, passes_after):
     """Collide phase, learned_solve and integrate in one call; returns (fl, it, contacts)."""
     s = unpack(t)
     fl, it = collide_inputs(s)
     arb = from_flat(fl, it)
     n = arb.body1.shape[0]
     learned_solve(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, iterations, s.accumulate_impulses,
-                  np.ones(n, np.bool_), np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, members)
-    integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
-    return fl, it, arb.count.sum()
-
-
-@numba.njit(cache=True, nogil=True)
-def warm_start_step(t, passes, feature_args, model, members):
-    """Collide phase, warm_start_solve and integrate in one call; returns (fl, it, contacts)."""
-    s = unpack(t)
-    fl, it = collide_inputs(s)
-    arb = from_flat(fl, it)
-    n = arb.body1.shape[0]
-    warm_start_solve(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, passes, s.accumulate_impulses,
-                     np.ones(n, np.bool_), np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model,
-                     members)
+                  np.ones(n, np.bool_), np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, members,
+                  passes_after)
     integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
     return fl, it, arb.count.sum()
 

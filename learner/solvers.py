@@ -26,7 +26,7 @@ from engine.solvers.adaptive import NOT_ADAPTIVE, AdaptiveSolver
 from learner import gate
 from learner.case_budget import DEFAULT_PER_SECOND, CaseBudget
 from learner.features import FeatureArgs, FeatureSpec
-from learner.learned_step import hybrid_solve, hybrid_step, learned_solve, learned_step, warm_start_step
+from learner.learned_step import hybrid_solve, hybrid_step, learned_solve, learned_step
 
 KINDS = ("analytic", "learned", "hybrid", "warm-start")
 # The method whose passes the feature pipeline runs; other methods get their own solvers.
@@ -87,6 +87,7 @@ class LearnedSolver:
     """Every arbiter's impulses from the model; for measurement, not for safety."""
 
     kind = name = "learned"
+    passes_after = 0
 
     def __init__(self, scene, model, members=None):
         """`members`: how many of the ensemble's members to average (default: the model's
@@ -96,23 +97,29 @@ class LearnedSolver:
         self.members = _check_members(model, members)
         self._features = FeatureArgs()
 
+    def _iterations(self, world):
+        return world.iterations
+
     def solve(self, world):
         awake = world.arbiter_awake
         learned_solve(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                      world.iterations, world.accumulate_impulses, awake, world.joint_awake,
-                      self._features.get(world, self.spec), self.model.packed.args(), self.members)
+                      self._iterations(world), world.accumulate_impulses, awake, world.joint_awake,
+                      self._features.get(world, self.spec), self.model.packed.args(), self.members,
+                      self.passes_after)
         return world_stats(world, learned=int(awake.sum()))
 
     def whole_step(self, world, method):
-        fl, it, contacts = learned_step(method.step_inputs(world), world.iterations,
-                                        self._features.get(world, self.spec), self.model.packed.args(), self.members)
+        fl, it, contacts = learned_step(method.step_inputs(world), self._iterations(world),
+                                        self._features.get(world, self.spec), self.model.packed.args(), self.members,
+                                        self.passes_after)
         n = world.set_flat_arbiters(fl, it)
         world.arbiter_awake = np.ones(n, dtype=np.bool_)
         return step_stats(n, contacts, learned=n)
 
 
-class WarmStartSolver:
-    """The model's impulses as a warm start, then `iterations` analytic passes over every arbiter."""
+class WarmStartSolver(LearnedSolver):
+    """The model's impulses as a warm start, then `iterations` analytic passes over every arbiter
+    (K + iterations passes in all)."""
 
     kind = name = "warm-start"
 
@@ -120,27 +127,11 @@ class WarmStartSolver:
         _check_model(model)
         if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
             raise ValueError(f"iterations: must be an integer >= 0, got {iterations!r}")
-        self.model, self.model_version, self.spec = model, model.version, model.spec
-        self.iterations = int(iterations)
-        self.members = _check_members(model, model.members if members is None else members)
-        self._features = FeatureArgs()
+        super().__init__(scene, model, model.members if members is None else members)
+        self.iterations = self.passes_after = int(iterations)
 
-    def solve(self, world):
-        from learner.learned_step import warm_start_solve
-
-        awake = world.arbiter_awake
-        warm_start_solve(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                         self.iterations, world.accumulate_impulses, awake, world.joint_awake,
-                         self._features.get(world, self.spec), self.model.packed.args(), self.members)
-        return world_stats(world, learned=int(awake.sum()))
-
-    def whole_step(self, world, method):
-        fl, it, contacts = warm_start_step(method.step_inputs(world), self.iterations,
-                                           self._features.get(world, self.spec), self.model.packed.args(),
-                                           self.members)
-        n = world.set_flat_arbiters(fl, it)
-        world.arbiter_awake = np.ones(n, dtype=np.bool_)
-        return step_stats(n, contacts, learned=n)
+    def _iterations(self, world):
+        return self.spec.k_iterations  # the cheap passes only; the passes after come instead
 
 
 class HybridSolver:
