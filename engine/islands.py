@@ -21,7 +21,8 @@ AWAKE = -1  # island label of an awake body
 
 
 @numba.njit(cache=True)
-def _find(parent, i):
+def find_root(parent, i):
+    """The root of i's set in a union-find forest (halving the path on the way)."""
     while parent[i] != i:
         parent[i] = parent[parent[i]]
         i = parent[i]
@@ -29,8 +30,9 @@ def _find(parent, i):
 
 
 @numba.njit(cache=True)
-def _union(parent, i, j):
-    ri, rj = _find(parent, i), _find(parent, j)
+def join(parent, i, j):
+    """Merge the sets of i and j; the lower root stays the root."""
+    ri, rj = find_root(parent, i), find_root(parent, j)
     if ri != rj:
         # The lower index is the root, so labels do not depend on link order.
         if ri < rj:
@@ -46,14 +48,14 @@ def label_islands(awake, body1, body2, count, joint1, joint2):
     parent = np.arange(n)
     for a in range(body1.shape[0]):
         if count[a] > 0 and awake[body1[a]] and awake[body2[a]]:
-            _union(parent, body1[a], body2[a])
+            join(parent, body1[a], body2[a])
     for j in range(joint1.shape[0]):
         if awake[joint1[j]] and awake[joint2[j]]:
-            _union(parent, joint1[j], joint2[j])
+            join(parent, joint1[j], joint2[j])
     root = np.full(n, AWAKE)
     for i in range(n):
         if awake[i]:
-            root[i] = _find(parent, i)
+            root[i] = find_root(parent, i)
     return root
 
 

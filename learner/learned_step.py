@@ -22,6 +22,7 @@ import numpy as np
 
 from engine.arbiters import from_flat
 from engine.integrate import integrate_velocities
+from engine.islands import find_root, join
 from engine.joints import apply_joint_impulse
 from engine.solvers.adaptive import masked_passes
 from engine.solvers.box2d_lite import contact_pass, iterate, load_pair, pack_points, point_impulses
@@ -121,27 +122,16 @@ def learned_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accum
 
 
 @numba.njit(cache=True)
-def _find(parent, b):
-    while parent[b] != b:
-        parent[b] = parent[parent[b]]
-        b = parent[b]
-    return b
-
-
-@numba.njit(cache=True)
 def island_roots(arb, inv_mass, n_bodies):
     """(A,) each arbiter's island, named by its smallest dynamic body (static bodies link nothing)."""
     parent = np.arange(n_bodies)
     for a in range(arb.body1.shape[0]):
-        b1, b2 = arb.body1[a], arb.body2[a]
-        if inv_mass[b1] != 0.0 and inv_mass[b2] != 0.0:
-            r1, r2 = _find(parent, b1), _find(parent, b2)
-            if r1 != r2:
-                parent[max(r1, r2)] = min(r1, r2)
+        if inv_mass[arb.body1[a]] != 0.0 and inv_mass[arb.body2[a]] != 0.0:
+            join(parent, arb.body1[a], arb.body2[a])
     out = np.empty(arb.body1.shape[0], np.int64)
     for a in range(arb.body1.shape[0]):
         b = arb.body1[a] if inv_mass[arb.body1[a]] != 0.0 else arb.body2[a]
-        out[a] = _find(parent, b)
+        out[a] = find_root(parent, b)
     return out
 
 

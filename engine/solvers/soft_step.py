@@ -37,6 +37,7 @@ import numba
 import numpy as np
 
 from engine.integrate import apply_impulse, integrate_forces, integrate_velocities
+from engine.islands import find_root, join
 from engine.protocols import SubstepSolver
 # Box2D-Lite's scalar helpers: plain-select max/min, and an impulse on two bodies' velocities.
 from engine.solvers.box2d_lite import apply_pair as _push
@@ -260,21 +261,11 @@ def island_depths(body1, body2, inv_mass):
     # Islands of dynamic bodies joined by arbiters (union-find), each with its deepest body.
     root = np.arange(n)
     for a in range(n_arb):
-        b1, b2 = body1[a], body2[a]
-        if inv_mass[b1] == 0.0 or inv_mass[b2] == 0.0:
-            continue
-        r1, r2 = b1, b2
-        while root[r1] != r1:
-            r1 = root[r1]
-        while root[r2] != r2:
-            r2 = root[r2]
-        if r1 != r2:
-            root[max(r1, r2)] = min(r1, r2)
+        if inv_mass[body1[a]] != 0.0 and inv_mass[body2[a]] != 0.0:
+            join(root, body1[a], body2[a])
     deepest = np.ones(n, dtype=np.int64)
     for i in range(n):
-        r = i
-        while root[r] != r:
-            r = root[r]
+        r = find_root(root, i)
         root[i] = r
         if inv_mass[i] != 0.0 and depth[i] != far:
             deepest[r] = max(deepest[r], depth[i])
