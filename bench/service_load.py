@@ -213,12 +213,10 @@ def _direct_solver(kind, scene, data_dir):
     from learner.buffer import DeferralBuffer
     from learner.registry import ModelRegistry
     from learner.factory import make_solver
-    from service.learning import FLUSH_STEPS
 
     registry = ModelRegistry(Path(data_dir) / "models")
     buffer = DeferralBuffer(Path(tempfile.mkdtemp(prefix="bench-direct-")) / "buffer.sqlite3")
-    options = {"flush_steps": FLUSH_STEPS} if kind == "hybrid" else {}
-    return make_solver(kind, scene, model=registry.load(), buffer=buffer, scene_label=scene.name, **options), buffer
+    return make_solver(kind, scene, model=registry.load(), buffer=buffer, scene_label=scene.name), buffer
 
 
 class _Client:

@@ -13,8 +13,8 @@ def make_solver(kind, scene, model=None, buffer=None, scene_label=None, **option
     `model` may be a ModelRegistry: the registry's model for the scene's method is used. A
     soft-step scene gets the soft-step solvers (learner/soft_solvers.py).
 
-    `options` go to the solver: the hybrid's flush_steps (e.g. 30 to batch buffer writes; then
-    call its flush() when a request is done) and threshold / velocity_cap (to move its gate), the
+    `options` go to the solver: the hybrid's threshold / velocity_cap / certificate (to move its
+    gate) and cases_per_second (its buffer budget; call its flush() when a request is done), the
     learned solver's members, the warm-start solver's iterations (e.g. 2)."""
     if kind == "analytic":
         return None

@@ -66,10 +66,10 @@ class SoftStepHybridSolver(HybridSolver):
     """Per substep: learned where the gate trusts the model, the analytic soft solve for the rest
     (with the accepted impulses in place); relax stays the method's."""
 
-    def __init__(self, scene, model=None, buffer=None, scene_label=None, flush_steps=None, threshold=None,
-                 velocity_cap=None, cases_per_second=DEFAULT_PER_SECOND):
-        super().__init__(scene, model, buffer=buffer, scene_label=scene_label, flush_steps=flush_steps,
-                         threshold=threshold, velocity_cap=velocity_cap, cases_per_second=cases_per_second)
+    def __init__(self, scene, model=None, buffer=None, scene_label=None, threshold=None, velocity_cap=None,
+                 cases_per_second=DEFAULT_PER_SECOND):
+        super().__init__(scene, model, buffer=buffer, scene_label=scene_label, threshold=threshold,
+                         velocity_cap=velocity_cap, cases_per_second=cases_per_second)
         _check_model(model)
         self.spec = spec_of(model) if model is not None and model.method == METHOD else SoftFeatureSpec()
         self._options_checked = (None, None, False)

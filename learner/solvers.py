@@ -128,7 +128,7 @@ class WarmStartSolver(LearnedSolver):
         if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
             raise ValueError(f"iterations: must be an integer >= 0, got {iterations!r}")
         super().__init__(scene, model, model.members if members is None else members)
-        self.iterations = self.passes_after = int(iterations)
+        self.passes_after = int(iterations)
 
     def _iterations(self, world):
         return self.spec.k_iterations  # the cheap passes only; the passes after come instead
@@ -139,10 +139,11 @@ class HybridSolver:
 
     kind = name = "hybrid"
 
-    def __init__(self, scene, model=None, buffer=None, scene_label=None, flush_steps=None, threshold=None,
-                 velocity_cap=None, certificate=CERTIFICATE, cases_per_second=DEFAULT_PER_SECOND):
-        """`flush_steps`: the budget's pending cases are written every this many steps (default:
-        one simulated second); flush() writes them now (the service calls it before it answers).
+    def __init__(self, scene, model=None, buffer=None, scene_label=None, threshold=None, velocity_cap=None,
+                 certificate=CERTIFICATE, cases_per_second=DEFAULT_PER_SECOND):
+        """The cases of each simulated second go to the buffer's writer thread when the second
+        ends; flush() hands over what is due and waits until all is durable (the service calls
+        it before it answers). A failed write surfaces at flush(), never inside a step.
         `threshold`, `velocity_cap`: the ensemble checks (None: the model's calibrated ones).
         `certificate`: the certificate's tolerance, in units of METRICS.md's absolute part.
         `cases_per_second`: the world's buffer budget per simulated second."""
@@ -165,8 +166,6 @@ class HybridSolver:
         # as the analytic solve's would; the K cheap passes stay plain (the model's features).
         self._adaptive = self.analytic if isinstance(self.analytic, AdaptiveSolver) else None
         self.budget = CaseBudget(cases_per_second, scene.dt)
-        self.flush_steps = self.budget.window_steps if flush_steps is None else max(1, int(flush_steps))
-        self._unflushed_steps = 0
         self._writes = []  # (batch, Future) handed to the buffer's writer, not yet confirmed
         self.last_decisions = None  # per-arbiter gate codes of the last step, for measurement
         self.totals = {"solves": 0, "learned": 0, "converged": 0, "reasons": {name: 0 for name in gate.ALL_REASONS}}
@@ -183,7 +182,6 @@ class HybridSolver:
         """Write every case due and wait until all this world's writes are durable; returns how
         many new rows were stored. Cases of a failed write (buffer.BufferUnavailable) stay
         pending for the next flush, and the first error is raised."""
-        self._unflushed_steps = 0
         if self.buffer is None:
             self.budget.take()
             return 0
@@ -313,10 +311,7 @@ class HybridSolver:
         return self._meta
 
     def _end_step(self):
-        due = self.budget.end_step()
-        self._unflushed_steps += 1
-        if self.buffer is not None and (due or self._unflushed_steps >= self.flush_steps):
-            self._unflushed_steps = 0
+        if self.budget.end_step() and self.buffer is not None:
             self._submit()
 
     def _count(self, solves, learned, converged, reasons):

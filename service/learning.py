@@ -15,13 +15,10 @@ from service.threads import limit_blas_threads, set_torch_threads
 
 log = logging.getLogger("hybrid_impulse.service")
 
-# A hybrid world writes its deferred cases to the buffer every this many steps, and always at the
-# end of a step request, before the request is answered: one durable transaction per request or
-# per second of simulated time, not one per step. The service does the writing, between steps
-# (service.routes.worlds); the solver itself never flushes, so a failed write never interrupts a
-# step half way.
+# The service flushes a hybrid world's deferred cases every this many steps and at the end of a
+# step request, between steps (service.routes.worlds): acknowledged cases are durable, and a
+# failed write (which the solver reports only at flush) never interrupts a step half way.
 FLUSH_STEPS = 60
-SOLVER_NEVER_FLUSHES = 2 ** 62
 
 
 class LearnerUnavailable(RuntimeError):
@@ -57,7 +54,7 @@ class Learner:
             # The active model learned from another method: use this method's own, if any
             # (a soft-step world gets the soft-step model; none means `method_mismatch`).
             model = self.registry.load_for_method(scene.method) or model
-        options = {"flush_steps": SOLVER_NEVER_FLUSHES} if kind == "hybrid" else {}
+        options = {}
         if kind == "hybrid" and self.cases_per_second is not None:
             options["cases_per_second"] = self.cases_per_second
         return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label, **options)
