@@ -14,6 +14,10 @@ Parts:
            buffer's default budget and with a budget of zero (no buffer writes).
   loop     families the shipped model has not seen: the hybrid's deferral on held-out launches,
            a buffer filled by a few training launches, one retraining, the deferral again.
+  certificate
+           the certificate's tolerance against deferral and precision (teacher-forced, held-out
+           launches of scenarios 2 and 3), and the floor: the share of arbiters whose residual
+           is under the tolerance after the 8 cheap passes, after the network, after 10 passes.
 """
 import statistics
 import tempfile
@@ -22,24 +26,34 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.teacher_forcing import merge_teacher_forced, summarise_teacher_forced, teacher_forced
 from engine import World, load_scene
 from engine.catalog import scene_dict
+from engine.integrate import integrate_velocities
 from engine.scene import scene_from_dict
+from engine.solvers.box2d_lite import iterate
 from learner.buffer import DeferralBuffer
 from learner.defaults import default_model_dir
 from learner.factory import make_solver
+from learner.features import feature_args, impulses
+from learner.forward import forward, mean_prediction
+from learner.impulses import apply_impulses
+from learner.learned_step import cheap_passes, featurise, residuals
 from learner.model import load_model
 from learner.registry import ModelRegistry
 from learner.retrain import retrain
+from learner.sweeps import heldout_launches
 
 COST_SCENES = ("pyramid_11", "bomb_pyramid", "bomb_stack", "bomb_box")
-PARTS = ("pyramid", "cost", "http", "loop")
+PARTS = ("pyramid", "cost", "http", "loop", "certificate")
+CERTIFICATES = (1.0, 2.0, 3.0, 5.0)
 
 
 def add_arguments(parser):
     parser.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated parts ({', '.join(PARTS)})")
     parser.add_argument("--repeats", type=int, default=3, help="timing repeats (default 3)")
     parser.add_argument("--families", default=",".join(FAMILIES), help="families of the loop part")
+    parser.add_argument("--launches", type=int, default=4, help="held-out launches of the certificate part")
 
 
 # ------------------------------------------------------------------ counting
@@ -225,6 +239,58 @@ def loop(families):
         buffer.close()
 
 
+def certificate_curve(model, launches):
+    print(f"the certificate's tolerance (x 0.01 m_eff |g| dt), teacher-forced, {launches} held-out launches x 180 steps")
+    for family in ("scenario2", "scenario3"):
+        totals = {}
+        for launch in heldout_launches(family, launches, 0):
+            scene = launch.build()
+            solvers = {c: make_solver("hybrid", scene, model, certificate=c) for c in CERTIFICATES}
+            merge_teacher_forced(totals, teacher_forced(scene, solvers, 180))
+        for c, measures in summarise_teacher_forced(totals).items():
+            h = measures["hybrid"]
+            print(f"  {family}  certificate {c:g}: deferral {100 * h['deferral_rate']:5.1f} %  "
+                  f"precision {100 * h['acceptance_precision']:6.2f} %")
+
+
+def residual_floor(model, launches):
+    """Per arbiter, on the analytic trajectory: the certificate's residual (m/s) after the 8 cheap
+    passes, after the network's prediction on top of them, and after the scene's 10 passes."""
+    print(f"share of arbiters with residual under 0.0016 / 0.005 m/s ({launches} held-out launches x 180 steps):")
+    for family in ("scenario2", "scenario3"):
+        found = {"8 passes": [], "network": [], "10 passes": []}
+        for launch in heldout_launches(family, launches, 0):
+            world = World(launch.build())
+            for _ in range(180):
+                world.collide()
+                world.prestep()
+                arb = world.arbiters
+                if arb.body1.shape[0]:
+                    before = world.solve_state()
+                    awake = np.ones(arb.body1.shape[0], np.bool_)
+                    joints = np.ones(world.joints.body1.shape[0], np.bool_)
+                    m_eff = 1.0 / (world.inv_mass[arb.body1] + world.inv_mass[arb.body2])
+                    state = (world.vel, world.angvel, world.inv_mass, world.inv_inertia)
+                    warm, previous = cheap_passes(arb, world.joints, *state, model.spec.k_iterations, True, awake,
+                                                  joints)
+                    found["8 passes"].append(residuals(arb, awake, *state) / m_eff)
+                    features, scale, _ = featurise(arb, *state, warm, previous, feature_args(world, model.spec))
+                    predicted = mean_prediction(forward(model.packed, features), model.members, impulses(arb), scale,
+                                                arb.count, arb.friction, awake)
+                    apply_impulses(arb, awake, predicted, *state)
+                    found["network"].append(residuals(arb, awake, *state) / m_eff)
+                    world.set_solve_state(before)
+                    iterate(arb, world.joints, *state, world.iterations, True, awake, joints)
+                    found["10 passes"].append(residuals(arb, awake, *state) / m_eff)
+                    world.set_solve_state(before)
+                world.solver.solve(world)
+                integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+                world.step_count += 1
+        for name, values in found.items():
+            v = np.concatenate(values)
+            print(f"  {family}  {name:<10} {100 * (v < 0.0016).mean():5.1f} % / {100 * (v < 0.005).mean():5.1f} %")
+
+
 def run(args):
     parts = [p.strip() for p in args.parts.split(",") if p.strip()]
     unknown = set(parts) - set(PARTS)
@@ -240,4 +306,7 @@ def run(args):
         http(args.repeats)
     if "loop" in parts:
         loop([f.strip() for f in args.families.split(",") if f.strip()])
+    if "certificate" in parts:
+        certificate_curve(model, args.launches)
+        residual_floor(model, args.launches)
     return 0
