@@ -99,6 +99,16 @@ def residuals(arb, mask, vel, angvel, inv_mass, inv_inertia):
 
 
 @numba.njit(cache=True)
+def certificate_limits(arb, inv_mass, g_dt, certificate):
+    """(A,) the certificate's tolerance: `certificate` x METRICS.md's absolute part per arbiter."""
+    n = arb.body1.shape[0]
+    out = np.empty(n)
+    for a in range(n):
+        out[a] = certificate * tolerance(0.0, 1.0 / (inv_mass[arb.body1[a]] + inv_mass[arb.body2[a]]), g_dt)
+    return out
+
+
+@numba.njit(cache=True)
 def learned_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate, awake, joint_awake,
                   feature_args, model, members, passes_after):
     """The learned solver: K passes, then every awake arbiter's prediction applied; joints get the
@@ -173,7 +183,7 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
     """The hybrid's contact solve (see the module docstring).
 
     `gate` = (use_model, members, domain lo, domain hi, uncertainty threshold, velocity cap,
-    certificate factor, skip_after, retry_every): with use_model False (a
+    certificate factor, neighbour hops, skip_after, retry_every): with use_model False (a
     world outside the model's scene-wide domain) only the cheap passes' certificate runs.
     `islands` = (streak, arbiters) per body, the skip state carried between steps: an island
     whose network answers failed the certificate `skip_after` steps in a row, with the same
@@ -185,17 +195,14 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
     each deferred arbiter's priority for the buffer (its certificate residual in tolerances, +inf
     outside the domain) and the arbiters frozen at the end of the remaining passes.
     """
-    use_model, members, lo, hi, threshold, cap, certificate, skip_after, retry_every = gate
+    use_model, members, lo, hi, threshold, cap, certificate, hops, skip_after, retry_every = gate
     streak, island_size = islands
     k = min(feature_args[0], iterations)
     g_dt = feature_args[1]
     warm, previous = cheap_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake)
     n = arb.body1.shape[0]
     pk = impulses(arb)
-    # The certificate's tolerance: a multiple of METRICS.md's absolute part on the arbiter.
-    limit = np.empty(n)
-    for a in range(n):
-        limit[a] = certificate * tolerance(0.0, 1.0 / (inv_mass[arb.body1[a]] + inv_mass[arb.body2[a]]), g_dt)
+    limit = certificate_limits(arb, inv_mass, g_dt, certificate)
     codes = np.full(n, CONVERGED, np.int64)
     priority = np.zeros(n)
     residual = residuals(arb, awake, vel, angvel, inv_mass, inv_inertia)
@@ -236,6 +243,7 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
     # The certificate, on the state with every candidate answer in place.
     if rows.shape[0]:
         residual = residuals(arb, awake, vel, angvel, inv_mass, inv_inertia)
+        limit = certificate_limits(arb, inv_mass, g_dt, certificate)
     accept = np.zeros(n, np.bool_)
     for a in range(n):
         if not awake[a]:
@@ -249,13 +257,15 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
         if codes[a] == OUT_OF_DOMAIN:
             priority[a] = np.inf
     update_streaks(root, size, streak, island_size, skip | (ask & ~accept), ask & accept)
-    # A kept answer next to a deferred one is deferred too: the remaining passes move the
-    # bodies they share, and a kept answer would not follow.
-    near = touching_deferred(arb, accept | ~awake, inv_mass)
-    for a in range(n):
-        if near[a] and accept[a]:
-            accept[a] = False
-            codes[a] = UNCERTIFIED
+    # A kept answer within `hops` arbiters of a deferred one is deferred too: the remaining passes
+    # move the bodies they share, a change that travels on along the stack, and a kept answer
+    # would not follow.
+    for _ in range(hops):
+        near = touching_deferred(arb, accept | ~awake, inv_mass)
+        for a in range(n):
+            if near[a] and accept[a]:
+                accept[a] = False
+                codes[a] = UNCERTIFIED
     deferred = awake & ~accept
     _, frozen = masked_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations - k, accumulate, deferred,
                               joint_awake, adaptive)

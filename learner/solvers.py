@@ -35,9 +35,14 @@ FEATURE_METHOD = "box2d-lite"
 # its impulses by less than this many times METRICS.md §1's absolute part (0.01 m_eff |g| dt),
 # a velocity change of 0.0016 m/s at 60 Hz: tighter than what the 10 analytic passes leave in
 # a settling pyramid (an 11th pass moves its normal impulses by a median 0.006 m/s). Looser
-# settings defer less and keep more answers that the 10 passes would have moved
-# (docs/notes/2026-12-17-certificate.md has the curve).
+# settings, or a share of §1's relative part, defer less but keep answers that the 10 passes
+# would have moved, and free rollouts drift out of their envelopes
+# (docs/notes/2026-12-17-certificate.md has the curves).
 CERTIFICATE = 1.0
+# A kept answer this many arbiters (or fewer) from a deferred one is deferred too: with one hop
+# the remaining passes' change reached answers two arbiters away, and precision fell below
+# 99.5 % in scenario 3.
+NEAR_HOPS = 2
 # An island whose network answers all fail the certificate this many steps in a row, with the
 # same arbiters, skips the network; it tries again every RETRY_EVERY steps.
 SKIP_AFTER = 8
@@ -140,14 +145,16 @@ class HybridSolver:
     kind = name = "hybrid"
 
     def __init__(self, scene, model=None, buffer=None, scene_label=None, threshold=None, velocity_cap=None,
-                 certificate=CERTIFICATE, cases_per_second=DEFAULT_PER_SECOND):
+                 certificate=CERTIFICATE, cases_per_second=DEFAULT_PER_SECOND, hops=NEAR_HOPS):
         """The cases of each simulated second go to the buffer's writer thread when the second
         ends; flush() hands over what is due and waits until all is durable (the service calls
         it before it answers). A failed write surfaces at flush(), never inside a step.
         `threshold`, `velocity_cap`: the ensemble checks (None: the model's calibrated ones).
-        `certificate`: the certificate's tolerance, in units of METRICS.md's absolute part.
+        `certificate`: the certificate's tolerance, in units of METRICS.md's absolute part;
+        `hops`: how far from a deferred arbiter a kept answer is deferred too (NEAR_HOPS).
         `cases_per_second`: the world's buffer budget per simulated second."""
-        for name, value in (("threshold", threshold), ("velocity_cap", velocity_cap), ("certificate", certificate)):
+        for name, value in (("threshold", threshold), ("velocity_cap", velocity_cap), ("certificate", certificate),
+                            ("hops", hops)):
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
                                       or not value >= 0):
                 raise ValueError(f"{name}: must be a number >= 0, got {value!r}")
@@ -156,6 +163,9 @@ class HybridSolver:
         self.threshold = None if threshold is None else float(threshold)
         self.velocity_cap = None if velocity_cap is None else float(velocity_cap)
         self.certificate = float(certificate)
+        if hops != int(hops):
+            raise ValueError(f"hops: must be a whole number >= 0, got {hops!r}")
+        self.hops = int(hops)
         self.model = model
         self.model_version = model.version if model is not None else None
         self.spec = model.spec if model is not None else FeatureSpec()
@@ -231,7 +241,8 @@ class HybridSolver:
             threshold = model.threshold if self.threshold is None else self.threshold
             cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
             self._gates[use_model] = (use_model, model.packed.members, model.domain_lo, model.domain_hi,
-                                      float(threshold), float(cap), self.certificate, SKIP_AFTER, RETRY_EVERY)
+                                      float(threshold), float(cap), self.certificate, self.hops,
+                                      SKIP_AFTER, RETRY_EVERY)
         return self._gates[use_model]
 
     def _island_state(self, world):

@@ -31,10 +31,11 @@ def fresh_copy(model):
     return EnsembleModel(model.weights, model.biases, copy.deepcopy(model.info))
 
 
-def slippery_bomb_box(x, friction=0.7):
-    """Scenario 1 with every body's friction changed: a family the default model never saw."""
-    data = scene_dict("bomb_box", {"x": x})
+def grippy_launch(scene, x, friction=0.7):
+    """A bomb scene launched at x with every body's friction changed: a family the default model
+    never saw (it learned from friction 0.2)."""
+    data = scene_dict(scene, {"x": x})
     for body in data["bodies"]:
         body["friction"] = friction
-    data["name"] = f"slippery_bomb_box_{x}"
+    data["name"] = f"grippy_{scene}_{x}"
     return scene_from_dict(data)

@@ -1,6 +1,7 @@
 """The whole online loop on a small case: defer an unseen family, buffer it, retrain, promote.
 
-The unseen family is scenario 1 with every friction at 0.7 (the default model saw 0.2 only).
+The unseen family is scenario 2 (the bomb and the stack) with every friction at 0.7 (the
+default model saw 0.2 only).
 Its converged contacts are kept by the certificate whatever the model knows; the rest fall
 outside the model's domain, fill the buffer first, and after one retraining are inside it.
 """
@@ -12,7 +13,7 @@ from bench.teacher_forcing import merge_teacher_forced, summarise_teacher_forced
 from learner.registry import ModelRegistry
 from learner.retrain import retrain
 from learner.factory import make_solver
-from learner_helpers import slippery_bomb_box
+from learner_helpers import grippy_launch
 
 TRAIN_X = (-4.0, -2.5, -1.0, 0.5, 2.0, 3.5)
 HELDOUT_X = (-3.25, 1.25, 2.75)
@@ -26,7 +27,7 @@ def deferral_and_precision(model, xs):
     """Teacher-forced hybrid measures (METRICS.md §1) over held-out launches of the family."""
     total = {}
     for x in xs:
-        scene = slippery_bomb_box(x)
+        scene = grippy_launch("bomb_stack", x)
         merge_teacher_forced(total, teacher_forced(scene, {"hybrid": make_solver("hybrid", scene, model)}, STEPS))
     return summarise_teacher_forced(total)["hybrid"]
 
@@ -40,8 +41,8 @@ def loop(tmp_path_factory):
     before = deferral_and_precision(registry.load(), HELDOUT_X)
     model = registry.load()
     for x in TRAIN_X:
-        scene = slippery_bomb_box(x)
-        solver = make_solver("hybrid", scene, model, buffer, "slippery_bomb_box")
+        scene = grippy_launch("bomb_stack", x)
+        solver = make_solver("hybrid", scene, model, buffer, "grippy_bomb_stack")
         World(scene, solver=solver).step(STEPS)
         solver.flush()
     filled = buffer.summary()
@@ -57,7 +58,7 @@ def test_an_unseen_family_is_deferred_and_fills_the_buffer(loop):
     assert before["hybrid"]["acceptance_precision"] >= 0.99
     filled = loop["filled"]
     assert filled["size"] > 20
-    assert set(filled["by_scene"]) == {"slippery_bomb_box"}
+    assert set(filled["by_scene"]) == {"grippy_bomb_stack"}
     # Out-of-domain cases come first within the budget.
     assert filled["by_reason"].get("out_of_domain", 0) > 0.5 * filled["size"]
 
