@@ -257,10 +257,10 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
         if codes[a] == OUT_OF_DOMAIN:
             priority[a] = np.inf
     update_streaks(root, size, streak, island_size, skip | (ask & ~accept), ask & accept)
-    # A kept answer within `hops` arbiters of a deferred one is deferred too: the remaining passes
-    # move the bodies they share, a change that travels on along the stack, and a kept answer
-    # would not follow.
-    for _ in range(hops):
+    # A kept answer within `hops` arbiters of a deferred one is deferred too (hops < 0: as many as
+    # there are remaining passes): the remaining passes move the bodies they share, each pass
+    # carries the change one arbiter further, and a kept answer would not follow.
+    for _ in range(hops if hops >= 0 else iterations - k):
         near = touching_deferred(arb, accept | ~awake, inv_mass)
         for a in range(n):
             if near[a] and accept[a]:

@@ -39,10 +39,10 @@ FEATURE_METHOD = "box2d-lite"
 # would have moved, and free rollouts drift out of their envelopes
 # (docs/notes/2026-12-17-certificate.md has the curves).
 CERTIFICATE = 1.0
-# A kept answer this many arbiters (or fewer) from a deferred one is deferred too: with one hop
-# the remaining passes' change reached answers two arbiters away, and precision fell below
-# 99.5 % in scenario 3.
-NEAR_HOPS = 2
+# A kept answer as many arbiters (or fewer) from a deferred one as there are remaining passes
+# is deferred too (NEAR_HOPS = -1; 2 at K = 8): with one hop the remaining passes' change reached
+# answers two arbiters away and precision fell below 99.5 % in scenario 3.
+NEAR_HOPS = -1
 # An island whose network answers all fail the certificate this many steps in a row, with the
 # same arbiters, skips the network; it tries again every RETRY_EVERY steps.
 SKIP_AFTER = 8
@@ -151,10 +151,10 @@ class HybridSolver:
         it before it answers). A failed write surfaces at flush(), never inside a step.
         `threshold`, `velocity_cap`: the ensemble checks (None: the model's calibrated ones).
         `certificate`: the certificate's tolerance, in units of METRICS.md's absolute part;
-        `hops`: how far from a deferred arbiter a kept answer is deferred too (NEAR_HOPS).
+        `hops`: how far from a deferred arbiter a kept answer is deferred too (NEAR_HOPS; -1:
+        as many arbiters as there are remaining passes).
         `cases_per_second`: the world's buffer budget per simulated second."""
-        for name, value in (("threshold", threshold), ("velocity_cap", velocity_cap), ("certificate", certificate),
-                            ("hops", hops)):
+        for name, value in (("threshold", threshold), ("velocity_cap", velocity_cap), ("certificate", certificate)):
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
                                       or not value >= 0):
                 raise ValueError(f"{name}: must be a number >= 0, got {value!r}")
@@ -163,8 +163,8 @@ class HybridSolver:
         self.threshold = None if threshold is None else float(threshold)
         self.velocity_cap = None if velocity_cap is None else float(velocity_cap)
         self.certificate = float(certificate)
-        if hops != int(hops):
-            raise ValueError(f"hops: must be a whole number >= 0, got {hops!r}")
+        if hops != int(hops) or hops < -1:
+            raise ValueError(f"hops: must be a whole number >= -1, got {hops!r}")
         self.hops = int(hops)
         self.model = model
         self.model_version = model.version if model is not None else None
