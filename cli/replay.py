@@ -4,6 +4,7 @@
 """
 import json
 import sys
+from pathlib import Path
 
 from engine import load_scene
 from engine.replay import replay
@@ -22,6 +23,11 @@ def add_solver_arguments(parser):
     """Solver choice; the learned and hybrid solvers come from the learner package."""
     parser.add_argument("--solver", choices=["analytic", "learned", "hybrid"], default="analytic")
     parser.add_argument("--model", default=None, help="model directory (default: the shipped default model)")
+    parser.add_argument("--model-k", type=int, default=None,
+                        help="use the registered model with this many analytic passes before the network "
+                             "(the registry of --data-dir; `bench k-curve --register` puts them there)")
+    parser.add_argument("--data-dir", default=None, help="the service's data directory, for --model-k "
+                                                         "(default: hybrid-impulse serve's)")
 
 
 def make_solver(args, scene):
@@ -29,7 +35,19 @@ def make_solver(args, scene):
         return None
     from learner.factory import solver_for_cli
 
-    return solver_for_cli(args.solver, scene, args.model)
+    if args.model_k is None:
+        return solver_for_cli(args.solver, scene, args.model)
+    if args.model is not None:
+        raise SystemExit("give --model or --model-k, not both")
+    from learner.registry import ModelRegistry
+    from service.settings import default_data_dir
+
+    registry = ModelRegistry((Path(args.data_dir) if args.data_dir else default_data_dir()) / "models")
+    version = registry.version_for_k(scene.method, args.model_k)
+    if version is None:
+        raise SystemExit(f"--model-k: no registered {scene.method} model with K = {args.model_k} "
+                         f"in {registry.root}")
+    return solver_for_cli(args.solver, scene, registry.path(version))
 
 
 def run(args):

@@ -61,15 +61,17 @@ class ModelRegistry:
         return path.is_dir() and not path.name.startswith(TEMP_PREFIX) and (path / "model.json").is_file()
 
     def versions(self):
-        """Every registered version, oldest first: version, created, method, metrics, ..."""
+        """Every registered version, oldest first: version, created, method, k_iterations (the
+        analytic passes before the network), metrics, curve (its `bench k-curve` point), ..."""
         out = []
         for path in self.models.iterdir():
             if not self._is_version(path):
                 continue
             info = json.loads((path / "model.json").read_text())
             out.append({"version": path.name, "created": info.get("created"), "method": info.get("method"),
-                        "metrics": info.get("metrics", {}), "parent": info.get("parent"),
-                        "origin": info.get("origin")})
+                        "k_iterations": (info.get("features") or {}).get("k_iterations"),
+                        "metrics": info.get("metrics", {}), "curve": info.get("curve"),
+                        "parent": info.get("parent"), "origin": info.get("origin")})
         return sorted(out, key=lambda v: (v["created"] or "", v["version"]))
 
     def active_version(self):
@@ -98,6 +100,14 @@ class ModelRegistry:
             return self.load(active)
         versions = [v["version"] for v in self.versions() if v["method"] == method]
         return self.load(versions[-1]) if versions else None
+
+    def version_for_k(self, method, k):
+        """The active version if it is `method`'s with K = k, else the newest such (None: none)."""
+        matching = [v["version"] for v in self.versions() if v["method"] == method and v["k_iterations"] == k]
+        if not matching:
+            return None
+        active = self.active_version()
+        return active if active in matching else matching[-1]
 
     def activate(self, version, expected=ANY_VERSION):
         """Make `version` active; with `expected`, only if the active version is still `expected`

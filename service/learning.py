@@ -48,16 +48,28 @@ class Learner:
             self.model, self.model_version = model, version if model is not None else None
         return self.model_version
 
-    def make_solver(self, kind, scene, scene_label):
+    def model_for_k(self, method, k):
+        """The registered model of `method` with K = k (the active one if it qualifies), or None."""
+        version = self.registry.version_for_k(method, k)
+        return self.registry.load(version) if version is not None else None
+
+    def make_solver(self, kind, scene, scene_label, model=None):
+        """A solver for a new world: `model`, or else the active model (or this method's own)."""
+        if model is not None:
+            return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label,
+                                     **self._options(kind))
         model = self.model
         if model is not None and getattr(model, "method", scene.method) != scene.method:
             # The active model learned from another method: use this method's own, if any
             # (a soft-step world gets the soft-step model; none means `method_mismatch`).
             model = self.registry.load_for_method(scene.method) or model
-        options = {}
+        return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label,
+                                 **self._options(kind))
+
+    def _options(self, kind):
         if kind == "hybrid" and self.cases_per_second is not None:
-            options["cases_per_second"] = self.cases_per_second
-        return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label, **options)
+            return {"cases_per_second": self.cases_per_second}
+        return {}
 
     def versions(self):
         return self.registry.versions(), self.registry.active_version()

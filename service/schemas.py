@@ -72,6 +72,10 @@ class CreateWorld(Request):
         None, max_length=16, description="parameters of the built-in scene, e.g. {\"x\": -2.5}")
     spec: dict[str, Any] | None = Field(None, description="an inline impulse-scene/1 scene; or give `scene`")
     solver: SolverKind = "hybrid"
+    model_k: Annotated[int, Field(strict=True, ge=0, le=10, description=(
+        "learned and hybrid: use the registered model of the scene's method with this many analytic "
+        "passes before the network (GET /v1/learner/models shows each model's k_iterations); "
+        "default: the active model"))] | None = None
 
     @model_validator(mode="after")
     def _one_source(self):

@@ -105,3 +105,40 @@ def test_a_soft_step_world_gets_the_soft_step_model(tmp_path):
         stepped = client.post(f"/v1/worlds/{created.json()['world_id']}/step", json={"steps": 30}).json()
         assert stepped["stats"]["deferral_reasons"].get("method_mismatch", 0) == 0
         assert stepped["stats"]["learned"] > 0
+
+
+def test_a_world_picks_its_model_by_k(tmp_path):
+    """`model_k` picks the registered model with that many passes before the network; the model
+    list shows each model's K; a K nobody registered is a 422 naming the field."""
+    import json
+    import shutil
+
+    from learner.defaults import default_model_dir
+    from learner.model import load_model
+    from learner.registry import ModelRegistry
+
+    registry = ModelRegistry(tmp_path / "data" / "models")
+    registry.ensure_default()
+    # The shipped weights with K = 4 cheap passes before them: a model of another K.
+    other = tmp_path / "k4"
+    shutil.copytree(default_model_dir(), other)
+    info = json.loads((other / "model.json").read_text())
+    info["features"]["k_iterations"] = 4
+    (other / "model.json").write_text(json.dumps(info))
+    k4 = registry.register(load_model(other))
+    with TestClient(create_app(Settings(data_dir=tmp_path / "data")), base_url="http://127.0.0.1") as client:
+        listed = {v["version"]: v["k_iterations"] for v in client.get("/v1/learner/models").json()["versions"]}
+        assert listed[k4] == 4 and 8 in listed.values()
+        default = client.post("/v1/worlds", json={"scene": "bomb_stack_0"}).json()
+        assert default["model_version"] != k4
+        picked = client.post("/v1/worlds", json={"scene": "bomb_stack_0", "model_k": 4})
+        assert picked.status_code == 201, picked.text
+        assert picked.json()["model_version"] == k4
+        stats = client.post(f"/v1/worlds/{picked.json()['world_id']}/step", json={"steps": 30}).json()["stats"]
+        assert stats["learned"] + stats["converged"] + stats["deferred"] == stats["arbiters"] > 0
+        for body, field in (({"scene": "bomb_stack_0", "model_k": 3}, "model_k"),
+                            ({"scene": "bomb_stack_0", "model_k": 11}, "model_k"),
+                            ({"scene": "bomb_stack_0", "model_k": "4"}, "model_k"),
+                            ({"scene": "bomb_stack_0", "solver": "analytic", "model_k": 4}, "model_k")):
+            refused = client.post("/v1/worlds", json=body)
+            assert refused.status_code == 422 and refused.json()["field"] == field, (body, refused.text)

@@ -78,12 +78,20 @@ async def create_world(request: CreateWorld, response: Response, svc: ServiceSta
         scene, label = scene_for_request(request.scene, request.params, request.spec, max_bodies=max_bodies)
         passes = _admit(svc, World(scene), "scene" if request.scene is not None else "spec")
         if request.solver == "analytic":
+            if request.model_k is not None:
+                raise ApiError(422, "`model_k` applies to the learned and hybrid solvers", field="model_k")
             return World(scene), label, None, passes
         learner = svc.require_learner()
         if request.solver == "learned" and learner.model is None:
             raise ApiError(409, "the learned solver needs an active model, and there is none "
                                 "(POST /v1/learner/train, or use solver 'hybrid')", field="solver")
-        solver = learner.make_solver(request.solver, scene, label)
+        model = None
+        if request.model_k is not None:
+            model = learner.model_for_k(scene.method, request.model_k)
+            if model is None:
+                raise ApiError(422, f"no registered model of method {scene.method!r} with K = {request.model_k} "
+                                    "(GET /v1/learner/models lists them)", field="model_k")
+        solver = learner.make_solver(request.solver, scene, label, model=model)
         return World(scene, solver=solver), label, getattr(solver, "model_version", None), passes
 
     world, label, model_version, passes = await svc.in_cheap_worker(build)
