@@ -51,15 +51,19 @@ class CaseBudget:
         self._seen = set()
         self._floor = -np.inf  # priorities at or below this cannot make this second's cut
 
-    def worth(self, priority):
-        """Which of a step's cases (by priority) could still make this second's cut."""
-        return priority > self._floor
+    def cut(self):
+        """(floor, room): a step need offer only its `room` best cases with priorities above
+        `floor` (the rest could not make this second's cut)."""
+        return (self._floor, self._step_room if self.per_second else 0)
 
-    def offer(self, rows, arrays, priority, meta):
+    def offer(self, rows, arrays, priority, meta, deferred=None):
         """A step's deferred `rows` of its `arrays` (FIELDS' order, whole step), their priorities,
         and the Cases metadata (g_dt, method, feature_spec, scene, model_version, and a reason for
-        every row or None for the codes' own). The step's best rows are copied into the pool."""
-        self.offered += rows.shape[0]
+        every row or None for the codes' own). The step's best rows are copied into the pool.
+        `deferred`: how many the step deferred, when it offers only those within `cut()`."""
+        self.offered += rows.shape[0] if deferred is None else deferred
+        if deferred is not None:
+            self.dropped += deferred - rows.shape[0]
         if rows.shape[0] == 0:
             return
         if self.per_second == 0:

@@ -179,7 +179,7 @@ def update_streaks(root, size, streak, island_size, failed, passed):
 
 @numba.njit(cache=True)
 def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate, awake, joint_awake,
-                 feature_args, model, gate, islands, adaptive):
+                 feature_args, model, gate, islands, adaptive, cut):
     """The hybrid's contact solve (see the module docstring).
 
     `gate` = (use_model, members, domain lo, domain hi, uncertainty threshold, velocity cap,
@@ -189,11 +189,15 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
     whose network answers failed the certificate `skip_after` steps in a row, with the same
     arbiters, skips the network (reason skipped), retrying every `retry_every` steps.
 
-    Returns (codes, features, scale, m_eff, pk, label, priority, frozen): codes per arbiter
-    (gate.ACCEPTED for learned, gate.CONVERGED, or the deferral reason), the features and
-    K-pass impulses the buffer's cases need, the impulses the deferred ended with (their label),
-    each deferred arbiter's priority for the buffer (its certificate residual in tolerances, +inf
-    outside the domain) and the arbiters frozen at the end of the remaining passes.
+    `cut` = (floor, room), the world's case budget (case_budget.CaseBudget.cut): the step offers
+    at most `room` deferred arbiters, those of the highest priorities above `floor`.
+
+    Returns (codes, features, scale, m_eff, pk, label, offered, priority, frozen): codes per
+    arbiter (gate.ACCEPTED for learned, gate.CONVERGED, or the deferral reason), the features
+    and K-pass impulses the buffer's cases need, the impulses the deferred ended with (their
+    label), the arbiters offered to the buffer, best first, with their priorities (the
+    certificate residual in tolerances, +inf outside the domain), and the arbiters frozen at the
+    end of the remaining passes.
     """
     use_model, members, lo, hi, threshold, cap, certificate, hops, skip_after, retry_every = gate
     streak, island_size = islands
@@ -269,7 +273,19 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
     deferred = awake & ~accept
     _, frozen = masked_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations - k, accumulate, deferred,
                               joint_awake, adaptive)
-    return codes, features, scale, m_eff, pk, impulses(arb), priority, frozen
+    offered = best_offers(deferred, priority, cut[0], cut[1])
+    return codes, features, scale, m_eff, pk, impulses(arb), offered, priority[offered], frozen
+
+
+@numba.njit(cache=True)
+def best_offers(deferred, priority, floor, room):
+    """The deferred arbiters of the `room` highest priorities above `floor`, best first."""
+    if room <= 0:
+        return np.zeros(0, np.int64)
+    rows = np.flatnonzero(deferred & (priority > floor))
+    if rows.shape[0] > room:
+        rows = rows[np.argsort(-priority[rows], kind="mergesort")[:room]]
+    return rows
 
 
 # ------------------------------------------------------------------ whole steps (no sleeping)
@@ -290,16 +306,16 @@ def learned_step(t, iterations, feature_args, model, members, passes_after):
 
 
 @numba.njit(cache=True, nogil=True)
-def hybrid_step(t, iterations, feature_args, model, gate, islands, adaptive):
+def hybrid_step(t, iterations, feature_args, model, gate, islands, adaptive, cut):
     """Collide phase, hybrid_solve and integrate in one call; returns (fl, it, count, friction)
     followed by hybrid_solve's results."""
     s = unpack(t)
     fl, it = collide_inputs(s)
     arb = from_flat(fl, it)
     n = arb.body1.shape[0]
-    codes, features, scale, m_eff, pk, label, priority, frozen = hybrid_solve(
+    codes, features, scale, m_eff, pk, label, offered, priority, frozen = hybrid_solve(
         arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, iterations, s.accumulate_impulses,
         np.ones(n, np.bool_), np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, gate, islands,
-        adaptive)
+        adaptive, cut)
     integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
-    return fl, it, arb.count, arb.friction, codes, features, scale, m_eff, pk, label, priority, frozen
+    return fl, it, arb.count, arb.friction, codes, features, scale, m_eff, pk, label, offered, priority, frozen

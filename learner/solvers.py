@@ -47,6 +47,8 @@ NEAR_HOPS = -1
 # same arbiters, skips the network; it tries again every RETRY_EVERY steps.
 SKIP_AFTER = 8
 RETRY_EVERY = 30
+# hybrid_solve's `cut` for a world without a buffer: offer nothing.
+NO_OFFERS = (np.inf, 0)
 
 
 def step_stats(n_arbiters, n_contacts, learned=0, converged=0, reasons=None):
@@ -272,7 +274,8 @@ class HybridSolver:
         result = hybrid_solve(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass,
                               world.inv_inertia, world.iterations, True, world.arbiter_awake, world.joint_awake,
                               self._features.get(world, self.spec), self.model.packed.args(),
-                              self._gate(reason is None), self._island_state(world), self._pass_args(world, k))
+                              self._gate(reason is None), self._island_state(world), self._pass_args(world, k),
+                              self._cut())
         arb = world.arbiters
         return self._finish(world, arb.body1.shape[0], arb.count.sum(), arb.count, arb.friction,
                             world.arbiter_awake, reason, *result)
@@ -288,14 +291,18 @@ class HybridSolver:
         fl, it, count, friction, *result = hybrid_step(
             method.step_inputs(world), world.iterations, self._features.get(world, self.spec),
             self.model.packed.args(), self._gate(reason is None), self._island_state(world),
-            self._pass_args(world, k))
+            self._pass_args(world, k), self._cut())
         n = world.set_flat_arbiters(fl, it)
         awake = np.ones(n, dtype=np.bool_)
         world.arbiter_awake = awake
         return self._finish(world, n, count.sum(), count, friction, awake, reason, *result)
 
+    def _cut(self):
+        """hybrid_solve's `cut`: nothing is offered without a buffer."""
+        return self.budget.cut() if self.buffer is not None else NO_OFFERS
+
     def _finish(self, world, n, contacts, count, friction, awake, reason, codes, features, scale, m_eff, pk,
-                label, priority, frozen):
+                label, offered, priority, frozen):
         """Statistics, decisions and buffer cases of a hybrid step."""
         self.last_decisions = codes
         tally = np.bincount(codes[awake], minlength=len(gate.CODE_NAMES))
@@ -305,11 +312,9 @@ class HybridSolver:
             # Outside the model's scene-wide domain the network never ran: one reason for all.
             reasons = {reason: sum(reasons.values())}
         self._count(int(awake.sum()), learned, converged, reasons)
-        if self.buffer is not None and learned + converged < awake.shape[0]:
-            rows = np.flatnonzero(awake & (codes != gate.ACCEPTED) & (codes != gate.CONVERGED)
-                                  & self.budget.worth(priority))
-            self.budget.offer(rows, (features, pk, label, scale, m_eff, count, friction, codes), priority[rows],
-                              self._case_meta(world, reason))
+        if self.buffer is not None:
+            self.budget.offer(offered, (features, pk, label, scale, m_eff, count, friction, codes), priority,
+                              self._case_meta(world, reason), deferred=awake.shape[0] - learned - converged)
         self._end_step()
         return self._with_frozen(step_stats(n, contacts, learned=learned, converged=converged, reasons=reasons),
                                  frozen)
