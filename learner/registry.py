@@ -40,6 +40,11 @@ def _registry_lock(path):
         os.close(fd)  # closing releases the lock
 
 
+def _rejected(version):
+    """A retrain challenger that was judged and not promoted (a `versions()` entry)."""
+    return version["origin"] == "retrain" and (version["metrics"].get("retrain") or {}).get("promoted") is False
+
+
 def _now():
     """UTC time to the microsecond: versions sort by it."""
     t = time.time()
@@ -93,17 +98,19 @@ class ModelRegistry:
         return self._cache[version]
 
     def load_for_method(self, method):
-        """The active model if it learned from `method`, else the newest version that did
-        (None if there is none): each scene gets a model of its own method."""
+        """The active model if it learned from `method`, else the newest version that did and
+        was not a rejected retrain challenger (None if there is none): each scene gets a model
+        of its own method."""
         active = self.active_version()
         if active is not None and self.load(active).method == method:
             return self.load(active)
-        versions = [v["version"] for v in self.versions() if v["method"] == method]
+        versions = [v["version"] for v in self.versions() if v["method"] == method and not _rejected(v)]
         return self.load(versions[-1]) if versions else None
 
     def version_for_k(self, method, k):
         """The active version if it is `method`'s with K = k, else the newest such (None: none)."""
-        matching = [v["version"] for v in self.versions() if v["method"] == method and v["k_iterations"] == k]
+        matching = [v["version"] for v in self.versions()
+                    if v["method"] == method and v["k_iterations"] == k and not _rejected(v)]
         if not matching:
             return None
         active = self.active_version()
@@ -181,9 +188,7 @@ class ModelRegistry:
         """Delete rejected retrain challengers (never promoted, not active) beyond the newest `keep`;
         returns the versions deleted. Each goes by one rename out of sight, then removal."""
         active = self.active_version()
-        rejected = [v["version"] for v in self.versions()
-                    if v["origin"] == "retrain" and v["version"] != active
-                    and (v["metrics"].get("retrain") or {}).get("promoted") is False]
+        rejected = [v["version"] for v in self.versions() if _rejected(v) and v["version"] != active]
         deleted = []
         for version in rejected[:max(0, len(rejected) - keep)]:
             hidden = self.models / f"{TEMP_PREFIX}pruned-{version}"

@@ -102,3 +102,22 @@ def test_staging_leftovers_are_cleaned_and_rejected_challengers_pruned(tmp_path)
     assert {operator_pick, rejected[4][0], active, *kept_promoted} <= left
     assert not left & set(deleted)
     assert not any(p.name.startswith(".tmp-") for p in registry.models.iterdir())
+
+
+def test_a_method_never_falls_back_to_a_rejected_challenger(tmp_path):
+    """With another method's model active, a scene of this method gets this method's newest
+    model that was not rejected, and a lookup by K skips rejected ones too."""
+    registry = ModelRegistry(tmp_path)
+    registry.ensure_default()
+    soft = [v["version"] for v in registry.versions() if v["method"] == "soft-step"]
+    trained = tiny_model()
+    promoted = fresh_copy(trained)
+    promoted.info.update(origin="retrain", metrics={"retrain": {"promoted": True}})
+    good = registry.register(promoted)
+    rejected = fresh_copy(trained)
+    rejected.info.update(origin="retrain", metrics={"retrain": {"promoted": False}})
+    registry.register(rejected)
+    registry.activate(soft[0])
+    assert registry.load_for_method("box2d-lite").version == good
+    k = registry.load(good).spec.k_iterations
+    assert registry.version_for_k("box2d-lite", k) == good
