@@ -58,14 +58,35 @@ def test_hybrid_reset_repeats_bit_for_bit(client):
     assert [f["stats"]["learned"] for f in first] == [a["stats"]["learned"] for a in again]
 
 
+def _grippy_stack(x):
+    """Scenario 2 at friction 0.7, a family the shipped model never saw (it learned from 0.2)."""
+    from engine.catalog import scene_dict
+
+    spec = scene_dict("bomb_stack", {"x": x})
+    for body in spec["bodies"]:
+        body["friction"] = 0.7
+    return spec
+
+
+def _out_of_domain(http, x, steps=90):
+    world = http.post("/v1/worlds", json={"spec": _grippy_stack(x)}).json()
+    stats = http.post(f"/v1/worlds/{world['world_id']}/step", json={"steps": steps}).json()["stats"]
+    return stats["deferral_reasons"]["out_of_domain"], world["model_version"]
+
+
 def test_retraining_through_the_api_and_the_active_model_after_restart(tmp_path):
+    """An unseen family over HTTP: its worlds fill the buffer with out-of-domain cases, a retrain
+    promotes a model for which a held-out launch of the family is in domain, and the active
+    model survives a restart."""
     data = tmp_path / "data"
     with running_server(data, tmp_path / "first.log") as (_, url):
         with httpx.Client(base_url=url, timeout=60) as http:
-            world = http.post("/v1/worlds", json={"scene": "bomb_stack_0"}).json()
+            before, champion = _out_of_domain(http, 1.25)
+            assert before > 0
+            world = http.post("/v1/worlds", json={"spec": _grippy_stack(-2.5)}).json()
             for _ in range(3):
                 http.post(f"/v1/worlds/{world['world_id']}/step", json={"steps": 60}).raise_for_status()
-            champion = http.get("/v1/learner/models").json()["active"]
+            assert http.get("/v1/learner/models").json()["active"] == champion
             accepted = http.post("/v1/learner/train", json={"seed": 1})
             assert accepted.status_code == 202
             assert http.post("/v1/learner/train", headers=JSON).status_code == 409
@@ -77,12 +98,13 @@ def test_retraining_through_the_api_and_the_active_model_after_restart(tmp_path)
                 assert time.monotonic() < deadline, "training took over 4 minutes"
                 stages.add(job["stage"])
                 time.sleep(0.2)
-            assert job["state"] in ("succeeded", "rejected"), job["error"]
+            assert job["state"] == "succeeded", (job["error"], job["metrics"])
             assert job["metrics"] and job["model_version"] and job["progress"] == 1.0
             assert stages - {None}, "retrain's progress reached the job"
             active = http.get("/v1/learner/models").json()["active"]
-            assert active == (job["model_version"] if job["state"] == "succeeded" else champion)
-            assert http.post("/v1/worlds", json={"scene": "single_box"}).json()["model_version"] == active
+            assert active == job["model_version"] != champion
+            after, version = _out_of_domain(http, 1.25)
+            assert version == active and after < 0.5 * before
     with running_server(data, tmp_path / "second.log") as (_, url):
         assert httpx.get(f"{url}/v1/learner/models", timeout=60).json()["active"] == active
 
