@@ -288,10 +288,6 @@ def is_builtin(name):
     return isinstance(name, str) and _resolve(name) is not None
 
 
-def scene_names():
-    return list(CATALOG)
-
-
 def describe():
     """[(name, one-line description)] for every built-in scene family."""
     return [(name, entry[1]) for name, entry in CATALOG.items()]

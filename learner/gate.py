@@ -65,10 +65,6 @@ def domain_bounds(features):
     return lo - pad, hi + pad
 
 
-def in_domain(model, features):
-    return ((features >= model.domain_lo) & (features <= model.domain_hi)).all(axis=1)
-
-
 def predict(model, features, pk, scale, count):
     """(mean impulses (N, 4), spread (N, 4)) of the ensemble, in impulse units."""
     out = model.forward(features) * slot_mask(count)[None]
