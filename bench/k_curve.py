@@ -77,15 +77,15 @@ def measure_family(model, family, launches, steps, rollouts, seed=0):
                    "hybrid": make_solver("hybrid", scene, model)}
         merge_teacher_forced(totals, teacher_forced(scene, solvers, steps))
     summary = summarise_teacher_forced(totals)
-    hybrid = summary["hybrid"]["hybrid"]
+    hybrid = summary["hybrid"].get("hybrid", {})  # absent while nothing touched anything
     tracked = 0
     for launch in chosen[:rollouts]:
         scene = launch.build()
         tracked += rollout_verdict(scene, make_solver("hybrid", scene, model), steps,
                                    reference_rollouts(scene, steps))["tracks"]
     return {"passes_rate": summary["passes"]["prediction_rate"], "model_rate": summary["learned"]["prediction_rate"],
-            "hybrid_rate": summary["hybrid"]["prediction_rate"], "deferral": hybrid["deferral_rate"],
-            "precision": hybrid["acceptance_precision"], "rollouts": rollouts, "rollouts_tracking": tracked}
+            "hybrid_rate": summary["hybrid"]["prediction_rate"], "deferral": hybrid.get("deferral_rate"),
+            "precision": hybrid.get("acceptance_precision"), "rollouts": rollouts, "rollouts_tracking": tracked}
 
 
 def measure_cost(model, family, steps, repeats, seed=0):
@@ -129,6 +129,10 @@ def register_models(result, registry_root):
             print(f"registered K = {point['k']} as {registry.register(model)} in {registry.root}")
 
 
+def _percent(x):
+    return float("nan") if x is None else 100 * x
+
+
 def _pct(x):
     return "-" if x is None else f"{100 * x:.1f} %"
 
@@ -162,8 +166,8 @@ def plot(result, path):
     ax.axhspan(100 * PAPER_RATES[0], 100 * PAPER_RATES[1], color="0.9", label="the seed paper (K = 0)")
     ks = [p["k"] for p in result["points"]]
     for family, colour in zip(FAMILIES, ("tab:blue", "tab:orange", "tab:green")):
-        passes = [100 * p["families"][family]["passes_rate"] for p in result["points"]]
-        model = [100 * p["families"][family]["model_rate"] for p in result["points"]]
+        passes = [_percent(p["families"][family]["passes_rate"]) for p in result["points"]]
+        model = [_percent(p["families"][family]["model_rate"]) for p in result["points"]]
         ax.plot(ks, passes, "--o", color=colour, label=f"{family}: K passes alone")
         ax.plot(ks, model, "-s", color=colour, label=f"{family}: model for K")
     ax.set_xlabel("K (analytic passes before the network)")
