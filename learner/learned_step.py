@@ -146,21 +146,29 @@ def island_roots(arb, inv_mass, n_bodies):
 
 
 @numba.njit(cache=True)
+def barely_changed(size, before):
+    """An island that gained or lost at most an eighth of its arbiters (one, if it is small)
+    since the last step is still the island that failed."""
+    return abs(size - before) <= max(1, before // 8)
+
+
+@numba.njit(cache=True)
 def skipping(root, size, streak, island_size, skip_after, retry_every):
     """(A,) arbiters whose island skips the network this step: it failed `skip_after` steps in a
-    row with the same number of arbiters, and this is not one of its retries."""
+    row while its arbiters barely changed, and this is not one of its retries."""
     out = np.zeros(root.shape[0], np.bool_)
     for a in range(root.shape[0]):
         r = root[a]
-        out[a] = streak[r] >= skip_after and island_size[r] == size[r] and streak[r] % retry_every != 0
+        out[a] = (streak[r] >= skip_after and barely_changed(size[r], island_size[r])
+                  and streak[r] % retry_every != 0)
     return out
 
 
 @numba.njit(cache=True)
 def update_streaks(root, size, streak, island_size, failed, passed):
     """Carry each island's skip state to the next step: an island all of whose network answers
-    failed (or were skipped) lengthens its streak; a certified answer, another arbiter count or
-    no network call ends it."""
+    failed (or were skipped) lengthens its streak; a certified answer, a change of more than
+    barely_changed allows or no network call ends it."""
     any_failed = np.zeros(streak.shape[0], np.bool_)
     any_passed = np.zeros(streak.shape[0], np.bool_)
     for a in range(root.shape[0]):
@@ -172,7 +180,7 @@ def update_streaks(root, size, streak, island_size, failed, passed):
         if seen[r]:
             continue
         seen[r] = True
-        same = island_size[r] == size[r]
+        same = barely_changed(size[r], island_size[r])
         streak[r] = streak[r] + 1 if same and any_failed[r] and not any_passed[r] else 0
         island_size[r] = size[r]
 

@@ -43,8 +43,9 @@ CERTIFICATE = 1.0
 # is deferred too (NEAR_HOPS = -1; 2 at K = 8): with one hop the remaining passes' change reached
 # answers two arbiters away and precision fell below 99.5 % in scenario 3.
 NEAR_HOPS = -1
-# An island whose network answers all fail the certificate this many steps in a row, with the
-# same arbiters, skips the network; it tries again every RETRY_EVERY steps.
+# An island whose network answers all fail the certificate this many steps in a row, while its
+# arbiters barely change (learned_step.barely_changed), skips the network; it tries again every
+# RETRY_EVERY steps.
 SKIP_AFTER = 8
 RETRY_EVERY = 30
 # hybrid_solve's `cut` for a world without a buffer: offer nothing.

@@ -216,3 +216,20 @@ def test_an_island_that_keeps_failing_skips_the_network_and_retries():
     asked = [r["uncertified"] + r["uncertain"] + r["inadmissible"] + r["out_of_domain"] > 0 for r in reasons]
     assert sum(skipped) >= 2 * RETRY_EVERY - 2 * (SKIP_AFTER + 2)
     assert any(asked) and all(a or s for a, s in zip(asked, skipped))
+
+
+def test_an_island_that_barely_changes_keeps_its_streak_and_one_that_grows_starts_over():
+    """The skip state of one island (root body 0) across steps: a failing island that gains one
+    arbiter of 16 still skips the network; one that gains a third of its arbiters is asked again."""
+    from learner.learned_step import skipping, update_streaks
+
+    streak, island_size = np.zeros(4, np.int64), np.zeros(4, np.int64)
+    for n in [16] * 9 + [17]:
+        root, size = np.zeros(n, np.int64), np.array([n, 0, 0, 0])
+        asked = ~skipping(root, size, streak, island_size, 8, 30)
+        update_streaks(root, size, streak, island_size, np.ones(n, np.bool_), np.zeros(n, np.bool_))
+    assert not asked.any() and streak[0] == 9
+    root, size = np.zeros(22, np.int64), np.array([22, 0, 0, 0])
+    assert not skipping(root, size, streak, island_size, 8, 30).any()
+    update_streaks(root, size, streak, island_size, np.ones(22, np.bool_), np.zeros(22, np.bool_))
+    assert streak[0] == 0
