@@ -28,7 +28,9 @@ bodies' motion since the step began. Past Box2D v3's defaults, for the hard case
     (required_stiffness) and keep its joints from stretching (joint_stretch_stiffness), so only
     scenes with such stacks or chains pay for more;
   - overlap push-out (`max_push_speed`) is divided by the depth of the island, since the
-    push-outs down a stack add up (island_push_limits).
+    push-outs down a stack add up (island_push_limits); at its cap, an arbiter's shallower
+    point pushes less than its deeper one (contact_bias), so a column still resists a tilt while
+    it separates.
 """
 import math
 from collections import namedtuple
@@ -378,14 +380,28 @@ def warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint
 
 
 @numba.njit(inline="always")
-def _coefficients(s, use_bias, h, slop, max_push, bias_rate, mass_scale, impulse_scale):
-    """(bias, mass_scale, impulse_scale) of a contact point at separation s for this pass."""
+def contact_bias(s, deepest, use_bias, h, slop, max_push, bias_rate):
+    """The velocity bias of a contact point at separation s in an arbiter whose deepest point
+    is at `deepest`: speculative s / h, else the soft push-out, capped at max_push at the
+    deepest point and less at a shallower one by the spring's rate times how much shallower,
+    so a push-out at its cap still resists a tilt (both points capped alike would not)."""
     if s > 0.0:
         # Speculative: allow exactly the approach that closes the gap within the substep.
-        return s / h, 1.0, 0.0
+        return s / h
     if use_bias:
-        return _max(bias_rate * _min(0.0, s + slop), -max_push), mass_scale, impulse_scale
-    return 0.0, 1.0, 0.0
+        return _max(bias_rate * _min(0.0, s + slop), _min(0.0, bias_rate * (s - deepest) - max_push))
+    return 0.0
+
+
+@numba.njit(inline="always")
+def _coefficients(s, deepest, use_bias, h, slop, max_push, bias_rate, mass_scale, impulse_scale):
+    """(bias, mass_scale, impulse_scale) of a contact point at separation s for this pass."""
+    bias = contact_bias(s, deepest, use_bias, h, slop, max_push, bias_rate)
+    if s > 0.0:
+        return bias, 1.0, 0.0
+    if use_bias:
+        return bias, mass_scale, impulse_scale
+    return bias, 1.0, 0.0
 
 
 @numba.njit(inline="always")
@@ -446,13 +462,16 @@ def plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bia
             nx, ny = arb.normal[a, 0], arb.normal[a, 1]
             rate, scale_m, scale_i = stage.bias_rate[a], stage.mass_scale[a], stage.impulse_scale[a]
             r1ax, r1ay, r2ax, r2ay = arb.r1[a, 0, 0], arb.r1[a, 0, 1], arb.r2[a, 0, 0], arb.r2[a, 0, 1]
-            bias1, ms1, is1 = _coefficients(stage.separation[a, 0], use_bias, h, slop, max_push,
+            deepest = stage.separation[a, 0]
+            if arb.count[a] == 2:
+                deepest = _min(deepest, stage.separation[a, 1])
+            bias1, ms1, is1 = _coefficients(stage.separation[a, 0], deepest, use_bias, h, slop, max_push,
                                             rate, scale_m, scale_i)
             p1 = arb.pn[a, 0]
             e1 = _speed(v1x, v1y, w1, v2x, v2y, w2, r1ax, r1ay, r2ax, r2ay, nx, ny) + bias1
             if arb.count[a] == 2:
                 r1bx, r1by, r2bx, r2by = arb.r1[a, 1, 0], arb.r1[a, 1, 1], arb.r2[a, 1, 0], arb.r2[a, 1, 1]
-                bias2, ms2, is2 = _coefficients(stage.separation[a, 1], use_bias, h, slop, max_push,
+                bias2, ms2, is2 = _coefficients(stage.separation[a, 1], deepest, use_bias, h, slop, max_push,
                                                 rate, scale_m, scale_i)
                 p2 = arb.pn[a, 1]
                 done = False
@@ -809,8 +828,10 @@ class SoftStepMethod:
         # A SubstepSolver (the method's own, the learner's) runs the whole loop in one call;
         # any other solver is called per substep.
         if isinstance(world.solver, SubstepSolver):
-            return world.solver.run_substeps(world, relax_passes)
-        return self._substep_loop(world, relax_passes)
+            stats = world.solver.run_substeps(world, relax_passes)
+        else:
+            stats = self._substep_loop(world, relax_passes)
+        return stats
 
     def adaptive_stats(self, passes, frozen):
         """With adaptive iterations, a step reports its contact solves' work (every substep's
