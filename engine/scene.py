@@ -178,6 +178,8 @@ SOLVER_OPTIONS = {
         "heavy_mass_ratio": _option(_number, minimum=1.0),
         "heavy_iterations": _option(_integer, minimum=0, maximum=100),
         "heavy_relax_iterations": _option(_integer, minimum=0, maximum=100),
+        "recovery_iterations": _option(_integer, minimum=0, maximum=100),
+        "recovery_relax_iterations": _option(_integer, minimum=0, maximum=100),
     },
 }
 

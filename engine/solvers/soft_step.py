@@ -30,7 +30,7 @@ bodies' motion since the step began. Past Box2D v3's defaults, for the hard case
   - overlap push-out (`max_push_speed`) is divided by the depth of the island, since the
     push-outs down a stack add up (island_push_limits); at its cap, an arbiter's shallower
     point pushes less than its deeper one (contact_bias), so a column still resists a tilt while
-    it separates.
+    it separates, and every step with a push at its cap (pushes_at_cap) relaxes once more.
 """
 import math
 from collections import namedtuple
@@ -74,6 +74,10 @@ DEFAULTS = {
     "heavy_mass_ratio": 10.0,
     "heavy_iterations": 2,
     "heavy_relax_iterations": 4,
+    # While a push-out is at its cap (bodies created overlapping are being pushed apart), the
+    # passes added per substep: one more relax keeps piles of overlapping boxes from toppling.
+    "recovery_iterations": 0,
+    "recovery_relax_iterations": 1,
 }
 
 # The margin on required_stiffness's estimates: a column's Rayleigh bound is not its exact
@@ -288,6 +292,17 @@ def island_push_limits(body1, body2, inv_mass, max_push, out):
     depth = island_depths(body1, body2, inv_mass)
     for a in range(body1.shape[0]):
         out[a] = max_push / depth[a]
+
+
+@numba.njit(cache=True)
+def pushes_at_cap(arb, stage):
+    """Whether any contact's push-out is at its speed limit this step: overlapping bodies are
+    being pushed apart (a resting contact's push is far below it)."""
+    for a in range(arb.body1.shape[0]):
+        for c in range(arb.count[a]):
+            if stage.bias_rate[a] * (stage.separation[a, c] + stage.params[SLOP]) < -stage.push[a]:
+                return True
+    return False
 
 
 @numba.njit(cache=True)
@@ -825,6 +840,9 @@ class SoftStepMethod:
         self.passes = self.options["iterations"] + (self.options["heavy_iterations"] if heavy else 0)
         relax_passes = self.options["relax_iterations"] + (
             self.options["heavy_relax_iterations"] if heavy else 0)
+        if self.use_bias and pushes_at_cap(arb, self.stage):
+            self.passes += self.options["recovery_iterations"]
+            relax_passes += self.options["recovery_relax_iterations"]
         # A SubstepSolver (the method's own, the learner's) runs the whole loop in one call;
         # any other solver is called per substep.
         if isinstance(world.solver, SubstepSolver):
