@@ -180,6 +180,7 @@ SOLVER_OPTIONS = {
         "heavy_relax_iterations": _option(_integer, minimum=0, maximum=100),
         "recovery_iterations": _option(_integer, minimum=0, maximum=100),
         "recovery_relax_iterations": _option(_integer, minimum=0, maximum=100),
+        "sweep": _boolean,
     },
 }
 

@@ -9,10 +9,6 @@ from bench.hard_cases import CATEGORIES, CRITERIA_OF, PUSH_SPEED_LIMIT
 from engine.solvers.soft_step import island_push_limits
 
 SEEDS = range(3)
-# Columns of 20-60 boxes and heavy boxes on towers of light ones are beyond soft-step's
-# contact stiffness at its default 8 substeps in about a third to a half of the seeds
-# (docs/notes/2026-12-17-soft-step-variants.md); their seeds run but may fail.
-KNOWN_SHORT = {"tall stack", "mass ratio"}
 
 
 def _dynamic(v):
@@ -61,10 +57,7 @@ def test_soft_step_holds_a_fast_seeded_subset(category):
         assert set(checks) == set(CRITERIA_OF[category])
         assert checks["finite"], (seed, out)
         passed.append(all(checks.values()))
-    if category in KNOWN_SHORT:
-        assert any(passed)
-    else:
-        assert all(passed), passed
+    assert all(passed), passed
 
 
 def test_overlapping_columns_separate_gently_and_the_criterion_bites():
@@ -138,3 +131,63 @@ def test_required_stiffness_grows_with_a_column_s_height():
                                        w.inv_inertia, w.method.h, 10.0, 0.1))
     # About N^3 for a column of N unit boxes (g N^3 / s, as Greenhill's law of a column).
     assert 6.0 < need[1] / need[0] < 10.0 and 6.0 < need[2] / need[1] < 10.0
+
+
+def test_a_capped_push_out_still_resists_a_tilt():
+    from engine.solvers.soft_step import contact_bias
+
+    h, slop, push, rate = 1 / 240, 0.001, 0.5, 17.0
+    # Both points deep past the cap: the deeper pushes at the cap, the shallower less by rate x 1 cm.
+    deep, shallow = contact_bias(-0.30, -0.30, True, h, slop, push, rate), contact_bias(-0.29, -0.30, True, h, slop,
+                                                                                          push, rate)
+    assert deep == -push and shallow == pytest.approx(-push + rate * 0.01)
+    # Below the cap, and for the relax passes and speculative points, the bias is as before.
+    assert contact_bias(-0.01, -0.011, True, h, slop, push, rate) == pytest.approx(rate * (-0.01 + slop))
+    assert contact_bias(-0.2, -0.3, False, h, slop, push, rate) == 0.0
+    assert contact_bias(0.01, -0.3, True, h, slop, push, rate) == pytest.approx(0.01 / h)
+    # A point far shallower than the deepest never gets an approaching bias.
+    assert contact_bias(-0.002, -0.5, True, h, slop, push, rate) <= 0.0
+
+
+def test_a_column_of_overlapping_boxes_separates_and_stays_standing():
+    # Seed 3: nine boxes at 42 %; with both points of each arbiter capped alike it separated
+    # gently, then toppled after about 8 s and fell at 12 m/s.
+    v = variant("overlap", 3)
+    assert v.kind == "column of 9 at 42 %"
+    checks, out = evaluate_variant(v, "soft-step", seconds=12.0)
+    assert all(checks.values()), (checks, out)
+    assert out["peak_speed"] < PUSH_SPEED_LIMIT
+
+
+def test_a_bullet_that_passes_a_box_s_edge_between_two_steps_is_swept():
+    # Seed 6: 193 m/s at -11 deg, above the box when a step begins and past it when it ends.
+    v = variant("bullet", 6)
+    checks, _ = evaluate_variant(v, "soft-step", seconds=0.5)
+    assert checks["no_tunnel"]
+    checks, _ = evaluate_variant(v, "soft-step", {"sweep": False}, seconds=0.5)
+    assert not checks["no_tunnel"]
+
+
+def test_the_sweep_puts_a_fast_body_back_before_the_box_it_would_pass():
+    from engine.solvers.soft_sweep import box_separation, sweep_fast_bodies
+
+    assert box_separation(0.0, 0.0, 0.0, 1.0, 1.0, 3.0, 0.0, 0.0, 0.5, 0.5) == pytest.approx(1.5)
+    assert box_separation(0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.5, 0.5) == pytest.approx(-0.5)
+    # Rotated by 45 degrees, the square's corner reaches sqrt(2) along x.
+    assert box_separation(0.0, 0.0, np.pi / 4, 1.0, 1.0, 3.0, 0.0, 0.0, 0.5, 0.5) == pytest.approx(1.5 - (np.sqrt(2) - 1))
+    # A 0.1 m box moves 4 m along x in a step, through a unit box at x = 2 it has no contact with.
+    half = np.array([[1.0, 1.0], [0.05, 0.05]])
+    inv_mass = np.array([0.0, 1.0])
+    pos0 = np.array([[2.0, 0.0], [-1.0, 0.0]])
+    angle0 = np.zeros(2)
+    none = np.zeros(0, dtype=np.int64)
+    pos, angle = np.array([[2.0, 0.0], [3.0, 0.0]]), np.zeros(2)
+    assert sweep_fast_bodies(pos0, angle0, pos, angle, half, inv_mass, none, none, none) == 1
+    assert pos[1, 0] == pytest.approx(0.95, abs=1e-5) and pos[1, 0] < 0.95
+    # With a contact between the two, or a slow body, nothing moves.
+    pos = np.array([[2.0, 0.0], [3.0, 0.0]])
+    assert sweep_fast_bodies(pos0, angle0, pos, angle, half, inv_mass, np.array([0]), np.array([1]),
+                             np.array([1])) == 0
+    assert pos[1, 0] == 3.0
+    pos = np.array([[2.0, 0.0], [-0.96, 0.0]])
+    assert sweep_fast_bodies(pos0, angle0, pos, angle, half, inv_mass, none, none, none) == 0

@@ -45,6 +45,7 @@ from engine.protocols import SubstepSolver
 from engine.solvers.box2d_lite import apply_pair as _push
 from engine.solvers.box2d_lite import max_of as _max
 from engine.solvers.box2d_lite import min_of as _min
+from engine.solvers.soft_sweep import sweep_fast_bodies
 from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TOLERANCE, DEFAULT_TOLERANCE_FACTOR,
                                      below_tolerance, gravity_tolerances)
 
@@ -78,6 +79,8 @@ DEFAULTS = {
     # passes added per substep: one more relax keeps piles of overlapping boxes from toppling.
     "recovery_iterations": 0,
     "recovery_relax_iterations": 1,
+    # Fast bodies are swept against the bodies they had no contact with (soft_sweep.py).
+    "sweep": True,
 }
 
 # The margin on required_stiffness's estimates: a column's Rayleigh bound is not its exact
@@ -849,6 +852,9 @@ class SoftStepMethod:
             stats = world.solver.run_substeps(world, relax_passes)
         else:
             stats = self._substep_loop(world, relax_passes)
+        if self.options["sweep"]:
+            sweep_fast_bodies(self.stage.pos0, self.stage.angle0, world.pos, world.angle, world.half,
+                              world.inv_mass, arb.body1, arb.body2, arb.count)
         return stats
 
     def adaptive_stats(self, passes, frozen):
