@@ -135,13 +135,16 @@ def test_speculative_margins_cover_a_fast_body_s_reach():
     assert soft.arbiters.count.sum() >= 2 and soft.arbiters.separation.max() > 0.0
 
 
-def test_without_speed_margins_the_bullet_tunnels():
-    """The speed-widened margin is what stops it (the criterion can fail)."""
+def test_without_speed_margins_and_the_sweep_the_bullet_tunnels():
+    """The speed-widened margin and the sweep each stop it (the criterion can fail)."""
     from bench.hard_cases import HardCase, evaluate_case
 
-    checks, _ = evaluate_case(HardCase("bullet_200", "bullet"), "soft-step", {"speed_margin": False},
-                              seconds=1.0)
+    case = HardCase("bullet_200", "bullet")
+    checks, _ = evaluate_case(case, "soft-step", {"speed_margin": False, "sweep": False}, seconds=1.0)
     assert not checks["no_tunnel"]
+    for options in ({"speed_margin": False}, {"sweep": False}):
+        checks, _ = evaluate_case(case, "soft-step", options, seconds=1.0)
+        assert checks["no_tunnel"], options
 
 
 def test_the_analytic_solver_is_the_method_default():
