@@ -23,14 +23,14 @@ import numpy as np
 
 from engine.arbiters import Arbiters
 from engine.solvers import soft_step
-from engine.solvers.soft_step import H, MAX_PUSH, SLOP, plain_contact_passes
+from engine.solvers.soft_step import H, SLOP, contact_bias, plain_contact_passes
 from engine.tolerance import tolerance
 from learner.features import COMPRESSORS, FeatureSpec, extract_into, gravity_dt_vector, impulses
 
 METHOD = "soft-step"
 # The options a model's teacher depends on (and the position correction): a world whose
 # soft-step options differ is out of the model's domain as a whole.
-TEACHER_OPTIONS = tuple(k for k in soft_step.DEFAULTS if k not in ("speculative_distance", "speed_margin"))
+TEACHER_OPTIONS = tuple(k for k in soft_step.DEFAULTS if k not in ("speculative_distance", "speed_margin", "sweep"))
 
 ARBITER_EXTRA = ("mass_scale", "impulse_scale", "passes", "log10_soft_scale", "stack_depth")
 SLOT_EXTRA = ("speculative", "soft_bias_imp", "iso_dn", "iso_dt", "iso_vn_imp")
@@ -153,7 +153,7 @@ def soft_features_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bia
     extract_into(arb, vel, angvel, inv_mass, inv_inertia, pre, p_iso, g_h, neighbours, rounds, mode, g_vec,
              features[:, :n_base], ignored, m_eff)
     scale = np.empty(n)
-    h, slop, max_push = stage.params[H], stage.params[SLOP], stage.params[MAX_PUSH]
+    h, slop = stage.params[H], stage.params[SLOP]
     for a in range(n):
         p2 = 0.0
         for j in range(4):
@@ -166,19 +166,17 @@ def soft_features_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bia
         features[a, o + 2] = float(passes)
         features[a, o + 3] = np.log10(s)
         features[a, o + 4] = depth[a]
+        deepest = stage.separation[a, 0]
+        if arb.count[a] == 2:
+            deepest = min(deepest, stage.separation[a, 1])
         for c in range(2):
             if c >= arb.count[a]:
                 vn_iso[a, c] = 0.0
                 continue
             sep = stage.separation[a, c]
             speculative = sep > 0.0
-            # The biased pass's velocity target: speculative s / h, else the soft push-out.
-            if speculative:
-                bias = sep / h
-            elif use_bias:
-                bias = max(stage.bias_rate[a] * min(0.0, sep + slop), -max_push)
-            else:
-                bias = 0.0
+            # The biased pass's velocity target, as the kernel computes it (the island's push limit).
+            bias = contact_bias(sep, deepest, use_bias, h, slop, stage.push[a], stage.bias_rate[a])
             m = arb.mass_n[a, c]
             b = N_BASE_ARBITER + N_BASE_SLOT * c
             features[a, b + SEPARATION] = sep
