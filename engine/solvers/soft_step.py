@@ -30,7 +30,7 @@ bodies' motion since the step began. Past Box2D v3's defaults, for the hard case
   - overlap push-out (`max_push_speed`) is divided by the depth of the island, since the
     push-outs down a stack add up (island_push_limits); at its cap, an arbiter's shallower
     point pushes less than its deeper one (contact_bias), so a column still resists a tilt while
-    it separates, and every step with a push at its cap (pushes_at_cap) relaxes once more.
+    it separates, and every step with a push at its cap (prepare_contacts) relaxes once more.
 """
 import math
 from collections import namedtuple
@@ -298,20 +298,12 @@ def island_push_limits(body1, body2, inv_mass, max_push, out):
 
 
 @numba.njit(cache=True)
-def pushes_at_cap(arb, stage):
-    """Whether any contact's push-out is at its speed limit this step: overlapping bodies are
-    being pushed apart (a resting contact's push is far below it)."""
-    for a in range(arb.body1.shape[0]):
-        for c in range(arb.count[a]):
-            if stage.bias_rate[a] * (stage.separation[a, c] + stage.params[SLOP]) < -stage.push[a]:
-                return True
-    return False
-
-
-@numba.njit(cache=True)
 def prepare_contacts(arb, stage, pos, inv_mass, inv_inertia, contact_soft, static_soft):
-    """Lever arms, effective masses, adjusted separations, softness; the largest mass ratio."""
+    """Lever arms, effective masses, adjusted separations, softness (stage.push already set).
+    Returns the largest mass ratio, and whether any contact's push-out is at its cap: bodies
+    created overlapping are being pushed apart (a resting contact's push is far below it)."""
     worst_ratio = 1.0
+    capped = False
     for a in range(arb.body1.shape[0]):
         b1 = arb.body1[a]
         b2 = arb.body2[a]
@@ -340,7 +332,8 @@ def prepare_contacts(arb, stage, pos, inv_mass, inv_inertia, contact_soft, stati
             arb.mass_t[a, c] = 1.0 / (im1 + im2 + ii1 * rt1 * rt1 + ii2 * rt2 * rt2)
             stage.adjusted[a, c] = arb.separation[a, c] - ((r2x - r1x) * nx + (r2y - r1y) * ny)
             stage.separation[a, c] = arb.separation[a, c]
-    return worst_ratio
+            capped |= soft[0] * (arb.separation[a, c] + stage.params[SLOP]) < -stage.push[a]
+    return worst_ratio, capped
 
 
 @numba.njit(cache=True)
@@ -837,13 +830,13 @@ class SoftStepMethod:
             adaptive_parameters(self.options, world.gravity, self.h), np.empty(n_arb),
         )
         island_push_limits(arb.body1, arb.body2, world.inv_mass, self.params[MAX_PUSH], self.stage.push)
-        worst_ratio = prepare_contacts(arb, self.stage, world.pos, world.inv_mass,
+        worst_ratio, capped = prepare_contacts(arb, self.stage, world.pos, world.inv_mass,
                                        world.inv_inertia, self.contact_soft, self.static_soft)
         heavy = max(worst_ratio, self.joint_mass_ratio) >= self.options["heavy_mass_ratio"]
         self.passes = self.options["iterations"] + (self.options["heavy_iterations"] if heavy else 0)
         relax_passes = self.options["relax_iterations"] + (
             self.options["heavy_relax_iterations"] if heavy else 0)
-        if self.use_bias and pushes_at_cap(arb, self.stage):
+        if self.use_bias and capped:
             self.passes += self.options["recovery_iterations"]
             relax_passes += self.options["recovery_relax_iterations"]
         # A SubstepSolver (the method's own, the learner's) runs the whole loop in one call;
