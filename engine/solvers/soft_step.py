@@ -28,7 +28,9 @@ bodies' motion since the step began. Past Box2D v3's defaults, for the hard case
     (required_stiffness) and keep its joints from stretching (joint_stretch_stiffness), so only
     scenes with such stacks or chains pay for more;
   - overlap push-out (`max_push_speed`) is divided by the depth of the island, since the
-    push-outs down a stack add up (island_push_limits).
+    push-outs down a stack add up (island_push_limits); at its cap, an arbiter's shallower
+    point pushes less than its deeper one (contact_bias), so a column still resists a tilt while
+    it separates, and every step with a push at its cap (prepare_contacts) relaxes once more.
 """
 import math
 from collections import namedtuple
@@ -43,6 +45,7 @@ from engine.protocols import SubstepSolver
 from engine.solvers.box2d_lite import apply_pair as _push
 from engine.solvers.box2d_lite import max_of as _max
 from engine.solvers.box2d_lite import min_of as _min
+from engine.solvers.soft_sweep import sweep_fast_bodies
 from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TOLERANCE, DEFAULT_TOLERANCE_FACTOR,
                                      below_tolerance, gravity_tolerances)
 
@@ -72,6 +75,12 @@ DEFAULTS = {
     "heavy_mass_ratio": 10.0,
     "heavy_iterations": 2,
     "heavy_relax_iterations": 4,
+    # While a push-out is at its cap (bodies created overlapping are being pushed apart), the
+    # passes added per substep: one more relax keeps piles of overlapping boxes from toppling.
+    "recovery_iterations": 0,
+    "recovery_relax_iterations": 1,
+    # Fast bodies are swept against the bodies they had no contact with (soft_sweep.py).
+    "sweep": True,
 }
 
 # The margin on required_stiffness's estimates: a column's Rayleigh bound is not its exact
@@ -290,8 +299,11 @@ def island_push_limits(body1, body2, inv_mass, max_push, out):
 
 @numba.njit(cache=True)
 def prepare_contacts(arb, stage, pos, inv_mass, inv_inertia, contact_soft, static_soft):
-    """Lever arms, effective masses, adjusted separations, softness; the largest mass ratio."""
+    """Lever arms, effective masses, adjusted separations, softness (stage.push already set).
+    Returns the largest mass ratio, and whether any contact's push-out is at its cap: bodies
+    created overlapping are being pushed apart (a resting contact's push is far below it)."""
     worst_ratio = 1.0
+    capped = False
     for a in range(arb.body1.shape[0]):
         b1 = arb.body1[a]
         b2 = arb.body2[a]
@@ -320,7 +332,8 @@ def prepare_contacts(arb, stage, pos, inv_mass, inv_inertia, contact_soft, stati
             arb.mass_t[a, c] = 1.0 / (im1 + im2 + ii1 * rt1 * rt1 + ii2 * rt2 * rt2)
             stage.adjusted[a, c] = arb.separation[a, c] - ((r2x - r1x) * nx + (r2y - r1y) * ny)
             stage.separation[a, c] = arb.separation[a, c]
-    return worst_ratio
+            capped |= soft[0] * (arb.separation[a, c] + stage.params[SLOP]) < -stage.push[a]
+    return worst_ratio, capped
 
 
 @numba.njit(cache=True)
@@ -378,14 +391,28 @@ def warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint
 
 
 @numba.njit(inline="always")
-def _coefficients(s, use_bias, h, slop, max_push, bias_rate, mass_scale, impulse_scale):
-    """(bias, mass_scale, impulse_scale) of a contact point at separation s for this pass."""
+def contact_bias(s, deepest, use_bias, h, slop, max_push, bias_rate):
+    """The velocity bias of a contact point at separation s in an arbiter whose deepest point
+    is at `deepest`: speculative s / h, else the soft push-out, capped at max_push at the
+    deepest point and less at a shallower one by the spring's rate times how much shallower,
+    so a push-out at its cap still resists a tilt (both points capped alike would not)."""
     if s > 0.0:
         # Speculative: allow exactly the approach that closes the gap within the substep.
-        return s / h, 1.0, 0.0
+        return s / h
     if use_bias:
-        return _max(bias_rate * _min(0.0, s + slop), -max_push), mass_scale, impulse_scale
-    return 0.0, 1.0, 0.0
+        return _max(bias_rate * _min(0.0, s + slop), _min(0.0, bias_rate * (s - deepest) - max_push))
+    return 0.0
+
+
+@numba.njit(inline="always")
+def _coefficients(s, deepest, use_bias, h, slop, max_push, bias_rate, mass_scale, impulse_scale):
+    """(bias, mass_scale, impulse_scale) of a contact point at separation s for this pass."""
+    bias = contact_bias(s, deepest, use_bias, h, slop, max_push, bias_rate)
+    if s > 0.0:
+        return bias, 1.0, 0.0
+    if use_bias:
+        return bias, mass_scale, impulse_scale
+    return bias, 1.0, 0.0
 
 
 @numba.njit(inline="always")
@@ -446,13 +473,16 @@ def plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bia
             nx, ny = arb.normal[a, 0], arb.normal[a, 1]
             rate, scale_m, scale_i = stage.bias_rate[a], stage.mass_scale[a], stage.impulse_scale[a]
             r1ax, r1ay, r2ax, r2ay = arb.r1[a, 0, 0], arb.r1[a, 0, 1], arb.r2[a, 0, 0], arb.r2[a, 0, 1]
-            bias1, ms1, is1 = _coefficients(stage.separation[a, 0], use_bias, h, slop, max_push,
+            deepest = stage.separation[a, 0]
+            if arb.count[a] == 2:
+                deepest = _min(deepest, stage.separation[a, 1])
+            bias1, ms1, is1 = _coefficients(stage.separation[a, 0], deepest, use_bias, h, slop, max_push,
                                             rate, scale_m, scale_i)
             p1 = arb.pn[a, 0]
             e1 = _speed(v1x, v1y, w1, v2x, v2y, w2, r1ax, r1ay, r2ax, r2ay, nx, ny) + bias1
             if arb.count[a] == 2:
                 r1bx, r1by, r2bx, r2by = arb.r1[a, 1, 0], arb.r1[a, 1, 1], arb.r2[a, 1, 0], arb.r2[a, 1, 1]
-                bias2, ms2, is2 = _coefficients(stage.separation[a, 1], use_bias, h, slop, max_push,
+                bias2, ms2, is2 = _coefficients(stage.separation[a, 1], deepest, use_bias, h, slop, max_push,
                                                 rate, scale_m, scale_i)
                 p2 = arb.pn[a, 1]
                 done = False
@@ -800,17 +830,25 @@ class SoftStepMethod:
             adaptive_parameters(self.options, world.gravity, self.h), np.empty(n_arb),
         )
         island_push_limits(arb.body1, arb.body2, world.inv_mass, self.params[MAX_PUSH], self.stage.push)
-        worst_ratio = prepare_contacts(arb, self.stage, world.pos, world.inv_mass,
+        worst_ratio, capped = prepare_contacts(arb, self.stage, world.pos, world.inv_mass,
                                        world.inv_inertia, self.contact_soft, self.static_soft)
         heavy = max(worst_ratio, self.joint_mass_ratio) >= self.options["heavy_mass_ratio"]
         self.passes = self.options["iterations"] + (self.options["heavy_iterations"] if heavy else 0)
         relax_passes = self.options["relax_iterations"] + (
             self.options["heavy_relax_iterations"] if heavy else 0)
+        if self.use_bias and capped:
+            self.passes += self.options["recovery_iterations"]
+            relax_passes += self.options["recovery_relax_iterations"]
         # A SubstepSolver (the method's own, the learner's) runs the whole loop in one call;
         # any other solver is called per substep.
         if isinstance(world.solver, SubstepSolver):
-            return world.solver.run_substeps(world, relax_passes)
-        return self._substep_loop(world, relax_passes)
+            stats = world.solver.run_substeps(world, relax_passes)
+        else:
+            stats = self._substep_loop(world, relax_passes)
+        if self.options["sweep"]:
+            sweep_fast_bodies(self.stage.pos0, self.stage.angle0, world.pos, world.angle, world.half,
+                              world.inv_mass, arb.body1, arb.body2, arb.count)
+        return stats
 
     def adaptive_stats(self, passes, frozen):
         """With adaptive iterations, a step reports its contact solves' work (every substep's
