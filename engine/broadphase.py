@@ -49,9 +49,15 @@ def overlapping_pairs(pos, angle, half, inv_mass, margin):
     margin[i] widens body i's bound: a method that creates contacts ahead of time (soft-step's
     speculative contacts) needs the pairs that may touch within the step; box2d-lite passes 0.
     """
-    n = pos.shape[0]
-    box = bounds(pos, angle, half, margin)
-    lo_s, hi_s, lo_o, hi_o = sweep_axes(pos)
+    return sweep_pairs(bounds(pos, angle, half, margin), sweep_axes(pos), inv_mass)
+
+
+@numba.njit(cache=True)
+def sweep_pairs(box, axes, inv_mass):
+    """The pairs (k, 2), sorted by (i, j), whose bounds box (n, 4) overlap; static-static skipped.
+    axes: sweep_axes' bound columns."""
+    n = box.shape[0]
+    lo_s, hi_s, lo_o, hi_o = axes
     order = np.argsort(box[:, lo_s], kind="mergesort")
     capacity = 4 * n + 16
     keys = np.empty(capacity, dtype=np.int64)
@@ -76,20 +82,150 @@ def overlapping_pairs(pos, angle, half, inv_mass, margin):
                 continue
             lo, hi = (i, j) if i < j else (j, i)
             if count == capacity:
-                grown = np.empty(2 * capacity, dtype=np.int64)
-                grown[:count] = keys[:count]
-                keys = grown
-                capacity *= 2
+                keys = _grown(keys, count)
+                capacity = keys.shape[0]
             keys[count] = lo * n + hi
             count += 1
         active[n_active] = i
         n_active += 1
-    keys = np.sort(keys[:count])
-    pairs = np.empty((count, 2), dtype=np.int64)
-    for k in range(count):
+    return _pairs_of_keys(np.sort(keys[:count]), n)
+
+
+@numba.njit(cache=True)
+def _grown(keys, count):
+    grown = np.empty(2 * keys.shape[0], dtype=np.int64)
+    grown[:count] = keys[:count]
+    return grown
+
+
+@numba.njit(cache=True)
+def _pairs_of_keys(keys, n):
+    """Sorted keys lo * n + hi as pairs (k, 2)."""
+    pairs = np.empty((keys.shape[0], 2), dtype=np.int64)
+    for k in range(keys.shape[0]):
         pairs[k, 0] = keys[k] // n
         pairs[k, 1] = keys[k] % n
     return pairs
+
+
+# ------------------------------------------------------------------ the pair cache
+# The one-call box2d-lite step keeps last step's candidate pairs, found on "fat" bounds (each
+# moving body's bound widened by FAT_FRACTION of its larger half-extent), and reuses them while
+# every body's bound still lies inside its fat one: any pair whose bounds overlap now had
+# overlapping fat bounds then, so the kept list is a superset of overlapping_pairs' pairs, in
+# the same (i, j) order. The narrow phase makes no arbiter for a pair that does not touch, so
+# the arbiters are the same, bit for bit. Bodies that left their fat bound are queried again
+# alone (a few), or all pairs are found again by the sweep (many).
+FAT_FRACTION = 0.1
+# Past this share of escaped bodies, the sweep over every fat bound is cheaper than queries.
+REBUILD_SHARE = 0.125
+# The cache is one int64 array: a header, then room for pairs (lo, hi). The header says how many
+# pairs it holds, whether they are valid, and how many a step needed that did not fit (the
+# method grows the array before the next step).
+CACHE_COUNT, CACHE_VALID, CACHE_NEEDED, CACHE_HEADER = 0, 1, 2, 3
+
+
+def new_pair_cache(n):
+    """(fat bounds (n, 4), cache array) for n bodies: empty and invalid, so the first step sweeps."""
+    return np.zeros((n, 4)), np.zeros(CACHE_HEADER + 2 * (4 * n + 16), dtype=np.int64)
+
+
+def grown_pair_cache(cache):
+    """The cache with room for what the last step needed (invalid: the next step sweeps)."""
+    return np.zeros(CACHE_HEADER + 2 * (2 * int(cache[CACHE_NEEDED]) + 16), dtype=np.int64)
+
+
+@numba.njit(cache=True)
+def _fatten(box, i, half, inv_mass, fat):
+    pad = 0.0 if inv_mass[i] == 0.0 else FAT_FRACTION * max(half[i, 0], half[i, 1])
+    fat[i, 0] = box[i, 0] - pad
+    fat[i, 1] = box[i, 1] - pad
+    fat[i, 2] = box[i, 2] + pad
+    fat[i, 3] = box[i, 3] + pad
+
+
+@numba.njit(cache=True)
+def cached_pairs(pos, angle, half, inv_mass, margin, fat, cache):
+    """overlapping_pairs' pairs or a superset of them, in (i, j) order, from the pair cache
+    (fat bounds, cache array: new_pair_cache), which it updates."""
+    n = pos.shape[0]
+    box = bounds(pos, angle, half, margin)
+    escaped = np.zeros(n, np.bool_)
+    n_escaped = n
+    if cache[CACHE_VALID]:
+        n_escaped = 0
+        for i in range(n):
+            # Written so that a NaN bound counts as escaped.
+            if not (box[i, 0] >= fat[i, 0] and box[i, 1] >= fat[i, 1]
+                    and box[i, 2] <= fat[i, 2] and box[i, 3] <= fat[i, 3]):
+                escaped[i] = True
+                n_escaped += 1
+        if n_escaped == 0:
+            count = cache[CACHE_COUNT]
+            return cache[CACHE_HEADER:CACHE_HEADER + 2 * count].reshape((count, 2))
+    if n_escaped > REBUILD_SHARE * n:
+        for i in range(n):
+            _fatten(box, i, half, inv_mass, fat)
+        pairs = sweep_pairs(fat, sweep_axes(pos), inv_mass)
+    else:
+        pairs = _requery(escaped, n_escaped, box, half, inv_mass, fat, cache)
+    count = pairs.shape[0]
+    if CACHE_HEADER + 2 * count <= cache.shape[0]:
+        cache[CACHE_HEADER:CACHE_HEADER + 2 * count] = pairs.reshape(2 * count)
+        cache[CACHE_COUNT] = count
+        cache[CACHE_VALID] = 1
+    else:
+        cache[CACHE_VALID] = 0
+        cache[CACHE_NEEDED] = count
+    return pairs
+
+
+@numba.njit(cache=True)
+def _requery(escaped, n_escaped, box, half, inv_mass, fat, cache):
+    """The cached pairs with those of the escaped bodies found again against every fat bound:
+    the kept pairs and the new ones, each sorted, merged."""
+    n = box.shape[0]
+    for i in range(n):
+        if escaped[i]:
+            _fatten(box, i, half, inv_mass, fat)
+    keys = np.empty(4 * n_escaped + 16, dtype=np.int64)
+    count = 0
+    for e in range(n):
+        if not escaped[e]:
+            continue
+        for j in range(n):
+            # A pair of two escaped bodies is found once, from its lower one.
+            if j == e or (escaped[j] and j < e):
+                continue
+            if inv_mass[e] == 0.0 and inv_mass[j] == 0.0:
+                continue
+            if fat[j, 0] > fat[e, 2] or fat[e, 0] > fat[j, 2] or fat[j, 1] > fat[e, 3] or fat[e, 1] > fat[j, 3]:
+                continue
+            if count == keys.shape[0]:
+                keys = _grown(keys, count)
+            keys[count] = min(e, j) * n + max(e, j)
+            count += 1
+    found = _pairs_of_keys(np.sort(keys[:count]), n)
+    old_count = cache[CACHE_COUNT]
+    old = cache[CACHE_HEADER:CACHE_HEADER + 2 * old_count].reshape((old_count, 2))
+    out = np.empty((old_count + count, 2), dtype=np.int64)
+    k = 0
+    a = 0
+    for b in range(old_count + 1):
+        # Every found pair that sorts before the next kept one goes first.
+        if b < old_count and (escaped[old[b, 0]] or escaped[old[b, 1]]):
+            continue
+        while a < count and (b == old_count or found[a, 0] < old[b, 0]
+                             or (found[a, 0] == old[b, 0] and found[a, 1] < old[b, 1])):
+            out[k, 0] = found[a, 0]
+            out[k, 1] = found[a, 1]
+            k += 1
+            a += 1
+        if b < old_count:
+            out[k, 0] = old[b, 0]
+            out[k, 1] = old[b, 1]
+            k += 1
+    return out[:k]
 
 
 def all_pairs(n, inv_mass):

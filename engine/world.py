@@ -23,7 +23,7 @@ from engine.arbiters import prestep_contacts, update_arbiters
 from engine.broadphase import overlapping_pairs
 from engine.integrate import integrate_forces, integrate_velocities  # noqa: F401 (re-exported)
 from engine.islands import Sleep
-from engine.joints import make_joints, prestep_joints
+from engine.joints import joint_views, joints_to_flat, make_joints, prestep_joints
 from engine.methods import method_for
 from engine.protocols import WholeStepMethod
 from engine.scene import SceneError, check_number, check_vector
@@ -115,6 +115,21 @@ class World:
         self._arbiters = value
         self._flat = None
 
+    @property
+    def joints(self):
+        """The joints (engine/joints.Joints): views on the flat pair the one-call step takes."""
+        return self._joints
+
+    @joints.setter
+    def joints(self, value):
+        # A copy into flat storage, viewed as a Joints, so both sides read the same numbers.
+        self._joint_flat = joints_to_flat(value)
+        self._joints = joint_views(*self._joint_flat)
+
+    def flat_joints(self):
+        """The joints as the one-call step takes them: (float64, int64) flat arrays."""
+        return self._joint_flat
+
     def flat_arbiters(self):
         """The arbiters as the one-call step takes them: (float64, int64) flat arrays."""
         if self._flat is None:
@@ -203,7 +218,14 @@ class World:
             getattr(self, name)[:] = getattr(source, name)
         fl, it = source.flat_arbiters()
         self.set_flat_arbiters(fl.copy(), it.copy())
-        self.joints = type(source.joints)(*(a.copy() for a in source.joints))
+        fl, it = self._joint_flat
+        src_fl, src_it = source.flat_joints()
+        if fl.shape == src_fl.shape and it.shape == src_it.shape:
+            # In place: the same views stay valid, and no arrays are made per call.
+            fl[:] = src_fl
+            it[:] = src_it
+        else:
+            self.joints = source.joints  # the setter copies
         self.arbiter_awake = source.arbiter_awake.copy()
         self.joint_awake = source.joint_awake.copy()
         self.step_count = source.step_count

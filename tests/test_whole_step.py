@@ -102,13 +102,13 @@ def test_flat_views_on_both_sides_agree():
 
 
 def test_the_step_inputs_are_in_their_named_orders():
-    from engine.joints import Joints
+    from engine.joints import joint_views
     from engine.solvers.whole_step import StepArrays, StepConstants
 
     world = World(load_scene("pendulum"))
     world.step(3)
     arrays, joints, constants = world.method.step_inputs(world)
-    arrays, joints, constants = StepArrays(*arrays), Joints(*joints), StepConstants(*constants)
+    arrays, joints, constants = StepArrays(*arrays), joint_views(*joints), StepConstants(*constants)
     assert arrays.pos is world.pos and arrays.inv_inertia is world.inv_inertia and constants.dt == world.dt
-    assert joints.body1 is world.joints.body1 and joints.p is world.joints.p
+    assert np.shares_memory(joints.body1, world.joints.body1) and np.shares_memory(joints.p, world.joints.p)
     assert constants.position_correction == world.position_correction and constants.gy == world.gravity[1]

@@ -8,6 +8,7 @@ collide phase in one call, then its solve, then integrate.
 """
 import numpy as np
 
+from engine.broadphase import CACHE_NEEDED, grown_pair_cache, new_pair_cache
 from engine.integrate import integrate_velocities
 from engine.protocols import WholeStepSolver
 from engine.solvers import whole_step as kernels
@@ -29,6 +30,8 @@ class Box2DLiteMethod:
     def __init__(self, scene):
         self._no_margin = np.zeros(len(scene.bodies))
         self._options = scene.solver
+        # The one-call step's candidate pairs, kept between steps (engine/broadphase.py's pair cache).
+        self._fat, self._pair_cache = new_pair_cache(len(scene.bodies))
         self._checked = None  # the solver last checked for WholeStepSolver, and the answer
         self._solver_whole = False
 
@@ -47,11 +50,12 @@ class Box2DLiteMethod:
 
     def step_inputs(self, world):
         """What the one-call collide phase reads, from the world: (arrays, joints, constants) in
-        whole_step.StepArrays', Joints' and StepConstants' orders."""
+        whole_step.StepArrays' order, World.flat_joints' pair and StepConstants' order."""
         old_fl, old_it = world.flat_arbiters()
+        gx, gy = world.gravity.tolist()
         return ((world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass, world.inv_inertia,
-                 world.friction, self._no_margin, old_fl, old_it), tuple(world.joints),
-                (world.dt, world.gravity[0], world.gravity[1], BIAS_FACTOR if world.position_correction else 0.0,
+                 world.friction, self._no_margin, old_fl, old_it, self._fat, self.pair_cache()), world.flat_joints(),
+                (world.dt, gx, gy, BIAS_FACTOR if world.position_correction else 0.0,
                  ALLOWED_PENETRATION, world.warm_starting, world.accumulate_impulses, world.position_correction))
 
     def whole_step(self, world):
@@ -71,15 +75,23 @@ class Box2DLiteMethod:
         AdaptiveSolver.pass_args, or None for the plain passes); returns (arbiters, arbiter
         passes, arbiters frozen)."""
         old_fl, old_it = world.flat_arbiters()
+        # Python floats: numba types a NumPy scalar argument about 1 us slower.
+        gx, gy = world.gravity.tolist()
         fl, it, passes, frozen = kernels.whole_step(
             world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass,
-            world.inv_inertia, world.friction, self._no_margin, old_fl, old_it, world.joints,
-            world.dt, world.gravity[0], world.gravity[1], BIAS_FACTOR if world.position_correction else 0.0,
+            world.inv_inertia, world.friction, self._no_margin, old_fl, old_it, self._fat, self.pair_cache(),
+            *world.flat_joints(), world.dt, gx, gy, BIAS_FACTOR if world.position_correction else 0.0,
             ALLOWED_PENETRATION, world.warm_starting, world.accumulate_impulses, world.position_correction,
             iterations, NOT_ADAPTIVE if adaptive is None else adaptive)
         n_arb = world.set_flat_arbiters(fl, it)
         world.arbiter_awake = np.ones(n_arb, dtype=np.bool_)
         return n_arb, passes, frozen
+
+    def pair_cache(self):
+        """The pair cache array, grown first if the last step's pairs did not fit."""
+        if self._pair_cache[CACHE_NEEDED]:
+            self._pair_cache = grown_pair_cache(self._pair_cache)
+        return self._pair_cache
 
     def collide_phase(self, world):
         """World.collide and World.prestep (no sleeping) in one kernel call; the arbiters are

@@ -21,17 +21,17 @@ import numba
 import numpy as np
 
 from engine.arbiters import from_flat, prestep_contacts, update_arbiters_flat
-from engine.broadphase import overlapping_pairs
+from engine.broadphase import cached_pairs
 from engine.integrate import integrate_forces, integrate_velocities
-from engine.joints import Joints, prestep_joints
+from engine.joints import joints_from_flat, prestep_joints
 from engine.solvers.adaptive import masked_passes
 
 # What the collide phase reads, as three plain tuples (a namedtuple argument costs numba's
 # dispatch about 2 us more per call): the world's arrays and the last step's arbiters flat, the
-# joints' arrays (Joints' order), and the step's constants. Box2DLiteMethod.step_inputs builds
+# joints flat (World.flat_joints: float64, int64), and the step's constants. Box2DLiteMethod.step_inputs builds
 # (arrays, joints, constants) in these orders; `unpack` names them inside a kernel.
 StepArrays = namedtuple("StepArrays", ["pos", "angle", "vel", "angvel", "half", "inv_mass", "inv_inertia",
-                                       "friction", "margin", "old_fl", "old_it"])
+                                       "friction", "margin", "old_fl", "old_it", "fat", "pair_cache"])
 StepConstants = namedtuple("StepConstants", ["dt", "gx", "gy", "bias_factor", "allowed_penetration",
                                              "warm_starting", "accumulate_impulses", "position_correction"])
 # All of them by name, with the joints as one Joints, as the kernels read them.
@@ -42,21 +42,22 @@ Step = namedtuple("Step", [*StepArrays._fields, "joints", *StepConstants._fields
 def unpack(t):
     """Step from Box2DLiteMethod.step_inputs' (arrays, joints, constants), inside a kernel."""
     arrays, joints, constants = t
-    pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it = arrays
+    pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat, pair_cache = arrays
     dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses, position_correction = constants
-    return Step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it,
-                Joints(*joints), dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+    return Step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat,
+                pair_cache, joints_from_flat(*joints), dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
                 position_correction)
 
 
 @numba.njit(cache=True)
-def collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, jt,
-                  dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+def collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat,
+                  pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
                   position_correction):
     """Broad phase -> collide -> forces -> pre-step of contacts and joints, as World.collide and
-    World.prestep do without sleeping; returns this step's arbiters flat (fl, it)."""
+    World.prestep do without sleeping; returns this step's arbiters flat (fl, it). The candidate
+    pairs come from the pair cache (fat, pair_cache: broadphase.cached_pairs), which it updates."""
     old = from_flat(old_fl, old_it)
-    pairs = overlapping_pairs(pos, angle, half, inv_mass, margin)
+    pairs = cached_pairs(pos, angle, half, inv_mass, margin, fat, pair_cache)
     fl, it = update_arbiters_flat(pairs, pos, angle, half, friction, margin, old, warm_starting)
     arb = from_flat(fl, it)
     inv_dt = 1.0 / dt
@@ -71,7 +72,7 @@ def collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction
 def collide_inputs(s):
     """collide_phase on a Step (inside a kernel)."""
     return collide_phase(s.pos, s.angle, s.vel, s.angvel, s.half, s.inv_mass, s.inv_inertia, s.friction, s.margin,
-                         s.old_fl, s.old_it, s.joints, s.dt, s.gx, s.gy, s.bias_factor, s.allowed_penetration,
+                         s.old_fl, s.old_it, s.fat, s.pair_cache, s.joints, s.dt, s.gx, s.gy, s.bias_factor, s.allowed_penetration,
                          s.warm_starting, s.accumulate_impulses, s.position_correction)
 
 
@@ -82,18 +83,19 @@ def collide(t):
 
 
 @numba.njit(cache=True, nogil=True)
-def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, jt,
-               dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat,
+               pair_cache, joint_fl, joint_it, dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
                position_correction, iterations, adaptive):
     """One step from the last step's arbiters in flat storage (engine/arbiters.py); returns
     this step's the same way, then the arbiter passes and the arbiters frozen at the end.
 
     `adaptive` is masked_passes' argument (AdaptiveSolver.pass_args, or NOT_ADAPTIVE).
     (Plain arguments, not step_inputs' tuples: unpacking them inside costs a reference count per
-    array, more than the tuples save on the way in.)
+    array, more than the tuples save on the way in. The joints come flat, World.flat_joints.)
     """
+    jt = joints_from_flat(joint_fl, joint_it)
     fl, it = collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it,
-                           jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+                           fat, pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
                            position_correction)
     arb = from_flat(fl, it)
     n_arb = arb.body1.shape[0]
