@@ -132,18 +132,28 @@ def collide_into(pairs, pos, angle, half, friction, margin, old, warm_starting, 
         new.body2[n_new] = b2
         new.count[n_new] = count
         new.friction[n_new] = np.sqrt(friction[b1] * friction[b2])
-        while j < n_old and (old.body1[j] < b1 or (old.body1[j] == b1 and old.body2[j] < b2)):
-            j += 1
-        if warm_starting and j < n_old and old.body1[j] == b1 and old.body2[j] == b2:
-            for c in range(count):
-                for o in range(old.count[j]):
-                    if old.feature[j, o] == new.feature[n_new, c]:
-                        new.pn[n_new, c] = old.pn[j, o]
-                        new.pt[n_new, c] = old.pt[j, o]
-                        new.pnb[n_new, c] = old.pnb[j, o]
-                        break
+        j = _inherit(old, j, b1, b2, new, n_new, count, warm_starting)
         n_new += 1
     return n_new
+
+
+@numba.njit(inline="always")
+def _inherit(old, j, b1, b2, new, k, count, warm_starting):
+    """Warm start arbiter k of `new` (pair b1, b2): walk `old` (sorted) on from j to the pair and
+    give each new contact the impulses of the old contact with its feature id; returns the walk's
+    position for the next pair."""
+    n_old = old.body1.shape[0]
+    while j < n_old and (old.body1[j] < b1 or (old.body1[j] == b1 and old.body2[j] < b2)):
+        j += 1
+    if warm_starting and j < n_old and old.body1[j] == b1 and old.body2[j] == b2:
+        for c in range(count):
+            for o in range(old.count[j]):
+                if old.feature[j, o] == new.feature[k, c]:
+                    new.pn[k, c] = old.pn[j, o]
+                    new.pt[k, c] = old.pt[j, o]
+                    new.pnb[k, c] = old.pnb[j, o]
+                    break
+    return j
 
 
 @numba.njit(cache=True)
@@ -244,31 +254,63 @@ def to_flat(arb):
 # Numbers per arbiter of each block, in storage order (INT_FIELDS, FLOAT_FIELDS).
 INT_BLOCKS = np.array([1, 1, 1, 2])
 FLOAT_BLOCKS = np.array([1, 2, 4, 2, 2, 2, 2, 2, 2, 2, 4, 4])
+# The float blocks collide writes (friction, normal, position, separation) come first.
+COLLIDE_FLOATS = 9
 
 
 @numba.njit(cache=True)
-def _compact(flat, blocks, capacity, n):
-    """Flat storage laid out for `capacity` arbiters, of which the first n are used, made the
-    storage of n arbiters: each block moves down to its place (never past its source)."""
-    src = 0
-    dst = 0
-    for w in blocks:
-        for k in range(n * w):
-            flat[dst + k] = flat[src + k]
-        src += capacity * w
-        dst += n * w
-    return flat[:dst]
+def update_arbiters_flat(pairs, pos, cos, sin, half, friction, margin, old, warm_starting):
+    """update_arbiters (no sleeping) with the new store in flat storage: (float64 array, int64
+    array), the same numbers; cos and sin are of each body's rotation.
 
-
-@numba.njit(cache=True)
-def update_arbiters_flat(pairs, pos, angle, half, friction, margin, old, warm_starting):
-    """update_arbiters with the new store in flat storage: (float64 array, int64 array)."""
-    capacity = pairs.shape[0]
-    fl = np.zeros(capacity * FLOAT_WIDTH)
-    it = np.zeros(capacity * INT_WIDTH, np.int64)
-    n = collide_into(pairs, pos, angle, half, friction, margin, old, warm_starting, None,
-                     from_flat(fl, it))
-    return _compact(fl, FLOAT_BLOCKS, capacity, n), _compact(it, INT_BLOCKS, capacity, n)
+    Two passes: the narrow phase of every pair into a scratch of the touching ones, then the
+    store made at its final size and filled, so that only the blocks that start at zero are
+    zeroed and nothing is moved after (a store sized for every pair and compacted afterwards
+    cost a quarter more)."""
+    n_pairs = pairs.shape[0]
+    # Per touching pair: normal, the two points and separations; its pair, count and features.
+    found = np.empty((n_pairs, 8))
+    ids = np.empty((n_pairs, 4), np.int64)
+    n = 0
+    for k in range(n_pairs):
+        b1 = pairs[k, 0]
+        b2 = pairs[k, 1]
+        (count, nx, ny, x0, y0, sep0, f0, x1, y1, sep1, f1) = collide_boxes_rotated(
+            pos[b1, 0], pos[b1, 1], cos[b1], sin[b1], half[b1, 0], half[b1, 1],
+            pos[b2, 0], pos[b2, 1], cos[b2], sin[b2], half[b2, 0], half[b2, 1], margin[b1] + margin[b2])
+        if count == 0:
+            continue
+        found[n, 0], found[n, 1], found[n, 2], found[n, 3] = nx, ny, x0, y0
+        found[n, 4], found[n, 5], found[n, 6], found[n, 7] = sep0, x1, y1, sep1
+        ids[n, 0], ids[n, 1], ids[n, 2], ids[n, 3] = k, count, f0, f1
+        n += 1
+    fl = np.empty(n * FLOAT_WIDTH)
+    it = np.empty(n * INT_WIDTH, np.int64)
+    # pn, pt, pnb and the pre-step's blocks (mass_n to r2) follow collide's, and start at zero.
+    fl[COLLIDE_FLOATS * n:] = 0.0
+    new = from_flat(fl, it)
+    j = 0
+    for a in range(n):
+        k = ids[a, 0]
+        b1 = pairs[k, 0]
+        b2 = pairs[k, 1]
+        count = ids[a, 1]
+        new.body1[a] = b1
+        new.body2[a] = b2
+        new.count[a] = count
+        new.feature[a, 0] = ids[a, 2]
+        new.feature[a, 1] = ids[a, 3]
+        new.friction[a] = np.sqrt(friction[b1] * friction[b2])
+        new.normal[a, 0] = found[a, 0]
+        new.normal[a, 1] = found[a, 1]
+        new.position[a, 0, 0] = found[a, 2]
+        new.position[a, 0, 1] = found[a, 3]
+        new.separation[a, 0] = found[a, 4]
+        new.position[a, 1, 0] = found[a, 5]
+        new.position[a, 1, 1] = found[a, 6]
+        new.separation[a, 1] = found[a, 7]
+        j = _inherit(old, j, b1, b2, new, a, count, warm_starting)
+    return fl, it
 
 
 def _layout(fields):
@@ -282,6 +324,8 @@ _ORDER = tuple(Arbiters._fields.index(name) for layout in _LAYOUT for name, _, _
 assert [w for _, w, _ in _LAYOUT[0]] == INT_BLOCKS.tolist() and sum(INT_BLOCKS) == INT_WIDTH
 assert [w for _, w, _ in _LAYOUT[1]] == FLOAT_BLOCKS.tolist() and sum(FLOAT_BLOCKS) == FLOAT_WIDTH
 assert sorted(_ORDER) == list(range(len(Arbiters._fields)))
+assert [name for name, _ in FLOAT_FIELDS[:4]] == ["friction", "normal", "position", "separation"]
+assert sum(FLOAT_BLOCKS[:4]) == COLLIDE_FLOATS
 
 
 def flat_views(fl, it):

@@ -16,11 +16,29 @@ BOUND_MARGIN = 1e-9
 @numba.njit(cache=True)
 def bounds(pos, angle, half, margin):
     """Axis-aligned bounds (n, 4): min x, min y, max x, max y, each widened by margin[i]."""
+    cos, sin = rotations(angle)
+    return rotated_bounds(pos, cos, sin, half, margin)
+
+
+@numba.njit(cache=True)
+def rotations(angle):
+    """(cos, sin) of each body's rotation, for the bounds and the narrow phase of one step."""
+    cos = np.empty(angle.shape[0])
+    sin = np.empty(angle.shape[0])
+    for i in range(angle.shape[0]):
+        cos[i] = np.cos(angle[i])
+        sin[i] = np.sin(angle[i])
+    return cos, sin
+
+
+@numba.njit(cache=True)
+def rotated_bounds(pos, cos, sin, half, margin):
+    """bounds from each body's rotation as its cosine and sine (computed once per step)."""
     n = pos.shape[0]
     out = np.empty((n, 4))
     for i in range(n):
-        c = abs(np.cos(angle[i]))
-        s = abs(np.sin(angle[i]))
+        c = abs(cos[i])
+        s = abs(sin[i])
         ex = c * half[i, 0] + s * half[i, 1]
         ey = s * half[i, 0] + c * half[i, 1]
         pad = BOUND_MARGIN * (1.0 + ex + ey) + margin[i]
@@ -145,11 +163,11 @@ def _fatten(box, i, half, inv_mass, fat):
 
 
 @numba.njit(cache=True)
-def cached_pairs(pos, angle, half, inv_mass, margin, fat, cache):
+def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache):
     """overlapping_pairs' pairs or a superset of them, in (i, j) order, from the pair cache
-    (fat bounds, cache array: new_pair_cache), which it updates."""
+    (fat bounds, cache array: new_pair_cache), which it updates. cos, sin: of each rotation."""
     n = pos.shape[0]
-    box = bounds(pos, angle, half, margin)
+    box = rotated_bounds(pos, cos, sin, half, margin)
     escaped = np.zeros(n, np.bool_)
     n_escaped = n
     if cache[CACHE_VALID]:

@@ -5,12 +5,12 @@ import pytest
 
 from engine import World, load_scene
 from engine.broadphase import (CACHE_COUNT, CACHE_HEADER, CACHE_NEEDED, CACHE_VALID, cached_pairs, grown_pair_cache,
-                               new_pair_cache, overlapping_pairs)
+                               new_pair_cache, overlapping_pairs, rotations)
 
 
 def _check_superset(world, fat, cache):
     margin = np.zeros(world.n_bodies)
-    pairs = cached_pairs(world.pos, world.angle, world.half, world.inv_mass, margin, fat, cache)
+    pairs = cached_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin, fat, cache)
     tight = overlapping_pairs(world.pos, world.angle, world.half, world.inv_mass, margin)
     keys = pairs[:, 0] * world.n_bodies + pairs[:, 1]
     assert np.all(pairs[:, 0] < pairs[:, 1]) and np.all(np.diff(keys) > 0), "sorted, no duplicates"

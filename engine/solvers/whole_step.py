@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from engine.arbiters import from_flat, prestep_contacts, update_arbiters_flat
-from engine.broadphase import cached_pairs
+from engine.broadphase import cached_pairs, rotations
 from engine.integrate import integrate_forces, integrate_velocities
 from engine.joints import joints_from_flat, prestep_joints
 from engine.solvers.adaptive import masked_passes
@@ -57,8 +57,10 @@ def collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction
     World.prestep do without sleeping; returns this step's arbiters flat (fl, it). The candidate
     pairs come from the pair cache (fat, pair_cache: broadphase.cached_pairs), which it updates."""
     old = from_flat(old_fl, old_it)
-    pairs = cached_pairs(pos, angle, half, inv_mass, margin, fat, pair_cache)
-    fl, it = update_arbiters_flat(pairs, pos, angle, half, friction, margin, old, warm_starting)
+    # Each rotation's cosine and sine once, for the bounds and the narrow phase.
+    cos, sin = rotations(angle)
+    pairs = cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, pair_cache)
+    fl, it = update_arbiters_flat(pairs, pos, cos, sin, half, friction, margin, old, warm_starting)
     arb = from_flat(fl, it)
     inv_dt = 1.0 / dt
     integrate_forces(vel, inv_mass, dt, gx, gy)
