@@ -103,7 +103,10 @@ def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, m
     n_arb = arb.body1.shape[0]
     solve_mask = np.ones(n_arb, np.bool_)
     joint_mask = np.ones(jt.body1.shape[0], np.bool_)
-    passes, frozen = masked_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses,
-                                   solve_mask, joint_mask, adaptive)
+    passes, frozen = 0, 0
+    # No passes, no schedule or packing for them (the same results: nothing would be solved).
+    if iterations > 0 or adaptive[0]:
+        passes, frozen = masked_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses,
+                                       solve_mask, joint_mask, adaptive)
     integrate_velocities(pos, angle, vel, angvel, dt)
     return fl, it, passes, frozen
