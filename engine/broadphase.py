@@ -135,6 +135,8 @@ def _pairs_of_keys(keys, n):
 # the arbiters are the same, bit for bit. Bodies that left their fat bound are queried again
 # alone (a few), or all pairs are found again by the sweep (many).
 FAT_FRACTION = 0.1
+# ... and stretched by the distance the body's velocity covers in this many steps.
+AHEAD_STEPS = 4.0
 # Past this share of escaped bodies, the sweep over every fat bound is cheaper than queries.
 REBUILD_SHARE = 0.125
 # The cache is one int64 array: a header, then room for pairs (lo, hi). The header says how many
@@ -154,20 +156,24 @@ def grown_pair_cache(cache):
 
 
 @numba.njit(cache=True)
-def _fatten(box, i, half, inv_mass, fat):
+def _fatten(box, i, half, inv_mass, reach, fat):
+    """Body i's fat bound: its bound widened by the pad, and stretched by `reach` (its velocity
+    times AHEAD_STEPS steps) on the side it moves to."""
     pad = 0.0 if inv_mass[i] == 0.0 else FAT_FRACTION * max(half[i, 0], half[i, 1])
-    fat[i, 0] = box[i, 0] - pad
-    fat[i, 1] = box[i, 1] - pad
-    fat[i, 2] = box[i, 2] + pad
-    fat[i, 3] = box[i, 3] + pad
+    fat[i, 0] = box[i, 0] - pad + min(reach[i, 0], 0.0)
+    fat[i, 1] = box[i, 1] - pad + min(reach[i, 1], 0.0)
+    fat[i, 2] = box[i, 2] + pad + max(reach[i, 0], 0.0)
+    fat[i, 3] = box[i, 3] + pad + max(reach[i, 1], 0.0)
 
 
 @numba.njit(cache=True)
-def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache):
+def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt):
     """overlapping_pairs' pairs or a superset of them, in (i, j) order, from the pair cache
-    (fat bounds, cache array: new_pair_cache), which it updates. cos, sin: of each rotation."""
+    (fat bounds, cache array: new_pair_cache), which it updates. cos, sin: of each rotation;
+    vel and dt stretch a rebuilt fat bound the way its body moves."""
     n = pos.shape[0]
     box = rotated_bounds(pos, cos, sin, half, margin)
+    reach = (AHEAD_STEPS * dt) * vel
     escaped = np.zeros(n, np.bool_)
     n_escaped = n
     if cache[CACHE_VALID]:
@@ -183,10 +189,10 @@ def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache):
             return cache[CACHE_HEADER:CACHE_HEADER + 2 * count].reshape((count, 2))
     if n_escaped > REBUILD_SHARE * n:
         for i in range(n):
-            _fatten(box, i, half, inv_mass, fat)
+            _fatten(box, i, half, inv_mass, reach, fat)
         pairs = sweep_pairs(fat, sweep_axes(pos), inv_mass)
     else:
-        pairs = _requery(escaped, n_escaped, box, half, inv_mass, fat, cache)
+        pairs = _requery(escaped, n_escaped, box, half, inv_mass, reach, fat, cache)
     count = pairs.shape[0]
     if CACHE_HEADER + 2 * count <= cache.shape[0]:
         cache[CACHE_HEADER:CACHE_HEADER + 2 * count] = pairs.reshape(2 * count)
@@ -199,13 +205,13 @@ def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache):
 
 
 @numba.njit(cache=True)
-def _requery(escaped, n_escaped, box, half, inv_mass, fat, cache):
+def _requery(escaped, n_escaped, box, half, inv_mass, reach, fat, cache):
     """The cached pairs with those of the escaped bodies found again against every fat bound:
     the kept pairs and the new ones, each sorted, merged."""
     n = box.shape[0]
     for i in range(n):
         if escaped[i]:
-            _fatten(box, i, half, inv_mass, fat)
+            _fatten(box, i, half, inv_mass, reach, fat)
     keys = np.empty(4 * n_escaped + 16, dtype=np.int64)
     count = 0
     for e in range(n):

@@ -59,7 +59,7 @@ def collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction
     old = from_flat(old_fl, old_it)
     # Each rotation's cosine and sine once, for the bounds and the narrow phase.
     cos, sin = rotations(angle)
-    pairs = cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, pair_cache)
+    pairs = cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, pair_cache, vel, dt)
     fl, it = update_arbiters_flat(pairs, pos, cos, sin, half, friction, margin, old, warm_starting)
     arb = from_flat(fl, it)
     inv_dt = 1.0 / dt
