@@ -11,6 +11,7 @@ import time
 
 from engine import World, load_scene
 from engine.progress import progress
+from engine.solvers.box2d_lite import Box2DLiteSolver
 
 SCENES = ("pyramid_20", "pyramid_40")
 
@@ -53,6 +54,24 @@ def pymunk_space(scene):
     return space
 
 
+def zero_pass_steps(world, steps, repeats):
+    """Median microseconds per step of the same step with zero contact passes (broad phase,
+    collide, pre-step, integrate, the call), each taken from the state `world` is in, which
+    then steps on: the part of the step that no contact solve can save."""
+    probe = World(world.scene, solver=Box2DLiteSolver(0))
+    samples = []
+    for _ in range(repeats):
+        seconds = 0.0
+        for _ in range(steps):
+            probe.copy_state_from(world)
+            start = time.perf_counter()
+            probe.step()
+            seconds += time.perf_counter() - start
+            world.step()
+        samples.append(seconds / steps * 1e6)
+    return statistics.median(samples)
+
+
 def bench_scene(name, steps, repeats, warmup):
     scene = load_scene(name)
     world = World(scene)
@@ -62,8 +81,11 @@ def bench_scene(name, steps, repeats, warmup):
     for _ in range(warmup):
         space.step(scene.dt)
     theirs = time_steps(lambda: space.step(scene.dt), steps, repeats)
-    return {"scene": name, "bodies": len(scene.bodies), "contacts": world.contact_count,
-            "us_per_step": ours, "pymunk_us_per_step": theirs, "ratio_to_pymunk": ours / theirs}
+    contacts = world.contact_count
+    fixed = zero_pass_steps(world, steps, repeats)
+    return {"scene": name, "bodies": len(scene.bodies), "contacts": contacts,
+            "us_per_step": ours, "pymunk_us_per_step": theirs, "ratio_to_pymunk": ours / theirs,
+            "zero_pass_us_per_step": fixed}
 
 
 def add_arguments(parser):
@@ -83,10 +105,16 @@ def run(args):
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
-    print(f"{'scene':<14}{'bodies':>7}{'contacts':>9}{'ours us':>10}{'pymunk us':>11}{'ours/pymunk':>12}")
+    print(f"{'scene':<14}{'bodies':>7}{'contacts':>9}{'ours us':>10}{'pymunk us':>11}{'ours/pymunk':>12}"
+          f"{'0-pass us':>11}{'passes/pymunk':>15}")
     for r in rows:
+        passes = max(r["us_per_step"] - r["zero_pass_us_per_step"], 0.0)
         print(f"{r['scene']:<14}{r['bodies']:>7}{r['contacts']:>9}{r['us_per_step']:>10.1f}"
-              f"{r['pymunk_us_per_step']:>11.1f}{r['ratio_to_pymunk']:>12.2f}")
+              f"{r['pymunk_us_per_step']:>11.1f}{r['ratio_to_pymunk']:>12.2f}"
+              f"{r['zero_pass_us_per_step']:>11.1f}{passes / r['pymunk_us_per_step']:>15.2f}")
+    print("(0-pass: the same step with no contact passes, from the same states; passes/pymunk: the rest, the "
+          "contact solve's passes and their schedule, in pymunk steps: no change outside the solve brings the "
+          "step below it)")
     by_name = {r["scene"]: r for r in rows}
     if "pyramid_20" in by_name and "pyramid_40" in by_name:
         scale = by_name["pyramid_40"]["us_per_step"] / by_name["pyramid_20"]["us_per_step"]
