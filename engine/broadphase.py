@@ -174,12 +174,17 @@ def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt):
     n = pos.shape[0]
     box = rotated_bounds(pos, cos, sin, half, margin)
     reach = (AHEAD_STEPS * dt) * vel
+    if not (np.isfinite(box).all() and np.isfinite(reach).all()):
+        # A body gone to infinity or NaN: exactly the sweep's pairs (a superset could collide
+        # non-finite pairs the sweep never offers, and NaN fat bounds could lose pairs), and
+        # the cache starts again.
+        cache[CACHE_VALID] = 0
+        return sweep_pairs(box, sweep_axes(pos), inv_mass)
     escaped = np.zeros(n, np.bool_)
     n_escaped = n
     if cache[CACHE_VALID]:
         n_escaped = 0
         for i in range(n):
-            # Written so that a NaN bound counts as escaped.
             if not (box[i, 0] >= fat[i, 0] and box[i, 1] >= fat[i, 1]
                     and box[i, 2] <= fat[i, 2] and box[i, 3] <= fat[i, 3]):
                 escaped[i] = True

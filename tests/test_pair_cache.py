@@ -57,3 +57,17 @@ def test_the_one_call_step_grows_its_cache_and_stays_the_separate_calls():
         for x, y in zip(one.arbiters, separate.arbiters):
             assert np.array_equal(x, y)
     assert one.method._pair_cache[CACHE_VALID] == 1
+
+
+def test_a_non_finite_body_gets_exactly_the_sweeps_pairs():
+    world = World(load_scene("pyramid_6"))
+    world.step(30)
+    fat, cache = new_pair_cache(world.n_bodies)
+    _check_superset(world, fat, cache)
+    for array, bad in ((world.pos, np.nan), (world.pos, np.inf), (world.vel, np.nan)):
+        array[3, 0] = bad
+        margin = np.zeros(world.n_bodies)
+        pairs = cached_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin, fat, cache,
+                             world.vel, world.dt)
+        tight = overlapping_pairs(world.pos, world.angle, world.half, world.inv_mass, margin)
+        assert np.array_equal(pairs, tight) and cache[CACHE_VALID] == 0
