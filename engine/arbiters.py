@@ -261,7 +261,7 @@ COLLIDE_FLOATS = 9
 @numba.njit(cache=True)
 def update_arbiters_flat(pairs, pos, cos, sin, half, friction, margin, old, warm_starting):
     """update_arbiters (no sleeping) with the new store in flat storage: (float64 array, int64
-    array), the same numbers; cos and sin are of each body's rotation.
+    array) and their views (from_flat), the same numbers; cos and sin are of each body's rotation.
 
     Two passes: the narrow phase of every pair into a scratch of the touching ones, then the
     store made at its final size and filled, so that only the blocks that start at zero are
@@ -310,7 +310,7 @@ def update_arbiters_flat(pairs, pos, cos, sin, half, friction, margin, old, warm
         new.position[a, 1, 1] = found[a, 6]
         new.separation[a, 1] = found[a, 7]
         j = _inherit(old, j, b1, b2, new, a, count, warm_starting)
-    return fl, it
+    return fl, it, new
 
 
 def _layout(fields):

@@ -56,18 +56,28 @@ def collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction
     """Broad phase -> collide -> forces -> pre-step of contacts and joints, as World.collide and
     World.prestep do without sleeping; returns this step's arbiters flat (fl, it). The candidate
     pairs come from the pair cache (fat, pair_cache: broadphase.cached_pairs), which it updates."""
+    fl, it, _ = collide_phase_store(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl,
+                                    old_it, fat, pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration,
+                                    warm_starting, accumulate_impulses, position_correction)
+    return fl, it
+
+
+@numba.njit(cache=True)
+def collide_phase_store(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat,
+                        pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting,
+                        accumulate_impulses, position_correction):
+    """collide_phase, also returning the arbiters' views (building them again costs ~0.5 us)."""
     old = from_flat(old_fl, old_it)
     # Each rotation's cosine and sine once, for the bounds and the narrow phase.
     cos, sin = rotations(angle)
     pairs = cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, pair_cache, vel, dt)
-    fl, it = update_arbiters_flat(pairs, pos, cos, sin, half, friction, margin, old, warm_starting)
-    arb = from_flat(fl, it)
+    fl, it, arb = update_arbiters_flat(pairs, pos, cos, sin, half, friction, margin, old, warm_starting)
     inv_dt = 1.0 / dt
     integrate_forces(vel, inv_mass, dt, gx, gy)
     prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_factor, allowed_penetration,
                      accumulate_impulses)
     prestep_joints(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, inv_dt, position_correction, warm_starting)
-    return fl, it
+    return fl, it, arb
 
 
 @numba.njit(cache=True)
@@ -96,10 +106,9 @@ def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, m
     array, more than the tuples save on the way in. The joints come flat, World.flat_joints.)
     """
     jt = joints_from_flat(joint_fl, joint_it)
-    fl, it = collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it,
-                           fat, pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
-                           position_correction)
-    arb = from_flat(fl, it)
+    fl, it, arb = collide_phase_store(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl,
+                                      old_it, fat, pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration,
+                                      warm_starting, accumulate_impulses, position_correction)
     n_arb = arb.body1.shape[0]
     solve_mask = np.ones(n_arb, np.bool_)
     joint_mask = np.ones(jt.body1.shape[0], np.bool_)
