@@ -4,6 +4,8 @@ Box2D-Lite tests all n^2 pairs; a box pair can only produce contacts when its ax
 bounds overlap, so collecting those pairs and sorting them by (lower, higher) index gives the
 same arbiters in the same order in O(n log n + pairs). The sweep runs along whichever axis the
 bodies are spread over most (x for a pyramid, y for a tall stack), so few bounds overlap along it.
+
+The one-call box2d-lite step keeps its pairs between steps instead (`cached_pairs`, below).
 """
 import numba
 import numpy as np
@@ -128,10 +130,10 @@ def _pairs_of_keys(keys, n):
 
 # ------------------------------------------------------------------ the pair cache
 # The one-call box2d-lite step keeps last step's candidate pairs, found on "fat" bounds (each
-# moving body's bound widened by FAT_FRACTION of its larger half-extent), and reuses them while
-# every body's bound still lies inside its fat one: any pair whose bounds overlap now had
-# overlapping fat bounds then, so the kept list is a superset of overlapping_pairs' pairs, in
-# the same (i, j) order. The narrow phase makes no arbiter for a pair that does not touch, so
+# moving body's bound widened by FAT_FRACTION of its larger half-extent and stretched the way it
+# moves by AHEAD_STEPS steps of its velocity), and reuses them while every body's bound still
+# lies inside its fat one: any pair whose bounds overlap now had overlapping fat bounds then, so
+# the kept list is a superset of overlapping_pairs' pairs, in the same (i, j) order. The narrow phase makes no arbiter for a pair that does not touch, so
 # the arbiters are the same, bit for bit. Bodies that left their fat bound are queried again
 # alone (a few), or all pairs are found again by the sweep (many).
 FAT_FRACTION = 0.1
