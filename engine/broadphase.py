@@ -133,9 +133,10 @@ def _pairs_of_keys(keys, n):
 # moving body's bound widened by FAT_FRACTION of its larger half-extent and stretched the way it
 # moves by AHEAD_STEPS steps of its velocity), and reuses them while every body's bound still
 # lies inside its fat one: any pair whose bounds overlap now had overlapping fat bounds then, so
-# the kept list is a superset of overlapping_pairs' pairs, in the same (i, j) order. The narrow phase makes no arbiter for a pair that does not touch, so
-# the arbiters are the same, bit for bit. Bodies that left their fat bound are queried again
-# alone (a few), or all pairs are found again by the sweep (many).
+# the kept list is a superset of overlapping_pairs' pairs, in the same (i, j) order. The narrow
+# phase makes no arbiter for a pair that does not touch, so the arbiters are the same, bit for
+# bit. Bodies that left their fat bound are queried again alone (a few), or all pairs are found
+# again by the sweep (many).
 FAT_FRACTION = 0.1
 # ... and stretched by the distance the body's velocity covers in this many steps.
 AHEAD_STEPS = 4.0

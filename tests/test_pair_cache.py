@@ -10,7 +10,8 @@ from engine.broadphase import (CACHE_COUNT, CACHE_HEADER, CACHE_NEEDED, CACHE_VA
 
 def _check_superset(world, fat, cache):
     margin = np.zeros(world.n_bodies)
-    pairs = cached_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin, fat, cache, world.vel, world.dt)
+    pairs = cached_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin, fat, cache,
+                         world.vel, world.dt)
     tight = overlapping_pairs(world.pos, world.angle, world.half, world.inv_mass, margin)
     keys = pairs[:, 0] * world.n_bodies + pairs[:, 1]
     assert np.all(pairs[:, 0] < pairs[:, 1]) and np.all(np.diff(keys) > 0), "sorted, no duplicates"

@@ -45,8 +45,8 @@ def unpack(t):
     pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat, pair_cache = arrays
     dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses, position_correction = constants
     return Step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat,
-                pair_cache, joints_from_flat(*joints), dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
-                position_correction)
+                pair_cache, joints_from_flat(*joints), dt, gx, gy, bias_factor, allowed_penetration, warm_starting,
+                accumulate_impulses, position_correction)
 
 
 @numba.njit(cache=True)
@@ -84,8 +84,8 @@ def collide_phase_store(pos, angle, vel, angvel, half, inv_mass, inv_inertia, fr
 def collide_inputs(s):
     """collide_phase on a Step (inside a kernel)."""
     return collide_phase(s.pos, s.angle, s.vel, s.angvel, s.half, s.inv_mass, s.inv_inertia, s.friction, s.margin,
-                         s.old_fl, s.old_it, s.fat, s.pair_cache, s.joints, s.dt, s.gx, s.gy, s.bias_factor, s.allowed_penetration,
-                         s.warm_starting, s.accumulate_impulses, s.position_correction)
+                         s.old_fl, s.old_it, s.fat, s.pair_cache, s.joints, s.dt, s.gx, s.gy, s.bias_factor,
+                         s.allowed_penetration, s.warm_starting, s.accumulate_impulses, s.position_correction)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -96,8 +96,8 @@ def collide(t):
 
 @numba.njit(cache=True, nogil=True)
 def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat,
-               pair_cache, joint_fl, joint_it, dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
-               position_correction, iterations, adaptive):
+               pair_cache, joint_fl, joint_it, dt, gx, gy, bias_factor, allowed_penetration, warm_starting,
+               accumulate_impulses, position_correction, iterations, adaptive):
     """One step from the last step's arbiters in flat storage (engine/arbiters.py); returns
     this step's the same way, then the arbiter passes and the arbiters frozen at the end.
 
