@@ -13,7 +13,8 @@ from service.learning import Learner
 
 class MemoryRegistry:
     def __init__(self, versions=("m1",), active="m1"):
-        self._versions = {v: {"version": v, "created": 0.0, "method": "box2d-lite", "metrics": {}} for v in versions}
+        self._versions = {v: {"version": v, "created": 0.0, "method": "box2d-lite", "k_iterations": 8, "metrics": {}}
+                          for v in versions}
         self._active = active
 
     def versions(self):
@@ -26,6 +27,10 @@ class MemoryRegistry:
         version = version or self._active
         return None if version is None else {"model": version}
 
+    def version_for_k(self, method, k):
+        matching = [v for v, info in self._versions.items() if info["method"] == method and info["k_iterations"] == k]
+        return (self._active if self._active in matching else matching[-1]) if matching else None
+
     def activate(self, version):
         if version not in self._versions:
             raise KeyError(version)
@@ -33,7 +38,7 @@ class MemoryRegistry:
 
     def register(self, version):
         self._versions[version] = {"version": version, "created": time.time(), "method": "box2d-lite",
-                                   "metrics": {"prediction_rate": 0.5}}
+                                   "k_iterations": 8, "metrics": {"prediction_rate": 0.5}}
 
 
 class MemoryBuffer:
