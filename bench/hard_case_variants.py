@@ -19,7 +19,7 @@ import math
 import random
 from collections import namedtuple
 
-from engine.catalog import DT
+from engine.catalog import body_data, joint_data, scene_data
 from bench.hard_cases import CATEGORIES, SECONDS, measure, run_case
 from engine.scene import scene_from_dict
 
@@ -29,20 +29,16 @@ Variant = namedtuple("Variant", ["category", "seed", "kind", "data"])
 JITTER = 0.02  # m: the most a column's box is shifted sideways
 
 
-def _body(size, mass, position, friction=0.6, rotation=0.0, velocity=(0.0, 0.0)):
-    return {"size": [float(size[0]), float(size[1])], "mass": mass, "friction": friction,
-            "position": [float(position[0]), float(position[1])], "rotation": rotation,
-            "velocity": [float(velocity[0]), float(velocity[1])], "angular_velocity": 0.0}
+# The variants' own friction where a body has no drawn one (the ground, a chain's links).
+FRICTION = 0.6
+
+
+def _body(size, mass, position, friction=FRICTION, **motion):
+    return body_data(size, mass, position, friction, **motion)
 
 
 def _ground():
     return _body((200.0, 20.0), None, (0.0, -10.0))
-
-
-def _scene(name, bodies, joints=()):
-    return {"format": "impulse-scene/1", "name": name, "dt": DT, "iterations": 10,
-            "gravity": [0.0, -10.0], "accumulate_impulses": True, "warm_starting": True,
-            "position_correction": True, "bodies": list(bodies), "joints": list(joints)}
 
 
 def _log_uniform(rng, low, high):
@@ -207,15 +203,14 @@ def _joint_chain(rng):
     gap = 0.1 * length
     top = links * length + load_size + 5.0  # the load hangs clear of the ground
     bodies = [_ground()]
-    joints = [{"body1": 0, "body2": 1, "anchor": [0.0, top], "softness": 0.0, "bias_factor": 0.2}]
+    joints = [joint_data(0, 1, (0.0, top))]
     for i in range(links):
         bodies.append(_body((width, length - gap), link_mass, (0.0, top - length * (i + 0.5))))
         if i > 0:
-            joints.append({"body1": i, "body2": i + 1, "anchor": [0.0, top - length * i], "softness": 0.0,
-                           "bias_factor": 0.2})
+            joints.append(joint_data(i, i + 1, (0.0, top - length * i)))
     bottom = top - length * links
     bodies.append(_body((load_size, load_size), load * link_mass, (0.0, bottom - gap / 2 - load_size / 2)))
-    joints.append({"body1": links, "body2": links + 1, "anchor": [0.0, bottom], "softness": 0.0, "bias_factor": 0.2})
+    joints.append(joint_data(links, links + 1, (0.0, bottom)))
     return f"{links} links, load {load:.0f}:1", bodies, joints
 
 
@@ -238,7 +233,7 @@ def variant(category, seed):
     rng = random.Random(f"{category}/{seed}")
     kind, bodies, joints = BUILDERS[category](rng)
     name = f"{category.replace(' ', '_')}_variant_{seed}"
-    return Variant(category, seed, kind, _scene(name, bodies, joints))
+    return Variant(category, seed, kind, scene_data(name, bodies, joints))
 
 
 def variant_scene(v, method="soft-step", options=None):

@@ -13,22 +13,22 @@ DT = 1.0 / 60.0
 STATIC = None
 
 
-def _body(size, mass, position, friction=0.2, rotation=0.0, velocity=(0.0, 0.0), angular_velocity=0.0):
+def body_data(size, mass, position, friction=0.2, rotation=0.0, velocity=(0.0, 0.0), angular_velocity=0.0):
     return {"size": list(size), "mass": mass, "friction": friction, "position": list(position),
             "rotation": rotation, "velocity": list(velocity), "angular_velocity": angular_velocity}
 
 
 def _ground():
-    return _body((100.0, 20.0), STATIC, (0.0, -10.0))
+    return body_data((100.0, 20.0), STATIC, (0.0, -10.0))
 
 
-def _scene(name, bodies, joints=()):
+def scene_data(name, bodies, joints=()):
     return {"format": "impulse-scene/1", "name": name, "dt": DT, "iterations": 10,
             "gravity": [0.0, -10.0], "accumulate_impulses": True, "warm_starting": True,
             "position_correction": True, "bodies": list(bodies), "joints": list(joints)}
 
 
-def _joint(body1, body2, anchor, softness=0.0, bias_factor=0.2):
+def joint_data(body1, body2, anchor, softness=0.0, bias_factor=0.2):
     return {"body1": body1, "body2": body2, "anchor": list(anchor), "softness": softness,
             "bias_factor": bias_factor}
 
@@ -48,7 +48,7 @@ def _pyramid_bodies(rows):
     for i in range(rows):
         y = list(x)
         for _ in range(i, rows):
-            bodies.append(_body((1.0, 1.0), 10.0, y))
+            bodies.append(body_data((1.0, 1.0), 10.0, y))
             y = [y[0] + 1.125, y[1] + 0.0]
         x = [x[0] + 0.5625, x[1] + 2.0]
     return bodies
@@ -56,7 +56,7 @@ def _pyramid_bodies(rows):
 
 def _bomb(x, y, rotation, spin, speed):
     """The demo's bomb: a 1 m, 50 kg box launched from (x, y) towards the origin."""
-    return _body((1.0, 1.0), 50.0, (x, y), rotation=rotation,
+    return body_data((1.0, 1.0), 50.0, (x, y), rotation=rotation,
                  velocity=(-speed * x, -speed * y), angular_velocity=spin)
 
 
@@ -64,26 +64,26 @@ def _bomb(x, y, rotation, spin, speed):
 
 
 def single_box():
-    return _scene("single_box", [_ground(), _body((1.0, 1.0), 200.0, (0.0, 4.0))])
+    return scene_data("single_box", [_ground(), body_data((1.0, 1.0), 200.0, (0.0, 4.0))])
 
 
 def pendulum():
-    return _scene("pendulum", [_ground(), _body((1.0, 1.0), 100.0, (9.0, 11.0))],
-                  [_joint(0, 1, (0.0, 11.0))])
+    return scene_data("pendulum", [_ground(), body_data((1.0, 1.0), 100.0, (9.0, 11.0))],
+                  [joint_data(0, 1, (0.0, 11.0))])
 
 
 def varying_friction():
     bodies = [
         _ground(),
-        _body((13.0, 0.25), STATIC, (-2.0, 11.0), rotation=-0.25),
-        _body((0.25, 1.0), STATIC, (5.25, 9.5)),
-        _body((13.0, 0.25), STATIC, (2.0, 7.0), rotation=0.25),
-        _body((0.25, 1.0), STATIC, (-5.25, 5.5)),
-        _body((13.0, 0.25), STATIC, (-2.0, 3.0), rotation=-0.25),
+        body_data((13.0, 0.25), STATIC, (-2.0, 11.0), rotation=-0.25),
+        body_data((0.25, 1.0), STATIC, (5.25, 9.5)),
+        body_data((13.0, 0.25), STATIC, (2.0, 7.0), rotation=0.25),
+        body_data((0.25, 1.0), STATIC, (-5.25, 5.5)),
+        body_data((13.0, 0.25), STATIC, (-2.0, 3.0), rotation=-0.25),
     ]
     for i, mu in enumerate((0.75, 0.5, 0.35, 0.1, 0.0)):
-        bodies.append(_body((0.5, 0.5), 25.0, (-7.5 + 2.0 * i, 14.0), friction=mu))
-    return _scene("varying_friction", bodies)
+        bodies.append(body_data((0.5, 0.5), 25.0, (-7.5 + 2.0 * i, 14.0), friction=mu))
+    return scene_data("varying_friction", bodies)
 
 
 # The demo draws these x offsets at random; these are the recorded ones.
@@ -93,23 +93,23 @@ VERTICAL_STACK_OFFSETS = (0.05, -0.03, 0.08, -0.07, 0.01, 0.09, -0.02, -0.09, 0.
 def vertical_stack():
     bodies = [_ground()]
     for i, x in enumerate(VERTICAL_STACK_OFFSETS):
-        bodies.append(_body((1.0, 1.0), 1.0, (x, 0.51 + 1.05 * i)))
-    return _scene("vertical_stack", bodies)
+        bodies.append(body_data((1.0, 1.0), 1.0, (x, 0.51 + 1.05 * i)))
+    return scene_data("vertical_stack", bodies)
 
 
 def pyramid(rows=12):
-    return _scene("pyramid" if rows == 12 else f"pyramid_{rows}", [_ground()] + _pyramid_bodies(rows))
+    return scene_data("pyramid" if rows == 12 else f"pyramid_{rows}", [_ground()] + _pyramid_bodies(rows))
 
 
 def teeter():
     bodies = [
         _ground(),
-        _body((12.0, 0.25), 100.0, (0.0, 1.0)),
-        _body((0.5, 0.5), 25.0, (-5.0, 2.0)),
-        _body((0.5, 0.5), 25.0, (-5.5, 2.0)),
-        _body((1.0, 1.0), 100.0, (5.5, 15.0)),
+        body_data((12.0, 0.25), 100.0, (0.0, 1.0)),
+        body_data((0.5, 0.5), 25.0, (-5.0, 2.0)),
+        body_data((0.5, 0.5), 25.0, (-5.5, 2.0)),
+        body_data((1.0, 1.0), 100.0, (5.5, 15.0)),
     ]
-    return _scene("teeter", bodies, [_joint(0, 1, (0.0, 1.0))])
+    return scene_data("teeter", bodies, [joint_data(0, 1, (0.0, 1.0))])
 
 
 def bridge(planks=15):
@@ -117,34 +117,34 @@ def bridge(planks=15):
     softness, bias_factor = _soft_joint_params(mass, 2.0, 0.7)
     bodies = [_ground()]
     for i in range(planks):
-        bodies.append(_body((1.0, 0.25), mass, (-8.5 + 1.25 * i, 5.0)))
-    joints = [_joint(i, i + 1, (-9.125 + 1.25 * i, 5.0), softness, bias_factor) for i in range(planks)]
-    joints.append(_joint(planks, 0, (-9.125 + 1.25 * planks, 5.0), softness, bias_factor))
-    return _scene("bridge", bodies, joints)
+        bodies.append(body_data((1.0, 0.25), mass, (-8.5 + 1.25 * i, 5.0)))
+    joints = [joint_data(i, i + 1, (-9.125 + 1.25 * i, 5.0), softness, bias_factor) for i in range(planks)]
+    joints.append(joint_data(planks, 0, (-9.125 + 1.25 * planks, 5.0), softness, bias_factor))
+    return scene_data("bridge", bodies, joints)
 
 
 def dominos():
-    bodies = [_ground(), _body((12.0, 0.5), STATIC, (-1.5, 10.0))]
+    bodies = [_ground(), body_data((12.0, 0.5), STATIC, (-1.5, 10.0))]
     for i in range(10):
-        bodies.append(_body((0.2, 2.0), 10.0, (-6.0 + 1.0 * i, 11.125), friction=0.1))
-    bodies.append(_body((14.0, 0.5), STATIC, (1.0, 6.0), rotation=0.3))
+        bodies.append(body_data((0.2, 2.0), 10.0, (-6.0 + 1.0 * i, 11.125), friction=0.1))
+    bodies.append(body_data((14.0, 0.5), STATIC, (1.0, 6.0), rotation=0.3))
     post = len(bodies)
-    bodies.append(_body((0.5, 3.0), STATIC, (-7.0, 4.0)))
+    bodies.append(body_data((0.5, 3.0), STATIC, (-7.0, 4.0)))
     plank = len(bodies)
-    bodies.append(_body((12.0, 0.25), 20.0, (-0.9, 1.0)))
+    bodies.append(body_data((12.0, 0.25), 20.0, (-0.9, 1.0)))
     swing = len(bodies)
-    bodies.append(_body((0.5, 0.5), 10.0, (-10.0, 15.0)))
+    bodies.append(body_data((0.5, 0.5), 10.0, (-10.0, 15.0)))
     pivot_box = len(bodies)
-    bodies.append(_body((2.0, 2.0), 20.0, (6.0, 2.5), friction=0.1))
+    bodies.append(body_data((2.0, 2.0), 20.0, (6.0, 2.5), friction=0.1))
     bar = len(bodies)
-    bodies.append(_body((2.0, 0.2), 10.0, (6.0, 3.6)))
+    bodies.append(body_data((2.0, 0.2), 10.0, (6.0, 3.6)))
     joints = [
-        _joint(0, plank, (-2.0, 1.0)),
-        _joint(post, swing, (-7.0, 15.0)),
-        _joint(0, pivot_box, (6.0, 2.6)),
-        _joint(pivot_box, bar, (7.0, 3.5)),
+        joint_data(0, plank, (-2.0, 1.0)),
+        joint_data(post, swing, (-7.0, 15.0)),
+        joint_data(0, pivot_box, (6.0, 2.6)),
+        joint_data(pivot_box, bar, (7.0, 3.5)),
     ]
-    return _scene("dominos", bodies, joints)
+    return scene_data("dominos", bodies, joints)
 
 
 def multi_pendulum(links=15):
@@ -154,9 +154,9 @@ def multi_pendulum(links=15):
     bodies = [_ground()]
     joints = []
     for i in range(links):
-        bodies.append(_body((0.75, 0.25), mass, (0.5 + i, y)))
-        joints.append(_joint(i, i + 1, (float(i), y), softness, bias_factor))
-    return _scene("multi_pendulum", bodies, joints)
+        bodies.append(body_data((0.75, 0.25), mass, (0.5 + i, y)))
+        joints.append(joint_data(i, i + 1, (float(i), y), softness, bias_factor))
+    return scene_data("multi_pendulum", bodies, joints)
 
 
 # ------------------------------------------------------------ the seed paper's scenarios
@@ -164,29 +164,29 @@ def multi_pendulum(links=15):
 
 def bomb_box(x=0.0, y=15.0, rotation=0.0, spin=0.0, speed=1.5):
     """Scenario 1: the bomb into one 200 kg box resting on the ground."""
-    return _scene("bomb_box", [_ground(), _body((1.0, 1.0), 200.0, (0.0, 0.5)),
+    return scene_data("bomb_box", [_ground(), body_data((1.0, 1.0), 200.0, (0.0, 0.5)),
                                _bomb(x, y, rotation, spin, speed)])
 
 
 def bomb_stack(x=0.0, y=15.0, rotation=0.0, spin=0.0, speed=1.5, boxes=10):
     """Scenario 2: the bomb into an aligned stack of 1 kg boxes with 5 cm gaps."""
-    bodies = [_ground()] + [_body((1.0, 1.0), 1.0, (0.0, 0.51 + 1.05 * i)) for i in range(boxes)]
-    return _scene("bomb_stack", bodies + [_bomb(x, y, rotation, spin, speed)])
+    bodies = [_ground()] + [body_data((1.0, 1.0), 1.0, (0.0, 0.51 + 1.05 * i)) for i in range(boxes)]
+    return scene_data("bomb_stack", bodies + [_bomb(x, y, rotation, spin, speed)])
 
 
 def bomb_pyramid(x=0.0, y=25.0, rotation=0.0, spin=0.0, speed=1.5, rows=11):
     """Scenario 3 with a bomb: the 11-row pyramid (top at 20.75 m) hit from above."""
     bodies = [_ground()] + _pyramid_bodies(rows) + [_bomb(x, y, rotation, spin, speed)]
-    return _scene("bomb_pyramid", bodies)
+    return scene_data("bomb_pyramid", bodies)
 
 
 def tall_stack(boxes=20, gap=0.05, mass=1.0, jitter=0.0, seed=1):
     """A column of 1 m boxes, `gap` apart, aligned or (jitter > 0) each shifted sideways by a
     seeded random amount of up to `jitter` m."""
     shift = random.Random(seed)
-    bodies = [_ground()] + [_body((1.0, 1.0), mass, (shift.uniform(-jitter, jitter) if jitter else 0.0,
+    bodies = [_ground()] + [body_data((1.0, 1.0), mass, (shift.uniform(-jitter, jitter) if jitter else 0.0,
                                                      0.5 + gap + (1.0 + gap) * i)) for i in range(boxes)]
-    return _scene(f"tall_stack_{boxes}", bodies)
+    return scene_data(f"tall_stack_{boxes}", bodies)
 
 
 # ---------------------------------------------------- hard cases (METRICS.md section 5)
@@ -196,22 +196,22 @@ def tall_stack(boxes=20, gap=0.05, mass=1.0, jitter=0.0, seed=1):
 
 def heavy_on_light(ratio=100.0, light=1.0):
     """Mass ratio: a 1 m box of `ratio` x `light` kg resting on a 1 m box of `light` kg."""
-    return _scene("heavy_on_light", [_ground(), _body((1.0, 1.0), light, (0.0, 0.5)),
-                                     _body((1.0, 1.0), ratio * light, (0.0, 1.5))])
+    return scene_data("heavy_on_light", [_ground(), body_data((1.0, 1.0), light, (0.0, 0.5)),
+                                     body_data((1.0, 1.0), ratio * light, (0.0, 1.5))])
 
 
 def heavy_plank(mass=200.0, light=1.0):
     """Mass ratio: a 4 m x 0.5 m plank of `mass` kg on two 0.5 m boxes of `light` kg, 3 m apart."""
-    bodies = [_ground(), _body((0.5, 0.5), light, (-1.5, 0.25)), _body((0.5, 0.5), light, (1.5, 0.25)),
-              _body((4.0, 0.5), mass, (0.0, 0.75))]
-    return _scene("heavy_plank", bodies)
+    bodies = [_ground(), body_data((0.5, 0.5), light, (-1.5, 0.25)), body_data((0.5, 0.5), light, (1.5, 0.25)),
+              body_data((4.0, 0.5), mass, (0.0, 0.75))]
+    return scene_data("heavy_plank", bodies)
 
 
 def bullet(speed=100.0, mass=0.2, target_mass=20.0, distance=5.0):
     """A 0.2 m bullet fired horizontally at `speed` m/s into the middle of a 1 m box on the ground."""
-    bodies = [_ground(), _body((1.0, 1.0), target_mass, (0.0, 0.5)),
-              _body((0.2, 0.2), mass, (-distance, 0.5), velocity=(speed, 0.0))]
-    return _scene("bullet", bodies)
+    bodies = [_ground(), body_data((1.0, 1.0), target_mass, (0.0, 0.5)),
+              body_data((0.2, 0.2), mass, (-distance, 0.5), velocity=(speed, 0.0))]
+    return scene_data("bullet", bodies)
 
 
 def overlap(percent=25.0, columns=3, rows=3):
@@ -221,14 +221,14 @@ def overlap(percent=25.0, columns=3, rows=3):
     bodies = [_ground()]
     for row in range(rows):
         for col in range(columns):
-            bodies.append(_body((1.0, 1.0), 1.0, ((col - (columns - 1) / 2.0) * step, 0.5 - (1.0 - step) + row * step)))
-    return _scene("overlap", bodies)
+            bodies.append(body_data((1.0, 1.0), 1.0, ((col - (columns - 1) / 2.0) * step, 0.5 - (1.0 - step) + row * step)))
+    return scene_data("overlap", bodies)
 
 
 def plates(thickness=0.05, count=10, width=2.0, mass=1.0):
     """Thin plates: `count` plates `thickness` m thick stacked flat on the ground."""
-    bodies = [_ground()] + [_body((width, thickness), mass, (0.0, thickness * (i + 0.5))) for i in range(count)]
-    return _scene("plates", bodies)
+    bodies = [_ground()] + [body_data((width, thickness), mass, (0.0, thickness * (i + 0.5))) for i in range(count)]
+    return scene_data("plates", bodies)
 
 
 def hanging_chain(links=30, load=100.0, link_mass=1.0):
@@ -236,14 +236,14 @@ def hanging_chain(links=30, load=100.0, link_mass=1.0):
     at its end; it starts hanging straight, at rest (rigid joints, 0.1 m gaps between links)."""
     top = links + 5.0  # the load hangs clear of the ground
     bodies = [_ground()]
-    joints = [_joint(0, 1, (0.0, top))]
+    joints = [joint_data(0, 1, (0.0, top))]
     for i in range(links):
-        bodies.append(_body((0.2, 0.9), link_mass, (0.0, top - 0.5 - i)))
+        bodies.append(body_data((0.2, 0.9), link_mass, (0.0, top - 0.5 - i)))
         if i > 0:
-            joints.append(_joint(i, i + 1, (0.0, top - i)))
-    bodies.append(_body((1.0, 1.0), load * link_mass, (0.0, top - links - 0.55)))
-    joints.append(_joint(links, links + 1, (0.0, top - links)))
-    return _scene("hanging_chain", bodies, joints)
+            joints.append(joint_data(i, i + 1, (0.0, top - i)))
+    bodies.append(body_data((1.0, 1.0), load * link_mass, (0.0, top - links - 0.55)))
+    joints.append(joint_data(links, links + 1, (0.0, top - links)))
+    return scene_data("hanging_chain", bodies, joints)
 
 
 # name -> (builder, one-line description, name of the parameter a numeric suffix sets,
