@@ -44,9 +44,11 @@ def model_teacher_iterations(model):
 
 
 def evaluate_family(model, family, launches, steps, rollouts, seed=0, show_progress=True,
-                    teacher_iterations=None):
+                    teacher_iterations=None, hybrid=None):
     """`teacher_iterations`: judge §1-2 against that many passes (a converged teacher); the
-    scene's own analytic solve is then one more solver under test."""
+    scene's own analytic solve is then one more solver under test. `hybrid`: options of the
+    hybrid solver (e.g. {"hops": 1})."""
+    hybrid = hybrid or {}
     chosen = heldout_launches(family, launches, seed)
     totals = {}
     k = model.spec.k_iterations
@@ -60,7 +62,7 @@ def evaluate_family(model, family, launches, steps, rollouts, seed=0, show_progr
             solvers["analytic_adaptive"] = AdaptiveSolver()
         solvers.update({"learned": make_solver("learned", scene, model),
                         "learned_1_member": make_solver("learned", scene, model, members=1),
-                        "hybrid": make_solver("hybrid", scene, model)})
+                        "hybrid": make_solver("hybrid", scene, model, **hybrid)})
         merge_teacher_forced(totals, teacher_forced(scene, solvers, steps, teacher))
     report = {"launches": [l.label for l in chosen], "steps": steps,
               "teacher_forced": summarise_teacher_forced(totals), "rollouts": []}
@@ -69,7 +71,8 @@ def evaluate_family(model, family, launches, steps, rollouts, seed=0, show_progr
         reference = reference_rollouts(scene, steps)
         entry = {"launch": launch.label}
         for kind in ("hybrid", "learned"):
-            entry[kind] = rollout_verdict(scene, make_solver(kind, scene, model), steps, reference)
+            options = hybrid if kind == "hybrid" else {}
+            entry[kind] = rollout_verdict(scene, make_solver(kind, scene, model, **options), steps, reference)
         report["rollouts"].append(entry)
     return report
 
@@ -149,6 +152,8 @@ def add_arguments(parser):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--teacher-iterations", type=int,
                         help="judge §1-2 against this many passes (default: what the model was trained on)")
+    parser.add_argument("--hops", type=int, default=None,
+                        help="the hybrid's neighbour deferral in arbiters (default: as many as the passes left)")
     parser.add_argument("--out", help="also write the results here as JSON")
 
 
@@ -176,7 +181,8 @@ def run(args):
               "teacher_iterations": teacher, "families": {}}
     for family in families:
         result["families"][family] = evaluate_family(model, family, args.launches, args.steps, args.rollouts,
-                                                     args.seed, teacher_iterations=teacher)
+                                                     args.seed, teacher_iterations=teacher,
+                                                     hybrid={} if args.hops is None else {"hops": args.hops})
     scenes = {heldout_launches(f, 1, args.seed)[0].label: heldout_launches(f, 1, args.seed)[0].build()
               for f in families}
     scenes["pyramid_11"] = load_scene("pyramid_11")

@@ -10,6 +10,7 @@ second. A step's best few deferred rows are copied into the world's pool (preall
 at the end of each simulated second `take()` returns what is due (the caller writes it durably in
 one transaction), and cases whose write failed are given back with `keep()` and go first.
 """
+import numba
 import numpy as np
 
 from learner.buffer import Cases
@@ -28,6 +29,18 @@ POLICY = ("per world and simulated second: out of the model's domain first, then
           "near-duplicates (features rounded to float16) once; cases a world wrote before not again")
 # A step's arrays, in this order; `codes` are the gate's codes (named when the cases are made).
 FIELDS = ("features", "pk", "label", "scale", "m_eff", "count", "friction", "codes")
+
+
+@numba.njit(cache=True)
+def best_offers(deferred, priority, floor, room):
+    """The deferred rows of the `room` highest priorities above `floor`, best first: what a step
+    offers (CaseBudget.cut gives floor and room)."""
+    if room <= 0:
+        return np.zeros(0, np.int64)
+    rows = np.flatnonzero(deferred & (priority > floor))
+    if rows.shape[0] > room:
+        rows = rows[np.argsort(-priority[rows], kind="mergesort")[:room]]
+    return rows
 
 
 class CaseBudget:
@@ -56,23 +69,15 @@ class CaseBudget:
         `floor` (the rest could not make this second's cut)."""
         return (self._floor, self._step_room if self.per_second else 0)
 
-    def offer(self, rows, arrays, priority, meta, deferred=None):
-        """A step's deferred `rows` of its `arrays` (FIELDS' order, whole step), their priorities,
-        and the Cases metadata (g_dt, method, feature_spec, scene, model_version, and a reason for
-        every row or None for the codes' own). The step's best rows are copied into the pool.
-        `deferred`: how many the step deferred, when it offers only those within `cut()`."""
-        self.offered += rows.shape[0] if deferred is None else deferred
-        if deferred is not None:
-            self.dropped += deferred - rows.shape[0]
+    def offer(self, rows, arrays, priority, meta, deferred):
+        """A step's best deferred `rows` of its `arrays` (FIELDS' order, whole step), as
+        best_offers picks them within cut(), their priorities, the Cases metadata (g_dt, method,
+        feature_spec, scene, model_version, and a reason for every row or None for the codes'
+        own) and how many arbiters the step deferred. The rows are copied into the pool."""
+        self.offered += deferred
+        self.dropped += deferred - rows.shape[0]
         if rows.shape[0] == 0:
             return
-        if self.per_second == 0:
-            self.dropped += rows.shape[0]
-            return
-        if rows.shape[0] > self._step_room:
-            best = np.argpartition(-priority, self._step_room - 1)[:self._step_room]
-            self.dropped += rows.shape[0] - best.shape[0]
-            rows, priority = rows[best], priority[best]
         if self._pool is None:
             self._pool = tuple(np.empty((self._capacity,) + a.shape[1:], a.dtype) for a in arrays)
         if self._n + rows.shape[0] > self._capacity:

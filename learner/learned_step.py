@@ -29,6 +29,7 @@ from engine.solvers.box2d_lite import contact_pass, iterate, load_pair, pack_poi
 from engine.solvers.schedule import masked_levels
 from engine.solvers.whole_step import collide_inputs, unpack
 from engine.tolerance import ABSOLUTE, tolerance
+from learner.case_budget import best_offers
 from learner.features import extract_into, impulses
 from learner.forward import forward_into, mean_prediction
 from learner.gate import ACCEPTED, CONVERGED, OUT_OF_DOMAIN, SKIPPED, UNCERTIFIED, decide_kernel
@@ -283,17 +284,6 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
                               joint_awake, adaptive)
     offered = best_offers(deferred, priority, cut[0], cut[1])
     return codes, features, scale, m_eff, pk, impulses(arb), offered, priority[offered], frozen
-
-
-@numba.njit(cache=True)
-def best_offers(deferred, priority, floor, room):
-    """The deferred arbiters of the `room` highest priorities above `floor`, best first."""
-    if room <= 0:
-        return np.zeros(0, np.int64)
-    rows = np.flatnonzero(deferred & (priority > floor))
-    if rows.shape[0] > room:
-        rows = rows[np.argsort(-priority[rows], kind="mergesort")[:room]]
-    return rows
 
 
 # ------------------------------------------------------------------ whole steps (no sleeping)

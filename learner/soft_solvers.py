@@ -10,7 +10,7 @@ import numpy as np
 
 from engine.solvers import soft_step
 from learner import gate
-from learner.case_budget import DEFAULT_PER_SECOND
+from learner.case_budget import DEFAULT_PER_SECOND, best_offers
 from learner.soft_features import METHOD, SoftFeatureSpec, feature_args, gravity_h, spec_of, teacher_options
 from learner.soft_kernels import hybrid_substeps, learned_substeps
 from learner.solvers import HybridSolver, step_stats
@@ -125,11 +125,13 @@ class SoftStepHybridSolver(HybridSolver):
             if deferred.any():
                 arb = world.arbiters
                 priority = np.where(codes[deferred] == gate.OUT_OF_DOMAIN, np.inf, 1.0)
-                arrays = (features[deferred], pk[deferred], label[deferred], scale[deferred], m_eff[deferred],
-                          np.broadcast_to(arb.count, deferred.shape)[deferred],
-                          np.broadcast_to(arb.friction, deferred.shape)[deferred], codes[deferred])
-                self.budget.offer(np.arange(priority.shape[0]), arrays, priority,
+                rows = best_offers(np.ones(priority.shape[0], np.bool_), priority, *self.budget.cut())
+                # The step's substeps flattened, then only the rows offered copied.
+                sub, row = np.divmod(np.flatnonzero(deferred.ravel())[rows], deferred.shape[1])
+                arrays = (features[sub, row], pk[sub, row], label[sub, row], scale[sub, row], m_eff[sub, row],
+                          arb.count[row], arb.friction[row], codes[sub, row])
+                self.budget.offer(np.arange(rows.shape[0]), arrays, priority[rows],
                                   (gravity_h(world), METHOD, self.spec.key, self.scene_label, self.model_version,
-                                   None if use_model else reason))
+                                   None if use_model else reason), int(priority.shape[0]))
         self._end_step()
         return substep_totals(world, learned=learned, reasons=reasons)

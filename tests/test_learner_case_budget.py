@@ -4,7 +4,7 @@ import pytest
 
 from engine import World, load_scene
 from learner.buffer import DeferralBuffer
-from learner.case_budget import CaseBudget
+from learner.case_budget import CaseBudget, best_offers
 from learner.factory import make_solver
 from learner_helpers import fresh_copy, tiny_model
 
@@ -18,7 +18,10 @@ def step_arrays(features):
 
 
 def offer(budget, features, priority):
-    budget.offer(np.arange(features.shape[0]), step_arrays(features), np.asarray(priority, dtype=float), META)
+    """A step that deferred every row offers what best_offers picks within the budget's cut."""
+    priority = np.asarray(priority, dtype=float)
+    rows = best_offers(np.ones(priority.shape[0], np.bool_), priority, *budget.cut())
+    budget.offer(rows, step_arrays(features), priority[rows], META, priority.shape[0])
 
 
 def test_a_second_keeps_its_budget_best_first():
