@@ -216,7 +216,9 @@ def run(args):
         record_curve(point["model"], {"k": point["k"], "launches": result["launches"], "steps": result["steps"],
                                       "families": point["families"]})
     if args.register:
-        register_models(result, Path(args.register) / "models")
+        from service.settings import models_dir
+
+        register_models(result, models_dir(args.register))
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,6 @@
 """
 import json
 import sys
-from pathlib import Path
 
 from engine import load_scene
 from engine.replay import replay
@@ -40,9 +39,9 @@ def make_solver(args, scene):
     if args.model is not None:
         raise SystemExit("give --model or --model-k, not both")
     from learner.registry import ModelRegistry
-    from service.settings import default_data_dir
+    from service.settings import default_data_dir, models_dir
 
-    registry = ModelRegistry((Path(args.data_dir) if args.data_dir else default_data_dir()) / "models")
+    registry = ModelRegistry(models_dir(args.data_dir or default_data_dir()))
     version = registry.version_for_k(scene.method, args.model_k)
     if version is None:
         raise SystemExit(f"--model-k: no registered {scene.method} model with K = {args.model_k} "

@@ -53,6 +53,11 @@ def default_data_dir():
     return Path(base) / "hybrid-impulse"
 
 
+def models_dir(data_dir):
+    """Where the model registry of a data directory lives."""
+    return Path(data_dir) / "models"
+
+
 def _split_hosts(value):
     if isinstance(value, str):
         value = [part for part in (p.strip() for p in value.split(",")) if part]
@@ -122,7 +127,7 @@ class Settings(BaseSettings):
 
     @property
     def models_dir(self):
-        return self.data_dir / "models"
+        return models_dir(self.data_dir)
 
     @property
     def buffer_path(self):
