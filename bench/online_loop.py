@@ -14,6 +14,9 @@ Parts:
            buffer's default budget and with a budget of zero (no buffer writes).
   loop     families the shipped model has not seen: the hybrid's deferral on held-out launches,
            a buffer filled by a few training launches, one retraining, the deferral again.
+  network  where the hybrid asks the network: 300 steps after 30 on pyramid_11, pyramid_20 and
+           bomb_pyramid, the share of arbiters asked, skipped (the island skip) and deferred, and
+           how many answers the network gave that were kept.
   certificate
            the certificate's tolerance against deferral and precision (teacher-forced, held-out
            launches of scenarios 2 and 3), and the floor: the share of arbiters whose residual
@@ -45,7 +48,10 @@ from learner.retrain import retrain
 from learner.sweeps import heldout_launches
 
 COST_SCENES = ("pyramid_11", "bomb_pyramid", "bomb_stack", "bomb_box")
-PARTS = ("pyramid", "cost", "http", "loop", "certificate")
+PARTS = ("pyramid", "cost", "http", "loop", "network", "certificate")
+NETWORK_SCENES = ("pyramid_11", "pyramid_20", "bomb_pyramid")
+# The reasons of arbiters the network answered (a skipped or out-of-domain one was not asked).
+ASKED = ("uncertain", "inadmissible", "uncertified")
 CERTIFICATES = (1.0, 2.0, 3.0, 5.0)
 
 
@@ -88,6 +94,26 @@ def pyramid(model):
         print(f"  steps {start:>3}-{end:<3}  learned {100 * learned:5.1f} %  converged {100 * converged:5.1f} %  "
               f"deferred {100 * deferred:5.1f} %   largest speed at step {end}: hybrid {speed:.4f} m/s, "
               f"analytic {reference:.4f} m/s")
+
+
+def network_use(model):
+    print("where the hybrid asks the network, 300 steps after 30 (shares of all arbiter solves):")
+    for name in NETWORK_SCENES:
+        scene = load_scene(name)
+        world = World(scene, solver=make_solver("hybrid", scene, model))
+        world.step(30)
+        totals = dict.fromkeys(("arbiters", "learned", "deferred", "skipped", "asked"), 0)
+        for _ in range(300):
+            stats = world.step()
+            reasons = stats["deferral_reasons"]
+            totals["arbiters"] += stats["learned"] + stats["converged"] + stats["deferred"]
+            totals["learned"] += stats["learned"]
+            totals["deferred"] += stats["deferred"]
+            totals["skipped"] += reasons["skipped"]
+            totals["asked"] += stats["learned"] + sum(reasons[r] for r in ASKED)
+        n = max(totals["arbiters"], 1)
+        print(f"  {name:<13} asked {100 * totals['asked'] / n:5.1f} %  skipped {100 * totals['skipped'] / n:5.1f} %  "
+              f"deferred {100 * totals['deferred'] / n:5.1f} %  learned answers kept {totals['learned']}")
 
 
 # ------------------------------------------------------------------ cost in process
@@ -306,6 +332,8 @@ def run(args):
         http(args.repeats)
     if "loop" in parts:
         loop([f.strip() for f in args.families.split(",") if f.strip()])
+    if "network" in parts:
+        network_use(model)
     if "certificate" in parts:
         certificate_curve(model, args.launches)
         residual_floor(model, args.launches)
