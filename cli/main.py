@@ -22,6 +22,7 @@ BENCHES = {
     "service": ("bench.service_load", "concurrent HTTP clients stepping worlds"),
     "speed-vs-error": ("bench.report", "the speed-against-error report"),
     "online": ("bench.online_loop", "the hybrid's deferral, buffer cost and retraining loop"),
+    "graph-study": ("bench.graph_study", "a study: message passing over the contact graph at low K"),
     "k-curve": ("bench.k_curve", "prediction rate, deferral and cost against the passes K before the network"),
 }
 

@@ -1,0 +1,197 @@
+"""`hybrid-impulse bench graph-study`: can message passing over the contact graph predict the
+10-pass impulses from few passes? A study, not a shipped model.
+
+Records every `--every`-th step of the shipped recipe's training launches and of 4 held-out
+launches per scenario, as graphs: the arbiters' features after K passes (learner/features.py),
+edges between arbiters that share a dynamic body (with their normals' dot and cross products
+and which side of each the body is), and the 10-pass impulses as labels. Then trains one network
+of `--rounds` rounds of summed messages (0: the per-arbiter network alone) with METRICS.md's
+tolerance loss, and prints the held-out prediction rate per scenario beside the K passes alone.
+
+    hybrid-impulse bench graph-study --k 2 --rounds 6      # about 5 minutes on one core
+    hybrid-impulse bench graph-study --k 2 --rounds 0      # the per-arbiter baseline
+"""
+import time
+
+import numpy as np
+
+from engine import World
+from engine.solvers.box2d_lite import iterate
+from engine.tolerance import tolerance
+from learner.datagen import PRESETS
+from learner.defaults import DEFAULT_FEATURES
+from learner.features import FeatureSpec, feature_args, gravity_dt, impulses
+from learner.gate import slot_mask
+from learner.learned_step import cheap_passes, featurise
+from learner.sweeps import heldout_launches, training_launches
+
+
+class GraphRecorder:
+    """The analytic solve, recording every `every`-th step's contact graph."""
+
+    name = "graph-recorder"
+
+    def __init__(self, spec, every):
+        self.spec, self.every, self.graphs = spec, every, []
+
+    def solve(self, world):
+        arb, k = world.arbiters, self.spec.k_iterations
+        take = arb.body1.shape[0] > 0 and world.step_count % self.every == 0
+        warm, previous = cheap_passes(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
+                                      k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
+        if take:
+            x, scale, m_eff = featurise(arb, world.vel, world.angvel, world.inv_mass, world.inv_inertia, warm,
+                                        previous, feature_args(world, self.spec))
+            graph = {"x": x.astype(np.float32), "pk": impulses(arb), "scale": scale, "m_eff": m_eff,
+                     "count": arb.count.copy(), "g_dt": gravity_dt(world)}
+            graph.update(_edges(arb.body1, arb.body2, arb.normal, world.inv_mass > 0))
+        iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia, world.iterations - k,
+                world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
+        if take:
+            graph["p_ref"] = impulses(arb)
+            self.graphs.append(graph)
+
+
+def _edges(body1, body2, normal, dynamic):
+    """Directed edges between arbiters sharing a dynamic body, and their four edge features."""
+    touching = {}
+    for a in range(body1.shape[0]):
+        for side, b in ((-1.0, body1[a]), (1.0, body2[a])):
+            if dynamic[b]:
+                touching.setdefault(int(b), []).append((a, side))
+    src, dst, features = [], [], []
+    for pairs in touching.values():
+        for a, sa in pairs:
+            for b, sb in pairs:
+                if a != b:
+                    dot = normal[a] @ normal[b]
+                    cross = normal[a, 0] * normal[b, 1] - normal[a, 1] * normal[b, 0]
+                    src.append(a)
+                    dst.append(b)
+                    features.append((sa * sb * dot, sa * sb * cross, sa, sb))
+    return {"src": np.array(src, np.int64), "dst": np.array(dst, np.int64),
+            "edge": np.array(features, np.float32).reshape(-1, 4)}
+
+
+def record(launches, spec, every, steps):
+    graphs = []
+    for launch in launches:
+        recorder = GraphRecorder(spec, every)
+        World(launch.build(), solver=recorder).step(steps)
+        for graph in recorder.graphs:
+            graph["family"] = launch.family
+        graphs += recorder.graphs
+    return graphs
+
+
+def _network(torch, n_features, hidden, rounds):
+    nn = torch.nn
+
+    class GraphNetwork(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.encode = nn.Sequential(nn.Linear(n_features, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+            self.message = nn.ModuleList(nn.Sequential(nn.Linear(hidden + 4, hidden), nn.ReLU()) for _ in range(rounds))
+            self.update = nn.ModuleList(nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU()) for _ in range(rounds))
+            self.decode = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 4))
+            with torch.no_grad():
+                self.decode[-1].weight.mul_(0.1)  # start near the K passes' answer
+
+        def forward(self, x, src, dst, edge):
+            h = self.encode(x)
+            for message, update in zip(self.message, self.update):
+                summed = torch.zeros_like(h).index_add_(0, dst, message(torch.cat([h[src], edge], 1)))
+                h = h + update(torch.cat([h, summed], 1))
+            return self.decode(h)
+
+    return GraphNetwork()
+
+
+def _batch(torch, graphs, mean, std):
+    """Graphs joined into one, as tensors: x, src, dst, edge, target, scale, 1 / tolerance, mask."""
+    offsets = np.cumsum([0] + [g["x"].shape[0] for g in graphs[:-1]])
+    join = np.concatenate
+
+    def tensor(values, dtype=torch.float32):
+        return torch.as_tensor(join(values), dtype=dtype)
+
+    return (tensor([(g["x"] - mean) / std for g in graphs]),
+            tensor([g["src"] + o for g, o in zip(graphs, offsets)], torch.int64),
+            tensor([g["dst"] + o for g, o in zip(graphs, offsets)], torch.int64),
+            tensor([g["edge"] for g in graphs]),
+            tensor([(g["p_ref"] - g["pk"]) / g["scale"][:, None] for g in graphs]),
+            tensor([g["scale"] for g in graphs]),
+            tensor([1.0 / _tolerance(g) for g in graphs]),
+            tensor([slot_mask(g["count"]) for g in graphs]))
+
+
+def _tolerance(g):
+    return tolerance(np.sqrt((g["p_ref"] ** 2).sum(axis=1)), g["m_eff"], g["g_dt"])
+
+
+def rates(torch, net, graphs, mean, std):
+    """{family: (model rate, K passes' rate)} by METRICS.md §1."""
+    hits = {}
+    with torch.no_grad():
+        for g in graphs:
+            x, src, dst, edge, _, _, _, mask = _batch(torch, [g], mean, std)
+            p = (g["pk"] + net(x, src, dst, edge).numpy() * g["scale"][:, None]) * mask.numpy()
+            tol = _tolerance(g)
+            ok = np.sqrt(((p - g["p_ref"]) ** 2).sum(axis=1)) <= tol
+            ok_passes = np.sqrt(((g["pk"] - g["p_ref"]) ** 2).sum(axis=1)) <= tol
+            h = hits.setdefault(g["family"], np.zeros(3))
+            h += (ok.sum(), ok_passes.sum(), ok.shape[0])
+    return {family: (h[0] / h[2], h[1] / h[2]) for family, h in hits.items()}
+
+
+def add_arguments(parser):
+    parser.add_argument("--k", type=int, default=2, help="analytic passes before the features (default 2)")
+    parser.add_argument("--rounds", type=int, default=6, help="message rounds (0: per-arbiter only; default 6)")
+    parser.add_argument("--hidden", type=int, default=64)
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--every", type=int, default=3, help="record every n-th step (default 3)")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def run(args):
+    if not 0 <= args.k <= 10 or args.rounds < 0 or args.hidden < 1 or args.epochs < 1 or args.every < 1:
+        print("error: --k from 0 to 10, --rounds >= 0, --hidden, --epochs and --every >= 1")
+        return 2
+    import torch
+
+    torch.set_num_threads(1)
+    torch.manual_seed(args.seed)
+    spec = FeatureSpec.from_dict({**DEFAULT_FEATURES, "k_iterations": args.k})
+    recipe = PRESETS["default"]
+    launches = []
+    for family, options in recipe["families"].items():
+        launches += training_launches(family, stride=options.get("stride", 1), count=options.get("count", 0),
+                                      seed=recipe["seed"])
+    train = record(launches, spec, args.every, recipe["steps"])
+    test = record([l for f in ("scenario1", "scenario2", "scenario3") for l in heldout_launches(f, 4, args.seed)],
+                  spec, args.every, recipe["steps"])
+    x = np.concatenate([g["x"] for g in train])
+    mean, std = x.mean(axis=0), x.std(axis=0)
+    std[std < 1e-9] = 1.0
+    print(f"K = {args.k}, {args.rounds} rounds: {len(train)} training graphs ({x.shape[0]} arbiters), "
+          f"{len(test)} held-out graphs")
+    net = _network(torch, x.shape[1], args.hidden, args.rounds)
+    optimiser = torch.optim.Adam(net.parameters(), lr=2e-3)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, args.epochs)
+    rng = np.random.default_rng(args.seed)
+    for epoch in range(1, args.epochs + 1):
+        started, total, order = time.time(), 0.0, rng.permutation(len(train))
+        for i in range(0, len(order), 16):
+            x_b, src, dst, edge, target, scale, inv_tol, mask = _batch(torch, [train[j] for j in order[i:i + 16]],
+                                                                      mean, std)
+            diff = (net(x_b, src, dst, edge) - target) * mask * scale[:, None]
+            loss = torch.log1p((diff * diff).sum(dim=1) * inv_tol * inv_tol).mean()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            total += loss.item()
+        schedule.step()
+        print(f"  epoch {epoch:3d}  loss {total / -(-len(order) // 16):.4f}  {time.time() - started:.0f} s", flush=True)
+    for family, (model, passes) in sorted(rates(torch, net, test, mean, std).items()):
+        print(f"  {family}: network {100 * model:5.1f} %   {args.k} passes alone {100 * passes:5.1f} %")
+    return 0
