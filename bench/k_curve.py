@@ -27,10 +27,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from engine.solvers.box2d_lite import Box2DLiteSolver  # noqa: E402
-from bench.evaluate import time_steps  # noqa: E402
-from bench.teacher_forcing import (merge_teacher_forced, reference_rollouts, rollout_verdict,  # noqa: E402
-                                   summarise_teacher_forced, teacher_forced)
+from bench.evaluate import evaluate_family, time_steps  # noqa: E402
 from learner.defaults import DEFAULT_CONFIG, DEFAULT_FEATURES, default_model_dir  # noqa: E402
 from learner.factory import make_solver  # noqa: E402
 from learner.model import load_model, record_curve  # noqa: E402
@@ -67,25 +64,15 @@ def model_for_k(k, models_dir, seed=0, show_progress=True):
 
 
 def measure_family(model, family, launches, steps, rollouts, seed=0):
-    """One K's point for one family: rates, the hybrid's deferral and precision, its rollouts."""
-    k = model.spec.k_iterations
-    totals = {}
-    chosen = heldout_launches(family, launches, seed)
-    for launch in chosen:
-        scene = launch.build()
-        solvers = {"passes": Box2DLiteSolver(iterations=k), "learned": make_solver("learned", scene, model),
-                   "hybrid": make_solver("hybrid", scene, model)}
-        merge_teacher_forced(totals, teacher_forced(scene, solvers, steps))
-    summary = summarise_teacher_forced(totals)
-    hybrid = summary["hybrid"].get("hybrid", {})  # absent while nothing touched anything
-    tracked = 0
-    for launch in chosen[:rollouts]:
-        scene = launch.build()
-        tracked += rollout_verdict(scene, make_solver("hybrid", scene, model), steps,
-                                   reference_rollouts(scene, steps))["tracks"]
-    return {"passes_rate": summary["passes"]["prediction_rate"], "model_rate": summary["learned"]["prediction_rate"],
-            "hybrid_rate": summary["hybrid"]["prediction_rate"], "deferral": hybrid.get("deferral_rate"),
-            "precision": hybrid.get("acceptance_precision"), "rollouts": rollouts, "rollouts_tracking": tracked}
+    """One K's point for one family, from evaluate's measures: the K passes' and the model's
+    rates, the hybrid's deferral, precision and rollouts."""
+    report = evaluate_family(model, family, launches, steps, rollouts, seed, show_progress=False)
+    measures = report["teacher_forced"]
+    hybrid = measures["hybrid"].get("hybrid", {})  # absent while nothing touched anything
+    return {"passes_rate": measures[f"analytic_{model.spec.k_iterations}_iterations"]["prediction_rate"],
+            "model_rate": measures["learned"]["prediction_rate"], "hybrid_rate": measures["hybrid"]["prediction_rate"],
+            "deferral": hybrid.get("deferral_rate"), "precision": hybrid.get("acceptance_precision"),
+            "rollouts": rollouts, "rollouts_tracking": sum(r["hybrid"]["tracks"] for r in report["rollouts"])}
 
 
 def measure_cost(model, family, steps, repeats, seed=0):

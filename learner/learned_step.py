@@ -256,7 +256,6 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
     # The certificate, on the state with every candidate answer in place.
     if rows.shape[0]:
         residual = residuals(arb, awake, vel, angvel, inv_mass, inv_inertia)
-        limit = certificate_limits(arb, inv_mass, g_dt, certificate)
     accept = np.zeros(n, np.bool_)
     for a in range(n):
         if not awake[a]:
