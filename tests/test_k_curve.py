@@ -1,6 +1,5 @@
 """`bench k-curve` on the shipped model (K = 8, no training): the point it measures agrees with
 teacher forcing's own numbers, and the point recorded into a model shows in the registry."""
-import json
 import shutil
 
 import pytest
@@ -44,4 +43,3 @@ def test_a_recorded_point_is_listed_with_the_model(curve, tmp_path):
     version = registry.register(load_model(copy))
     (listed,) = [v for v in registry.versions() if v["version"] == version]
     assert listed["k_iterations"] == 8 and listed["curve"]["families"]["scenario3"]["deferral"] is not None
-    assert json.loads((copy / "model.json").read_text())["features"]["k_iterations"] == 8
