@@ -13,7 +13,7 @@ import numpy as np
 
 from engine import World, load_scene, scene_from_dict
 from engine.catalog import scene_dict, solver_scene
-from engine.solvers.adaptive import DEFAULT_TOLERANCE_FACTOR, PROTOTYPE, AdaptiveSolver
+from engine.solvers.adaptive import DEFAULTS, PROTOTYPE, AdaptiveSolver
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from bench.tracking import envelope, kinetic_energy, rollout, tracks
 
@@ -68,7 +68,7 @@ def _configs():
     out = {"plain": _plain()}
     out.update({name: _adaptive(kw) for name, kw in ADAPTIVE_CONFIGS.items()})
     out.update({f"tol x{f:g}": _adaptive({"tolerance_factor": f}) for f in CURVE_FACTORS
-                if f != DEFAULT_TOLERANCE_FACTOR})
+                if f != DEFAULTS.adaptive_tolerance_factor})
     out.update({name: _plain(n) for name, n in CONTROLS.items()})
     return out
 

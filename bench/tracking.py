@@ -125,19 +125,17 @@ def _more_iterations(scene):
 
 
 def _substeps(scene):
-    from engine.solvers.soft_step import DEFAULTS
-
-    return int(scene.solver.get("substeps", DEFAULTS["substeps"]))
+    return scene.solver.substeps
 
 
 def _fewer_substeps(scene):
     if _substeps(scene) < 2:
         raise ValueError("the scene has no substep to take away")
-    return dataclasses.replace(scene, solver={**scene.solver, "substeps": _substeps(scene) - 1})
+    return dataclasses.replace(scene, solver=dataclasses.replace(scene.solver, substeps=_substeps(scene) - 1))
 
 
 def _more_substeps(scene):
-    return dataclasses.replace(scene, solver={**scene.solver, "substeps": _substeps(scene) + 1})
+    return dataclasses.replace(scene, solver=dataclasses.replace(scene.solver, substeps=_substeps(scene) + 1))
 
 
 # method -> the same scene with its solver one notch cheaper (METRICS.md §3: 9 iterations

@@ -11,12 +11,6 @@ body touches it, on World.wake / World.set_body, or when its state is changed di
 import numba
 import numpy as np
 
-# Box2D's defaults: under 5 cm/s and 2 degrees/s for half a second (Box2D v3's linear
-# threshold; v2 used 1 cm/s, which Box2D-Lite's jittery stacks rarely reach).
-LINEAR_SPEED = 0.05
-ANGULAR_SPEED = np.deg2rad(2.0)
-SLEEP_TIME = 0.5
-
 AWAKE = -1  # island label of an awake body
 
 
@@ -126,8 +120,7 @@ def disturbed_islands(island, pos, angle, vel, angvel, rest_pos, rest_angle):
 class Sleep:
     """Which bodies sleep, in which island, and since when they have been at rest."""
 
-    def __init__(self, dynamic, linear_speed=LINEAR_SPEED, angular_speed=ANGULAR_SPEED,
-                 sleep_time=SLEEP_TIME):
+    def __init__(self, dynamic, linear_speed, angular_speed, sleep_time):
         self.dynamic = np.asarray(dynamic, dtype=np.bool_)
         self.linear_speed = float(linear_speed)
         self.angular_speed = float(angular_speed)
@@ -136,9 +129,7 @@ class Sleep:
 
     @classmethod
     def from_options(cls, options, dynamic):
-        return cls(dynamic, options.get("sleep_linear_speed", LINEAR_SPEED),
-                   options.get("sleep_angular_speed", ANGULAR_SPEED),
-                   options.get("sleep_time", SLEEP_TIME))
+        return cls(dynamic, options.sleep_linear_speed, options.sleep_angular_speed, options.sleep_time)
 
     def reset(self):
         n = self.dynamic.shape[0]

@@ -6,8 +6,10 @@ service passing the message on, can tell exactly what to fix.
 import gzip
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+
+from engine.options import MAX_ITERATIONS, METHOD_OPTIONS, Box2DLiteOptions, WorkOptions
 
 FORMAT = "impulse-scene/1"
 
@@ -23,7 +25,6 @@ JOINT_KEYS = {"body1", "body2", "anchor", "softness", "bias_factor"}
 
 # Guards against scenes no engine step could handle in reasonable time or memory.
 MAX_BODIES = 20_000
-MAX_ITERATIONS = 10_000
 
 
 class SceneError(ValueError):
@@ -77,11 +78,11 @@ class Scene:
     accumulate_impulses: bool = True
     warm_starting: bool = True
     position_correction: bool = True
-    solver: dict = field(default_factory=lambda: {"method": "box2d-lite"})
+    solver: WorkOptions = field(default_factory=Box2DLiteOptions)  # the method's typed options
 
     @property
     def method(self):
-        return self.solver.get("method", "box2d-lite")
+        return self.solver.method
 
     def to_dict(self):
         out = {
@@ -91,8 +92,8 @@ class Scene:
             "bodies": [b.to_dict() for b in self.bodies],
             "joints": [j.to_dict() for j in self.joints],
         }
-        if self.solver != {"method": "box2d-lite"}:
-            out["solver"] = dict(self.solver)
+        if self.solver != Box2DLiteOptions():
+            out["solver"] = self.solver.to_dict()
         return out
 
 
@@ -149,42 +150,6 @@ def _mapping(value, where, allowed):
     return value
 
 
-def _option(check, **limits):
-    """A solver-option checker: (value, field path) -> the validated value."""
-    return lambda value, where: check(value, where, **limits)
-
-
-# Options each analytic method accepts in the scene's "solver" block, with a checker per
-# option returning the validated value (or raising SceneError naming `solver.<option>`).
-# Defaults live with the method (engine/solvers/soft_step.py DEFAULTS); every method also
-# accepts WORK_OPTIONS (below).
-SOLVER_OPTIONS = {
-    "box2d-lite": {},
-    "soft-step": {
-        "substeps": _option(_integer, minimum=1, maximum=64),
-        "max_substeps": _option(_integer, minimum=1, maximum=64),
-        "iterations": _option(_integer, minimum=1, maximum=100),
-        "relax_iterations": _option(_integer, minimum=0, maximum=100),
-        # A spring faster than the substep rate is no longer soft; 0 means rigid.
-        "contact_hertz": _option(_number, minimum=0.0, maximum=1000.0),
-        "contact_damping_ratio": _option(_number, minimum=0.0, maximum=1000.0),
-        "joint_hertz": _option(_number, minimum=0.0, maximum=1000.0),
-        "joint_damping_ratio": _option(_number, minimum=0.0, maximum=1000.0),
-        "max_push_speed": _option(_number, positive=True, maximum=1000.0),
-        "linear_slop": _option(_number, minimum=0.0, maximum=1.0),
-        "speculative_distance": _option(_number, minimum=0.0, maximum=10.0),
-        "speed_margin": _boolean,
-        "block_solve": _boolean,
-        "heavy_mass_ratio": _option(_number, minimum=1.0),
-        "heavy_iterations": _option(_integer, minimum=0, maximum=100),
-        "heavy_relax_iterations": _option(_integer, minimum=0, maximum=100),
-        "recovery_iterations": _option(_integer, minimum=0, maximum=100),
-        "recovery_relax_iterations": _option(_integer, minimum=0, maximum=100),
-        "sweep": _boolean,
-    },
-}
-
-
 def _body(data, where):
     _mapping(data, where, BODY_KEYS)
     if "size" not in data:
@@ -222,41 +187,33 @@ def _joint(data, where, n_bodies, bodies):
     )
 
 
-# Work-saving options every method honours, all off by default: adaptive iterations
-# (engine/solvers/adaptive.py) and sleeping islands (engine/islands.py).
-WORK_OPTIONS = {
-    "adaptive": _boolean,
-    "adaptive_min_iterations": lambda v, where: _integer(v, where, minimum=1, maximum=MAX_ITERATIONS),
-    "adaptive_tolerance_factor": lambda v, where: _number(v, where, minimum=0.0, maximum=1e6),
-    "adaptive_relative_tolerance": lambda v, where: _number(v, where, minimum=0.0, maximum=1e6),
-    "sleep": _boolean,
-    "sleep_linear_speed": lambda v, where: _number(v, where, minimum=0.0, maximum=1e6),
-    "sleep_angular_speed": lambda v, where: _number(v, where, minimum=0.0, maximum=1e6),
-    "sleep_time": lambda v, where: _number(v, where, positive=True, maximum=1e6),
-}
-# A threshold without its switch would silently do nothing: name it instead.
-WORK_OPTION_SWITCH = {key: key.split("_")[0] for key in WORK_OPTIONS if "_" in key}
-for _options in SOLVER_OPTIONS.values():
-    _options.update(WORK_OPTIONS)
+def _option_value(spec, value, where):
+    """A given option value, checked by its field's type and bounds."""
+    bounds = {k: v for k, v in spec.metadata.items() if k != "requires"}
+    if spec.type is bool:
+        return _boolean(value, where)
+    if spec.type is int:
+        return _integer(value, where, **bounds)
+    if value is None and spec.default is None:
+        return None  # null: the method's own choice
+    return _number(value, where, **bounds)
 
 
 def _solver_block(data):
     if not isinstance(data, dict):
         raise SceneError("solver", "must be an object")
     method = data.get("method", "box2d-lite")
-    if method not in SOLVER_OPTIONS:
-        raise SceneError("solver.method", f"unknown method {method!r} (known: {', '.join(SOLVER_OPTIONS)})")
-    options = SOLVER_OPTIONS[method]
-    _mapping(data, "solver", {"method", *options})
-    out = {"method": method}
-    for key, value in data.items():
-        if key == "method":
-            continue
-        out[key] = options[key](value, f"solver.{key}")
-    for key, switch in WORK_OPTION_SWITCH.items():
-        if key in out and out.get(switch) is not True:
+    if method not in METHOD_OPTIONS:
+        raise SceneError("solver.method", f"unknown method {method!r} (known: {', '.join(METHOD_OPTIONS)})")
+    options = METHOD_OPTIONS[method]
+    specs = {spec.name: spec for spec in fields(options)}
+    _mapping(data, "solver", {"method", *specs})
+    given = {key: _option_value(specs[key], value, f"solver.{key}") for key, value in data.items() if key != "method"}
+    for key in given:
+        switch = specs[key].metadata.get("requires")
+        if switch and given.get(switch) is not True:
             raise SceneError(f"solver.{key}", f"applies only with solver.{switch}: true")
-    return out
+    return options(**given)
 
 
 def scene_from_dict(data):

@@ -16,12 +16,13 @@ its `bias_imp` column by the soft bias; then the soft-step columns below. Impuls
 substep, so the tolerance's absolute term uses |g| h (h the substep) in place of |g| dt.
 """
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numba
 import numpy as np
 
 from engine.arbiters import Arbiters
+from engine.options import WORK_FIELDS, SoftStepOptions
 from engine.solvers import soft_step
 from engine.solvers.soft_step import H, SLOP, contact_bias, plain_contact_passes
 from engine.tolerance import tolerance
@@ -30,7 +31,8 @@ from learner.features import COMPRESSORS, FeatureSpec, extract_into, gravity_dt_
 METHOD = "soft-step"
 # The options a model's teacher depends on (and the position correction): a world whose
 # soft-step options differ is out of the model's domain as a whole.
-TEACHER_OPTIONS = tuple(k for k in soft_step.DEFAULTS if k not in ("speculative_distance", "speed_margin", "sweep"))
+TEACHER_OPTIONS = tuple(f.name for f in fields(SoftStepOptions)
+                        if f.name not in WORK_FIELDS | {"speculative_distance", "speed_margin", "sweep"})
 
 ARBITER_EXTRA = ("mass_scale", "impulse_scale", "passes", "log10_soft_scale", "stack_depth")
 SLOT_EXTRA = ("speculative", "soft_bias_imp", "iso_dn", "iso_dt", "iso_vn_imp")
@@ -91,9 +93,8 @@ def stack_depth(body1, body2, inv_mass):
 
 def teacher_options(scene):
     """The soft-step options (defaults filled in) and position correction the teacher used."""
-    options = dict(soft_step.DEFAULTS)
-    options.update({k: v for k, v in scene.solver.items() if k in soft_step.DEFAULTS})
-    out = {k: options[k] for k in TEACHER_OPTIONS}
+    options = scene.solver if isinstance(scene.solver, SoftStepOptions) else SoftStepOptions()
+    out = {k: getattr(options, k) for k in TEACHER_OPTIONS}
     out["position_correction"] = bool(scene.position_correction)
     return out
 

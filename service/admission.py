@@ -9,6 +9,7 @@ can fall into a heap they did not start in.
 import numpy as np
 
 from engine.broadphase import bounds
+from engine.options import SoftStepOptions
 
 # Bytes the engine keeps per arbiter (29 floats and 5 integers in its flat store), for messages.
 ARBITER_BYTES = (29 + 5) * 8
@@ -18,9 +19,9 @@ CHUNK_ROWS = 64
 
 def passes_per_step(world):
     """Contact passes one step makes over each arbiter: iterations, or substeps x (biased + relax)."""
-    options = getattr(world.method, "options", None)
-    if options is not None and "substeps" in options:
-        return max(1, int(options["substeps"]) * (int(options["iterations"]) + int(options["relax_iterations"])))
+    options = world.scene.solver
+    if isinstance(options, SoftStepOptions):
+        return max(1, options.substeps * (options.iterations + options.relax_iterations))
     return max(1, int(world.iterations))
 
 

@@ -4,13 +4,16 @@ import numpy as np
 import pytest
 
 from conftest import reference_files
+from engine.options import Box2DLiteOptions
 from engine import SceneError, World, load_scene, scene_from_dict
 from engine.catalog import scene_dict
 from engine.scene import read_json
 from engine import arbiters as arbiter_store
-from engine.solvers.adaptive import DEFAULT_MIN_ITERATIONS, PROTOTYPE, AdaptiveSolver, iterate_adaptive
+from engine.solvers.adaptive import PROTOTYPE, AdaptiveSolver, iterate_adaptive
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from engine.world import integrate_velocities
+
+DEFAULT_MIN_ITERATIONS = Box2DLiteOptions().adaptive_min_iterations
 
 
 def with_solver_block(name, **options):
@@ -121,7 +124,7 @@ def test_options_are_off_by_default_and_round_trip():
     assert isinstance(World(load_scene("single_box")).solver, Box2DLiteSolver)
     scene = with_solver_block("single_box", adaptive=True, adaptive_tolerance_factor=0.5)
     again = scene_from_dict(scene.to_dict())
-    assert again.solver == {"method": "box2d-lite", "adaptive": True, "adaptive_tolerance_factor": 0.5}
+    assert again.solver == Box2DLiteOptions(adaptive=True, adaptive_tolerance_factor=0.5)
     assert World(again).solver.tolerance_factor == 0.5
 
 

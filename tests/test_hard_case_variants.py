@@ -6,6 +6,7 @@ import pytest
 
 from bench.hard_case_variants import JITTER, evaluate_variant, variant, variant_scene
 from bench.hard_cases import CATEGORIES, CRITERIA_OF, PUSH_SPEED_LIMIT
+from engine.options import SoftStepOptions
 from engine.solvers.soft_step import island_push_limits
 
 SEEDS = range(3)
@@ -100,7 +101,7 @@ def test_substeps_follow_what_the_stacks_need():
     from engine.catalog import solver_scene
     from engine.solvers import soft_step
 
-    base = soft_step.DEFAULTS["substeps"]
+    base = SoftStepOptions().substeps
     pyramid = World(solver_scene("pyramid_20", "soft-step"))
     pyramid.step(60)
     assert pyramid.method.substeps == base  # no column of single supports: the cost stays
@@ -109,7 +110,7 @@ def test_substeps_follow_what_the_stacks_need():
         column = World(solver_scene(f"tall_stack_{boxes}", "soft-step", None, {"gap": 0.0}))
         column.step(5)
         used.append(column.method.substeps)
-    assert base <= used[0] < used[1] <= soft_step.DEFAULTS["max_substeps"]
+    assert base <= used[0] < used[1] <= SoftStepOptions().max_substeps
     # The limit holds, and a max_substeps at the base turns the adaptation off.
     for options, most in (({"max_substeps": 6}, 6), ({"max_substeps": base}, base)):
         column = World(solver_scene("tall_stack_40", "soft-step", options, {"gap": 0.0}))

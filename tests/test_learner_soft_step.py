@@ -4,6 +4,7 @@ import functools
 import numpy as np
 import pytest
 
+from engine.options import SoftStepOptions
 from engine import World
 from engine.catalog import scene_dict
 from engine.scene import scene_from_dict
@@ -113,7 +114,7 @@ def test_the_soft_step_model_is_never_used_on_a_box2d_lite_world():
 def test_other_soft_step_options_are_out_of_the_models_domain():
     model = fresh_copy(shipped("soft-step"))
     model.forward = None
-    scene = soft("bomb_box", {"x": 1.0}, substeps=soft_method.DEFAULTS["substeps"] // 2)
+    scene = soft("bomb_box", {"x": 1.0}, substeps=SoftStepOptions().substeps // 2)
     plain, hybrid, stats = run_both(scene, make_solver("hybrid", scene, model), 40)
     assert same_state(plain, hybrid)
     assert sum(s["deferral_reasons"]["out_of_domain"] for s in stats) == sum(s["arbiters"] for s in stats) > 0
@@ -179,7 +180,7 @@ def test_a_tiny_soft_step_dataset_trains_a_soft_step_model():
     data = soft_data.generate(soft_data.PRESETS["tiny"])
     assert data.manifest["method"] == "soft-step" and set(data.families()) >= {"scenario1", "hard"}
     model = soft_data.train(data, {"max_epochs": 2, "hidden": [8]}, show_progress=False)
-    assert model.method == "soft-step" and model.info["soft_step"]["options"]["substeps"] == soft_method.DEFAULTS["substeps"]
+    assert model.method == "soft-step" and model.info["soft_step"]["options"]["substeps"] == SoftStepOptions().substeps
     assert model.info["features"]["kind"] == "soft-step"
     assert model.forward(data["features"][:5]).shape == (5, 5, 4) and 0.0 <= model.threshold
 
@@ -188,6 +189,6 @@ def test_the_chaos_envelope_of_soft_step_takes_one_substep_away():
     from bench.tracking import one_notch_fewer, one_notch_more
 
     scene = soft("bomb_box", substeps=6)
-    assert one_notch_fewer(scene).solver == {"method": "soft-step", "substeps": 5}
-    default = soft_method.DEFAULTS["substeps"]
-    assert one_notch_more(soft("bomb_box")).solver["substeps"] == default + 1
+    assert one_notch_fewer(scene).solver == SoftStepOptions(substeps=5)
+    default = SoftStepOptions().substeps
+    assert one_notch_more(soft("bomb_box")).solver.substeps == default + 1

@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from engine.options import SoftStepOptions
 from engine import SceneError, World, load_scene, scene_from_dict
 from engine.catalog import scene_dict
 from engine.solvers import soft_step
@@ -42,10 +43,21 @@ def test_box2d_lite_takes_no_soft_step_options():
 def test_options_survive_a_round_trip_and_reach_the_method():
     scene = soft_scene("single_box", substeps=8, block_solve=False)
     again = scene_from_dict(scene.to_dict())
-    assert again.solver == {"method": "soft-step", "substeps": 8, "block_solve": False}
+    assert again.solver == SoftStepOptions(substeps=8, block_solve=False)
     world = World(again)
     assert isinstance(world.method, SoftStepMethod)
     assert world.method.substeps == 8 and world.method.h == pytest.approx(again.dt / 8)
+
+
+def test_options_are_typed_and_a_null_spring_rate_means_the_methods_own():
+    scene = soft_scene("single_box", contact_hertz=None, joint_hertz=30, substeps=4)
+    assert scene.solver.joint_hertz == 30.0 and isinstance(scene.solver.joint_hertz, float)
+    assert scene.solver.contact_hertz is None
+    # Defaults given explicitly are not written back: the block says only what differs.
+    assert scene.to_dict()["solver"] == {"method": "soft-step", "joint_hertz": 30.0}
+    with pytest.raises(SceneError) as err:
+        soft_scene("single_box", substeps=None)
+    assert err.value.field == "solver.substeps"
 
 
 class DelegatingSolver:
@@ -72,7 +84,7 @@ def test_the_solver_seam_reproduces_the_fused_kernel_bit_for_bit(name):
         fused.step()
         stats = seam.step()
         assert np.array_equal(fused.pos, seam.pos) and np.array_equal(fused.angvel, seam.angvel)
-        assert fused.method.substeps == seam.method.substeps >= soft_step.DEFAULTS["substeps"]
+        assert fused.method.substeps == seam.method.substeps >= SoftStepOptions().substeps
         total += seam.method.substeps
         assert stats == {"solves": seam.method.substeps}  # summed over the substeps
     assert solver.calls == total
@@ -120,7 +132,7 @@ def test_momentum_is_conserved_without_gravity():
 def test_a_box_comes_to_rest_on_the_ground_within_the_slop():
     world = World(soft_scene("single_box"))
     world.step(240)
-    assert world.pos[1, 1] == pytest.approx(0.5, abs=2 * soft_step.DEFAULTS["linear_slop"])
+    assert world.pos[1, 1] == pytest.approx(0.5, abs=2 * SoftStepOptions().linear_slop)
     assert abs(world.vel[1]).max() < 1e-6
 
 
@@ -130,7 +142,7 @@ def test_speculative_margins_cover_a_fast_body_s_reach():
     soft = World(soft_scene("bullet_200"))
     margin = soft.method.contact_margins(soft)
     assert margin[2] >= 200.0 * soft.dt  # the bullet reaches 3.3 m within one step
-    assert margin[0] == pytest.approx(0.5 * soft_step.DEFAULTS["speculative_distance"])
+    assert margin[0] == pytest.approx(0.5 * SoftStepOptions().speculative_distance)
     soft.collide()  # 4.4 m away: already a speculative contact, positive separation
     assert soft.arbiters.count.sum() >= 2 and soft.arbiters.separation.max() > 0.0
 

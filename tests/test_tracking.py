@@ -4,6 +4,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from engine.options import SoftStepOptions
 from engine import load_scene
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from bench.tracking import (CHECKPOINTS, ERROR_FLOOR, Trajectory, envelope, one_notch_fewer,
@@ -105,12 +106,11 @@ def test_soft_step_one_notch_is_one_substep():
     data = scene_dict("bomb_box")
     data["solver"] = {"method": "soft-step", "substeps": 16}
     scene = scene_from_dict(data)
-    assert one_notch_fewer(scene).solver["substeps"] == 15
-    assert one_notch_fewer(scene).solver["method"] == "soft-step"
-    from engine.solvers.soft_step import DEFAULTS
+    assert one_notch_fewer(scene).solver.substeps == 15
+    assert one_notch_fewer(scene).solver.method == "soft-step"
 
     data["solver"] = {"method": "soft-step"}  # the method's default
-    assert one_notch_fewer(scene_from_dict(data)).solver["substeps"] == DEFAULTS["substeps"] - 1
+    assert one_notch_fewer(scene_from_dict(data)).solver.substeps == SoftStepOptions().substeps - 1
     data["solver"] = {"method": "soft-step", "substeps": 1}
     with pytest.raises(ValueError):
         one_notch_fewer(scene_from_dict(data))

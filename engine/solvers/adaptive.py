@@ -21,19 +21,14 @@ import numba
 import numpy as np
 
 from engine.joints import apply_joint_impulse
+from engine.options import WorkOptions
 # The plain kernel's per-arbiter solves, so both kernels share one arithmetic.
 from engine.solvers.box2d_lite import (BIAS, MASS_N, MASS_T, R1X, R1Y, R2X, R2Y, iterate, load_pair,
                                        pack_points, point_impulses, store_pair)
 from engine.solvers.schedule import level_order
 from engine.tolerance import ABSOLUTE, RELATIVE
 
-# Defaults: one pass for all, then an arbiter freezes once a pass changes its impulses by less
-# than a tenth of a step of gravity on its effective mass (10 x the absolute part, none of the
-# relative one: that part lets a stack's heavily loaded arbiters freeze with large absolute
-# errors, and a body's velocity error is the absolute impulse error over its mass).
-DEFAULT_MIN_ITERATIONS = 1
-DEFAULT_TOLERANCE_FACTOR = 10.0
-DEFAULT_RELATIVE_TOLERANCE = 0.0
+DEFAULTS = WorkOptions()  # the scene's defaults (engine/options.py) are the solver's
 # The prototype's "convergence freeze" (LEARNING-NOTES.md), as AdaptiveSolver keywords.
 PROTOTYPE = {"min_iterations": 2, "tolerance_factor": 0.1, "relative_tolerance": RELATIVE}
 
@@ -276,9 +271,9 @@ class AdaptiveSolver:
 
     name = "analytic"
 
-    def __init__(self, min_iterations=DEFAULT_MIN_ITERATIONS, max_iterations=None,
-                 tolerance_factor=DEFAULT_TOLERANCE_FACTOR, check_every=1, rejoin=True,
-                 relative_tolerance=DEFAULT_RELATIVE_TOLERANCE):
+    def __init__(self, min_iterations=DEFAULTS.adaptive_min_iterations, max_iterations=None,
+                 tolerance_factor=DEFAULTS.adaptive_tolerance_factor, check_every=1, rejoin=True,
+                 relative_tolerance=DEFAULTS.adaptive_relative_tolerance):
         self.check_every = _check_count(check_every, "check_every", 1)
         if not isinstance(rejoin, (bool, np.bool_)):
             raise ValueError(f"rejoin: must be True or False, got {rejoin!r}")

@@ -12,8 +12,7 @@ from engine.broadphase import CACHE_NEEDED, grown_pair_cache, new_pair_cache
 from engine.integrate import integrate_velocities
 from engine.protocols import WholeStepSolver
 from engine.solvers import whole_step as kernels
-from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TOLERANCE, DEFAULT_TOLERANCE_FACTOR,
-                                     NOT_ADAPTIVE, AdaptiveSolver)
+from engine.solvers.adaptive import NOT_ADAPTIVE, AdaptiveSolver
 from engine.solvers.box2d_lite import Box2DLiteSolver
 
 # Box2D-Lite's position correction: fraction of penetration removed per step, and the
@@ -43,12 +42,11 @@ class Box2DLiteMethod:
         self._solver_whole = False
 
     def default_solver(self):
-        if self._options.get("adaptive"):
-            return AdaptiveSolver(
-                min_iterations=self._options.get("adaptive_min_iterations", DEFAULT_MIN_ITERATIONS),
-                tolerance_factor=self._options.get("adaptive_tolerance_factor", DEFAULT_TOLERANCE_FACTOR),
-                relative_tolerance=self._options.get("adaptive_relative_tolerance", DEFAULT_RELATIVE_TOLERANCE),
-            )
+        options = self._options
+        if options.adaptive:
+            return AdaptiveSolver(min_iterations=options.adaptive_min_iterations,
+                                  tolerance_factor=options.adaptive_tolerance_factor,
+                                  relative_tolerance=options.adaptive_relative_tolerance)
         return Box2DLiteSolver()
 
     def contact_margins(self, world):

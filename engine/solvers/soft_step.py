@@ -46,42 +46,7 @@ from engine.solvers.box2d_lite import apply_pair as _push
 from engine.solvers.box2d_lite import max_of as _max
 from engine.solvers.box2d_lite import min_of as _min
 from engine.solvers.soft_sweep import sweep_fast_bodies
-from engine.solvers.adaptive import (DEFAULT_MIN_ITERATIONS, DEFAULT_RELATIVE_TOLERANCE, DEFAULT_TOLERANCE_FACTOR,
-                                     below_tolerance, gravity_tolerances)
-
-# Option defaults; every one can be set in the scene's "solver" block (engine/scene.py checks them).
-DEFAULTS = {
-    # Box2D v3's 4 at least, up to max_substeps in a step whose stacks need stiffer contacts
-    # than 4 give (required_stiffness: tall columns, heavy boxes on light towers, thin plates);
-    # a scene without such stacks (the 20-row pyramid) costs under 2x a box2d-lite step.
-    "substeps": 4,
-    "max_substeps": 64,
-    "iterations": 1,             # biased passes per substep (Box2D v3: 1)
-    # Past Box2D v3's defaults (30 Hz contacts, 60 Hz / 2 joints, 1 relax pass, 5 mm slop):
-    # a soft contact sags under a load F by F / (m_eff omega^2) and every contact keeps its slop,
-    # so a 50-box stack loses decimetres; contacts as stiff as the substeps allow, joints twice
-    # that, and a 1 mm slop keep tall stacks and a chain under a 100:1 load within 0.3 m, a
-    # second relax pass keeps the 20-row pyramid from spreading (`hybrid-impulse bench stability`).
-    "relax_iterations": 2,       # unbiased passes per substep
-    "contact_hertz": None,       # None: a quarter of the substep rate (60 Hz at 4 x 60 Hz), the most
-    "contact_damping_ratio": 10.0,
-    "joint_hertz": None,         # None: twice the contact stiffness
-    "joint_damping_ratio": 10.0,
-    "max_push_speed": 3.0,       # m/s: overlapping boxes separate no faster than this
-    "linear_slop": 0.001,        # m of penetration left alone, so resting contacts do not jitter
-    "speculative_distance": 0.02,  # m: contacts exist this far before touching
-    "speed_margin": True,        # widen the speculative margin by each body's reach in a step
-    "block_solve": True,
-    "heavy_mass_ratio": 10.0,
-    "heavy_iterations": 2,
-    "heavy_relax_iterations": 4,
-    # While a push-out is at its cap (bodies created overlapping are being pushed apart), the
-    # passes added per substep: one more relax keeps piles of overlapping boxes from toppling.
-    "recovery_iterations": 0,
-    "recovery_relax_iterations": 1,
-    # Fast bodies are swept against the bodies they had no contact with (soft_sweep.py).
-    "sweep": True,
-}
+from engine.solvers.adaptive import below_tolerance, gravity_tolerances
 
 # The margin on required_stiffness's estimates: a column's Rayleigh bound is not its exact
 # buckling load, and a contact sinking to the slop and the sag limit must stay shallow.
@@ -541,12 +506,10 @@ def plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bia
 def adaptive_parameters(options, gravity, h):
     """Stage.adaptive from the scene's solver options: (on, minimum passes, tolerance factor,
     |g| h, relative tolerance); all zero, off, unless "adaptive" is set."""
-    if not options.get("adaptive"):
+    if not options.adaptive:
         return np.zeros(5)
-    return np.array([1.0, options.get("adaptive_min_iterations", DEFAULT_MIN_ITERATIONS),
-                     options.get("adaptive_tolerance_factor", DEFAULT_TOLERANCE_FACTOR),
-                     float(np.hypot(gravity[0], gravity[1])) * h,
-                     options.get("adaptive_relative_tolerance", DEFAULT_RELATIVE_TOLERANCE)])
+    return np.array([1.0, options.adaptive_min_iterations, options.adaptive_tolerance_factor,
+                     float(np.hypot(gravity[0], gravity[1])) * h, options.adaptive_relative_tolerance])
 
 
 @numba.njit(cache=True)
@@ -741,25 +704,23 @@ class SoftStepMethod:
     name = "soft-step"
 
     def __init__(self, scene):
-        options = dict(DEFAULTS)
-        options.update({k: v for k, v in scene.solver.items() if k != "method"})
-        self.options = options
+        self.options = options = scene.solver
         self.dt = scene.dt
-        self.block_solve = options["block_solve"]
+        self.block_solve = options.block_solve
         self.use_bias = scene.position_correction
-        self.max_substeps = max(options["substeps"], options["max_substeps"])
+        self.max_substeps = max(options.substeps, options.max_substeps)
         self.need = 0.0  # the contact stiffness the stacks need (omega^2), fading (_choose_substeps)
-        self._set_substeps(options["substeps"])
+        self._set_substeps(options.substeps)
         self.stage = None  # this step's Stage, built after collide
         self.substep = 0   # index of the substep being solved
-        self.passes = options["iterations"]
+        self.passes = options.iterations
         self.joint_mass_ratio = _joint_mass_ratio(scene)
 
     def _contact_hertz(self, substeps):
         """The contact spring's frequency at `substeps`: Box2D v3 keeps it at most a quarter
         of the substep rate."""
         rate = 0.25 * substeps / self.dt
-        hertz = self.options["contact_hertz"]
+        hertz = self.options.contact_hertz
         return rate if hertz is None else min(hertz, rate)
 
     def _set_substeps(self, substeps):
@@ -768,32 +729,32 @@ class SoftStepMethod:
         self.substeps = substeps
         self.h = self.dt / substeps
         hertz = self._contact_hertz(substeps)
-        zeta = options["contact_damping_ratio"]
+        zeta = options.contact_damping_ratio
         # Contacts against static bodies are twice as stiff (Box2D v3).
         self.contact_soft = np.array(soft_coefficients(hertz, zeta, self.h))
         self.static_soft = np.array(soft_coefficients(2.0 * hertz, zeta, self.h))
-        joint_hertz = 2.0 * hertz if options["joint_hertz"] is None else options["joint_hertz"]
-        self.joint_soft = np.array(soft_coefficients(joint_hertz, options["joint_damping_ratio"], self.h))
-        self.params = np.array([self.h, options["max_push_speed"], options["linear_slop"]])
+        joint_hertz = 2.0 * hertz if options.joint_hertz is None else options.joint_hertz
+        self.joint_soft = np.array(soft_coefficients(joint_hertz, options.joint_damping_ratio, self.h))
+        self.params = np.array([self.h, options.max_push_speed, options.linear_slop])
 
     def _choose_substeps(self, world):
         """The fewest substeps from `substeps` to `max_substeps` whose contact springs hold this
         step's stacks (required_stiffness, from last step's impulses); warm-start impulses are
         rescaled to the new substep length."""
-        if self.max_substeps == self.options["substeps"]:
+        if self.max_substeps == self.options.substeps:
             return
         arb = world.arbiters
         need = STIFFNESS_SAFETY * required_stiffness(
             arb.body1, arb.body2, arb.count, arb.normal, arb.pn, world.half, world.angle, world.inv_mass,
             world.inv_inertia, self.h, float(np.hypot(*world.gravity)), SAG_FRACTION)
-        if self.options["joint_hertz"] is None and world.joints.body1.shape[0]:
+        if self.options.joint_hertz is None and world.joints.body1.shape[0]:
             # Joints are twice as stiff as contacts: omega^2 four times.
             jt = world.joints
             need = max(need, 0.25 * joint_stretch_stiffness(jt.body1, jt.body2, jt.p, world.inv_mass, self.h,
                                                             JOINT_STRETCH))
         # A need fades over seconds, so a stack's substeps do not flicker with its impulses.
         need = self.need = max(need, NEED_DECAY * self.need)
-        substeps = self.options["substeps"]
+        substeps = self.options.substeps
         while substeps < self.max_substeps and (2.0 * math.pi * self._contact_hertz(substeps)) ** 2 < need:
             substeps += 1
         if substeps != self.substeps:
@@ -809,13 +770,13 @@ class SoftStepMethod:
     def reset(self, world):
         self.stage = None
         self.need = 0.0
-        self._set_substeps(self.options["substeps"])
+        self._set_substeps(self.options.substeps)
 
     def contact_margins(self, world):
         """Half the speculative distance per body, plus (speed_margin) its reach in one step."""
-        reach_dt = world.dt if self.options["speed_margin"] else 0.0
+        reach_dt = world.dt if self.options.speed_margin else 0.0
         return speculative_margins(world.vel, world.angvel, world.half, world.inv_mass,
-                                   0.5 * self.options["speculative_distance"], reach_dt,
+                                   0.5 * self.options.speculative_distance, reach_dt,
                                    float(np.hypot(*world.gravity)) * world.dt)
 
     def advance(self, world):
@@ -832,20 +793,20 @@ class SoftStepMethod:
         island_push_limits(arb.body1, arb.body2, world.inv_mass, self.params[MAX_PUSH], self.stage.push)
         worst_ratio, capped = prepare_contacts(arb, self.stage, world.pos, world.inv_mass,
                                        world.inv_inertia, self.contact_soft, self.static_soft)
-        heavy = max(worst_ratio, self.joint_mass_ratio) >= self.options["heavy_mass_ratio"]
-        self.passes = self.options["iterations"] + (self.options["heavy_iterations"] if heavy else 0)
-        relax_passes = self.options["relax_iterations"] + (
-            self.options["heavy_relax_iterations"] if heavy else 0)
+        heavy = max(worst_ratio, self.joint_mass_ratio) >= self.options.heavy_mass_ratio
+        self.passes = self.options.iterations + (self.options.heavy_iterations if heavy else 0)
+        relax_passes = self.options.relax_iterations + (
+            self.options.heavy_relax_iterations if heavy else 0)
         if self.use_bias and capped:
-            self.passes += self.options["recovery_iterations"]
-            relax_passes += self.options["recovery_relax_iterations"]
+            self.passes += self.options.recovery_iterations
+            relax_passes += self.options.recovery_relax_iterations
         # A SubstepSolver (the method's own, the learner's) runs the whole loop in one call;
         # any other solver is called per substep.
         if isinstance(world.solver, SubstepSolver):
             stats = world.solver.run_substeps(world, relax_passes)
         else:
             stats = self._substep_loop(world, relax_passes)
-        if self.options["sweep"]:
+        if self.options.sweep:
             sweep_fast_bodies(self.stage.pos0, self.stage.angle0, world.pos, world.angle, world.half,
                               world.inv_mass, arb.body1, arb.body2, arb.count)
         return stats
@@ -854,7 +815,7 @@ class SoftStepMethod:
         """With adaptive iterations, a step reports its contact solves' work (every substep's
         biased and relax solves): arbiter passes, and arbiters frozen at the end of each solve,
         summed; None without (the plain method reports nothing)."""
-        if not self.options.get("adaptive"):
+        if not self.options.adaptive:
             return None
         return {"arbiter_passes": int(passes), "frozen": int(frozen)}
 
