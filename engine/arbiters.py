@@ -30,26 +30,6 @@ Arbiters = namedtuple(
 
 
 @numba.njit(cache=True)
-def allocate(n):
-    return Arbiters(
-        np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n),
-        np.empty((n, 2)), np.empty((n, 2, 2)), np.empty((n, 2)), np.empty((n, 2), np.int64),
-        np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2)),
-        np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2)),
-        np.zeros((n, 2, 2)), np.zeros((n, 2, 2)),
-    )
-
-
-@numba.njit(cache=True)
-def _shrink(a, n):
-    return Arbiters(
-        a.body1[:n], a.body2[:n], a.count[:n], a.friction[:n], a.normal[:n], a.position[:n],
-        a.separation[:n], a.feature[:n], a.pn[:n], a.pt[:n], a.pnb[:n], a.mass_n[:n],
-        a.mass_t[:n], a.bias[:n], a.r1[:n], a.r2[:n],
-    )
-
-
-@numba.njit(cache=True)
 def _copy_arbiter(src, i, dst, k):
     dst.body1[k] = src.body1[i]
     dst.body2[k] = src.body2[i]
@@ -70,71 +50,16 @@ def _copy_arbiter(src, i, dst, k):
 
 
 def empty():
-    return allocate(0)
+    return flat_views(np.empty(0), np.empty(0, np.int64))
 
 
-@numba.njit(cache=True)
-def update_arbiters(pairs, pos, angle, half, friction, margin, old, warm_starting, awake=None):
-    """Collide every candidate pair and carry matching contacts' impulses over from `old`.
-
-    margin[i] is body i's share of the speculative distance: a pair keeps points up to
-    margin[b1] + margin[b2] apart (all zeros for box2d-lite: touching or penetrating only).
-
-    `pairs` and `old` are both sorted by (body1, body2), so the match is a merge walk.
-    A pair without contacts has no arbiter; a new contact whose feature id matches an old
-    contact of the same pair inherits its accumulated impulses when warm starting.
-    With `awake` (per body; static bodies False), a pair with no awake body keeps its old
-    arbiter as it was: neither body has moved, so colliding again would give the same one.
-    """
-    new = allocate(pairs.shape[0])
-    return _shrink(new, collide_into(pairs, pos, angle, half, friction, margin, old, warm_starting, awake, new))
-
-
-@numba.njit(cache=True)
-def collide_into(pairs, pos, angle, half, friction, margin, old, warm_starting, awake, new):
-    """update_arbiters writing into `new` (room for every pair; impulses zero); returns how
-    many arbiters it wrote."""
-    # Each body's rotation once, not once per pair it is in (the same numbers either way).
-    cos = np.empty(angle.shape[0])
-    sin = np.empty(angle.shape[0])
-    for i in range(angle.shape[0]):
-        cos[i] = np.cos(angle[i])
-        sin[i] = np.sin(angle[i])
-    n_new = 0
-    j = 0
+@numba.njit(inline="always")
+def _find(old, j, b1, b2):
+    """Walk `old` (sorted by pair) on from j to the first arbiter not before (b1, b2)."""
     n_old = old.body1.shape[0]
-    for k in range(pairs.shape[0]):
-        b1 = pairs[k, 0]
-        b2 = pairs[k, 1]
-        if awake is not None and not awake[b1] and not awake[b2]:
-            while j < n_old and (old.body1[j] < b1 or (old.body1[j] == b1 and old.body2[j] < b2)):
-                j += 1
-            if j < n_old and old.body1[j] == b1 and old.body2[j] == b2:
-                _copy_arbiter(old, j, new, n_new)
-                n_new += 1
-            continue
-        (count, nx, ny, x0, y0, sep0, f0, x1, y1, sep1, f1) = collide_boxes_rotated(
-            pos[b1, 0], pos[b1, 1], cos[b1], sin[b1], half[b1, 0], half[b1, 1],
-            pos[b2, 0], pos[b2, 1], cos[b2], sin[b2], half[b2, 0], half[b2, 1], margin[b1] + margin[b2])
-        if count == 0:
-            continue
-        new.normal[n_new, 0] = nx
-        new.normal[n_new, 1] = ny
-        new.position[n_new, 0, 0] = x0
-        new.position[n_new, 0, 1] = y0
-        new.separation[n_new, 0] = sep0
-        new.feature[n_new, 0] = f0
-        new.position[n_new, 1, 0] = x1
-        new.position[n_new, 1, 1] = y1
-        new.separation[n_new, 1] = sep1
-        new.feature[n_new, 1] = f1
-        new.body1[n_new] = b1
-        new.body2[n_new] = b2
-        new.count[n_new] = count
-        new.friction[n_new] = np.sqrt(friction[b1] * friction[b2])
-        j = _inherit(old, j, b1, b2, new, n_new, count, warm_starting)
-        n_new += 1
-    return n_new
+    while j < n_old and (old.body1[j] < b1 or (old.body1[j] == b1 and old.body2[j] < b2)):
+        j += 1
+    return j
 
 
 @numba.njit(inline="always")
@@ -142,10 +67,8 @@ def _inherit(old, j, b1, b2, new, k, count, warm_starting):
     """Warm start arbiter k of `new` (pair b1, b2): walk `old` (sorted) on from j to the pair and
     give each new contact the impulses of the old contact with its feature id; returns the walk's
     position for the next pair."""
-    n_old = old.body1.shape[0]
-    while j < n_old and (old.body1[j] < b1 or (old.body1[j] == b1 and old.body2[j] < b2)):
-        j += 1
-    if warm_starting and j < n_old and old.body1[j] == b1 and old.body2[j] == b2:
+    j = _find(old, j, b1, b2)
+    if warm_starting and j < old.body1.shape[0] and old.body1[j] == b1 and old.body2[j] == b2:
         for c in range(count):
             for o in range(old.count[j]):
                 if old.feature[j, o] == new.feature[k, c]:
@@ -259,22 +182,36 @@ COLLIDE_FLOATS = 9
 
 
 @numba.njit(cache=True)
-def update_arbiters_flat(pairs, pos, cos, sin, half, friction, margin, old, warm_starting):
-    """update_arbiters (no sleeping) with the new store in flat storage: (float64 array, int64
-    array) and their views (from_flat), the same numbers; cos and sin are of each body's rotation.
+def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old, warm_starting, awake=None):
+    """Collide every candidate pair and carry matching contacts' impulses over from `old`:
+    this step's store flat, (float64 array, int64 array), and its views (from_flat).
+
+    cos and sin are of each body's rotation. margin[i] is body i's share of the speculative
+    distance: a pair keeps points up to margin[b1] + margin[b2] apart (all zeros for box2d-lite:
+    touching or penetrating only). `pairs` and `old` are both sorted by (body1, body2), so the
+    match is a merge walk. A pair without contacts has no arbiter; a new contact whose feature id
+    matches an old contact of the same pair inherits its accumulated impulses when warm starting.
+    With `awake` (per body; static bodies False), a pair with no awake body keeps its old arbiter
+    as it was: neither body has moved, so colliding again would give the same one.
 
     Two passes: the narrow phase of every pair into a scratch of the touching ones, then the
     store made at its final size and filled, so that only the blocks that start at zero are
-    zeroed and nothing is moved after (a store sized for every pair and compacted afterwards
-    cost a quarter more)."""
+    zeroed and nothing is moved after."""
     n_pairs = pairs.shape[0]
     # Per touching pair: normal, the two points and separations; its pair, count and features.
     found = np.empty((n_pairs, 8))
-    ids = np.empty((n_pairs, 4), np.int64)
+    ids = np.empty((n_pairs, 4), np.int64)  # count -1: a sleeping pair's old arbiter, ids[n, 2]
     n = 0
+    j = 0
     for k in range(n_pairs):
         b1 = pairs[k, 0]
         b2 = pairs[k, 1]
+        if awake is not None and not awake[b1] and not awake[b2]:
+            j = _find(old, j, b1, b2)
+            if j < old.body1.shape[0] and old.body1[j] == b1 and old.body2[j] == b2:
+                ids[n, 0], ids[n, 1], ids[n, 2] = k, -1, j
+                n += 1
+            continue
         (count, nx, ny, x0, y0, sep0, f0, x1, y1, sep1, f1) = collide_boxes_rotated(
             pos[b1, 0], pos[b1, 1], cos[b1], sin[b1], half[b1, 0], half[b1, 1],
             pos[b2, 0], pos[b2, 1], cos[b2], sin[b2], half[b2, 0], half[b2, 1], margin[b1] + margin[b2])
@@ -295,6 +232,9 @@ def update_arbiters_flat(pairs, pos, cos, sin, half, friction, margin, old, warm
         b1 = pairs[k, 0]
         b2 = pairs[k, 1]
         count = ids[a, 1]
+        if count == -1:
+            _copy_arbiter(old, ids[a, 2], new, a)
+            continue
         new.body1[a] = b1
         new.body2[a] = b2
         new.count[a] = count

@@ -18,7 +18,7 @@ ABSOLUTE_TOL = 0.01
 IN1_SHIFT, OUT1_SHIFT, IN2_SHIFT, OUT2_SHIFT = 0, 3, 6, 9
 EDGE_MASK = 7
 
-# What collide_boxes returns for a separated pair.
+# What collide_boxes_rotated returns for a separated pair.
 NO_CONTACT = (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0.0, 0.0, 0.0, 0)
 
 
@@ -121,13 +121,6 @@ def _reference_face(px, py, c, s, hx, hy, fnx, fny, along_x):
     snx, sny = c, s
     side = px * snx + py * sny
     return front, snx, sny, -side + hx, side + hx, EDGE2, EDGE4
-
-
-@numba.njit(cache=True)
-def collide_boxes(pax, pay, angle_a, hax, hay, pbx, pby, angle_b, hbx, hby, margin):
-    """collide_boxes_rotated with the rotations' cosines and sines computed here."""
-    return collide_boxes_rotated(pax, pay, np.cos(angle_a), np.sin(angle_a), hax, hay,
-                                 pbx, pby, np.cos(angle_b), np.sin(angle_b), hbx, hby, margin)
 
 
 @numba.njit(cache=True)

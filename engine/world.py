@@ -20,7 +20,7 @@ import numpy as np
 
 from engine import arbiters as arbiter_store
 from engine.arbiters import prestep_contacts, update_arbiters
-from engine.broadphase import overlapping_pairs
+from engine.broadphase import overlapping_pairs, rotations
 from engine.integrate import integrate_forces, integrate_velocities  # noqa: F401 (re-exported)
 from engine.islands import Sleep
 from engine.joints import joint_views, joints_to_flat, make_joints, prestep_joints
@@ -245,13 +245,14 @@ class World:
         """
         margin = self.method.contact_margins(self)
         pairs = overlapping_pairs(self.pos, self.angle, self.half, self.inv_mass, margin)
+        cos, sin = rotations(self.angle)
+        awake = None if self.sleep is None else self.sleep.awake
+        fl, it, views = update_arbiters(pairs, self.pos, cos, sin, self.half, self.friction, margin,
+                                        self.arbiters, self.warm_starting, awake)
+        self._flat, self._arbiters = (fl, it), views
         if self.sleep is None:
-            self.arbiters = update_arbiters(pairs, self.pos, self.angle, self.half, self.friction,
-                                            margin, self.arbiters, self.warm_starting)
-            self.arbiter_awake = np.ones(self.arbiters.body1.shape[0], dtype=np.bool_)
+            self.arbiter_awake = np.ones(views.body1.shape[0], dtype=np.bool_)
             return
-        self.arbiters = update_arbiters(pairs, self.pos, self.angle, self.half, self.friction,
-                                        margin, self.arbiters, self.warm_starting, self.sleep.awake)
         self.sleep.wake_touched(self.arbiters)
         self.arbiter_awake = self.sleep.arbiter_mask(self.arbiters)
         self.joint_awake = self.sleep.joint_mask(self.joints)

@@ -112,10 +112,11 @@ def test_broad_phase_finds_exactly_the_all_pairs_contacts(name, steps):
         if world.step_count % 20:
             continue
         from engine.arbiters import update_arbiters
+        from engine.broadphase import rotations
 
         def touching(pairs):
-            arb = update_arbiters(pairs, world.pos, world.angle, world.half, world.friction,
-                                  no_margin, world.arbiters, True)
+            _, _, arb = update_arbiters(pairs, world.pos, *rotations(world.angle), world.half, world.friction,
+                                        no_margin, world.arbiters, True)
             return list(zip(arb.body1.tolist(), arb.body2.tolist()))
 
         fast = touching(overlapping_pairs(world.pos, world.angle, world.half, world.inv_mass, no_margin))

@@ -327,15 +327,6 @@ def update_separations(arb, stage, pos, angle):
 
 
 @numba.njit(cache=True)
-def _normal_speed(arb, a, c, vel, angvel, b1, b2):
-    r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
-    r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
-    dvx = (vel[b2, 0] - angvel[b2] * r2y) - (vel[b1, 0] - angvel[b1] * r1y)
-    dvy = (vel[b2, 1] + angvel[b2] * r2x) - (vel[b1, 1] + angvel[b1] * r1x)
-    return dvx * arb.normal[a, 0] + dvy * arb.normal[a, 1]
-
-
-@numba.njit(cache=True)
 def warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint_awake):
     """Apply every accumulated impulse (contacts and joints) at the start of a substep."""
     for a in range(arb.body1.shape[0]):

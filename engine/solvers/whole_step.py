@@ -20,7 +20,7 @@ from collections import namedtuple
 import numba
 import numpy as np
 
-from engine.arbiters import from_flat, prestep_contacts, update_arbiters_flat
+from engine.arbiters import from_flat, prestep_contacts, update_arbiters
 from engine.broadphase import cached_pairs, rotations
 from engine.integrate import integrate_forces, integrate_velocities
 from engine.joints import joints_from_flat, prestep_joints
@@ -71,7 +71,7 @@ def collide_phase_store(pos, angle, vel, angvel, half, inv_mass, inv_inertia, fr
     # Each rotation's cosine and sine once, for the bounds and the narrow phase.
     cos, sin = rotations(angle)
     pairs = cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, pair_cache, vel, dt)
-    fl, it, arb = update_arbiters_flat(pairs, pos, cos, sin, half, friction, margin, old, warm_starting)
+    fl, it, arb = update_arbiters(pairs, pos, cos, sin, half, friction, margin, old, warm_starting)
     inv_dt = 1.0 / dt
     integrate_forces(vel, inv_mass, dt, gx, gy)
     prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_factor, allowed_penetration,
