@@ -13,7 +13,7 @@ import anyio
 from fastapi import FastAPI
 
 from service import learning
-from service.errors import install_handlers
+from service.errors import HANDLERS
 from service.middleware import BodyLimitMiddleware, RequestGuardMiddleware, RequestMetricsMiddleware
 from service.routes import health, learner, scenes, viewer, worlds
 from service.settings import Settings
@@ -62,8 +62,8 @@ def create_app(settings=None, *, open_learner=learning.open_learner):
         version="0.1.0",
         summary="2D rigid-body worlds stepped by a learned contact solver that defers to Box2D-Lite",
         lifespan=lifespan,
+        exception_handlers=HANDLERS,
     )
-    install_handlers(app)
     for module in (health, scenes, worlds, learner, viewer):
         app.include_router(module.router)
     # Added last runs first: metrics see every request, 413s and refused hosts included.

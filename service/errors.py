@@ -103,32 +103,22 @@ def _first_out_of_range(data):
 
 def parse_json_body(raw):
     """Parsed JSON, or RequestValidationError naming where it is malformed or non-finite."""
-    saw_non_finite = False
+    refused = []
 
-    def note_constant(token):  # NaN, Infinity, -Infinity
-        nonlocal saw_non_finite
-        saw_non_finite = True
-        return float(token)
+    def checked(convert):  # notes NaN, Infinity, 1e999 and 10**400: no float (every numeric field) holds them
+        def parse(text):
+            value = convert(text)
+            if _out_of_range(value):
+                refused.append(text)
+            return value
 
-    def parse_float(text):  # 1e999 overflows to infinity
-        nonlocal saw_non_finite
-        value = float(text)
-        if not math.isfinite(value):
-            saw_non_finite = True
-        return value
-
-    def parse_int(text):  # 10**400 is an exact int, but no float (every numeric field) can hold it
-        nonlocal saw_non_finite
-        value = int(text)
-        if len(text) > 300 and abs(value) >= FLOAT_MAX_INT:
-            saw_non_finite = True
-        return value
+        return parse
 
     def invalid(message, loc=("body",), kind="json_invalid"):
         return RequestValidationError([{"type": kind, "loc": loc, "msg": message}])
 
     try:
-        data = json.loads(raw, parse_constant=note_constant, parse_float=parse_float, parse_int=parse_int)
+        data = json.loads(raw, parse_constant=checked(float), parse_float=checked(float), parse_int=checked(int))
     except json.JSONDecodeError as exc:
         raise invalid(f"invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
     except UnicodeDecodeError:
@@ -137,7 +127,7 @@ def parse_json_body(raw):
         raise invalid(f"invalid JSON: {exc}") from None
     except RecursionError:
         raise invalid("invalid JSON: nested too deeply") from None
-    if saw_non_finite:
+    if refused:
         where = _first_out_of_range(data)
         raise invalid("must be a finite number within the float range (NaN, Infinity and out-of-range "
                       "literals such as 1e999 or a 400-digit integer are refused)", ("body", *where),
@@ -181,9 +171,7 @@ async def _api_error(request, exc: ApiError):
 async def _validation_error(request, exc: RequestValidationError):
     errors = []
     for err in exc.errors():
-        message = str(err.get("msg", "invalid"))
-        if message.startswith("Value error, "):
-            message = message[len("Value error, "):]
+        message = str(err.get("msg", "invalid")).removeprefix("Value error, ")
         errors.append({"field": field_path(err.get("loc", ())), "message": message, "type": err.get("type")})
     first = errors[0] if errors else {"field": None, "message": "invalid request"}
     detail = f"{first['field']}: {first['message']}" if first["field"] else first["message"]
@@ -203,8 +191,6 @@ async def _unexpected(request, exc: Exception):
     return error_response(500, "internal_error", "internal error (logged on the server)")
 
 
-def install_handlers(app):
-    app.add_exception_handler(ApiError, _api_error)
-    app.add_exception_handler(RequestValidationError, _validation_error)
-    app.add_exception_handler(StarletteHTTPException, _http_error)
-    app.add_exception_handler(Exception, _unexpected)
+# The app's exception handlers (FastAPI(exception_handlers=...)).
+HANDLERS = {ApiError: _api_error, RequestValidationError: _validation_error, StarletteHTTPException: _http_error,
+            Exception: _unexpected}

@@ -27,8 +27,8 @@ def header(scope, name):
     return found.decode("latin-1") if found is not None else None
 
 
-async def send_error(send, status, content, close=False):
-    body = json.dumps(content).encode()
+async def send_error(send, status, code, detail, field, close=False):
+    body = json.dumps(error_content(code, detail, field)).encode()
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
     if close:
         headers.append((b"connection", b"close"))
@@ -70,15 +70,15 @@ class BodyLimitMiddleware:
         raw = header(scope, b"content-length")
         declared = None if raw is None else (int(raw) if raw.strip().isdigit() else -1)
         if declared is not None and declared < 0:
-            return await send_error(send, 400, error_content("bad_request", "malformed Content-Length header",
-                                                             "content-length"), close=True)
+            return await send_error(send, 400, "bad_request", "malformed Content-Length header", "content-length",
+                                    close=True)
         waits_for_continue = (header(scope, b"expect") or "").lower() == "100-continue"
         if declared is not None and declared > self.max_bytes:
             drained = (not waits_for_continue and declared <= self.drain_bytes
                        and await drain(receive, self.drain_bytes))
-            return await send_error(send, 413, error_content(
-                "body_too_large", f"the request body of {declared} bytes is over the limit of "
-                                  f"{self.max_bytes} bytes", "body"), close=not drained or waits_for_continue)
+            return await send_error(send, 413, "body_too_large", f"the request body of {declared} bytes is over "
+                                    f"the limit of {self.max_bytes} bytes", "body",
+                                    close=not drained or waits_for_continue)
 
         received = 0
 
@@ -132,18 +132,17 @@ class RequestGuardMiddleware:
             return await self.app(scope, receive, send)
         host = header(scope, b"host")
         if not self.any_host and host_name(host) not in self.allowed:
-            return await send_error(send, 400, error_content(
-                "untrusted_host", f"this server does not answer to the host {host!r} (allowed: "
-                                  f"{', '.join(sorted(self.allowed))}; set HYBRID_IMPULSE_ALLOWED_HOSTS)", "host"))
+            return await send_error(send, 400, "untrusted_host", f"this server does not answer to the host {host!r} "
+                                    f"(allowed: {', '.join(sorted(self.allowed))}; set HYBRID_IMPULSE_ALLOWED_HOSTS)",
+                                    "host")
         method = scope.get("method", "")
         if method in MUTATING:
             refusal = self._cross_site(scope, host)
             if refusal is not None:
-                return await send_error(send, 403, error_content("foreign_origin", refusal, "origin"))
+                return await send_error(send, 403, "foreign_origin", refusal, "origin")
             if method in WITH_BODY and not is_json_media_type(header(scope, b"content-type")):
-                return await send_error(send, 415, error_content(
-                    "unsupported_media_type", "this route takes `Content-Type: application/json` "
-                                              "(also with an empty body)", "content-type"))
+                return await send_error(send, 415, "unsupported_media_type", "this route takes `Content-Type: "
+                                        "application/json` (also with an empty body)", "content-type")
         return await self.app(scope, receive, send)
 
     def _cross_site(self, scope, host):
