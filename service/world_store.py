@@ -13,8 +13,12 @@ import uuid
 from collections import deque
 from dataclasses import dataclass, field
 
+from service.errors import ApiError
+
 # Worlds dropped (deleted or expired) whose solver may still hold cases a failed flush kept.
 MAX_DROPPED = 1024
+# A step's counts summed over a request, in StepStats' order.
+COUNTED = ("arbiters", "contacts", "learned", "converged", "deferred")
 
 
 @dataclass(eq=False)
@@ -66,8 +70,10 @@ def _nulls_for_non_finite(values):
     return values if math.isfinite(values) else None
 
 
-class WorldLimitReached(Exception):
-    pass
+class WorldLimitReached(ApiError):
+    def __init__(self, max_worlds):
+        super().__init__(429, f"the server holds its limit of {max_worlds} worlds; delete one "
+                              "(DELETE /v1/worlds/{id}) or wait for idle ones to expire", code="too_many_worlds")
 
 
 class WorldStore:
@@ -78,9 +84,6 @@ class WorldStore:
         self._on_expire = on_expire  # called with the number of worlds expired
         self._next_sweep = 0.0
         self.dropped = deque(maxlen=MAX_DROPPED)  # solvers of removed worlds, flushed later
-
-    def __len__(self):
-        return len(self._entries)
 
     def check_room(self):
         """WorldLimitReached unless a world can be added (after expiring idle ones if full)."""
@@ -117,7 +120,7 @@ class WorldStore:
         A world in the middle of a request (its lock held) is never idle."""
         now = time.monotonic()
         if not force and now < self._next_sweep:
-            return 0
+            return
         self._next_sweep = now + min(1.0, self.ttl_s / 4)
         stale = [wid for wid, e in self._entries.items()
                  if now - e.last_used > self.ttl_s and not e.lock.locked()]
@@ -125,17 +128,10 @@ class WorldStore:
             self._drop(self._entries.pop(wid))
         if stale and self._on_expire:
             self._on_expire(len(stale))
-        return len(stale)
 
     def _drop(self, entry):
         if entry.unflushed:  # a failed flush left cases in its solver: written by a later request
             self.dropped.append(entry.world.solver)
-
-    def take_dropped(self):
-        """The dropped worlds' solvers, to flush (the caller puts back those whose flush fails)."""
-        out = list(self.dropped)
-        self.dropped.clear()
-        return out
 
 
 # ---------------------------------------------------------------- stepping
@@ -150,14 +146,14 @@ class StepRun:
     hybrid's `flush`) is flushed between steps, every `flush_every` steps, by the caller.
     """
 
-    def __init__(self, world, steps, *, passes=1, max_pairs=None, max_step_work=None, max_request_work=None,
-                 flush_every=60):
+    def __init__(self, world, steps, *, passes=1, max_pairs=math.inf, max_step_work=math.inf,
+                 max_request_work=math.inf, flush_every=60):
         self.world = world
         self.steps = steps
         self.passes = passes
-        self.max_pairs = math.inf if max_pairs is None else max_pairs
-        self.max_step_work = math.inf if max_step_work is None else max_step_work
-        self.max_request_work = math.inf if max_request_work is None else max_request_work
+        self.max_pairs = max_pairs
+        self.max_step_work = max_step_work
+        self.max_request_work = max_request_work
         self.flush_every = flush_every
         self.flushable = hasattr(world.solver, "flush")
         self.done = 0
@@ -165,7 +161,7 @@ class StepRun:
         self.stopped = None
         self.seconds = 0.0
         self._since_flush = 0
-        self._arbiters = self._contacts = self._learned = self._converged = self._deferred = 0
+        self._totals = dict.fromkeys(COUNTED, 0)
         self._reasons = {}
 
     @property
@@ -212,28 +208,20 @@ class StepRun:
 
     def _count(self, world, stats):
         if not stats:  # the plain analytic solver reports nothing: count what it solved
-            # arbiter_count / contact_count read the one-call step's flat store; going through
-            # world.arbiters would build its namedtuple of views every step.
-            self._arbiters += world.arbiter_count
-            self._contacts += world.contact_count
-            return
-        self._arbiters += stats.get("arbiters", 0)
-        self._contacts += stats.get("contacts", 0)
-        self._learned += stats.get("learned", 0)
-        self._converged += stats.get("converged", 0)
-        self._deferred += stats.get("deferred", 0)
+            # (from the one-call step's flat store: world.arbiters would build its views every step)
+            stats = {"arbiters": world.arbiter_count, "contacts": world.contact_count}
+        for key in COUNTED:
+            self._totals[key] += stats.get(key, 0)
         for reason, n in stats.get("deferral_reasons", {}).items():
             self._reasons[reason] = self._reasons.get(reason, 0) + n
 
     def stats(self):
         """The request's totals (StepStats)."""
         reasons = dict(self._reasons)
-        unexplained = self._deferred - sum(reasons.values())
+        unexplained = self._totals["deferred"] - sum(reasons.values())
         if unexplained > 0:
             reasons["unspecified"] = unexplained
-        return {"steps": self.done, "arbiters": self._arbiters, "contacts": self._contacts,
-                "learned": self._learned, "converged": self._converged, "deferred": self._deferred,
-                "deferral_reasons": reasons,
+        return {"steps": self.done, **self._totals, "deferral_reasons": reasons,
                 "elapsed_ms": self.seconds * 1e3, "work": self.work}
 
 

@@ -12,18 +12,18 @@ the cases stay in memory to be written by the next request.
 import logging
 
 from fastapi import APIRouter, Body, Depends, Path, Request, Response
+from pydantic_core import to_json
 
 from engine import World
 from service.admission import candidate_pairs, over_budget, passes_per_step
 from service.contact_view import contact_points
 from service.errors import ApiError, StrictJSONRoute
 from service.learning import FLUSH_STEPS
-from service.responses import json_bytes_response
 from service.scene_source import scene_for_request
 from service.schemas import (ERROR_RESPONSES, CreateWorld, ErrorResponse, StepRequest, WorldDetail, WorldList,
                              WorldStepped)
 from service.state import ServiceState, service_state
-from service.world_store import StepRun, WorldLimitReached
+from service.world_store import StepRun
 
 log = logging.getLogger("hybrid_impulse.service")
 
@@ -46,11 +46,6 @@ def _entry(svc, world_id):
     return entry
 
 
-def _too_many_worlds(svc):
-    return ApiError(429, f"the server holds its limit of {svc.settings.max_worlds} worlds; "
-                         "delete one (DELETE /v1/worlds/{id}) or wait for idle ones to expire", code="too_many_worlds")
-
-
 def _admit(svc, world, field):
     """ApiError(422, over_budget) unless the world's pairs and pair-passes fit the budgets."""
     s = svc.settings
@@ -69,10 +64,7 @@ def _admit(svc, world, field):
                         429: {"model": ErrorResponse}})
 async def create_world(request: CreateWorld, response: Response, svc: ServiceState = Depends(service_state)):
     max_bodies = svc.settings.max_bodies
-    try:
-        svc.worlds.check_room()  # before building a world that could not be kept (add checks again)
-    except WorldLimitReached:
-        raise _too_many_worlds(svc) from None
+    svc.worlds.check_room()  # before building a world that could not be kept (add checks again)
 
     def build():
         scene, label = scene_for_request(request.scene, request.params, request.spec, max_bodies=max_bodies)
@@ -95,10 +87,7 @@ async def create_world(request: CreateWorld, response: Response, svc: ServiceSta
         return World(scene, solver=solver), label, getattr(solver, "model_version", None), passes
 
     world, label, model_version, passes = await svc.in_cheap_worker(build)
-    try:
-        entry = svc.worlds.add(world, label, request.solver, model_version, passes)
-    except WorldLimitReached:
-        raise _too_many_worlds(svc) from None
+    entry = svc.worlds.add(world, label, request.solver, model_version, passes)
     response.headers["Location"] = f"/v1/worlds/{entry.world_id}"
     return entry.detail()
 
@@ -136,24 +125,30 @@ def _slice(run, entry, gate):
         run.flush()
 
 
-async def _flush(svc, entry, run):
-    if not run.flushable:
-        return
+async def _writing(entry, run, in_thread, fn, *args):
+    """`in_thread(fn, *args)`, which may write the buffer; a failed write keeps the cases and answers 503."""
     try:
-        await svc.in_buffer_writer(run.flush)
+        await in_thread(fn, *args)
     except OSError as exc:  # learner.buffer.BufferUnavailable is an OSError
         entry.unflushed = True
         raise _buffer_unavailable(entry, run, exc) from None
-    entry.unflushed = False
+
+
+async def _flush(svc, entry, run):
+    if run.flushable:
+        await _writing(entry, run, svc.in_buffer_writer, run.flush)
+        entry.unflushed = False
 
 
 async def _flush_dropped(svc):
-    """Write what removed worlds' solvers still hold; those that fail stay for the next time."""
-    for solver in svc.worlds.take_dropped():
+    """Write what removed worlds' solvers still hold; once one fails, it and the rest wait for the next time."""
+    dropped = svc.worlds.dropped
+    while dropped:
+        solver = dropped.popleft()
         try:
             await svc.in_buffer_writer(solver.flush)
         except OSError:
-            svc.worlds.dropped.append(solver)
+            dropped.appendleft(solver)
             return
 
 
@@ -185,11 +180,7 @@ async def step(http: Request, world_id: str = WorldId, request: StepRequest | No
             if entry.unflushed:
                 await _flush(svc, entry, run)  # the cases a failed flush kept: written first, or no step
             while not run.finished:
-                try:
-                    await svc.in_step_worker(_slice, run, entry, svc.step_gate)
-                except OSError as exc:  # the last write, made on the stepping thread
-                    entry.unflushed = True
-                    raise _buffer_unavailable(entry, run, exc) from None
+                await _writing(entry, run, svc.in_step_worker, _slice, run, entry, svc.step_gate)
                 if run.flush_due and not run.finished:
                     await _flush(svc, entry, run)
                 if not run.finished and await http.is_disconnected():
@@ -209,12 +200,13 @@ async def step(http: Request, world_id: str = WorldId, request: StepRequest | No
             await _flush_dropped(svc)
         out = entry.detail(entry.listed)  # the summary the last slice published, after its last step
         contacts = contact_points(world) if request.include_contacts else None
-    # Keys in WorldStepped's order; serialised once (service/responses.py).
+    # Keys in WorldStepped's order. Serialised once, as FastAPI's own serialiser would (non-finite numbers
+    # as null), without validating it against the response model first: tests hold its shape to the schema.
     out["stats"] = stats
     out["contact_points"] = contacts
     out["truncated"] = run.truncated
     out["truncated_reason"] = run.stopped if run.truncated else None
-    return json_bytes_response(out)
+    return Response(to_json(out, inf_nan_mode="null"), media_type="application/json")
 
 
 @router.post("/{world_id}/reset", response_model=WorldDetail, responses={**NOT_FOUND, **UNAVAILABLE},
