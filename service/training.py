@@ -13,35 +13,20 @@ import threading
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from typing import get_args
+
+from service.errors import ApiError
+from service.schemas import Job, JobState
 
 log = logging.getLogger("hybrid_impulse.service")
 
-STATES = ("queued", "running", "succeeded", "rejected", "superseded", "failed")
 FINISHED = ("succeeded", "rejected", "superseded", "failed")
 
 
-@dataclass
-class Job:
-    job_id: str
-    seed: int
-    state: str = "queued"
-    created: float = 0.0
-    started: float | None = None
-    finished: float | None = None
-    progress: float | None = None  # 0..1 as retrain reports it
-    stage: str | None = None  # what retrain is doing now
-    metrics: dict | None = None
-    model_version: str | None = None
-    error: str | None = None
-
-    def to_dict(self):
-        return asdict(self)
-
-
-class JobAlreadyRunning(Exception):
+class JobAlreadyRunning(ApiError):
     def __init__(self, job_id):
-        super().__init__(job_id)
+        super().__init__(409, f"training job {job_id} is still running; GET /v1/learner/jobs/{job_id}",
+                         code="job_running")
         self.job_id = job_id
 
 
@@ -62,7 +47,7 @@ class TrainingJobs:
             finished = [j.job_id for j in self._jobs.values() if j.state in FINISHED]
             for job_id in finished[:max(0, len(finished) - self.max_jobs + 1)]:  # room for the new one
                 del self._jobs[job_id]
-            job = Job(uuid.uuid4().hex, seed, created=time.time())
+            job = Job(job_id=uuid.uuid4().hex, state="queued", seed=seed, created=time.time())
             self._jobs[job.job_id] = job
         self._worker.submit(self._run, job)
         return job
@@ -96,7 +81,7 @@ class TrainingJobs:
             return list(self._jobs.values())
 
     def counts_by_state(self):
-        counts = dict.fromkeys(STATES, 0)
+        counts = dict.fromkeys(get_args(JobState), 0)
         for job in self.jobs():
             counts[job.state] += 1
         return counts

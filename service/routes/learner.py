@@ -12,7 +12,6 @@ from service.errors import ApiError, StrictJSONRoute
 from service.schemas import (ERROR_RESPONSES, Activated, BufferSummary, ErrorResponse, Job, JobList, ModelList,
                              TrainAccepted, TrainRequest)
 from service.state import ServiceState, service_state
-from service.training import JobAlreadyRunning
 
 router = APIRouter(prefix="/v1/learner", route_class=StrictJSONRoute, responses=ERROR_RESPONSES,
                    tags=["learner"])
@@ -38,11 +37,7 @@ async def require_token(credentials: HTTPAuthorizationCredentials | None = Depen
 async def train(response: Response, request: TrainRequest | None = Body(None),
                 svc: ServiceState = Depends(service_state)):
     svc.require_learner()
-    try:
-        job = svc.jobs.submit((request or TrainRequest()).seed)
-    except JobAlreadyRunning as exc:
-        raise ApiError(409, f"training job {exc.job_id} is still running; GET /v1/learner/jobs/{exc.job_id}",
-                       code="job_running") from None
+    job = svc.jobs.submit((request or TrainRequest()).seed)  # JobAlreadyRunning: 409
     url = f"/v1/learner/jobs/{job.job_id}"
     response.headers["Location"] = url
     return {"job_id": job.job_id, "status_url": url}
@@ -51,7 +46,7 @@ async def train(response: Response, request: TrainRequest | None = Body(None),
 @router.get("/jobs", response_model=JobList, summary="training jobs since the server started")
 async def list_jobs(svc: ServiceState = Depends(service_state)):
     svc.require_learner()
-    return {"jobs": [job.to_dict() for job in svc.jobs.jobs()]}
+    return {"jobs": svc.jobs.jobs()}
 
 
 @router.get("/jobs/{job_id}", response_model=Job, responses={404: {"model": ErrorResponse}},
@@ -61,7 +56,7 @@ async def get_job(job_id: str = Path(max_length=64), svc: ServiceState = Depends
     job = svc.jobs.get(job_id)
     if job is None:
         raise ApiError(404, f"no training job {job_id!r}", field="job_id")
-    return job.to_dict()
+    return job
 
 
 @router.get("/models", response_model=ModelList, summary="the registered model versions and the active one")
