@@ -43,7 +43,7 @@ def create_app(settings=None, *, open_learner=learning.open_learner):
         jobs = TrainingJobs(learner_handle.train, settings.max_jobs) if learner_handle is not None else None
         app.state.service = ServiceState(
             settings=settings, metrics=metrics,
-            worlds=WorldStore(settings.max_worlds, settings.world_ttl_s, on_expire=metrics.expired),
+            worlds=WorldStore(settings.max_worlds, settings.world_ttl_s, on_expire=metrics.worlds_expired.inc),
             learner=learner_handle, learner_error=learner_error, jobs=jobs,
             step_limiter=anyio.CapacityLimiter(settings.step_workers + BUFFER_WRITERS),
             cheap_limiter=anyio.CapacityLimiter(settings.cheap_workers),

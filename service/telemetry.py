@@ -21,39 +21,34 @@ class ServiceMetrics:
     """Every metric the service exposes at GET /metrics."""
 
     def __init__(self, prefix="hybrid_impulse"):
-        p = prefix
-        self.registry = registry = CollectorRegistry(auto_describe=True)
-        self.requests = Counter(f"{p}_http_requests_total", "HTTP requests by route template and status",
-                                ("method", "route", "status"), registry=registry)
-        self.latency = Histogram(f"{p}_http_request_duration_seconds", "HTTP request latency by route template",
-                                 ("method", "route"), buckets=LATENCY_BUCKETS, registry=registry)
-        self.steps = Counter(f"{p}_steps_total", "world steps by solver", ("solver",), registry=registry)
-        self.arbiters = Counter(f"{p}_arbiter_solves_total", "arbiter (body pair) solves by solver", ("solver",),
-                                registry=registry)
-        self.learned = Counter(f"{p}_arbiters_learned_total", "arbiter solves answered by the model", ("solver",),
-                               registry=registry)
-        self.converged = Counter(f"{p}_arbiters_converged_total",
-                                 "arbiter solves the cheap passes had converged (no network call)", ("solver",),
-                                 registry=registry)
-        self.deferred = Counter(f"{p}_arbiters_deferred_total", "arbiter solves deferred to the analytic solver",
-                                ("solver", "reason"), registry=registry)
-        self.worlds = Gauge(f"{p}_worlds", "live worlds", registry=registry)
-        self.worlds_expired = Counter(f"{p}_worlds_expired_total", "worlds deleted after sitting idle",
-                                      registry=registry)
-        self.buffer_cases = Gauge(f"{p}_buffer_cases", "cases in the deferral buffer", registry=registry)
-        self.buffer_budget = Gauge(f"{p}_buffer_cases_per_second",
-                                   "each hybrid world's budget of buffer cases per simulated second", registry=registry)
-        self.model = Gauge(f"{p}_active_model_info", "the active model version (value 1)", ("version",),
-                           registry=registry)
-        self.jobs = Gauge(f"{p}_training_jobs", "training jobs since start, by state", ("state",), registry=registry)
+        self.registry = CollectorRegistry(auto_describe=True)
+
+        def metric(kind, name, text, labels=(), **options):
+            return kind(f"{prefix}_{name}", text, labels, registry=self.registry, **options)
+
+        self.requests = metric(Counter, "http_requests_total", "HTTP requests by route template and status",
+                               ("method", "route", "status"))
+        self.latency = metric(Histogram, "http_request_duration_seconds", "HTTP request latency by route template",
+                              ("method", "route"), buckets=LATENCY_BUCKETS)
+        self.steps = metric(Counter, "steps_total", "world steps by solver", ("solver",))
+        self.arbiters = metric(Counter, "arbiter_solves_total", "arbiter (body pair) solves by solver", ("solver",))
+        self.learned = metric(Counter, "arbiters_learned_total", "arbiter solves answered by the model", ("solver",))
+        self.converged = metric(Counter, "arbiters_converged_total",
+                                "arbiter solves the cheap passes had converged (no network call)", ("solver",))
+        self.deferred = metric(Counter, "arbiters_deferred_total", "arbiter solves deferred to the analytic solver",
+                               ("solver", "reason"))
+        self.worlds = metric(Gauge, "worlds", "live worlds")
+        self.worlds_expired = metric(Counter, "worlds_expired_total", "worlds deleted after sitting idle")
+        self.buffer_cases = metric(Gauge, "buffer_cases", "cases in the deferral buffer")
+        self.buffer_budget = metric(Gauge, "buffer_cases_per_second",
+                                    "each hybrid world's budget of buffer cases per simulated second")
+        self.model = metric(Gauge, "active_model_info", "the active model version (value 1)", ("version",))
+        self.jobs = metric(Gauge, "training_jobs", "training jobs since start, by state", ("state",))
         self._scrape = threading.Lock()  # two scrapes at once must not interleave their gauge updates
 
     def observe_request(self, method, route, status, seconds):
         self.latency.labels(method, route).observe(seconds)
         self.requests.labels(method, route, str(status)).inc()
-
-    def expired(self, count):
-        self.worlds_expired.inc(count)
 
     def record_steps(self, solver, stats):
         """Count one step request's totals (a StepStats-shaped mapping)."""
