@@ -55,21 +55,16 @@ class Learner:
 
     def make_solver(self, kind, scene, scene_label, model=None):
         """A solver for a new world: `model`, or else the active model (or this method's own)."""
-        if model is not None:
-            return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label,
-                                     **self._options(kind))
-        model = self.model
-        if model is not None and getattr(model, "method", scene.method) != scene.method:
-            # The active model learned from another method: use this method's own, if any
-            # (a soft-step world gets the soft-step model; none means `method_mismatch`).
-            model = self.registry.load_for_method(scene.method) or model
-        return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label,
-                                 **self._options(kind))
-
-    def _options(self, kind):
+        if model is None:
+            model = self.model
+            if model is not None and getattr(model, "method", scene.method) != scene.method:
+                # The active model learned from another method: use this method's own, if any
+                # (a soft-step world gets the soft-step model; none means `method_mismatch`).
+                model = self.registry.load_for_method(scene.method) or model
+        options = {}
         if kind == "hybrid" and self.cases_per_second is not None:
-            return {"cases_per_second": self.cases_per_second}
-        return {}
+            options["cases_per_second"] = self.cases_per_second
+        return self._make_solver(kind, scene, model=model, buffer=self.buffer, scene_label=scene_label, **options)
 
     def versions(self):
         return self.registry.versions(), self.registry.active_version()

@@ -58,12 +58,6 @@ def models_dir(data_dir):
     return Path(data_dir) / "models"
 
 
-def _split_hosts(value):
-    if isinstance(value, str):
-        value = [part for part in (p.strip() for p in value.split(",")) if part]
-    return [str(h).strip().lower().strip("[]") for h in value]
-
-
 class _MappingEnv(EnvSettingsSource):
     """The environment source reading a given mapping instead of os.environ (tests, from_env)."""
 
@@ -82,7 +76,7 @@ class Settings(BaseSettings):
 
     host: str = "127.0.0.1"  # loopback unless the operator opens it up
     port: int = Field(8000, ge=0, le=65535)
-    data_dir: Path | None = None  # None: default_data_dir()
+    data_dir: Path = Field(default_factory=default_data_dir)
     max_worlds: int = Field(256, ge=1)
     max_bodies: int = Field(2000, ge=1)  # per world; pyramid_40 has 821
     max_pairs: int = Field(10_000, ge=1)  # candidate pairs per world; pyramid_40 settles at about 1400
@@ -102,15 +96,12 @@ class Settings(BaseSettings):
     allowed_hosts: Annotated[tuple[str, ...], NoDecode] = LOOPBACK_HOSTS
     learner_token: str | None = None  # when set, the learner's mutating routes need `Authorization: Bearer ...`
 
-    @field_validator("data_dir", mode="after")
-    @classmethod
-    def _data_dir(cls, value):
-        return Path(value) if value else default_data_dir()
-
     @field_validator("allowed_hosts", mode="before")
     @classmethod
     def _hosts(cls, value):
-        hosts = _split_hosts(value)
+        if isinstance(value, str):  # HYBRID_IMPULSE_ALLOWED_HOSTS or --allowed-hosts: comma-separated
+            value = [part.strip() for part in value.split(",") if part.strip()]
+        hosts = [str(h).strip().lower().strip("[]") for h in value]
         if not hosts:
             raise ValueError("must name at least one host (or *)")
         return tuple(hosts)
