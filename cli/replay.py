@@ -3,6 +3,7 @@
     hybrid-impulse replay pyramid_11 --steps 600 --out pyramid.json.gz
 """
 import json
+import math
 import sys
 
 from engine import load_scene
@@ -67,9 +68,5 @@ def run(args):
         last = data["frames"][-1] if data["frames"] else None
         print(json.dumps({"scene": scene.name, "steps": args.steps,
                           "contacts": last["contacts"] if last else 0,
-                          "finite": all(map(_finite, last["position"])) if last else True}))
+                          "finite": all(math.isfinite(v) for xy in last["position"] for v in xy) if last else True}))
     return 0
-
-
-def _finite(xy):
-    return all(v == v and abs(v) != float("inf") for v in xy)

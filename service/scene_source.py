@@ -31,14 +31,13 @@ def check_body_count(data, max_bodies, field):
 def scene_for_request(scene=None, params=None, spec=None, *, max_bodies):
     """(Scene, label) for a world-creation request; ApiError naming the field otherwise."""
     if scene is not None:
-        data, label, prefix = builtin_scene_dict(scene, params, max_bodies=max_bodies), scene, ""
+        data, prefix = builtin_scene_dict(scene, params, max_bodies=max_bodies), ""
     else:
         check_body_count(spec, max_bodies, "spec.bodies")
         data, prefix = spec, "spec."
-        label = None
     try:
         built = scene_from_dict(data)
     except SceneError as exc:
         raise ApiError(422, exc.message, field=prefix + exc.field if exc.field else prefix.rstrip("."),
                        code="invalid_scene") from None
-    return built, label if label is not None else f"inline:{built.name}"
+    return built, scene if scene is not None else f"inline:{built.name}"
