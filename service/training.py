@@ -8,12 +8,13 @@ ran, and that activation stands; `failed` is an exception, after which the activ
 buffer are as they were. Only the newest `max_jobs` finished jobs are remembered.
 """
 import logging
-import math
 import threading
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from typing import get_args
+
+from pydantic_core import to_jsonable_python
 
 from service.errors import ApiError
 from service.schemas import Job, JobState
@@ -63,7 +64,9 @@ class TrainingJobs:
             state = result.get("state")
             if state not in ("succeeded", "rejected", "superseded"):
                 raise RuntimeError(f"retrain returned state {state!r}")
-            job.metrics = _json_safe(result.get("metrics") or {})
+            # Metrics as JSON can carry them: non-finite floats become null, numpy scalars numbers.
+            job.metrics = to_jsonable_python(result.get("metrics") or {}, inf_nan_mode="null",
+                                             fallback=lambda v: v.item() if hasattr(v, "item") else str(v))
             job.model_version = result.get("model_version")
             job.progress, job.stage, job.state = 1.0, None, state
         except Exception as exc:  # the job fails; the service and its model carry on
@@ -88,19 +91,3 @@ class TrainingJobs:
 
     def shutdown(self):
         self._worker.shutdown(wait=False, cancel_futures=True)
-
-
-def _json_safe(value):
-    """Metrics as JSON can carry them: non-finite floats become null, tuples lists."""
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if value is None or isinstance(value, (bool, int, float, str)):
-        return value
-    try:  # numpy scalars
-        return _json_safe(value.item())
-    except AttributeError:
-        return str(value)
