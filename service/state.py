@@ -12,9 +12,10 @@ Built by the app's lifespan and handed to each route through the `service_state`
 """
 import threading
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import anyio
-from fastapi import Request
+from fastapi import Depends, Request
 
 from service.errors import ApiError
 
@@ -58,3 +59,7 @@ class ServiceState:
 
 async def service_state(request: Request) -> ServiceState:
     return request.app.state.service
+
+
+# A route's parameter `svc: Service` receives the app's ServiceState.
+Service = Annotated[ServiceState, Depends(service_state)]

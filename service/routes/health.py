@@ -1,10 +1,10 @@
 """Liveness, readiness and the Prometheus scrape."""
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
 from service.errors import StrictJSONRoute
 from service.schemas import ERROR_RESPONSES, Health, Readiness
-from service.state import ServiceState, service_state
+from service.state import Service
 from service.telemetry import CONTENT_TYPE
 
 router = APIRouter(route_class=StrictJSONRoute, responses=ERROR_RESPONSES, tags=["health"])
@@ -17,7 +17,7 @@ async def healthz():
 
 @router.get("/readyz", response_model=Readiness, responses={503: {"model": Readiness}},
             summary="ready for traffic: a model is loaded and there is room for worlds")
-async def readyz(svc: ServiceState = Depends(service_state)):
+async def readyz(svc: Service):
     reasons = []
     if svc.learner is None:
         reasons.append(svc.learner_error or "learner unavailable")
@@ -32,7 +32,7 @@ async def readyz(svc: ServiceState = Depends(service_state)):
 
 
 @router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus metrics (text format 0.0.4)")
-async def metrics(svc: ServiceState = Depends(service_state)):
+async def metrics(svc: Service):
     learner = svc.learner
     # The buffer's count waits for its commit lock: on a cheap thread, never on the event loop.
     cases = await svc.in_cheap_worker(learner.buffer.size) if learner is not None else None

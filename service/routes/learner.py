@@ -11,7 +11,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from service.errors import ApiError, StrictJSONRoute
 from service.schemas import (ERROR_RESPONSES, Activated, BufferSummary, ErrorResponse, Job, JobList, ModelList,
                              TrainAccepted, TrainRequest)
-from service.state import ServiceState, service_state
+from service.state import Service
 
 router = APIRouter(prefix="/v1/learner", route_class=StrictJSONRoute, responses=ERROR_RESPONSES,
                    tags=["learner"])
@@ -20,8 +20,7 @@ _bearer = HTTPBearer(auto_error=False, description="needed when HYBRID_IMPULSE_L
 UNAUTHORIZED = {401: {"model": ErrorResponse, "description": "missing or wrong token"}}
 
 
-async def require_token(credentials: HTTPAuthorizationCredentials | None = Depends(_bearer),
-                  svc: ServiceState = Depends(service_state)):
+async def require_token(svc: Service, credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)):
     expected = svc.settings.learner_token
     if expected is None:
         return
@@ -34,8 +33,7 @@ async def require_token(credentials: HTTPAuthorizationCredentials | None = Depen
 @router.post("/train", status_code=202, response_model=TrainAccepted, dependencies=[Depends(require_token)],
              summary="retrain on the buffer in the background",
              responses={**UNAUTHORIZED, 409: {"model": ErrorResponse, "description": "a job is already running"}})
-async def train(response: Response, request: TrainRequest | None = Body(None),
-                svc: ServiceState = Depends(service_state)):
+async def train(svc: Service, response: Response, request: TrainRequest | None = Body(None)):
     svc.require_learner()
     job = svc.jobs.submit((request or TrainRequest()).seed)  # JobAlreadyRunning: 409
     url = f"/v1/learner/jobs/{job.job_id}"
@@ -44,14 +42,14 @@ async def train(response: Response, request: TrainRequest | None = Body(None),
 
 
 @router.get("/jobs", response_model=JobList, summary="training jobs since the server started")
-async def list_jobs(svc: ServiceState = Depends(service_state)):
+async def list_jobs(svc: Service):
     svc.require_learner()
     return {"jobs": svc.jobs.jobs()}
 
 
 @router.get("/jobs/{job_id}", response_model=Job, responses={404: {"model": ErrorResponse}},
             summary="a training job's state, metrics and resulting model version")
-async def get_job(job_id: str = Path(max_length=64), svc: ServiceState = Depends(service_state)):
+async def get_job(svc: Service, job_id: str = Path(max_length=64)):
     svc.require_learner()
     job = svc.jobs.get(job_id)
     if job is None:
@@ -60,7 +58,7 @@ async def get_job(job_id: str = Path(max_length=64), svc: ServiceState = Depends
 
 
 @router.get("/models", response_model=ModelList, summary="the registered model versions and the active one")
-async def list_models(svc: ServiceState = Depends(service_state)):
+async def list_models(svc: Service):
     learner = svc.require_learner()
     versions, active = await svc.in_cheap_worker(learner.versions)
     return {"active": active, "versions": versions}
@@ -69,7 +67,7 @@ async def list_models(svc: ServiceState = Depends(service_state)):
 @router.post("/models/{version}/activate", response_model=Activated, dependencies=[Depends(require_token)],
              summary="make a version active (promote or roll back); new worlds use it",
              responses={**UNAUTHORIZED, 404: {"model": ErrorResponse}})
-async def activate(version: str = Path(max_length=128), svc: ServiceState = Depends(service_state)):
+async def activate(svc: Service, version: str = Path(max_length=128)):
     learner = svc.require_learner()
     try:
         active = await svc.in_cheap_worker(learner.activate, version)
@@ -80,6 +78,6 @@ async def activate(version: str = Path(max_length=128), svc: ServiceState = Depe
 
 
 @router.get("/buffer", response_model=BufferSummary, summary="the deferred cases collected for retraining")
-async def buffer(svc: ServiceState = Depends(service_state)):
+async def buffer(svc: Service):
     learner = svc.require_learner()
     return await svc.in_cheap_worker(learner.buffer_summary)

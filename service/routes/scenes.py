@@ -1,13 +1,13 @@
 """The built-in scene catalog: names with a line each, and each one's impulse-scene/1 spec."""
 from typing import Any
 
-from fastapi import APIRouter, Depends, Path
+from fastapi import APIRouter, Path
 
 from engine.catalog import describe
 from service.errors import StrictJSONRoute
 from service.scene_source import builtin_scene_dict
 from service.schemas import ERROR_RESPONSES, SCENE_NAME, ErrorResponse, SceneList
-from service.state import ServiceState, service_state
+from service.state import Service
 
 router = APIRouter(prefix="/v1/scenes", route_class=StrictJSONRoute, responses=ERROR_RESPONSES,
                    tags=["scenes"])
@@ -20,6 +20,5 @@ async def list_scenes():
 
 @router.get("/{name}", response_model=dict[str, Any], summary="a built-in scene as impulse-scene/1",
             responses={404: {"model": ErrorResponse}, 422: {"model": ErrorResponse}})
-async def get_scene(name: str = Path(max_length=64, pattern=SCENE_NAME, examples=["pyramid_11"]),
-                    svc: ServiceState = Depends(service_state)):
+async def get_scene(svc: Service, name: str = Path(max_length=64, pattern=SCENE_NAME, examples=["pyramid_11"])):
     return await svc.in_cheap_worker(lambda: builtin_scene_dict(name, field="name", max_bodies=svc.settings.max_bodies))

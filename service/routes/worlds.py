@@ -11,7 +11,7 @@ the cases stay in memory to be written by the next request.
 """
 import logging
 
-from fastapi import APIRouter, Body, Depends, Path, Request, Response
+from fastapi import APIRouter, Body, Path, Request, Response
 from pydantic_core import to_json
 
 from engine import World
@@ -22,7 +22,7 @@ from service.learning import FLUSH_STEPS
 from service.scene_source import scene_for_request
 from service.schemas import (ERROR_RESPONSES, CreateWorld, ErrorResponse, StepRequest, WorldDetail, WorldList,
                              WorldStepped)
-from service.state import ServiceState, service_state
+from service.state import Service
 from service.world_store import StepRun
 
 log = logging.getLogger("hybrid_impulse.service")
@@ -62,7 +62,7 @@ def _admit(svc, world, field):
                         422: {"model": ErrorResponse, "description": "invalid scene, or over a budget "
                                                                      "(`over_budget`: max_pairs, max_step_work)"},
                         429: {"model": ErrorResponse}})
-async def create_world(request: CreateWorld, response: Response, svc: ServiceState = Depends(service_state)):
+async def create_world(svc: Service, request: CreateWorld, response: Response):
     max_bodies = svc.settings.max_bodies
     svc.worlds.check_room()  # before building a world that could not be kept (add checks again)
 
@@ -94,12 +94,12 @@ async def create_world(request: CreateWorld, response: Response, svc: ServiceSta
 
 @router.get("", response_model=WorldList,
             summary="the live worlds (a world being stepped shows its step count as it goes)")
-async def list_worlds(svc: ServiceState = Depends(service_state)):
+async def list_worlds(svc: Service):
     return {"worlds": [e.listed for e in svc.worlds.entries()], "max_worlds": svc.settings.max_worlds}
 
 
 @router.get("/{world_id}", response_model=WorldDetail, responses=NOT_FOUND, summary="a world and its state")
-async def get_world(world_id: str = WorldId, svc: ServiceState = Depends(service_state)):
+async def get_world(svc: Service, world_id: str = WorldId):
     entry = _entry(svc, world_id)
     async with entry.lock:
         return entry.detail()
@@ -157,8 +157,7 @@ async def _flush_dropped(svc):
                         409: {"model": ErrorResponse, "description": "the state is not finite, or the world "
                                                                     "is over its budgets (`over_budget`)"},
                         422: {"model": ErrorResponse}})
-async def step(http: Request, world_id: str = WorldId, request: StepRequest | None = Body(None),
-               svc: ServiceState = Depends(service_state)):
+async def step(http: Request, svc: Service, world_id: str = WorldId, request: StepRequest | None = Body(None)):
     request = request or StepRequest()
     s = svc.settings
     steps = request.steps
@@ -211,7 +210,7 @@ async def step(http: Request, world_id: str = WorldId, request: StepRequest | No
 
 @router.post("/{world_id}/reset", response_model=WorldDetail, responses={**NOT_FOUND, **UNAVAILABLE},
              summary="back to step 0 (stepping again repeats bit for bit)")
-async def reset(world_id: str = WorldId, svc: ServiceState = Depends(service_state)):
+async def reset(svc: Service, world_id: str = WorldId):
     entry = _entry(svc, world_id)
     async with entry.lock:
         if entry.unflushed:
@@ -225,7 +224,7 @@ async def reset(world_id: str = WorldId, svc: ServiceState = Depends(service_sta
 
 
 @router.delete("/{world_id}", status_code=204, responses=NOT_FOUND, summary="delete a world")
-async def delete_world(world_id: str = WorldId, svc: ServiceState = Depends(service_state)):
+async def delete_world(svc: Service, world_id: str = WorldId):
     if not svc.worlds.remove(world_id):
         raise ApiError(404, f"no world {world_id!r}", field="world_id")
     return Response(status_code=204)
