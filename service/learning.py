@@ -1,8 +1,7 @@
 """The service's handle on the learner: model registry, deferral buffer, active model, solvers.
 
-Everything here calls the learner's public API (learner.registry, learner.buffer,
-learner.solvers, learner.retrain); the service itself trains nothing and solves nothing.
-Retraining runs in a child process, so the model fit never holds the stepping threads' GIL.
+Everything here calls the learner's public API (learner.registry, learner.buffer, learner.factory,
+learner.retrain); the service itself trains nothing and solves nothing.
 """
 import ctypes
 import logging

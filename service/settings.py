@@ -1,12 +1,8 @@
-"""The service's settings in one place: defaults, overridden by environment variables, then by flags.
-
-Every limit and budget the service enforces lives here, so an operator can see and tune them
-together (the README's table lists each with its flag, variable, default and status):
+"""The service's settings in one place, so an operator can see and tune every limit together:
+defaults, overridden by `HYBRID_IMPULSE_<NAME>` variables (pydantic-settings; empty values are
+ignored), then by flags. A bad value is a ValueError naming the setting, its variable and its flag.
 
     HYBRID_IMPULSE_MAX_WORLDS=64 hybrid-impulse serve --max-steps 500
-
-pydantic-settings reads `HYBRID_IMPULSE_<NAME>` (empty values are ignored); a bad value is
-reported as a ValueError naming the setting, its variable and its flag.
 """
 import os
 from pathlib import Path

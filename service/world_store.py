@@ -197,14 +197,13 @@ class StepRun:
     def flush(self):
         """Write the solver's pending cases (OSError, e.g. BufferUnavailable, keeps them pending)."""
         if not self.flushable:
-            return 0
+            return
         start = time.perf_counter()
         try:
-            stored = self.world.solver.flush()
+            self.world.solver.flush()
         finally:
             self.seconds += time.perf_counter() - start
         self._since_flush = 0
-        return stored
 
     def _count(self, world, stats):
         if not stats:  # the plain analytic solver reports nothing: count what it solved

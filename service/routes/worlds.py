@@ -1,13 +1,11 @@
 """Worlds: create from a scene, inspect, step, reset, delete.
 
 A step request runs in slices of about SLICE_S on the stepping threads, taking turns with every
-other request in arrival order, so a small request waits for a few slices, never for a whole
-long request. It stops early, with `truncated: true` and the state it reached, at the
-per-request work budget (`max_request_work`) or when a step leaves the world over its per-world
-budgets; a world over them is refused further steps (409) until it is reset. A hybrid world's
-deferred cases are written between steps; when the buffer cannot take them (disk full,
-read-only) the request ends with 503 `buffer_unavailable`, saying how far the world got, and
-the cases stay in memory to be written by the next request.
+other request in arrival order, so a small request never waits for a whole long one. It stops
+early at its budgets (service.world_store.StepRun), and a world a step left over them is refused
+further steps (409) until it is reset. When the deferral buffer cannot take a hybrid world's
+cases (disk full, read-only) the request ends with 503 `buffer_unavailable`, saying how far the
+world got; the cases stay in memory for the world's next request.
 """
 import logging
 
