@@ -234,7 +234,7 @@ def test_a_world_that_blows_up_says_so_and_stays_inspectable(client):
     ("pyramid_11", "analytic", False), ("bomb_box_-25", "analytic", True), ("bomb_stack", "hybrid", True),
     ("bomb_stack", "hybrid", False)])
 def test_step_bodies_are_exactly_the_schema(client, scene, solver, contacts):
-    # The step route serialises its body itself (service/responses.py): it must stay WorldStepped.
+    # The step route serialises its body itself (service/routes/worlds.py): it must stay WorldStepped.
     from service.schemas import WorldStepped
 
     world = create(client, scene=scene, solver=solver)
