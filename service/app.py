@@ -13,7 +13,7 @@ import anyio
 from fastapi import FastAPI
 
 from service import learning
-from service.errors import install_handlers
+from service.errors import HANDLERS
 from service.middleware import BodyLimitMiddleware, RequestGuardMiddleware, RequestMetricsMiddleware
 from service.routes import health, learner, scenes, viewer, worlds
 from service.settings import Settings
@@ -43,7 +43,7 @@ def create_app(settings=None, *, open_learner=learning.open_learner):
         jobs = TrainingJobs(learner_handle.train, settings.max_jobs) if learner_handle is not None else None
         app.state.service = ServiceState(
             settings=settings, metrics=metrics,
-            worlds=WorldStore(settings.max_worlds, settings.world_ttl_s, on_expire=metrics.expired),
+            worlds=WorldStore(settings.max_worlds, settings.world_ttl_s, on_expire=metrics.worlds_expired.inc),
             learner=learner_handle, learner_error=learner_error, jobs=jobs,
             step_limiter=anyio.CapacityLimiter(settings.step_workers + BUFFER_WRITERS),
             cheap_limiter=anyio.CapacityLimiter(settings.cheap_workers),
@@ -62,8 +62,8 @@ def create_app(settings=None, *, open_learner=learning.open_learner):
         version="0.1.0",
         summary="2D rigid-body worlds stepped by a learned contact solver that defers to Box2D-Lite",
         lifespan=lifespan,
+        exception_handlers=HANDLERS,
     )
-    install_handlers(app)
     for module in (health, scenes, worlds, learner, viewer):
         app.include_router(module.router)
     # Added last runs first: metrics see every request, 413s and refused hosts included.

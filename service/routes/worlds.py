@@ -1,29 +1,27 @@
 """Worlds: create from a scene, inspect, step, reset, delete.
 
 A step request runs in slices of about SLICE_S on the stepping threads, taking turns with every
-other request in arrival order, so a small request waits for a few slices, never for a whole
-long request. It stops early, with `truncated: true` and the state it reached, at the
-per-request work budget (`max_request_work`) or when a step leaves the world over its per-world
-budgets; a world over them is refused further steps (409) until it is reset. A hybrid world's
-deferred cases are written between steps; when the buffer cannot take them (disk full,
-read-only) the request ends with 503 `buffer_unavailable`, saying how far the world got, and
-the cases stay in memory to be written by the next request.
+other request in arrival order, so a small request never waits for a whole long one. It stops
+early at its budgets (service.world_store.StepRun), and a world a step left over them is refused
+further steps (409) until it is reset. When the deferral buffer cannot take a hybrid world's
+cases (disk full, read-only) the request ends with 503 `buffer_unavailable`, saying how far the
+world got; the cases stay in memory for the world's next request.
 """
 import logging
 
-from fastapi import APIRouter, Body, Depends, Path, Request, Response
+from fastapi import APIRouter, Body, Path, Request, Response
+from pydantic_core import to_json
 
 from engine import World
 from service.admission import candidate_pairs, over_budget, passes_per_step
 from service.contact_view import contact_points
 from service.errors import ApiError, StrictJSONRoute
 from service.learning import FLUSH_STEPS
-from service.responses import json_bytes_response
 from service.scene_source import scene_for_request
 from service.schemas import (ERROR_RESPONSES, CreateWorld, ErrorResponse, StepRequest, WorldDetail, WorldList,
                              WorldStepped)
-from service.state import ServiceState, service_state
-from service.world_store import StepRun, WorldLimitReached
+from service.state import Service
+from service.world_store import StepRun
 
 log = logging.getLogger("hybrid_impulse.service")
 
@@ -46,11 +44,6 @@ def _entry(svc, world_id):
     return entry
 
 
-def _too_many_worlds(svc):
-    return ApiError(429, f"the server holds its limit of {svc.settings.max_worlds} worlds; "
-                         "delete one (DELETE /v1/worlds/{id}) or wait for idle ones to expire", code="too_many_worlds")
-
-
 def _admit(svc, world, field):
     """ApiError(422, over_budget) unless the world's pairs and pair-passes fit the budgets."""
     s = svc.settings
@@ -67,12 +60,9 @@ def _admit(svc, world, field):
                         422: {"model": ErrorResponse, "description": "invalid scene, or over a budget "
                                                                      "(`over_budget`: max_pairs, max_step_work)"},
                         429: {"model": ErrorResponse}})
-async def create_world(request: CreateWorld, response: Response, svc: ServiceState = Depends(service_state)):
+async def create_world(svc: Service, request: CreateWorld, response: Response):
     max_bodies = svc.settings.max_bodies
-    try:
-        svc.worlds.check_room()  # before building a world that could not be kept (add checks again)
-    except WorldLimitReached:
-        raise _too_many_worlds(svc) from None
+    svc.worlds.check_room()  # before building a world that could not be kept (add checks again)
 
     def build():
         scene, label = scene_for_request(request.scene, request.params, request.spec, max_bodies=max_bodies)
@@ -95,22 +85,19 @@ async def create_world(request: CreateWorld, response: Response, svc: ServiceSta
         return World(scene, solver=solver), label, getattr(solver, "model_version", None), passes
 
     world, label, model_version, passes = await svc.in_cheap_worker(build)
-    try:
-        entry = svc.worlds.add(world, label, request.solver, model_version, passes)
-    except WorldLimitReached:
-        raise _too_many_worlds(svc) from None
+    entry = svc.worlds.add(world, label, request.solver, model_version, passes)
     response.headers["Location"] = f"/v1/worlds/{entry.world_id}"
     return entry.detail()
 
 
 @router.get("", response_model=WorldList,
             summary="the live worlds (a world being stepped shows its step count as it goes)")
-async def list_worlds(svc: ServiceState = Depends(service_state)):
+async def list_worlds(svc: Service):
     return {"worlds": [e.listed for e in svc.worlds.entries()], "max_worlds": svc.settings.max_worlds}
 
 
 @router.get("/{world_id}", response_model=WorldDetail, responses=NOT_FOUND, summary="a world and its state")
-async def get_world(world_id: str = WorldId, svc: ServiceState = Depends(service_state)):
+async def get_world(svc: Service, world_id: str = WorldId):
     entry = _entry(svc, world_id)
     async with entry.lock:
         return entry.detail()
@@ -136,24 +123,30 @@ def _slice(run, entry, gate):
         run.flush()
 
 
-async def _flush(svc, entry, run):
-    if not run.flushable:
-        return
+async def _writing(entry, run, in_thread, fn, *args):
+    """`in_thread(fn, *args)`, which may write the buffer; a failed write keeps the cases and answers 503."""
     try:
-        await svc.in_buffer_writer(run.flush)
+        await in_thread(fn, *args)
     except OSError as exc:  # learner.buffer.BufferUnavailable is an OSError
         entry.unflushed = True
         raise _buffer_unavailable(entry, run, exc) from None
-    entry.unflushed = False
+
+
+async def _flush(svc, entry, run):
+    if run.flushable:
+        await _writing(entry, run, svc.in_buffer_writer, run.flush)
+        entry.unflushed = False
 
 
 async def _flush_dropped(svc):
-    """Write what removed worlds' solvers still hold; those that fail stay for the next time."""
-    for solver in svc.worlds.take_dropped():
+    """Write what removed worlds' solvers still hold; once one fails, it and the rest wait for the next time."""
+    dropped = svc.worlds.dropped
+    while dropped:
+        solver = dropped.popleft()
         try:
             await svc.in_buffer_writer(solver.flush)
         except OSError:
-            svc.worlds.dropped.append(solver)
+            dropped.appendleft(solver)
             return
 
 
@@ -162,8 +155,7 @@ async def _flush_dropped(svc):
                         409: {"model": ErrorResponse, "description": "the state is not finite, or the world "
                                                                     "is over its budgets (`over_budget`)"},
                         422: {"model": ErrorResponse}})
-async def step(http: Request, world_id: str = WorldId, request: StepRequest | None = Body(None),
-               svc: ServiceState = Depends(service_state)):
+async def step(http: Request, svc: Service, world_id: str = WorldId, request: StepRequest | None = Body(None)):
     request = request or StepRequest()
     s = svc.settings
     steps = request.steps
@@ -185,11 +177,7 @@ async def step(http: Request, world_id: str = WorldId, request: StepRequest | No
             if entry.unflushed:
                 await _flush(svc, entry, run)  # the cases a failed flush kept: written first, or no step
             while not run.finished:
-                try:
-                    await svc.in_step_worker(_slice, run, entry, svc.step_gate)
-                except OSError as exc:  # the last write, made on the stepping thread
-                    entry.unflushed = True
-                    raise _buffer_unavailable(entry, run, exc) from None
+                await _writing(entry, run, svc.in_step_worker, _slice, run, entry, svc.step_gate)
                 if run.flush_due and not run.finished:
                     await _flush(svc, entry, run)
                 if not run.finished and await http.is_disconnected():
@@ -209,17 +197,18 @@ async def step(http: Request, world_id: str = WorldId, request: StepRequest | No
             await _flush_dropped(svc)
         out = entry.detail(entry.listed)  # the summary the last slice published, after its last step
         contacts = contact_points(world) if request.include_contacts else None
-    # Keys in WorldStepped's order; serialised once (service/responses.py).
+    # Keys in WorldStepped's order. Serialised once, as FastAPI's own serialiser would (non-finite numbers
+    # as null), without validating it against the response model first: tests hold its shape to the schema.
     out["stats"] = stats
     out["contact_points"] = contacts
     out["truncated"] = run.truncated
     out["truncated_reason"] = run.stopped if run.truncated else None
-    return json_bytes_response(out)
+    return Response(to_json(out, inf_nan_mode="null"), media_type="application/json")
 
 
 @router.post("/{world_id}/reset", response_model=WorldDetail, responses={**NOT_FOUND, **UNAVAILABLE},
              summary="back to step 0 (stepping again repeats bit for bit)")
-async def reset(world_id: str = WorldId, svc: ServiceState = Depends(service_state)):
+async def reset(svc: Service, world_id: str = WorldId):
     entry = _entry(svc, world_id)
     async with entry.lock:
         if entry.unflushed:
@@ -233,7 +222,7 @@ async def reset(world_id: str = WorldId, svc: ServiceState = Depends(service_sta
 
 
 @router.delete("/{world_id}", status_code=204, responses=NOT_FOUND, summary="delete a world")
-async def delete_world(world_id: str = WorldId, svc: ServiceState = Depends(service_state)):
+async def delete_world(svc: Service, world_id: str = WorldId):
     if not svc.worlds.remove(world_id):
         raise ApiError(404, f"no world {world_id!r}", field="world_id")
     return Response(status_code=204)
