@@ -8,6 +8,9 @@ side so the processor can overlap their long chains of dependent arithmetic.
 """
 import numba
 import numpy as np
+from numba.core import cgutils, types
+from numba.extending import intrinsic
+from numba.np.arrayobj import make_array, populate_array
 
 from engine.joints import apply_joint_impulse
 from engine.solvers.schedule import masked_levels
@@ -91,19 +94,6 @@ def pack_points(arb):
 
 
 @numba.njit(inline="always")
-def _solve_packed_point(v, a, c, im1, ii1, im2, ii2, arb, packed, accumulate_impulses):
-    """point_impulses for point c of arbiter a; v = (v1x, v1y, w1, v2x, v2y, w2)."""
-    q = packed[a, c]
-    out = point_impulses(v[0], v[1], v[2], v[3], v[4], v[5], im1, ii1, im2, ii2,
-                 arb.normal[a, 0], arb.normal[a, 1], q[R1X], q[R1Y], q[R2X], q[R2Y],
-                 q[MASS_N], q[MASS_T], q[BIAS], arb.pn[a, c], arb.pt[a, c], arb.friction[a],
-                 accumulate_impulses)
-    arb.pn[a, c] = out[6]
-    arb.pt[a, c] = out[7]
-    return out[:6]
-
-
-@numba.njit(inline="always")
 def load_pair(vel, angvel, b1, b2):
     return vel[b1, 0], vel[b1, 1], angvel[b1], vel[b2, 0], vel[b2, 1], angvel[b2]
 
@@ -114,32 +104,134 @@ def store_pair(vel, angvel, b1, b2, v):
     vel[b2, 0], vel[b2, 1], angvel[b2] = v[3], v[4], v[5]
 
 
-@numba.njit(inline="always")
-def _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses):
-    """One pass over the points of arbiter a."""
-    b1, b2 = arb.body1[a], arb.body2[a]
-    im1, ii1, im2, ii2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
-    v = load_pair(vel, angvel, b1, b2)
-    for c in range(arb.count[a]):
-        v = _solve_packed_point(v, a, c, im1, ii1, im2, ii2, arb, packed, accumulate_impulses)
-    store_pair(vel, angvel, b1, b2, v)
+# The lane pass: the arbiters of each level in groups of LANES (they share no dynamic body), one
+# arbiter per vector lane. A group's numbers are lane-contiguous, row r of group g at [g, r, l].
+LANES = 4
+# Per-lane constants of a solve (consts): inverse masses, normal, friction, 1.0 for two points,
+# then each point's lever arms, effective masses and bias (R1X .. BIAS at POINT_ROW + 7 c).
+IM1, II1, IM2, II2, NX, NY, MU, TWO = range(8)
+POINT_ROW = 8
+CONST_ROWS = POINT_ROW + 2 * (BIAS + 1)
+# Accumulated impulses (impulses) and the pass's results (the stack scratch, velocities first).
+PN0, PT0, PN1, PT1 = range(4)
+V1X, V1Y, W1, V2X, V2Y, W2 = range(4, 10)
+LANE_ROWS = 10
+
+
+@numba.njit(cache=True)
+def pack_lanes(todo, starts, arb, inv_mass, inv_inertia):
+    """The scheduled arbiters (schedule.masked_levels) as lane groups, level by level: (members
+    (G, LANES) arbiter per lane or -1, bodies (G, 2, LANES), consts (G, CONST_ROWS, LANES),
+    impulses (G, 4, LANES)). A lane past a level's end has its group's first bodies and zero
+    constants: it computes, and nothing reads it."""
+    n_groups = 0
+    for lv in range(starts.shape[0] - 1):
+        n_groups += (starts[lv + 1] - starts[lv] + LANES - 1) // LANES
+    members = np.full((n_groups, LANES), -1, np.int64)
+    bodies = np.empty((n_groups, 2, LANES), np.int64)
+    consts = np.zeros((n_groups, CONST_ROWS, LANES))
+    impulses = np.zeros((n_groups, 4, LANES))
+    g = 0
+    for lv in range(starts.shape[0] - 1):
+        for k in range(starts[lv], starts[lv + 1], LANES):
+            for l in range(LANES):
+                if k + l >= starts[lv + 1]:
+                    bodies[g, 0, l], bodies[g, 1, l] = bodies[g, 0, 0], bodies[g, 1, 0]
+                    continue
+                a = todo[k + l]
+                b1, b2 = arb.body1[a], arb.body2[a]
+                members[g, l] = a
+                bodies[g, 0, l], bodies[g, 1, l] = b1, b2
+                q = consts[g]
+                q[IM1, l], q[II1, l], q[IM2, l], q[II2, l] = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
+                q[NX, l], q[NY, l], q[MU, l] = arb.normal[a, 0], arb.normal[a, 1], arb.friction[a]
+                q[TWO, l] = 1.0 if arb.count[a] == 2 else 0.0
+                for c in range(arb.count[a]):
+                    row = POINT_ROW + c * (BIAS + 1)
+                    q[row + R1X, l], q[row + R1Y, l] = arb.r1[a, c, 0], arb.r1[a, c, 1]
+                    q[row + R2X, l], q[row + R2Y, l] = arb.r2[a, c, 0], arb.r2[a, c, 1]
+                    q[row + MASS_N, l], q[row + MASS_T, l] = arb.mass_n[a, c], arb.mass_t[a, c]
+                    q[row + BIAS, l] = arb.bias[a, c]
+                    impulses[g, 2 * c, l], impulses[g, 2 * c + 1, l] = arb.pn[a, c], arb.pt[a, c]
+            g += 1
+    return members, bodies, consts, impulses
+
+
+@numba.njit(cache=True)
+def unpack_impulses(members, impulses, arb):
+    """The lane groups' accumulated impulses back to the arbiters."""
+    for g in range(members.shape[0]):
+        for l in range(LANES):
+            a = members[g, l]
+            if a >= 0:
+                for c in range(arb.count[a]):
+                    arb.pn[a, c], arb.pt[a, c] = impulses[g, 2 * c, l], impulses[g, 2 * c + 1, l]
+
+
+@intrinsic
+def lane_scratch(typingctx):
+    """A (LANE_ROWS, LANES) float64 array on the stack of the calling kernel (never return it).
+
+    LLVM can prove that stack memory aliases none of the arbiter and body arrays, so the lane
+    loop, which loads from those and stores only here, vectorizes without runtime checks (a
+    heap scratch array defeats it)."""
+    array_type = types.Array(types.float64, 2, "C")
+
+    def codegen(context, builder, signature, args):
+        data = cgutils.alloca_once(builder, context.get_value_type(types.float64), size=LANE_ROWS * LANES)
+        scratch = make_array(array_type)(context, builder)
+        intp = lambda k: context.get_constant(types.intp, k)
+        populate_array(scratch, data=data, shape=[intp(LANE_ROWS), intp(LANES)],
+                       strides=[intp(LANES * 8), intp(8)], itemsize=intp(8), meminfo=None)
+        return scratch._getvalue()
+
+    return array_type(), codegen
 
 
 @numba.njit(inline="always")
-def _solve_two(a, b, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses):
-    """One pass over two two-point arbiters that share no dynamic body, interleaved in
-    straight-line code so their chains of dependent arithmetic overlap. A static body shared
-    by both never changes velocity (zero inverse mass), so the store order does not matter."""
-    a1, a2, b1, b2 = arb.body1[a], arb.body2[a], arb.body1[b], arb.body2[b]
-    ima1, iia1, ima2, iia2 = inv_mass[a1], inv_inertia[a1], inv_mass[a2], inv_inertia[a2]
-    imb1, iib1, imb2, iib2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
-    va = load_pair(vel, angvel, a1, a2)
-    vb = load_pair(vel, angvel, b1, b2)
-    for c in range(2):
-        va = _solve_packed_point(va, a, c, ima1, iia1, ima2, iia2, arb, packed, accumulate_impulses)
-        vb = _solve_packed_point(vb, b, c, imb1, iib1, imb2, iib2, arb, packed, accumulate_impulses)
-    store_pair(vel, angvel, a1, a2, va)
-    store_pair(vel, angvel, b1, b2, vb)
+def _lane_point(v, q, l, row, pn, pt, accumulate_impulses):
+    """point_impulses for the point at `row` of lane l of a group's constants q."""
+    return point_impulses(v[0], v[1], v[2], v[3], v[4], v[5], q[IM1, l], q[II1, l], q[IM2, l], q[II2, l],
+                          q[NX, l], q[NY, l], q[row + R1X, l], q[row + R1Y, l], q[row + R2X, l],
+                          q[row + R2Y, l], q[row + MASS_N, l], q[row + MASS_T, l], q[row + BIAS, l],
+                          pn, pt, q[MU, l], accumulate_impulses)
+
+
+@numba.njit(inline="always")
+def _solve_group(lanes, bodies, q, imp, vel, angvel, accumulate_impulses):
+    """One pass over a group's arbiters into `lanes`, storing nothing else. Each lane does one
+    arbiter's scalar arithmetic in the same order; both points are always solved, and a
+    one-point arbiter keeps its first point's velocities (a select: lanes never branch)."""
+    for l in range(LANES):
+        v = load_pair(vel, angvel, bodies[0, l], bodies[1, l])
+        p0 = _lane_point(v, q, l, POINT_ROW, imp[PN0, l], imp[PT0, l], accumulate_impulses)
+        p1 = _lane_point(p0, q, l, POINT_ROW + BIAS + 1, imp[PN1, l], imp[PT1, l], accumulate_impulses)
+        two = q[TWO, l] != 0.0
+        lanes[V1X, l] = p1[0] if two else p0[0]
+        lanes[V1Y, l] = p1[1] if two else p0[1]
+        lanes[W1, l] = p1[2] if two else p0[2]
+        lanes[V2X, l] = p1[3] if two else p0[3]
+        lanes[V2Y, l] = p1[4] if two else p0[4]
+        lanes[W2, l] = p1[5] if two else p0[5]
+        lanes[PN0, l], lanes[PT0, l] = p0[6], p0[7]
+        lanes[PN1, l], lanes[PT1, l] = p1[6], p1[7]
+
+
+@numba.njit(cache=True)
+def lane_pass(members, bodies, consts, impulses, vel, angvel, accumulate_impulses):
+    """One pass of sequential impulses over pack_lanes' groups, in order (level by level).
+    Lanes past a level's end are solved and not stored; static bodies never change velocity,
+    so two lanes storing the same one store the same numbers."""
+    lanes = lane_scratch()
+    for g in range(members.shape[0]):
+        _solve_group(lanes, bodies[g], consts[g], impulses[g], vel, angvel, accumulate_impulses)
+        for l in range(LANES):
+            impulses[g, PN0, l], impulses[g, PT0, l] = lanes[PN0, l], lanes[PT0, l]
+            impulses[g, PN1, l], impulses[g, PT1, l] = lanes[PN1, l], lanes[PT1, l]
+        for l in range(LANES):
+            if members[g, l] >= 0:
+                store_pair(vel, angvel, bodies[g, 0, l], bodies[g, 1, l],
+                           (lanes[V1X, l], lanes[V1Y, l], lanes[W1, l], lanes[V2X, l], lanes[V2Y, l], lanes[W2, l]))
 
 
 @numba.njit(cache=True)
@@ -152,31 +244,22 @@ def iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_
     predictions, a sleeping island) and are left alone, so the rest converge around them.
     """
     todo, starts = masked_levels(arb.body1, arb.body2, inv_mass, vel.shape[0], solve_mask)
-    packed = pack_points(arb)
+    members, bodies, consts, impulses = pack_lanes(todo, starts, arb, inv_mass, inv_inertia)
     for _ in range(iterations):
-        contact_pass(todo, starts, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses)
+        lane_pass(members, bodies, consts, impulses, vel, angvel, accumulate_impulses)
         for j in range(jt.body1.shape[0]):
             if joint_mask is None or joint_mask[j]:
                 apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
+    unpack_impulses(members, impulses, arb)
 
 
 @numba.njit(cache=True)
 def contact_pass(todo, starts, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses):
-    """One pass of sequential impulses over the scheduled arbiters (schedule.masked_levels),
-    level by level, two independent two-point arbiters at a time."""
-    count = arb.count
-    for lv in range(starts.shape[0] - 1):
-        k = starts[lv]
-        end = starts[lv + 1]
-        while k < end:
-            a = todo[k]
-            if k + 1 < end and count[a] == 2 and count[todo[k + 1]] == 2:
-                _solve_two(a, todo[k + 1], arb, packed, vel, angvel, inv_mass, inv_inertia,
-                           accumulate_impulses)
-                k += 2
-            else:
-                _solve_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses)
-                k += 1
+    """One pass of sequential impulses over the scheduled arbiters (schedule.masked_levels):
+    iterate's lane pass, packing the groups for this one pass (`packed` is not needed)."""
+    members, bodies, consts, impulses = pack_lanes(todo, starts, arb, inv_mass, inv_inertia)
+    lane_pass(members, bodies, consts, impulses, vel, angvel, accumulate_impulses)
+    unpack_impulses(members, impulses, arb)
 
 
 class Box2DLiteSolver:
