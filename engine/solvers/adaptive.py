@@ -69,8 +69,8 @@ def _tracked_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia):
 
 @numba.njit(inline="always")
 def _tracked_two(a, b, arb, packed, vel, angvel, inv_mass, inv_inertia):
-    """_tracked_one for two independent two-point arbiters, interleaved like the plain
-    kernel's `_solve_two` so their dependency chains overlap."""
+    """_tracked_one for two independent two-point arbiters, interleaved in straight-line code
+    so their dependency chains overlap."""
     a1, a2, b1, b2 = arb.body1[a], arb.body2[a], arb.body1[b], arb.body2[b]
     ima1, iia1, ima2, iia2 = inv_mass[a1], inv_inertia[a1], inv_mass[a2], inv_inertia[a2]
     imb1, iib1, imb2, iib2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
@@ -117,9 +117,9 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
     Arbiters outside solve_mask are left alone (a learned solver's accepted predictions, a
     sleeping island). Returns (arbiter passes, arbiters frozen at the end, passes run).
 
-    Every pass is the plain kernel's: arbiters in level order (which keeps every body's
-    sequence of solves, so results equal passes in Box2D-Lite's order), two independent
-    arbiters side by side; each solve also yields its increment, so convergence is judged
+    Every pass is the plain kernel's arithmetic (point_impulses): arbiters in level order (which
+    keeps every body's sequence of solves, so results equal passes in Box2D-Lite's order), two
+    independent arbiters side by side; each solve also yields its increment, so convergence is judged
     inside the pass, on passes min_iterations, min_iterations + check_every, ... With
     `rejoin`, a frozen arbiter whose body an unconverged solve moved after it froze is
     stale and rejoins the next pass; without, it stays frozen for the rest of the step.

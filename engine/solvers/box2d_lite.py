@@ -3,8 +3,9 @@
 This is step 5 of the step: a fixed number of passes over every arbiter (in body-index
 order) and then every joint. The passes are inherently sequential, so they live in one numba
 kernel. Arbiters are visited level by level (`schedule.level_order`), which reproduces
-Box2D-Lite's order exactly for every body, and two independent arbiters are solved side by
-side so the processor can overlap their long chains of dependent arithmetic.
+Box2D-Lite's order exactly for every body; the arbiters of a level share no dynamic body, so
+they are solved four at a time in the lanes of AVX2 vectors (`lane_pass`), each lane doing
+exactly one arbiter's scalar arithmetic (no fused multiply-adds), so results stay bit for bit.
 """
 import numba
 import numpy as np
