@@ -83,13 +83,6 @@ class Cases:
         return cls(**arrays, g_dt=first.g_dt, method=first.method, feature_spec=first.feature_spec,
                    scene=first.scene, model_version=first.model_version)
 
-    def subset(self, index):
-        """The rows at `index`, as a batch of the same world."""
-        arrays = {name: getattr(self, name)[index]
-                  for name in ("features", "pk", "label", "scale", "m_eff", "count", "friction", "reason")}
-        return Cases(**arrays, g_dt=self.g_dt, method=self.method, feature_spec=self.feature_spec,
-                     scene=self.scene, model_version=self.model_version)
-
     def rounded(self):
         """Each row's features rounded to float16 (about three significant digits), as one void
         value per row: equal values are near-duplicates."""
@@ -253,9 +246,3 @@ class DeferralBuffer:
             writer.shutdown(wait=True)
         with self._lock:
             self._db.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()

@@ -27,8 +27,6 @@ SLOT_NAMES = ("rn1", "rt1", "rn2", "rt2", "separation", "pk_n", "pk_t", "dpk_n",
 ARBITER_NAMES = ("two_points", "friction", "im1", "im2", "ii1", "ii2", "log10_scale")
 NEIGHBOUR_NAMES = ("nb1_p", "nb1_dp", "nb1_count", "nb2_p", "nb2_dp", "nb2_count")
 ROUND2_NAMES = ("nb1_need_n", "nb1_need_t", "nb1_hop2", "nb2_need_n", "nb2_need_t", "nb2_hop2")
-N_SLOT = len(SLOT_NAMES)
-N_OUT = 4  # (Pn, Pt) of two contact slots
 COMPRESSORS = {"asinh": 0, "sqrt": 1, "quarter": 2, "quarter32": 3}
 # quarter32's largest 1 + |x| in float32 (beyond it the feature keeps growing, like x / 1.3e28,
 # and stays far out of any training domain instead of overflowing to zero).

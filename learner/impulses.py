@@ -1,4 +1,4 @@
-"""Numba kernels that put predicted impulses into a world and check what they leave behind."""
+"""Numba kernels that put predicted impulses into a world and find accepted arbiters beside deferred ones."""
 import numba
 import numpy as np
 
@@ -26,30 +26,6 @@ def apply_impulses(arb, mask, p, vel, angvel, inv_mass, inv_inertia):
             apply_impulse(b1, b2, dpn * nx + dpt * tx, dpn * ny + dpt * ty,
                           arb.r1[a, c, 0], arb.r1[a, c, 1], arb.r2[a, c, 0], arb.r2[a, c, 1],
                           vel, angvel, inv_mass, inv_inertia)
-
-
-@numba.njit(cache=True)
-def penetrating(arb, mask, tol, vel, angvel):
-    """Masked arbiters with a contact still approaching faster than the tolerance allows.
-
-    An impulse error of `tol` changes the normal velocity by tol / mass_n, so that is the
-    approach speed an accepted prediction may leave; anything faster is inadmissible.
-    """
-    out = np.zeros(arb.body1.shape[0], dtype=np.bool_)
-    for a in range(arb.body1.shape[0]):
-        if not mask[a]:
-            continue
-        b1, b2 = arb.body1[a], arb.body2[a]
-        nx, ny = arb.normal[a, 0], arb.normal[a, 1]
-        for c in range(arb.count[a]):
-            r1x, r1y = arb.r1[a, c, 0], arb.r1[a, c, 1]
-            r2x, r2y = arb.r2[a, c, 0], arb.r2[a, c, 1]
-            dvx = vel[b2, 0] - angvel[b2] * r2y - vel[b1, 0] + angvel[b1] * r1y
-            dvy = vel[b2, 1] + angvel[b2] * r2x - vel[b1, 1] - angvel[b1] * r1x
-            vn = dvx * nx + dvy * ny
-            if vn < -tol[a] / arb.mass_n[a, c]:
-                out[a] = True
-    return out
 
 
 @numba.njit(cache=True)

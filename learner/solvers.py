@@ -1,4 +1,4 @@
-"""The contact solvers a World can use: analytic (a thin wrapper), learned, hybrid, warm-start.
+"""The contact solvers a World can use besides the analytic one: learned, hybrid, warm-start.
 
 Each is a `ContactSolver` and, for box2d-lite, a `WholeStepSolver` (engine/protocols.py): its
 solve is one numba function (learner/learned_step.py), called after the world's collide and
@@ -75,20 +75,6 @@ def _check_members(model, members):
     if not 1 <= members <= model.members:
         raise ValueError(f"members must be from 1 to {model.members}, got {members}")
     return members
-
-
-class AnalyticSolver:
-    """The scene's analytic method, reporting the same statistics as the learned solvers."""
-
-    kind = name = "analytic"
-    model_version = None
-
-    def __init__(self, scene):
-        self.inner = analytic_solver(scene)
-
-    def solve(self, world):
-        self.inner.solve(world)
-        return world_stats(world)
 
 
 class LearnedSolver:
