@@ -14,6 +14,7 @@
 - Off the step's path: `submit` appends on the buffer's writer thread and returns a Future, so a
   stepping world does not wait for the fsync; whoever acknowledges the cases waits for it.
 """
+import dataclasses
 import sqlite3
 import threading
 import time
@@ -51,6 +52,21 @@ CREATE TABLE IF NOT EXISTS cases (
     friction REAL NOT NULL
 )
 """
+# What load() returns besides the blobs (features, pk, label), with their dtypes.
+COLUMNS = {"id": np.int64, "scale": np.float64, "m_eff": np.float64, "g_dt": np.float64, "count": np.int64,
+           "friction": np.float64, "reason": object, "scene": object}
+
+
+def row_bytes(a):
+    """Each row of a 2-d array as one void value: the row's bytes, comparable and hashable."""
+    a = np.ascontiguousarray(a)
+    return a.view(np.dtype((np.void, a.shape[1] * a.itemsize))).ravel()
+
+
+def rounded(features):
+    """Each row's features rounded to float16 (about three significant digits), as one void
+    value per row: equal values are near-duplicates."""
+    return row_bytes(np.clip(features, -6e4, 6e4).astype(np.float16))
 
 
 @dataclass
@@ -74,25 +90,17 @@ class Cases:
     def __len__(self):
         return self.features.shape[0]
 
-    @classmethod
-    def concat(cls, batches):
+    @staticmethod
+    def concat(batches):
         """One batch from several of the same world (same method, spec, scene, model, g*dt)."""
-        first = batches[0]
-        arrays = {name: np.concatenate([getattr(b, name) for b in batches])
-                  for name in ("features", "pk", "label", "scale", "m_eff", "count", "friction", "reason")}
-        return cls(**arrays, g_dt=first.g_dt, method=first.method, feature_spec=first.feature_spec,
-                   scene=first.scene, model_version=first.model_version)
-
-    def rounded(self):
-        """Each row's features rounded to float16 (about three significant digits), as one void
-        value per row: equal values are near-duplicates."""
-        q = np.ascontiguousarray(np.clip(self.features, -6e4, 6e4).astype(np.float16))
-        return q.view(np.dtype((np.void, q.shape[1] * q.itemsize))).ravel()
+        arrays = ("features", "pk", "label", "scale", "m_eff", "count", "friction", "reason")
+        return dataclasses.replace(batches[0], **{name: np.concatenate([getattr(b, name) for b in batches])
+                                                  for name in arrays})
 
     def keys(self):
         """Near-duplicate keys: features rounded to float16, prefixed by the spec."""
         prefix = f"{self.method}|{self.feature_spec}|".encode()
-        return [prefix + row for row in self.rounded().tolist()]
+        return [prefix + row for row in rounded(self.features).tolist()]
 
 
 @dataclass(eq=False)
@@ -157,8 +165,8 @@ class DeferralBuffer:
         """The table's rows for a batch; each column converted at once (a void view's tolist()
         gives one bytes object per row)."""
         f32 = np.ascontiguousarray(cases.features, dtype=np.float32)
-        blobs = [np.ascontiguousarray(a).view(np.dtype((np.void, a.shape[1] * a.itemsize))).ravel().tolist()
-                 for a in (f32, np.asarray(cases.pk, np.float64), np.asarray(cases.label, np.float64))]
+        blobs = [row_bytes(a).tolist() for a in (f32, np.asarray(cases.pk, np.float64),
+                                                 np.asarray(cases.label, np.float64))]
         now, scene, version, method, spec, width = (time.time(), cases.scene, cases.model_version, cases.method,
                                                     cases.feature_spec, f32.shape[1])
         reasons = [str(r) for r in cases.reason.tolist()]
@@ -219,24 +227,15 @@ class DeferralBuffer:
         """All stored cases of one method and feature spec as arrays (plus their ids)."""
         with self._lock:
             rows = self._db.execute(
-                "SELECT id, n_features, features, pk, label, scale, m_eff, g_dt, count, friction,"
-                " reason, scene FROM cases WHERE method = ? AND feature_spec = ? ORDER BY id",
-                (method, feature_spec)).fetchall()
-        n = len(rows)
-        width = rows[0][1] if rows else 0
-        out = {
-            "id": np.array([r[0] for r in rows], dtype=np.int64),
-            "features": np.frombuffer(b"".join(r[2] for r in rows), dtype=np.float32).reshape(n, width).astype(np.float64),
-            "pk": np.frombuffer(b"".join(r[3] for r in rows), dtype=np.float64).reshape(n, 4),
-            "label": np.frombuffer(b"".join(r[4] for r in rows), dtype=np.float64).reshape(n, 4),
-            "scale": np.array([r[5] for r in rows], dtype=np.float64),
-            "m_eff": np.array([r[6] for r in rows], dtype=np.float64),
-            "g_dt": np.array([r[7] for r in rows], dtype=np.float64),
-            "count": np.array([r[8] for r in rows], dtype=np.int64),
-            "friction": np.array([r[9] for r in rows], dtype=np.float64),
-            "reason": np.array([r[10] for r in rows], dtype=object),
-            "scene": np.array([r[11] for r in rows], dtype=object),
-        }
+                f"SELECT {', '.join(COLUMNS)}, n_features, features, pk, label FROM cases"
+                " WHERE method = ? AND feature_spec = ? ORDER BY id", (method, feature_spec)).fetchall()
+        columns = list(zip(*rows)) or [()] * (len(COLUMNS) + 4)
+        out = {name: np.array(values, dtype=dtype) for (name, dtype), values in zip(COLUMNS.items(), columns)}
+        width = rows[0][len(COLUMNS)] if rows else 0
+        for name, values, dtype, size in zip(("features", "pk", "label"), columns[-3:],
+                                             (np.float32, np.float64, np.float64), (width, 4, 4)):
+            blob = np.frombuffer(b"".join(values), dtype=dtype).reshape(len(rows), size)
+            out[name] = blob.astype(np.float64, copy=False)
         return out
 
     def close(self):

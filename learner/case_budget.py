@@ -13,7 +13,7 @@ one transaction), and cases whose write failed are given back with `keep()` and 
 import numba
 import numpy as np
 
-from learner.buffer import Cases
+from learner.buffer import Cases, rounded
 from learner.gate import CODE_NAMES
 
 REASON_NAMES = np.array(CODE_NAMES, dtype=object)
@@ -142,10 +142,8 @@ class CaseBudget:
                 self._floor = max(self._floor, float(priority[keep[-1]]))
         else:
             candidates = order[:4 * room + 64]
-            q = np.ascontiguousarray(np.clip(self._pool[0][candidates], -6e4, 6e4).astype(np.float16))
-            rounded = q.view(np.dtype((np.void, q.shape[1] * q.itemsize))).ravel()
             keep, picked = [], set()
-            for i, key in enumerate(rounded.tolist()):
+            for i, key in enumerate(rounded(self._pool[0][candidates]).tolist()):
                 if len(keep) >= room:
                     break
                 if key not in picked and key not in seen:
