@@ -13,7 +13,7 @@ from learner import gate
 from learner.case_budget import DEFAULT_PER_SECOND, best_offers
 from learner.soft_features import METHOD, SoftFeatureSpec, feature_args, gravity_h, spec_of, teacher_options
 from learner.soft_kernels import hybrid_substeps, learned_substeps
-from learner.solvers import HybridSolver, step_stats
+from learner.solvers import HybridSolver, _check_members, step_stats
 
 
 def loop_args(world, relax_passes):
@@ -32,11 +32,6 @@ def substep_totals(world, learned=0, reasons=None):
     return step_stats(substeps * arb.body1.shape[0], substeps * arb.count.sum(), learned=learned, reasons=reasons)
 
 
-def _check_model(model):
-    if model is not None and model.method == METHOD:
-        spec_of(model)  # a soft-step model must carry the soft-step feature layout
-
-
 class SoftStepLearnedSolver:
     """Every awake arbiter's substep impulses from the model, clamped; for measurement only."""
 
@@ -47,12 +42,8 @@ class SoftStepLearnedSolver:
         `learned_members`, else all), as for box2d-lite's learned solver."""
         if model is None or model.method != METHOD:
             raise ValueError("the learned solver over soft-step needs a soft-step model")
-        _check_model(model)
         self.model, self.model_version, self.spec = model, model.version, spec_of(model)
-        members = model.learned_members if members is None else int(members)
-        if not 1 <= members <= model.members:
-            raise ValueError(f"members must be from 1 to {model.members}, got {members}")
-        self.members = members
+        self.members = _check_members(model, members)
 
     def run_substeps(self, world, relax_passes):
         learned_substeps(*loop_args(world, relax_passes), *feature_args(world, self.spec),
@@ -70,7 +61,7 @@ class SoftStepHybridSolver(HybridSolver):
                  cases_per_second=DEFAULT_PER_SECOND):
         super().__init__(scene, model, buffer=buffer, scene_label=scene_label, threshold=threshold,
                          velocity_cap=velocity_cap, cases_per_second=cases_per_second)
-        _check_model(model)
+        # A soft-step model must carry the soft-step feature layout (spec_of raises otherwise).
         self.spec = spec_of(model) if model is not None and model.method == METHOD else SoftFeatureSpec()
         self._options_checked = (None, None, False)
 
@@ -106,13 +97,11 @@ class SoftStepHybridSolver(HybridSolver):
 
         model = self.model
         use_model = reason is None  # out of the model's domain: features and labels only
-        threshold = model.threshold if self.threshold is None else self.threshold
-        cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
         collect = self.buffer is not None
         features, pk, scale, m_eff, codes, accept, label, tally = hybrid_substeps(
             *loop_args(world, relax_passes), *feature_args(world, self.spec), use_model, collect,
-            model.packed.args(), model.packed.members, model.domain_lo, model.domain_hi, float(threshold),
-            float(cap), model.defer_neighbours)
+            model.packed.args(), model.packed.members, model.domain_lo, model.domain_hi, *self._limits(),
+            model.defer_neighbours)
         self.last_decisions = codes[-1].copy()
         learned = int(tally[gate.ACCEPTED])
         if use_model:

@@ -33,15 +33,11 @@ KINDS = ("analytic", "learned", "hybrid", "warm-start")
 FEATURE_METHOD = "box2d-lite"
 # The certificate's tolerance: an answer is kept when one more solve of its arbiter would move
 # its impulses by less than this many times METRICS.md §1's absolute part (0.01 m_eff |g| dt),
-# a velocity change of 0.0016 m/s at 60 Hz: tighter than what the 10 analytic passes leave in
-# a settling pyramid (an 11th pass moves its normal impulses by a median 0.006 m/s). Looser
-# settings, or a share of §1's relative part, defer less but keep answers that the 10 passes
-# would have moved, and free rollouts drift out of their envelopes
-# (docs/notes/2026-12-17-certificate.md has the curves).
+# tighter than what the 10 analytic passes leave: looser settings keep answers those passes would
+# have moved, and rollouts drift out of their envelopes (docs/notes/2026-12-17-certificate.md).
 CERTIFICATE = 1.0
-# A kept answer as many arbiters (or fewer) from a deferred one as there are remaining passes
-# is deferred too (NEAR_HOPS = -1; 2 at K = 8): with one hop the remaining passes' change reached
-# answers two arbiters away and precision fell below 99.5 % in scenario 3.
+# A kept answer as many arbiters (or fewer) from a deferred one as there are remaining passes is
+# deferred too (-1; 2 at K = 8): each remaining pass carries the change one arbiter further.
 NEAR_HOPS = -1
 # An island whose network answers all fail the certificate this many steps in a row, while its
 # arbiters barely change (learned_step.barely_changed), skips the network; it tries again every
@@ -223,15 +219,18 @@ class HybridSolver:
             self._scene_checked = world.scene
         return None if self._scene_ok else "out_of_domain"
 
+    def _limits(self):
+        """(uncertainty threshold, velocity cap): the solver's overrides, else the model's."""
+        model = self.model
+        return (float(model.threshold if self.threshold is None else self.threshold),
+                float(model.velocity_cap if self.velocity_cap is None else self.velocity_cap))
+
     def _gate(self, use_model):
         """hybrid_solve's `gate` argument (built once per setting)."""
         if use_model not in self._gates:
             model = self.model
-            threshold = model.threshold if self.threshold is None else self.threshold
-            cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
             self._gates[use_model] = (use_model, model.packed.members, model.domain_lo, model.domain_hi,
-                                      float(threshold), float(cap), self.certificate, self.hops,
-                                      SKIP_AFTER, RETRY_EVERY)
+                                      *self._limits(), self.certificate, self.hops, SKIP_AFTER, RETRY_EVERY)
         return self._gates[use_model]
 
     def _island_state(self, world):
@@ -239,9 +238,11 @@ class HybridSolver:
             self._islands = (np.zeros(world.n_bodies, np.int64), np.zeros(world.n_bodies, np.int64))
         return self._islands
 
-    def _pass_args(self, world, done):
-        """masked_passes' `adaptive` argument for the deferred passes, after `done` cheap ones."""
-        return NOT_ADAPTIVE if self._adaptive is None else self._adaptive.pass_args(world, done)
+    def _pass_args(self, world):
+        """masked_passes' `adaptive` argument for the deferred passes, after the K cheap ones."""
+        if self._adaptive is None:
+            return NOT_ADAPTIVE
+        return self._adaptive.pass_args(world, min(self.spec.k_iterations, world.iterations))
 
     def _plain(self, world, reason):
         """The analytic solve, every awake arbiter deferred for `reason`."""
@@ -257,11 +258,10 @@ class HybridSolver:
         reason = self._whole_world_reason(world)
         if reason in ("no_model", "method_mismatch") or not world.accumulate_impulses:
             return self._plain(world, reason or "out_of_domain")
-        k = min(self.spec.k_iterations, world.iterations)
         result = hybrid_solve(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass,
                               world.inv_inertia, world.iterations, True, world.arbiter_awake, world.joint_awake,
                               self._features.get(world, self.spec), self.model.packed.args(),
-                              self._gate(reason is None), self._island_state(world), self._pass_args(world, k),
+                              self._gate(reason is None), self._island_state(world), self._pass_args(world),
                               self._cut())
         arb = world.arbiters
         return self._finish(world, arb.body1.shape[0], arb.count.sum(), arb.count, arb.friction,
@@ -274,11 +274,10 @@ class HybridSolver:
             stats = self._plain(world, reason or "out_of_domain")
             integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
             return stats
-        k = min(self.spec.k_iterations, world.iterations)
         fl, it, count, friction, *result = hybrid_step(
             method.step_inputs(world), world.iterations, self._features.get(world, self.spec),
             self.model.packed.args(), self._gate(reason is None), self._island_state(world),
-            self._pass_args(world, k), self._cut())
+            self._pass_args(world), self._cut())
         n = world.set_flat_arbiters(fl, it)
         awake = np.ones(n, dtype=np.bool_)
         world.arbiter_awake = awake
