@@ -16,7 +16,7 @@ import numpy as np
 from engine import World
 from engine.progress import progress
 from engine.solvers.box2d_lite import iterate
-from learner.dataset import Dataset, concat
+from learner.dataset import assemble
 from learner.features import COMPRESSORS, FeatureSpec, feature_args, gravity_dt, impulses
 from learner.learned_step import cheap_passes, featurise
 from learner.sweeps import FAMILIES, training_launches
@@ -83,14 +83,19 @@ class TeacherRecorder:
             world.set_solve_state(saved)
         iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
                 world.iterations - k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
-        self.rows.append({
-            "features": features, "pk": pk, "p_ref": impulses(arb) if label is None else label,
-            "warm": warm, "scale": scale,
-            "m_eff": m_eff, "friction": arb.friction.copy(), "count": arb.count.copy(),
-            "step": np.full(n, world.step_count + 1, dtype=np.int64),
-            "g_dt": np.full(n, gravity_dt(world)),
-        })
+        self.rows.append(step_rows(world, gravity_dt(world), slice(None), features, pk,
+                                   impulses(arb) if label is None else label, warm, scale, m_eff))
         return None
+
+
+def step_rows(world, g_dt, index, features, pk, p_ref, warm, scale, m_eff):
+    """One step's recorded rows (a dataset's arrays but `launch`) for the arbiters at `index`."""
+    arb = world.arbiters
+    n = arb.count[index].shape[0]
+    return {"features": features[index], "pk": pk[index], "p_ref": p_ref[index], "warm": warm[index],
+            "scale": scale[index], "m_eff": m_eff[index], "friction": arb.friction[index].copy(),
+            "count": arb.count[index].copy(), "step": np.full(n, world.step_count + 1, dtype=np.int64),
+            "g_dt": np.full(n, g_dt)}
 
 
 def world_constants(scene):
@@ -149,17 +154,7 @@ def generate(recipe, spec=None, launch_fraction=1.0, show_progress=True):
         world = constants
         parts.append(record_launch(scene, recipe["steps"], spec, index, max_rows, rng,
                                    recipe.get("teacher_iterations")))
-    manifest = {
-        "format": "hybrid-impulse-dataset/1",
-        "recipe": recipe, "launch_fraction": launch_fraction,
-        "features": spec.to_dict(), "feature_names": spec.names, "method": world["method"],
-        "world": world,
-        "launches": [l.to_dict() for l in launches],
-        "rows": int(sum(p["features"].shape[0] for p in parts)),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "seconds": round(time.time() - started, 1),
-    }
-    return concat(parts, manifest)
+    return assemble(parts, recipe, launch_fraction, spec, world, [l.to_dict() for l in launches], started)
 
 
 def recipe_from_args(args):

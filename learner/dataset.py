@@ -10,6 +10,7 @@ count (N,), launch (N,) index into manifest["launches"], step (N,), g_dt (N,).
 """
 import hashlib
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -80,9 +81,20 @@ def load_dataset(path):
     return Dataset(arrays, manifest)
 
 
-def concat(parts, manifest):
-    arrays = {name: np.concatenate([p[name] for p in parts]) for name in ARRAYS}
-    return Dataset(arrays, manifest)
+def assemble(parts, recipe, launch_fraction, spec, world, launches, started):
+    """A Dataset of recorded launches (row dicts) and its manifest: how they were made, from
+    `started` (time.time()) on."""
+    manifest = {
+        "format": "hybrid-impulse-dataset/1",
+        "recipe": recipe, "launch_fraction": launch_fraction,
+        "features": spec.to_dict(), "feature_names": spec.names, "method": world["method"],
+        "world": world,
+        "launches": launches,
+        "rows": int(sum(p["features"].shape[0] for p in parts)),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "seconds": round(time.time() - started, 1),
+    }
+    return Dataset({name: np.concatenate([p[name] for p in parts]) for name in ARRAYS}, manifest)
 
 
 def _unit_hash(seed, launch):

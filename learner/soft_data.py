@@ -14,14 +14,13 @@ from engine.progress import progress
 from engine.scene import scene_from_dict
 from engine.solvers import soft_step
 from engine.world import World
-from learner.dataset import concat
-from learner.datagen import launch_rows
+from learner.dataset import assemble
+from learner.datagen import launch_rows, step_rows, world_constants
 from learner.defaults import install_default_model
 from learner.features import impulses
-from learner.metrics import report_by_family
 from learner.soft_features import METHOD, SoftFeatureSpec, gravity_h, soft_features, teacher_options
 from learner.sweeps import training_launches
-from learner.train import dataset_rows, train_ensemble
+from learner.train import train_on_dataset
 
 
 class SoftTeacherRecorder:
@@ -41,14 +40,8 @@ class SoftTeacherRecorder:
         features, pk, scale, m_eff, _ = soft_features(world, self.spec, awake)
         warm = impulses(arb)
         soft_step.solve_contacts(world)
-        keep = np.flatnonzero(awake)
-        self.rows.append({
-            "features": features[keep], "pk": pk[keep], "p_ref": impulses(arb)[keep],
-            "warm": warm[keep], "scale": scale[keep], "m_eff": m_eff[keep],
-            "friction": arb.friction[keep].copy(), "count": arb.count[keep].copy(),
-            "step": np.full(keep.size, world.step_count + 1, dtype=np.int64),
-            "g_dt": np.full(keep.size, gravity_h(world)),
-        })
+        self.rows.append(step_rows(world, gravity_h(world), np.flatnonzero(awake), features, pk, impulses(arb),
+                                   warm, scale, m_eff))
         return None
 
 
@@ -107,40 +100,24 @@ def generate(recipe, spec=None, show_progress=False):
     rng = np.random.default_rng(recipe["seed"])
     parts, world = [], None
     for index, (_, scene, steps) in enumerate(progress(jobs, desc="datagen soft-step", enabled=show_progress)):
-        constants = {"method": METHOD, "dt": scene.dt, "gravity": list(scene.gravity),
-                     "iterations": scene.iterations, "soft_step": teacher_options(scene)}
+        constants = {**world_constants(scene), "soft_step": teacher_options(scene)}
         if world is not None and constants != world:
             raise ValueError(f"{scene.name}: world constants differ from the other launches")
         world = constants
         parts.append(record(scene, steps, spec, index, recipe.get("max_rows"), rng))
-    manifest = {
-        "format": "hybrid-impulse-dataset/1", "recipe": recipe, "launch_fraction": 1.0,
-        "features": spec.to_dict(), "feature_names": spec.names, "method": METHOD, "world": world,
-        "launches": [job[0] for job in jobs],
-        "rows": int(sum(p["features"].shape[0] for p in parts)),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "seconds": round(time.time() - started, 1),
-    }
-    return concat(parts, manifest)
+    return assemble(parts, recipe, 1.0, spec, world, [job[0] for job in jobs], started)
 
 
 def train(data, config=None, seed=0, show_progress=True):
     """A soft-step model from a soft-step Dataset: learner/train.py's loop, gate calibration and
     per-family report, with the soft-step feature spec and teacher options recorded."""
-    spec = SoftFeatureSpec.from_dict(data.manifest["features"])
-    world = data.manifest["world"]
-    train_idx, val_idx, test_idx = (data.rows(s, seed) for s in ("train", "val", "test"))
     info = {"data": {"recipe": data.manifest["recipe"], "rows": len(data),
                      "launches": len(data.manifest["launches"]), "split_seed": seed,
                      "created": data.manifest.get("created")},
-            "soft_step": {"options": world["soft_step"], "tolerance": "absolute term |g| h (substep)",
-                          "base": "isolated solve of each arbiter"}}
-    model = train_ensemble(dataset_rows(data, train_idx), dataset_rows(data, val_idx), spec, config,
-                           seed, show_progress=show_progress, info=info,
-                           world={k: world[k] for k in ("method", "dt", "gravity", "iterations")})
-    model.info["metrics"] = {"test_rows": report_by_family(model, dataset_rows(data, test_idx),
-                                                           data.families()[test_idx])}
-    return model
+            "soft_step": {"options": data.manifest["world"]["soft_step"],
+                          "tolerance": "absolute term |g| h (substep)", "base": "isolated solve of each arbiter"}}
+    return train_on_dataset(data, config, seed, show_progress=show_progress,
+                            spec=SoftFeatureSpec.from_dict(data.manifest["features"]), info=info)
 
 
 def rebuild_default(config=None, seed=0):

@@ -222,13 +222,17 @@ def dataset_rows(data, index):
     return rows
 
 
-def train_on_dataset(data, config=None, seed=0, progress=None, show_progress=True):
-    """Train on a Dataset's train split, calibrate on val, measure on test (by family)."""
-    spec = FeatureSpec.from_dict(data.manifest["features"])
+def train_on_dataset(data, config=None, seed=0, progress=None, show_progress=True, spec=None, info=None):
+    """Train on a Dataset's train split, calibrate on val, measure on test (by family).
+
+    `spec` and `info` (the model's data description) default to the box2d-lite dataset's."""
+    if spec is None:
+        spec = FeatureSpec.from_dict(data.manifest["features"])
+    if info is None:
+        info = {"data": {"recipe": data.manifest["recipe"], "launch_fraction": data.manifest.get("launch_fraction", 1.0),
+                         "rows": len(data), "launches": len(data.manifest["launches"]),
+                         "split_seed": seed, "created": data.manifest.get("created")}}
     train_idx, val_idx, test_idx = (data.rows(s, seed) for s in ("train", "val", "test"))
-    info = {"data": {"recipe": data.manifest["recipe"], "launch_fraction": data.manifest.get("launch_fraction", 1.0),
-                     "rows": len(data), "launches": len(data.manifest["launches"]),
-                     "split_seed": seed, "created": data.manifest.get("created")}}
     model = train_ensemble(dataset_rows(data, train_idx), dataset_rows(data, val_idx), spec, config, seed,
                            progress, show_progress, info, world=data.manifest.get("world"))
     families = data.families()
