@@ -13,7 +13,7 @@ from learner import gate
 from learner.case_budget import DEFAULT_PER_SECOND, best_offers
 from learner.soft_features import METHOD, SoftFeatureSpec, feature_args, gravity_h, spec_of, teacher_options
 from learner.soft_kernels import hybrid_substeps, learned_substeps
-from learner.solvers import HybridSolver, _check_members, step_stats
+from learner.solvers import HybridSolver, check_members, step_stats
 
 
 def loop_args(world, relax_passes):
@@ -43,7 +43,7 @@ class SoftStepLearnedSolver:
         if model is None or model.method != METHOD:
             raise ValueError("the learned solver over soft-step needs a soft-step model")
         self.model, self.model_version, self.spec = model, model.version, spec_of(model)
-        self.members = _check_members(model, members)
+        self.members = check_members(model, members)
 
     def run_substeps(self, world, relax_passes):
         learned_substeps(*loop_args(world, relax_passes), *feature_args(world, self.spec),

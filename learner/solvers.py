@@ -66,7 +66,7 @@ def _check_model(model, method=FEATURE_METHOD):
         raise ValueError(f"the model is for {model.method!r}, not {method!r}")
 
 
-def _check_members(model, members):
+def check_members(model, members):
     members = model.learned_members if members is None else int(members)
     if not 1 <= members <= model.members:
         raise ValueError(f"members must be from 1 to {model.members}, got {members}")
@@ -84,7 +84,7 @@ class LearnedSolver:
         `learned_members`, else all); the learned solver needs no spread, so fewer is cheaper."""
         _check_model(model)
         self.model, self.model_version, self.spec = model, model.version, model.spec
-        self.members = _check_members(model, members)
+        self.members = check_members(model, members)
         self._features = FeatureArgs()
 
     def _iterations(self, world):
