@@ -24,8 +24,7 @@ from engine.tolerance import tolerance
 ACCEPTED, OUT_OF_DOMAIN, UNCERTAIN, INADMISSIBLE, UNCERTIFIED, SKIPPED, CONVERGED = range(7)
 REASONS = {OUT_OF_DOMAIN: "out_of_domain", UNCERTAIN: "uncertain", INADMISSIBLE: "inadmissible",
            UNCERTIFIED: "uncertified", SKIPPED: "skipped"}
-ALL_REASONS = ("no_model", "method_mismatch", "out_of_domain", "uncertain", "inadmissible", "uncertified",
-               "skipped")
+ALL_REASONS = ("no_model", "method_mismatch", *REASONS.values())  # the scene-wide two, then the step's
 
 
 def kept(codes):

@@ -28,7 +28,7 @@ from engine.solvers.adaptive import masked_passes
 from engine.solvers.box2d_lite import contact_pass, iterate, load_pair, pack_points, point_impulses
 from engine.solvers.schedule import masked_levels
 from engine.solvers.whole_step import collide_inputs, unpack
-from engine.tolerance import ABSOLUTE, tolerance
+from engine.tolerance import tolerance
 from learner.case_budget import best_offers
 from learner.features import extract_into, impulses
 from learner.forward import forward_into, mean_prediction

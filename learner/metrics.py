@@ -56,17 +56,17 @@ def row_report(model, rows):
         mean, _ = gate.predict(model, rows["features"], rows["pk"], rows["scale"], rows["count"])
         learned = gate.clamp(mean, rows["friction"])
         rates["model"] = float(correct(learned, p_ref, m_eff, g_dt).mean())
-        codes, predicted, _ = decide_rows(model, rows)
-        out["hybrid"] = hybrid_counts(codes, correct(predicted, p_ref, m_eff, g_dt))
+        out["hybrid"] = gate_report(model, rows)
     out["prediction_rate"] = rates
     return out
 
 
-def decide_rows(model, rows, threshold=None):
-    g_dt = rows["g_dt"]
-    # The gate takes one g*dt; rows of one model's domain share it, but be exact per row.
-    return gate.decide(model, rows["features"], rows["pk"], rows["scale"], rows["m_eff"],
-                       rows["count"], rows["friction"], g_dt, threshold)
+def gate_report(model, rows):
+    """The gate's decisions on rows, counted by hybrid_counts (g*dt per row: exact even where
+    rows of one model's domain share it)."""
+    codes, predicted, _ = gate.decide(model, rows["features"], rows["pk"], rows["scale"], rows["m_eff"],
+                                      rows["count"], rows["friction"], rows["g_dt"])
+    return hybrid_counts(codes, correct(predicted, rows["p_ref"], rows["m_eff"], rows["g_dt"]))
 
 
 def report_by_family(model, rows, families):

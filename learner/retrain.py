@@ -22,7 +22,7 @@ import numpy as np
 
 from learner.datagen import generate
 from learner.dataset import load_dataset
-from learner.metrics import correct, hybrid_counts, decide_rows
+from learner.metrics import gate_report
 from learner.train import ROW_KEYS, dataset_rows, train_ensemble
 
 # Promotion: the challenger's useful rate (accepted and correct / all) on held-out buffer
@@ -70,10 +70,7 @@ def gate_metrics(model, rows):
     if rows["features"].shape[0] == 0:
         return {"arbiters": 0, "accepted": 0, "acceptance_precision": None, "deferral_rate": None,
                 "useful_rate": None, "deferral_reasons": {}}
-    codes, predicted, _ = decide_rows(model, rows)
-    out = hybrid_counts(codes, correct(predicted, rows["p_ref"], rows["m_eff"], rows["g_dt"]))
-    out["arbiters"] = int(rows["features"].shape[0])
-    return out
+    return {**gate_report(model, rows), "arbiters": int(rows["features"].shape[0])}
 
 
 def promotion(champion, challenger, target):
@@ -110,11 +107,8 @@ def retrain(registry, buffer, *, seed=0, progress=None, config=None, launch_frac
         if progress is not None:
             progress(fraction, message)
 
-    champion_version = registry.active_version()
-    champion = registry.load(champion_version) if champion_version is not None else None
-    if champion is None:
-        champion_version = registry.ensure_default()
-        champion = registry.load(champion_version)
+    champion_version = registry.ensure_default()  # the active version (the shipped default if none was)
+    champion = registry.load(champion_version)
     if champion is None:
         raise RuntimeError("no model to retrain from: the registry is empty and no default ships")
     report(0.0, "base data")
@@ -145,9 +139,8 @@ def retrain(registry, buffer, *, seed=0, progress=None, config=None, launch_frac
         world={"method": champion.method, **{k: domain[k] for k in ("dt", "gravity", "iterations")}})
 
     report(0.9, "judging")
-    judged = {}
-    for name, model in (("champion", champion), ("challenger", challenger)):
-        judged[name] = {"base": gate_metrics(model, base_rows["test"]), "buffer": gate_metrics(model, buffer_rows["test"])}
+    judged = {name: {"base": gate_metrics(model, base_rows["test"]), "buffer": gate_metrics(model, buffer_rows["test"])}
+              for name, model in (("champion", champion), ("challenger", challenger))}
     promote, why = promotion(judged["champion"], judged["challenger"], challenger.target_precision)
     metrics = {**judged, "promoted": promote, "reasons": why, "champion_version": champion.version}
     challenger.info["metrics"] = {"retrain": metrics}

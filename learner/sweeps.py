@@ -56,10 +56,10 @@ def grid_x(step=GRID_STEP, stride=1, offset=0.0):
     return [round(float(x), 6) for x in xs if x <= GRID_MAX + 1e-9]
 
 
-def _random_launch(family, rng):
-    return _launch(family, BOMB_SCENES[family], x=rng.uniform(-5.0, 5.0),
-                   rotation=rng.uniform(-math.pi, math.pi), spin=rng.uniform(-4.0, 4.0),
-                   speed=rng.uniform(0.8, 2.0))
+def _random_launches(family, count, seed):
+    rng = np.random.default_rng([seed, FAMILIES.index(family)])
+    return [_launch(family, BOMB_SCENES[family], x=rng.uniform(-5.0, 5.0), rotation=rng.uniform(-math.pi, math.pi),
+                    spin=rng.uniform(-4.0, 4.0), speed=rng.uniform(0.8, 2.0)) for _ in range(count)]
 
 
 def training_launches(family, stride=1, count=0, seed=0):
@@ -70,8 +70,7 @@ def training_launches(family, stride=1, count=0, seed=0):
         return [Launch(family, "pyramid_11", ())] + [
             _launch(family, "bomb_pyramid", x=x) for x in grid_x(PYRAMID_GRID_STEP, stride)]
     if family in ("random_box", "random_stack"):
-        rng = np.random.default_rng([seed, FAMILIES.index(family)])
-        return [_random_launch(family, rng) for _ in range(count)]
+        return _random_launches(family, count, seed)
     raise ValueError(f"unknown family {family!r} (known: {', '.join(FAMILIES)})")
 
 
@@ -84,6 +83,5 @@ def heldout_launches(family, count, seed=0):
         picks = np.linspace(0, len(xs) - 1, count).round().astype(int) if count < len(xs) else range(len(xs))
         return [_launch(family, BOMB_SCENES[family], x=xs[i]) for i in picks]
     if family in ("random_box", "random_stack"):
-        rng = np.random.default_rng([seed + HELDOUT_SEED_OFFSET, FAMILIES.index(family)])
-        return [_random_launch(family, rng) for _ in range(count)]
+        return _random_launches(family, count, seed + HELDOUT_SEED_OFFSET)
     raise ValueError(f"unknown family {family!r} (known: {', '.join(FAMILIES)})")

@@ -8,17 +8,13 @@ e <= 1 is exactly "correct". Training stops when the validation loss has not imp
 `patience` epochs and keeps the best epoch. Runs are reproducible from the seed.
 `hybrid-impulse train` (cli/train.py) runs it from the command line.
 """
-import json
-import time
-from pathlib import Path
-
 import numpy as np
 import torch
 
 from engine.progress import progress as progress_bar
 from learner import gate
 from learner.features import FeatureSpec, tolerance
-from learner.metrics import correct, report_by_family
+from learner.metrics import correct, report_by_family, rows_subset
 from learner.model import FORMAT, EnsembleModel
 
 CONFIG = {
@@ -112,7 +108,7 @@ def train_ensemble(train_rows, val_rows, spec, config=None, seed=0, progress=Non
         raise ValueError("training needs rows in both the training and the validation split")
     if n_train > config["max_train_rows"]:
         keep = np.sort(rng.choice(n_train, config["max_train_rows"], replace=False))
-        train_rows = {k: v[keep] if isinstance(v, np.ndarray) else v for k, v in train_rows.items()}
+        train_rows = rows_subset(train_rows, keep)
         n_train = keep.size
 
     if init is not None:
@@ -173,9 +169,8 @@ def train_ensemble(train_rows, val_rows, spec, config=None, seed=0, progress=Non
         for p, saved in zip(net.parameters(), best[2]):
             p.copy_(saved)
 
-    n_layers = len(net.weights)
-    weights = [net.weights[i].detach().numpy().copy() for i in range(n_layers)]
-    biases = [net.biases[i].detach().numpy().copy() for i in range(n_layers)]
+    weights = [w.detach().numpy().copy() for w in net.weights]
+    biases = [b.detach().numpy().copy() for b in net.biases]
     lo, hi = gate.domain_bounds(train_rows["features"])
     world = world or DEFAULT_WORLD
     model_info = {
@@ -217,9 +212,7 @@ def calibrate_gate(model, rows):
 
 
 def dataset_rows(data, index):
-    rows = {key: data[key][index] for key in ROW_KEYS}
-    rows["warm"] = data["warm"][index]
-    return rows
+    return {key: data[key][index] for key in ROW_KEYS + ("warm",)}
 
 
 def train_on_dataset(data, config=None, seed=0, progress=None, show_progress=True, spec=None, info=None):
