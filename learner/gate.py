@@ -12,9 +12,8 @@ evaluation, retraining). Per row, in this order (the first failing check names t
                  or the spread as a velocity (spread / m_eff) exceeds the model's velocity cap:
                  at an impact 5 % of the impulse is a velocity error no rollout forgives;
   inadmissible   clamping to the admissible set (Pn >= 0, |Pt| <= mu Pn) moves the prediction
-                 by more than the tolerance. (The solver adds a second inadmissible check that
-                 needs the world: no accepted contact may be left penetrating.)
-The same code decides on recorded rows (calibration, evaluation, retraining) and in the step.
+                 by more than the tolerance. (The soft-step hybrid adds one that needs the world:
+                 soft_kernels.approaching.)
 """
 import numba
 import numpy as np

@@ -13,9 +13,8 @@ contact-frame features after them; then
 - the warm-start solver: `learned_solve`'s prediction as the start of a few analytic passes over
   every arbiter.
 
-A solver's `solve(world)` calls these after the world's collide and pre-step (scenes that
-sleep), and its whole step (`*_step`) runs the engine's collide phase, the solve and integrate
-in one kernel call; there is one implementation of each solve either way.
+The `*_step` kernels wrap the same solves in the collide phase and integrate (learner/solvers.py
+says when each runs).
 """
 import numba
 import numpy as np

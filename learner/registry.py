@@ -162,9 +162,7 @@ class ModelRegistry:
                     for item in (DEFAULT_MODELS / method).iterdir():
                         shutil.copy2(item, tmp / item.name)
                     info = json.loads((tmp / "model.json").read_text())
-                    info["version"] = version
-                    info["origin"] = "shipped default"
-                    info["created"] = _now()
+                    info.update(version=version, origin="shipped default", created=_now())
                     (tmp / "model.json").write_text(json.dumps(info, indent=1, sort_keys=True))
                     publish_dir(tmp, self.path(version))
                 installed[method] = version

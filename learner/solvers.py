@@ -6,13 +6,10 @@ pre-step when the scene sleeps, and inside the solver's own whole-step kernel ot
 
 - `learned` accepts every prediction (clamped to the admissible set) and runs no further
   contact passes; joints still get the remaining passes (joints are never modelled).
-- `hybrid` keeps an answer only with a physical certificate (learned_step.hybrid_solve): the
-  cheap passes' own where they have converged (`converged`, no network call), the network's
-  where it satisfies its contacts (`learned`); the rest get the remaining analytic passes
-  (`deferred`), and their cases, labelled with the impulses those passes gave, go to the
-  online-training buffer within the world's budget (learner/case_budget.py).
-  `threshold` and `velocity_cap` override the ensemble checks the model was calibrated with
-  (infinity switches one off); `certificate` is the certificate's tolerance (CERTIFICATE).
+- `hybrid` keeps an answer only with a physical certificate (learned_step.hybrid_solve) and
+  gives the rest (`deferred`) the remaining analytic passes; their cases, labelled with the
+  impulses those passes gave, go to the online-training buffer within the world's budget
+  (learner/case_budget.py).
 - `warm-start` takes every prediction (clamped) as the start of `iterations` (1 or 2) further
   analytic passes over every arbiter (K + iterations passes in all).
 
@@ -134,7 +131,8 @@ class HybridSolver:
         """The cases of each simulated second go to the buffer's writer thread when the second
         ends; flush() hands over what is due and waits until all is durable (the service calls
         it before it answers). A failed write surfaces at flush(), never inside a step.
-        `threshold`, `velocity_cap`: the ensemble checks (None: the model's calibrated ones).
+        `threshold`, `velocity_cap`: the ensemble checks (None: the model's calibrated ones;
+        infinity switches one off).
         `certificate`: the certificate's tolerance, in units of METRICS.md's absolute part;
         `hops`: how far from a deferred arbiter a kept answer is deferred too (NEAR_HOPS; -1:
         as many arbiters as there are remaining passes).
