@@ -20,14 +20,12 @@ def make_solver(kind, scene, model=None, buffer=None, scene_label=None, **option
         return None
     if hasattr(model, "load_for_method"):  # a ModelRegistry: its model for the scene's method
         model = model.load_for_method(scene.method)
-    if scene.method == "soft-step" and kind in ("learned", "hybrid"):
-        if kind == "learned":
-            return SoftStepLearnedSolver(scene, model, **options)
-        return SoftStepHybridSolver(scene, model, buffer=buffer, scene_label=scene_label, **options)
+    soft = scene.method == "soft-step"
     if kind == "learned":
-        return LearnedSolver(scene, model, **options)
+        return (SoftStepLearnedSolver if soft else LearnedSolver)(scene, model, **options)
     if kind == "hybrid":
-        return HybridSolver(scene, model, buffer=buffer, scene_label=scene_label, **options)
+        return (SoftStepHybridSolver if soft else HybridSolver)(scene, model, buffer=buffer, scene_label=scene_label,
+                                                                **options)
     if kind == "warm-start":
         return WarmStartSolver(scene, model, **options)
     raise ValueError(f"unknown solver kind {kind!r} (known: {', '.join(KINDS)})")
