@@ -15,7 +15,7 @@ import numpy as np
 
 from engine import World
 from engine.progress import progress
-from engine.solvers.box2d_lite import iterate
+from engine.solvers.box2d_lite import Box2DLiteSolver
 from learner.dataset import assemble
 from learner.features import COMPRESSORS, FeatureSpec, feature_args, gravity_dt, impulses
 from learner.learned_step import cheap_passes, featurise
@@ -65,8 +65,7 @@ class TeacherRecorder:
         arb = world.arbiters
         n = arb.body1.shape[0]
         if n == 0:
-            iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                    world.iterations, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
+            Box2DLiteSolver().solve(world)
             return None
         k = self.spec.k_iterations
         warm, previous = cheap_passes(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
@@ -77,12 +76,10 @@ class TeacherRecorder:
         label = None
         if self.teacher_iterations is not None and self.teacher_iterations != world.iterations:
             saved = world.solve_state()
-            iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                    self.teacher_iterations - k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
+            Box2DLiteSolver(self.teacher_iterations - k).solve(world)  # the awake arbiters' passes
             label = impulses(arb)
             world.set_solve_state(saved)
-        iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                world.iterations - k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
+        Box2DLiteSolver(world.iterations - k).solve(world)
         self.rows.append(step_rows(world, gravity_dt(world), slice(None), features, pk,
                                    impulses(arb) if label is None else label, warm, scale, m_eff))
         return None
