@@ -125,9 +125,8 @@ def train_ensemble(train_rows, val_rows, spec, config=None, seed=0, progress=Non
     net = TorchEnsemble(spec.size, config["hidden"], members, config["activation"], generator)
     if init is not None:
         with torch.no_grad():
-            for i, (w, b) in enumerate(zip(init.weights, init.biases)):
-                net.weights[i].copy_(_tensor(w))
-                net.biases[i].copy_(_tensor(b))
+            for p, value in zip(net.parameters(), init.weights + init.biases):  # weights, then biases
+                p.copy_(_tensor(value))
     optimiser = torch.optim.Adam(net.parameters(), lr=config["lr"])
 
     def val_loss():
