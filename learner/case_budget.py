@@ -158,10 +158,8 @@ class CaseBudget:
 
     def _compact(self, index):
         """Keep only the pool rows at `index`, moved to the front."""
-        for pool in self._pool:
+        for pool in (*self._pool, self._priority, self._meta_of):
             pool[:index.shape[0]] = pool[index]
-        self._priority[:index.shape[0]] = self._priority[index]
-        self._meta_of[:index.shape[0]] = self._meta_of[index]
         self._n = index.shape[0]
 
     def _cases(self, index):

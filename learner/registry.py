@@ -140,9 +140,7 @@ class ModelRegistry:
                 raise FileExistsError(f"version {version} exists")
             model.info["version"] = version
             model.info["created"] = _now()
-            with staging_dir(self.models) as tmp:
-                model.write_files(tmp)
-                publish_dir(tmp, self.path(version))
+            model.save(self.models, version)
         return version
 
     def ensure_default(self):
