@@ -7,8 +7,6 @@ import numpy as np
 from learner import gate
 from learner.features import tolerance
 
-# ---------------------------------------------------------------- §1, on rows
-
 
 def correct(p, p_ref, m_eff, g_dt, fraction=1.0):
     """§1: ||P - P_ref|| <= 0.05 ||P_ref|| + 0.01 m_eff |g| dt, per arbiter.

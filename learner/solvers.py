@@ -141,8 +141,6 @@ class HybridSolver:
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
                                       or not value >= 0):
                 raise ValueError(f"{name}: must be a number >= 0, got {value!r}")
-        if model is not None:
-            _check_model(model, model.method)
         self.threshold = None if threshold is None else float(threshold)
         self.velocity_cap = None if velocity_cap is None else float(velocity_cap)
         self.certificate = float(certificate)
