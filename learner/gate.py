@@ -71,11 +71,10 @@ def predict(model, features, pk, scale, count):
     return mean, spread
 
 
-def decide(model, features, pk, scale, m_eff, count, friction, g_dt, threshold=None, velocity_cap=None):
+def decide(model, features, pk, scale, m_eff, count, friction, g_dt, threshold=None):
     """(decision codes (N,), clamped predictions (N, 4), uncertainty (N,)).
 
-    `threshold` and `velocity_cap` override the model's calibrated uncertainty threshold and
-    its velocity cap (None: the model's own).
+    `threshold` overrides the model's calibrated uncertainty threshold (None: the model's own).
 
     The ensemble runs once over all rows (one batched matmul per layer); one numba pass then
     applies the checks. Uncertainty is the ensemble spread over the tolerance of the
@@ -86,10 +85,9 @@ def decide(model, features, pk, scale, m_eff, count, friction, g_dt, threshold=N
         return np.zeros(0, dtype=np.int64), pk.copy(), np.zeros(0)
     out = model.forward(features)
     limit = model.threshold if threshold is None else threshold
-    cap = model.velocity_cap if velocity_cap is None else velocity_cap
     g = np.full(n, g_dt) if np.ndim(g_dt) == 0 else np.ascontiguousarray(g_dt, dtype=np.float64)
     return decide_kernel(out, features, model.domain_lo, model.domain_hi, pk, scale, m_eff,
-                         count, friction, g, float(limit), float(cap))
+                         count, friction, g, float(limit), float(model.velocity_cap))
 
 
 @numba.njit(cache=True)
