@@ -13,7 +13,7 @@ one transaction), and cases whose write failed are given back with `keep()` and 
 import numba
 import numpy as np
 
-from learner.buffer import Cases
+from learner.buffer import Cases, rounded
 from learner.gate import CODE_NAMES
 
 REASON_NAMES = np.array(CODE_NAMES, dtype=object)
@@ -142,10 +142,8 @@ class CaseBudget:
                 self._floor = max(self._floor, float(priority[keep[-1]]))
         else:
             candidates = order[:4 * room + 64]
-            q = np.ascontiguousarray(np.clip(self._pool[0][candidates], -6e4, 6e4).astype(np.float16))
-            rounded = q.view(np.dtype((np.void, q.shape[1] * q.itemsize))).ravel()
             keep, picked = [], set()
-            for i, key in enumerate(rounded.tolist()):
+            for i, key in enumerate(rounded(self._pool[0][candidates]).tolist()):
                 if len(keep) >= room:
                     break
                 if key not in picked and key not in seen:
@@ -160,10 +158,8 @@ class CaseBudget:
 
     def _compact(self, index):
         """Keep only the pool rows at `index`, moved to the front."""
-        for pool in self._pool:
+        for pool in (*self._pool, self._priority, self._meta_of):
             pool[:index.shape[0]] = pool[index]
-        self._priority[:index.shape[0]] = self._priority[index]
-        self._meta_of[:index.shape[0]] = self._meta_of[index]
         self._n = index.shape[0]
 
     def _cases(self, index):

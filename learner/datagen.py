@@ -15,8 +15,8 @@ import numpy as np
 
 from engine import World
 from engine.progress import progress
-from engine.solvers.box2d_lite import iterate
-from learner.dataset import Dataset, concat
+from engine.solvers.box2d_lite import Box2DLiteSolver
+from learner.dataset import assemble
 from learner.features import COMPRESSORS, FeatureSpec, feature_args, gravity_dt, impulses
 from learner.learned_step import cheap_passes, featurise
 from learner.sweeps import FAMILIES, training_launches
@@ -65,8 +65,7 @@ class TeacherRecorder:
         arb = world.arbiters
         n = arb.body1.shape[0]
         if n == 0:
-            iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                    world.iterations, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
+            Box2DLiteSolver().solve(world)
             return None
         k = self.spec.k_iterations
         warm, previous = cheap_passes(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
@@ -77,20 +76,23 @@ class TeacherRecorder:
         label = None
         if self.teacher_iterations is not None and self.teacher_iterations != world.iterations:
             saved = world.solve_state()
-            iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                    self.teacher_iterations - k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
+            Box2DLiteSolver(self.teacher_iterations - k).solve(world)  # the awake arbiters' passes
             label = impulses(arb)
             world.set_solve_state(saved)
-        iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                world.iterations - k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
-        self.rows.append({
-            "features": features, "pk": pk, "p_ref": impulses(arb) if label is None else label,
-            "warm": warm, "scale": scale,
-            "m_eff": m_eff, "friction": arb.friction.copy(), "count": arb.count.copy(),
-            "step": np.full(n, world.step_count + 1, dtype=np.int64),
-            "g_dt": np.full(n, gravity_dt(world)),
-        })
+        Box2DLiteSolver(world.iterations - k).solve(world)
+        self.rows.append(step_rows(world, gravity_dt(world), slice(None), features, pk,
+                                   impulses(arb) if label is None else label, warm, scale, m_eff))
         return None
+
+
+def step_rows(world, g_dt, index, features, pk, p_ref, warm, scale, m_eff):
+    """One step's recorded rows (a dataset's arrays but `launch`) for the arbiters at `index`."""
+    arb = world.arbiters
+    n = arb.count[index].shape[0]
+    return {"features": features[index], "pk": pk[index], "p_ref": p_ref[index], "warm": warm[index],
+            "scale": scale[index], "m_eff": m_eff[index], "friction": arb.friction[index].copy(),
+            "count": arb.count[index].copy(), "step": np.full(n, world.step_count + 1, dtype=np.int64),
+            "g_dt": np.full(n, g_dt)}
 
 
 def world_constants(scene):
@@ -149,17 +151,7 @@ def generate(recipe, spec=None, launch_fraction=1.0, show_progress=True):
         world = constants
         parts.append(record_launch(scene, recipe["steps"], spec, index, max_rows, rng,
                                    recipe.get("teacher_iterations")))
-    manifest = {
-        "format": "hybrid-impulse-dataset/1",
-        "recipe": recipe, "launch_fraction": launch_fraction,
-        "features": spec.to_dict(), "feature_names": spec.names, "method": world["method"],
-        "world": world,
-        "launches": [l.to_dict() for l in launches],
-        "rows": int(sum(p["features"].shape[0] for p in parts)),
-        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "seconds": round(time.time() - started, 1),
-    }
-    return concat(parts, manifest)
+    return assemble(parts, recipe, launch_fraction, spec, world, [l.to_dict() for l in launches], started)
 
 
 def recipe_from_args(args):

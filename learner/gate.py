@@ -12,9 +12,8 @@ evaluation, retraining). Per row, in this order (the first failing check names t
                  or the spread as a velocity (spread / m_eff) exceeds the model's velocity cap:
                  at an impact 5 % of the impulse is a velocity error no rollout forgives;
   inadmissible   clamping to the admissible set (Pn >= 0, |Pt| <= mu Pn) moves the prediction
-                 by more than the tolerance. (The solver adds a second inadmissible check that
-                 needs the world: no accepted contact may be left penetrating.)
-The same code decides on recorded rows (calibration, evaluation, retraining) and in the step.
+                 by more than the tolerance. (The soft-step hybrid adds one that needs the world:
+                 soft_kernels.approaching.)
 """
 import numba
 import numpy as np
@@ -24,8 +23,7 @@ from engine.tolerance import tolerance
 ACCEPTED, OUT_OF_DOMAIN, UNCERTAIN, INADMISSIBLE, UNCERTIFIED, SKIPPED, CONVERGED = range(7)
 REASONS = {OUT_OF_DOMAIN: "out_of_domain", UNCERTAIN: "uncertain", INADMISSIBLE: "inadmissible",
            UNCERTIFIED: "uncertified", SKIPPED: "skipped"}
-ALL_REASONS = ("no_model", "method_mismatch", "out_of_domain", "uncertain", "inadmissible", "uncertified",
-               "skipped")
+ALL_REASONS = ("no_model", "method_mismatch", *REASONS.values())  # the scene-wide two, then the step's
 
 
 def kept(codes):
@@ -73,11 +71,10 @@ def predict(model, features, pk, scale, count):
     return mean, spread
 
 
-def decide(model, features, pk, scale, m_eff, count, friction, g_dt, threshold=None, velocity_cap=None):
+def decide(model, features, pk, scale, m_eff, count, friction, g_dt, threshold=None):
     """(decision codes (N,), clamped predictions (N, 4), uncertainty (N,)).
 
-    `threshold` and `velocity_cap` override the model's calibrated uncertainty threshold and
-    its velocity cap (None: the model's own).
+    `threshold` overrides the model's calibrated uncertainty threshold (None: the model's own).
 
     The ensemble runs once over all rows (one batched matmul per layer); one numba pass then
     applies the checks. Uncertainty is the ensemble spread over the tolerance of the
@@ -88,10 +85,9 @@ def decide(model, features, pk, scale, m_eff, count, friction, g_dt, threshold=N
         return np.zeros(0, dtype=np.int64), pk.copy(), np.zeros(0)
     out = model.forward(features)
     limit = model.threshold if threshold is None else threshold
-    cap = model.velocity_cap if velocity_cap is None else velocity_cap
     g = np.full(n, g_dt) if np.ndim(g_dt) == 0 else np.ascontiguousarray(g_dt, dtype=np.float64)
     return decide_kernel(out, features, model.domain_lo, model.domain_hi, pk, scale, m_eff,
-                         count, friction, g, float(limit), float(cap))
+                         count, friction, g, float(limit), float(model.velocity_cap))
 
 
 @numba.njit(cache=True)

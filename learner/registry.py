@@ -140,9 +140,7 @@ class ModelRegistry:
                 raise FileExistsError(f"version {version} exists")
             model.info["version"] = version
             model.info["created"] = _now()
-            with staging_dir(self.models) as tmp:
-                model.write_files(tmp)
-                publish_dir(tmp, self.path(version))
+            model.save(self.models, version)
         return version
 
     def ensure_default(self):
@@ -162,9 +160,7 @@ class ModelRegistry:
                     for item in (DEFAULT_MODELS / method).iterdir():
                         shutil.copy2(item, tmp / item.name)
                     info = json.loads((tmp / "model.json").read_text())
-                    info["version"] = version
-                    info["origin"] = "shipped default"
-                    info["created"] = _now()
+                    info.update(version=version, origin="shipped default", created=_now())
                     (tmp / "model.json").write_text(json.dumps(info, indent=1, sort_keys=True))
                     publish_dir(tmp, self.path(version))
                 installed[method] = version

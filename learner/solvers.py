@@ -1,4 +1,4 @@
-"""The contact solvers a World can use: analytic (a thin wrapper), learned, hybrid, warm-start.
+"""The contact solvers a World can use besides the analytic one: learned, hybrid, warm-start.
 
 Each is a `ContactSolver` and, for box2d-lite, a `WholeStepSolver` (engine/protocols.py): its
 solve is one numba function (learner/learned_step.py), called after the world's collide and
@@ -6,13 +6,10 @@ pre-step when the scene sleeps, and inside the solver's own whole-step kernel ot
 
 - `learned` accepts every prediction (clamped to the admissible set) and runs no further
   contact passes; joints still get the remaining passes (joints are never modelled).
-- `hybrid` keeps an answer only with a physical certificate (learned_step.hybrid_solve): the
-  cheap passes' own where they have converged (`converged`, no network call), the network's
-  where it satisfies its contacts (`learned`); the rest get the remaining analytic passes
-  (`deferred`), and their cases, labelled with the impulses those passes gave, go to the
-  online-training buffer within the world's budget (learner/case_budget.py).
-  `threshold` and `velocity_cap` override the ensemble checks the model was calibrated with
-  (infinity switches one off); `certificate` is the certificate's tolerance (CERTIFICATE).
+- `hybrid` keeps an answer only with a physical certificate (learned_step.hybrid_solve) and
+  gives the rest (`deferred`) the remaining analytic passes; their cases, labelled with the
+  impulses those passes gave, go to the online-training buffer within the world's budget
+  (learner/case_budget.py).
 - `warm-start` takes every prediction (clamped) as the start of `iterations` (1 or 2) further
   analytic passes over every arbiter (K + iterations passes in all).
 
@@ -33,15 +30,11 @@ KINDS = ("analytic", "learned", "hybrid", "warm-start")
 FEATURE_METHOD = "box2d-lite"
 # The certificate's tolerance: an answer is kept when one more solve of its arbiter would move
 # its impulses by less than this many times METRICS.md §1's absolute part (0.01 m_eff |g| dt),
-# a velocity change of 0.0016 m/s at 60 Hz: tighter than what the 10 analytic passes leave in
-# a settling pyramid (an 11th pass moves its normal impulses by a median 0.006 m/s). Looser
-# settings, or a share of §1's relative part, defer less but keep answers that the 10 passes
-# would have moved, and free rollouts drift out of their envelopes
-# (docs/notes/2026-12-17-certificate.md has the curves).
+# tighter than what the 10 analytic passes leave: looser settings keep answers those passes would
+# have moved, and rollouts drift out of their envelopes (docs/notes/2026-12-17-certificate.md).
 CERTIFICATE = 1.0
-# A kept answer as many arbiters (or fewer) from a deferred one as there are remaining passes
-# is deferred too (NEAR_HOPS = -1; 2 at K = 8): with one hop the remaining passes' change reached
-# answers two arbiters away and precision fell below 99.5 % in scenario 3.
+# A kept answer as many arbiters (or fewer) from a deferred one as there are remaining passes is
+# deferred too (-1; 2 at K = 8): each remaining pass carries the change one arbiter further.
 NEAR_HOPS = -1
 # An island whose network answers all fail the certificate this many steps in a row, while its
 # arbiters barely change (learned_step.barely_changed), skips the network; it tries again every
@@ -70,25 +63,11 @@ def _check_model(model, method=FEATURE_METHOD):
         raise ValueError(f"the model is for {model.method!r}, not {method!r}")
 
 
-def _check_members(model, members):
+def check_members(model, members):
     members = model.learned_members if members is None else int(members)
     if not 1 <= members <= model.members:
         raise ValueError(f"members must be from 1 to {model.members}, got {members}")
     return members
-
-
-class AnalyticSolver:
-    """The scene's analytic method, reporting the same statistics as the learned solvers."""
-
-    kind = name = "analytic"
-    model_version = None
-
-    def __init__(self, scene):
-        self.inner = analytic_solver(scene)
-
-    def solve(self, world):
-        self.inner.solve(world)
-        return world_stats(world)
 
 
 class LearnedSolver:
@@ -102,7 +81,7 @@ class LearnedSolver:
         `learned_members`, else all); the learned solver needs no spread, so fewer is cheaper."""
         _check_model(model)
         self.model, self.model_version, self.spec = model, model.version, model.spec
-        self.members = _check_members(model, members)
+        self.members = check_members(model, members)
         self._features = FeatureArgs()
 
     def _iterations(self, world):
@@ -152,7 +131,8 @@ class HybridSolver:
         """The cases of each simulated second go to the buffer's writer thread when the second
         ends; flush() hands over what is due and waits until all is durable (the service calls
         it before it answers). A failed write surfaces at flush(), never inside a step.
-        `threshold`, `velocity_cap`: the ensemble checks (None: the model's calibrated ones).
+        `threshold`, `velocity_cap`: the ensemble checks (None: the model's calibrated ones;
+        infinity switches one off).
         `certificate`: the certificate's tolerance, in units of METRICS.md's absolute part;
         `hops`: how far from a deferred arbiter a kept answer is deferred too (NEAR_HOPS; -1:
         as many arbiters as there are remaining passes).
@@ -161,8 +141,6 @@ class HybridSolver:
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
                                       or not value >= 0):
                 raise ValueError(f"{name}: must be a number >= 0, got {value!r}")
-        if model is not None:
-            _check_model(model, model.method)
         self.threshold = None if threshold is None else float(threshold)
         self.velocity_cap = None if velocity_cap is None else float(velocity_cap)
         self.certificate = float(certificate)
@@ -237,15 +215,18 @@ class HybridSolver:
             self._scene_checked = world.scene
         return None if self._scene_ok else "out_of_domain"
 
+    def _limits(self):
+        """(uncertainty threshold, velocity cap): the solver's overrides, else the model's."""
+        model = self.model
+        return (float(model.threshold if self.threshold is None else self.threshold),
+                float(model.velocity_cap if self.velocity_cap is None else self.velocity_cap))
+
     def _gate(self, use_model):
         """hybrid_solve's `gate` argument (built once per setting)."""
         if use_model not in self._gates:
             model = self.model
-            threshold = model.threshold if self.threshold is None else self.threshold
-            cap = model.velocity_cap if self.velocity_cap is None else self.velocity_cap
             self._gates[use_model] = (use_model, model.packed.members, model.domain_lo, model.domain_hi,
-                                      float(threshold), float(cap), self.certificate, self.hops,
-                                      SKIP_AFTER, RETRY_EVERY)
+                                      *self._limits(), self.certificate, self.hops, SKIP_AFTER, RETRY_EVERY)
         return self._gates[use_model]
 
     def _island_state(self, world):
@@ -253,9 +234,11 @@ class HybridSolver:
             self._islands = (np.zeros(world.n_bodies, np.int64), np.zeros(world.n_bodies, np.int64))
         return self._islands
 
-    def _pass_args(self, world, done):
-        """masked_passes' `adaptive` argument for the deferred passes, after `done` cheap ones."""
-        return NOT_ADAPTIVE if self._adaptive is None else self._adaptive.pass_args(world, done)
+    def _pass_args(self, world):
+        """masked_passes' `adaptive` argument for the deferred passes, after the K cheap ones."""
+        if self._adaptive is None:
+            return NOT_ADAPTIVE
+        return self._adaptive.pass_args(world, min(self.spec.k_iterations, world.iterations))
 
     def _plain(self, world, reason):
         """The analytic solve, every awake arbiter deferred for `reason`."""
@@ -271,11 +254,10 @@ class HybridSolver:
         reason = self._whole_world_reason(world)
         if reason in ("no_model", "method_mismatch") or not world.accumulate_impulses:
             return self._plain(world, reason or "out_of_domain")
-        k = min(self.spec.k_iterations, world.iterations)
         result = hybrid_solve(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass,
                               world.inv_inertia, world.iterations, True, world.arbiter_awake, world.joint_awake,
                               self._features.get(world, self.spec), self.model.packed.args(),
-                              self._gate(reason is None), self._island_state(world), self._pass_args(world, k),
+                              self._gate(reason is None), self._island_state(world), self._pass_args(world),
                               self._cut())
         arb = world.arbiters
         return self._finish(world, arb.body1.shape[0], arb.count.sum(), arb.count, arb.friction,
@@ -288,11 +270,10 @@ class HybridSolver:
             stats = self._plain(world, reason or "out_of_domain")
             integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
             return stats
-        k = min(self.spec.k_iterations, world.iterations)
         fl, it, count, friction, *result = hybrid_step(
             method.step_inputs(world), world.iterations, self._features.get(world, self.spec),
             self.model.packed.args(), self._gate(reason is None), self._island_state(world),
-            self._pass_args(world, k), self._cut())
+            self._pass_args(world), self._cut())
         n = world.set_flat_arbiters(fl, it)
         awake = np.ones(n, dtype=np.bool_)
         world.arbiter_awake = awake
