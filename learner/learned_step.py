@@ -22,10 +22,8 @@ import numpy as np
 from engine.arbiters import from_flat
 from engine.integrate import integrate_velocities
 from engine.islands import find_root, join
-from engine.joints import apply_joint_impulse
 from engine.solvers.adaptive import masked_passes
-from engine.solvers.box2d_lite import contact_pass, iterate, load_pair, pack_points, point_impulses
-from engine.solvers.schedule import masked_levels
+from engine.solvers.box2d_lite import iterate, lane_passes, load_pair, point_impulses, scheduled_lanes
 from engine.solvers.whole_step import collide_inputs, unpack
 from engine.tolerance import tolerance
 from learner.case_budget import best_offers
@@ -43,16 +41,10 @@ def cheap_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awa
     warm = impulses(arb)
     if k == 0:
         return warm, warm.copy()
-    todo, starts = masked_levels(arb.body1, arb.body2, inv_mass, vel.shape[0], awake)
-    packed = pack_points(arb)
-    previous = warm
-    for it in range(k):
-        if it == k - 1:
-            previous = impulses(arb)
-        contact_pass(todo, starts, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate)
-        for j in range(jt.body1.shape[0]):
-            if joint_awake[j]:
-                apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
+    lanes = scheduled_lanes(arb, inv_mass, inv_inertia, vel.shape[0], awake)
+    lane_passes(lanes, arb, jt, vel, angvel, inv_mass, inv_inertia, k - 1, accumulate, joint_awake)
+    previous = impulses(arb)
+    lane_passes(lanes, arb, jt, vel, angvel, inv_mass, inv_inertia, 1, accumulate, joint_awake)
     return warm, previous
 
 

@@ -244,22 +244,29 @@ def iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_
     Arbiters outside the mask keep the impulses already applied (a learned solver's accepted
     predictions, a sleeping island) and are left alone, so the rest converge around them.
     """
-    todo, starts = masked_levels(arb.body1, arb.body2, inv_mass, vel.shape[0], solve_mask)
-    members, bodies, consts, impulses = pack_lanes(todo, starts, arb, inv_mass, inv_inertia)
+    lanes = scheduled_lanes(arb, inv_mass, inv_inertia, vel.shape[0], solve_mask)
+    lane_passes(lanes, arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses, joint_mask)
+
+
+@numba.njit(cache=True)
+def scheduled_lanes(arb, inv_mass, inv_inertia, n_bodies, solve_mask):
+    """The arbiters in solve_mask, scheduled (schedule.masked_levels) and packed in lane groups."""
+    todo, starts = masked_levels(arb.body1, arb.body2, inv_mass, n_bodies, solve_mask)
+    return pack_lanes(todo, starts, arb, inv_mass, inv_inertia)
+
+
+@numba.njit(cache=True)
+def lane_passes(lanes, arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses,
+                joint_mask=None):
+    """`iterations` passes over packed lane groups (scheduled_lanes) and the joints in joint_mask;
+    the arbiters hold the accumulated impulses after, and the groups go on from them if passed
+    again (a caller reading the impulses between passes)."""
+    members, bodies, consts, impulses = lanes
     for _ in range(iterations):
         lane_pass(members, bodies, consts, impulses, vel, angvel, accumulate_impulses)
         for j in range(jt.body1.shape[0]):
             if joint_mask is None or joint_mask[j]:
                 apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
-    unpack_impulses(members, impulses, arb)
-
-
-@numba.njit(cache=True)
-def contact_pass(todo, starts, arb, packed, vel, angvel, inv_mass, inv_inertia, accumulate_impulses):
-    """One pass of sequential impulses over the scheduled arbiters (schedule.masked_levels):
-    iterate's lane pass, packing the groups for this one pass (`packed` is not needed)."""
-    members, bodies, consts, impulses = pack_lanes(todo, starts, arb, inv_mass, inv_inertia)
-    lane_pass(members, bodies, consts, impulses, vel, angvel, accumulate_impulses)
     unpack_impulses(members, impulses, arb)
 
 
