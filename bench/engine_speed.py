@@ -1,8 +1,9 @@
 """Engine speed: microseconds per step on big pyramids, beside pymunk (Chipmunk2D).
 
 Both engines run the same scene (same boxes, masses, friction, gravity, time step and 10
-iterations) side by side in one process, after a warm-up that excludes JIT compilation; the
-figure is the median over repeats (METRICS.md §4). Quote the ratios: machines are noisy.
+iterations) side by side in one process, after a warm-up that excludes JIT compilation, their
+timed repeats taking turns so that a machine's slow spell slows both; the figures are medians
+over repeats, the ratio the median of each repeat's own (METRICS.md §4). Quote the ratios.
 """
 import json
 import math
@@ -16,15 +17,20 @@ from engine.solvers.box2d_lite import Box2DLiteSolver
 SCENES = ("pyramid_20", "pyramid_40")
 
 
-def time_steps(step, steps, repeats):
-    """Median microseconds per step over `repeats` runs of `steps` calls of step()."""
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(steps):
-            step()
-        samples.append((time.perf_counter() - start) / steps * 1e6)
-    return statistics.median(samples)
+def time_block(step, steps):
+    """Microseconds per step over `steps` calls of step()."""
+    start = time.perf_counter()
+    for _ in range(steps):
+        step()
+    return (time.perf_counter() - start) / steps * 1e6
+
+
+def time_side_by_side(ours, theirs, steps, repeats):
+    """(median us of ours, median us of theirs, median of the repeats' ratios), the two taking
+    turns repeat by repeat."""
+    pairs = [(time_block(ours, steps), time_block(theirs, steps)) for _ in range(repeats)]
+    return (statistics.median(a for a, _ in pairs), statistics.median(b for _, b in pairs),
+            statistics.median(a / b for a, b in pairs))
 
 
 def pymunk_space(scene):
@@ -76,15 +82,14 @@ def bench_scene(name, steps, repeats, warmup):
     scene = load_scene(name)
     world = World(scene)
     world.step(warmup)
-    ours = time_steps(world.step, steps, repeats)
     space = pymunk_space(scene)
     for _ in range(warmup):
         space.step(scene.dt)
-    theirs = time_steps(lambda: space.step(scene.dt), steps, repeats)
+    ours, theirs, ratio = time_side_by_side(world.step, lambda: space.step(scene.dt), steps, repeats)
     contacts = world.contact_count
     fixed = zero_pass_steps(world, steps, repeats)
     return {"scene": name, "bodies": len(scene.bodies), "contacts": contacts,
-            "us_per_step": ours, "pymunk_us_per_step": theirs, "ratio_to_pymunk": ours / theirs,
+            "us_per_step": ours, "pymunk_us_per_step": theirs, "ratio_to_pymunk": ratio,
             "zero_pass_us_per_step": fixed}
 
 
