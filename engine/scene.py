@@ -80,6 +80,11 @@ class Scene:
     position_correction: bool = True
     solver: WorkOptions = field(default_factory=Box2DLiteOptions)  # the method's typed options
 
+    def __post_init__(self):
+        # A solver block given as a mapping is validated into its method's typed options.
+        if isinstance(self.solver, dict):
+            object.__setattr__(self, "solver", _solver_block(self.solver))
+
     @property
     def method(self):
         return self.solver.method

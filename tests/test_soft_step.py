@@ -1,4 +1,5 @@
 """The soft-step method: option validation, the solver seam, conservation, speculative contacts."""
+import dataclasses
 import numpy as np
 import pytest
 
@@ -57,6 +58,14 @@ def test_options_are_typed_and_a_null_spring_rate_means_the_methods_own():
     assert scene.to_dict()["solver"] == {"method": "soft-step", "joint_hertz": 30.0}
     with pytest.raises(SceneError) as err:
         soft_scene("single_box", substeps=None)
+    assert err.value.field == "solver.substeps"
+
+
+def test_a_solver_block_given_as_a_mapping_is_validated_into_typed_options():
+    scene = dataclasses.replace(soft_scene("single_box"), solver={"method": "soft-step", "substeps": 6})
+    assert scene.solver == SoftStepOptions(substeps=6)
+    with pytest.raises(SceneError) as err:
+        dataclasses.replace(scene, solver={"method": "soft-step", "substeps": 0})
     assert err.value.field == "solver.substeps"
 
 
