@@ -63,13 +63,14 @@ def sweep_axes(pos):
 
 
 @numba.njit(cache=True)
-def overlapping_pairs(pos, angle, half, inv_mass, margin):
+def overlapping_pairs(pos, cos, sin, half, inv_mass, margin):
     """Pairs (k, 2) with i < j, sorted by (i, j), whose bounds overlap; static-static skipped.
+    cos, sin: of each body's rotation (`rotations`), which the narrow phase reads too.
 
     margin[i] widens body i's bound: a method that creates contacts ahead of time (soft-step's
     speculative contacts) needs the pairs that may touch within the step; box2d-lite passes 0.
     """
-    return sweep_pairs(bounds(pos, angle, half, margin), sweep_axes(pos), inv_mass)
+    return sweep_pairs(rotated_bounds(pos, cos, sin, half, margin), sweep_axes(pos), inv_mass)
 
 
 @numba.njit(cache=True)

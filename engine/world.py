@@ -244,8 +244,8 @@ class World:
         resting bodies keep their arbiters and touched islands wake.
         """
         margin = self.method.contact_margins(self)
-        pairs = overlapping_pairs(self.pos, self.angle, self.half, self.inv_mass, margin)
         cos, sin = rotations(self.angle)
+        pairs = overlapping_pairs(self.pos, cos, sin, self.half, self.inv_mass, margin)
         awake = None if self.sleep is None else self.sleep.awake
         fl, it, views = update_arbiters(pairs, self.pos, cos, sin, self.half, self.friction, margin,
                                         self.arbiters, self.warm_starting, awake)

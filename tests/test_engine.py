@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from engine import World, load_scene
-from engine.broadphase import all_pairs, overlapping_pairs
+from engine.broadphase import all_pairs, overlapping_pairs, rotations
 from engine.catalog import describe
 from engine.scene import scene_from_dict
 
@@ -112,14 +112,13 @@ def test_broad_phase_finds_exactly_the_all_pairs_contacts(name, steps):
         if world.step_count % 20:
             continue
         from engine.arbiters import update_arbiters
-        from engine.broadphase import rotations
 
         def touching(pairs):
             _, _, arb = update_arbiters(pairs, world.pos, *rotations(world.angle), world.half, world.friction,
                                         no_margin, world.arbiters, True)
             return list(zip(arb.body1.tolist(), arb.body2.tolist()))
 
-        fast = touching(overlapping_pairs(world.pos, world.angle, world.half, world.inv_mass, no_margin))
+        fast = touching(overlapping_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, no_margin))
         every = touching(all_pairs(world.n_bodies, world.inv_mass))
         assert fast == every, f"step {world.step_count}: broad phase differs from all pairs"
         seen += len(every)

@@ -12,7 +12,7 @@ def _check_superset(world, fat, cache):
     margin = np.zeros(world.n_bodies)
     pairs = cached_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin, fat, cache,
                          world.vel, world.dt)
-    tight = overlapping_pairs(world.pos, world.angle, world.half, world.inv_mass, margin)
+    tight = overlapping_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin)
     keys = pairs[:, 0] * world.n_bodies + pairs[:, 1]
     assert np.all(pairs[:, 0] < pairs[:, 1]) and np.all(np.diff(keys) > 0), "sorted, no duplicates"
     assert set(map(tuple, tight.tolist())) <= set(map(tuple, pairs.tolist()))
@@ -70,5 +70,5 @@ def test_a_non_finite_body_gets_exactly_the_sweeps_pairs():
         margin = np.zeros(world.n_bodies)
         pairs = cached_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin, fat, cache,
                              world.vel, world.dt)
-        tight = overlapping_pairs(world.pos, world.angle, world.half, world.inv_mass, margin)
+        tight = overlapping_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin)
         assert np.array_equal(pairs, tight) and cache[CACHE_VALID] == 0

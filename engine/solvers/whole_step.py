@@ -9,7 +9,7 @@ integrate velocities) are the same kernels called in the same order from inside 
 the results are bit for bit those of the step made of separate calls; only the dispatch goes.
 
 `collide_phase` is the step up to the contact solve (broad phase -> collide -> forces ->
-pre-step), returning the arbiters flat. Box2DLiteMethod.whole_step runs it for any solver
+pre-step), returning the arbiters flat and their views. Box2DLiteMethod.whole_step runs it for any solver
 other than its own (then that solver's solve and integrate), and a WholeStepSolver (the
 learner's) calls it from inside its own kernel, so its solve runs in the same call. Those
 kernels take the step's inputs as Box2DLiteMethod.step_inputs builds them and `unpack` them
@@ -54,19 +54,9 @@ def collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction
                   pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
                   position_correction):
     """Broad phase -> collide -> forces -> pre-step of contacts and joints, as World.collide and
-    World.prestep do without sleeping; returns this step's arbiters flat (fl, it). The candidate
-    pairs come from the pair cache (fat, pair_cache: broadphase.cached_pairs), which it updates."""
-    fl, it, _ = collide_phase_store(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl,
-                                    old_it, fat, pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration,
-                                    warm_starting, accumulate_impulses, position_correction)
-    return fl, it
-
-
-@numba.njit(cache=True)
-def collide_phase_store(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat,
-                        pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting,
-                        accumulate_impulses, position_correction):
-    """collide_phase, also returning the arbiters' views (building them again costs ~0.5 us)."""
+    World.prestep do without sleeping; returns this step's arbiters flat (fl, it) and their views.
+    The candidate pairs come from the pair cache (fat, pair_cache: broadphase.cached_pairs), which
+    it updates."""
     old = from_flat(old_fl, old_it)
     # Each rotation's cosine and sine once, for the bounds and the narrow phase.
     cos, sin = rotations(angle)
@@ -82,10 +72,11 @@ def collide_phase_store(pos, angle, vel, angvel, half, inv_mass, inv_inertia, fr
 
 @numba.njit(cache=True)
 def collide_inputs(s):
-    """collide_phase on a Step (inside a kernel)."""
-    return collide_phase(s.pos, s.angle, s.vel, s.angvel, s.half, s.inv_mass, s.inv_inertia, s.friction, s.margin,
-                         s.old_fl, s.old_it, s.fat, s.pair_cache, s.joints, s.dt, s.gx, s.gy, s.bias_factor,
-                         s.allowed_penetration, s.warm_starting, s.accumulate_impulses, s.position_correction)
+    """collide_phase on a Step (inside a kernel): the arbiters flat (fl, it)."""
+    fl, it, _ = collide_phase(s.pos, s.angle, s.vel, s.angvel, s.half, s.inv_mass, s.inv_inertia, s.friction, s.margin,
+                              s.old_fl, s.old_it, s.fat, s.pair_cache, s.joints, s.dt, s.gx, s.gy, s.bias_factor,
+                              s.allowed_penetration, s.warm_starting, s.accumulate_impulses, s.position_correction)
+    return fl, it
 
 
 @numba.njit(cache=True, nogil=True)
@@ -106,9 +97,9 @@ def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, m
     array, more than the tuples save on the way in. The joints come flat, World.flat_joints.)
     """
     jt = joints_from_flat(joint_fl, joint_it)
-    fl, it, arb = collide_phase_store(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl,
-                                      old_it, fat, pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration,
-                                      warm_starting, accumulate_impulses, position_correction)
+    fl, it, arb = collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it,
+                                fat, pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting,
+                                accumulate_impulses, position_correction)
     n_arb = arb.body1.shape[0]
     solve_mask = np.ones(n_arb, np.bool_)
     joint_mask = np.ones(jt.body1.shape[0], np.bool_)
