@@ -6,10 +6,14 @@ launches per scenario, as graphs: the arbiters' features after K passes (learner
 edges between arbiters that share a dynamic body (with their normals' dot and cross products
 and which side of each the body is), and the 10-pass impulses as labels. Then trains one network
 of `--rounds` rounds of summed messages (0: the per-arbiter network alone) with METRICS.md's
-tolerance loss, and prints the held-out prediction rate per scenario beside the K passes alone.
+tolerance loss, and prints the held-out prediction rate per scenario beside the K passes alone
+and the network's rate on its own training launches (how well it fits, against how well it
+generalises). `--extra N` adds N launches per scenario with a random bomb (x, rotation, spin,
+speed); `--order` tells each message whether its sender comes first in the solver's order.
 
-    hybrid-impulse bench graph-study --k 2 --rounds 6      # about 5 minutes on one core
+    hybrid-impulse bench graph-study --k 2 --rounds 6      # about 3 minutes on one core
     hybrid-impulse bench graph-study --k 2 --rounds 0      # the per-arbiter baseline
+    hybrid-impulse bench graph-study --k 2 --extra 40 --hidden 128 --epochs 40   # about 20 minutes
 """
 import time
 
@@ -23,7 +27,11 @@ from learner.defaults import DEFAULT_FEATURES
 from learner.features import FeatureSpec, feature_args, gravity_dt, impulses
 from learner.gate import slot_mask
 from learner.learned_step import cheap_passes, featurise
-from learner.sweeps import heldout_launches, training_launches
+from learner.sweeps import BOMB_SCENES, Launch, heldout_launches, training_launches
+
+EDGE_FEATURES = 5
+# The extra launches' seed stream, apart from the recipe's and the held-out one.
+EXTRA_SEED = 2_000_029
 
 
 class GraphRecorder:
@@ -53,7 +61,9 @@ class GraphRecorder:
 
 
 def _edges(body1, body2, normal, dynamic):
-    """Directed edges between arbiters sharing a dynamic body, and their four edge features."""
+    """Directed edges between arbiters sharing a dynamic body, and their edge features: the normals'
+    dot and cross products, which side of each the body is, and whether the sender comes first in
+    the solver's order (a pass sees the earlier arbiters' new impulses, the later ones' old)."""
     touching = {}
     for a in range(body1.shape[0]):
         for side, b in ((-1.0, body1[a]), (1.0, body2[a])):
@@ -68,9 +78,9 @@ def _edges(body1, body2, normal, dynamic):
                     cross = normal[a, 0] * normal[b, 1] - normal[a, 1] * normal[b, 0]
                     src.append(a)
                     dst.append(b)
-                    features.append((sa * sb * dot, sa * sb * cross, sa, sb))
+                    features.append((sa * sb * dot, sa * sb * cross, sa, sb, 1.0 if a < b else -1.0))
     return {"src": np.array(src, np.int64), "dst": np.array(dst, np.int64),
-            "edge": np.array(features, np.float32).reshape(-1, 4)}
+            "edge": np.array(features, np.float32).reshape(-1, EDGE_FEATURES)}
 
 
 def record(launches, spec, every, steps):
@@ -84,21 +94,34 @@ def record(launches, spec, every, steps):
     return graphs
 
 
-def _network(torch, n_features, hidden, rounds):
+def extra_launches(count, seed):
+    """`count` launches per seed-paper scenario with the bomb's x, rotation, spin and speed drawn at
+    random: more varied training data than the x grid, never a held-out launch (those have no spin)."""
+    launches = []
+    for index, family in enumerate(("scenario1", "scenario2", "scenario3")):
+        rng = np.random.default_rng([EXTRA_SEED + seed, index])
+        for _ in range(count):
+            params = {"x": rng.uniform(-5.0, 5.0), "rotation": rng.uniform(-np.pi, np.pi),
+                      "spin": rng.uniform(-4.0, 4.0), "speed": rng.uniform(0.8, 2.0)}
+            launches.append(Launch(family, BOMB_SCENES[family], tuple(sorted(params.items()))))
+    return launches
+
+
+def _network(torch, n_features, hidden, rounds, n_edge):
     nn = torch.nn
 
     class GraphNetwork(nn.Module):
         def __init__(self):
             super().__init__()
             self.encode = nn.Sequential(nn.Linear(n_features, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
-            self.message = nn.ModuleList(nn.Sequential(nn.Linear(hidden + 4, hidden), nn.ReLU()) for _ in range(rounds))
+            self.message = nn.ModuleList(nn.Sequential(nn.Linear(hidden + n_edge, hidden), nn.ReLU()) for _ in range(rounds))
             self.update = nn.ModuleList(nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU()) for _ in range(rounds))
             self.decode = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 4))
             with torch.no_grad():
                 self.decode[-1].weight.mul_(0.1)  # start near the K passes' answer
 
         def forward(self, x, src, dst, edge):
-            h = self.encode(x)
+            edge, h = edge[:, :n_edge], self.encode(x)
             for message, update in zip(self.message, self.update):
                 summed = torch.zeros_like(h).index_add_(0, dst, message(torch.cat([h[src], edge], 1)))
                 h = h + update(torch.cat([h, summed], 1))
@@ -151,11 +174,16 @@ def add_arguments(parser):
     parser.add_argument("--epochs", type=int, default=30)
     parser.add_argument("--every", type=int, default=3, help="record every n-th step (default 3)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--order", action="store_true",
+                        help="tell each message whether its sender comes first in the solver's order")
+    parser.add_argument("--extra", type=int, default=0,
+                        help="random-bomb launches per scenario added to the training set (default 0)")
 
 
 def run(args):
-    if not 0 <= args.k <= 10 or args.rounds < 0 or args.hidden < 1 or args.epochs < 1 or args.every < 1:
-        print("error: --k from 0 to 10, --rounds >= 0, --hidden, --epochs and --every >= 1")
+    if not 0 <= args.k <= 10 or args.rounds < 0 or args.hidden < 1 or args.epochs < 1 or args.every < 1 \
+            or args.extra < 0:
+        print("error: --k from 0 to 10, --rounds and --extra >= 0, --hidden, --epochs and --every >= 1")
         return 2
     import torch
 
@@ -167,6 +195,7 @@ def run(args):
     for family, options in recipe["families"].items():
         launches += training_launches(family, stride=options.get("stride", 1), count=options.get("count", 0),
                                       seed=recipe["seed"])
+    launches += extra_launches(args.extra, args.seed)
     train = record(launches, spec, args.every, recipe["steps"])
     test = record([l for f in ("scenario1", "scenario2", "scenario3") for l in heldout_launches(f, 4, args.seed)],
                   spec, args.every, recipe["steps"])
@@ -175,7 +204,7 @@ def run(args):
     std[std < 1e-9] = 1.0
     print(f"K = {args.k}, {args.rounds} rounds: {len(train)} training graphs ({x.shape[0]} arbiters), "
           f"{len(test)} held-out graphs")
-    net = _network(torch, x.shape[1], args.hidden, args.rounds)
+    net = _network(torch, x.shape[1], args.hidden, args.rounds, EDGE_FEATURES if args.order else EDGE_FEATURES - 1)
     optimiser = torch.optim.Adam(net.parameters(), lr=2e-3)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, args.epochs)
     rng = np.random.default_rng(args.seed)
@@ -192,6 +221,8 @@ def run(args):
             total += loss.item()
         schedule.step()
         print(f"  epoch {epoch:3d}  loss {total / -(-len(order) // 16):.4f}  {time.time() - started:.0f} s", flush=True)
+    fitted = rates(torch, net, train, mean, std)
     for family, (model, passes) in sorted(rates(torch, net, test, mean, std).items()):
-        print(f"  {family}: network {100 * model:5.1f} %   {args.k} passes alone {100 * passes:5.1f} %")
+        print(f"  {family}: network {100 * model:5.1f} %   {args.k} passes alone {100 * passes:5.1f} %   "
+              f"(training launches: network {100 * fitted[family][0]:5.1f} %)")
     return 0
