@@ -37,16 +37,15 @@ class GraphRecorder:
     def solve(self, world):
         arb, k = world.arbiters, self.spec.k_iterations
         take = arb.body1.shape[0] > 0 and world.step_count % self.every == 0
-        warm, previous = cheap_passes(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                                      k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
+        warm, previous = cheap_passes(arb, world.joints, world.bodies, k, world.accumulate_impulses,
+                                      world.arbiter_awake, world.joint_awake)
         if take:
-            x, scale, m_eff = featurise(arb, world.vel, world.angvel, world.inv_mass, world.inv_inertia, warm,
-                                        previous, feature_args(world, self.spec))
+            x, scale, m_eff = featurise(arb, world.bodies, warm, previous, feature_args(world, self.spec))
             graph = {"x": x.astype(np.float32), "pk": impulses(arb), "scale": scale, "m_eff": m_eff,
                      "count": arb.count.copy(), "g_dt": gravity_dt(world)}
             graph.update(_edges(arb.body1, arb.body2, arb.normal, world.inv_mass > 0))
-        iterate(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia, world.iterations - k,
-                world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
+        iterate(arb, world.joints, world.bodies, world.iterations - k, world.accumulate_impulses, world.arbiter_awake,
+                world.joint_awake)
         if take:
             graph["p_ref"] = impulses(arb)
             self.graphs.append(graph)

@@ -296,21 +296,21 @@ def residual_floor(model, launches):
                     awake = np.ones(arb.body1.shape[0], np.bool_)
                     joints = np.ones(world.joints.body1.shape[0], np.bool_)
                     m_eff = 1.0 / (world.inv_mass[arb.body1] + world.inv_mass[arb.body2])
-                    state = (world.vel, world.angvel, world.inv_mass, world.inv_inertia)
-                    warm, previous = cheap_passes(arb, world.joints, *state, model.spec.k_iterations, True, awake,
+                    bodies = world.bodies
+                    warm, previous = cheap_passes(arb, world.joints, bodies, model.spec.k_iterations, True, awake,
                                                   joints)
-                    found["8 passes"].append(residuals(arb, awake, *state) / m_eff)
-                    features, scale, _ = featurise(arb, *state, warm, previous, feature_args(world, model.spec))
+                    found["8 passes"].append(residuals(arb, awake, bodies) / m_eff)
+                    features, scale, _ = featurise(arb, bodies, warm, previous, feature_args(world, model.spec))
                     predicted = mean_prediction(forward(model.packed, features), model.members, impulses(arb), scale,
                                                 arb.count, arb.friction, awake)
-                    apply_impulses(arb, awake, predicted, *state)
-                    found["network"].append(residuals(arb, awake, *state) / m_eff)
+                    apply_impulses(arb, awake, predicted, bodies)
+                    found["network"].append(residuals(arb, awake, bodies) / m_eff)
                     world.set_solve_state(before)
-                    iterate(arb, world.joints, *state, world.iterations, True, awake, joints)
-                    found["10 passes"].append(residuals(arb, awake, *state) / m_eff)
+                    iterate(arb, world.joints, bodies, world.iterations, True, awake, joints)
+                    found["10 passes"].append(residuals(arb, awake, bodies) / m_eff)
                     world.set_solve_state(before)
                 world.solver.solve(world)
-                integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+                integrate_velocities(world.bodies, world.dt)
                 world.step_count += 1
         for name, values in found.items():
             v = np.concatenate(values)

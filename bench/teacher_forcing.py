@@ -98,7 +98,7 @@ def teacher_forced(scene, solvers, steps, teacher=None):
                     a["accepted_sound"] += int((accepted & sound).sum())
                 for reason, count in stats.get("deferral_reasons", {}).items():
                     a["reasons"][reason] += count
-        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        integrate_velocities(world.bodies, world.dt)
         world.step_count += 1
     return acc
 
@@ -163,8 +163,7 @@ def contact_residuals(world):
     """(A,) how far one more solve of each arbiter, alone, would move its impulses
     (learned_step.residuals: the certificate's measure) in the world's current state."""
     arb = world.arbiters
-    return residuals(arb, np.ones(arb.body1.shape[0], np.bool_), world.vel, world.angvel, world.inv_mass,
-                     world.inv_inertia)
+    return residuals(arb, np.ones(arb.body1.shape[0], np.bool_), world.bodies)
 
 
 def impulses_of(world):

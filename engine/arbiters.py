@@ -80,8 +80,7 @@ def _inherit(old, j, b1, b2, new, k, count, warm_starting):
 
 
 @numba.njit(cache=True)
-def prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_factor,
-                     allowed_penetration, accumulate_impulses, mask=None):
+def prestep_contacts(arb, bodies, inv_dt, bias_factor, allowed_penetration, accumulate_impulses, mask=None):
     """Effective masses, lever arms and bias per contact; apply the warm-start impulses.
     Arbiters outside `mask` (asleep) are left as they are."""
     for a in range(arb.body1.shape[0]):
@@ -92,13 +91,13 @@ def prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_
         nx = arb.normal[a, 0]
         ny = arb.normal[a, 1]
         tx, ty = ny, -nx
-        im1, im2 = inv_mass[b1], inv_mass[b2]
-        ii1, ii2 = inv_inertia[b1], inv_inertia[b2]
+        im1, im2 = bodies.inv_mass[b1], bodies.inv_mass[b2]
+        ii1, ii2 = bodies.inv_inertia[b1], bodies.inv_inertia[b2]
         for c in range(arb.count[a]):
-            r1x = arb.position[a, c, 0] - pos[b1, 0]
-            r1y = arb.position[a, c, 1] - pos[b1, 1]
-            r2x = arb.position[a, c, 0] - pos[b2, 0]
-            r2y = arb.position[a, c, 1] - pos[b2, 1]
+            r1x = arb.position[a, c, 0] - bodies.pos[b1, 0]
+            r1y = arb.position[a, c, 1] - bodies.pos[b1, 1]
+            r2x = arb.position[a, c, 0] - bodies.pos[b2, 0]
+            r2y = arb.position[a, c, 1] - bodies.pos[b2, 1]
             arb.r1[a, c, 0] = r1x
             arb.r1[a, c, 1] = r1y
             arb.r2[a, c, 0] = r2x
@@ -115,9 +114,8 @@ def prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_
             arb.mass_t[a, c] = 1.0 / k_tangent
             arb.bias[a, c] = -bias_factor * inv_dt * min(0.0, arb.separation[a, c] + allowed_penetration)
             if accumulate_impulses:
-                apply_impulse(b1, b2, arb.pn[a, c] * nx + arb.pt[a, c] * tx,
-                              arb.pn[a, c] * ny + arb.pt[a, c] * ty, r1x, r1y, r2x, r2y,
-                              vel, angvel, inv_mass, inv_inertia)
+                apply_impulse(bodies, b1, b2, arb.pn[a, c] * nx + arb.pt[a, c] * tx,
+                              arb.pn[a, c] * ny + arb.pt[a, c] * ty, r1x, r1y, r2x, r2y)
 
 
 # ----------------------------------------------------------------- flat storage

@@ -87,9 +87,9 @@ assert sum(int(np.prod(s, dtype=np.int64)) for s in _JOINT_SHAPES[2:]) == JOINT_
 
 
 @numba.njit(cache=True)
-def prestep_joints(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, inv_dt,
-                   position_correction, warm_starting, mask=None):
+def prestep_joints(jt, bodies, inv_dt, position_correction, warm_starting, mask=None):
     # Joints outside `mask` (asleep) are left as they are.
+    pos, angle, inv_mass, inv_inertia = bodies.pos, bodies.angle, bodies.inv_mass, bodies.inv_inertia
     for j in range(jt.body1.shape[0]):
         if mask is not None and not mask[j]:
             continue
@@ -126,15 +126,15 @@ def prestep_joints(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, inv_dt,
             jt.bias[j, 0] = 0.0
             jt.bias[j, 1] = 0.0
         if warm_starting:
-            apply_impulse(b1, b2, jt.p[j, 0], jt.p[j, 1], r1x, r1y, r2x, r2y, vel, angvel,
-                          inv_mass, inv_inertia)
+            apply_impulse(bodies, b1, b2, jt.p[j, 0], jt.p[j, 1], r1x, r1y, r2x, r2y)
         else:
             jt.p[j, 0] = 0.0
             jt.p[j, 1] = 0.0
 
 
 @numba.njit(cache=True)
-def apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia):
+def apply_joint_impulse(jt, j, bodies):
+    vel, angvel = bodies.vel, bodies.angvel
     b1 = jt.body1[j]
     b2 = jt.body2[j]
     r1x, r1y = jt.r1[j, 0], jt.r1[j, 1]
@@ -146,6 +146,6 @@ def apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia):
     ey = (jt.bias[j, 1] - dvy) - s * jt.p[j, 1]
     ix = jt.mass[j, 0, 0] * ex + jt.mass[j, 0, 1] * ey
     iy = jt.mass[j, 1, 0] * ex + jt.mass[j, 1, 1] * ey
-    apply_impulse(b1, b2, ix, iy, r1x, r1y, r2x, r2y, vel, angvel, inv_mass, inv_inertia)
+    apply_impulse(bodies, b1, b2, ix, iy, r1x, r1y, r2x, r2y)
     jt.p[j, 0] += ix
     jt.p[j, 1] += iy

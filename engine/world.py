@@ -21,7 +21,7 @@ import numpy as np
 from engine import arbiters as arbiter_store
 from engine.arbiters import prestep_contacts, update_arbiters
 from engine.broadphase import overlapping_pairs, rotations
-from engine.integrate import integrate_forces, integrate_velocities  # noqa: F401 (re-exported)
+from engine.integrate import Bodies, integrate_forces, integrate_velocities  # noqa: F401 (re-exported)
 from engine.islands import Sleep
 from engine.joints import joint_views, joints_to_flat, make_joints, prestep_joints
 from engine.methods import method_for
@@ -76,6 +76,8 @@ class World:
         self.angle = np.array([b.rotation for b in bodies], dtype=np.float64)
         self.vel = np.array([b.velocity for b in bodies], dtype=np.float64)
         self.angvel = np.array([b.angular_velocity for b in bodies], dtype=np.float64)
+        # The same arrays as the kernels take them (engine/integrate.Bodies).
+        self.bodies = Bodies(self.pos, self.angle, self.vel, self.angvel, self.inv_mass, self.inv_inertia)
         self.joints = make_joints(self.scene.joints, self.pos, self.angle)
         self.arbiters = arbiter_store.empty()
         self.arbiter_awake = np.ones(0, dtype=np.bool_)
@@ -264,13 +266,11 @@ class World:
         """
         inv_dt = 1.0 / self.dt
         awake = None if self.sleep is None else self.sleep.awake
-        integrate_forces(self.vel, self.inv_mass, self.dt, self.gravity[0], self.gravity[1], awake)
+        integrate_forces(self.bodies, self.dt, self.gravity[0], self.gravity[1], awake)
         bias_factor = BIAS_FACTOR if self.position_correction else 0.0
-        prestep_contacts(self.arbiters, self.pos, self.vel, self.angvel, self.inv_mass,
-                         self.inv_inertia, inv_dt, bias_factor, ALLOWED_PENETRATION,
-                         self.accumulate_impulses, None if awake is None else self.arbiter_awake)
-        prestep_joints(self.joints, self.pos, self.angle, self.vel, self.angvel, self.inv_mass,
-                       self.inv_inertia, inv_dt, self.position_correction, self.warm_starting,
+        prestep_contacts(self.arbiters, self.bodies, inv_dt, bias_factor, ALLOWED_PENETRATION, self.accumulate_impulses,
+                         None if awake is None else self.arbiter_awake)
+        prestep_joints(self.joints, self.bodies, inv_dt, self.position_correction, self.warm_starting,
                        None if awake is None else self.joint_awake)
 
     def step(self, n=1):

@@ -68,10 +68,9 @@ class TeacherRecorder:
             Box2DLiteSolver().solve(world)
             return None
         k = self.spec.k_iterations
-        warm, previous = cheap_passes(arb, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                                      k, world.accumulate_impulses, world.arbiter_awake, world.joint_awake)
-        features, scale, m_eff = featurise(arb, world.vel, world.angvel, world.inv_mass, world.inv_inertia, warm,
-                                           previous, feature_args(world, self.spec))
+        warm, previous = cheap_passes(arb, world.joints, world.bodies, k, world.accumulate_impulses,
+                                      world.arbiter_awake, world.joint_awake)
+        features, scale, m_eff = featurise(arb, world.bodies, warm, previous, feature_args(world, self.spec))
         pk = impulses(arb)
         label = None
         if self.teacher_iterations is not None and self.teacher_iterations != world.iterations:

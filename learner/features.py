@@ -185,8 +185,8 @@ def _squash_rows(raw, rows, scale, mode):
 
 
 @numba.njit(cache=True)
-def extract_into(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds,
-             mode, g_vec, out, scale, m_eff):
+def extract_into(arb, bodies, warm, previous, g_dt, neighbours, rounds, mode, g_vec, out, scale, m_eff):
+    vel, angvel, inv_mass, inv_inertia = bodies.vel, bodies.angvel, bodies.inv_mass, bodies.inv_inertia
     n_arb = arb.body1.shape[0]
     n_arb_feats = 7
     # Per body: sum of |P| and |dP| over its arbiters, and their number (for the neighbours).

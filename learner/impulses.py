@@ -6,7 +6,7 @@ from engine.integrate import apply_impulse
 
 
 @numba.njit(cache=True)
-def apply_impulses(arb, mask, p, vel, angvel, inv_mass, inv_inertia):
+def apply_impulses(arb, mask, p, bodies):
     """Set the accumulated impulses of masked arbiters to p (A, 4), applying the difference.
 
     Applying only the change from what is already accumulated keeps the velocities exactly
@@ -23,9 +23,8 @@ def apply_impulses(arb, mask, p, vel, angvel, inv_mass, inv_inertia):
             dpt = p[a, 2 * c + 1] - arb.pt[a, c]
             arb.pn[a, c] = p[a, 2 * c]
             arb.pt[a, c] = p[a, 2 * c + 1]
-            apply_impulse(b1, b2, dpn * nx + dpt * tx, dpn * ny + dpt * ty,
-                          arb.r1[a, c, 0], arb.r1[a, c, 1], arb.r2[a, c, 0], arb.r2[a, c, 1],
-                          vel, angvel, inv_mass, inv_inertia)
+            apply_impulse(bodies, b1, b2, dpn * nx + dpt * tx, dpn * ny + dpt * ty,
+                          arb.r1[a, c, 0], arb.r1[a, c, 1], arb.r2[a, c, 0], arb.r2[a, c, 1])
 
 
 @numba.njit(cache=True)

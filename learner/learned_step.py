@@ -19,12 +19,11 @@ says when each runs).
 import numba
 import numpy as np
 
-from engine.arbiters import from_flat
 from engine.integrate import integrate_velocities
 from engine.islands import find_root, join
 from engine.solvers.adaptive import masked_passes
 from engine.solvers.box2d_lite import iterate, lane_passes, load_pair, point_impulses, scheduled_lanes
-from engine.solvers.whole_step import collide_inputs, unpack
+from engine.solvers.whole_step import collide_step, unpack
 from engine.tolerance import tolerance
 from learner.case_budget import best_offers
 from learner.features import extract_into, impulses
@@ -34,22 +33,22 @@ from learner.impulses import apply_impulses, touching_deferred
 
 
 @numba.njit(cache=True)
-def cheap_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake):
+def cheap_passes(arb, jt, bodies, k, accumulate, awake, joint_awake):
     """The model's K passes over the awake arbiters and joints; returns (warm start, impulses
     before the last pass), the features' two snapshots. With the remaining `iterations - K`
     passes the sequence is exactly the analytic solve."""
     warm = impulses(arb)
     if k == 0:
         return warm, warm.copy()
-    lanes = scheduled_lanes(arb, inv_mass, inv_inertia, vel.shape[0], awake)
-    lane_passes(lanes, arb, jt, vel, angvel, inv_mass, inv_inertia, k - 1, accumulate, joint_awake)
+    lanes = scheduled_lanes(arb, bodies, awake)
+    lane_passes(lanes, arb, jt, bodies, k - 1, accumulate, joint_awake)
     previous = impulses(arb)
-    lane_passes(lanes, arb, jt, vel, angvel, inv_mass, inv_inertia, 1, accumulate, joint_awake)
+    lane_passes(lanes, arb, jt, bodies, 1, accumulate, joint_awake)
     return warm, previous
 
 
 @numba.njit(cache=True)
-def featurise(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, feature_args):
+def featurise(arb, bodies, warm, previous, feature_args):
     """(features, scale, m_eff) of every arbiter; `feature_args` as solvers.feature_args makes them."""
     k, g_dt, neighbours, rounds, mode, g_vec, n_features = feature_args
     n = arb.body1.shape[0]
@@ -57,13 +56,12 @@ def featurise(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, feature_a
     scale = np.empty(n)
     m_eff = np.empty(n)
     if n:
-        extract_into(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, g_dt, neighbours, rounds, mode,
-                     g_vec, features, scale, m_eff)
+        extract_into(arb, bodies, warm, previous, g_dt, neighbours, rounds, mode, g_vec, features, scale, m_eff)
     return features, scale, m_eff
 
 
 @numba.njit(cache=True)
-def residuals(arb, mask, vel, angvel, inv_mass, inv_inertia):
+def residuals(arb, mask, bodies):
     """(A,) the certificate's measure: how far one more solve of each masked arbiter, alone, from
     the current state would move its accumulated impulses (the norm over its slots). Nothing
     is written; arbiters outside the mask get 0."""
@@ -73,8 +71,8 @@ def residuals(arb, mask, vel, angvel, inv_mass, inv_inertia):
         if not mask[a]:
             continue
         b1, b2 = arb.body1[a], arb.body2[a]
-        im1, ii1, im2, ii2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
-        v = load_pair(vel, angvel, b1, b2)
+        im1, ii1, im2, ii2 = bodies.inv_mass[b1], bodies.inv_inertia[b1], bodies.inv_mass[b2], bodies.inv_inertia[b2]
+        v = load_pair(bodies.vel, bodies.angvel, b1, b2)
         change2 = 0.0
         for c in range(arb.count[a]):
             pn, pt = arb.pn[a, c], arb.pt[a, c]
@@ -101,26 +99,25 @@ def certificate_limits(arb, inv_mass, g_dt, certificate):
 
 
 @numba.njit(cache=True)
-def learned_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate, awake, joint_awake,
-                  feature_args, model, members, passes_after):
+def learned_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, feature_args, model, members,
+                  passes_after):
     """The learned solver: K passes, then every awake arbiter's prediction applied; joints get the
     rest of the scene's `iterations`. With `passes_after` (the warm-start solver: `iterations` is
     then K), that many analytic passes over every awake arbiter and joint follow."""
     k = feature_args[0]
-    warm, previous = cheap_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake)
+    warm, previous = cheap_passes(arb, jt, bodies, k, accumulate, awake, joint_awake)
     n = arb.body1.shape[0]
     if n:
-        features, scale, _ = featurise(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, feature_args)
+        features, scale, _ = featurise(arb, bodies, warm, previous, feature_args)
         out = np.zeros((members, n, 4))
         forward_into(features, model, members, out)
         predicted = mean_prediction(out, members, impulses(arb), scale, arb.count, arb.friction, awake)
-        apply_impulses(arb, awake, predicted, vel, angvel, inv_mass, inv_inertia)
+        apply_impulses(arb, awake, predicted, bodies)
     if jt.body1.shape[0] and iterations > k:
         # Joints only: no arbiter is in the mask.
-        iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations - k, accumulate, np.zeros(n, np.bool_),
-                joint_awake)
+        iterate(arb, jt, bodies, iterations - k, accumulate, np.zeros(n, np.bool_), joint_awake)
     if passes_after:
-        iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, passes_after, accumulate, awake, joint_awake)
+        iterate(arb, jt, bodies, passes_after, accumulate, awake, joint_awake)
 
 
 @numba.njit(cache=True)
@@ -178,8 +175,8 @@ def update_streaks(root, size, streak, island_size, failed, passed):
 
 
 @numba.njit(cache=True)
-def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate, awake, joint_awake,
-                 feature_args, model, gate, islands, adaptive, cut):
+def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, feature_args, model, gate, islands,
+                 adaptive, cut):
     """The hybrid's contact solve (see the module docstring).
 
     `gate` = (use_model, members, domain lo, domain hi, uncertainty threshold, velocity cap,
@@ -203,23 +200,23 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
     streak, island_size = islands
     k = min(feature_args[0], iterations)
     g_dt = feature_args[1]
-    warm, previous = cheap_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, k, accumulate, awake, joint_awake)
+    warm, previous = cheap_passes(arb, jt, bodies, k, accumulate, awake, joint_awake)
     n = arb.body1.shape[0]
     pk = impulses(arb)
-    limit = certificate_limits(arb, inv_mass, g_dt, certificate)
+    limit = certificate_limits(arb, bodies.inv_mass, g_dt, certificate)
     codes = np.full(n, CONVERGED, np.int64)
     priority = np.zeros(n)
-    residual = residuals(arb, awake, vel, angvel, inv_mass, inv_inertia)
+    residual = residuals(arb, awake, bodies)
     need = awake & (residual >= limit)
     # Features only when something is left to predict or to buffer (a resting scene needs none).
     if need.any():
-        features, scale, m_eff = featurise(arb, vel, angvel, inv_mass, inv_inertia, warm, previous, feature_args)
+        features, scale, m_eff = featurise(arb, bodies, warm, previous, feature_args)
     else:
         features, scale, m_eff = np.zeros((n, feature_args[6])), np.ones(n), np.ones(n)
 
     # Islands that keep failing skip the network (their arbiters go straight to the passes).
-    root = island_roots(arb, inv_mass, vel.shape[0])
-    size = np.zeros(vel.shape[0], np.int64)
+    root = island_roots(arb, bodies.inv_mass, bodies.vel.shape[0])
+    size = np.zeros(bodies.vel.shape[0], np.int64)
     for a in range(n):
         size[root[a]] += 1
     skip = need & skipping(root, size, streak, island_size, skip_after, retry_every)
@@ -240,13 +237,13 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
             codes[a] = row_codes[i]
             predicted[a] = row_predicted[i]
             candidate[a] = row_codes[i] == ACCEPTED
-        apply_impulses(arb, candidate, predicted, vel, angvel, inv_mass, inv_inertia)
+        apply_impulses(arb, candidate, predicted, bodies)
     else:
         for a in rows:
             codes[a] = OUT_OF_DOMAIN
     # The certificate, on the state with every candidate answer in place.
     if rows.shape[0]:
-        residual = residuals(arb, awake, vel, angvel, inv_mass, inv_inertia)
+        residual = residuals(arb, awake, bodies)
     accept = np.zeros(n, np.bool_)
     for a in range(n):
         if not awake[a]:
@@ -264,14 +261,13 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
     # there are remaining passes): the remaining passes move the bodies they share, each pass
     # carries the change one arbiter further, and a kept answer would not follow.
     for _ in range(hops if hops >= 0 else iterations - k):
-        near = touching_deferred(arb, accept | ~awake, inv_mass)
+        near = touching_deferred(arb, accept | ~awake, bodies.inv_mass)
         for a in range(n):
             if near[a] and accept[a]:
                 accept[a] = False
                 codes[a] = UNCERTIFIED
     deferred = awake & ~accept
-    _, frozen = masked_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations - k, accumulate, deferred,
-                              joint_awake, adaptive)
+    _, frozen = masked_passes(arb, jt, bodies, iterations - k, accumulate, deferred, joint_awake, adaptive)
     offered = best_offers(deferred, priority, cut[0], cut[1])
     return codes, features, scale, m_eff, pk, impulses(arb), offered, priority[offered], frozen
 
@@ -283,13 +279,11 @@ def hybrid_solve(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumu
 def learned_step(t, iterations, feature_args, model, members, passes_after):
     """Collide phase, learned_solve and integrate in one call; returns (fl, it, contacts)."""
     s = unpack(t)
-    fl, it = collide_inputs(s)
-    arb = from_flat(fl, it)
+    fl, it, arb = collide_step(s)
     n = arb.body1.shape[0]
-    learned_solve(arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, iterations, s.accumulate_impulses,
-                  np.ones(n, np.bool_), np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, members,
-                  passes_after)
-    integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
+    learned_solve(arb, s.joints, s.bodies, iterations, s.accumulate_impulses, np.ones(n, np.bool_),
+                  np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, members, passes_after)
+    integrate_velocities(s.bodies, s.dt)
     return fl, it, arb.count.sum()
 
 
@@ -298,12 +292,10 @@ def hybrid_step(t, iterations, feature_args, model, gate, islands, adaptive, cut
     """Collide phase, hybrid_solve and integrate in one call; returns (fl, it, count, friction)
     followed by hybrid_solve's results."""
     s = unpack(t)
-    fl, it = collide_inputs(s)
-    arb = from_flat(fl, it)
+    fl, it, arb = collide_step(s)
     n = arb.body1.shape[0]
     codes, features, scale, m_eff, pk, label, offered, priority, frozen = hybrid_solve(
-        arb, s.joints, s.vel, s.angvel, s.inv_mass, s.inv_inertia, iterations, s.accumulate_impulses,
-        np.ones(n, np.bool_), np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, gate, islands,
-        adaptive, cut)
-    integrate_velocities(s.pos, s.angle, s.vel, s.angvel, s.dt)
+        arb, s.joints, s.bodies, iterations, s.accumulate_impulses, np.ones(n, np.bool_),
+        np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, gate, islands, adaptive, cut)
+    integrate_velocities(s.bodies, s.dt)
     return fl, it, arb.count, arb.friction, codes, features, scale, m_eff, pk, label, offered, priority, frozen

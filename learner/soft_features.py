@@ -104,16 +104,16 @@ def spec_of(model):
 
 
 @numba.njit(cache=True)
-def isolated_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, mask):
+def isolated_solve(arb, stage, bodies, use_bias, passes, block_solve, mask):
     """Each masked arbiter's soft solve of this substep alone, on private copies of its two bodies:
     ((A, 4) impulses, (A, 2) normal speeds it leaves). The world is not touched."""
     n = arb.body1.shape[0]
     own1 = np.empty(n, dtype=np.int64)
     own2 = np.empty(n, dtype=np.int64)
-    bodies = np.empty(2 * n, dtype=np.int64)
+    pair_bodies = np.empty(2 * n, dtype=np.int64)
     for a in range(n):
         own1[a], own2[a] = 2 * a, 2 * a + 1
-        bodies[2 * a], bodies[2 * a + 1] = arb.body1[a], arb.body2[a]
+        pair_bodies[2 * a], pair_bodies[2 * a + 1] = arb.body1[a], arb.body2[a]
     private = Arbiters(own1, own2, arb.count, arb.friction, arb.normal, arb.position, arb.separation,
                        arb.feature, arb.pn.copy(), arb.pt.copy(), arb.pnb, arb.mass_n, arb.mass_t,
                        arb.bias, arb.r1, arb.r2)
@@ -122,9 +122,9 @@ def isolated_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, pas
     im = np.empty(2 * n)
     ii = np.empty(2 * n)
     for i in range(2 * n):
-        b = bodies[i]
-        v[i, 0], v[i, 1], w[i] = vel[b, 0], vel[b, 1], angvel[b]
-        im[i], ii[i] = inv_mass[b], inv_inertia[b]
+        b = pair_bodies[i]
+        v[i, 0], v[i, 1], w[i] = bodies.vel[b, 0], bodies.vel[b, 1], bodies.angvel[b]
+        im[i], ii[i] = bodies.inv_mass[b], bodies.inv_inertia[b]
     plain_contact_passes(private, stage, v, w, im, ii, use_bias, passes, block_solve, mask)
     vn = np.empty((n, 2))
     for a in range(n):
@@ -138,21 +138,19 @@ def isolated_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, pas
 
 
 @numba.njit(cache=True)
-def soft_features_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve,
-                         mask, g_h, neighbours, rounds, mode, g_vec, n_base, depth):
+def soft_features_kernel(arb, stage, bodies, use_bias, passes, block_solve, mask, feature_args):
     """(features, base prediction p_iso, scale, m_eff, isolated normal speeds vn_iso masked to the
     used slots) of every arbiter for this substep's solve; masked arbiters only are solved.
-    `depth` is stack_depth, constant over a step."""
+    `feature_args` as feature_args makes them (its stack depth is constant over a step)."""
+    g_h, neighbours, rounds, mode, g_vec, n_base, depth = feature_args
     n = arb.body1.shape[0]
     pre = impulses(arb)
-    p_iso, vn_iso = isolated_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
-                              block_solve, mask)
+    p_iso, vn_iso = isolated_solve(arb, stage, bodies, use_bias, passes, block_solve, mask)
     n_features = n_base + N_ARBITER_EXTRA + 2 * N_SLOT_EXTRA
     features = np.zeros((n, n_features))
     ignored = np.empty(n)
     m_eff = np.empty(n)
-    extract_into(arb, vel, angvel, inv_mass, inv_inertia, pre, p_iso, g_h, neighbours, rounds, mode, g_vec,
-             features[:, :n_base], ignored, m_eff)
+    extract_into(arb, bodies, pre, p_iso, g_h, neighbours, rounds, mode, g_vec, features[:, :n_base], ignored, m_eff)
     scale = np.empty(n)
     h, slop = stage.params[H], stage.params[SLOP]
     for a in range(n):
@@ -200,7 +198,7 @@ def _spec_args(spec):
 
 
 def feature_args(world, spec):
-    """soft_features_kernel's feature arguments (stack depth: constant over a step)."""
+    """soft_features_kernel's `feature_args`, one tuple (stack depth: constant over a step)."""
     arb = world.arbiters
     neighbours, rounds, mode, n_base = _spec_args(spec)
     return (gravity_h(world), neighbours, rounds, mode, gravity_dt_vector(world), n_base,
@@ -210,6 +208,5 @@ def feature_args(world, spec):
 def soft_features(world, spec, mask):
     """soft_features_kernel for a world in its current substep, from Python."""
     method = world.method
-    return soft_features_kernel(world.arbiters, method.stage, world.vel, world.angvel, world.inv_mass,
-                                world.inv_inertia, method.use_bias, method.passes, method.block_solve, mask,
-                                *feature_args(world, spec))
+    return soft_features_kernel(world.arbiters, method.stage, world.bodies, method.use_bias, method.passes,
+                                method.block_solve, mask, feature_args(world, spec))

@@ -11,6 +11,7 @@ deferred cases go to the buffer in one batch per step.
 import numba
 import numpy as np
 
+from engine.integrate import Bodies
 from engine.solvers.soft_step import solve_contacts_kernel, substep_begin, substep_end
 from engine.tolerance import tolerance
 from learner.features import impulses
@@ -43,15 +44,15 @@ def approaching(arb, mask, tol, vel, angvel, vn_iso):
 
 
 @numba.njit(cache=True)
-def hybrid_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, awake,
-                 g_h, neighbours, rounds, mode, g_vec, n_base, depth, use_model, model, members, lo, hi,
-                 threshold, cap, defer_neighbours):
+def hybrid_solve(arb, stage, bodies, use_bias, passes, block_solve, awake, feature_args, model, gate):
     """The hybrid's contact solve of one substep; returns (features, pk, scale,
-    m_eff, codes, accept, label)."""
+    m_eff, codes, accept, label). `gate` = (use_model, members, domain lo, domain hi, uncertainty
+    threshold, velocity cap, defer neighbours)."""
+    use_model, members, lo, hi, threshold, cap, defer_neighbours = gate
+    g_h = feature_args[0]
     n = arb.body1.shape[0]
-    features, pk, scale, m_eff, vn_iso = soft_features_kernel(
-        arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, awake, g_h,
-        neighbours, rounds, mode, g_vec, n_base, depth)
+    features, pk, scale, m_eff, vn_iso = soft_features_kernel(arb, stage, bodies, use_bias, passes, block_solve,
+                                                              awake, feature_args)
     codes = np.full(n, OUT_OF_DOMAIN, dtype=np.int64)  # when the model is not used
     accept = np.zeros(n, dtype=np.bool_)
     if use_model:
@@ -64,7 +65,7 @@ def hybrid_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passe
             accept[a] = codes[a] == ACCEPTED and awake[a]
             any_accept |= accept[a]
         if defer_neighbours and any_accept:
-            near = touching_deferred(arb, accept | ~awake, inv_mass)
+            near = touching_deferred(arb, accept | ~awake, bodies.inv_mass)
             for a in range(n):
                 if near[a] and accept[a]:
                     codes[a] = UNCERTAIN
@@ -78,32 +79,30 @@ def hybrid_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passe
                     p2 += predicted[a, j] * predicted[a, j]
                 tol[a] = tolerance(np.sqrt(p2), m_eff[a], g_h)
             fallback = impulses(arb)
-            apply_impulses(arb, accept, predicted, vel, angvel, inv_mass, inv_inertia)
-            bad = approaching(arb, accept, tol, vel, angvel, vn_iso)
+            apply_impulses(arb, accept, predicted, bodies)
+            bad = approaching(arb, accept, tol, bodies.vel, bodies.angvel, vn_iso)
             if bad.any():
                 # Back to the pre-solve impulses: the analytic solve takes them over.
-                apply_impulses(arb, bad, fallback, vel, angvel, inv_mass, inv_inertia)
+                apply_impulses(arb, bad, fallback, bodies)
                 for a in range(n):
                     if bad[a]:
                         codes[a] = INADMISSIBLE
                         accept[a] = False
     deferred = ~accept & awake
-    solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve,
-                          deferred)
+    solve_contacts_kernel(arb, stage, bodies, use_bias, passes, block_solve, deferred)
     return features, pk, scale, m_eff, codes, accept, impulses(arb)
 
 
 @numba.njit(cache=True, nogil=True)
 def hybrid_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, substeps,
                     use_bias, passes, relax_passes, block_solve, body_awake, arbiter_awake, joint_awake,
-                    g_h, neighbours, rounds, mode, g_vec, n_base, depth, use_model, collect, model,
-                    members, lo, hi, threshold, cap,
-                    defer_neighbours):
+                    feature_args, collect, model, gate):
     """run_substeps with the hybrid contact solve. Per substep (leading axis): codes and
     accept, and (collect, else no rows) features, pk, scale, m_eff and label (the impulses after
     the deferred solve); then tally[code]: the awake arbiters' codes over the step."""
+    bodies = Bodies(pos, angle, vel, angvel, inv_mass, inv_inertia)
     n = arb.body1.shape[0]
-    n_features = n_base + N_ARBITER_EXTRA + 2 * N_SLOT_EXTRA
+    n_features = feature_args[5] + N_ARBITER_EXTRA + 2 * N_SLOT_EXTRA  # [5]: the base features' count
     rows = substeps if collect else 0
     all_features = np.empty((rows, n, n_features))
     all_pk = np.empty((rows, n, 4))
@@ -114,12 +113,9 @@ def hybrid_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inert
     all_codes = np.empty((substeps, n), dtype=np.int64)
     all_accept = np.empty((substeps, n), dtype=np.bool_)
     for k in range(substeps):
-        substep_begin(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, use_bias,
-                      passes, body_awake, arbiter_awake, joint_awake)
+        substep_begin(arb, jt, stage, bodies, gx, gy, use_bias, passes, body_awake, arbiter_awake, joint_awake)
         features, pk, scale, m_eff, codes, accept, label = hybrid_solve(
-            arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, arbiter_awake,
-            g_h, neighbours, rounds, mode, g_vec, n_base, depth, use_model, model, members, lo, hi, threshold,
-            cap, defer_neighbours)
+            arb, stage, bodies, use_bias, passes, block_solve, arbiter_awake, feature_args, model, gate)
         if collect:
             all_features[k] = features
             all_pk[k] = pk
@@ -131,36 +127,32 @@ def hybrid_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inert
         for a in range(n):
             if arbiter_awake[a]:
                 tally[codes[a]] += 1
-        substep_end(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, relax_passes,
-                    block_solve, arbiter_awake, joint_awake)
+        substep_end(arb, jt, stage, bodies, relax_passes, block_solve, arbiter_awake, joint_awake)
     return all_features, all_pk, all_scale, all_m_eff, all_codes, all_accept, all_label, tally
 
 
 @numba.njit(cache=True)
-def learned_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, awake,
-                  g_h, neighbours, rounds, mode, g_vec, n_base, depth, model, members):
+def learned_solve(arb, stage, bodies, use_bias, passes, block_solve, awake, feature_args, model, members):
     """The learned solve of one substep: the first `members` members' mean, clamped."""
     n = arb.body1.shape[0]
-    features, pk, scale, _, _ = soft_features_kernel(
-        arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve, awake, g_h,
-        neighbours, rounds, mode, g_vec, n_base, depth)
+    features, pk, scale, _, _ = soft_features_kernel(arb, stage, bodies, use_bias, passes, block_solve, awake,
+                                                     feature_args)
     out = np.zeros((members, n, 4))
     forward_into(features, model, members, out)
     predicted = mean_prediction(out, members, pk, scale, arb.count, arb.friction, awake)
-    apply_impulses(arb, awake, predicted, vel, angvel, inv_mass, inv_inertia)
+    apply_impulses(arb, awake, predicted, bodies)
 
 
 @numba.njit(cache=True, nogil=True)
 def learned_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, substeps,
                      use_bias, passes, relax_passes, block_solve, body_awake, arbiter_awake, joint_awake,
-                     g_h, neighbours, rounds, mode, g_vec, n_base, depth, model, members):
+                     feature_args, model, members):
     """run_substeps with the learned contact solve (none when nothing is awake)."""
+    bodies = Bodies(pos, angle, vel, angvel, inv_mass, inv_inertia)
     any_awake = arbiter_awake.any()
     for _ in range(substeps):
-        substep_begin(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, use_bias,
-                      passes, body_awake, arbiter_awake, joint_awake)
+        substep_begin(arb, jt, stage, bodies, gx, gy, use_bias, passes, body_awake, arbiter_awake, joint_awake)
         if any_awake:
-            learned_solve(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve,
-                          arbiter_awake, g_h, neighbours, rounds, mode, g_vec, n_base, depth, model, members)
-        substep_end(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, relax_passes,
-                    block_solve, arbiter_awake, joint_awake)
+            learned_solve(arb, stage, bodies, use_bias, passes, block_solve, arbiter_awake, feature_args, model,
+                          members)
+        substep_end(arb, jt, stage, bodies, relax_passes, block_solve, arbiter_awake, joint_awake)

@@ -16,16 +16,6 @@ from learner.soft_kernels import hybrid_substeps, learned_substeps
 from learner.solvers import HybridSolver, check_members, step_stats
 
 
-def loop_args(world, relax_passes):
-    """run_substeps' arguments, as SoftStepMethod.advance passes them."""
-    method = world.method
-    body_awake = np.ones(world.n_bodies, dtype=np.bool_) if world.sleep is None else world.sleep.awake
-    return (world.arbiters, world.joints, method.stage, world.pos, world.angle, world.vel, world.angvel,
-            world.inv_mass, world.inv_inertia, world.gravity[0], world.gravity[1], method.substeps,
-            method.use_bias, method.passes, relax_passes, method.block_solve, body_awake,
-            world.arbiter_awake, world.joint_awake)
-
-
 def substep_totals(world, learned=0, reasons=None):
     """A step's statistics, counted in arbiter solves (one per arbiter per substep)."""
     arb, substeps = world.arbiters, world.method.substeps
@@ -46,7 +36,7 @@ class SoftStepLearnedSolver:
         self.members = check_members(model, members)
 
     def run_substeps(self, world, relax_passes):
-        learned_substeps(*loop_args(world, relax_passes), *feature_args(world, self.spec),
+        learned_substeps(*world.method.loop_args(world, relax_passes), feature_args(world, self.spec),
                          self.model.packed.args(), self.members)
         method = world.method
         method.substep = method.substeps - 1
@@ -88,7 +78,7 @@ class SoftStepHybridSolver(HybridSolver):
         method.substep = substeps - 1
         if n_awake == 0 or reason in ("no_model", "method_mismatch") or (reason and self.buffer is None):
             # Nothing to model, or nothing to learn from: the plain analytic loop.
-            soft_step.run_substeps(*loop_args(world, relax_passes))
+            soft_step.run_substeps(*world.method.loop_args(world, relax_passes))
             self.last_decisions = np.full(awake.shape[0], gate.OUT_OF_DOMAIN, dtype=np.int64)
             reasons = {reason: substeps * n_awake} if n_awake and reason else {}
             self._count(substeps * n_awake, 0, 0, reasons)
@@ -98,10 +88,11 @@ class SoftStepHybridSolver(HybridSolver):
         model = self.model
         use_model = reason is None  # out of the model's domain: features and labels only
         collect = self.buffer is not None
+        gate_args = (use_model, model.packed.members, model.domain_lo, model.domain_hi, *self._limits(),
+                     model.defer_neighbours)
         features, pk, scale, m_eff, codes, accept, label, tally = hybrid_substeps(
-            *loop_args(world, relax_passes), *feature_args(world, self.spec), use_model, collect,
-            model.packed.args(), model.packed.members, model.domain_lo, model.domain_hi, *self._limits(),
-            model.defer_neighbours)
+            *world.method.loop_args(world, relax_passes), feature_args(world, self.spec), collect,
+            model.packed.args(), gate_args)
         self.last_decisions = codes[-1].copy()
         learned = int(tally[gate.ACCEPTED])
         if use_model:

@@ -89,10 +89,9 @@ class LearnedSolver:
 
     def solve(self, world):
         awake = world.arbiter_awake
-        learned_solve(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass, world.inv_inertia,
-                      self._iterations(world), world.accumulate_impulses, awake, world.joint_awake,
-                      self._features.get(world, self.spec), self.model.packed.args(), self.members,
-                      self.passes_after)
+        learned_solve(world.arbiters, world.joints, world.bodies, self._iterations(world), world.accumulate_impulses,
+                      awake, world.joint_awake, self._features.get(world, self.spec), self.model.packed.args(),
+                      self.members, self.passes_after)
         return world_stats(world, learned=int(awake.sum()))
 
     def whole_step(self, world, method):
@@ -254,9 +253,8 @@ class HybridSolver:
         reason = self._whole_world_reason(world)
         if reason in ("no_model", "method_mismatch") or not world.accumulate_impulses:
             return self._plain(world, reason or "out_of_domain")
-        result = hybrid_solve(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass,
-                              world.inv_inertia, world.iterations, True, world.arbiter_awake, world.joint_awake,
-                              self._features.get(world, self.spec), self.model.packed.args(),
+        result = hybrid_solve(world.arbiters, world.joints, world.bodies, world.iterations, True, world.arbiter_awake,
+                              world.joint_awake, self._features.get(world, self.spec), self.model.packed.args(),
                               self._gate(reason is None), self._island_state(world), self._pass_args(world),
                               self._cut())
         arb = world.arbiters
@@ -268,7 +266,7 @@ class HybridSolver:
         if reason in ("no_model", "method_mismatch") or not world.accumulate_impulses:
             method.collide_phase(world)
             stats = self._plain(world, reason or "out_of_domain")
-            integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+            integrate_velocities(world.bodies, world.dt)
             return stats
         fl, it, count, friction, *result = hybrid_step(
             method.step_inputs(world), world.iterations, self._features.get(world, self.spec),

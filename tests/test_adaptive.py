@@ -80,7 +80,7 @@ def test_same_impulses_as_the_plain_solve_for_less_work():
         plain_passes += world.iterations * arb.body1.shape[0]
         assert stats["iterated"] == arb.body1.shape[0] and stats["asleep"] == 0
         assert 2 * stats["iterated"] <= stats["arbiter_passes"] <= world.iterations * stats["iterated"]
-        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        integrate_velocities(world.bodies, world.dt)
     assert total > 5000
     assert correct / total >= 0.97
     # Settling rows and the impact fill these steps; measured 0.87 of the plain passes.
@@ -156,12 +156,12 @@ def test_judging_every_few_passes_stops_only_after_a_judged_pass():
         world.prestep()
         for check_every in (1, 3):
             arb = arbiter_store.Arbiters(*[a.copy() for a in world.arbiters])
-            _, _, passes = iterate_adaptive(arb, world.joints, world.vel.copy(), world.angvel.copy(),
-                                            world.inv_mass, world.inv_inertia, 2, 10, 0.5, gravity_dt,
-                                            world.arbiter_awake, world.joint_awake, check_every, False)
+            bodies = world.bodies._replace(vel=world.vel.copy(), angvel=world.angvel.copy())
+            _, _, passes = iterate_adaptive(arb, world.joints, bodies, 2, 10, 0.5, gravity_dt, world.arbiter_awake,
+                                            world.joint_awake, check_every, False)
             ran[check_every].add(passes)
         world.solver.solve(world)
-        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        integrate_velocities(world.bodies, world.dt)
     assert ran[3] <= {0, 2, 5, 8, 10} and len(ran[3] - {0}) > 1
     assert ran[1] - {0, 2, 5, 8, 10}
 

@@ -79,7 +79,7 @@ def test_a_converged_teacher_labels_with_more_passes_and_keeps_the_trajectory():
                              plain.arbiters.pt[:, 1]), axis=1)
         plain.set_solve_state(saved)
         plain.solver.solve(plain)
-        integrate_velocities(plain.pos, plain.angle, plain.vel, plain.angvel, plain.dt)
+        integrate_velocities(plain.bodies, plain.dt)
         plain.step_count += 1
         recorded.step()
         assert np.array_equal(plain.pos, recorded.pos)

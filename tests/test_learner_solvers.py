@@ -119,11 +119,11 @@ def test_a_kept_answer_satisfies_its_contacts():
         moved[arb.body1[~kept]] = moved[arb.body2[~kept]] = True
         moved &= world.inv_mass > 0
         alone = kept & ~moved[arb.body1] & ~moved[arb.body2]
-        change = residuals(arb, alone, world.vel, world.angvel, world.inv_mass, world.inv_inertia)
+        change = residuals(arb, alone, world.bodies)
         assert (change[alone] < limit[alone]).all()
         checked += int(alone.sum())
         from engine.integrate import integrate_velocities
-        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        integrate_velocities(world.bodies, world.dt)
         world.step_count += 1
     assert checked > 0
 

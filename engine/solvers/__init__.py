@@ -30,8 +30,8 @@ others keep what it applied and the analytic passes converge around them.
 `solve(world)` is called once per step, after `world.prestep()` (gravity, effective masses
 `mass_n`/`mass_t`, lever arms `r1`/`r2`, `bias`, warm start applied). It replaces the
 `world.iterations` passes of sequential impulses; the teacher target is `(pn, pt)` after them.
-Deferred arbiters: `box2d_lite.iterate(arb, joints, vel, angvel, inv_mass, inv_inertia,
-iterations, accumulate_impulses, solve_mask)` (joints are solved there too).
+Deferred arbiters: `box2d_lite.iterate(arb, joints, world.bodies, iterations,
+accumulate_impulses, solve_mask)` (joints are solved there too).
 
 ## soft-step (engine/solvers/soft_step.py)
 

@@ -108,9 +108,8 @@ def gravity_tolerances(arb, inv_mass, tolerance_factor, gravity_impulse):
 
 
 @numba.njit(cache=True)
-def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations, max_iterations,
-                     tolerance_factor, gravity_dt, solve_mask, joint_mask, check_every=1, rejoin=True,
-                     relative_tolerance=RELATIVE):
+def iterate_adaptive(arb, jt, bodies, min_iterations, max_iterations, tolerance_factor, gravity_dt, solve_mask,
+                     joint_mask, check_every=1, rejoin=True, relative_tolerance=RELATIVE):
     """Up to `max_iterations` passes over the arbiters in solve_mask that have not converged.
 
     Joints in joint_mask get every pass (they are few; freezing them drifts soft chains).
@@ -125,6 +124,7 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
     stale and rejoins the next pass; without, it stays frozen for the rest of the step.
     `relative_tolerance` is the tolerance's coefficient on ||P|| (METRICS.md §1's 0.05).
     """
+    vel, angvel, inv_mass, inv_inertia = bodies.vel, bodies.angvel, bodies.inv_mass, bodies.inv_inertia
     n_arb = arb.body1.shape[0]
     n_joint = jt.body1.shape[0]
     order, starts = level_order(arb.body1, arb.body2, inv_mass, vel.shape[0])
@@ -221,24 +221,22 @@ def iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia, min_iterations
                     k += 1
         for j in range(n_joint):
             if joint_mask[j]:
-                apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
+                apply_joint_impulse(jt, j, bodies)
     return arbiter_passes, frozen, passes
 
 
 @numba.njit(cache=True)
-def masked_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses, solve_mask,
-                  joint_mask, adaptive):
+def masked_passes(arb, jt, bodies, iterations, accumulate_impulses, solve_mask, joint_mask, adaptive):
     """`iterations` passes over the arbiters in solve_mask and the joints in joint_mask: the
     plain ones, or iterate_adaptive's when `adaptive` (AdaptiveSolver.pass_args, or
     NOT_ADAPTIVE) says so and impulses accumulate. Returns (arbiter passes, arbiters frozen)."""
     enabled, min_iterations, tolerance_factor, gravity_dt, check_every, rejoin, relative_tolerance = adaptive
     if enabled and accumulate_impulses:
-        passes, frozen, _ = iterate_adaptive(arb, jt, vel, angvel, inv_mass, inv_inertia,
-                                             min(min_iterations, iterations), iterations, tolerance_factor,
-                                             gravity_dt, solve_mask, joint_mask, check_every, rejoin,
-                                             relative_tolerance)
+        passes, frozen, _ = iterate_adaptive(arb, jt, bodies, min(min_iterations, iterations), iterations,
+                                             tolerance_factor, gravity_dt, solve_mask, joint_mask, check_every,
+                                             rejoin, relative_tolerance)
         return passes, frozen
-    iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses, solve_mask, joint_mask)
+    iterate(arb, jt, bodies, iterations, accumulate_impulses, solve_mask, joint_mask)
     return iterations * np.count_nonzero(solve_mask), 0
 
 
@@ -295,8 +293,7 @@ class AdaptiveSolver:
         n_arb = arb.body1.shape[0]
         asleep = int(n_arb - np.count_nonzero(arbiter_mask))
         # Without accumulated impulses there is no increment to judge: plain passes.
-        passes, frozen = masked_passes(arb, world.joints, world.vel, world.angvel, world.inv_mass,
-                                       world.inv_inertia, max_iterations, world.accumulate_impulses,
+        passes, frozen = masked_passes(arb, world.joints, world.bodies, max_iterations, world.accumulate_impulses,
                                        arbiter_mask, joint_mask, self.pass_args(world))
         return self.stats(n_arb, asleep, passes, frozen)
 

@@ -236,37 +236,34 @@ def lane_pass(members, bodies, consts, impulses, vel, angvel, accumulate_impulse
 
 
 @numba.njit(cache=True)
-def iterate(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses, solve_mask,
-            joint_mask=None):
+def iterate(arb, jt, bodies, iterations, accumulate_impulses, solve_mask, joint_mask=None):
     """`iterations` passes of sequential impulses over the arbiters in solve_mask and the joints
     in joint_mask (None: all).
 
     Arbiters outside the mask keep the impulses already applied (a learned solver's accepted
     predictions, a sleeping island) and are left alone, so the rest converge around them.
     """
-    lanes = scheduled_lanes(arb, inv_mass, inv_inertia, vel.shape[0], solve_mask)
-    lane_passes(lanes, arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses, joint_mask)
+    lane_passes(scheduled_lanes(arb, bodies, solve_mask), arb, jt, bodies, iterations, accumulate_impulses, joint_mask)
 
 
 @numba.njit(cache=True)
-def scheduled_lanes(arb, inv_mass, inv_inertia, n_bodies, solve_mask):
+def scheduled_lanes(arb, bodies, solve_mask):
     """The arbiters in solve_mask, scheduled (schedule.masked_levels) and packed in lane groups."""
-    todo, starts = masked_levels(arb.body1, arb.body2, inv_mass, n_bodies, solve_mask)
-    return pack_lanes(todo, starts, arb, inv_mass, inv_inertia)
+    todo, starts = masked_levels(arb.body1, arb.body2, bodies.inv_mass, bodies.vel.shape[0], solve_mask)
+    return pack_lanes(todo, starts, arb, bodies.inv_mass, bodies.inv_inertia)
 
 
 @numba.njit(cache=True)
-def lane_passes(lanes, arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses,
-                joint_mask=None):
+def lane_passes(lanes, arb, jt, bodies, iterations, accumulate_impulses, joint_mask=None):
     """`iterations` passes over packed lane groups (scheduled_lanes) and the joints in joint_mask;
     the arbiters hold the accumulated impulses after, and the groups go on from them if passed
     again (a caller reading the impulses between passes)."""
-    members, bodies, consts, impulses = lanes
+    members, pairs, consts, impulses = lanes
     for _ in range(iterations):
-        lane_pass(members, bodies, consts, impulses, vel, angvel, accumulate_impulses)
+        lane_pass(members, pairs, consts, impulses, bodies.vel, bodies.angvel, accumulate_impulses)
         for j in range(jt.body1.shape[0]):
             if joint_mask is None or joint_mask[j]:
-                apply_joint_impulse(jt, j, vel, angvel, inv_mass, inv_inertia)
+                apply_joint_impulse(jt, j, bodies)
     unpack_impulses(members, impulses, arb)
 
 
@@ -282,9 +279,8 @@ class Box2DLiteSolver:
     def solve(self, world):
         iterations = world.iterations if self.iterations is None else self.iterations
         # Only the awake arbiters and joints (all of them unless the scene sleeps).
-        iterate(world.arbiters, world.joints, world.vel, world.angvel, world.inv_mass,
-                world.inv_inertia, iterations, world.accumulate_impulses, world.arbiter_awake,
-                world.joint_awake)
+        iterate(world.arbiters, world.joints, world.bodies, iterations, world.accumulate_impulses,
+                world.arbiter_awake, world.joint_awake)
         return None
 
     def whole_step(self, world, method):

@@ -72,7 +72,7 @@ class Box2DLiteMethod:
             return solver.whole_step(world, self)
         self.collide_phase(world)
         stats = solver.solve(world)
-        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        integrate_velocities(world.bodies, world.dt)
         return stats
 
     def plain_step(self, world, iterations, adaptive):
@@ -109,5 +109,5 @@ class Box2DLiteMethod:
     def advance(self, world):
         world.prestep()
         stats = world.solver.solve(world)
-        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        integrate_velocities(world.bodies, world.dt)
         return stats

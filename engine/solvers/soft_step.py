@@ -38,7 +38,7 @@ from collections import namedtuple
 import numba
 import numpy as np
 
-from engine.integrate import apply_impulse, integrate_forces, integrate_velocities
+from engine.integrate import Bodies, apply_impulse, integrate_forces, integrate_velocities
 from engine.islands import find_root, join
 from engine.protocols import SubstepSolver
 # Box2D-Lite's scalar helpers: plain-select max/min, and an impulse on two bodies' velocities.
@@ -327,7 +327,7 @@ def update_separations(arb, stage, pos, angle):
 
 
 @numba.njit(cache=True)
-def warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint_awake):
+def warm_start(arb, jt, bodies, arbiter_awake, joint_awake):
     """Apply every accumulated impulse (contacts and joints) at the start of a substep."""
     for a in range(arb.body1.shape[0]):
         if not arbiter_awake[a]:
@@ -337,13 +337,11 @@ def warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint
         for c in range(arb.count[a]):
             px = arb.pn[a, c] * nx + arb.pt[a, c] * ny
             py = arb.pn[a, c] * ny - arb.pt[a, c] * nx
-            apply_impulse(b1, b2, px, py, arb.r1[a, c, 0], arb.r1[a, c, 1], arb.r2[a, c, 0],
-                   arb.r2[a, c, 1], vel, angvel, inv_mass, inv_inertia)
+            apply_impulse(bodies, b1, b2, px, py, arb.r1[a, c, 0], arb.r1[a, c, 1], arb.r2[a, c, 0], arb.r2[a, c, 1])
     for j in range(jt.body1.shape[0]):
-        if not joint_awake[j]:
-            continue
-        apply_impulse(jt.body1[j], jt.body2[j], jt.p[j, 0], jt.p[j, 1], jt.r1[j, 0], jt.r1[j, 1],
-               jt.r2[j, 0], jt.r2[j, 1], vel, angvel, inv_mass, inv_inertia)
+        if joint_awake[j]:
+            apply_impulse(bodies, jt.body1[j], jt.body2[j], jt.p[j, 0], jt.p[j, 1], jt.r1[j, 0], jt.r1[j, 1],
+                          jt.r2[j, 0], jt.r2[j, 1])
 
 
 @numba.njit(inline="always")
@@ -408,8 +406,8 @@ def _block(p1, p2, e1, e2, k11, k12, k22, ms1, ms2):
 
 
 @numba.njit(cache=True)
-def plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
-                         block_solve, solve_mask):
+def plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve,
+                         solve_mask):
     """`passes` soft passes over the arbiters in solve_mask, in body-index order: each
     arbiter's normal impulses (together where it can), then its friction.
 
@@ -504,8 +502,7 @@ def adaptive_parameters(options, gravity, h):
 
 
 @numba.njit(cache=True)
-def solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
-                          block_solve, solve_mask):
+def solve_contacts_kernel(arb, stage, bodies, use_bias, passes, block_solve, solve_mask):
     """plain_contact_passes, or with the scene's adaptive iterations (stage.adaptive): after the
     minimum, an arbiter whose last pass changed its impulses by less than its tolerance
     (engine/solvers/adaptive.py's, with a substep of gravity) sits the next passes out, unless
@@ -515,18 +512,19 @@ def solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bi
     settings = stage.adaptive
     min_passes = int(settings[1])
     if settings[0] == 0.0 or passes <= min_passes:
-        plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes, block_solve,
-                             solve_mask)
+        plain_contact_passes(arb, stage, bodies.vel, bodies.angvel, bodies.inv_mass, bodies.inv_inertia, use_bias,
+                             passes, block_solve, solve_mask)
         return passes * np.count_nonzero(solve_mask), 0
     factor, g_h, relative = settings[2], settings[3], settings[4]
-    gravity_tol = gravity_tolerances(arb, inv_mass, factor, g_h)
+    gravity_tol = gravity_tolerances(arb, bodies.inv_mass, factor, g_h)
     active = solve_mask.copy()
-    touched = np.zeros(vel.shape[0], np.bool_)
+    touched = np.zeros(bodies.inv_mass.shape[0], np.bool_)
     arbiter_passes = 0
     for it in range(passes):
         pn0 = arb.pn.copy()
         pt0 = arb.pt.copy()
-        plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, 1, block_solve, active)
+        plain_contact_passes(arb, stage, bodies.vel, bodies.angvel, bodies.inv_mass, bodies.inv_inertia, use_bias,
+                             1, block_solve, active)
         arbiter_passes += np.count_nonzero(active)
         if it + 1 < min_passes or it + 1 == passes:
             continue
@@ -544,8 +542,8 @@ def solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bi
             if below_tolerance(inc2, p2, factor * relative, gravity_tol[a]):
                 active[a] = False
             else:
-                touched[arb.body1[a]] = inv_mass[arb.body1[a]] != 0.0
-                touched[arb.body2[a]] = inv_mass[arb.body2[a]] != 0.0
+                touched[arb.body1[a]] = bodies.inv_mass[arb.body1[a]] != 0.0
+                touched[arb.body2[a]] = bodies.inv_mass[arb.body2[a]] != 0.0
         # A frozen arbiter whose body a solve that had not converged moved comes back.
         for a in range(n):
             if solve_mask[a] and not active[a] and (touched[arb.body1[a]] or touched[arb.body2[a]]):
@@ -570,9 +568,9 @@ def prepare_joints(jt, angle):
 
 
 @numba.njit(cache=True)
-def solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, joint_soft, use_bias,
-                        passes, joint_awake):
+def solve_joints_kernel(jt, bodies, joint_soft, use_bias, passes, joint_awake):
     """Soft point joints: lever arms and drift from the current poses, then `passes` passes."""
+    pos, angle, vel, angvel, inv_mass, inv_inertia = bodies
     prepare_joints(jt, angle)
     for _ in range(passes):
         for j in range(jt.body1.shape[0]):
@@ -599,36 +597,31 @@ def solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, join
             iy = -ms * inv_det * (-k12 * dvx + k11 * dvy) - imp_s * jt.p[j, 1]
             jt.p[j, 0] += ix
             jt.p[j, 1] += iy
-            apply_impulse(b1, b2, ix, iy, r1x, r1y, r2x, r2y, vel, angvel, inv_mass, inv_inertia)
+            apply_impulse(bodies, b1, b2, ix, iy, r1x, r1y, r2x, r2y)
 
 
 @numba.njit(cache=True)
-def substep_begin(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, use_bias, passes,
-                  body_awake, arbiter_awake, joint_awake):
+def substep_begin(arb, jt, stage, bodies, gx, gy, use_bias, passes, body_awake, arbiter_awake, joint_awake):
     """A substep's stages before its contact solve: forces, joints prepared, warm start, joints.
 
     Every substep loop (this method's and the learner's) runs substep_begin -> its contact
     solve -> substep_end, so the stages around the contacts live in one place.
     """
     h = stage.params[H]
-    integrate_forces(vel, inv_mass, h, gx, gy, body_awake)
-    prepare_joints(jt, angle)
-    warm_start(arb, jt, vel, angvel, inv_mass, inv_inertia, arbiter_awake, joint_awake)
-    solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
-                        use_bias, passes, joint_awake)
+    integrate_forces(bodies, h, gx, gy, body_awake)
+    prepare_joints(jt, bodies.angle)
+    warm_start(arb, jt, bodies, arbiter_awake, joint_awake)
+    solve_joints_kernel(jt, bodies, stage.joint_soft, use_bias, passes, joint_awake)
 
 
 @numba.njit(cache=True)
-def substep_end(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, relax_passes, block_solve,
-                arbiter_awake, joint_awake):
+def substep_end(arb, jt, stage, bodies, relax_passes, block_solve, arbiter_awake, joint_awake):
     """A substep's stages after its contact solve: integrate, then relax joints and contacts.
     Returns the relax solve's (arbiter passes, arbiters frozen)."""
-    integrate_velocities(pos, angle, vel, angvel, stage.params[H])
-    solve_joints_kernel(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, stage.joint_soft,
-                        False, relax_passes, joint_awake)
-    update_separations(arb, stage, pos, angle)
-    return solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, False, relax_passes,
-                                 block_solve, arbiter_awake)
+    integrate_velocities(bodies, stage.params[H])
+    solve_joints_kernel(jt, bodies, stage.joint_soft, False, relax_passes, joint_awake)
+    update_separations(arb, stage, bodies.pos, bodies.angle)
+    return solve_contacts_kernel(arb, stage, bodies, False, relax_passes, block_solve, arbiter_awake)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -640,16 +633,15 @@ def run_substeps(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia,
     Stage for stage the same as SoftStepMethod._substep_loop, which calls a replaceable solver.
     Returns the contact solves' (arbiter passes, arbiters frozen), summed over the step.
     """
+    bodies = Bodies(pos, angle, vel, angvel, inv_mass, inv_inertia)
     total_passes = 0
     total_frozen = 0
     for _ in range(substeps):
-        substep_begin(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia, gx, gy, use_bias,
-                      passes, body_awake, arbiter_awake, joint_awake)
+        substep_begin(arb, jt, stage, bodies, gx, gy, use_bias, passes, body_awake, arbiter_awake, joint_awake)
         # Separations are current: positions last moved before the previous substep's relax.
-        solved, frozen = solve_contacts_kernel(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bias, passes,
-                                               block_solve, arbiter_awake)
-        relaxed, relax_frozen = substep_end(arb, jt, stage, pos, angle, vel, angvel, inv_mass, inv_inertia,
-                                            relax_passes, block_solve, arbiter_awake, joint_awake)
+        solved, frozen = solve_contacts_kernel(arb, stage, bodies, use_bias, passes, block_solve, arbiter_awake)
+        relaxed, relax_frozen = substep_end(arb, jt, stage, bodies, relax_passes, block_solve, arbiter_awake,
+                                            joint_awake)
         total_passes += solved + relaxed
         total_frozen += frozen + relax_frozen
     return total_passes, total_frozen
@@ -664,9 +656,8 @@ def solve_contacts(world, solve_mask=None):
     method = world.method
     if solve_mask is None:
         solve_mask = world.arbiter_awake
-    return solve_contacts_kernel(world.arbiters, method.stage, world.vel, world.angvel, world.inv_mass,
-                                 world.inv_inertia, method.use_bias, method.passes, method.block_solve,
-                                 solve_mask)
+    return solve_contacts_kernel(world.arbiters, method.stage, world.bodies, method.use_bias, method.passes,
+                                 method.block_solve, solve_mask)
 
 
 class SoftStepSolver:
@@ -680,13 +671,8 @@ class SoftStepSolver:
 
     def run_substeps(self, world, relax_passes):
         """The step's substep loop with this solve, in one kernel call."""
-        method = world.method
-        passes, frozen = run_substeps(
-            world.arbiters, world.joints, method.stage, world.pos, world.angle, world.vel, world.angvel,
-            world.inv_mass, world.inv_inertia, world.gravity[0], world.gravity[1], method.substeps,
-            method.use_bias, method.passes, relax_passes, method.block_solve, _body_awake(world),
-            world.arbiter_awake, world.joint_awake)
-        return method.adaptive_stats(passes, frozen)
+        passes, frozen = run_substeps(*world.method.loop_args(world, relax_passes))
+        return world.method.adaptive_stats(passes, frozen)
 
 
 class SoftStepMethod:
@@ -802,6 +788,12 @@ class SoftStepMethod:
                               world.inv_mass, arb.body1, arb.body2, arb.count)
         return stats
 
+    def loop_args(self, world, relax_passes):
+        """run_substeps' arguments for this step (the learner's substep kernels start with the same)."""
+        return (world.arbiters, world.joints, self.stage, *world.bodies, world.gravity[0], world.gravity[1],
+                self.substeps, self.use_bias, self.passes, relax_passes, self.block_solve, _body_awake(world),
+                world.arbiter_awake, world.joint_awake)
+
     def adaptive_stats(self, passes, frozen):
         """With adaptive iterations, a step reports its contact solves' work (every substep's
         biased and relax solves): arbiter passes, and arbiters frozen at the end of each solve,
@@ -814,14 +806,13 @@ class SoftStepMethod:
         """run_substeps stage for stage, with the contact solve left to world.solver."""
         arb, jt, stage = world.arbiters, world.joints, self.stage
         body_awake, arbiter_awake, joint_awake = _body_awake(world), world.arbiter_awake, world.joint_awake
-        state = world.pos, world.angle, world.vel, world.angvel, world.inv_mass, world.inv_inertia
         totals = {}
         for substep in range(self.substeps):
             self.substep = substep
-            substep_begin(arb, jt, stage, *state, world.gravity[0], world.gravity[1], self.use_bias,
+            substep_begin(arb, jt, stage, world.bodies, world.gravity[0], world.gravity[1], self.use_bias,
                           self.passes, body_awake, arbiter_awake, joint_awake)
             _add_stats(totals, world.solver.solve(world))
-            substep_end(arb, jt, stage, *state, relax_passes, self.block_solve, arbiter_awake, joint_awake)
+            substep_end(arb, jt, stage, world.bodies, relax_passes, self.block_solve, arbiter_awake, joint_awake)
         return totals
 
 

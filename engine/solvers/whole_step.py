@@ -22,7 +22,7 @@ import numpy as np
 
 from engine.arbiters import from_flat, prestep_contacts, update_arbiters
 from engine.broadphase import cached_pairs, rotations
-from engine.integrate import integrate_forces, integrate_velocities
+from engine.integrate import Bodies, integrate_forces, integrate_velocities
 from engine.joints import joints_from_flat, prestep_joints
 from engine.solvers.adaptive import masked_passes
 
@@ -34,8 +34,9 @@ StepArrays = namedtuple("StepArrays", ["pos", "angle", "vel", "angvel", "half", 
                                        "friction", "margin", "old_fl", "old_it", "fat", "pair_cache"])
 StepConstants = namedtuple("StepConstants", ["dt", "gx", "gy", "bias_factor", "allowed_penetration",
                                              "warm_starting", "accumulate_impulses", "position_correction"])
-# All of them by name, with the joints as one Joints, as the kernels read them.
-Step = namedtuple("Step", [*StepArrays._fields, "joints", *StepConstants._fields])
+# All of them by name, with the bodies as one Bodies and the joints as one Joints, as the kernels read them.
+Step = namedtuple("Step", ["bodies", "half", "friction", "margin", "old_fl", "old_it", "fat", "pair_cache", "joints",
+                           *StepConstants._fields])
 
 
 @numba.njit(cache=True)
@@ -44,45 +45,43 @@ def unpack(t):
     arrays, joints, constants = t
     pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat, pair_cache = arrays
     dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses, position_correction = constants
-    return Step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat,
+    return Step(Bodies(pos, angle, vel, angvel, inv_mass, inv_inertia), half, friction, margin, old_fl, old_it, fat,
                 pair_cache, joints_from_flat(*joints), dt, gx, gy, bias_factor, allowed_penetration, warm_starting,
                 accumulate_impulses, position_correction)
 
 
 @numba.njit(cache=True)
-def collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat,
-                  pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
-                  position_correction):
+def collide_phase(bodies, half, friction, margin, old_fl, old_it, fat, pair_cache, jt, dt, gx, gy, bias_factor,
+                  allowed_penetration, warm_starting, accumulate_impulses, position_correction):
     """Broad phase -> collide -> forces -> pre-step of contacts and joints, as World.collide and
     World.prestep do without sleeping; returns this step's arbiters flat (fl, it) and their views.
     The candidate pairs come from the pair cache (fat, pair_cache: broadphase.cached_pairs), which
     it updates."""
     old = from_flat(old_fl, old_it)
     # Each rotation's cosine and sine once, for the bounds and the narrow phase.
-    cos, sin = rotations(angle)
-    pairs = cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, pair_cache, vel, dt)
-    fl, it, arb = update_arbiters(pairs, pos, cos, sin, half, friction, margin, old, warm_starting)
+    cos, sin = rotations(bodies.angle)
+    pairs = cached_pairs(bodies.pos, cos, sin, half, bodies.inv_mass, margin, fat, pair_cache, bodies.vel, dt)
+    fl, it, arb = update_arbiters(pairs, bodies.pos, cos, sin, half, friction, margin, old, warm_starting)
     inv_dt = 1.0 / dt
-    integrate_forces(vel, inv_mass, dt, gx, gy)
-    prestep_contacts(arb, pos, vel, angvel, inv_mass, inv_inertia, inv_dt, bias_factor, allowed_penetration,
-                     accumulate_impulses)
-    prestep_joints(jt, pos, angle, vel, angvel, inv_mass, inv_inertia, inv_dt, position_correction, warm_starting)
+    integrate_forces(bodies, dt, gx, gy)
+    prestep_contacts(arb, bodies, inv_dt, bias_factor, allowed_penetration, accumulate_impulses)
+    prestep_joints(jt, bodies, inv_dt, position_correction, warm_starting)
     return fl, it, arb
 
 
 @numba.njit(cache=True)
-def collide_inputs(s):
-    """collide_phase on a Step (inside a kernel): the arbiters flat (fl, it)."""
-    fl, it, _ = collide_phase(s.pos, s.angle, s.vel, s.angvel, s.half, s.inv_mass, s.inv_inertia, s.friction, s.margin,
-                              s.old_fl, s.old_it, s.fat, s.pair_cache, s.joints, s.dt, s.gx, s.gy, s.bias_factor,
-                              s.allowed_penetration, s.warm_starting, s.accumulate_impulses, s.position_correction)
-    return fl, it
+def collide_step(s):
+    """collide_phase on a Step (inside a kernel)."""
+    return collide_phase(s.bodies, s.half, s.friction, s.margin, s.old_fl, s.old_it, s.fat, s.pair_cache, s.joints,
+                         s.dt, s.gx, s.gy, s.bias_factor, s.allowed_penetration, s.warm_starting,
+                         s.accumulate_impulses, s.position_correction)
 
 
 @numba.njit(cache=True, nogil=True)
 def collide(t):
-    """collide_phase called from Python, with Box2DLiteMethod.step_inputs."""
-    return collide_inputs(unpack(t))
+    """collide_phase called from Python, with Box2DLiteMethod.step_inputs: the arbiters flat (fl, it)."""
+    fl, it, _ = collide_step(unpack(t))
+    return fl, it
 
 
 @numba.njit(cache=True, nogil=True)
@@ -97,16 +96,17 @@ def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, m
     array, more than the tuples save on the way in. The joints come flat, World.flat_joints.)
     """
     jt = joints_from_flat(joint_fl, joint_it)
-    fl, it, arb = collide_phase(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it,
-                                fat, pair_cache, jt, dt, gx, gy, bias_factor, allowed_penetration, warm_starting,
-                                accumulate_impulses, position_correction)
+    bodies = Bodies(pos, angle, vel, angvel, inv_mass, inv_inertia)
+    fl, it, arb = collide_phase(bodies, half, friction, margin, old_fl, old_it, fat, pair_cache, jt, dt, gx, gy,
+                                bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+                                position_correction)
     n_arb = arb.body1.shape[0]
     solve_mask = np.ones(n_arb, np.bool_)
     joint_mask = np.ones(jt.body1.shape[0], np.bool_)
     passes, frozen = 0, 0
     # No passes, no schedule or packing for them (the same results: nothing would be solved).
     if iterations > 0 or adaptive[0]:
-        passes, frozen = masked_passes(arb, jt, vel, angvel, inv_mass, inv_inertia, iterations, accumulate_impulses,
-                                       solve_mask, joint_mask, adaptive)
-    integrate_velocities(pos, angle, vel, angvel, dt)
+        passes, frozen = masked_passes(arb, jt, bodies, iterations, accumulate_impulses, solve_mask, joint_mask,
+                                       adaptive)
+    integrate_velocities(bodies, dt)
     return fl, it, passes, frozen
