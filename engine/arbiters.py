@@ -29,28 +29,8 @@ Arbiters = namedtuple(
 )
 
 
-@numba.njit(cache=True)
-def _copy_arbiter(src, i, dst, k):
-    dst.body1[k] = src.body1[i]
-    dst.body2[k] = src.body2[i]
-    dst.count[k] = src.count[i]
-    dst.friction[k] = src.friction[i]
-    dst.normal[k] = src.normal[i]
-    dst.position[k] = src.position[i]
-    dst.separation[k] = src.separation[i]
-    dst.feature[k] = src.feature[i]
-    dst.pn[k] = src.pn[i]
-    dst.pt[k] = src.pt[i]
-    dst.pnb[k] = src.pnb[i]
-    dst.mass_n[k] = src.mass_n[i]
-    dst.mass_t[k] = src.mass_t[i]
-    dst.bias[k] = src.bias[i]
-    dst.r1[k] = src.r1[i]
-    dst.r2[k] = src.r2[i]
-
-
 def empty():
-    return flat_views(np.empty(0), np.empty(0, np.int64))
+    return LAYOUT.views(np.empty(0), np.empty(0, np.int64))
 
 
 @numba.njit(inline="always")
@@ -119,21 +99,62 @@ def prestep_contacts(arb, bodies, inv_dt, bias_factor, allowed_penetration, accu
 
 
 # ----------------------------------------------------------------- flat storage
-# A store of n arbiters as two flat arrays (float64 and int64), each field one contiguous
-# block of n rows, in this order. The one-call step (engine/solvers/whole_step.py) hands a
-# step's arbiters back to Python this way: two arrays box in well under a microsecond, the
-# sixteen of the namedtuple in several; World builds the namedtuple of views only when asked.
-INT_FIELDS = (("body1", ()), ("body2", ()), ("count", ()), ("feature", (2,)))
-FLOAT_FIELDS = (("friction", ()), ("normal", (2,)), ("position", (2, 2)), ("separation", (2,)),
-                ("pn", (2,)), ("pt", (2,)), ("pnb", (2,)), ("mass_n", (2,)), ("mass_t", (2,)),
-                ("bias", (2,)), ("r1", (2, 2)), ("r2", (2, 2)))
-INT_WIDTH = 5      # numbers per arbiter in the int64 array: 1 + 1 + 1 + 2
-FLOAT_WIDTH = 29   # ... and in the float64 array: 1 + 2 + 4 + 2 + 6 * 2 + 4 + 4
+# A store of n rows as two flat arrays (float64 and int64), each field one contiguous block of
+# n rows, in its layout's order. The one-call step (engine/solvers/whole_step.py) hands a step's
+# arbiters back to Python this way: two arrays box in well under a microsecond, the sixteen of
+# the namedtuple in several; World builds the namedtuple of views only when asked. The joints
+# are held the same way (engine/joints.py).
+
+
+class FlatLayout:
+    """The flat blocks of a namedtuple `record`'s fields, each (name, shape after the row axis),
+    in storage order: `int_fields` in the int64 array, `float_fields` in the float64 one."""
+
+    def __init__(self, record, int_fields, float_fields):
+        self.record = record
+        # (0 for the int64 array or 1 for the float64 one, name, numbers per row, shape) in order.
+        self.blocks = tuple((k, name, int(np.prod(shape, dtype=np.int64)), shape)
+                            for k, fields in enumerate((int_fields, float_fields)) for name, shape in fields)
+        assert sorted(name for _, name, _, _ in self.blocks) == sorted(record._fields)
+        self.int_width = sum(width for k, _, width, _ in self.blocks if k == 0)
+        self.float_width = sum(width for k, _, width, _ in self.blocks if k == 1)
+
+    def views(self, fl, it):
+        """The record of NumPy views on (fl, it), on the Python side (no numba boxing)."""
+        n = it.shape[0] // self.int_width
+        starts, views = [0, 0], {}
+        for k, name, width, shape in self.blocks:
+            views[name] = (it, fl)[k][starts[k]:starts[k] + n * width].reshape((n, *shape))
+            starts[k] += n * width
+        return self.record(**views)
+
+    def to_flat(self, store):
+        """A copy of a record of arrays as (float64 array, int64 array)."""
+        parts = ([], [])
+        for k, name, _, _ in self.blocks:
+            parts[k].append(np.asarray(getattr(store, name), (np.int64, np.float64)[k]).ravel())
+        return np.concatenate(parts[1]), np.concatenate(parts[0])
+
+
+LAYOUT = FlatLayout(Arbiters, (("body1", ()), ("body2", ()), ("count", ()), ("feature", (2,))),
+                    (("friction", ()), ("normal", (2,)), ("position", (2, 2)), ("separation", (2,)),
+                     ("pn", (2,)), ("pt", (2,)), ("pnb", (2,)), ("mass_n", (2,)), ("mass_t", (2,)),
+                     ("bias", (2,)), ("r1", (2, 2)), ("r2", (2, 2))))
+INT_WIDTH = LAYOUT.int_width      # numbers per arbiter in the int64 array: 1 + 1 + 1 + 2
+FLOAT_WIDTH = LAYOUT.float_width  # ... and in the float64 array: 1 + 2 + 4 + 2 + 6 * 2 + 4 + 4
+# The float blocks collide writes (friction, normal, position, separation) come first.
+COLLIDE_FLOATS = 9
+assert [name for _, name, _, _ in LAYOUT.blocks[4:8]] == ["friction", "normal", "position", "separation"]
+assert sum(width for _, _, width, _ in LAYOUT.blocks[4:8]) == COLLIDE_FLOATS
+# Numbers per arbiter of each block, the int64 array's and the float64 array's, for copy_row.
+INT_BLOCKS = np.array([width for k, _, width, _ in LAYOUT.blocks if k == 0])
+FLOAT_BLOCKS = np.array([width for k, _, width, _ in LAYOUT.blocks if k == 1])
 
 
 @numba.njit(cache=True)
 def from_flat(fl, it):
-    """The store held in (fl, it) as views (writes go to the flat arrays)."""
+    """The store held in (fl, it) as views (writes go to the flat arrays), inside a kernel: LAYOUT
+    spelled out."""
     n = it.shape[0] // INT_WIDTH
     return Arbiters(
         it[0:n], it[n:2 * n], it[2 * n:3 * n], fl[0:n], fl[n:3 * n].reshape((n, 2)),
@@ -145,44 +166,21 @@ def from_flat(fl, it):
     )
 
 
-@numba.njit(cache=True)
-def to_flat(arb):
-    """A copy of the store as (float64 array, int64 array)."""
-    n = arb.body1.shape[0]
-    fl = np.empty(n * FLOAT_WIDTH)
-    it = np.empty(n * INT_WIDTH, np.int64)
-    out = from_flat(fl, it)
-    # Whole blocks: a row at a time would build sixteen array views per arbiter.
-    out.body1[:] = arb.body1
-    out.body2[:] = arb.body2
-    out.count[:] = arb.count
-    out.friction[:] = arb.friction
-    out.normal[:] = arb.normal
-    out.position[:] = arb.position
-    out.separation[:] = arb.separation
-    out.feature[:] = arb.feature
-    out.pn[:] = arb.pn
-    out.pt[:] = arb.pt
-    out.pnb[:] = arb.pnb
-    out.mass_n[:] = arb.mass_n
-    out.mass_t[:] = arb.mass_t
-    out.bias[:] = arb.bias
-    out.r1[:] = arb.r1
-    out.r2[:] = arb.r2
-    return fl, it
-
-
-# Numbers per arbiter of each block, in storage order (INT_FIELDS, FLOAT_FIELDS).
-INT_BLOCKS = np.array([1, 1, 1, 2])
-FLOAT_BLOCKS = np.array([1, 2, 4, 2, 2, 2, 2, 2, 2, 2, 4, 4])
-# The float blocks collide writes (friction, normal, position, separation) come first.
-COLLIDE_FLOATS = 9
+@numba.njit(inline="always")
+def copy_row(src, i, n_src, dst, k, n_dst, blocks):
+    """Row i of every block of a flat array of n_src rows into row k of one of n_dst rows."""
+    s = d = 0
+    for width in blocks:
+        dst[d + k * width:d + (k + 1) * width] = src[s + i * width:s + (i + 1) * width]
+        s += n_src * width
+        d += n_dst * width
 
 
 @numba.njit(cache=True)
-def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old, warm_starting, awake=None):
-    """Collide every candidate pair and carry matching contacts' impulses over from `old`:
-    this step's store flat, (float64 array, int64 array), and its views (from_flat).
+def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old_fl, old_it, warm_starting, awake=None):
+    """Collide every candidate pair and carry matching contacts' impulses over from the last
+    step's store, flat (old_fl, old_it): this step's store flat, (float64 array, int64 array), and
+    its views (from_flat).
 
     cos and sin are of each body's rotation. margin[i] is body i's share of the speculative
     distance: a pair keeps points up to margin[b1] + margin[b2] apart (all zeros for box2d-lite:
@@ -195,6 +193,7 @@ def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old, warm_star
     Two passes: the narrow phase of every pair into a scratch of the touching ones, then the
     store made at its final size and filled, so that only the blocks that start at zero are
     zeroed and nothing is moved after."""
+    old = from_flat(old_fl, old_it)
     n_pairs = pairs.shape[0]
     # Per touching pair: normal, the two points and separations; its pair, count and features.
     found = np.empty((n_pairs, 8))
@@ -231,7 +230,8 @@ def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old, warm_star
         b2 = pairs[k, 1]
         count = ids[a, 1]
         if count == -1:
-            _copy_arbiter(old, ids[a, 2], new, a)
+            copy_row(old_it, ids[a, 2], old.body1.shape[0], it, a, n, INT_BLOCKS)
+            copy_row(old_fl, ids[a, 2], old.body1.shape[0], fl, a, n, FLOAT_BLOCKS)
             continue
         new.body1[a] = b1
         new.body2[a] = b2
@@ -249,35 +249,6 @@ def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old, warm_star
         new.separation[a, 1] = found[a, 7]
         j = _inherit(old, j, b1, b2, new, a, count, warm_starting)
     return fl, it, new
-
-
-def _layout(fields):
-    # (name, numbers per arbiter, shape after the arbiter axis), in storage order.
-    return tuple((name, int(np.prod(shape, dtype=np.int64)), shape) for name, shape in fields)
-
-
-_LAYOUT = (_layout(INT_FIELDS), _layout(FLOAT_FIELDS))
-_ORDER = tuple(Arbiters._fields.index(name) for layout in _LAYOUT for name, _, _ in layout)
-# The numba side spells the same layout out (from_flat, the *_BLOCKS): keep them in step.
-assert [w for _, w, _ in _LAYOUT[0]] == INT_BLOCKS.tolist() and sum(INT_BLOCKS) == INT_WIDTH
-assert [w for _, w, _ in _LAYOUT[1]] == FLOAT_BLOCKS.tolist() and sum(FLOAT_BLOCKS) == FLOAT_WIDTH
-assert sorted(_ORDER) == list(range(len(Arbiters._fields)))
-assert [name for name, _ in FLOAT_FIELDS[:4]] == ["friction", "normal", "position", "separation"]
-assert sum(FLOAT_BLOCKS[:4]) == COLLIDE_FLOATS
-
-
-def flat_views(fl, it):
-    """from_flat on the Python side (NumPy views, no numba boxing)."""
-    n = it.shape[0] // INT_WIDTH
-    views = [None] * len(_ORDER)
-    k = 0
-    for layout, flat in zip(_LAYOUT, (it, fl)):
-        start = 0
-        for _, width, shape in layout:
-            views[_ORDER[k]] = flat[start:start + n * width].reshape((n, *shape))
-            start += n * width
-            k += 1
-    return Arbiters._make(views)
 
 
 def flat_contact_count(it):

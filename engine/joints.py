@@ -4,6 +4,7 @@ from collections import namedtuple
 import numba
 import numpy as np
 
+from engine.arbiters import FlatLayout
 from engine.integrate import apply_impulse
 
 Joints = namedtuple(
@@ -47,43 +48,23 @@ def make_joints(specs, pos, angle):
 # in Joints' order, as the arbiters are (engine/arbiters.py): the one-call step takes two arrays,
 # where the namedtuple's eleven cost numba's dispatch about 7 us a call. World.joints is a
 # namedtuple of views on them, so writes from either side reach the same numbers.
-JOINT_INT_WIDTH = 2     # body1, body2
-JOINT_FLOAT_WIDTH = 18  # local1, local2, softness, bias_factor, p, r1, r2, mass, bias: 2+2+1+1+2+2+2+4+2
-_JOINT_SHAPES = ((), (), (2,), (2,), (), (), (2,), (2,), (2,), (2, 2), (2,))
+JOINT_LAYOUT = FlatLayout(Joints, (("body1", ()), ("body2", ())),
+                          (("local1", (2,)), ("local2", (2,)), ("softness", ()), ("bias_factor", ()), ("p", (2,)),
+                           ("r1", (2,)), ("r2", (2,)), ("mass", (2, 2)), ("bias", (2,))))
+JOINT_INT_WIDTH = JOINT_LAYOUT.int_width  # body1, body2
+JOINT_FLOAT_WIDTH = JOINT_LAYOUT.float_width  # local1, local2, softness, bias_factor, p, r1, r2, mass, bias: 18
 
 
 @numba.njit(cache=True)
 def joints_from_flat(fl, it):
-    """The joints held in (fl, it) as views, inside a kernel (writes go to the flat arrays)."""
+    """The joints held in (fl, it) as views, inside a kernel (writes go to the flat arrays):
+    JOINT_LAYOUT spelled out."""
     n = it.shape[0] // JOINT_INT_WIDTH
     return Joints(
         it[0:n], it[n:2 * n], fl[0:2 * n].reshape((n, 2)), fl[2 * n:4 * n].reshape((n, 2)), fl[4 * n:5 * n],
         fl[5 * n:6 * n], fl[6 * n:8 * n].reshape((n, 2)), fl[8 * n:10 * n].reshape((n, 2)),
         fl[10 * n:12 * n].reshape((n, 2)), fl[12 * n:16 * n].reshape((n, 2, 2)), fl[16 * n:18 * n].reshape((n, 2)),
     )
-
-
-def joint_views(fl, it):
-    """joints_from_flat on the Python side (NumPy views, no numba boxing)."""
-    n = it.shape[0] // JOINT_INT_WIDTH
-    views, starts = [], {False: 0, True: 0}
-    for name, shape in zip(Joints._fields, _JOINT_SHAPES):
-        is_int = name in ("body1", "body2")
-        flat = it if is_int else fl
-        width = int(np.prod(shape, dtype=np.int64))
-        views.append(flat[starts[is_int]:starts[is_int] + n * width].reshape((n, *shape)))
-        starts[is_int] += n * width
-    return Joints._make(views)
-
-
-def joints_to_flat(jt):
-    """A copy of a Joints as (float64 array, int64 array), the layout joints_from_flat reads."""
-    it = np.concatenate([np.asarray(jt.body1, np.int64).ravel(), np.asarray(jt.body2, np.int64).ravel()])
-    fl = np.concatenate([np.asarray(getattr(jt, name), np.float64).ravel() for name in Joints._fields[2:]])
-    return fl, it
-
-
-assert sum(int(np.prod(s, dtype=np.int64)) for s in _JOINT_SHAPES[2:]) == JOINT_FLOAT_WIDTH
 
 
 @numba.njit(cache=True)

@@ -23,7 +23,7 @@ from engine.arbiters import prestep_contacts, update_arbiters
 from engine.broadphase import overlapping_pairs, rotations
 from engine.integrate import Bodies, integrate_forces, integrate_velocities  # noqa: F401 (re-exported)
 from engine.islands import Sleep
-from engine.joints import joint_views, joints_to_flat, make_joints, prestep_joints
+from engine.joints import JOINT_LAYOUT, make_joints, prestep_joints
 from engine.methods import method_for
 from engine.protocols import WholeStepMethod
 from engine.scene import SceneError, check_number, check_vector
@@ -109,7 +109,7 @@ class World:
         """This step's arbiters (engine/arbiters.py). After a one-call step they are held flat
         and the namedtuple of views is built here on first use (writes reach the flat store)."""
         if self._arbiters is None:
-            self._arbiters = arbiter_store.flat_views(*self._flat)
+            self._arbiters = arbiter_store.LAYOUT.views(*self._flat)
         return self._arbiters
 
     @arbiters.setter
@@ -125,8 +125,8 @@ class World:
     @joints.setter
     def joints(self, value):
         # A copy into flat storage, viewed as a Joints, so both sides read the same numbers.
-        self._joint_flat = joints_to_flat(value)
-        self._joints = joint_views(*self._joint_flat)
+        self._joint_flat = JOINT_LAYOUT.to_flat(value)
+        self._joints = JOINT_LAYOUT.views(*self._joint_flat)
 
     def flat_joints(self):
         """The joints as the one-call step takes them: (float64, int64) flat arrays."""
@@ -137,7 +137,7 @@ class World:
         if self._flat is None:
             # Set from outside or made by the separate calls: a flat copy, which is the store
             # from now on (its views are built again on use).
-            self._flat = arbiter_store.to_flat(self._arbiters)
+            self._flat = arbiter_store.LAYOUT.to_flat(self._arbiters)
             self._arbiters = None
         return self._flat
 
@@ -250,7 +250,7 @@ class World:
         pairs = overlapping_pairs(self.pos, cos, sin, self.half, self.inv_mass, margin)
         awake = None if self.sleep is None else self.sleep.awake
         fl, it, views = update_arbiters(pairs, self.pos, cos, sin, self.half, self.friction, margin,
-                                        self.arbiters, self.warm_starting, awake)
+                                        *self.flat_arbiters(), self.warm_starting, awake)
         self._flat, self._arbiters = (fl, it), views
         if self.sleep is None:
             self.arbiter_awake = np.ones(views.body1.shape[0], dtype=np.bool_)

@@ -115,7 +115,7 @@ def test_broad_phase_finds_exactly_the_all_pairs_contacts(name, steps):
 
         def touching(pairs):
             _, _, arb = update_arbiters(pairs, world.pos, *rotations(world.angle), world.half, world.friction,
-                                        no_margin, world.arbiters, True)
+                                        no_margin, *world.flat_arbiters(), True)
             return list(zip(arb.body1.tolist(), arb.body2.tolist()))
 
         fast = touching(overlapping_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, no_margin))

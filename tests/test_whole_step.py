@@ -91,24 +91,35 @@ def test_flat_arbiters_read_and_write_like_the_namedtuple():
 
 
 def test_flat_views_on_both_sides_agree():
-    from engine.arbiters import flat_views, from_flat, to_flat
+    from engine.arbiters import LAYOUT, from_flat
 
     world = World(load_scene("bomb_pyramid"), solver=PassThrough(Box2DLiteSolver()))
     world.step(80)
-    fl, it = to_flat(world.arbiters)
-    for store in (flat_views(fl, it), from_flat(fl, it)):
+    fl, it = LAYOUT.to_flat(world.arbiters)
+    for store in (LAYOUT.views(fl, it), from_flat(fl, it)):
         for x, y in zip(store, world.arbiters):
             assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
 
 
+def test_flat_joint_views_on_both_sides_agree():
+    from engine.joints import JOINT_LAYOUT, joints_from_flat
+
+    world = World(load_scene("bridge"))
+    world.step(30)
+    fl, it = world.flat_joints()
+    for store in (JOINT_LAYOUT.views(fl, it), joints_from_flat(fl, it)):
+        for x, y in zip(store, world.joints):
+            assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
+
+
 def test_the_step_inputs_are_in_their_named_orders():
-    from engine.joints import joint_views
+    from engine.joints import JOINT_LAYOUT
     from engine.solvers.whole_step import StepArrays, StepConstants
 
     world = World(load_scene("pendulum"))
     world.step(3)
     arrays, joints, constants = world.method.step_inputs(world)
-    arrays, joints, constants = StepArrays(*arrays), joint_views(*joints), StepConstants(*constants)
+    arrays, joints, constants = StepArrays(*arrays), JOINT_LAYOUT.views(*joints), StepConstants(*constants)
     assert arrays.pos is world.pos and arrays.inv_inertia is world.inv_inertia and constants.dt == world.dt
     assert np.shares_memory(joints.body1, world.joints.body1) and np.shares_memory(joints.p, world.joints.p)
     assert constants.position_correction == world.position_correction and constants.gy == world.gravity[1]

@@ -20,7 +20,7 @@ from collections import namedtuple
 import numba
 import numpy as np
 
-from engine.arbiters import from_flat, prestep_contacts, update_arbiters
+from engine.arbiters import prestep_contacts, update_arbiters
 from engine.broadphase import cached_pairs, rotations
 from engine.integrate import Bodies, integrate_forces, integrate_velocities
 from engine.joints import joints_from_flat, prestep_joints
@@ -57,11 +57,10 @@ def collide_phase(bodies, half, friction, margin, old_fl, old_it, fat, pair_cach
     World.prestep do without sleeping; returns this step's arbiters flat (fl, it) and their views.
     The candidate pairs come from the pair cache (fat, pair_cache: broadphase.cached_pairs), which
     it updates."""
-    old = from_flat(old_fl, old_it)
     # Each rotation's cosine and sine once, for the bounds and the narrow phase.
     cos, sin = rotations(bodies.angle)
     pairs = cached_pairs(bodies.pos, cos, sin, half, bodies.inv_mass, margin, fat, pair_cache, bodies.vel, dt)
-    fl, it, arb = update_arbiters(pairs, bodies.pos, cos, sin, half, friction, margin, old, warm_starting)
+    fl, it, arb = update_arbiters(pairs, bodies.pos, cos, sin, half, friction, margin, old_fl, old_it, warm_starting)
     inv_dt = 1.0 / dt
     integrate_forces(bodies, dt, gx, gy)
     prestep_contacts(arb, bodies, inv_dt, bias_factor, allowed_penetration, accumulate_impulses)
