@@ -36,6 +36,20 @@ def join(parent, i, j):
 
 
 @numba.njit(cache=True)
+def island_roots(body1, body2, inv_mass):
+    """(A,) each arbiter's island of dynamic bodies joined by arbiters, named by its smallest
+    dynamic body (static bodies link nothing)."""
+    parent = np.arange(inv_mass.shape[0])
+    for a in range(body1.shape[0]):
+        if inv_mass[body1[a]] != 0.0 and inv_mass[body2[a]] != 0.0:
+            join(parent, body1[a], body2[a])
+    out = np.empty(body1.shape[0], np.int64)
+    for a in range(body1.shape[0]):
+        out[a] = find_root(parent, body1[a] if inv_mass[body1[a]] != 0.0 else body2[a])
+    return out
+
+
+@numba.njit(cache=True)
 def label_islands(awake, body1, body2, count, joint1, joint2):
     """Island root per awake body (-1 for the others), over touching arbiters and joints."""
     n = awake.shape[0]

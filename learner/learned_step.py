@@ -20,7 +20,7 @@ import numba
 import numpy as np
 
 from engine.integrate import integrate_velocities
-from engine.islands import find_root, join
+from engine.islands import island_roots
 from engine.solvers.adaptive import masked_passes
 from engine.solvers.box2d_lite import iterate, lane_passes, load_pair, point_impulses, scheduled_lanes
 from engine.solvers.whole_step import collide_step, unpack
@@ -121,20 +121,6 @@ def learned_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, f
 
 
 @numba.njit(cache=True)
-def island_roots(arb, inv_mass, n_bodies):
-    """(A,) each arbiter's island, named by its smallest dynamic body (static bodies link nothing)."""
-    parent = np.arange(n_bodies)
-    for a in range(arb.body1.shape[0]):
-        if inv_mass[arb.body1[a]] != 0.0 and inv_mass[arb.body2[a]] != 0.0:
-            join(parent, arb.body1[a], arb.body2[a])
-    out = np.empty(arb.body1.shape[0], np.int64)
-    for a in range(arb.body1.shape[0]):
-        b = arb.body1[a] if inv_mass[arb.body1[a]] != 0.0 else arb.body2[a]
-        out[a] = find_root(parent, b)
-    return out
-
-
-@numba.njit(cache=True)
 def barely_changed(size, before):
     """An island that gained or lost at most an eighth of its arbiters (one, if it is small)
     since the last step is still the island that failed."""
@@ -215,7 +201,7 @@ def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, fe
         features, scale, m_eff = np.zeros((n, feature_args[6])), np.ones(n), np.ones(n)
 
     # Islands that keep failing skip the network (their arbiters go straight to the passes).
-    root = island_roots(arb, bodies.inv_mass, bodies.vel.shape[0])
+    root = island_roots(arb.body1, arb.body2, bodies.inv_mass)
     size = np.zeros(bodies.vel.shape[0], np.int64)
     for a in range(n):
         size[root[a]] += 1

@@ -39,7 +39,7 @@ import numba
 import numpy as np
 
 from engine.integrate import Bodies, apply_impulse, integrate_forces, integrate_velocities
-from engine.islands import find_root, join
+from engine.islands import island_roots
 from engine.protocols import SubstepSolver
 # Box2D-Lite's scalar helpers: plain-select max/min, and an impulse on two bodies' velocities.
 from engine.solvers.box2d_lite import apply_pair as _push
@@ -232,22 +232,14 @@ def island_depths(body1, body2, inv_mass):
             if depth[b2] + 1 < depth[b1]:
                 depth[b1] = depth[b2] + 1
                 changed = True
-    # Islands of dynamic bodies joined by arbiters (union-find), each with its deepest body.
-    root = np.arange(n)
-    for a in range(n_arb):
-        if inv_mass[body1[a]] != 0.0 and inv_mass[body2[a]] != 0.0:
-            join(root, body1[a], body2[a])
+    # Each island's deepest body: an island's dynamic bodies are those its arbiters touch.
+    root = island_roots(body1, body2, inv_mass)
     deepest = np.ones(n, dtype=np.int64)
-    for i in range(n):
-        r = find_root(root, i)
-        root[i] = r
-        if inv_mass[i] != 0.0 and depth[i] != far:
-            deepest[r] = max(deepest[r], depth[i])
-    out = np.empty(n_arb, dtype=np.int64)
     for a in range(n_arb):
-        b = body1[a] if inv_mass[body1[a]] != 0.0 else body2[a]
-        out[a] = deepest[root[b]]
-    return out
+        for b in (body1[a], body2[a]):
+            if inv_mass[b] != 0.0 and depth[b] != far:
+                deepest[root[a]] = max(deepest[root[a]], depth[b])
+    return deepest[root]
 
 
 @numba.njit(cache=True)
@@ -362,11 +354,9 @@ def contact_bias(s, deepest, use_bias, h, slop, max_push, bias_rate):
 def _coefficients(s, deepest, use_bias, h, slop, max_push, bias_rate, mass_scale, impulse_scale):
     """(bias, mass_scale, impulse_scale) of a contact point at separation s for this pass."""
     bias = contact_bias(s, deepest, use_bias, h, slop, max_push, bias_rate)
-    if s > 0.0:
-        return bias, 1.0, 0.0
-    if use_bias:
-        return bias, mass_scale, impulse_scale
-    return bias, 1.0, 0.0
+    if s > 0.0 or not use_bias:
+        return bias, 1.0, 0.0  # speculative or relaxing: rigid
+    return bias, mass_scale, impulse_scale
 
 
 @numba.njit(inline="always")
@@ -434,12 +424,13 @@ def plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bia
                                             rate, scale_m, scale_i)
             p1 = arb.pn[a, 0]
             e1 = _speed(v1x, v1y, w1, v2x, v2y, w2, r1ax, r1ay, r2ax, r2ay, nx, ny) + bias1
-            if arb.count[a] == 2:
+            two = arb.count[a] == 2
+            done = False
+            if two:
                 r1bx, r1by, r2bx, r2by = arb.r1[a, 1, 0], arb.r1[a, 1, 1], arb.r2[a, 1, 0], arb.r2[a, 1, 1]
                 bias2, ms2, is2 = _coefficients(stage.separation[a, 1], deepest, use_bias, h, slop, max_push,
                                                 rate, scale_m, scale_i)
                 p2 = arb.pn[a, 1]
-                done = False
                 if block_solve:
                     rn1a = r1ax * ny - r1ay * nx
                     rn2a = r2ax * ny - r2ay * nx
@@ -457,24 +448,20 @@ def plain_contact_passes(arb, stage, vel, angvel, inv_mass, inv_inertia, use_bia
                         v1x, v1y, w1, v2x, v2y, w2 = _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
                                                            r1bx, r1by, r2bx, r2by, d2 * nx, d2 * ny)
                         arb.pn[a, 0], arb.pn[a, 1] = q1, q2
-                if not done:
-                    # One point at a time: P' = max(P - ms m (vn + b) - is P, 0).
-                    q1 = _max(p1 - ms1 * arb.mass_n[a, 0] * e1 - is1 * p1, 0.0)
-                    d1 = q1 - p1
-                    v1x, v1y, w1, v2x, v2y, w2 = _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
-                                                       r1ax, r1ay, r2ax, r2ay, d1 * nx, d1 * ny)
-                    e2 = _speed(v1x, v1y, w1, v2x, v2y, w2, r1bx, r1by, r2bx, r2by, nx, ny) + bias2
-                    q2 = _max(p2 - ms2 * arb.mass_n[a, 1] * e2 - is2 * p2, 0.0)
-                    d2 = q2 - p2
-                    v1x, v1y, w1, v2x, v2y, w2 = _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
-                                                       r1bx, r1by, r2bx, r2by, d2 * nx, d2 * ny)
-                    arb.pn[a, 0], arb.pn[a, 1] = q1, q2
-            else:
+            if not done:
+                # One point at a time: P' = max(P - ms m (vn + b) - is P, 0).
                 q1 = _max(p1 - ms1 * arb.mass_n[a, 0] * e1 - is1 * p1, 0.0)
                 d1 = q1 - p1
                 v1x, v1y, w1, v2x, v2y, w2 = _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
                                                    r1ax, r1ay, r2ax, r2ay, d1 * nx, d1 * ny)
                 arb.pn[a, 0] = q1
+                if two:
+                    e2 = _speed(v1x, v1y, w1, v2x, v2y, w2, r1bx, r1by, r2bx, r2by, nx, ny) + bias2
+                    q2 = _max(p2 - ms2 * arb.mass_n[a, 1] * e2 - is2 * p2, 0.0)
+                    d2 = q2 - p2
+                    v1x, v1y, w1, v2x, v2y, w2 = _push(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2,
+                                                       r1bx, r1by, r2bx, r2by, d2 * nx, d2 * ny)
+                    arb.pn[a, 1] = q2
             # Friction, point by point, within the friction cone of the new normal impulse.
             tx, ty = ny, -nx
             mu = arb.friction[a]
