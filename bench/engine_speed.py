@@ -13,6 +13,7 @@ import time
 from engine import World, load_scene
 from engine.progress import progress
 from engine.solvers.box2d_lite import Box2DLiteSolver
+from bench.tracking import copy_state
 
 SCENES = ("pyramid_20", "pyramid_40")
 
@@ -69,7 +70,7 @@ def zero_pass_steps(world, steps, repeats):
     for _ in range(repeats):
         seconds = 0.0
         for _ in range(steps):
-            probe.copy_state_from(world)
+            copy_state(probe, world)
             start = time.perf_counter()
             probe.step()
             seconds += time.perf_counter() - start

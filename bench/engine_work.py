@@ -15,7 +15,7 @@ from engine import World, load_scene, scene_from_dict
 from engine.catalog import scene_dict, solver_scene
 from engine.solvers.adaptive import DEFAULTS, PROTOTYPE, AdaptiveSolver
 from engine.solvers.box2d_lite import Box2DLiteSolver
-from bench.tracking import envelope, kinetic_energy, rollout, tracks
+from bench.tracking import copy_state, envelope, kinetic_energy, rollout, tracks
 
 LAUNCHES = (-5.0, -2.5, 0.0, 2.5, 5.0)
 _clock = time.thread_time
@@ -118,7 +118,7 @@ def fixed_part(scene, steps, repeats):
         plain, probe = World(scene), World(scene, solver=Box2DLiteSolver(0))
         seconds = [0.0, 0.0]
         for _ in range(steps):
-            probe.copy_state_from(plain)
+            copy_state(probe, plain)
             start = _clock()
             probe.step()
             seconds[1] += _clock() - start

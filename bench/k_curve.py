@@ -30,7 +30,8 @@ from pathlib import Path  # noqa: E402
 from bench.evaluate import evaluate_family, time_steps  # noqa: E402
 from learner.defaults import DEFAULT_CONFIG, DEFAULT_FEATURES, default_model_dir  # noqa: E402
 from learner.factory import make_solver  # noqa: E402
-from learner.model import load_model, record_curve  # noqa: E402
+from learner.atomic import write_text  # noqa: E402
+from learner.model import load_model  # noqa: E402
 from learner.sweeps import heldout_launches  # noqa: E402
 
 FAMILIES = ("scenario1", "scenario2", "scenario3")
@@ -38,6 +39,15 @@ DEFAULT_KS = (0, 1, 2, 4, 8)
 # The seed paper's prediction rates, lowest and highest scenario.
 PAPER_RATES = (0.55, 0.89)
 
+
+
+def record_curve(directory, point):
+    """Write a model's point of `bench k-curve` into its model.json ("curve"), atomically; the
+    weights are untouched."""
+    path = Path(directory) / "model.json"
+    info = json.loads(path.read_text())
+    info["curve"] = point
+    write_text(path, json.dumps(info, indent=1, sort_keys=True))
 
 def model_for_k(k, models_dir, seed=0, show_progress=True):
     """(model, directory): the shipped model if its K is k, else models_dir/k{k}, trained there

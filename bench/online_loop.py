@@ -176,7 +176,7 @@ def _http_run(url, scene, solver, repeats):
 
 
 def http(repeats):
-    from service.launcher import start_server
+    from bench.launcher import start_server
 
     print(f"over HTTP, 300 steps after 30 in one request, median of {repeats} (ms):")
     root = Path(tempfile.mkdtemp(prefix="bench-online-http-"))

@@ -27,7 +27,7 @@ import time
 from http.client import HTTPConnection, RemoteDisconnected
 from pathlib import Path
 
-from service.launcher import start_server
+from bench.launcher import start_server
 from service.threads import limit_blas_threads
 
 

@@ -67,10 +67,11 @@ def add_arguments(parser):
 def _deferral(solver):
     """A hybrid's deferred fraction of its arbiter solves over the run, with the count per
     reason and the number of solves (None for a solver that does not keep totals)."""
-    if not hasattr(solver, "deferral_rate"):
+    totals = getattr(solver, "totals", None)
+    if totals is None:
         return None
-    return {"rate": solver.deferral_rate(), "solves": solver.totals["solves"],
-            "reasons": {k: v for k, v in solver.totals["reasons"].items() if v}}
+    rate = 1.0 - (totals["learned"] + totals["converged"]) / totals["solves"] if totals["solves"] else 0.0
+    return {"rate": rate, "solves": totals["solves"], "reasons": {k: v for k, v in totals["reasons"].items() if v}}
 
 
 def _deferral_cell(deferral):

@@ -126,7 +126,7 @@ def teacher_forced_steps(reference_scene, configs, steps, compare_impulses=True)
     for _ in range(steps):
         results = {}
         for name, world in worlds.items():
-            world.copy_state_from(reference)
+            tracking.copy_state(world, reference)
             stats = world.step() or {}
             results[name] = (impulses_of(world), world.vel.copy(), world.angvel.copy(), stats,
                              getattr(world.solver, "last_decisions", None), contact_residuals(world))

@@ -202,3 +202,27 @@ def tracks(reference, test, env):
         energy_peak = float("inf")
     ok = all(errors[c] <= limits[c] for c in errors) and energy_peak <= energy_limit
     return Verdict(ok, errors, limits, energy_peak, energy_limit)
+
+
+def copy_state(world, source):
+    """Give `world` `source`'s state (bodies, arbiters with their warm starts, joints, step count):
+    its next step starts from exactly the state `source.step()` would start from. The two worlds
+    hold the same bodies; their methods and solvers may differ (teacher forcing, the zero-pass
+    probe of `bench engine`)."""
+    if source.sleep is not None or world.sleep is not None:
+        raise ValueError("copy_state: scenes that sleep are not supported")
+    for name in ("pos", "angle", "vel", "angvel"):
+        getattr(world, name)[:] = getattr(source, name)
+    fl, it = source.flat_arbiters()
+    world.set_flat_arbiters(fl.copy(), it.copy())
+    fl, it = world.flat_joints()
+    src_fl, src_it = source.flat_joints()
+    if fl.shape == src_fl.shape and it.shape == src_it.shape:
+        # In place: the same views stay valid, and no arrays are made per call.
+        fl[:] = src_fl
+        it[:] = src_it
+    else:
+        world.joints = source.joints  # the setter copies
+    world.arbiter_awake = source.arbiter_awake.copy()
+    world.joint_awake = source.joint_awake.copy()
+    world.step_count = source.step_count

@@ -259,10 +259,3 @@ def _requery(escaped, n_escaped, box, half, inv_mass, reach, fat, cache):
             out[k, 1] = old[b, 1]
             k += 1
     return out[:k]
-
-
-def all_pairs(n, inv_mass):
-    """Every pair Box2D-Lite would test, in its order; the reference the fast path is checked against."""
-    i, j = np.triu_indices(n, k=1)
-    keep = ~((inv_mass[i] == 0.0) & (inv_mass[j] == 0.0))
-    return np.stack([i[keep], j[keep]], axis=1).astype(np.int64)

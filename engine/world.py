@@ -210,28 +210,6 @@ class World:
         arb.pt[:] = pt
         self.joints.p[:] = joint_p
 
-    def copy_state_from(self, source):
-        """Take `source`'s state (bodies, arbiters with their warm starts, joints, step count):
-        the next step starts from exactly the state `source.step()` would start from. The two
-        worlds hold the same bodies; their methods and solvers may differ."""
-        if source.sleep is not None or self.sleep is not None:
-            raise ValueError("copy_state_from: scenes that sleep are not supported")
-        for name in ("pos", "angle", "vel", "angvel"):
-            getattr(self, name)[:] = getattr(source, name)
-        fl, it = source.flat_arbiters()
-        self.set_flat_arbiters(fl.copy(), it.copy())
-        fl, it = self._joint_flat
-        src_fl, src_it = source.flat_joints()
-        if fl.shape == src_fl.shape and it.shape == src_it.shape:
-            # In place: the same views stay valid, and no arrays are made per call.
-            fl[:] = src_fl
-            it[:] = src_it
-        else:
-            self.joints = source.joints  # the setter copies
-        self.arbiter_awake = source.arbiter_awake.copy()
-        self.joint_awake = source.joint_awake.copy()
-        self.step_count = source.step_count
-
     def is_finite(self):
         return bool(np.isfinite(self.pos).all() and np.isfinite(self.angle).all()
                     and np.isfinite(self.vel).all() and np.isfinite(self.angvel).all())

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from learner.atomic import publish_dir, staging_dir, write_text
+from learner.atomic import publish_dir, staging_dir
 from learner.features import FeatureSpec
 from learner.forward import PackedModel, forward
 
@@ -121,12 +121,3 @@ def load_model(directory):
         weights = [data[f"w{i}"] for i in range(layers)]
         biases = [data[f"b{i}"] for i in range(layers)]
     return EnsembleModel(weights, biases, info)
-
-
-def record_curve(directory, point):
-    """Write a model's point of `bench k-curve` into its model.json ("curve"), atomically; the
-    weights are untouched."""
-    path = Path(directory) / "model.json"
-    info = json.loads(path.read_text())
-    info["curve"] = point
-    write_text(path, json.dumps(info, indent=1, sort_keys=True))

@@ -318,11 +318,6 @@ class HybridSolver:
         for name, value in reasons.items():
             totals["reasons"][name] += value
 
-    def deferral_rate(self):
-        """Deferred over all arbiter solves since the solver was made."""
-        t = self.totals
-        return 1.0 - (t["learned"] + t["converged"]) / t["solves"] if t["solves"] else 0.0
-
     def _with_frozen(self, stats, frozen):
         # Adaptive scenes also report the deferred arbiters frozen before the last pass.
         if self._adaptive is not None:

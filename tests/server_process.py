@@ -3,7 +3,7 @@ import signal
 import subprocess
 from contextlib import contextmanager
 
-from service.launcher import start_server
+from bench.launcher import start_server
 
 
 @contextmanager

@@ -12,6 +12,7 @@ from engine import arbiters as arbiter_store
 from engine.solvers.adaptive import PROTOTYPE, AdaptiveSolver, iterate_adaptive
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from engine.world import integrate_velocities
+from bench.tracking import copy_state
 
 DEFAULT_MIN_ITERATIONS = Box2DLiteOptions().adaptive_min_iterations
 
@@ -216,7 +217,7 @@ def test_the_zero_pass_probe_starts_each_step_from_the_plain_worlds_state():
     scene = load_scene("bomb_pyramid")
     plain, probe = World(scene), World(scene)
     plain.step(40)
-    probe.copy_state_from(plain)
+    copy_state(probe, plain)
     plain.step()
     probe.step()
     for name in ("pos", "angle", "vel", "angvel"):

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from engine import World, load_scene
-from engine.broadphase import all_pairs, overlapping_pairs, rotations
+from engine.broadphase import overlapping_pairs, rotations
 from engine.catalog import describe
 from engine.scene import scene_from_dict
 
@@ -97,6 +97,13 @@ def test_state_is_plain_lists_shaped_like_a_frame():
     assert set(state) == {"position", "rotation", "velocity", "angular_velocity"}
     assert len(state["position"]) == 67 and len(state["position"][0]) == 2
     assert all(isinstance(v, float) for v in state["rotation"])
+
+
+def all_pairs(n, inv_mass):
+    """Every pair Box2D-Lite would test, in its order; the reference the fast path is checked against."""
+    i, j = np.triu_indices(n, k=1)
+    keep = ~((inv_mass[i] == 0.0) & (inv_mass[j] == 0.0))
+    return np.stack([i[keep], j[keep]], axis=1).astype(np.int64)
 
 
 @pytest.mark.parametrize("name,steps", [("pyramid_11", 200), ("dominos", 200), ("bomb_stack", 120),

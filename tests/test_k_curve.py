@@ -8,7 +8,7 @@ from bench import k_curve
 from bench.teacher_forcing import summarise_teacher_forced, teacher_forced
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from learner.defaults import default_model_dir
-from learner.model import load_model, record_curve
+from learner.model import load_model
 from learner.registry import ModelRegistry
 from learner.sweeps import heldout_launches
 
@@ -37,7 +37,7 @@ def test_the_point_is_the_teacher_forced_rates_of_the_passes_and_the_model(curve
 def test_a_recorded_point_is_listed_with_the_model(curve, tmp_path):
     copy = tmp_path / "model"
     shutil.copytree(default_model_dir(), copy)
-    record_curve(copy, {"k": 8, "families": curve["points"][0]["families"]})
+    k_curve.record_curve(copy, {"k": 8, "families": curve["points"][0]["families"]})
     assert load_model(copy).info["curve"]["k"] == 8
     registry = ModelRegistry(tmp_path / "registry")
     version = registry.register(load_model(copy))

@@ -16,7 +16,7 @@ import pytest
 
 from engine import World, load_scene
 from server_process import running_server
-from service.launcher import ROOT
+from bench.launcher import ROOT
 
 pytest.importorskip("learner.buffer", reason="needs the learner's DeferralBuffer")
 from learner.buffer import DeferralBuffer  # noqa: E402

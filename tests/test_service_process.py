@@ -8,7 +8,7 @@ import pytest
 
 from engine import World, load_scene
 from server_process import running_server
-from service.launcher import start_server
+from bench.launcher import start_server
 
 
 def test_real_server_on_loopback_steps_like_the_engine(tmp_path):

@@ -15,7 +15,7 @@ import pytest
 from PIL import Image
 
 from conftest import IN_CI
-from service.launcher import start_server
+from bench.launcher import start_server
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 BOX_FILL = (0xFF, 0xB7, 0x4D)     # dynamic boxes in the page's canvas
