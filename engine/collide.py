@@ -44,8 +44,8 @@ def flip_feature(f):
 
 
 @numba.njit(cache=True)
-def _incident_edge(hx, hy, px, py, c, s, nx, ny):
-    """The edge of a box (half-extents h, centre p, rotation (c, s)) most anti-parallel to n.
+def _incident_edge(px, py, c, s, hx, hy, nx, ny):
+    """The edge of a box (centre p, rotation (c, s), half-extents h) most anti-parallel to n.
 
     Returns its two world-space end points with their features: (x0, y0, f0, x1, y1, f1).
     """
@@ -134,12 +134,8 @@ def collide_boxes_rotated(pax, pay, ca, sa, hax, hay, pbx, pby, cb, sb, hbx, hby
     x1, y1, sep1, feature1); only the first `count` (0, 1 or 2) points are meaningful.
     Scalars in and out: no arrays, so no allocation or reference counting per pair.
     """
-    pa = (pax, pay)
-    pb = (pbx, pby)
-    ha = (hax, hay)
-    hb = (hbx, hby)
-    dpx = pb[0] - pa[0]
-    dpy = pb[1] - pa[1]
+    dpx = pbx - pax
+    dpy = pby - pay
     # Centre offset in each box's frame.
     dax = ca * dpx + sa * dpy
     day = -sa * dpx + ca * dpy
@@ -151,12 +147,12 @@ def collide_boxes_rotated(pax, pay, ca, sa, hax, hay, pbx, pby, cb, sb, hbx, hby
     c21 = abs(-sa * cb + ca * sb)
     c22 = abs(sa * sb + ca * cb)
 
-    face_ax = abs(dax) - ha[0] - (c11 * hb[0] + c12 * hb[1])
-    face_ay = abs(day) - ha[1] - (c21 * hb[0] + c22 * hb[1])
+    face_ax = abs(dax) - hax - (c11 * hbx + c12 * hby)
+    face_ay = abs(day) - hay - (c21 * hbx + c22 * hby)
     if face_ax > margin or face_ay > margin:
         return NO_CONTACT
-    face_bx = abs(dbx) - (c11 * ha[0] + c21 * ha[1]) - hb[0]
-    face_by = abs(dby) - (c12 * ha[0] + c22 * ha[1]) - hb[1]
+    face_bx = abs(dbx) - (c11 * hax + c21 * hay) - hbx
+    face_by = abs(dby) - (c12 * hax + c22 * hay) - hby
     if face_bx > margin or face_by > margin:
         return NO_CONTACT
 
@@ -164,31 +160,27 @@ def collide_boxes_rotated(pax, pay, ca, sa, hax, hay, pbx, pby, cb, sb, hbx, hby
     axis = 0
     separation = face_ax
     nx, ny = (ca, sa) if dax > 0.0 else (-ca, -sa)
-    if face_ay > RELATIVE_TOL * separation + ABSOLUTE_TOL * ha[1]:
+    if face_ay > RELATIVE_TOL * separation + ABSOLUTE_TOL * hay:
         axis = 1
         separation = face_ay
         nx, ny = (-sa, ca) if day > 0.0 else (sa, -ca)
-    if face_bx > RELATIVE_TOL * separation + ABSOLUTE_TOL * hb[0]:
+    if face_bx > RELATIVE_TOL * separation + ABSOLUTE_TOL * hbx:
         axis = 2
         separation = face_bx
         nx, ny = (cb, sb) if dbx > 0.0 else (-cb, -sb)
-    if face_by > RELATIVE_TOL * separation + ABSOLUTE_TOL * hb[1]:
+    if face_by > RELATIVE_TOL * separation + ABSOLUTE_TOL * hby:
         axis = 3
         separation = face_by
         nx, ny = (-sb, cb) if dby > 0.0 else (sb, -cb)
 
     # The reference face belongs to A for axes 0-1 (its outward normal is n) and to B for
     # axes 2-3 (outward normal -n); the incident edge comes from the other box.
-    if axis < 2:
-        fnx, fny = nx, ny
-        front, snx, sny, neg_side, pos_side, neg_edge, pos_edge = _reference_face(
-            pa[0], pa[1], ca, sa, ha[0], ha[1], fnx, fny, axis == 0)
-        x0, y0, f0, x1, y1, f1 = _incident_edge(hb[0], hb[1], pb[0], pb[1], cb, sb, fnx, fny)
-    else:
-        fnx, fny = -nx, -ny
-        front, snx, sny, neg_side, pos_side, neg_edge, pos_edge = _reference_face(
-            pb[0], pb[1], cb, sb, hb[0], hb[1], fnx, fny, axis == 2)
-        x0, y0, f0, x1, y1, f1 = _incident_edge(ha[0], ha[1], pa[0], pa[1], ca, sa, fnx, fny)
+    flip = axis >= 2
+    box_a, box_b = (pax, pay, ca, sa, hax, hay), (pbx, pby, cb, sb, hbx, hby)
+    reference, incident = (box_b, box_a) if flip else (box_a, box_b)
+    fnx, fny = (-nx, -ny) if flip else (nx, ny)
+    front, snx, sny, neg_side, pos_side, neg_edge, pos_edge = _reference_face(*reference, fnx, fny, axis % 2 == 0)
+    x0, y0, f0, x1, y1, f1 = _incident_edge(*incident, fnx, fny)
 
     # Clip the incident edge against the two side planes of the reference face.
     count, x0, y0, f0, x1, y1, f1 = _clip(x0, y0, f0, x1, y1, f1, -snx, -sny, neg_side, neg_edge)
@@ -199,7 +191,6 @@ def collide_boxes_rotated(pax, pay, ca, sa, hax, hay, pbx, pby, cb, sb, hbx, hby
         return NO_CONTACT
 
     # Keep the points below the reference face, slid onto it.
-    flip = axis >= 2
     sep0 = fnx * x0 + fny * y0 - front
     sep1 = fnx * x1 + fny * y1 - front
     f0 = flip_feature(f0) if flip else f0

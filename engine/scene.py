@@ -6,7 +6,7 @@ service passing the message on, can tell exactly what to fix.
 import gzip
 import json
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 from engine.options import MAX_ITERATIONS, METHOD_OPTIONS, Box2DLiteOptions, WorkOptions
@@ -36,8 +36,14 @@ class SceneError(ValueError):
         self.message = message
 
 
+class _Spec:
+    def to_dict(self):
+        """The impulse-scene/1 mapping, every field in order (vectors as lists)."""
+        return {key: list(value) if isinstance(value, tuple) else value for key, value in asdict(self).items()}
+
+
 @dataclass(frozen=True)
-class BodySpec:
+class BodySpec(_Spec):
     size: tuple
     mass: float | None  # None: static
     friction: float = 0.2
@@ -46,25 +52,14 @@ class BodySpec:
     velocity: tuple = (0.0, 0.0)
     angular_velocity: float = 0.0
 
-    def to_dict(self):
-        return {
-            "size": list(self.size), "mass": self.mass, "friction": self.friction,
-            "position": list(self.position), "rotation": self.rotation,
-            "velocity": list(self.velocity), "angular_velocity": self.angular_velocity,
-        }
-
 
 @dataclass(frozen=True)
-class JointSpec:
+class JointSpec(_Spec):
     body1: int
     body2: int
     anchor: tuple
     softness: float = 0.0
     bias_factor: float = 0.2
-
-    def to_dict(self):
-        return {"body1": self.body1, "body2": self.body2, "anchor": list(self.anchor),
-                "softness": self.softness, "bias_factor": self.bias_factor}
 
 
 @dataclass(frozen=True)

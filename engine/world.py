@@ -169,26 +169,15 @@ class World:
         """Change a body's state; every value is checked before any is set, and the body's
         island wakes. Raises SceneError naming the bad field."""
         body = self._body_index(body)
-        new = {}
-        if position is not None:
-            new["position"] = check_vector(position, "position")
-        if rotation is not None:
-            new["rotation"] = check_number(rotation, "rotation")
-        if velocity is not None:
-            new["velocity"] = check_vector(velocity, "velocity")
-        if angular_velocity is not None:
-            new["angular_velocity"] = check_number(angular_velocity, "angular_velocity")
+        given = {"position": (position, check_vector, self.pos), "rotation": (rotation, check_number, self.angle),
+                 "velocity": (velocity, check_vector, self.vel),
+                 "angular_velocity": (angular_velocity, check_number, self.angvel)}
+        new = [(check(value, name), array) for name, (value, check, array) in given.items() if value is not None]
         if self.inv_mass[body] == 0.0 and new:
             raise SceneError("body", f"body {body} is static")
         self.wake(body)
-        if "position" in new:
-            self.pos[body] = new["position"]
-        if "rotation" in new:
-            self.angle[body] = new["rotation"]
-        if "velocity" in new:
-            self.vel[body] = new["velocity"]
-        if "angular_velocity" in new:
-            self.angvel[body] = new["angular_velocity"]
+        for value, array in new:
+            array[body] = value
 
     def _body_index(self, body):
         if isinstance(body, bool) or not isinstance(body, (int, np.integer)) or not 0 <= body < self.n_bodies:

@@ -2,13 +2,9 @@
 
 A scene's method (engine/methods.py) owns the step after collide. It calls
 `world.solver.solve(world)` where the contact solve happens; `World(scene, solver=...)` swaps
-that one call and nothing else. The interfaces are engine/protocols.py:
-
-    ContactSolver     name; solve(world) -> stats dict or None; optional reset(world)
-    WholeStepSolver   box2d-lite without sleeping: whole_step(world, method), the collide phase
-                      (method.step_inputs(world)), its solve and integrate in its own kernel call
-    SubstepSolver     soft-step: run_substeps(world, relax_passes), the method's whole substep
-                      loop with its contact solve in one kernel call
+that one call and nothing else. The interfaces are engine/protocols.py: `ContactSolver` (with an
+optional `reset(world)`), and a box2d-lite `WholeStepSolver` or soft-step `SubstepSolver` that
+runs the whole step or substep loop with its contact solve in its own kernel call.
 
 Kernel calls per box2d-lite step without sleeping (engine/solvers/whole_step.py composes the same
 kernels in the same order as the separate calls, so the results are the same bit for bit):

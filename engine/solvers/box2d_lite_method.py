@@ -1,10 +1,7 @@
 """The `box2d-lite` method: collide -> pre-step -> contact solve -> integrate velocities.
 
-Without sleeping a step runs in as few numba calls as its solver allows
-(engine/solvers/whole_step.py composes the same kernels in the same order, so the results are
-those of the separate calls bit for bit): the method's own plain or adaptive solve and any
-`WholeStepSolver` (the learner's) run the whole step in one call; any other solver gets the
-collide phase in one call, then its solve, then integrate.
+Without sleeping a step runs in as few numba calls as its solver allows (which, for which
+solver: engine/solvers/__init__.py; the same kernels, bit for bit: engine/solvers/whole_step.py).
 """
 import numpy as np
 
