@@ -16,13 +16,6 @@ BOUND_MARGIN = 1e-9
 
 
 @numba.njit(cache=True)
-def bounds(pos, angle, half, margin):
-    """Axis-aligned bounds (n, 4): min x, min y, max x, max y, each widened by margin[i]."""
-    cos, sin = rotations(angle)
-    return rotated_bounds(pos, cos, sin, half, margin)
-
-
-@numba.njit(cache=True)
 def rotations(angle):
     """(cos, sin) of each body's rotation, for the bounds and the narrow phase of one step."""
     cos = np.empty(angle.shape[0])
@@ -35,7 +28,8 @@ def rotations(angle):
 
 @numba.njit(cache=True)
 def rotated_bounds(pos, cos, sin, half, margin):
-    """bounds from each body's rotation as its cosine and sine (computed once per step)."""
+    """Axis-aligned bounds (n, 4): min x, min y, max x, max y, each widened by margin[i]; cos, sin:
+    of each body's rotation (`rotations`, once per step)."""
     n = pos.shape[0]
     out = np.empty((n, 4))
     for i in range(n):

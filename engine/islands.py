@@ -134,16 +134,13 @@ def disturbed_islands(island, pos, angle, vel, angvel, rest_pos, rest_angle):
 class Sleep:
     """Which bodies sleep, in which island, and since when they have been at rest."""
 
-    def __init__(self, dynamic, linear_speed, angular_speed, sleep_time):
+    def __init__(self, options, dynamic):
+        """`options`: the scene's solver options (their sleep_* thresholds); `dynamic`: per body."""
         self.dynamic = np.asarray(dynamic, dtype=np.bool_)
-        self.linear_speed = float(linear_speed)
-        self.angular_speed = float(angular_speed)
-        self.sleep_time = float(sleep_time)
+        self.linear_speed = float(options.sleep_linear_speed)
+        self.angular_speed = float(options.sleep_angular_speed)
+        self.sleep_time = float(options.sleep_time)
         self.reset()
-
-    @classmethod
-    def from_options(cls, options, dynamic):
-        return cls(dynamic, options.sleep_linear_speed, options.sleep_angular_speed, options.sleep_time)
 
     def reset(self):
         n = self.dynamic.shape[0]

@@ -59,7 +59,7 @@ class World:
             self.inv_mass = np.where(static, 0.0, 1.0 / mass)
             self.inv_inertia = np.where(static, 0.0, 1.0 / inertia)
         self.friction = np.array([b.friction for b in bodies], dtype=np.float64)
-        self.sleep = Sleep.from_options(scene.solver, ~static) if scene.solver.sleep else None
+        self.sleep = Sleep(scene.solver, ~static) if scene.solver.sleep else None
         # A method may collide and advance in as few kernel calls as its solver allows.
         self._whole_step = self.method.whole_step if isinstance(self.method, WholeStepMethod) else None
         # True: always the separate calls (collide, then advance), which the one-call paths are

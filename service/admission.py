@@ -8,7 +8,7 @@ can fall into a heap they did not start in.
 """
 import numpy as np
 
-from engine.broadphase import bounds
+from engine.broadphase import rotated_bounds, rotations
 from engine.options import SoftStepOptions
 
 # Bytes the engine keeps per arbiter (29 floats and 5 integers in its flat store), for messages.
@@ -32,7 +32,7 @@ def candidate_pairs(world, limit):
     n = world.n_bodies
     if n < 2:
         return 0
-    box = bounds(world.pos, world.angle, world.half, world.method.contact_margins(world))
+    box = rotated_bounds(world.pos, *rotations(world.angle), world.half, world.method.contact_margins(world))
     static = world.inv_mass == 0.0
     best = None
     for sweep, other in ((0, 1), (1, 0)):  # the axis along which fewer bounds overlap
