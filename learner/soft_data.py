@@ -9,9 +9,8 @@ import time
 
 import numpy as np
 
-from engine.catalog import scene_dict, solver_scene
+from engine.catalog import solver_scene
 from engine.progress import progress
-from engine.scene import scene_from_dict
 from engine.solvers import soft_step
 from engine.world import World
 from learner.dataset import assemble
@@ -68,13 +67,6 @@ PRESETS = {
 }
 
 
-def soft_launch_scene(launch, options=None):
-    """A sweep launch (learner/sweeps.py) with the soft-step method."""
-    data = scene_dict(launch.scene, dict(launch.params) or None)
-    data["solver"] = {"method": METHOD, **(options or {})}
-    return scene_from_dict(data)
-
-
 def record(scene, steps, spec, launch_index, max_rows, rng):
     """The rows of one soft-step launch, subsampled (seeded) to at most max_rows."""
     recorder = SoftTeacherRecorder(spec)
@@ -92,7 +84,8 @@ def generate(recipe, spec=None, show_progress=False):
     for family, options in recipe["families"].items():
         for launch in training_launches(family, stride=options.get("stride", 1),
                                         count=options.get("count", 0), seed=recipe["seed"]):
-            jobs.append((launch.to_dict(), soft_launch_scene(launch), recipe["steps"]))
+            jobs.append((launch.to_dict(), solver_scene(launch.scene, METHOD, None, dict(launch.params) or None),
+                         recipe["steps"]))
     for label in recipe.get("hard_cases", ()):
         params = TRAINED_HARD_CASES[label]
         jobs.append(({"family": "hard", "scene": label, "params": dict(params)},
