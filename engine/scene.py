@@ -97,10 +97,10 @@ class Scene:
         return out
 
 
-# ---------------------------------------------------------------- field checkers
+# ------------------------------------ field checkers (check_*: other modules validate alike)
 
 
-def _number(value, where, *, positive=False, minimum=None, maximum=None):
+def check_number(value, where, *, positive=False, minimum=None, maximum=None):
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SceneError(where, f"must be a number, got {type(value).__name__}")
     value = float(value)
@@ -128,10 +128,10 @@ def _integer(value, where, *, minimum=None, maximum=None):
     return value
 
 
-def _vector(value, where, *, positive=False):
+def check_vector(value, where, *, positive=False):
     if not isinstance(value, (list, tuple)) or len(value) != 2:
         raise SceneError(where, "must be a list of two numbers")
-    return tuple(_number(v, f"{where}[{i}]", positive=positive) for i, v in enumerate(value))
+    return tuple(check_number(v, f"{where}[{i}]", positive=positive) for i, v in enumerate(value))
 
 
 def _boolean(value, where):
@@ -156,15 +156,15 @@ def _body(data, where):
         raise SceneError(f"{where}.size", "is required")
     mass = data.get("mass")
     if mass is not None:
-        mass = _number(mass, f"{where}.mass", positive=True)
+        mass = check_number(mass, f"{where}.mass", positive=True)
     return BodySpec(
-        size=_vector(data["size"], f"{where}.size", positive=True),
+        size=check_vector(data["size"], f"{where}.size", positive=True),
         mass=mass,
-        friction=_number(data.get("friction", 0.2), f"{where}.friction", minimum=0.0),
-        position=_vector(data.get("position", [0, 0]), f"{where}.position"),
-        rotation=_number(data.get("rotation", 0.0), f"{where}.rotation"),
-        velocity=_vector(data.get("velocity", [0, 0]), f"{where}.velocity"),
-        angular_velocity=_number(data.get("angular_velocity", 0.0), f"{where}.angular_velocity"),
+        friction=check_number(data.get("friction", 0.2), f"{where}.friction", minimum=0.0),
+        position=check_vector(data.get("position", [0, 0]), f"{where}.position"),
+        rotation=check_number(data.get("rotation", 0.0), f"{where}.rotation"),
+        velocity=check_vector(data.get("velocity", [0, 0]), f"{where}.velocity"),
+        angular_velocity=check_number(data.get("angular_velocity", 0.0), f"{where}.angular_velocity"),
     )
 
 
@@ -181,9 +181,9 @@ def _joint(data, where, n_bodies, bodies):
         raise SceneError(where, "joins two static bodies")
     return JointSpec(
         body1=b1, body2=b2,
-        anchor=_vector(data["anchor"], f"{where}.anchor"),
-        softness=_number(data.get("softness", 0.0), f"{where}.softness", minimum=0.0),
-        bias_factor=_number(data.get("bias_factor", 0.2), f"{where}.bias_factor", minimum=0.0, maximum=1.0),
+        anchor=check_vector(data["anchor"], f"{where}.anchor"),
+        softness=check_number(data.get("softness", 0.0), f"{where}.softness", minimum=0.0),
+        bias_factor=check_number(data.get("bias_factor", 0.2), f"{where}.bias_factor", minimum=0.0, maximum=1.0),
     )
 
 
@@ -196,7 +196,7 @@ def _option_value(spec, value, where):
         return _integer(value, where, **bounds)
     if value is None and spec.default is None:
         return None  # null: the method's own choice
-    return _number(value, where, **bounds)
+    return check_number(value, where, **bounds)
 
 
 def _solver_block(data):
@@ -239,9 +239,9 @@ def scene_from_dict(data):
         name=name,
         bodies=body_specs,
         joints=joint_specs,
-        dt=_number(data.get("dt", 1.0 / 60.0), "dt", positive=True, maximum=1.0),
+        dt=check_number(data.get("dt", 1.0 / 60.0), "dt", positive=True, maximum=1.0),
         iterations=_integer(data.get("iterations", 10), "iterations", minimum=0, maximum=MAX_ITERATIONS),
-        gravity=_vector(data.get("gravity", [0.0, -10.0]), "gravity"),
+        gravity=check_vector(data.get("gravity", [0.0, -10.0]), "gravity"),
         accumulate_impulses=_boolean(data.get("accumulate_impulses", True), "accumulate_impulses"),
         warm_starting=_boolean(data.get("warm_starting", True), "warm_starting"),
         position_correction=_boolean(data.get("position_correction", True), "position_correction"),
@@ -274,8 +274,3 @@ def save_scene(scene, path, frames=None):
         data["steps"] = len(frames)
         data["frames"] = frames
     write_json(data, path)
-
-
-# The field checkers, for other modules that validate user-given values the same way.
-check_number = _number
-check_vector = _vector
