@@ -11,6 +11,11 @@ from learner.learned_step import residuals
 from learner.metrics import correct
 
 
+
+def kept(codes):
+    """Which hybrid decisions kept an answer (the network's or the cheap passes'), as a mask."""
+    return (codes == gate.ACCEPTED) | (codes == gate.CONVERGED)
+
 # ------------------------------------------------------------------ §3 rollouts
 # bench/tracking.py owns §3; these wrap its verdict for reports.
 
@@ -92,7 +97,7 @@ def teacher_forced(scene, solvers, steps, teacher=None):
                 a["dv"].append(np.sqrt(((vel - ref_vel) ** 2).sum(axis=1))[dynamic])
                 a["dw"].append(np.abs(angvel - ref_angvel)[dynamic])
                 if decisions is not None and len(decisions) == n:
-                    accepted = gate.kept(decisions)
+                    accepted = kept(decisions)
                     a["accepted"] += int(accepted.sum())
                     a["accepted_correct"] += int((accepted & ok).sum())
                     a["accepted_sound"] += int((accepted & sound).sum())
@@ -152,7 +157,7 @@ def teacher_forced_steps(reference_scene, configs, steps, compare_impulses=True)
                 a["correct"] += int(ok.sum())
                 a["impulse_steps"] += n
                 if decisions is not None and len(decisions) == n:
-                    accepted = gate.kept(decisions)
+                    accepted = kept(decisions)
                     a["accepted"] += int(accepted.sum())
                     a["accepted_correct"] += int((accepted & ok).sum())
                     a["accepted_sound"] += int((accepted & (ok | (residual <= ref_residual))).sum())

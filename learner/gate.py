@@ -26,11 +26,6 @@ REASONS = {OUT_OF_DOMAIN: "out_of_domain", UNCERTAIN: "uncertain", INADMISSIBLE:
 ALL_REASONS = ("no_model", "method_mismatch", *REASONS.values())  # the scene-wide two, then the step's
 
 
-def kept(codes):
-    """Which decisions kept an answer (the network's or the cheap passes'), as a mask."""
-    return (codes == ACCEPTED) | (codes == CONVERGED)
-
-
 # Gate code -> reason name ("" for the two kept answers, which never reach the buffer).
 CODE_NAMES = [REASONS.get(code, "") for code in range(7)]
 

@@ -4,6 +4,7 @@ import json
 import numpy as np
 import pytest
 
+from bench import teacher_forcing
 from engine import World, load_scene
 from cli.main import main as cli_main
 from learner import gate
@@ -112,7 +113,7 @@ def test_a_kept_answer_satisfies_its_contacts():
         world.prestep()
         world.solver.solve(world)
         arb = world.arbiters
-        kept = gate.kept(world.solver.last_decisions)
+        kept = teacher_forcing.kept(world.solver.last_decisions)
         m_eff = 1.0 / (world.inv_mass[arb.body1] + world.inv_mass[arb.body2])
         limit = CERTIFICATE * 0.01 * m_eff * np.hypot(*world.gravity) * world.dt
         moved = np.zeros(world.n_bodies, dtype=bool)
