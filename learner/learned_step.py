@@ -23,7 +23,7 @@ from engine.integrate import integrate_velocities
 from engine.islands import island_roots
 from engine.solvers.adaptive import masked_passes
 from engine.solvers.box2d_lite import iterate, lane_passes, load_pair, point_impulses, scheduled_lanes
-from engine.solvers.whole_step import collide_step, unpack
+from engine.solvers.whole_step import collide_phase, unpack
 from engine.tolerance import tolerance
 from learner.case_budget import best_offers
 from learner.features import extract_into, impulses
@@ -265,7 +265,7 @@ def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, fe
 def learned_step(t, iterations, feature_args, model, members, passes_after):
     """Collide phase, learned_solve and integrate in one call; returns (fl, it, contacts)."""
     s = unpack(t)
-    fl, it, arb = collide_step(s)
+    fl, it, arb = collide_phase(*s)
     n = arb.body1.shape[0]
     learned_solve(arb, s.joints, s.bodies, iterations, s.accumulate_impulses, np.ones(n, np.bool_),
                   np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, members, passes_after)
@@ -278,7 +278,7 @@ def hybrid_step(t, iterations, feature_args, model, gate, islands, adaptive, cut
     """Collide phase, hybrid_solve and integrate in one call; returns (fl, it, count, friction)
     followed by hybrid_solve's results."""
     s = unpack(t)
-    fl, it, arb = collide_step(s)
+    fl, it, arb = collide_phase(*s)
     n = arb.body1.shape[0]
     codes, features, scale, m_eff, pk, label, offered, priority, frozen = hybrid_solve(
         arb, s.joints, s.bodies, iterations, s.accumulate_impulses, np.ones(n, np.bool_),

@@ -15,6 +15,7 @@ learner's) calls it from inside its own kernel, so its solve runs in the same ca
 kernels take the step's inputs as Box2DLiteMethod.step_inputs builds them and `unpack` them
 into a Step inside.
 """
+import inspect
 from collections import namedtuple
 
 import numba
@@ -34,7 +35,8 @@ StepArrays = namedtuple("StepArrays", ["pos", "angle", "vel", "angvel", "half", 
                                        "friction", "margin", "old_fl", "old_it", "fat", "pair_cache"])
 StepConstants = namedtuple("StepConstants", ["dt", "gx", "gy", "bias_factor", "allowed_penetration",
                                              "warm_starting", "accumulate_impulses", "position_correction"])
-# All of them by name, with the bodies as one Bodies and the joints as one Joints, as the kernels read them.
+# All of them by name, with the bodies as one Bodies and the joints as one Joints, as the kernels read them:
+# collide_phase's arguments, in its order (`collide_phase(*step)`).
 Step = namedtuple("Step", ["bodies", "half", "friction", "margin", "old_fl", "old_it", "fat", "pair_cache", "joints",
                            *StepConstants._fields])
 
@@ -44,14 +46,12 @@ def unpack(t):
     """Step from Box2DLiteMethod.step_inputs' (arrays, joints, constants), inside a kernel."""
     arrays, joints, constants = t
     pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat, pair_cache = arrays
-    dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses, position_correction = constants
     return Step(Bodies(pos, angle, vel, angvel, inv_mass, inv_inertia), half, friction, margin, old_fl, old_it, fat,
-                pair_cache, joints_from_flat(*joints), dt, gx, gy, bias_factor, allowed_penetration, warm_starting,
-                accumulate_impulses, position_correction)
+                pair_cache, joints_from_flat(*joints), *constants)
 
 
 @numba.njit(cache=True)
-def collide_phase(bodies, half, friction, margin, old_fl, old_it, fat, pair_cache, jt, dt, gx, gy, bias_factor,
+def collide_phase(bodies, half, friction, margin, old_fl, old_it, fat, pair_cache, joints, dt, gx, gy, bias_factor,
                   allowed_penetration, warm_starting, accumulate_impulses, position_correction):
     """Broad phase -> collide -> forces -> pre-step of contacts and joints, as World.collide and
     World.prestep do without sleeping; returns this step's arbiters flat (fl, it) and their views.
@@ -64,22 +64,17 @@ def collide_phase(bodies, half, friction, margin, old_fl, old_it, fat, pair_cach
     inv_dt = 1.0 / dt
     integrate_forces(bodies, dt, gx, gy)
     prestep_contacts(arb, bodies, inv_dt, bias_factor, allowed_penetration, accumulate_impulses)
-    prestep_joints(jt, bodies, inv_dt, position_correction, warm_starting)
+    prestep_joints(joints, bodies, inv_dt, position_correction, warm_starting)
     return fl, it, arb
 
 
-@numba.njit(cache=True)
-def collide_step(s):
-    """collide_phase on a Step (inside a kernel)."""
-    return collide_phase(s.bodies, s.half, s.friction, s.margin, s.old_fl, s.old_it, s.fat, s.pair_cache, s.joints,
-                         s.dt, s.gx, s.gy, s.bias_factor, s.allowed_penetration, s.warm_starting,
-                         s.accumulate_impulses, s.position_correction)
+assert tuple(inspect.signature(collide_phase.py_func).parameters) == Step._fields
 
 
 @numba.njit(cache=True, nogil=True)
 def collide(t):
     """collide_phase called from Python, with Box2DLiteMethod.step_inputs: the arbiters flat (fl, it)."""
-    fl, it, _ = collide_step(unpack(t))
+    fl, it, _ = collide_phase(*unpack(t))
     return fl, it
 
 
