@@ -234,14 +234,11 @@ def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, fe
     for a in range(n):
         if not awake[a]:
             continue
-        kept = (codes[a] == CONVERGED or candidate[a]) and residual[a] < limit[a]
-        if kept:
-            accept[a] = True
-        elif codes[a] == CONVERGED or candidate[a]:
+        answered = codes[a] == CONVERGED or candidate[a]
+        accept[a] = answered and residual[a] < limit[a]
+        if answered and not accept[a]:
             codes[a] = UNCERTIFIED
-        priority[a] = residual[a] / limit[a] if limit[a] > 0.0 else np.inf
-        if codes[a] == OUT_OF_DOMAIN:
-            priority[a] = np.inf
+        priority[a] = residual[a] / limit[a] if limit[a] > 0.0 and codes[a] != OUT_OF_DOMAIN else np.inf
     update_streaks(root, size, streak, island_size, skip | (ask & ~accept), ask & accept)
     # A kept answer within `hops` arbiters of a deferred one is deferred too (hops < 0: as many as
     # there are remaining passes): the remaining passes move the bodies they share, each pass
