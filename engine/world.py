@@ -142,10 +142,15 @@ class World:
         return self._flat
 
     def set_flat_arbiters(self, fl, it):
-        """Hold a step's arbiters flat (the namedtuple is built on use); returns their count."""
+        """Hold a step made without sleeping's arbiters flat (the namedtuple is built on use), all
+        awake; returns their count."""
         self._flat = (fl, it)
         self._arbiters = None
-        return it.shape[0] // arbiter_store.INT_WIDTH
+        n = it.shape[0] // arbiter_store.INT_WIDTH
+        # A mask of n True: np.ones costs twice this in its Python wrapper, once a step.
+        self.arbiter_awake = np.empty(n, dtype=np.bool_)
+        self.arbiter_awake.fill(True)
+        return n
 
     @property
     def contact_count(self):

@@ -99,7 +99,6 @@ class LearnedSolver:
                                         self._features.get(world, self.spec), self.model.packed.args(), self.members,
                                         self.passes_after)
         n = world.set_flat_arbiters(fl, it)
-        world.arbiter_awake = np.ones(n, dtype=np.bool_)
         return step_stats(n, contacts, learned=n)
 
 
@@ -273,9 +272,7 @@ class HybridSolver:
             self.model.packed.args(), self._gate(reason is None), self._island_state(world),
             self._pass_args(world), self._cut())
         n = world.set_flat_arbiters(fl, it)
-        awake = np.ones(n, dtype=np.bool_)
-        world.arbiter_awake = awake
-        return self._finish(world, n, count.sum(), count, friction, awake, reason, *result)
+        return self._finish(world, n, count.sum(), count, friction, world.arbiter_awake, reason, *result)
 
     def _cut(self):
         """hybrid_solve's `cut`: nothing is offered without a buffer."""

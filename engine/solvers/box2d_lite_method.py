@@ -18,13 +18,6 @@ BIAS_FACTOR = 0.2
 ALLOWED_PENETRATION = 0.01
 
 
-def all_awake(n):
-    """A mask of n True: np.ones costs twice this in its Python wrapper, once a step."""
-    mask = np.empty(n, dtype=np.bool_)
-    mask.fill(True)
-    return mask
-
-
 class Box2DLiteMethod:
     """The `box2d-lite` method after collide: pre-step -> contact solve -> integrate velocities."""
 
@@ -85,9 +78,7 @@ class Box2DLiteMethod:
             *world.flat_joints(), world.dt, gx, gy, BIAS_FACTOR if world.position_correction else 0.0,
             ALLOWED_PENETRATION, world.warm_starting, world.accumulate_impulses, world.position_correction,
             iterations, NOT_ADAPTIVE if adaptive is None else adaptive)
-        n_arb = world.set_flat_arbiters(fl, it)
-        world.arbiter_awake = all_awake(n_arb)
-        return n_arb, passes, frozen
+        return world.set_flat_arbiters(fl, it), passes, frozen
 
     def pair_cache(self):
         """The pair cache array, grown first if the last step's pairs did not fit."""
@@ -98,10 +89,7 @@ class Box2DLiteMethod:
     def collide_phase(self, world):
         """World.collide and World.prestep (no sleeping) in one kernel call; the arbiters are
         held flat. Returns their count."""
-        fl, it = kernels.collide(self.step_inputs(world))
-        n_arb = world.set_flat_arbiters(fl, it)
-        world.arbiter_awake = all_awake(n_arb)
-        return n_arb
+        return world.set_flat_arbiters(*kernels.collide(self.step_inputs(world)))
 
     def advance(self, world):
         world.prestep()
