@@ -11,6 +11,11 @@ from learner.learned_step import residuals
 from learner.metrics import correct
 
 
+
+def kept(codes):
+    """Which hybrid decisions kept an answer (the network's or the cheap passes'), as a mask."""
+    return (codes == gate.ACCEPTED) | (codes == gate.CONVERGED)
+
 # ------------------------------------------------------------------ §3 rollouts
 # bench/tracking.py owns §3; these wrap its verdict for reports.
 
@@ -92,13 +97,13 @@ def teacher_forced(scene, solvers, steps, teacher=None):
                 a["dv"].append(np.sqrt(((vel - ref_vel) ** 2).sum(axis=1))[dynamic])
                 a["dw"].append(np.abs(angvel - ref_angvel)[dynamic])
                 if decisions is not None and len(decisions) == n:
-                    accepted = gate.kept(decisions)
+                    accepted = kept(decisions)
                     a["accepted"] += int(accepted.sum())
                     a["accepted_correct"] += int((accepted & ok).sum())
                     a["accepted_sound"] += int((accepted & sound).sum())
                 for reason, count in stats.get("deferral_reasons", {}).items():
                     a["reasons"][reason] += count
-        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        integrate_velocities(world.bodies, world.dt)
         world.step_count += 1
     return acc
 
@@ -126,7 +131,7 @@ def teacher_forced_steps(reference_scene, configs, steps, compare_impulses=True)
     for _ in range(steps):
         results = {}
         for name, world in worlds.items():
-            world.copy_state_from(reference)
+            tracking.copy_state(world, reference)
             stats = world.step() or {}
             results[name] = (impulses_of(world), world.vel.copy(), world.angvel.copy(), stats,
                              getattr(world.solver, "last_decisions", None), contact_residuals(world))
@@ -152,7 +157,7 @@ def teacher_forced_steps(reference_scene, configs, steps, compare_impulses=True)
                 a["correct"] += int(ok.sum())
                 a["impulse_steps"] += n
                 if decisions is not None and len(decisions) == n:
-                    accepted = gate.kept(decisions)
+                    accepted = kept(decisions)
                     a["accepted"] += int(accepted.sum())
                     a["accepted_correct"] += int((accepted & ok).sum())
                     a["accepted_sound"] += int((accepted & (ok | (residual <= ref_residual))).sum())
@@ -163,8 +168,7 @@ def contact_residuals(world):
     """(A,) how far one more solve of each arbiter, alone, would move its impulses
     (learned_step.residuals: the certificate's measure) in the world's current state."""
     arb = world.arbiters
-    return residuals(arb, np.ones(arb.body1.shape[0], np.bool_), world.vel, world.angvel, world.inv_mass,
-                     world.inv_inertia)
+    return residuals(arb, np.ones(arb.body1.shape[0], np.bool_), world.bodies)
 
 
 def impulses_of(world):

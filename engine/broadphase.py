@@ -16,13 +16,6 @@ BOUND_MARGIN = 1e-9
 
 
 @numba.njit(cache=True)
-def bounds(pos, angle, half, margin):
-    """Axis-aligned bounds (n, 4): min x, min y, max x, max y, each widened by margin[i]."""
-    cos, sin = rotations(angle)
-    return rotated_bounds(pos, cos, sin, half, margin)
-
-
-@numba.njit(cache=True)
 def rotations(angle):
     """(cos, sin) of each body's rotation, for the bounds and the narrow phase of one step."""
     cos = np.empty(angle.shape[0])
@@ -35,7 +28,8 @@ def rotations(angle):
 
 @numba.njit(cache=True)
 def rotated_bounds(pos, cos, sin, half, margin):
-    """bounds from each body's rotation as its cosine and sine (computed once per step)."""
+    """Axis-aligned bounds (n, 4): min x, min y, max x, max y, each widened by margin[i]; cos, sin:
+    of each body's rotation (`rotations`, once per step)."""
     n = pos.shape[0]
     out = np.empty((n, 4))
     for i in range(n):
@@ -259,10 +253,3 @@ def _requery(escaped, n_escaped, box, half, inv_mass, reach, fat, cache):
             out[k, 1] = old[b, 1]
             k += 1
     return out[:k]
-
-
-def all_pairs(n, inv_mass):
-    """Every pair Box2D-Lite would test, in its order; the reference the fast path is checked against."""
-    i, j = np.triu_indices(n, k=1)
-    keep = ~((inv_mass[i] == 0.0) & (inv_mass[j] == 0.0))
-    return np.stack([i[keep], j[keep]], axis=1).astype(np.int64)

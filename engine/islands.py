@@ -36,6 +36,20 @@ def join(parent, i, j):
 
 
 @numba.njit(cache=True)
+def island_roots(body1, body2, inv_mass):
+    """(A,) each arbiter's island of dynamic bodies joined by arbiters, named by its smallest
+    dynamic body (static bodies link nothing)."""
+    parent = np.arange(inv_mass.shape[0])
+    for a in range(body1.shape[0]):
+        if inv_mass[body1[a]] != 0.0 and inv_mass[body2[a]] != 0.0:
+            join(parent, body1[a], body2[a])
+    out = np.empty(body1.shape[0], np.int64)
+    for a in range(body1.shape[0]):
+        out[a] = find_root(parent, body1[a] if inv_mass[body1[a]] != 0.0 else body2[a])
+    return out
+
+
+@numba.njit(cache=True)
 def label_islands(awake, body1, body2, count, joint1, joint2):
     """Island root per awake body (-1 for the others), over touching arbiters and joints."""
     n = awake.shape[0]
@@ -120,16 +134,13 @@ def disturbed_islands(island, pos, angle, vel, angvel, rest_pos, rest_angle):
 class Sleep:
     """Which bodies sleep, in which island, and since when they have been at rest."""
 
-    def __init__(self, dynamic, linear_speed, angular_speed, sleep_time):
+    def __init__(self, options, dynamic):
+        """`options`: the scene's solver options (their sleep_* thresholds); `dynamic`: per body."""
         self.dynamic = np.asarray(dynamic, dtype=np.bool_)
-        self.linear_speed = float(linear_speed)
-        self.angular_speed = float(angular_speed)
-        self.sleep_time = float(sleep_time)
+        self.linear_speed = float(options.sleep_linear_speed)
+        self.angular_speed = float(options.sleep_angular_speed)
+        self.sleep_time = float(options.sleep_time)
         self.reset()
-
-    @classmethod
-    def from_options(cls, options, dynamic):
-        return cls(dynamic, options.sleep_linear_speed, options.sleep_angular_speed, options.sleep_time)
 
     def reset(self):
         n = self.dynamic.shape[0]

@@ -21,9 +21,9 @@ import numpy as np
 from engine import arbiters as arbiter_store
 from engine.arbiters import prestep_contacts, update_arbiters
 from engine.broadphase import overlapping_pairs, rotations
-from engine.integrate import integrate_forces, integrate_velocities  # noqa: F401 (re-exported)
+from engine.integrate import Bodies, integrate_forces, integrate_velocities  # noqa: F401 (re-exported)
 from engine.islands import Sleep
-from engine.joints import joint_views, joints_to_flat, make_joints, prestep_joints
+from engine.joints import JOINT_LAYOUT, make_joints, prestep_joints
 from engine.methods import method_for
 from engine.protocols import WholeStepMethod
 from engine.scene import SceneError, check_number, check_vector
@@ -59,7 +59,7 @@ class World:
             self.inv_mass = np.where(static, 0.0, 1.0 / mass)
             self.inv_inertia = np.where(static, 0.0, 1.0 / inertia)
         self.friction = np.array([b.friction for b in bodies], dtype=np.float64)
-        self.sleep = Sleep.from_options(scene.solver, ~static) if scene.solver.sleep else None
+        self.sleep = Sleep(scene.solver, ~static) if scene.solver.sleep else None
         # A method may collide and advance in as few kernel calls as its solver allows.
         self._whole_step = self.method.whole_step if isinstance(self.method, WholeStepMethod) else None
         # True: always the separate calls (collide, then advance), which the one-call paths are
@@ -76,6 +76,8 @@ class World:
         self.angle = np.array([b.rotation for b in bodies], dtype=np.float64)
         self.vel = np.array([b.velocity for b in bodies], dtype=np.float64)
         self.angvel = np.array([b.angular_velocity for b in bodies], dtype=np.float64)
+        # The same arrays as the kernels take them (engine/integrate.Bodies).
+        self.bodies = Bodies(self.pos, self.angle, self.vel, self.angvel, self.inv_mass, self.inv_inertia)
         self.joints = make_joints(self.scene.joints, self.pos, self.angle)
         self.arbiters = arbiter_store.empty()
         self.arbiter_awake = np.ones(0, dtype=np.bool_)
@@ -107,7 +109,7 @@ class World:
         """This step's arbiters (engine/arbiters.py). After a one-call step they are held flat
         and the namedtuple of views is built here on first use (writes reach the flat store)."""
         if self._arbiters is None:
-            self._arbiters = arbiter_store.flat_views(*self._flat)
+            self._arbiters = arbiter_store.LAYOUT.views(*self._flat)
         return self._arbiters
 
     @arbiters.setter
@@ -123,8 +125,8 @@ class World:
     @joints.setter
     def joints(self, value):
         # A copy into flat storage, viewed as a Joints, so both sides read the same numbers.
-        self._joint_flat = joints_to_flat(value)
-        self._joints = joint_views(*self._joint_flat)
+        self._joint_flat = JOINT_LAYOUT.to_flat(value)
+        self._joints = JOINT_LAYOUT.views(*self._joint_flat)
 
     def flat_joints(self):
         """The joints as the one-call step takes them: (float64, int64) flat arrays."""
@@ -135,15 +137,20 @@ class World:
         if self._flat is None:
             # Set from outside or made by the separate calls: a flat copy, which is the store
             # from now on (its views are built again on use).
-            self._flat = arbiter_store.to_flat(self._arbiters)
+            self._flat = arbiter_store.LAYOUT.to_flat(self._arbiters)
             self._arbiters = None
         return self._flat
 
     def set_flat_arbiters(self, fl, it):
-        """Hold a step's arbiters flat (the namedtuple is built on use); returns their count."""
+        """Hold a step made without sleeping's arbiters flat (the namedtuple is built on use), all
+        awake; returns their count."""
         self._flat = (fl, it)
         self._arbiters = None
-        return it.shape[0] // arbiter_store.INT_WIDTH
+        n = it.shape[0] // arbiter_store.INT_WIDTH
+        # A mask of n True: np.ones costs twice this in its Python wrapper, once a step.
+        self.arbiter_awake = np.empty(n, dtype=np.bool_)
+        self.arbiter_awake.fill(True)
+        return n
 
     @property
     def contact_count(self):
@@ -167,26 +174,15 @@ class World:
         """Change a body's state; every value is checked before any is set, and the body's
         island wakes. Raises SceneError naming the bad field."""
         body = self._body_index(body)
-        new = {}
-        if position is not None:
-            new["position"] = check_vector(position, "position")
-        if rotation is not None:
-            new["rotation"] = check_number(rotation, "rotation")
-        if velocity is not None:
-            new["velocity"] = check_vector(velocity, "velocity")
-        if angular_velocity is not None:
-            new["angular_velocity"] = check_number(angular_velocity, "angular_velocity")
+        given = {"position": (position, check_vector, self.pos), "rotation": (rotation, check_number, self.angle),
+                 "velocity": (velocity, check_vector, self.vel),
+                 "angular_velocity": (angular_velocity, check_number, self.angvel)}
+        new = [(check(value, name), array) for name, (value, check, array) in given.items() if value is not None]
         if self.inv_mass[body] == 0.0 and new:
             raise SceneError("body", f"body {body} is static")
         self.wake(body)
-        if "position" in new:
-            self.pos[body] = new["position"]
-        if "rotation" in new:
-            self.angle[body] = new["rotation"]
-        if "velocity" in new:
-            self.vel[body] = new["velocity"]
-        if "angular_velocity" in new:
-            self.angvel[body] = new["angular_velocity"]
+        for value, array in new:
+            array[body] = value
 
     def _body_index(self, body):
         if isinstance(body, bool) or not isinstance(body, (int, np.integer)) or not 0 <= body < self.n_bodies:
@@ -208,28 +204,6 @@ class World:
         arb.pt[:] = pt
         self.joints.p[:] = joint_p
 
-    def copy_state_from(self, source):
-        """Take `source`'s state (bodies, arbiters with their warm starts, joints, step count):
-        the next step starts from exactly the state `source.step()` would start from. The two
-        worlds hold the same bodies; their methods and solvers may differ."""
-        if source.sleep is not None or self.sleep is not None:
-            raise ValueError("copy_state_from: scenes that sleep are not supported")
-        for name in ("pos", "angle", "vel", "angvel"):
-            getattr(self, name)[:] = getattr(source, name)
-        fl, it = source.flat_arbiters()
-        self.set_flat_arbiters(fl.copy(), it.copy())
-        fl, it = self._joint_flat
-        src_fl, src_it = source.flat_joints()
-        if fl.shape == src_fl.shape and it.shape == src_it.shape:
-            # In place: the same views stay valid, and no arrays are made per call.
-            fl[:] = src_fl
-            it[:] = src_it
-        else:
-            self.joints = source.joints  # the setter copies
-        self.arbiter_awake = source.arbiter_awake.copy()
-        self.joint_awake = source.joint_awake.copy()
-        self.step_count = source.step_count
-
     def is_finite(self):
         return bool(np.isfinite(self.pos).all() and np.isfinite(self.angle).all()
                     and np.isfinite(self.vel).all() and np.isfinite(self.angvel).all())
@@ -248,7 +222,7 @@ class World:
         pairs = overlapping_pairs(self.pos, cos, sin, self.half, self.inv_mass, margin)
         awake = None if self.sleep is None else self.sleep.awake
         fl, it, views = update_arbiters(pairs, self.pos, cos, sin, self.half, self.friction, margin,
-                                        self.arbiters, self.warm_starting, awake)
+                                        *self.flat_arbiters(), self.warm_starting, awake)
         self._flat, self._arbiters = (fl, it), views
         if self.sleep is None:
             self.arbiter_awake = np.ones(views.body1.shape[0], dtype=np.bool_)
@@ -264,13 +238,11 @@ class World:
         """
         inv_dt = 1.0 / self.dt
         awake = None if self.sleep is None else self.sleep.awake
-        integrate_forces(self.vel, self.inv_mass, self.dt, self.gravity[0], self.gravity[1], awake)
+        integrate_forces(self.bodies, self.dt, self.gravity[0], self.gravity[1], awake)
         bias_factor = BIAS_FACTOR if self.position_correction else 0.0
-        prestep_contacts(self.arbiters, self.pos, self.vel, self.angvel, self.inv_mass,
-                         self.inv_inertia, inv_dt, bias_factor, ALLOWED_PENETRATION,
-                         self.accumulate_impulses, None if awake is None else self.arbiter_awake)
-        prestep_joints(self.joints, self.pos, self.angle, self.vel, self.angvel, self.inv_mass,
-                       self.inv_inertia, inv_dt, self.position_correction, self.warm_starting,
+        prestep_contacts(self.arbiters, self.bodies, inv_dt, bias_factor, ALLOWED_PENETRATION, self.accumulate_impulses,
+                         None if awake is None else self.arbiter_awake)
+        prestep_joints(self.joints, self.bodies, inv_dt, self.position_correction, self.warm_starting,
                        None if awake is None else self.joint_awake)
 
     def step(self, n=1):

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from engine import World, load_scene
-from engine.broadphase import all_pairs, overlapping_pairs, rotations
+from engine.broadphase import overlapping_pairs, rotations
 from engine.catalog import describe
 from engine.scene import scene_from_dict
 
@@ -99,6 +99,13 @@ def test_state_is_plain_lists_shaped_like_a_frame():
     assert all(isinstance(v, float) for v in state["rotation"])
 
 
+def all_pairs(n, inv_mass):
+    """Every pair Box2D-Lite would test, in its order; the reference the fast path is checked against."""
+    i, j = np.triu_indices(n, k=1)
+    keep = ~((inv_mass[i] == 0.0) & (inv_mass[j] == 0.0))
+    return np.stack([i[keep], j[keep]], axis=1).astype(np.int64)
+
+
 @pytest.mark.parametrize("name,steps", [("pyramid_11", 200), ("dominos", 200), ("bomb_stack", 120),
                                         ("tall_stack_30", 120),
                                         ("varying_friction", 200), ("teeter", 200)])
@@ -115,7 +122,7 @@ def test_broad_phase_finds_exactly_the_all_pairs_contacts(name, steps):
 
         def touching(pairs):
             _, _, arb = update_arbiters(pairs, world.pos, *rotations(world.angle), world.half, world.friction,
-                                        no_margin, world.arbiters, True)
+                                        no_margin, *world.flat_arbiters(), True)
             return list(zip(arb.body1.tolist(), arb.body2.tolist()))
 
         fast = touching(overlapping_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, no_margin))

@@ -1,10 +1,7 @@
 """The `box2d-lite` method: collide -> pre-step -> contact solve -> integrate velocities.
 
-Without sleeping a step runs in as few numba calls as its solver allows
-(engine/solvers/whole_step.py composes the same kernels in the same order, so the results are
-those of the separate calls bit for bit): the method's own plain or adaptive solve and any
-`WholeStepSolver` (the learner's) run the whole step in one call; any other solver gets the
-collide phase in one call, then its solve, then integrate.
+Without sleeping a step runs in as few numba calls as its solver allows (which, for which
+solver: engine/solvers/__init__.py; the same kernels, bit for bit: engine/solvers/whole_step.py).
 """
 import numpy as np
 
@@ -19,13 +16,6 @@ from engine.solvers.box2d_lite import Box2DLiteSolver
 # penetration allowed before it kicks in (keeps resting contacts from jittering).
 BIAS_FACTOR = 0.2
 ALLOWED_PENETRATION = 0.01
-
-
-def all_awake(n):
-    """A mask of n True: np.ones costs twice this in its Python wrapper, once a step."""
-    mask = np.empty(n, dtype=np.bool_)
-    mask.fill(True)
-    return mask
 
 
 class Box2DLiteMethod:
@@ -72,7 +62,7 @@ class Box2DLiteMethod:
             return solver.whole_step(world, self)
         self.collide_phase(world)
         stats = solver.solve(world)
-        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        integrate_velocities(world.bodies, world.dt)
         return stats
 
     def plain_step(self, world, iterations, adaptive):
@@ -88,9 +78,7 @@ class Box2DLiteMethod:
             *world.flat_joints(), world.dt, gx, gy, BIAS_FACTOR if world.position_correction else 0.0,
             ALLOWED_PENETRATION, world.warm_starting, world.accumulate_impulses, world.position_correction,
             iterations, NOT_ADAPTIVE if adaptive is None else adaptive)
-        n_arb = world.set_flat_arbiters(fl, it)
-        world.arbiter_awake = all_awake(n_arb)
-        return n_arb, passes, frozen
+        return world.set_flat_arbiters(fl, it), passes, frozen
 
     def pair_cache(self):
         """The pair cache array, grown first if the last step's pairs did not fit."""
@@ -101,13 +89,10 @@ class Box2DLiteMethod:
     def collide_phase(self, world):
         """World.collide and World.prestep (no sleeping) in one kernel call; the arbiters are
         held flat. Returns their count."""
-        fl, it = kernels.collide(self.step_inputs(world))
-        n_arb = world.set_flat_arbiters(fl, it)
-        world.arbiter_awake = all_awake(n_arb)
-        return n_arb
+        return world.set_flat_arbiters(*kernels.collide(self.step_inputs(world)))
 
     def advance(self, world):
         world.prestep()
         stats = world.solver.solve(world)
-        integrate_velocities(world.pos, world.angle, world.vel, world.angvel, world.dt)
+        integrate_velocities(world.bodies, world.dt)
         return stats
