@@ -141,11 +141,11 @@ class World:
             self._arbiters = None
         return self._flat
 
-    def set_flat_arbiters(self, fl, it):
-        """Hold a step made without sleeping's arbiters flat (the namedtuple is built on use), all
-        awake; returns their count."""
+    def set_flat_arbiters(self, fl, it, views=None):
+        """Hold a step's arbiters flat, all awake (sleeping sets its own masks after); `views`, if
+        the caller has them, saves building the namedtuple again on use. Returns their count."""
         self._flat = (fl, it)
-        self._arbiters = None
+        self._arbiters = views
         n = it.shape[0] // arbiter_store.INT_WIDTH
         # A mask of n True: np.ones costs twice this in its Python wrapper, once a step.
         self.arbiter_awake = np.empty(n, dtype=np.bool_)
@@ -223,9 +223,8 @@ class World:
         awake = None if self.sleep is None else self.sleep.awake
         fl, it, views = update_arbiters(pairs, self.pos, cos, sin, self.half, self.friction, margin,
                                         *self.flat_arbiters(), self.warm_starting, awake)
-        self._flat, self._arbiters = (fl, it), views
+        self.set_flat_arbiters(fl, it, views)
         if self.sleep is None:
-            self.arbiter_awake = np.ones(views.body1.shape[0], dtype=np.bool_)
             return
         self.sleep.wake_touched(self.arbiters)
         self.arbiter_awake = self.sleep.arbiter_mask(self.arbiters)
