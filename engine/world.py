@@ -19,15 +19,16 @@ arbiter must be left alone (its impulses are kept for when its island wakes).
 import numpy as np
 
 from engine import arbiters as arbiter_store
-from engine.arbiters import prestep_contacts, update_arbiters
+from engine.arbiters import update_arbiters
 from engine.broadphase import overlapping_pairs, rotations
-from engine.integrate import Bodies, integrate_forces, integrate_velocities  # noqa: F401 (re-exported)
+from engine.integrate import Bodies, integrate_velocities  # noqa: F401 (re-exported)
 from engine.islands import Sleep
-from engine.joints import JOINT_LAYOUT, make_joints, prestep_joints
+from engine.joints import JOINT_LAYOUT, make_joints
 from engine.methods import method_for
 from engine.protocols import WholeStepMethod
 from engine.scene import SceneError, check_number, check_vector
 from engine.solvers.box2d_lite_method import ALLOWED_PENETRATION, BIAS_FACTOR
+from engine.solvers.whole_step import prestep_phase
 
 
 class World:
@@ -235,14 +236,11 @@ class World:
 
         This is the state the box2d-lite contact solve sees (teacher forcing records it).
         """
-        inv_dt = 1.0 / self.dt
         awake = None if self.sleep is None else self.sleep.awake
-        integrate_forces(self.bodies, self.dt, self.gravity[0], self.gravity[1], awake)
-        bias_factor = BIAS_FACTOR if self.position_correction else 0.0
-        prestep_contacts(self.arbiters, self.bodies, inv_dt, bias_factor, ALLOWED_PENETRATION, self.accumulate_impulses,
-                         None if awake is None else self.arbiter_awake)
-        prestep_joints(self.joints, self.bodies, inv_dt, self.position_correction, self.warm_starting,
-                       None if awake is None else self.joint_awake)
+        prestep_phase(self.arbiters, self.joints, self.bodies, self.dt, self.gravity[0], self.gravity[1],
+                      BIAS_FACTOR if self.position_correction else 0.0, ALLOWED_PENETRATION,
+                      self.accumulate_impulses, self.position_correction, self.warm_starting, awake,
+                      None if awake is None else self.arbiter_awake, None if awake is None else self.joint_awake)
 
     def step(self, n=1):
         """Advance n steps; returns the solver's statistics for the last step (may be empty)."""

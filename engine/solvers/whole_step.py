@@ -61,11 +61,20 @@ def collide_phase(bodies, half, friction, margin, old_fl, old_it, fat, pair_cach
     cos, sin = rotations(bodies.angle)
     pairs = cached_pairs(bodies.pos, cos, sin, half, bodies.inv_mass, margin, fat, pair_cache, bodies.vel, dt)
     fl, it, arb = update_arbiters(pairs, bodies.pos, cos, sin, half, friction, margin, old_fl, old_it, warm_starting)
-    inv_dt = 1.0 / dt
-    integrate_forces(bodies, dt, gx, gy)
-    prestep_contacts(arb, bodies, inv_dt, bias_factor, allowed_penetration, accumulate_impulses)
-    prestep_joints(joints, bodies, inv_dt, position_correction, warm_starting)
+    prestep_phase(arb, joints, bodies, dt, gx, gy, bias_factor, allowed_penetration, accumulate_impulses,
+                  position_correction, warm_starting)
     return fl, it, arb
+
+
+@numba.njit(cache=True)
+def prestep_phase(arb, joints, bodies, dt, gx, gy, bias_factor, allowed_penetration, accumulate_impulses,
+                  position_correction, warm_starting, body_awake=None, arbiter_awake=None, joint_awake=None):
+    """Forces -> pre-step of contacts and joints, in one call (World.prestep's too); the masks
+    leave sleeping bodies, arbiters and joints as they are (None: all awake)."""
+    inv_dt = 1.0 / dt
+    integrate_forces(bodies, dt, gx, gy, body_awake)
+    prestep_contacts(arb, bodies, inv_dt, bias_factor, allowed_penetration, accumulate_impulses, arbiter_awake)
+    prestep_joints(joints, bodies, inv_dt, position_correction, warm_starting, joint_awake)
 
 
 assert tuple(inspect.signature(collide_phase.py_func).parameters) == Step._fields
