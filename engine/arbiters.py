@@ -66,8 +66,8 @@ def prestep_contacts(arb, bodies, inv_dt, bias_factor, allowed_penetration, accu
     for a in range(arb.body1.shape[0]):
         if mask is not None and not mask[a]:
             continue
-        b1 = arb.body1[a]
-        b2 = arb.body2[a]
+        b1 = np.uint64(arb.body1[a])
+        b2 = np.uint64(arb.body2[a])
         nx = arb.normal[a, 0]
         ny = arb.normal[a, 1]
         tx, ty = ny, -nx
@@ -209,9 +209,10 @@ def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old_fl, old_it
                 ids[n, 0], ids[n, 1], ids[n, 2] = k, -1, j
                 n += 1
             continue
+        u1, u2 = np.uint64(b1), np.uint64(b2)
         (count, nx, ny, x0, y0, sep0, f0, x1, y1, sep1, f1) = collide_boxes_rotated(
-            pos[b1, 0], pos[b1, 1], cos[b1], sin[b1], half[b1, 0], half[b1, 1],
-            pos[b2, 0], pos[b2, 1], cos[b2], sin[b2], half[b2, 0], half[b2, 1], margin[b1] + margin[b2])
+            pos[u1, 0], pos[u1, 1], cos[u1], sin[u1], half[u1, 0], half[u1, 1],
+            pos[u2, 0], pos[u2, 1], cos[u2], sin[u2], half[u2, 0], half[u2, 1], margin[u1] + margin[u2])
         if count == 0:
             continue
         found[n, 0], found[n, 1], found[n, 2], found[n, 3] = nx, ny, x0, y0
@@ -225,7 +226,7 @@ def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old_fl, old_it
     new = from_flat(fl, it)
     j = 0
     for a in range(n):
-        k = ids[a, 0]
+        k = np.uint64(ids[a, 0])
         b1 = pairs[k, 0]
         b2 = pairs[k, 1]
         count = ids[a, 1]
@@ -238,7 +239,7 @@ def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old_fl, old_it
         new.count[a] = count
         new.feature[a, 0] = ids[a, 2]
         new.feature[a, 1] = ids[a, 3]
-        new.friction[a] = np.sqrt(friction[b1] * friction[b2])
+        new.friction[a] = np.sqrt(friction[np.uint64(b1)] * friction[np.uint64(b2)])
         new.normal[a, 0] = found[a, 0]
         new.normal[a, 1] = found[a, 1]
         new.position[a, 0, 0] = found[a, 2]

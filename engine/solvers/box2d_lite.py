@@ -96,11 +96,14 @@ def pack_points(arb):
 
 @numba.njit(inline="always")
 def load_pair(vel, angvel, b1, b2):
+    # Unsigned indices (body indices are never negative): numba indexes them without wrapping.
+    b1, b2 = np.uint64(b1), np.uint64(b2)
     return vel[b1, 0], vel[b1, 1], angvel[b1], vel[b2, 0], vel[b2, 1], angvel[b2]
 
 
 @numba.njit(inline="always")
 def store_pair(vel, angvel, b1, b2, v):
+    b1, b2 = np.uint64(b1), np.uint64(b2)
     vel[b1, 0], vel[b1, 1], angvel[b1] = v[0], v[1], v[2]
     vel[b2, 0], vel[b2, 1], angvel[b2] = v[3], v[4], v[5]
 
@@ -139,8 +142,8 @@ def pack_lanes(todo, starts, arb, inv_mass, inv_inertia):
                 if k + l >= starts[lv + 1]:
                     bodies[g, 0, l], bodies[g, 1, l] = bodies[g, 0, 0], bodies[g, 1, 0]
                     continue
-                a = todo[k + l]
-                b1, b2 = arb.body1[a], arb.body2[a]
+                a = np.uint64(todo[k + l])
+                b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a])
                 members[g, l] = a
                 bodies[g, 0, l], bodies[g, 1, l] = b1, b2
                 q = consts[g]
@@ -163,8 +166,8 @@ def unpack_impulses(members, impulses, arb):
     """The lane groups' accumulated impulses back to the arbiters."""
     for g in range(members.shape[0]):
         for l in range(LANES):
-            a = members[g, l]
-            if a >= 0:
+            if members[g, l] >= 0:
+                a = np.uint64(members[g, l])
                 for c in range(arb.count[a]):
                     arb.pn[a, c], arb.pt[a, c] = impulses[g, 2 * c, l], impulses[g, 2 * c + 1, l]
 

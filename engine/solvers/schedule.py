@@ -16,11 +16,11 @@ def level_order(body1, body2, inv_mass, n_bodies):
     order[level_starts[k]:level_starts[k + 1]], in original order within a level."""
     n = body1.shape[0]
     last = np.zeros(n_bodies, np.int64)
-    level = np.empty(n, np.int64)
+    level = np.empty(n, np.uint64)
     top = 0
     for a in range(n):
-        b1 = body1[a]
-        b2 = body2[a]
+        b1 = np.uint64(body1[a])
+        b2 = np.uint64(body2[a])
         lv = 0
         if inv_mass[b1] != 0.0:
             lv = last[b1]
@@ -46,7 +46,7 @@ def level_order(body1, body2, inv_mass, n_bodies):
     fill = starts.copy()
     order = np.empty(n, np.int64)
     for a in range(n):
-        order[fill[level[a]]] = a
+        order[np.uint64(fill[level[a]])] = a
         fill[level[a]] += 1
     return order, starts[1:]
 
@@ -62,8 +62,9 @@ def masked_levels(body1, body2, inv_mass, n_bodies, mask):
     for lv in range(starts.shape[0] - 1):
         todo_starts[lv] = n_todo
         for k in range(starts[lv], starts[lv + 1]):
-            if mask[order[k]]:
-                todo[n_todo] = order[k]
+            a = np.uint64(order[k])
+            if mask[a]:
+                todo[n_todo] = a
                 n_todo += 1
     todo_starts[starts.shape[0] - 1] = n_todo
     return todo, todo_starts
