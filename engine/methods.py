@@ -2,7 +2,7 @@
 
 A method owns the step after collide (`advance(world)`), says how far ahead contacts are
 created (`contact_margins(world)`) and provides its analytic contact solve
-(`default_solver()`), the part a learned solver may replace (engine/solvers/__init__.py).
+(`default_solver()`), the part a learned solver may replace (docs/SOLVER-INTERFACE.md).
 """
 from engine.solvers.box2d_lite_method import Box2DLiteMethod
 from engine.solvers.soft_step import SoftStepMethod

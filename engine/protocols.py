@@ -8,7 +8,7 @@ from typing import Protocol, runtime_checkable
 
 
 class ContactSolver(Protocol):
-    """The contact solve (engine/solvers/__init__.py says what it sees and must leave)."""
+    """The contact solve (docs/SOLVER-INTERFACE.md says what it sees and must leave)."""
 
     name: str
 

@@ -1,6 +1,6 @@
 """The features of the `soft-step` learner, taken per substep before its contact solve.
 
-soft-step calls its contact solver once per substep (engine/solvers/__init__.py): the biased
+soft-step calls its contact solver once per substep (docs/SOLVER-INTERFACE.md): the biased
 soft solve of `world.method.passes` Gauss-Seidel passes. There is no pass to spare for
 box2d-lite's K cheap passes, so the base the model corrects is the **isolated solve**: each
 arbiter's own soft solve, in the analytic kernel, as if no other arbiter shared its bodies

@@ -59,7 +59,7 @@ NEED_DECAY = 0.99  # per step: a need falls to a third in 110 steps (1.8 s at 60
 # nearly the same constraint and are solved one at a time instead.
 MAX_CONDITION_NUMBER = 1000.0
 
-# Per-step stage data, also what a learned solver reads (engine/solvers/__init__.py).
+# Per-step stage data, also what a learned solver reads (docs/SOLVER-INTERFACE.md).
 Stage = namedtuple(
     "Stage",
     [
