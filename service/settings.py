@@ -14,35 +14,6 @@ from pydantic_settings import BaseSettings, EnvSettingsSource, NoDecode, Setting
 ENV_PREFIX = "HYBRID_IMPULSE_"
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
 
-# Setting -> (flag, help); every setting but the token has a flag.
-FLAGS = {
-    "host": ("--host", "address to listen on (default 127.0.0.1: loopback only)"),
-    "port": ("--port", "port (default 8000; 0 picks a free one)"),
-    "data_dir": ("--data-dir", "buffer and models live here (default $XDG_DATA_HOME/hybrid-impulse)"),
-    "max_worlds": ("--max-worlds", "live worlds at most (default 256)"),
-    "max_bodies": ("--max-bodies", "bodies per world at most (default 2000)"),
-    "max_pairs": ("--max-pairs", "candidate body pairs (overlapping bounds) per world at most (default 10000)"),
-    "max_step_work": ("--max-step-work", "pairs x solver passes in one step of a world at most (default 500000)"),
-    "max_request_work": ("--max-request-work",
-                         "pair-passes one step request may spend before it stops, truncated (default 50000000)"),
-    "max_steps": ("--max-steps", "steps per request at most (default 10000)"),
-    "max_body_bytes": ("--max-body-bytes", "request body size at most (default 1 MiB)"),
-    "max_drain_bytes": ("--max-drain-bytes", "an oversized body is read and dropped up to this size so the "
-                                             "client sees its 413 (default 64 MiB)"),
-    "world_ttl_s": ("--world-ttl", "seconds before an untouched world is deleted (default 3600)"),
-    "step_workers": ("--step-workers", "threads that step worlds (default 2)"),
-    "cheap_workers": ("--cheap-workers", "threads for scene lookups, world creation, models and buffer (default 4)"),
-    "torch_threads": ("--torch-threads", "torch and BLAS threads (default 1)"),
-    "buffer_max_cases": ("--buffer-max-cases", "deferral buffer capacity (default 200000)"),
-    "buffer_cases_per_second": ("--buffer-cases-per-second", "deferred cases each hybrid world may add to the "
-                                                             "buffer per simulated second (default 64; 0: none)"),
-    "max_jobs": ("--max-jobs", "finished training jobs kept in memory (default 100)"),
-    "max_rejected_models": ("--max-rejected-models", "rejected challengers kept in the registry (default 10)"),
-    "allowed_hosts": ("--allowed-hosts", "comma-separated Host names the server answers (default loopback "
-                                         "names; * for any)"),
-}
-
-
 def default_data_dir():
     """$XDG_DATA_HOME/hybrid-impulse, else ~/.local/share/hybrid-impulse: per user, outside the checkout."""
     base = os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share"
@@ -70,27 +41,38 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, env_ignore_empty=True, frozen=True, extra="forbid",
                                       validate_default=True)
 
-    host: str = "127.0.0.1"  # loopback unless the operator opens it up
-    port: int = Field(8000, ge=0, le=65535)
-    data_dir: Path = Field(default_factory=default_data_dir)
-    max_worlds: int = Field(256, ge=1)
-    max_bodies: int = Field(2000, ge=1)  # per world; pyramid_40 has 821
-    max_pairs: int = Field(10_000, ge=1)  # candidate pairs per world; pyramid_40 settles at about 1400
-    max_step_work: int = Field(500_000, ge=1)  # pairs x passes in one step: bounds how long one step holds a worker
-    max_request_work: int = Field(50_000_000, ge=1)  # pair-passes per step request, then it stops (truncated)
-    max_steps: int = Field(10_000, ge=1)  # per step request
-    max_body_bytes: int = Field(1_048_576, ge=1)  # request body; larger gets 413
-    max_drain_bytes: int = Field(64 * 1_048_576, ge=0)  # read and dropped so the client reads its 413
-    world_ttl_s: float = Field(3600.0, gt=0)  # a world nobody touched for this long is deleted
-    step_workers: int = Field(2, ge=1)  # threads stepping worlds (the event loop never steps)
-    cheap_workers: int = Field(4, ge=1)  # threads for the routes that must never wait behind steps
-    torch_threads: int = Field(1, ge=1)  # intra-op threads for torch (and BLAS through OMP_NUM_THREADS)
-    buffer_max_cases: int = Field(200_000, ge=1)
-    buffer_cases_per_second: int = Field(64, ge=0)  # per hybrid world, the most informative first
-    max_jobs: int = Field(100, ge=1)  # finished training jobs remembered
-    max_rejected_models: int = Field(10, ge=0)  # rejected challengers kept on disk
-    allowed_hosts: Annotated[tuple[str, ...], NoDecode] = LOOPBACK_HOSTS
-    learner_token: str | None = None  # when set, the learner's mutating routes need `Authorization: Bearer ...`
+    # Each field's description is its flag's help text.
+    host: str = Field("127.0.0.1", description="address to listen on (default 127.0.0.1: loopback only)")
+    port: int = Field(8000, ge=0, le=65535, description="port (default 8000; 0 picks a free one)")
+    data_dir: Path = Field(default_factory=default_data_dir, description=(
+        "buffer and models live here (default $XDG_DATA_HOME/hybrid-impulse)"))
+    max_worlds: int = Field(256, ge=1, description="live worlds at most (default 256)")
+    # pyramid_40 has 821 bodies and settles at about 1400 candidate pairs.
+    max_bodies: int = Field(2000, ge=1, description="bodies per world at most (default 2000)")
+    max_pairs: int = Field(10_000, ge=1, description=(
+        "candidate body pairs (overlapping bounds) per world at most (default 10000)"))
+    max_step_work: int = Field(500_000, ge=1, description=(  # bounds how long one step holds a worker
+        "pairs x solver passes in one step of a world at most (default 500000)"))
+    max_request_work: int = Field(50_000_000, ge=1, description=(
+        "pair-passes one step request may spend before it stops, truncated (default 50000000)"))
+    max_steps: int = Field(10_000, ge=1, description="steps per request at most (default 10000)")
+    max_body_bytes: int = Field(1_048_576, ge=1, description="request body size at most (default 1 MiB)")
+    max_drain_bytes: int = Field(64 * 1_048_576, ge=0, description=(
+        "an oversized body is read and dropped up to this size so the client sees its 413 (default 64 MiB)"))
+    world_ttl_s: float = Field(3600.0, gt=0, description="seconds before an untouched world is deleted (default 3600)")
+    step_workers: int = Field(2, ge=1, description="threads that step worlds (default 2)")  # never the event loop
+    cheap_workers: int = Field(4, ge=1, description=(  # the routes that must never wait behind steps
+        "threads for scene lookups, world creation, models and buffer (default 4)"))
+    torch_threads: int = Field(1, ge=1, description="torch and BLAS threads (default 1)")  # and OMP_NUM_THREADS
+    buffer_max_cases: int = Field(200_000, ge=1, description="deferral buffer capacity (default 200000)")
+    buffer_cases_per_second: int = Field(64, ge=0, description=(  # the most informative first
+        "deferred cases each hybrid world may add to the buffer per simulated second (default 64; 0: none)"))
+    max_jobs: int = Field(100, ge=1, description="finished training jobs kept in memory (default 100)")
+    max_rejected_models: int = Field(10, ge=0, description="rejected challengers kept in the registry (default 10)")
+    allowed_hosts: Annotated[tuple[str, ...], NoDecode] = Field(LOOPBACK_HOSTS, description=(
+        "comma-separated Host names the server answers (default loopback names; * for any)"))
+    # No flag: when set, the learner's mutating routes need `Authorization: Bearer ...`.
+    learner_token: str | None = None
 
     @field_validator("allowed_hosts", mode="before")
     @classmethod
@@ -131,6 +113,11 @@ class Settings(BaseSettings):
             return cls.model_validate({**_MappingEnv(cls, environ)(), **given})
         except ValidationError as exc:
             raise ValueError(describe_errors(exc)) from None
+
+
+# Setting -> (flag, help); every setting but the token has a flag.
+FLAGS = {name: ("--" + name.removesuffix("_s").replace("_", "-"), field.description)
+         for name, field in Settings.model_fields.items() if name != "learner_token"}
 
 
 def describe_errors(exc):
