@@ -223,13 +223,3 @@ class StepRun:
         return {"steps": self.done, **self._totals, "deferral_reasons": reasons,
                 "elapsed_ms": self.seconds * 1e3, "work": self.work}
 
-
-def step_world(world, steps):
-    """Advance `steps` steps in one go, then flush; the totals (StepStats). No budgets: for callers
-    that bound the work themselves."""
-    run = StepRun(world, steps)
-    while not run.finished:
-        run.advance()
-        run.flush()
-    run.flush()
-    return run.stats()

@@ -1,6 +1,6 @@
-"""step_world's totals: the same numbers as counting each step by hand."""
+"""A StepRun's totals: the same numbers as counting each step by hand."""
 from engine import World, load_scene
-from service.world_store import step_world
+from service.world_store import StepRun
 
 
 def test_analytic_totals_are_the_per_step_sums():
@@ -11,7 +11,11 @@ def test_analytic_totals_are_the_per_step_sums():
         arbiters += len(by_hand.arbiters.count)
         contacts += int(by_hand.arbiters.count.sum())
     world = World(load_scene("pyramid_11"))
-    stats = step_world(world, 40)
+    run = StepRun(world, 40)  # no budgets
+    while not run.finished:
+        run.advance()
+        run.flush()
+    stats = run.stats()
     assert (stats["arbiters"], stats["contacts"]) == (arbiters, contacts)
     assert contacts > arbiters > 0
     assert stats["steps"] == 40 and stats["learned"] == stats["deferred"] == 0
