@@ -222,4 +222,3 @@ class StepRun:
             reasons["unspecified"] = unexplained
         return {"steps": self.done, **self._totals, "deferral_reasons": reasons,
                 "elapsed_ms": self.seconds * 1e3, "work": self.work}
-
