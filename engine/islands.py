@@ -1,13 +1,5 @@
-"""Sleeping islands: bodies at rest stop costing anything until something disturbs them.
-
-Dynamic bodies linked by touching contacts or joints form an island (static bodies link
-nothing: a floor does not join everything on it). After each step a body's rest time grows
-while its speeds stay under both thresholds and resets otherwise; an island whose bodies have
-all rested for `sleep_time` goes to sleep: its velocities are zeroed and its bodies, arbiters
-and joints leave the step (no collision among them, no pre-step, no solve, no integration),
-its arbiters keeping their impulses for the warm start. An island wakes whole when an awake
-body touches it, on World.wake / World.set_body, or when its state is changed directly.
-"""
+"""Sleeping islands: bodies at rest stop costing anything until something disturbs them
+(docs/DESIGN.md, sleeping islands)."""
 import numba
 import numpy as np
 

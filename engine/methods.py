@@ -1,9 +1,5 @@
-"""The analytic methods a scene can ask for in its "solver" block, by name.
-
-A method owns the step after collide (`advance(world)`), says how far ahead contacts are
-created (`contact_margins(world)`) and provides its analytic contact solve
-(`default_solver()`), the part a learned solver may replace (docs/SOLVER-INTERFACE.md).
-"""
+"""The analytic methods a scene can ask for in its "solver" block, by name (each an
+engine/protocols.Method)."""
 from engine.solvers.box2d_lite_method import Box2DLiteMethod
 from engine.solvers.soft_step import SoftStepMethod
 

@@ -1,9 +1,4 @@
-"""The interfaces between the world, its method and its contact solver.
-
-A scene's method (engine/methods.py) owns the step after collide; a contact solver replaces
-only the method's contact solve. The learner implements `ContactSolver`, `WholeStepSolver`
-(box2d-lite) and `SubstepSolver` (soft-step); the engine never imports the learner.
-"""
+"""The interfaces between the world, its method and its contact solver (docs/DESIGN.md, the step)."""
 from typing import Protocol, runtime_checkable
 
 

@@ -1,10 +1,6 @@
-"""METRICS.md §1's tolerance on an arbiter's impulses, defined once:
+"""METRICS.md §1's tolerance on an arbiter's impulses, defined once (docs/DESIGN.md, one tolerance):
 
     tol = RELATIVE * ||P|| + ABSOLUTE * m_eff * |g| * dt,   m_eff = 1 / (invMass1 + invMass2)
-
-The adaptive freeze, the learner's feature scales, its gate and certificate, training's loss
-and every prediction-rate measure call `tolerance`; it takes scalars inside kernels and
-arrays from Python.
 """
 import numba
 

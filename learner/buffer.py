@@ -1,19 +1,5 @@
-"""The online-training buffer: every deferred case, with its analytic answer, in SQLite (WAL).
-
-- Durable: `append` commits one transaction with `synchronous=FULL` before it returns, so an
-  acknowledged case survives a killed process (and, with WAL, a power cut after the commit).
-- De-duplicated: a case's key is its features (and feature spec) rounded to float16, about
-  three significant digits; a resting stack that defers the same contact every step is
-  stored once. A repeated key is ignored and keeps the first label.
-- Bounded: at most `max_cases` rows; beyond that the oldest rows (lowest id) are dropped
-  first, so the buffer follows what the service sees now.
-- Thread-safe: one connection guarded by a lock (SQLite serialises writers anyway).
-- Group commit: appends that arrive while another is committing queue up, and the next writer
-  commits all of them in one transaction. Each commit is an fsync of several milliseconds; many
-  worlds deferring at once would otherwise wait in line for one fsync each.
-- Off the step's path: `submit` appends on the buffer's writer thread and returns a Future, so a
-  stepping world does not wait for the fsync; whoever acknowledges the cases waits for it.
-"""
+"""The online-training buffer: every deferred case, with its analytic answer, in SQLite (WAL):
+durable, de-duplicated, bounded, group-committed off the step's path (docs/DESIGN.md, the buffer)."""
 import dataclasses
 import sqlite3
 import threading

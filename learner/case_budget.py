@@ -1,15 +1,5 @@
 """Which deferred cases a world sends to the buffer: a budget per simulated second, spent on the
-most informative ones.
-
-Every step offers its deferred arbiters with a priority: +inf outside the model's domain, else
-the certificate residual in tolerances (how far the answer kept was from satisfying its
-contacts). Within each second of simulated time a world keeps at most `per_second` cases,
-the highest priorities first, and near-duplicates (the buffer's key: features rounded to
-float16) count once, so a resting or repeating scene adds almost nothing after its first
-second. A step's best few deferred rows are copied into the world's pool (preallocated arrays);
-at the end of each simulated second `take()` returns what is due (the caller writes it durably in
-one transaction), and cases whose write failed are given back with `keep()` and go first.
-"""
+most informative ones (docs/DESIGN.md, the buffer)."""
 import numba
 import numpy as np
 

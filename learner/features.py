@@ -1,19 +1,5 @@
-"""Contact-frame features of every arbiter, computed for a whole step in one numba pass.
-
-The model never sees absolute positions or directions: every vector is projected on the
-arbiter's own normal n and tangent t = (n.y, -n.x). Impulse-like quantities are divided by
-the arbiter's tolerance scale `s` (METRICS.md §1's tolerance, evaluated at the impulses after
-the K cheap iterations) and compressed (asinh, or the cheaper x / sqrt(1 + |x|): the spec's
-`compress`), because raw impulses span 0.08 to 1660.
-
-A feature spec is part of a model: `k_iterations` analytic iterations run before the features
-are taken (the model predicts a correction on top of them), and `neighbours` adds one round of
-aggregation over the contact graph (what the other arbiters on each body carry). `rounds = 2`
-adds, per dynamic body of the arbiter, the impulse this arbiter would have to supply for that
-body's momentum to balance (its weight over the step plus what its other contacts push, as a
-vector, projected on n and t), and a second hop: what the neighbours' own neighbours carry
-(the load from two levels up in a stack).
-"""
+"""Contact-frame features of every arbiter, computed for a whole step in one numba pass
+(docs/DESIGN.md, the learned solve)."""
 import functools
 from dataclasses import asdict, dataclass
 

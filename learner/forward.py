@@ -1,11 +1,5 @@
-"""The ensemble's forward pass, one implementation for every caller: the kernels of the learned
-and hybrid steps, and rows from Python (training's calibration, evaluation, retraining).
-
-`PackedModel` lays a model's weights out for the kernels: tuples of contiguous float64 arrays
-(a tuple unboxes faster than a typed list), with the feature standardisation folded into the
-first layer, W0' = diag(1 / std) W0 and b0' = b0 - (mean / std) W0, which saves a pass over
-the features and gives the same sums up to rounding.
-"""
+"""The ensemble's forward pass, one implementation for every caller (the step kernels, and rows
+from Python), with the standardisation folded into the first layer (docs/DESIGN.md)."""
 import numba
 import numpy as np
 

@@ -1,20 +1,5 @@
-"""The hybrid's gate: the codes of its decisions, and the checks on a prediction's own row.
-
-In the step (learner/learned_step.py) an answer is kept only with a physical certificate:
-`converged` (the cheap passes' answer) or `accepted` (the network's, counted as learned).
-Deferral reasons: `uncertified` (a candidate answer failed the certificate), `skipped` (an
-island whose network answers keep failing skipped the call), and the row checks below, which
-run on the network's rows before the certificate and alone on recorded rows (calibration,
-evaluation, retraining). Per row, in this order (the first failing check names the reason):
-  out_of_domain  a feature lies outside the box spanned by the training data (plus a margin);
-  uncertain      the ensemble's spread, in units of the tolerance, exceeds the threshold that
-                 was calibrated on validation data to reach the target acceptance precision,
-                 or the spread as a velocity (spread / m_eff) exceeds the model's velocity cap:
-                 at an impact 5 % of the impulse is a velocity error no rollout forgives;
-  inadmissible   clamping to the admissible set (Pn >= 0, |Pt| <= mu Pn) moves the prediction
-                 by more than the tolerance. (The soft-step hybrid adds one that needs the world:
-                 soft_kernels.approaching.)
-"""
+"""The hybrid's gate: the codes of its decisions, and the checks on a prediction's own row
+(docs/DESIGN.md, the hybrid)."""
 import numba
 import numpy as np
 

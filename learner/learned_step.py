@@ -1,21 +1,5 @@
-"""The learned, hybrid and warm-start contact solves of box2d-lite, each one numba function.
-
-Every solve starts with the model's K cheap passes (the engine's own pass) and takes the
-contact-frame features after them; then
-
-- `learned_solve`: every awake arbiter gets the ensemble's mean prediction, clamped;
-- `hybrid_solve`: an arbiter keeps an answer only with a physical certificate: one more solve of
-  the arbiter alone, from the state with the candidate answers applied, would change its impulses
-  by less than the certificate tolerance. The cheap passes' own answer is the first candidate
-  (`converged`, no network call); the network's prediction is the second (`learned`); everything
-  else gets the remaining analytic passes (`deferred`), continuing from the prediction where the
-  gate's row checks passed it, else from the cheap passes' answer;
-- the warm-start solver: `learned_solve`'s prediction as the start of a few analytic passes over
-  every arbiter.
-
-The `*_step` kernels wrap the same solves in the collide phase and integrate (learner/solvers.py
-says when each runs).
-"""
+"""The learned, hybrid and warm-start contact solves of box2d-lite, each one numba function, and
+their whole-step kernels (docs/DESIGN.md, the learner's solvers and the hybrid)."""
 import numba
 import numpy as np
 
@@ -163,7 +147,7 @@ def update_streaks(root, size, streak, island_size, failed, passed):
 @numba.njit(cache=True)
 def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, feature_args, model, gate, islands,
                  adaptive, cut):
-    """The hybrid's contact solve (see the module docstring).
+    """The hybrid's contact solve (docs/DESIGN.md, the hybrid).
 
     `gate` = (use_model, members, domain lo, domain hi, uncertainty threshold, velocity cap,
     certificate factor, neighbour hops, skip_after, retry_every): with use_model False (a

@@ -1,14 +1,5 @@
-"""The model: an ensemble of small MLPs, its metadata, and its directory on disk.
-
-Every member maps standardised contact-frame features to a correction, in tolerance scales,
-of the impulses after the cheap iterations: P = P_K + s * y. The members' weights are stacked
-(members, in, out); learner/forward.py evaluates them. Training (torch) lives in
-learner/train.py; nothing here imports torch.
-
-A model directory holds `model.json` (everything needed to use and to rebuild the model:
-feature spec, standardisation, training domain, gate threshold, teacher method, data recipe,
-training curve, evaluation) and `weights.npz`.
-"""
+"""The model: an ensemble of small MLPs, its metadata, and its directory on disk (docs/DESIGN.md,
+the learned solve); nothing here imports torch."""
 import json
 from pathlib import Path
 

@@ -1,15 +1,5 @@
-"""The model registry: every model version kept on disk, one of them active.
-
-    root/models/<version>/   a model directory (learner/model.py), written atomically
-    root/ACTIVE              the active version's name, replaced atomically (os.replace)
-    root/.lock               taken (flock) around every change of ACTIVE, by every process
-
-Versions are never modified, so a rollback is `activate(older_version)`; the only ones ever
-deleted are rejected challengers beyond the newest few (`prune_rejected`), never the active one.
-Directories still being written (".tmp-*") are ignored, and removed by `clean_staging`.
-`activate(version, expected=...)` is a compare-and-set: a retrain promotes its challenger only
-if the model it started from is still the active one.
-"""
+"""The model registry: every model version kept on disk, one of them active (docs/DESIGN.md,
+retraining)."""
 import fcntl
 import json
 import os

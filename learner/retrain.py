@@ -1,20 +1,5 @@
-"""Retraining: a challenger from the base data plus the buffer, promoted only if it is better.
-
-1. The champion is the registry's active model. Its base data is regenerated from the recipe
-   recorded in the model (cached under the registry root), split by launch as before.
-2. The buffer's cases of the champion's method and feature spec are split by case id: 70 %
-   train, 10 % validation, 20 % held out.
-3. The challenger starts from the champion's weights (fine-tuning: what it knows of the base
-   data is kept, and a short run suffices), trains on base-train + buffer-train, and is
-   calibrated on base-val + buffer-val. Its training domain spans both.
-4. Both are measured by the gate on the held-out base launches and the held-out buffer cases.
-   The challenger is promoted only if (PROMOTION below) it accepts more cases correctly on the
-   buffer slice, is no worse on the base launches, and keeps its precision at target.
-Every challenger is registered (kept for inspection and rollback); only a promoted one becomes
-active, and only if the champion is still active then (a compare-and-set): an operator's
-activation made while the retrain ran wins, and the retrain ends `superseded`. An exception anywhere (including from `progress`) leaves the registry's active model and
-the buffer as they were: nothing is activated until the very end, the buffer is only read.
-"""
+"""Retraining: a challenger from the base data plus the buffer, promoted only if it is better
+(docs/DESIGN.md, retraining)."""
 import hashlib
 import json
 
@@ -97,7 +82,7 @@ RETRAIN_CONFIG = {"max_epochs": 15, "patience": 3}
 
 
 def retrain(registry, buffer, *, seed=0, progress=None, config=None, launch_fraction=1.0, from_scratch=False):
-    """Train, judge and maybe promote a challenger; see the module docstring.
+    """Train, judge and maybe promote a challenger (docs/DESIGN.md, retraining).
 
     `progress(fraction, message)` is called as it goes. `config` overrides the training
     configuration (learner.train.CONFIG, then RETRAIN_CONFIG); `launch_fraction` thins the

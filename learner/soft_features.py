@@ -1,20 +1,5 @@
-"""The features of the `soft-step` learner, taken per substep before its contact solve.
-
-soft-step calls its contact solver once per substep (docs/SOLVER-INTERFACE.md): the biased
-soft solve of `world.method.passes` Gauss-Seidel passes. There is no pass to spare for
-box2d-lite's K cheap passes, so the base the model corrects is the **isolated solve**: each
-arbiter's own soft solve, in the analytic kernel, as if no other arbiter shared its bodies
-(every arbiter gets private copies of its two bodies, so the batch is one kernel call). Where
-arbiters do not interact it is the teacher exactly; in stacks the model learns what the
-neighbours solved before it change (Gauss-Seidel order).
-
-Features (SoftFeatureSpec): learner/features.py's contact-frame block taken from the pre-solve
-state, with `warm` = the impulses before the solve and `previous` = the isolated solve (so its
-`dpk` columns hold pre-solve minus isolated impulses, `nb*_dp` the neighbours' isolated
-changes, and `moved` is zero), its `separation` column replaced by the current separation and
-its `bias_imp` column by the soft bias; then the soft-step columns below. Impulses are per
-substep, so the tolerance's absolute term uses |g| h (h the substep) in place of |g| dt.
-"""
+"""The features of the `soft-step` learner, taken per substep before its contact solve, on the
+isolated solve (docs/DESIGN.md, soft-step)."""
 import functools
 from dataclasses import dataclass, fields
 

@@ -1,13 +1,5 @@
 """The soft-step learned and hybrid steps: the method's whole substep loop with the contact solve
-replaced, in one numba call per step (engine/solvers/soft_step.py's run_substeps, stage for stage):
-
-    isolated solve -> features (learner/soft_features.py) -> ensemble (learner/forward.py)
-    -> row checks (gate.decide_kernel, touching_deferred) -> apply, rollback of approaching
-    ones -> the analytic solve of the deferred.
-
-The hybrid kernel returns every substep's features, base predictions, labels and codes so the
-deferred cases go to the buffer in one batch per step.
-"""
+replaced, in one numba call per step, stage for stage as run_substeps (docs/DESIGN.md, soft-step)."""
 import numba
 import numpy as np
 

@@ -1,11 +1,5 @@
-"""The learned and hybrid solvers over `soft-step`.
-
-Both run the method's whole substep loop with their contact solve in one kernel call
-(learner/soft_kernels.py; engine/protocols.SubstepSolver). The hybrid accepts, per substep, the
-confident in-domain admissible predictions and passes the rest to the analytic soft solve; relax
-stays analytic. Statistics count arbiter solves (one per arbiter per substep) and add up over the
-substeps of a step; deferred cases go to the buffer within the world's budget, as for box2d-lite.
-"""
+"""The learned and hybrid solvers over `soft-step`, each running the whole substep loop in one
+kernel call (docs/DESIGN.md, soft-step)."""
 import numpy as np
 
 from engine.solvers import soft_step

@@ -1,20 +1,5 @@
-"""The contact solvers a World can use besides the analytic one: learned, hybrid, warm-start.
-
-Each is a `ContactSolver` and, for box2d-lite, a `WholeStepSolver` (engine/protocols.py): its
-solve is one numba function (learner/learned_step.py), called after the world's collide and
-pre-step when the scene sleeps, and inside the solver's own whole-step kernel otherwise.
-
-- `learned` accepts every prediction (clamped to the admissible set) and runs no further
-  contact passes; joints still get the remaining passes (joints are never modelled).
-- `hybrid` keeps an answer only with a physical certificate (learned_step.hybrid_solve) and
-  gives the rest (`deferred`) the remaining analytic passes; their cases, labelled with the
-  impulses those passes gave, go to the online-training buffer within the world's budget
-  (learner/case_budget.py).
-- `warm-start` takes every prediction (clamped) as the start of `iterations` (1 or 2) further
-  analytic passes over every arbiter (K + iterations passes in all).
-
-Every step returns {"arbiters", "contacts", "learned", "converged", "deferred", "deferral_reasons"}.
-"""
+"""The contact solvers a World can use besides the analytic one: learned, hybrid, warm-start
+(docs/DESIGN.md, the learner's solvers)."""
 import numpy as np
 
 from engine.integrate import integrate_velocities
@@ -120,7 +105,7 @@ class WarmStartSolver(LearnedSolver):
 
 
 class HybridSolver:
-    """Certified answers where they exist, analytic passes everywhere else (module docstring)."""
+    """Certified answers where they exist, analytic passes everywhere else (docs/DESIGN.md, the hybrid)."""
 
     kind = name = "hybrid"
 

@@ -1,15 +1,5 @@
-"""The built-in launch sweeps: which scenes a dataset (or an evaluation) runs.
-
-Scene families (the seed paper's scenarios, and randomised launches):
-  scenario1      bomb_box: the bomb from (x, 15), velocity -1.5 (x, 15), into one box
-  scenario2      bomb_stack: the same bomb into a stack of 10
-  scenario3      the 11-row pyramid, plain and hit by the bomb from (x, 25)
-  random_box     bomb_box with random x, rotation, spin and speed
-  random_stack   bomb_stack likewise
-Training launches sit on the seed paper's grid (x from -5 to 5 by 0.05, thinned by a stride);
-held-out launches sit halfway between grid points, and random held-out launches come from
-another seed stream, so an evaluation never sees a trained launch.
-"""
+"""The built-in launch sweeps: which scenes a dataset (or an evaluation) runs, held-out launches
+between the training grid's points (docs/DESIGN.md, the learned solve)."""
 import math
 from dataclasses import dataclass
 

@@ -1,13 +1,5 @@
-"""Train a model ensemble (`hybrid-impulse train`): the loop, early stopping, the loss curve.
-
-The ensemble's members are trained together as one batched network (weights stacked
-(members, in, out)), each from its own initialisation and its own shuffle of the rows.
-The loss is in units of METRICS.md's tolerance: per arbiter e = ||P - P_ref|| / tol and
-loss = log(1 + e^2), so a resting contact (0.08 N s) and an impact (1660 N s) weigh alike and
-e <= 1 is exactly "correct". Training stops when the validation loss has not improved for
-`patience` epochs and keeps the best epoch. Runs are reproducible from the seed.
-`hybrid-impulse train` (cli/train.py) runs it from the command line.
-"""
+"""Train a model ensemble (`hybrid-impulse train`): the loop, early stopping, the loss curve
+(docs/DESIGN.md, the learned solve)."""
 import numpy as np
 import torch
 

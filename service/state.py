@@ -1,15 +1,6 @@
 """What the routes share: settings, metrics, the worlds, the learner, the training jobs, and the
-three thread pools that keep slow work apart from cheap work.
-
-Built by the app's lifespan and handed to each route through the `service_state` dependency.
-
-    steps     world stepping, one slice at a time, first come first served: `step_workers` threads
-              step at once (`step_gate`); a slice that ends its request then writes the request's
-              cases on the same thread, outside the gate, so fsyncs overlap without holding a
-              stepping slot and without another thread hop
-    cheap     scene lookups, world creation, resets, models, the buffer's summary (`cheap_workers`)
-    buffer    the deferral buffer's other commits (every 60 steps of a long request)
-"""
+three thread pools (docs/DESIGN.md, the service); built by the app's lifespan, handed to each
+route through the `service_state` dependency."""
 import threading
 from dataclasses import dataclass, field
 from typing import Annotated

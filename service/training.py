@@ -1,12 +1,5 @@
-"""Training jobs: one at a time, run by a background worker, their states kept for the API.
-
-    queued -> running -> succeeded | rejected | superseded | failed
-
-`rejected` is retrain's verdict that the challenger did not beat the current model (which stays
-active); `superseded`: the challenger won, but an operator activated another model while the job
-ran, and that activation stands; `failed` is an exception, after which the active model and the
-buffer are as they were. Only the newest `max_jobs` finished jobs are remembered.
-"""
+"""Training jobs: one at a time, run by a background worker, their states kept for the API
+(docs/DESIGN.md, the service)."""
 import logging
 import threading
 import time

@@ -1,22 +1,5 @@
-"""Adaptive iterations: sequential impulses that stop iterating an arbiter once it has converged.
-
-Every arbiter in the mask gets `min_iterations` passes; in each later (judged) pass an arbiter
-whose impulse increment in that pass fell below its tolerance is frozen and, with `rejoin`,
-comes back only if a neighbour that has not converged pushes one of its bodies afterwards. The
-loop ends when every arbiter is frozen (and untouched), or after `max_iterations` passes;
-joints get every pass. Convergence is judged inside the plain kernel's fast pass (each solve
-returns its increment), so a judged pass costs about what a plain one does. The tolerance is in
-METRICS.md §1's units, its two parts weighted:
-
-    tol = factor * (relative * ||P|| + 0.01 * m_eff * |g| * dt),   m_eff = 1 / (invMass1 + invMass2)
-
-(METRICS.md §1's own tolerance is factor 1, relative 0.05; the default is factor 10, relative 0)
-
-with `P` the arbiter's accumulated (Pn, Pt) over its contact slots and the increment the change
-of those numbers in the last pass. An arbiter freezes only when its increment is strictly
-below the tolerance, so a zero factor never freezes anything and reproduces the plain
-`box2d-lite` iterations bit for bit (the same passes, the same order, the same arithmetic).
-"""
+"""Adaptive iterations: sequential impulses that stop iterating an arbiter once it has converged
+(docs/DESIGN.md, adaptive iterations)."""
 import numba
 import numpy as np
 
@@ -110,20 +93,9 @@ def gravity_tolerances(arb, inv_mass, tolerance_factor, gravity_impulse):
 @numba.njit(cache=True)
 def iterate_adaptive(arb, jt, bodies, min_iterations, max_iterations, tolerance_factor, gravity_dt, solve_mask,
                      joint_mask, check_every=1, rejoin=True, relative_tolerance=RELATIVE):
-    """Up to `max_iterations` passes over the arbiters in solve_mask that have not converged.
-
-    Joints in joint_mask get every pass (they are few; freezing them drifts soft chains).
-    Arbiters outside solve_mask are left alone (a learned solver's accepted predictions, a
-    sleeping island). Returns (arbiter passes, arbiters frozen at the end, passes run).
-
-    Every pass is the plain kernel's arithmetic (point_impulses): arbiters in level order (which
-    keeps every body's sequence of solves, so results equal passes in Box2D-Lite's order), two
-    independent arbiters side by side; each solve also yields its increment, so convergence is judged
-    inside the pass, on passes min_iterations, min_iterations + check_every, ... With
-    `rejoin`, a frozen arbiter whose body an unconverged solve moved after it froze is
-    stale and rejoins the next pass; without, it stays frozen for the rest of the step.
-    `relative_tolerance` is the tolerance's coefficient on ||P|| (METRICS.md §1's 0.05).
-    """
+    """Up to `max_iterations` passes over the arbiters in solve_mask that have not converged, and
+    every pass over the joints in joint_mask; arbiters outside solve_mask (accepted predictions, a
+    sleeping island) are left alone. Returns (arbiter passes, arbiters frozen at the end, passes run)."""
     vel, angvel, inv_mass, inv_inertia = bodies.vel, bodies.angvel, bodies.inv_mass, bodies.inv_inertia
     n_arb = arb.body1.shape[0]
     n_joint = jt.body1.shape[0]

@@ -1,11 +1,5 @@
-"""An order for the sequential-impulse passes that keeps Box2D-Lite's results bit for bit.
-
-An arbiter's solve reads and writes only its two bodies' velocities, so arbiters that share no
-dynamic body commute. Giving each arbiter a level (one more than the last level seen on either
-of its dynamic bodies, in Box2D-Lite's order) and solving level by level visits every body's
-arbiters in the original order, while arbiters in one level are independent: the kernel can
-overlap their dependency chains. Static bodies never change velocity, so they link nothing.
-"""
+"""An order for the sequential-impulse passes that keeps Box2D-Lite's results bit for bit: arbiters
+that share no dynamic body commute, so each level's arbiters are independent."""
 import numba
 import numpy as np
 

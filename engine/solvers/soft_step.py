@@ -1,37 +1,4 @@
-"""The `soft-step` method: substeps, soft contacts and joints, warm starting, relax.
-
-Box2D v3's solver (docs/SOLVERS.md), one step of length dt after collide:
-
-    prepare:  lever arms, effective masses, base separations, soft coefficients
-    substeps times, h = dt / substeps:
-        integrate gravity -> warm start -> solve joints (biased)
-        -> solve contacts (biased, soft: the seam a learned solver replaces)
-        -> integrate positions -> relax joints and contacts (no bias)
-
-Contacts are not collided again inside the step: each contact's separation follows the two
-bodies' motion since the step began. Past Box2D v3's defaults, for the hard cases:
-
-  - speculative margins grow with each body's speed (`speed_margin`): a contact exists as soon as
-    a body could reach another within the step, so a 200 m/s bullet cannot tunnel;
-  - the two points of an arbiter are solved together (`block_solve`, a 2x2 mixed LCP) so a box
-    resting on two corners shares its load exactly instead of rocking;
-  - worlds with a high mass ratio across a contact or joint (`heavy_mass_ratio`) get extra
-    relax passes (`heavy_relax_iterations`) and extra biased passes (`heavy_iterations`), which
-    is where Gauss-Seidel converges slowest;
-  - springs as stiff as the substeps allow (a soft contact sags by F / (m_eff omega^2) under a
-    load F, so stacks sink and, where loads are uneven, lean), and a 1 mm slop.
-
-  - a soft contact resists a tilt with a stiffness set by its bodies' inertia, not by the load
-    it carries, and omega is capped by the substep rate: a tall column buckles, and a heavy box
-    crushes a tower of light ones, once the load outgrows the springs. Each step takes the
-    fewest substeps from `substeps` to `max_substeps` whose springs hold the stacks it has
-    (required_stiffness) and keep its joints from stretching (joint_stretch_stiffness), so only
-    scenes with such stacks or chains pay for more;
-  - overlap push-out (`max_push_speed`) is divided by the depth of the island, since the
-    push-outs down a stack add up (island_push_limits); at its cap, an arbiter's shallower
-    point pushes less than its deeper one (contact_bias), so a column still resists a tilt while
-    it separates, and every step with a push at its cap (prepare_contacts) relaxes once more.
-"""
+"""The `soft-step` method: substeps, soft contacts and joints, warm starting, relax (docs/DESIGN.md, soft-step)."""
 import math
 from collections import namedtuple
 
@@ -110,19 +77,8 @@ def speculative_margins(vel, angvel, half, inv_mass, base, dt, gravity_dv):
 @numba.njit(cache=True)
 def required_stiffness(body1, body2, count, normal, pn, half, angle, inv_mass, inv_inertia, h, g, sag_fraction):
     """The contact stiffness omega^2 (1/s^2) this step's stacks need, from the normal impulses
-    of the last substep (length h) and the weights (gravity g): the larger of two bounds.
-
-    Columns: a soft contact resists a tilt with omega^2 I (I = 1 / (ii1 + ii2), four times that
-    against a static body), whatever its load, so a column of single supports buckles once the
-    weight it carries outgrows that. Tilting every joint k of a chain (k from the base) by theta
-    lowers the load F_k it carries by about h_k (k theta)^2 / 2 (h_k the height of the body on
-    it), so it stands while omega^2 sum(I_k) > sum(h_k k^2 F_k) (a Rayleigh estimate); the
-    same over every run of joints, with the chain above the run rigid, finds a weak joint. F_k is
-    the joint's impulse over h (at most the weight of all dynamic bodies: an impact is no
-    resting load), or the weight of the chain above it where that is more.
-    Sag: a contact carrying F sinks by F / (m omega^2) (m = 1 / (im1 + im2)); it stays below
-    sag_fraction of the thinner body's thickness.
-    """
+    of the last substep (length h) and the weights (gravity g): the larger of the columns' and
+    the sag's bounds (docs/DESIGN.md, soft-step)."""
     n = inv_mass.shape[0]
     supports = np.zeros(n, dtype=np.int64)
     support = np.full(n, -1, dtype=np.int64)

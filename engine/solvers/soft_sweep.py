@@ -1,16 +1,4 @@
-"""soft-step's swept test for fast bodies (issue 17).
-
-Speculative contacts stop a fast body only where collide finds a contact, and Box2D-Lite's
-clipping finds none for a face the body does not yet overlap sideways: a bullet fired downwards
-at a box's upper edge can be above the box when the step begins and past it when it ends. After
-the substeps, every body that moved farther than its own half thickness is swept from its
-start-of-step pose to its end pose against every body it had no contact with; where the sweep
-overlaps one, the body is put back at the last pose before the overlap, keeping its velocity,
-so the next step's collide finds the contact and the solver stops it (Box2D v3's continuous
-step does the same: a time of impact, then the pose there).
-
-Scenes without such bodies are untouched: box2d-lite never calls this.
-"""
+"""soft-step's swept test for fast bodies, put back before their first overlap (docs/DESIGN.md, soft-step)."""
 import numba
 import numpy as np
 

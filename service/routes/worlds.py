@@ -1,12 +1,5 @@
-"""Worlds: create from a scene, inspect, step, reset, delete.
-
-A step request runs in slices of about SLICE_S on the stepping threads, taking turns with every
-other request in arrival order, so a small request never waits for a whole long one. It stops
-early at its budgets (service.world_store.StepRun), and a world a step left over them is refused
-further steps (409) until it is reset. When the deferral buffer cannot take a hybrid world's
-cases (disk full, read-only) the request ends with 503 `buffer_unavailable`, saying how far the
-world got; the cases stay in memory for the world's next request.
-"""
+"""Worlds: create from a scene, inspect, step in slices within budgets, reset, delete
+(docs/DESIGN.md, the service)."""
 import logging
 
 from fastapi import APIRouter, Body, Path, Request, Response
