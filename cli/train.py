@@ -69,4 +69,3 @@ def run(args):
     size = sum(f.stat().st_size for f in Path(path).iterdir())
     print(f"wrote {path} ({size / 1024:.0f} KiB) in {time.time() - started:.0f} s")
     return 0
-

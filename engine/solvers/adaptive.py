@@ -292,4 +292,3 @@ class AdaptiveSolver:
             "arbiter_passes": int(passes),
             "iteration_equivalents": passes / iterated if iterated else 0.0,
         }
-
