@@ -14,7 +14,7 @@ from numba.extending import intrinsic
 from numba.np.arrayobj import make_array, populate_array
 
 from engine.joints import apply_joint_impulse
-from engine.solvers.schedule import masked_levels
+from engine.solvers.schedule import levels
 
 
 
@@ -123,42 +123,61 @@ LANE_ROWS = 10
 
 
 @numba.njit(cache=True)
-def pack_lanes(todo, starts, arb, inv_mass, inv_inertia):
-    """The scheduled arbiters (schedule.masked_levels) as lane groups, level by level: (members
-    (G, LANES) arbiter per lane or -1, bodies (G, 2, LANES), consts (G, CONST_ROWS, LANES),
-    impulses (G, 4, LANES)). A lane past a level's end has its group's first bodies and zero
-    constants: it computes, and nothing reads it."""
+def scheduled_lanes(arb, bodies, solve_mask):
+    """The arbiters in solve_mask in lane groups, level by level (schedule.levels), each level's in
+    Box2D-Lite's order: (members (G, LANES) arbiter per lane or -1, bodies (G, 2, LANES), consts
+    (G, CONST_ROWS, LANES), impulses (G, 4, LANES)). A lane past a level's end has its group's
+    first bodies and zero constants, as has a one-point arbiter's second point: it computes,
+    and nothing reads it."""
+    inv_mass, inv_inertia = bodies.inv_mass, bodies.inv_inertia
+    level, top = levels(arb.body1, arb.body2, inv_mass, bodies.vel.shape[0], solve_mask)
+    # Each level's first group, and where its next arbiter goes.
+    size = np.zeros(top + 1, np.int64)
+    for a in range(level.shape[0]):
+        size[level[a]] += 1
+    first = np.empty(top + 1, np.int64)
     n_groups = 0
-    for lv in range(starts.shape[0] - 1):
-        n_groups += (starts[lv + 1] - starts[lv] + LANES - 1) // LANES
+    for lv in range(1, top + 1):
+        first[lv] = n_groups
+        n_groups += (size[lv] + LANES - 1) // LANES
+    fill = np.zeros(top + 1, np.int64)
     members = np.full((n_groups, LANES), -1, np.int64)
-    bodies = np.empty((n_groups, 2, LANES), np.int64)
-    consts = np.zeros((n_groups, CONST_ROWS, LANES))
-    impulses = np.zeros((n_groups, 4, LANES))
-    g = 0
-    for lv in range(starts.shape[0] - 1):
-        for k in range(starts[lv], starts[lv + 1], LANES):
-            for l in range(LANES):
-                if k + l >= starts[lv + 1]:
-                    bodies[g, 0, l], bodies[g, 1, l] = bodies[g, 0, 0], bodies[g, 1, 0]
-                    continue
-                a = np.uint64(todo[k + l])
-                b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a])
-                members[g, l] = a
-                bodies[g, 0, l], bodies[g, 1, l] = b1, b2
-                q = consts[g]
-                q[IM1, l], q[II1, l], q[IM2, l], q[II2, l] = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
-                q[NX, l], q[NY, l], q[MU, l] = arb.normal[a, 0], arb.normal[a, 1], arb.friction[a]
-                q[TWO, l] = 1.0 if arb.count[a] == 2 else 0.0
-                for c in range(arb.count[a]):
-                    row = POINT_ROW + c * (BIAS + 1)
-                    q[row + R1X, l], q[row + R1Y, l] = arb.r1[a, c, 0], arb.r1[a, c, 1]
-                    q[row + R2X, l], q[row + R2Y, l] = arb.r2[a, c, 0], arb.r2[a, c, 1]
-                    q[row + MASS_N, l], q[row + MASS_T, l] = arb.mass_n[a, c], arb.mass_t[a, c]
-                    q[row + BIAS, l] = arb.bias[a, c]
-                    impulses[g, 2 * c, l], impulses[g, 2 * c + 1, l] = arb.pn[a, c], arb.pt[a, c]
-            g += 1
-    return members, bodies, consts, impulses
+    pairs = np.empty((n_groups, 2, LANES), np.int64)
+    consts = np.empty((n_groups, CONST_ROWS, LANES))
+    impulses = np.empty((n_groups, 4, LANES))
+    for a in range(level.shape[0]):
+        lv = level[a]
+        if lv == 0:
+            continue
+        g = np.uint64(first[lv] + fill[lv] // LANES)
+        l = np.uint64(fill[lv] % LANES)
+        fill[lv] += 1
+        b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a])
+        members[g, l] = a
+        pairs[g, 0, l], pairs[g, 1, l] = b1, b2
+        consts[g, IM1, l], consts[g, II1, l] = inv_mass[b1], inv_inertia[b1]
+        consts[g, IM2, l], consts[g, II2, l] = inv_mass[b2], inv_inertia[b2]
+        consts[g, NX, l], consts[g, NY, l], consts[g, MU, l] = arb.normal[a, 0], arb.normal[a, 1], arb.friction[a]
+        consts[g, TWO, l] = 1.0 if arb.count[a] == 2 else 0.0
+        for c in range(2):
+            row = POINT_ROW + c * (BIAS + 1)
+            used = c < arb.count[a]
+            consts[g, row + R1X, l] = arb.r1[a, c, 0] if used else 0.0
+            consts[g, row + R1Y, l] = arb.r1[a, c, 1] if used else 0.0
+            consts[g, row + R2X, l] = arb.r2[a, c, 0] if used else 0.0
+            consts[g, row + R2Y, l] = arb.r2[a, c, 1] if used else 0.0
+            consts[g, row + MASS_N, l] = arb.mass_n[a, c] if used else 0.0
+            consts[g, row + MASS_T, l] = arb.mass_t[a, c] if used else 0.0
+            consts[g, row + BIAS, l] = arb.bias[a, c] if used else 0.0
+            impulses[g, 2 * c, l] = arb.pn[a, c] if used else 0.0
+            impulses[g, 2 * c + 1, l] = arb.pt[a, c] if used else 0.0
+    for lv in range(1, top + 1):
+        g = first[lv] + (size[lv] - 1) // LANES
+        for l in range(size[lv] % LANES if size[lv] % LANES else LANES, LANES):
+            pairs[g, 0, l], pairs[g, 1, l] = pairs[g, 0, 0], pairs[g, 1, 0]
+            consts[g, :, l] = 0.0
+            impulses[g, :, l] = 0.0
+    return members, pairs, consts, impulses
 
 
 @numba.njit(cache=True)
@@ -223,7 +242,7 @@ def _solve_group(lanes, bodies, q, imp, vel, angvel, accumulate_impulses):
 
 @numba.njit(cache=True)
 def lane_pass(members, bodies, consts, impulses, vel, angvel, accumulate_impulses):
-    """One pass of sequential impulses over pack_lanes' groups, in order (level by level).
+    """One pass of sequential impulses over scheduled_lanes' groups, in order (level by level).
     Lanes past a level's end are solved and not stored; static bodies never change velocity,
     so two lanes storing the same one store the same numbers."""
     lanes = lane_scratch()
@@ -247,13 +266,6 @@ def iterate(arb, jt, bodies, iterations, accumulate_impulses, solve_mask, joint_
     predictions, a sleeping island) and are left alone, so the rest converge around them.
     """
     lane_passes(scheduled_lanes(arb, bodies, solve_mask), arb, jt, bodies, iterations, accumulate_impulses, joint_mask)
-
-
-@numba.njit(cache=True)
-def scheduled_lanes(arb, bodies, solve_mask):
-    """The arbiters in solve_mask, scheduled (schedule.masked_levels) and packed in lane groups."""
-    todo, starts = masked_levels(arb.body1, arb.body2, bodies.inv_mass, bodies.vel.shape[0], solve_mask)
-    return pack_lanes(todo, starts, arb, bodies.inv_mass, bodies.inv_inertia)
 
 
 @numba.njit(cache=True)
