@@ -35,7 +35,7 @@ class World:
     """A scene in motion.
 
     The scene's method (`scene.solver.method`) owns everything after collide; `solver`
-    replaces only its contact solve (see engine/solvers/__init__.py), None meaning the method's
+    replaces only its contact solve (see docs/SOLVER-INTERFACE.md), None meaning the method's
     own analytic solve.
     """
 

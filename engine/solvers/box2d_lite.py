@@ -2,7 +2,7 @@
 
 This is step 5 of the step: a fixed number of passes over every arbiter (in body-index
 order) and then every joint. The passes are inherently sequential, so they live in one numba
-kernel. Arbiters are visited level by level (`schedule.level_order`), which reproduces
+kernel. Arbiters are visited level by level (`schedule.levels`), which reproduces
 Box2D-Lite's order exactly for every body; the arbiters of a level share no dynamic body, so
 they are solved four at a time in the lanes of AVX2 vectors (`lane_pass`), each lane doing
 exactly one arbiter's scalar arithmetic (no fused multiply-adds), so results stay bit for bit.
@@ -109,7 +109,7 @@ def store_pair(vel, angvel, b1, b2, v):
 
 
 # The lane pass: the arbiters of each level in groups of LANES (they share no dynamic body), one
-# arbiter per vector lane. A group's numbers are lane-contiguous, row r of group g at [g, r, l].
+# arbiter per vector lane. A group's numbers are lane-contiguous, row r of group g at [g, r * LANES + l].
 LANES = 4
 # Per-lane constants of a solve (consts): inverse masses, normal, friction, 1.0 for two points,
 # then each point's lever arms, effective masses and bias (R1X .. BIAS at POINT_ROW + 7 c).
@@ -125,10 +125,10 @@ LANE_ROWS = 10
 @numba.njit(cache=True)
 def scheduled_lanes(arb, bodies, solve_mask):
     """The arbiters in solve_mask in lane groups, level by level (schedule.levels), each level's in
-    Box2D-Lite's order: (members (G, LANES) arbiter per lane or -1, bodies (G, 2, LANES), consts
-    (G, CONST_ROWS, LANES), impulses (G, 4, LANES)). A lane past a level's end has its group's
-    first bodies and zero constants, as has a one-point arbiter's second point: it computes,
-    and nothing reads it."""
+    Box2D-Lite's order: (members (G, LANES) arbiter per lane or -1, bodies (G, 2 * LANES), consts
+    (G, CONST_ROWS * LANES), impulses (G, 4 * LANES)), row r of lane l at r * LANES + l. A lane
+    past a level's end has its group's first bodies and zero constants, as has a one-point
+    arbiter's second point: it computes, and nothing reads it."""
     inv_mass, inv_inertia = bodies.inv_mass, bodies.inv_inertia
     level, top = levels(arb.body1, arb.body2, inv_mass, bodies.vel.shape[0], solve_mask)
     # Each level's first group, and where its next arbiter goes.
@@ -142,41 +142,42 @@ def scheduled_lanes(arb, bodies, solve_mask):
         n_groups += (size[lv] + LANES - 1) // LANES
     fill = np.zeros(top + 1, np.int64)
     members = np.full((n_groups, LANES), -1, np.int64)
-    pairs = np.empty((n_groups, 2, LANES), np.int64)
-    consts = np.empty((n_groups, CONST_ROWS, LANES))
-    impulses = np.empty((n_groups, 4, LANES))
+    pairs = np.empty((n_groups, 2 * LANES), np.int64)
+    consts = np.empty((n_groups, CONST_ROWS * LANES))
+    impulses = np.empty((n_groups, 4 * LANES))
     for a in range(level.shape[0]):
         lv = level[a]
         if lv == 0:
             continue
-        g = np.uint64(first[lv] + fill[lv] // LANES)
-        l = np.uint64(fill[lv] % LANES)
+        g = first[lv] + fill[lv] // LANES
+        l = fill[lv] % LANES
         fill[lv] += 1
         b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a])
         members[g, l] = a
-        pairs[g, 0, l], pairs[g, 1, l] = b1, b2
-        consts[g, IM1, l], consts[g, II1, l] = inv_mass[b1], inv_inertia[b1]
-        consts[g, IM2, l], consts[g, II2, l] = inv_mass[b2], inv_inertia[b2]
-        consts[g, NX, l], consts[g, NY, l], consts[g, MU, l] = arb.normal[a, 0], arb.normal[a, 1], arb.friction[a]
-        consts[g, TWO, l] = 1.0 if arb.count[a] == 2 else 0.0
+        pairs[g, l], pairs[g, LANES + l] = b1, b2
+        consts[g, IM1 * LANES + l], consts[g, II1 * LANES + l] = inv_mass[b1], inv_inertia[b1]
+        consts[g, IM2 * LANES + l], consts[g, II2 * LANES + l] = inv_mass[b2], inv_inertia[b2]
+        consts[g, NX * LANES + l], consts[g, NY * LANES + l] = arb.normal[a, 0], arb.normal[a, 1]
+        consts[g, MU * LANES + l] = arb.friction[a]
+        consts[g, TWO * LANES + l] = 1.0 if arb.count[a] == 2 else 0.0
         for c in range(2):
             row = POINT_ROW + c * (BIAS + 1)
             used = c < arb.count[a]
-            consts[g, row + R1X, l] = arb.r1[a, c, 0] if used else 0.0
-            consts[g, row + R1Y, l] = arb.r1[a, c, 1] if used else 0.0
-            consts[g, row + R2X, l] = arb.r2[a, c, 0] if used else 0.0
-            consts[g, row + R2Y, l] = arb.r2[a, c, 1] if used else 0.0
-            consts[g, row + MASS_N, l] = arb.mass_n[a, c] if used else 0.0
-            consts[g, row + MASS_T, l] = arb.mass_t[a, c] if used else 0.0
-            consts[g, row + BIAS, l] = arb.bias[a, c] if used else 0.0
-            impulses[g, 2 * c, l] = arb.pn[a, c] if used else 0.0
-            impulses[g, 2 * c + 1, l] = arb.pt[a, c] if used else 0.0
+            consts[g, (row + R1X) * LANES + l] = arb.r1[a, c, 0] if used else 0.0
+            consts[g, (row + R1Y) * LANES + l] = arb.r1[a, c, 1] if used else 0.0
+            consts[g, (row + R2X) * LANES + l] = arb.r2[a, c, 0] if used else 0.0
+            consts[g, (row + R2Y) * LANES + l] = arb.r2[a, c, 1] if used else 0.0
+            consts[g, (row + MASS_N) * LANES + l] = arb.mass_n[a, c] if used else 0.0
+            consts[g, (row + MASS_T) * LANES + l] = arb.mass_t[a, c] if used else 0.0
+            consts[g, (row + BIAS) * LANES + l] = arb.bias[a, c] if used else 0.0
+            impulses[g, (2 * c) * LANES + l] = arb.pn[a, c] if used else 0.0
+            impulses[g, (2 * c + 1) * LANES + l] = arb.pt[a, c] if used else 0.0
     for lv in range(1, top + 1):
         g = first[lv] + (size[lv] - 1) // LANES
         for l in range(size[lv] % LANES if size[lv] % LANES else LANES, LANES):
-            pairs[g, 0, l], pairs[g, 1, l] = pairs[g, 0, 0], pairs[g, 1, 0]
-            consts[g, :, l] = 0.0
-            impulses[g, :, l] = 0.0
+            pairs[g, l], pairs[g, LANES + l] = pairs[g, 0], pairs[g, LANES]
+            consts[g, l::LANES] = 0.0
+            impulses[g, l::LANES] = 0.0
     return members, pairs, consts, impulses
 
 
@@ -188,24 +189,24 @@ def unpack_impulses(members, impulses, arb):
             if members[g, l] >= 0:
                 a = np.uint64(members[g, l])
                 for c in range(arb.count[a]):
-                    arb.pn[a, c], arb.pt[a, c] = impulses[g, 2 * c, l], impulses[g, 2 * c + 1, l]
+                    arb.pn[a, c], arb.pt[a, c] = impulses[g, 2 * c * LANES + l], impulses[g, (2 * c + 1) * LANES + l]
 
 
 @intrinsic
 def lane_scratch(typingctx):
-    """A (LANE_ROWS, LANES) float64 array on the stack of the calling kernel (never return it).
+    """A LANE_ROWS x LANES float64 array, flat, on the stack of the calling kernel (never return it).
 
     LLVM can prove that stack memory aliases none of the arbiter and body arrays, so the lane
     loop, which loads from those and stores only here, vectorizes without runtime checks (a
     heap scratch array defeats it)."""
-    array_type = types.Array(types.float64, 2, "C")
+    array_type = types.Array(types.float64, 1, "C")
 
     def codegen(context, builder, signature, args):
         data = cgutils.alloca_once(builder, context.get_value_type(types.float64), size=LANE_ROWS * LANES)
         scratch = make_array(array_type)(context, builder)
         intp = lambda k: context.get_constant(types.intp, k)
-        populate_array(scratch, data=data, shape=[intp(LANE_ROWS), intp(LANES)],
-                       strides=[intp(LANES * 8), intp(8)], itemsize=intp(8), meminfo=None)
+        populate_array(scratch, data=data, shape=[intp(LANE_ROWS * LANES)], strides=[intp(8)], itemsize=intp(8),
+                       meminfo=None)
         return scratch._getvalue()
 
     return array_type(), codegen
@@ -213,31 +214,35 @@ def lane_scratch(typingctx):
 
 @numba.njit(inline="always")
 def _lane_point(v, q, l, row, pn, pt, accumulate_impulses):
-    """point_impulses for the point at `row` of lane l of a group's constants q."""
-    return point_impulses(v[0], v[1], v[2], v[3], v[4], v[5], q[IM1, l], q[II1, l], q[IM2, l], q[II2, l],
-                          q[NX, l], q[NY, l], q[row + R1X, l], q[row + R1Y, l], q[row + R2X, l],
-                          q[row + R2Y, l], q[row + MASS_N, l], q[row + MASS_T, l], q[row + BIAS, l],
-                          pn, pt, q[MU, l], accumulate_impulses)
+    """point_impulses for the point at `row` of lane l of a group's constants q (flat: row r, lane l
+    at r * LANES + l, so that every offset is a constant)."""
+    return point_impulses(v[0], v[1], v[2], v[3], v[4], v[5], q[IM1 * LANES + l], q[II1 * LANES + l],
+                          q[IM2 * LANES + l], q[II2 * LANES + l], q[NX * LANES + l], q[NY * LANES + l],
+                          q[(row + R1X) * LANES + l], q[(row + R1Y) * LANES + l], q[(row + R2X) * LANES + l],
+                          q[(row + R2Y) * LANES + l], q[(row + MASS_N) * LANES + l], q[(row + MASS_T) * LANES + l],
+                          q[(row + BIAS) * LANES + l], pn, pt, q[MU * LANES + l], accumulate_impulses)
 
 
 @numba.njit(inline="always")
 def _solve_group(lanes, bodies, q, imp, vel, angvel, accumulate_impulses):
-    """One pass over a group's arbiters into `lanes`, storing nothing else. Each lane does one
-    arbiter's scalar arithmetic in the same order; both points are always solved, and a
-    one-point arbiter keeps its first point's velocities (a select: lanes never branch)."""
+    """One pass over a group's arbiters (its rows flat, as in _lane_point) into `lanes`, storing
+    nothing else. Each lane does one arbiter's scalar arithmetic in the same order; both points
+    are always solved, and a one-point arbiter keeps its first point's velocities (a select:
+    lanes never branch)."""
     for l in range(LANES):
-        v = load_pair(vel, angvel, bodies[0, l], bodies[1, l])
-        p0 = _lane_point(v, q, l, POINT_ROW, imp[PN0, l], imp[PT0, l], accumulate_impulses)
-        p1 = _lane_point(p0, q, l, POINT_ROW + BIAS + 1, imp[PN1, l], imp[PT1, l], accumulate_impulses)
-        two = q[TWO, l] != 0.0
-        lanes[V1X, l] = p1[0] if two else p0[0]
-        lanes[V1Y, l] = p1[1] if two else p0[1]
-        lanes[W1, l] = p1[2] if two else p0[2]
-        lanes[V2X, l] = p1[3] if two else p0[3]
-        lanes[V2Y, l] = p1[4] if two else p0[4]
-        lanes[W2, l] = p1[5] if two else p0[5]
-        lanes[PN0, l], lanes[PT0, l] = p0[6], p0[7]
-        lanes[PN1, l], lanes[PT1, l] = p1[6], p1[7]
+        v = load_pair(vel, angvel, bodies[l], bodies[LANES + l])
+        p0 = _lane_point(v, q, l, POINT_ROW, imp[PN0 * LANES + l], imp[PT0 * LANES + l], accumulate_impulses)
+        p1 = _lane_point(p0, q, l, POINT_ROW + BIAS + 1, imp[PN1 * LANES + l], imp[PT1 * LANES + l],
+                         accumulate_impulses)
+        two = q[TWO * LANES + l] != 0.0
+        lanes[V1X * LANES + l] = p1[0] if two else p0[0]
+        lanes[V1Y * LANES + l] = p1[1] if two else p0[1]
+        lanes[W1 * LANES + l] = p1[2] if two else p0[2]
+        lanes[V2X * LANES + l] = p1[3] if two else p0[3]
+        lanes[V2Y * LANES + l] = p1[4] if two else p0[4]
+        lanes[W2 * LANES + l] = p1[5] if two else p0[5]
+        lanes[PN0 * LANES + l], lanes[PT0 * LANES + l] = p0[6], p0[7]
+        lanes[PN1 * LANES + l], lanes[PT1 * LANES + l] = p1[6], p1[7]
 
 
 @numba.njit(cache=True)
@@ -248,13 +253,13 @@ def lane_pass(members, bodies, consts, impulses, vel, angvel, accumulate_impulse
     lanes = lane_scratch()
     for g in range(members.shape[0]):
         _solve_group(lanes, bodies[g], consts[g], impulses[g], vel, angvel, accumulate_impulses)
-        for l in range(LANES):
-            impulses[g, PN0, l], impulses[g, PT0, l] = lanes[PN0, l], lanes[PT0, l]
-            impulses[g, PN1, l], impulses[g, PT1, l] = lanes[PN1, l], lanes[PT1, l]
+        for r in range(4 * LANES):
+            impulses[g, r] = lanes[r]
         for l in range(LANES):
             if members[g, l] >= 0:
-                store_pair(vel, angvel, bodies[g, 0, l], bodies[g, 1, l],
-                           (lanes[V1X, l], lanes[V1Y, l], lanes[W1, l], lanes[V2X, l], lanes[V2Y, l], lanes[W2, l]))
+                store_pair(vel, angvel, bodies[g, l], bodies[g, LANES + l],
+                           (lanes[V1X * LANES + l], lanes[V1Y * LANES + l], lanes[W1 * LANES + l],
+                            lanes[V2X * LANES + l], lanes[V2Y * LANES + l], lanes[W2 * LANES + l]))
 
 
 @numba.njit(cache=True)

@@ -1,7 +1,7 @@
 """The `box2d-lite` method: collide -> pre-step -> contact solve -> integrate velocities.
 
 Without sleeping a step runs in as few numba calls as its solver allows (which, for which
-solver: engine/solvers/__init__.py; the same kernels, bit for bit: engine/solvers/whole_step.py).
+solver: docs/SOLVER-INTERFACE.md; the same kernels, bit for bit: engine/solvers/whole_step.py).
 """
 import numpy as np
 

@@ -1,19 +1,10 @@
-"""The whole `box2d-lite` step in one numba call, for the method's own analytic solves, and the
-collide phase in one call for every other solver.
+"""The whole `box2d-lite` step in one numba call (the method's own solves), and the collide phase
+in one call for every other solver: the same kernels in the same order as the separate calls, so
+the same results, without their dispatch (docs/DESIGN.md, one kernel call per step).
 
-A step made of separate kernel calls pays numba's dispatch for each: typing and unboxing the
-arbiter and joint namedtuples on the way in and boxing a fresh arbiter store on the way out
-cost more than the broad phase, collide and pre-step arithmetic of a small scene. Here the
-step's phases (broad phase -> collide -> forces -> pre-step -> plain or adaptive passes ->
-integrate velocities) are the same kernels called in the same order from inside one kernel, so
-the results are bit for bit those of the step made of separate calls; only the dispatch goes.
-
-`collide_phase` is the step up to the contact solve (broad phase -> collide -> forces ->
-pre-step), returning the arbiters flat and their views. Box2DLiteMethod.whole_step runs it for any solver
-other than its own (then that solver's solve and integrate), and a WholeStepSolver (the
-learner's) calls it from inside its own kernel, so its solve runs in the same call. Those
-kernels take the step's inputs as Box2DLiteMethod.step_inputs builds them and `unpack` them
-into a Step inside.
+`collide_phase` (broad phase -> collide -> forces -> pre-step) returns the arbiters flat and their
+views; Box2DLiteMethod.whole_step runs it before another solver's solve, and a WholeStepSolver's
+kernel calls it inside, from Box2DLiteMethod.step_inputs' tuples (`unpack` names them).
 """
 import inspect
 from collections import namedtuple
