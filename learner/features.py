@@ -185,7 +185,7 @@ def extract_into(arb, bodies, warm, previous, g_dt, neighbours, rounds, mode, g_
     # has none: 0 / s compresses to 0, which the feature columns hold there).
     raw = np.zeros((N_SQUASHED, n_arb))
     for a in range(n_arb):
-        b1, b2 = arb.body1[a], arb.body2[a]
+        b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a])
         im1, im2 = inv_mass[b1], inv_mass[b2]
         m_eff[a] = 1.0 / (im1 + im2)
         p2 = 0.0
@@ -251,7 +251,7 @@ def extract_into(arb, bodies, warm, previous, g_dt, neighbours, rounds, mode, g_
         o = n_arb_feats + 28
         for a in range(n_arb):
             for side in range(2):
-                b = arb.body1[a] if side == 0 else arb.body2[a]
+                b = np.uint64(arb.body1[a] if side == 0 else arb.body2[a])
                 # A static body (the ground) touches everything: its neighbours say nothing.
                 if inv_mass[b] == 0.0:
                     continue

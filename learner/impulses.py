@@ -15,7 +15,7 @@ def apply_impulses(arb, mask, p, bodies):
     for a in range(arb.body1.shape[0]):
         if not mask[a]:
             continue
-        b1, b2 = arb.body1[a], arb.body2[a]
+        b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a])
         nx, ny = arb.normal[a, 0], arb.normal[a, 1]
         tx, ty = ny, -nx
         for c in range(arb.count[a]):
@@ -38,12 +38,12 @@ def touching_deferred(arb, accept, inv_mass):
     has_deferred = np.zeros(n_bodies, dtype=np.bool_)
     for a in range(arb.body1.shape[0]):
         if not accept[a]:
-            has_deferred[arb.body1[a]] = True
-            has_deferred[arb.body2[a]] = True
+            has_deferred[np.uint64(arb.body1[a])] = True
+            has_deferred[np.uint64(arb.body2[a])] = True
     out = np.zeros(arb.body1.shape[0], dtype=np.bool_)
     for a in range(arb.body1.shape[0]):
         if accept[a]:
-            b1, b2 = arb.body1[a], arb.body2[a]
+            b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a])
             if (inv_mass[b1] != 0.0 and has_deferred[b1]) or (inv_mass[b2] != 0.0 and has_deferred[b2]):
                 out[a] = True
     return out

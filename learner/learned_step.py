@@ -54,7 +54,7 @@ def residuals(arb, mask, bodies):
     for a in range(n):
         if not mask[a]:
             continue
-        b1, b2 = arb.body1[a], arb.body2[a]
+        b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a])
         im1, ii1, im2, ii2 = bodies.inv_mass[b1], bodies.inv_inertia[b1], bodies.inv_mass[b2], bodies.inv_inertia[b2]
         v = load_pair(bodies.vel, bodies.angvel, b1, b2)
         change2 = 0.0

@@ -37,7 +37,7 @@ def _tracked_point(v, a, c, im1, ii1, im2, ii2, arb, packed):
 @numba.njit(inline="always")
 def _tracked_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia):
     """One pass over arbiter a's points; returns its squared increment and squared impulse."""
-    b1, b2 = arb.body1[a], arb.body2[a]
+    b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a])
     im1, ii1, im2, ii2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
     v = load_pair(vel, angvel, b1, b2)
     inc2 = 0.0
@@ -54,7 +54,7 @@ def _tracked_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia):
 def _tracked_two(a, b, arb, packed, vel, angvel, inv_mass, inv_inertia):
     """_tracked_one for two independent two-point arbiters, interleaved in straight-line code
     so their dependency chains overlap."""
-    a1, a2, b1, b2 = arb.body1[a], arb.body2[a], arb.body1[b], arb.body2[b]
+    a1, a2, b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a]), np.uint64(arb.body1[b]), np.uint64(arb.body2[b])
     ima1, iia1, ima2, iia2 = inv_mass[a1], inv_inertia[a1], inv_mass[a2], inv_inertia[a2]
     imb1, iib1, imb2, iib2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
     va = load_pair(vel, angvel, a1, a2)
@@ -108,8 +108,8 @@ def iterate_adaptive(arb, jt, bodies, min_iterations, max_iterations, tolerance_
 
     # The bodies whose touches make an arbiter stale: a static body never moves, so it reads
     # the extra slot past the bodies, which no solve writes.
-    moved1 = np.empty(n_arb, np.int64)
-    moved2 = np.empty(n_arb, np.int64)
+    moved1 = np.empty(n_arb, np.uint64)
+    moved2 = np.empty(n_arb, np.uint64)
     for a in range(n_arb):
         b1, b2 = arb.body1[a], arb.body2[a]
         moved1[a] = b1 if inv_mass[b1] != 0.0 else vel.shape[0]
@@ -137,7 +137,7 @@ def iterate_adaptive(arb, jt, bodies, min_iterations, max_iterations, tolerance_
                 for k in range(starts[lv], starts[lv + 1]):
                     # Branch-free: whether an arbiter is frozen or stale is data, and
                     # mispredicted branches here cost as much as a sparse pass's solves.
-                    a = order[k]
+                    a = np.uint64(order[k])
                     at = frozen_at[a]
                     stale = (touched[moved1[a]] > at) | (touched[moved2[a]] > at)
                     take = solve_mask[a] & ((at < 0) | (rejoin & stale))
@@ -157,9 +157,9 @@ def iterate_adaptive(arb, jt, bodies, min_iterations, max_iterations, tolerance_
             k = todo_starts[lv]
             end = todo_starts[lv + 1]
             while k < end:
-                a = todo[k]
+                a = np.uint64(todo[k])
                 if k + 1 < end and count[a] == 2 and count[todo[k + 1]] == 2:
-                    b = todo[k + 1]
+                    b = np.uint64(todo[k + 1])
                     inc_a, p_a, inc_b, p_b = _tracked_two(a, b, arb, packed, vel, angvel, inv_mass,
                                                           inv_inertia)
                     if judge:
@@ -168,15 +168,15 @@ def iterate_adaptive(arb, jt, bodies, min_iterations, max_iterations, tolerance_
                             frozen_at[a] = seq
                             frozen += 1
                         else:
-                            touched[arb.body1[a]] = seq
-                            touched[arb.body2[a]] = seq
+                            touched[np.uint64(arb.body1[a])] = seq
+                            touched[np.uint64(arb.body2[a])] = seq
                         seq += 1
                         if below_tolerance(inc_b, p_b, relative_tol, gravity_tol[b]):
                             frozen_at[b] = seq
                             frozen += 1
                         else:
-                            touched[arb.body1[b]] = seq
-                            touched[arb.body2[b]] = seq
+                            touched[np.uint64(arb.body1[b])] = seq
+                            touched[np.uint64(arb.body2[b])] = seq
                     else:
                         seq += 2
                     k += 2
@@ -188,8 +188,8 @@ def iterate_adaptive(arb, jt, bodies, min_iterations, max_iterations, tolerance_
                             frozen_at[a] = seq
                             frozen += 1
                         else:
-                            touched[arb.body1[a]] = seq
-                            touched[arb.body2[a]] = seq
+                            touched[np.uint64(arb.body1[a])] = seq
+                            touched[np.uint64(arb.body2[a])] = seq
                     k += 1
         for j in range(n_joint):
             if joint_mask[j]:
