@@ -178,21 +178,13 @@ def copy_row(src, i, n_src, dst, k, n_dst, blocks):
 
 @numba.njit(cache=True)
 def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old_fl, old_it, warm_starting, awake=None):
-    """Collide every candidate pair and carry matching contacts' impulses over from the last
-    step's store, flat (old_fl, old_it): this step's store flat, (float64 array, int64 array), and
-    its views (from_flat).
+    """Collide every candidate pair (sorted by (body1, body2), as the last step's store (old_fl,
+    old_it) is, so the match is a merge walk) and carry each contact's impulses over from the old
+    contact with its feature id when warm starting: this step's store flat (fl, it) and its views.
 
-    cos and sin are of each body's rotation. margin[i] is body i's share of the speculative
-    distance: a pair keeps points up to margin[b1] + margin[b2] apart (all zeros for box2d-lite:
-    touching or penetrating only). `pairs` and `old` are both sorted by (body1, body2), so the
-    match is a merge walk. A pair without contacts has no arbiter; a new contact whose feature id
-    matches an old contact of the same pair inherits its accumulated impulses when warm starting.
-    With `awake` (per body; static bodies False), a pair with no awake body keeps its old arbiter
-    as it was: neither body has moved, so colliding again would give the same one.
-
-    Two passes: the narrow phase of every pair into a scratch of the touching ones, then the
-    store made at its final size and filled, so that only the blocks that start at zero are
-    zeroed and nothing is moved after."""
+    margin[i] is body i's share of the speculative distance (zeros for box2d-lite). With `awake`
+    (per body), a pair with no awake body keeps its old arbiter as it was. The narrow phase fills
+    a scratch of the touching pairs first, so the store is made once at its final size."""
     old = from_flat(old_fl, old_it)
     n_pairs = pairs.shape[0]
     # Per touching pair: normal, the two points and separations; its pair, count and features.

@@ -164,6 +164,16 @@ def _fatten(box, i, half, inv_mass, reach, fat):
     fat[i, 3] = box[i, 3] + pad + max(reach[i, 1], 0.0)
 
 
+@numba.njit(inline="always")
+def _all_finite(x):
+    """Every number of a 2-D array finite, without np.isfinite's temporary array."""
+    for i in range(x.shape[0]):
+        for k in range(x.shape[1]):
+            if not np.isfinite(x[i, k]):
+                return False
+    return True
+
+
 @numba.njit(cache=True)
 def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt):
     """overlapping_pairs' pairs or a superset of them, in (i, j) order, from the pair cache
@@ -172,7 +182,7 @@ def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt):
     n = pos.shape[0]
     box = rotated_bounds(pos, cos, sin, half, margin)
     reach = (AHEAD_STEPS * dt) * vel
-    if not (np.isfinite(box).all() and np.isfinite(reach).all()):
+    if not (_all_finite(box) and _all_finite(reach)):
         # A body gone to infinity or NaN: exactly the sweep's pairs (a superset could collide
         # non-finite pairs the sweep never offers, and NaN fat bounds could lose pairs), and
         # the cache starts again.
