@@ -237,7 +237,7 @@ class World:
         This is the state the box2d-lite contact solve sees (teacher forcing records it).
         """
         awake = None if self.sleep is None else self.sleep.awake
-        prestep_phase(self.arbiters, self.joints, self.bodies, self.dt, self.gravity[0], self.gravity[1],
+        prestep_phase(self.arbiters, self.joints, self.bodies, self.dt, *self.gravity.tolist(),
                       BIAS_FACTOR if self.position_correction else 0.0, ALLOWED_PENETRATION,
                       self.accumulate_impulses, self.position_correction, self.warm_starting, awake,
                       None if awake is None else self.arbiter_awake, None if awake is None else self.joint_awake)

@@ -116,7 +116,8 @@ LANES = 4
 IM1, II1, IM2, II2, NX, NY, MU, TWO = range(8)
 POINT_ROW = 8
 CONST_ROWS = POINT_ROW + 2 * (BIAS + 1)
-# Accumulated impulses (impulses) and the pass's results (the stack scratch, velocities first).
+# The rows of the accumulated impulses (impulses), which are also the first rows of the pass's
+# results (the stack scratch), then the velocities.
 PN0, PT0, PN1, PT1 = range(4)
 V1X, V1Y, W1, V2X, V2Y, W2 = range(4, 10)
 LANE_ROWS = 10
@@ -174,7 +175,7 @@ def scheduled_lanes(arb, bodies, solve_mask):
             impulses[g, (2 * c + 1) * LANES + l] = arb.pt[a, c] if used else 0.0
     for lv in range(1, top + 1):
         g = first[lv] + (size[lv] - 1) // LANES
-        for l in range(size[lv] % LANES if size[lv] % LANES else LANES, LANES):
+        for l in range((size[lv] - 1) % LANES + 1, LANES):
             pairs[g, l], pairs[g, LANES + l] = pairs[g, 0], pairs[g, LANES]
             consts[g, l::LANES] = 0.0
             impulses[g, l::LANES] = 0.0
@@ -253,7 +254,7 @@ def lane_pass(members, bodies, consts, impulses, vel, angvel, accumulate_impulse
     lanes = lane_scratch()
     for g in range(members.shape[0]):
         _solve_group(lanes, bodies[g], consts[g], impulses[g], vel, angvel, accumulate_impulses)
-        for r in range(4 * LANES):
+        for r in range((PT1 + 1) * LANES):  # the impulse rows, the same in both
             impulses[g, r] = lanes[r]
         for l in range(LANES):
             if members[g, l] >= 0:
