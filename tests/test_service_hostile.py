@@ -179,7 +179,10 @@ def test_a_13_mb_body_gets_its_413_in_urllib_and_httpx(server):
 
 
 def test_a_client_that_hangs_up_frees_its_step(tmp_path):
-    with running_server(tmp_path / "data", tmp_path / "server.log") as (_, url):
+    # A work budget past the request's 10,000 steps, so that only the hang-up can end it early,
+    # however fast the engine steps (10,000 steps of this scene take far longer than the client waits).
+    work = 10_000 * 1400 * 100 * 2
+    with running_server(tmp_path / "data", tmp_path / "server.log", "--max-request-work", str(work)) as (_, url):
         with httpx.Client(base_url=url, timeout=60) as http:
             world = http.post("/v1/worlds", json={"spec": sustained_spec(), "solver": "analytic"}).json()
             step_url = f"{url}/v1/worlds/{world['world_id']}/step"
@@ -188,7 +191,6 @@ def test_a_client_that_hangs_up_frees_its_step(tmp_path):
             start = time.perf_counter()
             seen = http.get(f"/v1/worlds/{world['world_id']}").json()  # waits for the world's request to end
             waited = time.perf_counter() - start
-            # Left alone, the request would run to its work budget: hundreds of steps more.
             later = http.get(f"/v1/worlds/{world['world_id']}").json()
     assert waited < 3.0 and later["step"] == seen["step"]
-    assert 0 < seen["step"] < Settings().max_request_work // (1400 * 100)
+    assert 0 < seen["step"] < 10_000
