@@ -166,6 +166,20 @@ def from_flat(fl, it):
     )
 
 
+# What the warm-start merge reads of the last step's store: the pairs, counts, feature ids and
+# impulses, as views without the other eleven blocks (each view costs a reshape and a reference).
+WarmStarts = namedtuple("WarmStarts", ["body1", "body2", "count", "feature", "pn", "pt", "pnb"])
+
+
+@numba.njit(cache=True)
+def warm_starts_from_flat(fl, it):
+    """from_flat's blocks that the warm-start merge reads (the same offsets)."""
+    n = it.shape[0] // INT_WIDTH
+    return WarmStarts(it[0:n], it[n:2 * n], it[2 * n:3 * n], it[3 * n:5 * n].reshape((n, 2)),
+                      fl[9 * n:11 * n].reshape((n, 2)), fl[11 * n:13 * n].reshape((n, 2)),
+                      fl[13 * n:15 * n].reshape((n, 2)))
+
+
 @numba.njit(inline="always")
 def copy_row(src, i, n_src, dst, k, n_dst, blocks):
     """Row i of every block of a flat array of n_src rows into row k of one of n_dst rows."""
@@ -185,7 +199,7 @@ def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old_fl, old_it
     margin[i] is body i's share of the speculative distance (zeros for box2d-lite). With `awake`
     (per body), a pair with no awake body keeps its old arbiter as it was. The narrow phase fills
     a scratch of the touching pairs first, so the store is made once at its final size."""
-    old = from_flat(old_fl, old_it)
+    old = warm_starts_from_flat(old_fl, old_it)
     n_pairs = pairs.shape[0]
     # Per touching pair: normal, the two points and separations; its pair, count and features.
     found = np.empty((n_pairs, 8))

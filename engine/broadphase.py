@@ -74,36 +74,59 @@ def sweep_pairs(box, axes, inv_mass):
     n = box.shape[0]
     lo_s, hi_s, lo_o, hi_o = axes
     order = np.argsort(box[:, lo_s], kind="mergesort")
+    start = np.empty(n)  # each body's sweep-axis start, in sweep order
+    for a in range(n):
+        start[a] = box[np.uint64(order[a]), lo_s]
     capacity = 4 * n + 16
-    keys = np.empty(capacity, dtype=np.int64)
+    found = np.empty((capacity, 2), dtype=np.int64)
     count = 0
-    active = np.empty(n, dtype=np.int64)
-    n_active = 0
-    for idx in range(n):
-        i = order[idx]
-        # Drop bodies whose bound ends before this one starts.
-        kept = 0
-        for a in range(n_active):
-            j = active[a]
-            if box[j, hi_s] >= box[i, lo_s]:
-                active[kept] = j
-                kept += 1
-        n_active = kept
-        for a in range(n_active):
-            j = active[a]
+    for a in range(n):
+        i = np.uint64(order[a])
+        end = box[i, hi_s]
+        for b in range(a + 1, n):
+            # Sorted by start: once a body starts past this one's end, so do the rest (a NaN
+            # end or start pairs with nothing along the axis, as its comparisons are false).
+            if not start[b] <= end:
+                break
+            j = np.uint64(order[b])
             if box[j, lo_o] > box[i, hi_o] or box[i, lo_o] > box[j, hi_o]:
                 continue
             if inv_mass[i] == 0.0 and inv_mass[j] == 0.0:
                 continue
-            lo, hi = (i, j) if i < j else (j, i)
             if count == capacity:
-                keys = _grown(keys, count)
-                capacity = keys.shape[0]
-            keys[count] = lo * n + hi
+                found = _grown_pairs(found, count)
+                capacity = found.shape[0]
+            found[count, 0] = min(i, j)
+            found[count, 1] = max(i, j)
             count += 1
-        active[n_active] = i
-        n_active += 1
-    return _pairs_of_keys(np.sort(keys[:count]), n)
+    # Sorted by the higher index, then stably by the lower one: (i, j) order in O(pairs + n).
+    by_hi = _counting_pass(found, count, n, 1)
+    return _counting_pass(by_hi, count, n, 0)
+
+
+@numba.njit(cache=True)
+def _grown_pairs(found, count):
+    grown = np.empty((2 * found.shape[0], 2), dtype=np.int64)
+    grown[:count] = found[:count]
+    return grown
+
+
+@numba.njit(cache=True)
+def _counting_pass(pairs, count, n, column):
+    """pairs[:count] stably sorted by their `column` (a body index below n), as a new array."""
+    starts = np.zeros(n + 1, dtype=np.int64)
+    for k in range(count):
+        starts[np.uint64(pairs[k, column]) + np.uint64(1)] += 1
+    for i in range(n):
+        starts[i + 1] += starts[i]
+    out = np.empty((count, 2), dtype=np.int64)
+    for k in range(count):
+        key = np.uint64(pairs[k, column])
+        slot = np.uint64(starts[key])
+        starts[key] += 1
+        out[slot, 0] = pairs[k, 0]
+        out[slot, 1] = pairs[k, 1]
+    return out
 
 
 @numba.njit(cache=True)
@@ -164,16 +187,6 @@ def _fatten(box, i, half, inv_mass, reach, fat):
     fat[i, 3] = box[i, 3] + pad + max(reach[i, 1], 0.0)
 
 
-@numba.njit(inline="always")
-def _all_finite(x):
-    """Every number of a 2-D array finite, without np.isfinite's temporary array."""
-    for i in range(x.shape[0]):
-        for k in range(x.shape[1]):
-            if not np.isfinite(x[i, k]):
-                return False
-    return True
-
-
 @numba.njit(cache=True)
 def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt):
     """overlapping_pairs' pairs or a superset of them, in (i, j) order, from the pair cache
@@ -181,25 +194,29 @@ def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt):
     vel and dt stretch a rebuilt fat bound the way its body moves."""
     n = pos.shape[0]
     box = rotated_bounds(pos, cos, sin, half, margin)
-    reach = (AHEAD_STEPS * dt) * vel
-    if not (_all_finite(box) and _all_finite(reach)):
-        # A body gone to infinity or NaN: exactly the sweep's pairs (a superset could collide
-        # non-finite pairs the sweep never offers, and NaN fat bounds could lose pairs), and
-        # the cache starts again.
-        cache[CACHE_VALID] = 0
-        return sweep_pairs(box, sweep_axes(pos), inv_mass)
-    escaped = np.zeros(n, np.bool_)
-    n_escaped = n
-    if cache[CACHE_VALID]:
-        n_escaped = 0
-        for i in range(n):
-            if not (box[i, 0] >= fat[i, 0] and box[i, 1] >= fat[i, 1]
-                    and box[i, 2] <= fat[i, 2] and box[i, 3] <= fat[i, 3]):
-                escaped[i] = True
-                n_escaped += 1
-        if n_escaped == 0:
-            count = cache[CACHE_COUNT]
-            return cache[CACHE_HEADER:CACHE_HEADER + 2 * count].reshape((count, 2))
+    scale = AHEAD_STEPS * dt
+    valid = cache[CACHE_VALID] != 0
+    # One pass: every bound and reach finite, and which bounds left their fat ones.
+    escaped = np.empty(n, np.bool_)
+    n_escaped = 0
+    for i in range(n):
+        if not (np.isfinite(box[i, 0]) and np.isfinite(box[i, 1]) and np.isfinite(box[i, 2])
+                and np.isfinite(box[i, 3]) and np.isfinite(scale * vel[i, 0]) and np.isfinite(scale * vel[i, 1])):
+            # A body gone to infinity or NaN: exactly the sweep's pairs (a superset could
+            # collide non-finite pairs the sweep never offers, and NaN fat bounds could lose
+            # pairs), and the cache starts again.
+            cache[CACHE_VALID] = 0
+            return sweep_pairs(box, sweep_axes(pos), inv_mass)
+        out = valid and not (box[i, 0] >= fat[i, 0] and box[i, 1] >= fat[i, 1]
+                             and box[i, 2] <= fat[i, 2] and box[i, 3] <= fat[i, 3])
+        escaped[i] = out
+        n_escaped += out
+    if not valid:
+        n_escaped = n
+    elif n_escaped == 0:
+        count = cache[CACHE_COUNT]
+        return cache[CACHE_HEADER:CACHE_HEADER + 2 * count].reshape((count, 2))
+    reach = scale * vel
     if n_escaped > REBUILD_SHARE * n:
         for i in range(n):
             _fatten(box, i, half, inv_mass, reach, fat)

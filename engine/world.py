@@ -148,10 +148,21 @@ class World:
         self._flat = (fl, it)
         self._arbiters = views
         n = it.shape[0] // arbiter_store.INT_WIDTH
-        # A mask of n True: np.ones costs twice this in its Python wrapper, once a step.
-        self.arbiter_awake = np.empty(n, dtype=np.bool_)
-        self.arbiter_awake.fill(True)
+        # All awake: the mask of n True is made when something reads it (most steps, nothing does).
+        self._arbiter_awake = None
+        self._n_arbiters = n
         return n
+
+    @property
+    def arbiter_awake(self):
+        """Per arbiter, whether this step solves it (all True unless the scene sleeps)."""
+        if self._arbiter_awake is None:
+            self._arbiter_awake = np.ones(self._n_arbiters, dtype=np.bool_)
+        return self._arbiter_awake
+
+    @arbiter_awake.setter
+    def arbiter_awake(self, mask):
+        self._arbiter_awake = mask
 
     @property
     def contact_count(self):

@@ -72,3 +72,45 @@ def test_a_non_finite_body_gets_exactly_the_sweeps_pairs():
                              world.vel, world.dt)
         tight = overlapping_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin)
         assert np.array_equal(pairs, tight) and cache[CACHE_VALID] == 0
+
+
+def _all_pairs_overlapping(box, inv_mass):
+    """Every pair whose sweep-axis intervals overlap (the earlier start's end at or past the
+    later start, comparisons with NaN false) and whose other-axis intervals are not separated
+    (comparisons with NaN false, so not separated), static-static skipped: what a sweep finds,
+    by brute force in Python."""
+    n = box.shape[0]
+    out = set()
+    for i in range(n):
+        for j in range(i + 1, n):
+            if inv_mass[i] == 0.0 and inv_mass[j] == 0.0:
+                continue
+            if np.isnan(box[i, 0]) or np.isnan(box[j, 0]):
+                continue  # a NaN start sorts last and is started past by every end
+            first, second = (i, j) if (box[i, 0], i) <= (box[j, 0], j) else (j, i)
+            if not box[second, 0] <= box[first, 2]:
+                continue
+            if box[j, 1] > box[i, 3] or box[i, 1] > box[j, 3]:
+                continue
+            out.add((i, j))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_the_sweep_finds_exactly_the_overlapping_pairs(seed):
+    from engine.broadphase import sweep_pairs
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 40))
+    low = rng.choice([0.0, 0.5, 1.0, 2.0], size=(n, 2)) + rng.integers(0, 6, size=(n, 2)) * rng.random()
+    box = np.concatenate([low, low + rng.choice([0.0, 0.5, 1.0, 3.0], size=(n, 2))], axis=1)
+    if seed % 4 == 1:
+        # Bodies gone to infinity or NaN, as the fallback sweep of cached_pairs sees them.
+        box[rng.random((n, 4)) < 0.1] = np.nan
+        box[rng.random((n, 4)) < 0.05] = np.inf
+        box[rng.random((n, 4)) < 0.05] = -np.inf
+    inv_mass = np.where(rng.random(n) < 0.2, 0.0, 1.0)
+    pairs = sweep_pairs(box, (0, 2, 1, 3), inv_mass)
+    keys = pairs[:, 0] * n + pairs[:, 1]
+    assert np.all(pairs[:, 0] < pairs[:, 1]) and np.all(np.diff(keys) > 0), "sorted, no duplicates"
+    assert set(map(tuple, pairs.tolist())) == _all_pairs_overlapping(box, inv_mass)

@@ -91,7 +91,7 @@ def test_flat_arbiters_read_and_write_like_the_namedtuple():
 
 
 def test_flat_views_on_both_sides_agree():
-    from engine.arbiters import LAYOUT, from_flat
+    from engine.arbiters import LAYOUT, from_flat, warm_starts_from_flat
 
     world = World(load_scene("bomb_pyramid"), solver=PassThrough(Box2DLiteSolver()))
     world.step(80)
@@ -99,6 +99,11 @@ def test_flat_views_on_both_sides_agree():
     for store in (LAYOUT.views(fl, it), from_flat(fl, it)):
         for x, y in zip(store, world.arbiters):
             assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
+    # The warm-start merge's slimmer views read the same blocks.
+    warm = warm_starts_from_flat(fl, it)
+    for name in warm._fields:
+        x, y = getattr(warm, name), getattr(world.arbiters, name)
+        assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
 
 
 def test_flat_joint_views_on_both_sides_agree():
