@@ -20,6 +20,7 @@ import numpy as np
 
 from engine import arbiters as arbiter_store
 from engine.arbiters import update_arbiters
+from engine.body_block import new_block
 from engine.broadphase import overlapping_pairs, rotations
 from engine.integrate import Bodies, integrate_velocities  # noqa: F401 (re-exported)
 from engine.islands import Sleep
@@ -50,16 +51,21 @@ class World:
         self.warm_starting = scene.warm_starting
         self.position_correction = scene.position_correction
         bodies = scene.bodies
-        self.n_bodies = len(bodies)
-        self.half = np.array([b.size for b in bodies], dtype=np.float64) * 0.5
+        n = self.n_bodies = len(bodies)
+        # Every per-body array is a view on one block, which the one-call step takes whole.
+        self.body_block, views = new_block(n)
+        self.pos, self.angle, self.vel, self.angvel = views["pos"], views["angle"], views["vel"], views["angvel"]
+        self.half, self.inv_mass, self.inv_inertia = views["half"], views["inv_mass"], views["inv_inertia"]
+        self.friction = views["friction"]
+        size = np.array([b.size for b in bodies], dtype=np.float64).reshape(n, 2)
+        self.half[:] = size * 0.5
         mass = np.array([np.inf if b.mass is None else b.mass for b in bodies], dtype=np.float64)
-        size = np.array([b.size for b in bodies], dtype=np.float64)
         static = ~np.isfinite(mass)
         inertia = mass * (size[:, 0] ** 2 + size[:, 1] ** 2) / 12.0
         with np.errstate(divide="ignore", invalid="ignore"):
-            self.inv_mass = np.where(static, 0.0, 1.0 / mass)
-            self.inv_inertia = np.where(static, 0.0, 1.0 / inertia)
-        self.friction = np.array([b.friction for b in bodies], dtype=np.float64)
+            self.inv_mass[:] = np.where(static, 0.0, 1.0 / mass)
+            self.inv_inertia[:] = np.where(static, 0.0, 1.0 / inertia)
+        self.friction[:] = [b.friction for b in bodies]
         self.sleep = Sleep(scene.solver, ~static) if scene.solver.sleep else None
         # A method may collide and advance in as few kernel calls as its solver allows.
         self._whole_step = self.method.whole_step if isinstance(self.method, WholeStepMethod) else None
@@ -72,11 +78,11 @@ class World:
 
     def reset(self):
         """Back to the scene's initial state: stepping again repeats bit for bit."""
-        bodies = self.scene.bodies
-        self.pos = np.array([b.position for b in bodies], dtype=np.float64)
-        self.angle = np.array([b.rotation for b in bodies], dtype=np.float64)
-        self.vel = np.array([b.velocity for b in bodies], dtype=np.float64)
-        self.angvel = np.array([b.angular_velocity for b in bodies], dtype=np.float64)
+        bodies, n = self.scene.bodies, self.n_bodies
+        self.pos[:] = np.array([b.position for b in bodies], dtype=np.float64).reshape(n, 2)
+        self.angle[:] = [b.rotation for b in bodies]
+        self.vel[:] = np.array([b.velocity for b in bodies], dtype=np.float64).reshape(n, 2)
+        self.angvel[:] = [b.angular_velocity for b in bodies]
         # The same arrays as the kernels take them (engine/integrate.Bodies).
         self.bodies = Bodies(self.pos, self.angle, self.vel, self.angvel, self.inv_mass, self.inv_inertia)
         self.joints = make_joints(self.scene.joints, self.pos, self.angle)

@@ -117,6 +117,22 @@ def test_flat_joint_views_on_both_sides_agree():
             assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
 
 
+def test_the_body_block_views_on_both_sides_agree():
+    from engine.body_block import body_arrays
+
+    world = World(load_scene("bridge"))
+    world.step(30)
+    bodies, half, friction = body_arrays(world.body_block)
+    for name in bodies._fields:
+        x, y = getattr(bodies, name), getattr(world, name)
+        assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
+        assert x.flags.c_contiguous and np.shares_memory(y, world.body_block)
+    assert np.array_equal(half, world.half) and np.array_equal(friction, world.friction)
+    # A write through the world's arrays is what the next one-call step reads.
+    world.vel[3] += 1.0
+    assert np.array_equal(body_arrays(world.body_block)[0].vel, world.vel)
+
+
 def test_the_step_inputs_are_in_their_named_orders():
     from engine.joints import JOINT_LAYOUT
     from engine.solvers.whole_step import StepArrays, StepConstants
@@ -125,6 +141,7 @@ def test_the_step_inputs_are_in_their_named_orders():
     world.step(3)
     arrays, joints, constants = world.method.step_inputs(world)
     arrays, joints, constants = StepArrays(*arrays), JOINT_LAYOUT.views(*joints), StepConstants(*constants)
-    assert arrays.pos is world.pos and arrays.inv_inertia is world.inv_inertia and constants.dt == world.dt
+    assert arrays.body_block is world.body_block and constants.dt == world.dt
+    assert arrays.old_fl is world.flat_arbiters()[0] and arrays.fat is world.method._fat
     assert np.shares_memory(joints.body1, world.joints.body1) and np.shares_memory(joints.p, world.joints.p)
     assert constants.position_correction == world.position_correction and constants.gy == world.gravity[1]

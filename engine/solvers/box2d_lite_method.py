@@ -47,11 +47,15 @@ class Box2DLiteMethod:
         """What the one-call collide phase reads, from the world: (arrays, joints, constants) in
         whole_step.StepArrays' order, World.flat_joints' pair and StepConstants' order."""
         old_fl, old_it = world.flat_arbiters()
+        return ((world.body_block, old_fl, old_it, self._fat, self.pair_cache()), world.flat_joints(),
+                self.step_constants(world))
+
+    def step_constants(self, world):
+        """StepConstants' values for `world`, as Python floats and bools (numba types a NumPy
+        scalar argument about 1 us slower)."""
         gx, gy = world.gravity.tolist()
-        return ((world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass, world.inv_inertia,
-                 world.friction, self._no_margin, old_fl, old_it, self._fat, self.pair_cache()), world.flat_joints(),
-                (world.dt, gx, gy, BIAS_FACTOR if world.position_correction else 0.0,
-                 ALLOWED_PENETRATION, world.warm_starting, world.accumulate_impulses, world.position_correction))
+        return (world.dt, gx, gy, BIAS_FACTOR if world.position_correction else 0.0, ALLOWED_PENETRATION,
+                world.warm_starting, world.accumulate_impulses, world.position_correction)
 
     def whole_step(self, world):
         """The step without sleeping (see the module docstring); returns the stats."""
@@ -70,14 +74,9 @@ class Box2DLiteMethod:
         AdaptiveSolver.pass_args, or None for the plain passes); returns (arbiters, arbiter
         passes, arbiters frozen)."""
         old_fl, old_it = world.flat_arbiters()
-        # Python floats: numba types a NumPy scalar argument about 1 us slower.
-        gx, gy = world.gravity.tolist()
         fl, it, passes, frozen = kernels.whole_step(
-            world.pos, world.angle, world.vel, world.angvel, world.half, world.inv_mass,
-            world.inv_inertia, world.friction, self._no_margin, old_fl, old_it, self._fat, self.pair_cache(),
-            *world.flat_joints(), world.dt, gx, gy, BIAS_FACTOR if world.position_correction else 0.0,
-            ALLOWED_PENETRATION, world.warm_starting, world.accumulate_impulses, world.position_correction,
-            iterations, NOT_ADAPTIVE if adaptive is None else adaptive)
+            world.body_block, old_fl, old_it, self._fat, self.pair_cache(), *world.flat_joints(),
+            self.step_constants(world), iterations, NOT_ADAPTIVE if adaptive is None else adaptive)
         return world.set_flat_arbiters(fl, it), passes, frozen
 
     def pair_cache(self):

@@ -13,17 +13,18 @@ import numba
 import numpy as np
 
 from engine.arbiters import prestep_contacts, update_arbiters
+from engine.body_block import body_arrays
 from engine.broadphase import cached_pairs, rotations
-from engine.integrate import Bodies, integrate_forces, integrate_velocities
+from engine.integrate import integrate_forces, integrate_velocities
 from engine.joints import joints_from_flat, prestep_joints
 from engine.solvers.adaptive import masked_passes
 
 # What the collide phase reads, as three plain tuples (a namedtuple argument costs numba's
-# dispatch about 2 us more per call): the world's arrays and the last step's arbiters flat, the
-# joints flat (World.flat_joints: float64, int64), and the step's constants. Box2DLiteMethod.step_inputs builds
-# (arrays, joints, constants) in these orders; `unpack` names them inside a kernel.
-StepArrays = namedtuple("StepArrays", ["pos", "angle", "vel", "angvel", "half", "inv_mass", "inv_inertia",
-                                       "friction", "margin", "old_fl", "old_it", "fat", "pair_cache"])
+# dispatch about 2 us more per call): the world's body block (engine/body_block.py) and the last
+# step's arbiters flat, the joints flat (World.flat_joints: float64, int64), and the step's
+# constants. Box2DLiteMethod.step_inputs builds (arrays, joints, constants) in these orders;
+# `unpack` names them inside a kernel. box2d-lite's contacts have no margin: zeros, made inside.
+StepArrays = namedtuple("StepArrays", ["body_block", "old_fl", "old_it", "fat", "pair_cache"])
 StepConstants = namedtuple("StepConstants", ["dt", "gx", "gy", "bias_factor", "allowed_penetration",
                                              "warm_starting", "accumulate_impulses", "position_correction"])
 # All of them by name, with the bodies as one Bodies and the joints as one Joints, as the kernels read them:
@@ -36,9 +37,10 @@ Step = namedtuple("Step", ["bodies", "half", "friction", "margin", "old_fl", "ol
 def unpack(t):
     """Step from Box2DLiteMethod.step_inputs' (arrays, joints, constants), inside a kernel."""
     arrays, joints, constants = t
-    pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat, pair_cache = arrays
-    return Step(Bodies(pos, angle, vel, angvel, inv_mass, inv_inertia), half, friction, margin, old_fl, old_it, fat,
-                pair_cache, joints_from_flat(*joints), *constants)
+    block, old_fl, old_it, fat, pair_cache = arrays
+    bodies, half, friction = body_arrays(block)
+    return Step(bodies, half, friction, np.zeros(half.shape[0]), old_fl, old_it, fat, pair_cache,
+                joints_from_flat(*joints), *constants)
 
 
 @numba.njit(cache=True)
@@ -79,28 +81,25 @@ def collide(t):
 
 
 @numba.njit(cache=True, nogil=True)
-def whole_step(pos, angle, vel, angvel, half, inv_mass, inv_inertia, friction, margin, old_fl, old_it, fat,
-               pair_cache, joint_fl, joint_it, dt, gx, gy, bias_factor, allowed_penetration, warm_starting,
-               accumulate_impulses, position_correction, iterations, adaptive):
+def whole_step(block, old_fl, old_it, fat, pair_cache, joint_fl, joint_it, constants, iterations, adaptive):
     """One step from the last step's arbiters in flat storage (engine/arbiters.py); returns
     this step's the same way, then the arbiter passes and the arbiters frozen at the end.
 
-    `adaptive` is masked_passes' argument (AdaptiveSolver.pass_args, or NOT_ADAPTIVE).
-    (Plain arguments, not step_inputs' tuples: unpacking them inside costs a reference count per
-    array, more than the tuples save on the way in. The joints come flat, World.flat_joints.)
+    `constants` are StepConstants' values; `adaptive` is masked_passes' argument
+    (AdaptiveSolver.pass_args, or NOT_ADAPTIVE). (The arrays as arguments, not step_inputs'
+    tuples: unpacking a tuple of arrays inside costs a reference count per array.)
     """
+    dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses, position_correction = constants
     jt = joints_from_flat(joint_fl, joint_it)
-    bodies = Bodies(pos, angle, vel, angvel, inv_mass, inv_inertia)
-    fl, it, arb = collide_phase(bodies, half, friction, margin, old_fl, old_it, fat, pair_cache, jt, dt, gx, gy,
-                                bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+    bodies, half, friction = body_arrays(block)
+    fl, it, arb = collide_phase(bodies, half, friction, np.zeros(half.shape[0]), old_fl, old_it, fat, pair_cache, jt,
+                                dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
                                 position_correction)
-    n_arb = arb.body1.shape[0]
-    solve_mask = np.ones(n_arb, np.bool_)
-    joint_mask = np.ones(jt.body1.shape[0], np.bool_)
     passes, frozen = 0, 0
     # No passes, no schedule or packing for them (the same results: nothing would be solved).
     if iterations > 0 or adaptive[0]:
-        passes, frozen = masked_passes(arb, jt, bodies, iterations, accumulate_impulses, solve_mask, joint_mask,
+        passes, frozen = masked_passes(arb, jt, bodies, iterations, accumulate_impulses,
+                                       np.ones(arb.body1.shape[0], np.bool_), np.ones(jt.body1.shape[0], np.bool_),
                                        adaptive)
     integrate_velocities(bodies, dt)
     return fl, it, passes, frozen
