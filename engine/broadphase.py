@@ -99,9 +99,7 @@ def sweep_pairs(box, axes, inv_mass):
             found[count, 0] = min(i, j)
             found[count, 1] = max(i, j)
             count += 1
-    # Sorted by the higher index, then stably by the lower one: (i, j) order in O(pairs + n).
-    by_hi = _counting_pass(found, count, n, 1)
-    return _counting_pass(by_hi, count, n, 0)
+    return _in_pair_order(found, count, n)
 
 
 @numba.njit(cache=True)
@@ -109,6 +107,12 @@ def _grown_pairs(found, count):
     grown = np.empty((2 * found.shape[0], 2), dtype=np.int64)
     grown[:count] = found[:count]
     return grown
+
+
+@numba.njit(cache=True)
+def _in_pair_order(found, count, n):
+    """found[:count] (lo, hi) pairs sorted by (lo, hi): by hi, then stably by lo, in O(pairs + n)."""
+    return _counting_pass(_counting_pass(found, count, n, 1), count, n, 0)
 
 
 @numba.njit(cache=True)
@@ -128,22 +132,6 @@ def _counting_pass(pairs, count, n, column):
         out[slot, 1] = pairs[k, 1]
     return out
 
-
-@numba.njit(cache=True)
-def _grown(keys, count):
-    grown = np.empty(2 * keys.shape[0], dtype=np.int64)
-    grown[:count] = keys[:count]
-    return grown
-
-
-@numba.njit(cache=True)
-def _pairs_of_keys(keys, n):
-    """Sorted keys lo * n + hi as pairs (k, 2)."""
-    pairs = np.empty((keys.shape[0], 2), dtype=np.int64)
-    for k in range(keys.shape[0]):
-        pairs[k, 0] = keys[k] // n
-        pairs[k, 1] = keys[k] % n
-    return pairs
 
 
 # ------------------------------------------------------------------ the pair cache
@@ -242,7 +230,7 @@ def _requery(escaped, n_escaped, box, half, inv_mass, reach, fat, cache):
     for i in range(n):
         if escaped[i]:
             _fatten(box, i, half, inv_mass, reach, fat)
-    keys = np.empty(4 * n_escaped + 16, dtype=np.int64)
+    found = np.empty((4 * n_escaped + 16, 2), dtype=np.int64)
     count = 0
     for e in range(n):
         if not escaped[e]:
@@ -255,11 +243,12 @@ def _requery(escaped, n_escaped, box, half, inv_mass, reach, fat, cache):
                 continue
             if fat[j, 0] > fat[e, 2] or fat[e, 0] > fat[j, 2] or fat[j, 1] > fat[e, 3] or fat[e, 1] > fat[j, 3]:
                 continue
-            if count == keys.shape[0]:
-                keys = _grown(keys, count)
-            keys[count] = min(e, j) * n + max(e, j)
+            if count == found.shape[0]:
+                found = _grown_pairs(found, count)
+            found[count, 0] = min(e, j)
+            found[count, 1] = max(e, j)
             count += 1
-    found = _pairs_of_keys(np.sort(keys[:count]), n)
+    found = _in_pair_order(found, count, n)
     old_count = cache[CACHE_COUNT]
     old = cache[CACHE_HEADER:CACHE_HEADER + 2 * old_count].reshape((old_count, 2))
     out = np.empty((old_count + count, 2), dtype=np.int64)
