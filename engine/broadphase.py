@@ -133,7 +133,6 @@ def _counting_pass(pairs, count, n, column):
     return out
 
 
-
 # ------------------------------------------------------------------ the pair cache
 # The one-call box2d-lite step keeps last step's candidate pairs, found on "fat" bounds (each
 # moving body's bound widened by FAT_FRACTION of its larger half-extent and stretched the way it

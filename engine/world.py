@@ -32,6 +32,19 @@ from engine.solvers.box2d_lite_method import ALLOWED_PENETRATION, BIAS_FACTOR
 from engine.solvers.whole_step import prestep_phase
 
 
+def _body_field(name):
+    """A per-body array of World: a view on its body block; assigning to it writes into the
+    block (the one-call step reads the block), with NumPy's broadcasting rules."""
+
+    def get(world):
+        return world._body_views[name]
+
+    def put(world, value):
+        world._body_views[name][...] = value
+
+    return property(get, put)
+
+
 class World:
     """A scene in motion.
 
@@ -39,6 +52,10 @@ class World:
     replaces only its contact solve (see docs/SOLVER-INTERFACE.md), None meaning the method's
     own analytic solve.
     """
+
+    pos, angle, vel, angvel = (_body_field(name) for name in ("pos", "angle", "vel", "angvel"))
+    half, inv_mass, inv_inertia, friction = (_body_field(name) for name in ("half", "inv_mass", "inv_inertia",
+                                                                            "friction"))
 
     def __init__(self, scene, solver=None):
         self.scene = scene
@@ -53,10 +70,7 @@ class World:
         bodies = scene.bodies
         n = self.n_bodies = len(bodies)
         # Every per-body array is a view on one block, which the one-call step takes whole.
-        self.body_block, views = new_block(n)
-        self.pos, self.angle, self.vel, self.angvel = views["pos"], views["angle"], views["vel"], views["angvel"]
-        self.half, self.inv_mass, self.inv_inertia = views["half"], views["inv_mass"], views["inv_inertia"]
-        self.friction = views["friction"]
+        self.body_block, self._body_views = new_block(n)
         size = np.array([b.size for b in bodies], dtype=np.float64).reshape(n, 2)
         self.half[:] = size * 0.5
         mass = np.array([np.inf if b.mass is None else b.mass for b in bodies], dtype=np.float64)

@@ -128,9 +128,14 @@ def test_the_body_block_views_on_both_sides_agree():
         assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
         assert x.flags.c_contiguous and np.shares_memory(y, world.body_block)
     assert np.array_equal(half, world.half) and np.array_equal(friction, world.friction)
-    # A write through the world's arrays is what the next one-call step reads.
+    # A write through the world's arrays, or an assignment to one, is what the next one-call
+    # step reads; an assignment of the wrong shape is refused.
     world.vel[3] += 1.0
     assert np.array_equal(body_arrays(world.body_block)[0].vel, world.vel)
+    world.angvel = np.full(world.n_bodies, 0.5)
+    assert np.shares_memory(world.angvel, world.body_block) and np.all(body_arrays(world.body_block)[0].angvel == 0.5)
+    with pytest.raises(ValueError):
+        world.pos = np.zeros((world.n_bodies + 1, 2))
 
 
 def test_the_step_inputs_are_in_their_named_orders():
