@@ -7,9 +7,14 @@
 """
 from pathlib import Path
 
-from engine.catalog import build_scene, is_builtin
-from engine.scene import Scene, SceneError, load_scene_file, scene_from_dict
-from engine.world import World
+from engine.kernel_cache import drop_stale_caches
+
+# Before any kernel loads from its cache: the engine's kernels depend on the engine's sources.
+drop_stale_caches(Path(__file__).parent, [Path(__file__).parent])
+
+from engine.catalog import build_scene, is_builtin  # noqa: E402
+from engine.scene import Scene, SceneError, load_scene_file, scene_from_dict  # noqa: E402
+from engine.world import World  # noqa: E402
 
 
 def load_scene(name_or_path, params=None):
