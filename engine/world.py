@@ -177,7 +177,9 @@ class World:
     def arbiter_awake(self):
         """Per arbiter, whether this step solves it (all True unless the scene sleeps)."""
         if self._arbiter_awake is None:
-            self._arbiter_awake = np.ones(self._n_arbiters, dtype=np.bool_)
+            # np.ones costs twice this in its Python wrapper.
+            self._arbiter_awake = np.empty(self._n_arbiters, dtype=np.bool_)
+            self._arbiter_awake.fill(True)
         return self._arbiter_awake
 
     @arbiter_awake.setter

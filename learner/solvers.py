@@ -257,7 +257,8 @@ class HybridSolver:
             self.model.packed.args(), self._gate(reason is None), self._island_state(world),
             self._pass_args(world), self._cut())
         n = world.set_flat_arbiters(fl, it)
-        return self._finish(world, n, count.sum(), count, friction, world.arbiter_awake, reason, *result)
+        # Without sleeping every arbiter is awake: no mask to make or apply.
+        return self._finish(world, n, count.sum(), count, friction, None, reason, *result)
 
     def _cut(self):
         """hybrid_solve's `cut`: nothing is offered without a buffer."""
@@ -265,18 +266,19 @@ class HybridSolver:
 
     def _finish(self, world, n, contacts, count, friction, awake, reason, codes, features, scale, m_eff, pk,
                 label, offered, priority, frozen):
-        """Statistics, decisions and buffer cases of a hybrid step."""
+        """Statistics, decisions and buffer cases of a hybrid step (`awake`: the arbiter mask, or
+        None when all are awake)."""
         self.last_decisions = codes
-        tally = np.bincount(codes[awake], minlength=len(gate.CODE_NAMES))
-        learned, converged = int(tally[gate.ACCEPTED]), int(tally[gate.CONVERGED])
-        reasons = {name: int(tally[code]) for code, name in gate.REASONS.items()}
+        tally = np.bincount(codes if awake is None else codes[awake], minlength=len(gate.CODE_NAMES)).tolist()
+        learned, converged = tally[gate.ACCEPTED], tally[gate.CONVERGED]
+        reasons = {name: tally[code] for code, name in gate.REASONS.items()}
         if reason is not None:
             # Outside the model's scene-wide domain the network never ran: one reason for all.
             reasons = {reason: sum(reasons.values())}
-        self._count(int(awake.sum()), learned, converged, reasons)
+        self._count(n if awake is None else int(awake.sum()), learned, converged, reasons)
         if self.buffer is not None:
             self.budget.offer(offered, (features, pk, label, scale, m_eff, count, friction, codes), priority,
-                              self._case_meta(world, reason), deferred=awake.shape[0] - learned - converged)
+                              self._case_meta(world, reason), deferred=codes.shape[0] - learned - converged)
         self._end_step()
         return self._with_frozen(step_stats(n, contacts, learned=learned, converged=converged, reasons=reasons),
                                  frozen)
