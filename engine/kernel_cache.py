@@ -4,7 +4,9 @@ numba keys each cached kernel by its own source file's stamp only, so a kernel c
 older version of a kernel it calls in another module stays as it was compiled, and such a cache
 has been seen to fail inside numba's boxing (docs/notes/2026-12-17-session-12.md). Each package
 that compiles kernels records a hash of the sources its kernels depend on beside its caches, and
-deletes its cache files when the hash differs (after an edit, a pull or an upgrade).
+deletes its cache files when the hash differs (after an edit, a pull or an upgrade). Only the
+caches beside the sources (numba's default) are handled; a NUMBA_CACHE_DIR, as the Docker image
+sets, holds caches made from sources that do not change after the build.
 """
 import hashlib
 import os
