@@ -157,8 +157,11 @@ def _body(data, where):
     mass = data.get("mass")
     if mass is not None:
         mass = check_number(mass, f"{where}.mass", positive=True)
+    size = check_vector(data["size"], f"{where}.size", positive=True)
+    if mass is not None:
+        _check_invertible(mass, size, where)
     return BodySpec(
-        size=check_vector(data["size"], f"{where}.size", positive=True),
+        size=size,
         mass=mass,
         friction=check_number(data.get("friction", 0.2), f"{where}.friction", minimum=0.0),
         position=check_vector(data.get("position", [0, 0]), f"{where}.position"),
@@ -166,6 +169,25 @@ def _body(data, where):
         velocity=check_vector(data.get("velocity", [0, 0]), f"{where}.velocity"),
         angular_velocity=check_number(data.get("angular_velocity", 0.0), f"{where}.angular_velocity"),
     )
+
+
+def _check_invertible(mass, size, where):
+    """A dynamic body's inverse mass and inverse inertia, as the world computes them, must be
+    positive and finite: one that overflows or underflows would make the body static in part
+    (zero) or blow up its first contact (infinite), and some kernels divide by them."""
+    if not 0.0 < 1.0 / mass < math.inf:
+        raise SceneError(f"{where}.mass", "is too small to invert within the float range")
+    squares = size[0] * size[0] + size[1] * size[1]  # as the world's inertia, without ** (which raises)
+    inertia = mass * squares / 12.0
+    if 0.0 < inertia < math.inf and 0.0 < 1.0 / inertia < math.inf:
+        return
+    # Name whichever of the two is farther from 1, the likelier to be the mistake.
+    if 0.0 < squares < math.inf:
+        key = "mass" if abs(math.log(mass)) >= abs(math.log(squares)) else "size"
+    else:
+        key = "size"  # its squares alone are out of range
+    raise SceneError(f"{where}.{key}", "gives a moment of inertia, mass x (width^2 + height^2) / 12, outside "
+                                        "the range a float can invert; choose a mass and size nearer 1")
 
 
 def _joint(data, where, n_bodies, bodies):

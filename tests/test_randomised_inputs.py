@@ -8,6 +8,9 @@ import textwrap
 import pytest
 
 from conftest import ROOT
+from engine import World
+from engine.scene import SceneError, scene_from_dict
+from service_helpers import service_client
 
 # Far longer than any of these steps take (well under a second once compiled), so only a step
 # that does not end can run into it.
@@ -38,3 +41,45 @@ def test_a_soft_step_body_moving_millions_of_thicknesses_ends_its_step():
     """)
     x, y = map(float, out.split())
     assert x == y == pytest.approx(1e12 / 60.0, rel=1e-12)
+
+
+GROUND = {"size": [100, 20], "mass": None, "position": [0, -10]}
+
+
+def box_on_ground(size, mass):
+    """A soft-step scene: one box of `size` and `mass` resting on the ground."""
+    return {"bodies": [GROUND, {"size": [size, size], "mass": mass, "position": [0, 0.49 * size]}],
+            "solver": {"method": "soft-step"}}
+
+
+# Positive, finite masses and sizes whose inverse mass or inertia (m (w^2 + h^2) / 12) leaves the
+# float range: the body was admitted, and soft-step's first contact divided by zero.
+UNINVERTIBLE = [
+    (1.0, 1e308, "mass"),     # the inertia overflows: no rotation at all
+    (1e200, 1.0, "size"),     # the squares overflow
+    (1e-170, 1.0, "size"),    # the squares underflow: an infinite inverse inertia
+    (1.0, 1e-320, "mass"),    # a subnormal mass: an infinite inverse mass
+]
+
+
+@pytest.mark.parametrize("size, mass, key", UNINVERTIBLE)
+def test_a_body_whose_inverse_mass_or_inertia_overflows_is_refused_naming_it(size, mass, key):
+    with pytest.raises(SceneError) as refused:
+        scene_from_dict(box_on_ground(size, mass))
+    assert refused.value.field == f"bodies[1].{key}"
+
+
+@pytest.mark.parametrize("size, mass", [(1e-3, 1e4), (1e3, 1e-3), (1e-3, 1e-3), (1e3, 1e4)])
+def test_extreme_but_invertible_bodies_are_admitted_and_step_finitely(size, mass):
+    world = World(scene_from_dict(box_on_ground(size, mass)))
+    world.step(5)
+    assert world.is_finite()
+
+
+def test_an_uninvertible_body_over_http_is_a_422_and_no_world(tmp_path):
+    with service_client(tmp_path) as client:
+        for size, mass, key in UNINVERTIBLE:
+            r = client.post("/v1/worlds", json={"spec": box_on_ground(size, mass), "solver": "analytic"})
+            assert r.status_code == 422, r.text
+            assert r.json()["field"] == f"spec.bodies[1].{key}"
+        assert client.get("/v1/worlds").json()["worlds"] == []
