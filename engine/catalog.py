@@ -284,6 +284,12 @@ def _resolve(name):
     return None
 
 
+def implied_params(name):
+    """The parameters a catalog name's numeric suffix sets (`plates_0`: {"thickness": 0.0}), or {}."""
+    resolved = _resolve(name)
+    return dict(resolved[1]) if resolved is not None else {}
+
+
 def is_builtin(name):
     return isinstance(name, str) and _resolve(name) is not None
 

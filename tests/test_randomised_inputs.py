@@ -83,3 +83,27 @@ def test_an_uninvertible_body_over_http_is_a_422_and_no_world(tmp_path):
             assert r.status_code == 422, r.text
             assert r.json()["field"] == f"spec.bodies[1].{key}"
         assert client.get("/v1/worlds").json()["worlds"] == []
+
+
+@pytest.mark.parametrize("request_body, field", [
+    ({"scene": "heavy_plank", "params": {"mass": -0.5}}, "params.mass"),     # each in range, a negative mass
+    ({"scene": "hanging_chain", "params": {"links": 3, "load": 0}}, "params"),  # two given: either may be at fault
+    ({"scene": "plates_0"}, "scene"),                                          # the suffix: thickness 0
+    ({"scene": "bullet", "params": {"mass": 5e-324}}, "params.mass"),
+])
+def test_catalog_params_that_build_an_invalid_body_name_the_request_field(tmp_path, request_body, field):
+    # The scene's own validation names a body (`bodies[3].mass`) that the request never mentioned.
+    with service_client(tmp_path) as client:
+        r = client.post("/v1/worlds", json={**request_body, "solver": "analytic"})
+        assert r.status_code == 422, r.text
+        body = r.json()
+        assert body["field"] == field and body["error"] == "invalid_scene"
+        assert "bodies[" in body["detail"]  # and says which body it would have built wrong
+        assert client.get("/v1/worlds").json()["worlds"] == []
+
+
+def test_a_catalog_name_whose_suffix_builds_an_invalid_scene_is_not_served(tmp_path):
+    with service_client(tmp_path) as client:
+        r = client.get("/v1/scenes/plates_0")
+        assert r.status_code == 422 and r.json()["field"] == "name"
+        assert client.get("/v1/scenes/plates_5").status_code == 200
