@@ -55,6 +55,19 @@ def rounded(features):
     return row_bytes(np.clip(features, -6e4, 6e4).astype(np.float16))
 
 
+# A batch's row-aligned arrays (the rest of a Cases is one value for the whole batch).
+ROW_ARRAYS = ("features", "pk", "label", "scale", "m_eff", "count", "friction", "reason")
+
+
+def finite_rows(features, pk, label, scale, m_eff, friction):
+    """(N,) True where every number of the row is finite, the features as stored (float32, so a
+    finite float64 past 3.4e38 counts as infinite)."""
+    with np.errstate(over="ignore"):
+        keep = np.isfinite(np.asarray(features, np.float32)).all(axis=1)
+    keep &= np.isfinite(pk).all(axis=1) & np.isfinite(label).all(axis=1)
+    return keep & np.isfinite(scale) & np.isfinite(m_eff) & np.isfinite(friction)
+
+
 @dataclass
 class Cases:
     """A batch of deferred arbiter solves (row-aligned arrays)."""
@@ -79,9 +92,16 @@ class Cases:
     @staticmethod
     def concat(batches):
         """One batch from several of the same world (same method, spec, scene, model, g*dt)."""
-        arrays = ("features", "pk", "label", "scale", "m_eff", "count", "friction", "reason")
         return dataclasses.replace(batches[0], **{name: np.concatenate([getattr(b, name) for b in batches])
-                                                  for name in arrays})
+                                                  for name in ROW_ARRAYS})
+
+    def finite(self):
+        """The batch without its rows that hold a non-finite number: a blown-up world's cases
+        teach nothing, and SQLite stores NaN as NULL, which the table's columns refuse."""
+        keep = finite_rows(self.features, self.pk, self.label, self.scale, self.m_eff, self.friction)
+        if keep.all():
+            return self
+        return dataclasses.replace(self, **{name: getattr(self, name)[keep] for name in ROW_ARRAYS})
 
     def keys(self):
         """Near-duplicate keys: features rounded to float16, prefixed by the spec."""
@@ -122,7 +142,10 @@ class DeferralBuffer:
     # ------------------------------------------------------------------ writing
 
     def append(self, cases):
-        """Store a Cases batch; returns how many new rows were stored (durable on return)."""
+        """Store a Cases batch, less its non-finite rows; returns how many new rows were stored
+        (durable on return)."""
+        if cases is not None:
+            cases = cases.finite()
         if cases is None or len(cases) == 0:
             return 0
         entry = _Queued(self._rows(cases))
@@ -222,6 +245,10 @@ class DeferralBuffer:
                                              (np.float32, np.float64, np.float64), (width, 4, 4)):
             blob = np.frombuffer(b"".join(values), dtype=dtype).reshape(len(rows), size)
             out[name] = blob.astype(np.float64, copy=False)
+        # Rows stored before append() refused non-finite ones would poison a retrain.
+        keep = finite_rows(out["features"], out["pk"], out["label"], out["scale"], out["m_eff"], out["friction"])
+        if not keep.all():
+            out = {name: values[keep] for name, values in out.items()}
         return out
 
     def close(self):

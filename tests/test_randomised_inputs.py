@@ -1,15 +1,21 @@
 """Findings of the seeded robustness audit (docs/notes/2026-12-17-session-12-robustness.md): each
 test is an input that a scene's validation lets through and that once hung, crashed or corrupted
 something, checked against the real engine or the real app."""
+import sqlite3
 import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 
 from conftest import ROOT
 from engine import World
 from engine.scene import SceneError, scene_from_dict
+from learner.buffer import Cases, DeferralBuffer
+from learner.defaults import default_model_dir
+from learner.factory import make_solver
+from learner.model import load_model
 from service_helpers import service_client
 
 # Far longer than any of these steps take (well under a second once compiled), so only a step
@@ -107,3 +113,57 @@ def test_a_catalog_name_whose_suffix_builds_an_invalid_scene_is_not_served(tmp_p
         r = client.get("/v1/scenes/plates_0")
         assert r.status_code == 422 and r.json()["field"] == "name"
         assert client.get("/v1/scenes/plates_5").status_code == 200
+
+
+def three_cases():
+    """Three deferred cases of a plausible shape (five features, distinct in float16)."""
+    features = np.array([[0.0, 0.5, 1.0, 1.5, 2.0], [1.0, 0.5, 1.0, 1.5, 2.0], [2.0, 0.5, 1.0, 1.5, 2.0]])
+    return Cases(features=features, pk=np.ones((3, 4)), label=np.full((3, 4), 2.0), scale=np.ones(3),
+                 m_eff=np.full(3, 10.0), count=np.full(3, 2), friction=np.full(3, 0.2),
+                 reason=np.array(["uncertain"] * 3, dtype=object), g_dt=1 / 6, method="box2d-lite",
+                 feature_spec="k2-nb1-v1", scene="s", model_version="v1")
+
+
+def all_finite(loaded):
+    return all(np.isfinite(loaded[key]).all() for key in ("features", "pk", "label", "scale", "m_eff", "friction"))
+
+
+def test_non_finite_cases_are_left_out_and_do_not_fail_the_batch(tmp_path):
+    # A NaN went to SQLite as NULL, which the table refuses: the whole commit failed (every world's
+    # cases in its group), the service answered 503 and the world retried the same cases for ever.
+    cases = three_cases()
+    cases.scale[1] = np.nan
+    cases.features[2, 3] = 1e39  # finite here, infinite as the float32 the buffer stores
+    buffer = DeferralBuffer(tmp_path / "b.sqlite")
+    assert buffer.append(cases) == 1
+    loaded = buffer.load("box2d-lite", "k2-nb1-v1")
+    assert loaded["features"].shape == (1, 5) and all_finite(loaded)
+    buffer.close()
+
+
+def test_non_finite_rows_a_buffer_already_holds_are_not_loaded(tmp_path):
+    buffer = DeferralBuffer(tmp_path / "b.sqlite")
+    assert buffer.append(three_cases()) == 3
+    # As an older buffer may hold them: one row's features made infinite behind the buffer's back.
+    blob = np.array([0.0, np.inf, 1.0, 1.5, 2.0], dtype=np.float32).tobytes()
+    with sqlite3.connect(tmp_path / "b.sqlite") as db:
+        db.execute("UPDATE cases SET features = ? WHERE id = (SELECT MIN(id) FROM cases)", (blob,))
+    loaded = buffer.load("box2d-lite", "k2-nb1-v1")
+    assert loaded["id"].shape == (2,) and all_finite(loaded)
+    assert buffer.size() == 3  # still stored: only kept out of training
+    buffer.close()
+
+
+def test_a_hybrid_world_hit_at_an_absurd_speed_stores_only_finite_cases(tmp_path):
+    # A valid scene (a box falling at 10^200 m/s onto the ground) whose deferred cases carried
+    # an infinite tolerance scale and features into the buffer, and so into the next retrain.
+    doc = {"bodies": [GROUND, {"size": [1, 1], "mass": 1, "position": [0, 0.4], "velocity": [0, -1e200]}]}
+    scene = scene_from_dict(doc)
+    buffer = DeferralBuffer(tmp_path / "b.sqlite")
+    model = load_model(default_model_dir("box2d-lite"))
+    world = World(scene, solver=make_solver("hybrid", scene, model=model, buffer=buffer, scene_label="fast"))
+    deferred = sum(world.step()["deferred"] for _ in range(30))
+    world.solver.flush()
+    loaded = buffer.load(model.method, model.spec.key)
+    assert deferred > 0 and buffer.size() == loaded["id"].shape[0] and all_finite(loaded)
+    buffer.close()
