@@ -67,7 +67,9 @@ def joints_from_flat(fl, it):
     )
 
 
-@numba.njit(cache=True)
+# IEEE division, as the C++ original: a lever arm so long that K's determinant rounds to zero
+# gives an infinite mass (a world that is no longer finite), where numba's default raised.
+@numba.njit(cache=True, error_model="numpy")
 def prestep_joints(jt, bodies, inv_dt, position_correction, warm_starting, mask=None):
     # Joints outside `mask` (asleep) are left as they are.
     pos, angle, inv_mass, inv_inertia = bodies.pos, bodies.angle, bodies.inv_mass, bodies.inv_inertia

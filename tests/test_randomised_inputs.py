@@ -167,3 +167,34 @@ def test_a_hybrid_world_hit_at_an_absurd_speed_stores_only_finite_cases(tmp_path
     loaded = buffer.load(model.method, model.spec.key)
     assert deferred > 0 and buffer.size() == loaded["id"].shape[0] and all_finite(loaded)
     buffer.close()
+
+
+def long_lever_joint(method, sleep=False):
+    """A heavy 5 mm box pinned to a static box 740 km away: the joint's 2x2 effective mass,
+    k11 k22 - k12^2, rounds to exactly zero (every term is about 10^28, their difference 10^10)."""
+    return {"bodies": [{"size": [1, 1], "mass": None}, {"size": [0.005, 0.005], "mass": 1000, "position": [240891, 696853]}],
+            "joints": [{"body1": 0, "body2": 1, "anchor": [0, 0]}], "gravity": [0, 0],
+            "solver": {"method": method, **({"sleep": True} if sleep else {})}}
+
+
+@pytest.mark.parametrize("method", ["box2d-lite", "soft-step"])
+@pytest.mark.parametrize("sleep, separate", [(False, False), (False, True), (True, False)])
+def test_a_joint_whose_effective_mass_rounds_to_singular_leaves_the_world_non_finite(method, sleep, separate):
+    # numba raised ZeroDivisionError from the joint kernel (half way through a step); the C++
+    # original divides by zero as IEEE does, and the world then says it is no longer finite.
+    world = World(scene_from_dict(long_lever_joint(method, sleep)))
+    world.separate_calls = separate
+    world.step(2)
+    assert world.step_count == 2 and not world.is_finite()
+
+
+def test_a_singular_joint_over_http_is_a_200_then_a_409(tmp_path):
+    with service_client(tmp_path) as client:
+        for method in ("box2d-lite", "soft-step"):
+            world = client.post("/v1/worlds", json={"spec": long_lever_joint(method), "solver": "analytic"})
+            assert world.status_code == 201, world.text
+            url = world.headers["location"]
+            r = client.post(f"{url}/step", json={"steps": 3})
+            assert r.status_code == 200, r.text
+            assert r.json()["finite"] is False and r.json()["step"] == 3
+            assert client.post(f"{url}/step", json={"steps": 1}).json()["error"] == "non_finite_state"

@@ -529,7 +529,9 @@ def prepare_joints(jt, angle):
         jt.r2[j, 1] = s2 * jt.local2[j, 0] + c2 * jt.local2[j, 1]
 
 
-@numba.njit(cache=True)
+# IEEE division, as box2d-lite's joints: a determinant rounded to zero (a lever arm of hundreds
+# of kilometres) leaves the world non-finite instead of raising from the kernel.
+@numba.njit(cache=True, error_model="numpy")
 def solve_joints_kernel(jt, bodies, joint_soft, use_bias, passes, joint_awake):
     """Soft point joints: lever arms and drift from the current poses, then `passes` passes."""
     pos, angle, vel, angvel, inv_mass, inv_inertia = bodies
