@@ -1,6 +1,6 @@
 """A world's per-body arrays as views on one float64 block, so that the one-call step takes them
-as one argument: numba's dispatch unboxes every array argument, and eight of them cost more than
-the step's whole broad phase on a resting pyramid (docs/notes/2026-12-17-session-12.md).
+as one argument: numba's dispatch types and unboxes every array argument of every call
+(docs/notes/2026-12-17-session-12.md).
 
 Each field is one contiguous block of n bodies, in FIELDS' order, so every view is C-contiguous
 and the kernels see the same array types as before.

@@ -10,6 +10,8 @@ The one-call box2d-lite step keeps its pairs between steps instead (`cached_pair
 import numba
 import numpy as np
 
+from engine.counting_sort import counting_order
+
 # Widen every bound a little so that touching boxes (separation exactly 0, which Box2D-Lite
 # counts as contact) are never lost to rounding in the bound computation.
 BOUND_MARGIN = 1e-9
@@ -112,25 +114,9 @@ def _grown_pairs(found, count):
 @numba.njit(cache=True)
 def _in_pair_order(found, count, n):
     """found[:count] (lo, hi) pairs sorted by (lo, hi): by hi, then stably by lo, in O(pairs + n)."""
-    return _counting_pass(_counting_pass(found, count, n, 1), count, n, 0)
-
-
-@numba.njit(cache=True)
-def _counting_pass(pairs, count, n, column):
-    """pairs[:count] stably sorted by their `column` (a body index below n), as a new array."""
-    starts = np.zeros(n + 1, dtype=np.int64)
-    for k in range(count):
-        starts[np.uint64(pairs[k, column]) + np.uint64(1)] += 1
-    for i in range(n):
-        starts[i + 1] += starts[i]
-    out = np.empty((count, 2), dtype=np.int64)
-    for k in range(count):
-        key = np.uint64(pairs[k, column])
-        slot = np.uint64(starts[key])
-        starts[key] += 1
-        out[slot, 0] = pairs[k, 0]
-        out[slot, 1] = pairs[k, 1]
-    return out
+    by_hi, _ = counting_order(found[:count, 1], n)
+    by_lo, _ = counting_order(found[by_hi, 0], n)
+    return found[by_hi[by_lo]]
 
 
 # ------------------------------------------------------------------ the pair cache

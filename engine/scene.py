@@ -171,14 +171,19 @@ def _body(data, where):
     )
 
 
+def box_inertia(mass, width, height):
+    """A box's moment of inertia about its centre (scalars or arrays): World's and the check's."""
+    return mass * (width * width + height * height) / 12.0
+
+
 def _check_invertible(mass, size, where):
     """A dynamic body's inverse mass and inverse inertia, as the world computes them, must be
     positive and finite: one that overflows or underflows would make the body static in part
     (zero) or blow up its first contact (infinite), and some kernels divide by them."""
     if not 0.0 < 1.0 / mass < math.inf:
         raise SceneError(f"{where}.mass", "is too small to invert within the float range")
-    squares = size[0] * size[0] + size[1] * size[1]  # as the world's inertia, without ** (which raises)
-    inertia = mass * squares / 12.0
+    squares = size[0] * size[0] + size[1] * size[1]
+    inertia = box_inertia(mass, size[0], size[1])
     if 0.0 < inertia < math.inf and 0.0 < 1.0 / inertia < math.inf:
         return
     # Name whichever of the two is farther from 1, the likelier to be the mistake.

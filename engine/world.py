@@ -27,7 +27,7 @@ from engine.islands import Sleep
 from engine.joints import JOINT_LAYOUT, make_joints
 from engine.methods import method_for
 from engine.protocols import WholeStepMethod
-from engine.scene import SceneError, check_number, check_vector
+from engine.scene import SceneError, box_inertia, check_number, check_vector
 from engine.solvers.box2d_lite_method import ALLOWED_PENETRATION, BIAS_FACTOR
 from engine.solvers.whole_step import prestep_phase
 
@@ -71,15 +71,14 @@ class World:
         n = self.n_bodies = len(bodies)
         # Every per-body array is a view on one block, which the one-call step takes whole.
         self.body_block, self._body_views = new_block(n)
-        size = np.array([b.size for b in bodies], dtype=np.float64).reshape(n, 2)
-        self.half[:] = size * 0.5
+        size = np.array([b.size for b in bodies], dtype=np.float64)
+        self.half = size * 0.5
         mass = np.array([np.inf if b.mass is None else b.mass for b in bodies], dtype=np.float64)
         static = ~np.isfinite(mass)
-        inertia = mass * (size[:, 0] ** 2 + size[:, 1] ** 2) / 12.0
         with np.errstate(divide="ignore", invalid="ignore"):
-            self.inv_mass[:] = np.where(static, 0.0, 1.0 / mass)
-            self.inv_inertia[:] = np.where(static, 0.0, 1.0 / inertia)
-        self.friction[:] = [b.friction for b in bodies]
+            self.inv_mass = np.where(static, 0.0, 1.0 / mass)
+            self.inv_inertia = np.where(static, 0.0, 1.0 / box_inertia(mass, size[:, 0], size[:, 1]))
+        self.friction = [b.friction for b in bodies]
         self.sleep = Sleep(scene.solver, ~static) if scene.solver.sleep else None
         # A method may collide and advance in as few kernel calls as its solver allows.
         self._whole_step = self.method.whole_step if isinstance(self.method, WholeStepMethod) else None
@@ -92,11 +91,11 @@ class World:
 
     def reset(self):
         """Back to the scene's initial state: stepping again repeats bit for bit."""
-        bodies, n = self.scene.bodies, self.n_bodies
-        self.pos[:] = np.array([b.position for b in bodies], dtype=np.float64).reshape(n, 2)
-        self.angle[:] = [b.rotation for b in bodies]
-        self.vel[:] = np.array([b.velocity for b in bodies], dtype=np.float64).reshape(n, 2)
-        self.angvel[:] = [b.angular_velocity for b in bodies]
+        bodies = self.scene.bodies
+        self.pos = [b.position for b in bodies]
+        self.angle = [b.rotation for b in bodies]
+        self.vel = [b.velocity for b in bodies]
+        self.angvel = [b.angular_velocity for b in bodies]
         # The same arrays as the kernels take them (engine/integrate.Bodies).
         self.bodies = Bodies(self.pos, self.angle, self.vel, self.angvel, self.inv_mass, self.inv_inertia)
         self.joints = make_joints(self.scene.joints, self.pos, self.angle)

@@ -3,6 +3,8 @@ that share no dynamic body commute, so each level's arbiters are independent."""
 import numba
 import numpy as np
 
+from engine.counting_sort import counting_order
+
 
 @numba.njit(cache=True)
 def levels(body1, body2, inv_mass, n_bodies, mask=None):
@@ -37,16 +39,5 @@ def level_order(body1, body2, inv_mass, n_bodies):
     """(order, level_starts): arbiter indices grouped by level; level k is
     order[level_starts[k]:level_starts[k + 1]], in original order within a level."""
     level, top = levels(body1, body2, inv_mass, n_bodies)
-    # Counting sort by level (stable).
-    starts = np.zeros(top + 2, np.int64)
-    for a in range(body1.shape[0]):
-        starts[level[a]] += 1
-    running = 0
-    for lv in range(top + 2):
-        starts[lv], running = running, running + starts[lv]
-    fill = starts.copy()
-    order = np.empty(body1.shape[0], np.int64)
-    for a in range(body1.shape[0]):
-        order[np.uint64(fill[level[a]])] = a
-        fill[level[a]] += 1
+    order, starts = counting_order(level, top + 1)
     return order, starts[1:]

@@ -26,12 +26,6 @@ NEED_DECAY = 0.99  # per step: a need falls to a third in 110 steps (1.8 s at 60
 # nearly the same constraint and are solved one at a time instead.
 MAX_CONDITION_NUMBER = 1000.0
 
-# The farthest a body may move in one step, in its half thicknesses, and still be swept: the
-# sweep samples its path about once per half thickness against each body near it, so a blown-up
-# state (bodies at millions of m/s) would keep one step sampling for hours; no body a scene can
-# hold together moves so far (a 200 m/s bullet 5 cm thick moves about 130 of them).
-MAX_SWEEP_TRAVEL = 4096.0
-
 # Per-step stage data, also what a learned solver reads (docs/SOLVER-INTERFACE.md).
 Stage = namedtuple(
     "Stage",
@@ -62,19 +56,6 @@ def soft_coefficients(hertz, damping_ratio, h):
 
 
 # ------------------------------------------------------------------ kernels
-
-
-@numba.njit(cache=True)
-def sweep_masses(pos0, angle0, pos, angle, half, inv_mass):
-    """inv_mass with every body that moved past MAX_SWEEP_TRAVEL (or to a non-finite pose) set
-    to zero: the sweep treats those as static and does not sweep them."""
-    out = inv_mass.copy()
-    for i in range(pos.shape[0]):
-        radius = np.hypot(half[i, 0], half[i, 1])
-        travel = np.hypot(pos[i, 0] - pos0[i, 0], pos[i, 1] - pos0[i, 1]) + abs(angle[i] - angle0[i]) * radius
-        if not travel <= MAX_SWEEP_TRAVEL * min(half[i, 0], half[i, 1]):  # NaN fails too
-            out[i] = 0.0
-    return out
 
 
 @numba.njit(cache=True)
@@ -748,10 +729,8 @@ class SoftStepMethod:
         else:
             stats = self._substep_loop(world, relax_passes)
         if self.options.sweep:
-            pos0, angle0 = self.stage.pos0, self.stage.angle0
-            swept = sweep_masses(pos0, angle0, world.pos, world.angle, world.half, world.inv_mass)
-            sweep_fast_bodies(pos0, angle0, world.pos, world.angle, world.half, swept, arb.body1, arb.body2,
-                              arb.count)
+            sweep_fast_bodies(self.stage.pos0, self.stage.angle0, world.pos, world.angle, world.half,
+                              world.inv_mass, arb.body1, arb.body2, arb.count)
         return stats
 
     def loop_args(self, world, relax_passes):

@@ -3,6 +3,11 @@ import numba
 import numpy as np
 
 BISECTIONS = 24  # halvings of the time interval that holds the first overlap
+# The farthest a body may move in one step, in its half thicknesses, and still be swept: the
+# sweep samples its path about once per half thickness against each body near it, so a blown-up
+# state (bodies at millions of m/s) would keep one step sampling for hours; no body a scene can
+# hold together moves so far (a 200 m/s bullet 5 cm thick moves about 130 of them).
+MAX_SWEEP_TRAVEL = 4096.0
 
 
 @numba.njit(cache=True)
@@ -40,9 +45,10 @@ def _separation_at(t, f, o, pos0, angle0, pos, angle, half):
 
 @numba.njit(cache=True)
 def sweep_fast_bodies(pos0, angle0, pos, angle, half, inv_mass, body1, body2, count):
-    """Put every fast body (moved farther than its half thickness this step) back at the last
-    pose of its straight sweep before it overlaps a body it had no contact with (arbiters
-    body1, body2, count). Returns how many bodies were put back."""
+    """Put every fast body (moved farther than its half thickness this step, and not past
+    MAX_SWEEP_TRAVEL of them) back at the last pose of its straight sweep before it overlaps a
+    body it had no contact with (arbiters body1, body2, count). Returns how many bodies were
+    put back."""
     n = pos.shape[0]
     touching = np.zeros(n, dtype=np.bool_)
     put_back = 0
@@ -52,7 +58,8 @@ def sweep_fast_bodies(pos0, angle0, pos, angle, half, inv_mass, body1, body2, co
         radius = np.hypot(half[f, 0], half[f, 1])
         thin = min(half[f, 0], half[f, 1])
         travel = np.hypot(pos[f, 0] - pos0[f, 0], pos[f, 1] - pos0[f, 1]) + abs(angle[f] - angle0[f]) * radius
-        if travel <= thin:
+        # Slow bodies need no sweep, and a blown-up one (too far, or NaN) gets none.
+        if travel <= thin or not travel <= MAX_SWEEP_TRAVEL * thin:
             continue
         touching[:] = False
         for a in range(body1.shape[0]):
