@@ -9,6 +9,7 @@ import numba
 import numpy as np
 
 from engine.collide import collide_boxes_rotated
+from engine.flat_views import view2, view3
 from engine.integrate import apply_impulse
 
 Arbiters = namedtuple(
@@ -157,12 +158,10 @@ def from_flat(fl, it):
     spelled out."""
     n = it.shape[0] // INT_WIDTH
     return Arbiters(
-        it[0:n], it[n:2 * n], it[2 * n:3 * n], fl[0:n], fl[n:3 * n].reshape((n, 2)),
-        fl[3 * n:7 * n].reshape((n, 2, 2)), fl[7 * n:9 * n].reshape((n, 2)),
-        it[3 * n:5 * n].reshape((n, 2)),
-        fl[9 * n:11 * n].reshape((n, 2)), fl[11 * n:13 * n].reshape((n, 2)), fl[13 * n:15 * n].reshape((n, 2)),
-        fl[15 * n:17 * n].reshape((n, 2)), fl[17 * n:19 * n].reshape((n, 2)), fl[19 * n:21 * n].reshape((n, 2)),
-        fl[21 * n:25 * n].reshape((n, 2, 2)), fl[25 * n:29 * n].reshape((n, 2, 2)),
+        it[0:n], it[n:2 * n], it[2 * n:3 * n], fl[0:n], view2(fl, n, n, 2), view3(fl, 3 * n, n, 2, 2),
+        view2(fl, 7 * n, n, 2), view2(it, 3 * n, n, 2), view2(fl, 9 * n, n, 2), view2(fl, 11 * n, n, 2),
+        view2(fl, 13 * n, n, 2), view2(fl, 15 * n, n, 2), view2(fl, 17 * n, n, 2), view2(fl, 19 * n, n, 2),
+        view3(fl, 21 * n, n, 2, 2), view3(fl, 25 * n, n, 2, 2),
     )
 
 
@@ -175,9 +174,8 @@ WarmStarts = namedtuple("WarmStarts", ["body1", "body2", "count", "feature", "pn
 def warm_starts_from_flat(fl, it):
     """from_flat's blocks that the warm-start merge reads (the same offsets)."""
     n = it.shape[0] // INT_WIDTH
-    return WarmStarts(it[0:n], it[n:2 * n], it[2 * n:3 * n], it[3 * n:5 * n].reshape((n, 2)),
-                      fl[9 * n:11 * n].reshape((n, 2)), fl[11 * n:13 * n].reshape((n, 2)),
-                      fl[13 * n:15 * n].reshape((n, 2)))
+    return WarmStarts(it[0:n], it[n:2 * n], it[2 * n:3 * n], view2(it, 3 * n, n, 2), view2(fl, 9 * n, n, 2),
+                      view2(fl, 11 * n, n, 2), view2(fl, 13 * n, n, 2))
 
 
 @numba.njit(inline="always")

@@ -8,6 +8,7 @@ and the kernels see the same array types as before.
 import numba
 import numpy as np
 
+from engine.flat_views import view2
 from engine.integrate import Bodies
 
 # (name, numbers per body), in storage order.
@@ -31,6 +32,6 @@ def new_block(n):
 def body_arrays(block):
     """(Bodies, half, friction): the block's views inside a kernel, FIELDS spelled out."""
     n = block.shape[0] // WIDTH
-    bodies = Bodies(block[0:2 * n].reshape((n, 2)), block[2 * n:3 * n], block[3 * n:5 * n].reshape((n, 2)),
-                    block[5 * n:6 * n], block[8 * n:9 * n], block[9 * n:10 * n])
-    return bodies, block[6 * n:8 * n].reshape((n, 2)), block[10 * n:11 * n]
+    bodies = Bodies(view2(block, 0, n, 2), block[2 * n:3 * n], view2(block, 3 * n, n, 2), block[5 * n:6 * n],
+                    block[8 * n:9 * n], block[9 * n:10 * n])
+    return bodies, view2(block, 6 * n, n, 2), block[10 * n:11 * n]

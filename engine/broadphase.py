@@ -11,6 +11,7 @@ import numba
 import numpy as np
 
 from engine.counting_sort import counting_order
+from engine.flat_views import view2
 
 # Widen every bound a little so that touching boxes (separation exactly 0, which Box2D-Lite
 # counts as contact) are never lost to rounding in the bound computation.
@@ -188,7 +189,7 @@ def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt):
         n_escaped = n
     elif n_escaped == 0:
         count = cache[CACHE_COUNT]
-        return cache[CACHE_HEADER:CACHE_HEADER + 2 * count].reshape((count, 2))
+        return view2(cache, CACHE_HEADER, count, 2)
     reach = scale * vel
     if n_escaped > REBUILD_SHARE * n:
         for i in range(n):
@@ -235,7 +236,7 @@ def _requery(escaped, n_escaped, box, half, inv_mass, reach, fat, cache):
             count += 1
     found = _in_pair_order(found, count, n)
     old_count = cache[CACHE_COUNT]
-    old = cache[CACHE_HEADER:CACHE_HEADER + 2 * old_count].reshape((old_count, 2))
+    old = view2(cache, CACHE_HEADER, old_count, 2)
     out = np.empty((old_count + count, 2), dtype=np.int64)
     k = 0
     a = 0

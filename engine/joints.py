@@ -5,6 +5,7 @@ import numba
 import numpy as np
 
 from engine.arbiters import FlatLayout
+from engine.flat_views import view2, view3
 from engine.integrate import apply_impulse
 
 Joints = namedtuple(
@@ -61,9 +62,9 @@ def joints_from_flat(fl, it):
     JOINT_LAYOUT spelled out."""
     n = it.shape[0] // JOINT_INT_WIDTH
     return Joints(
-        it[0:n], it[n:2 * n], fl[0:2 * n].reshape((n, 2)), fl[2 * n:4 * n].reshape((n, 2)), fl[4 * n:5 * n],
-        fl[5 * n:6 * n], fl[6 * n:8 * n].reshape((n, 2)), fl[8 * n:10 * n].reshape((n, 2)),
-        fl[10 * n:12 * n].reshape((n, 2)), fl[12 * n:16 * n].reshape((n, 2, 2)), fl[16 * n:18 * n].reshape((n, 2)),
+        it[0:n], it[n:2 * n], view2(fl, 0, n, 2), view2(fl, 2 * n, n, 2), fl[4 * n:5 * n], fl[5 * n:6 * n],
+        view2(fl, 6 * n, n, 2), view2(fl, 8 * n, n, 2), view2(fl, 10 * n, n, 2), view3(fl, 12 * n, n, 2, 2),
+        view2(fl, 16 * n, n, 2),
     )
 
 
