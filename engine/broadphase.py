@@ -112,9 +112,23 @@ def _grown_pairs(found, count):
     return grown
 
 
+# Up to this many pairs, insertion beats the two counting passes (O(n) each, with their arrays).
+SMALL_SORT = 32
+
+
 @numba.njit(cache=True)
 def _in_pair_order(found, count, n):
-    """found[:count] (lo, hi) pairs sorted by (lo, hi): by hi, then stably by lo, in O(pairs + n)."""
+    """found[:count] (lo, hi) pairs sorted by (lo, hi): by hi, then stably by lo, in O(pairs + n);
+    a few pairs (a requery's) by insertion in place, which skips the counting passes over n."""
+    if count <= SMALL_SORT:
+        for a in range(1, count):
+            lo, hi = found[a, 0], found[a, 1]
+            b = a
+            while b > 0 and (found[b - 1, 0] > lo or (found[b - 1, 0] == lo and found[b - 1, 1] > hi)):
+                found[b, 0], found[b, 1] = found[b - 1, 0], found[b - 1, 1]
+                b -= 1
+            found[b, 0], found[b, 1] = lo, hi
+        return found[:count]
     by_hi, _ = counting_order(found[:count, 1], n)
     by_lo, _ = counting_order(found[by_hi, 0], n)
     return found[by_hi[by_lo]]

@@ -19,7 +19,7 @@ arbiter must be left alone (its impulses are kept for when its island wakes).
 import numpy as np
 
 from engine import arbiters as arbiter_store
-from engine.arbiters import update_arbiters
+from engine.arbiters import INT_WIDTH, update_arbiters
 from engine.body_block import new_block
 from engine.broadphase import overlapping_pairs, rotations
 from engine.integrate import Bodies, integrate_velocities  # noqa: F401 (re-exported)
@@ -166,18 +166,16 @@ class World:
         the caller has them, saves building the namedtuple again on use. Returns their count."""
         self._flat = (fl, it)
         self._arbiters = views
-        n = it.shape[0] // arbiter_store.INT_WIDTH
-        # All awake: the mask of n True is made when something reads it (most steps, nothing does).
+        # All awake: the mask is made when something reads it (most steps, nothing does).
         self._arbiter_awake = None
-        self._n_arbiters = n
-        return n
+        return it.shape[0] // INT_WIDTH
 
     @property
     def arbiter_awake(self):
         """Per arbiter, whether this step solves it (all True unless the scene sleeps)."""
         if self._arbiter_awake is None:
             # np.ones costs twice this in its Python wrapper.
-            self._arbiter_awake = np.empty(self._n_arbiters, dtype=np.bool_)
+            self._arbiter_awake = np.empty(self.arbiter_count, dtype=np.bool_)
             self._arbiter_awake.fill(True)
         return self._arbiter_awake
 
@@ -194,7 +192,7 @@ class World:
     @property
     def arbiter_count(self):
         if self._arbiters is None:
-            return self._flat[1].shape[0] // arbiter_store.INT_WIDTH
+            return self._flat[1].shape[0] // INT_WIDTH
         return self._arbiters.body1.shape[0]
 
     def wake(self, body):
@@ -276,6 +274,12 @@ class World:
 
     def step(self, n=1):
         """Advance n steps; returns the solver's statistics for the last step (may be empty)."""
+        if self.sleep is None and not self.separate_calls and self._whole_step is not None:
+            one_call = self._whole_step
+            for _ in range(n):
+                self.last_stats = one_call(self) or {}
+                self.step_count += 1
+            return self.last_stats
         for _ in range(n):
             if self.sleep is not None:
                 self.sleep.wake_disturbed(self)
@@ -286,11 +290,8 @@ class World:
                     self.step_count += 1
                     self.last_stats = self._sleep_stats({})
                     continue
-            if self.sleep is None and not self.separate_calls and self._whole_step is not None:
-                stats = self._whole_step(self)
-            else:
-                self.collide()
-                stats = self.method.advance(self)
+            self.collide()
+            stats = self.method.advance(self)
             if self.sleep is not None:
                 self.sleep.after_step(self)
                 stats = self._sleep_stats(stats or {})
