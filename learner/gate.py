@@ -13,6 +13,7 @@ ALL_REASONS = ("no_model", "method_mismatch", *REASONS.values())  # the scene-wi
 
 # Gate code -> reason name ("" for the two kept answers, which never reach the buffer).
 CODE_NAMES = [REASONS.get(code, "") for code in range(7)]
+N_CODES = len(CODE_NAMES)
 
 # Margin around the training box, as a fraction of each feature's range: held-out launches of a
 # trained family stray a little past the extremes they were trained on.

@@ -12,7 +12,7 @@ from engine.tolerance import tolerance
 from learner.case_budget import best_offers
 from learner.features import extract_into, impulses
 from learner.forward import forward_into, mean_prediction
-from learner.gate import ACCEPTED, CONVERGED, OUT_OF_DOMAIN, SKIPPED, UNCERTIFIED, decide_kernel
+from learner.gate import ACCEPTED, CONVERGED, N_CODES, OUT_OF_DOMAIN, SKIPPED, UNCERTIFIED, decide_kernel
 from learner.impulses import apply_impulses, touching_deferred
 
 
@@ -159,10 +159,10 @@ def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, fe
     `cut` = (floor, room), the world's case budget (case_budget.CaseBudget.cut): the step offers
     at most `room` deferred arbiters, those of the highest priorities above `floor`.
 
-    Returns (codes, features, scale, m_eff, pk, label, offered, priority, frozen): codes per
-    arbiter (gate.ACCEPTED for learned, gate.CONVERGED, or the deferral reason), the features
-    and K-pass impulses the buffer's cases need, the impulses the deferred ended with (their
-    label), the arbiters offered to the buffer, best first, with their priorities (the
+    Returns (codes, tally, offers, frozen): codes per arbiter (gate.ACCEPTED for learned,
+    gate.CONVERGED, or the deferral reason), how many awake arbiters got each code, the rows
+    offered to the buffer, best first, as one block (`offer_block`: their features and K-pass
+    impulses, the impulses the deferred ended with as label, and their priorities, the
     certificate residual in tolerances, +inf outside the domain), and the arbiters frozen at the
     end of the remaining passes.
     """
@@ -235,8 +235,52 @@ def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, fe
                 codes[a] = UNCERTIFIED
     deferred = awake & ~accept
     _, frozen = masked_passes(arb, jt, bodies, iterations - k, accumulate, deferred, joint_awake, adaptive)
-    offered = best_offers(deferred, priority, cut[0], cut[1])
-    return codes, features, scale, m_eff, pk, impulses(arb), offered, priority[offered], frozen
+    tally = np.zeros(N_CODES, np.int64)
+    for a in range(n):
+        if awake[a]:
+            tally[codes[a]] += 1
+    offers = offer_block(arb, best_offers(deferred, priority, cut[0], cut[1]), features, scale, m_eff, pk, codes,
+                         priority)
+    return codes, tally, offers, frozen
+
+
+# An offer block's columns after the features: K-pass impulses, label, then one each of these.
+OFFER_TAIL = ("scale", "m_eff", "count", "friction", "code", "priority")
+OFFER_EXTRA = 8 + len(OFFER_TAIL)
+
+
+@numba.njit(cache=True)
+def offer_block(arb, rows, features, scale, m_eff, pk, codes, priority):
+    """The offered `rows`, best first, as one (rows, features + OFFER_EXTRA) block: a step's
+    cases cross into Python as one array, not eight (numba boxes each array it returns)."""
+    k, n_features = rows.shape[0], features.shape[1]
+    block = np.empty((k, n_features + OFFER_EXTRA))
+    for i in range(k):
+        a = rows[i]
+        block[i, :n_features] = features[a]
+        block[i, n_features:n_features + 4] = pk[a]
+        block[i, n_features + 4] = arb.pn[a, 0]
+        block[i, n_features + 5] = arb.pt[a, 0]
+        block[i, n_features + 6] = arb.pn[a, 1]
+        block[i, n_features + 7] = arb.pt[a, 1]
+        tail = n_features + 8
+        block[i, tail] = scale[a]
+        block[i, tail + 1] = m_eff[a]
+        block[i, tail + 2] = arb.count[a]
+        block[i, tail + 3] = arb.friction[a]
+        block[i, tail + 4] = codes[a]
+        block[i, tail + 5] = priority[a]
+    return block
+
+
+def offer_fields(block):
+    """offer_block's block as CaseBudget.offer's (rows, arrays in case_budget.FIELDS' order,
+    priorities), with the dtypes the whole-step arrays had."""
+    tail = block.shape[1] - len(OFFER_TAIL)
+    features, pk, label = block[:, :tail - 8], block[:, tail - 8:tail - 4], block[:, tail - 4:tail]
+    scale, m_eff, count, friction, code, priority = block[:, tail:].T
+    arrays = (features, pk, label, scale, m_eff, count.astype(np.int64), friction, code.astype(np.int64))
+    return np.arange(block.shape[0]), arrays, priority
 
 
 # ------------------------------------------------------------------ whole steps (no sleeping)
@@ -256,13 +300,13 @@ def learned_step(t, iterations, feature_args, model, members, passes_after):
 
 @numba.njit(cache=True, nogil=True)
 def hybrid_step(t, iterations, feature_args, model, gate, islands, adaptive, cut):
-    """Collide phase, hybrid_solve and integrate in one call; returns (fl, it, count, friction)
+    """Collide phase, hybrid_solve and integrate in one call; returns (fl, it, contacts)
     followed by hybrid_solve's results."""
     s = unpack(t)
     fl, it, arb = collide_phase(*s)
     n = arb.body1.shape[0]
-    codes, features, scale, m_eff, pk, label, offered, priority, frozen = hybrid_solve(
+    codes, tally, offers, frozen = hybrid_solve(
         arb, s.joints, s.bodies, iterations, s.accumulate_impulses, np.ones(n, np.bool_),
         np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, gate, islands, adaptive, cut)
     integrate_velocities(s.bodies, s.dt)
-    return fl, it, arb.count, arb.friction, codes, features, scale, m_eff, pk, label, offered, priority, frozen
+    return fl, it, arb.count.sum(), codes, tally, offers, frozen

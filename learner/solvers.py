@@ -8,7 +8,7 @@ from engine.solvers.adaptive import NOT_ADAPTIVE, AdaptiveSolver
 from learner import gate
 from learner.case_budget import DEFAULT_PER_SECOND, CaseBudget
 from learner.features import FeatureArgs, FeatureSpec
-from learner.learned_step import hybrid_solve, hybrid_step, learned_solve, learned_step
+from learner.learned_step import hybrid_solve, hybrid_step, learned_solve, learned_step, offer_fields
 
 KINDS = ("analytic", "learned", "hybrid", "warm-start")
 # The method whose passes the feature pipeline runs; other methods get their own solvers.
@@ -30,10 +30,16 @@ RETRY_EVERY = 30
 NO_OFFERS = (np.inf, 0)
 
 
+_NO_REASONS = dict.fromkeys(gate.ALL_REASONS, 0)
+
+
 def step_stats(n_arbiters, n_contacts, learned=0, converged=0, reasons=None):
-    reasons = {name: int((reasons or {}).get(name, 0)) for name in gate.ALL_REASONS}
+    counts = _NO_REASONS.copy()
+    for name, value in (reasons or {}).items():
+        if name in counts:
+            counts[name] = int(value)
     return {"arbiters": int(n_arbiters), "contacts": int(n_contacts), "learned": int(learned),
-            "converged": int(converged), "deferred": int(sum(reasons.values())), "deferral_reasons": reasons}
+            "converged": int(converged), "deferred": sum(counts.values()), "deferral_reasons": counts}
 
 
 def world_stats(world, **counts):
@@ -241,9 +247,7 @@ class HybridSolver:
                               world.joint_awake, self._features.get(world, self.spec), self.model.packed.args(),
                               self._gate(reason is None), self._island_state(world), self._pass_args(world),
                               self._cut())
-        arb = world.arbiters
-        return self._finish(world, arb.body1.shape[0], arb.count.sum(), arb.count, arb.friction,
-                            world.arbiter_awake, reason, *result)
+        return self._finish(world, world.contact_count, reason, *result)
 
     def whole_step(self, world, method):
         reason = self._whole_world_reason(world)
@@ -252,36 +256,35 @@ class HybridSolver:
             stats = self._plain(world, reason or "out_of_domain")
             integrate_velocities(world.bodies, world.dt)
             return stats
-        fl, it, count, friction, *result = hybrid_step(
+        fl, it, contacts, *result = hybrid_step(
             method.step_inputs(world), world.iterations, self._features.get(world, self.spec),
             self.model.packed.args(), self._gate(reason is None), self._island_state(world),
             self._pass_args(world), self._cut())
-        n = world.set_flat_arbiters(fl, it)
-        # Without sleeping every arbiter is awake: no mask to make or apply.
-        return self._finish(world, n, count.sum(), count, friction, None, reason, *result)
+        world.set_flat_arbiters(fl, it)
+        return self._finish(world, contacts, reason, *result)
 
     def _cut(self):
         """hybrid_solve's `cut`: nothing is offered without a buffer."""
         return self.budget.cut() if self.buffer is not None else NO_OFFERS
 
-    def _finish(self, world, n, contacts, count, friction, awake, reason, codes, features, scale, m_eff, pk,
-                label, offered, priority, frozen):
-        """Statistics, decisions and buffer cases of a hybrid step (`awake`: the arbiter mask, or
-        None when all are awake)."""
+    def _finish(self, world, contacts, reason, codes, tally, offers, frozen):
+        """Statistics, decisions and buffer cases of a hybrid step (hybrid_solve's results; `tally`
+        counts the awake arbiters' codes)."""
         self.last_decisions = codes
-        tally = np.bincount(codes if awake is None else codes[awake], minlength=len(gate.CODE_NAMES)).tolist()
+        tally = tally.tolist()
         learned, converged = tally[gate.ACCEPTED], tally[gate.CONVERGED]
         reasons = {name: tally[code] for code, name in gate.REASONS.items()}
         if reason is not None:
             # Outside the model's scene-wide domain the network never ran: one reason for all.
             reasons = {reason: sum(reasons.values())}
-        self._count(n if awake is None else int(awake.sum()), learned, converged, reasons)
+        self._count(sum(tally), learned, converged, reasons)
         if self.buffer is not None:
-            self.budget.offer(offered, (features, pk, label, scale, m_eff, count, friction, codes), priority,
-                              self._case_meta(world, reason), deferred=codes.shape[0] - learned - converged)
+            rows, arrays, priority = offer_fields(offers)
+            self.budget.offer(rows, arrays, priority, self._case_meta(world, reason),
+                              deferred=codes.shape[0] - learned - converged)
         self._end_step()
-        return self._with_frozen(step_stats(n, contacts, learned=learned, converged=converged, reasons=reasons),
-                                 frozen)
+        return self._with_frozen(step_stats(codes.shape[0], contacts, learned=learned, converged=converged,
+                                            reasons=reasons), frozen)
 
     def _case_meta(self, world, reason=None):
         """The Cases metadata of this world's deferred cases (budget.offer's `meta`)."""

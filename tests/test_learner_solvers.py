@@ -234,3 +234,31 @@ def test_an_island_that_barely_changes_keeps_its_streak_and_one_that_grows_start
     assert not skipping(root, size, streak, island_size, 8, 30).any()
     update_streaks(root, size, streak, island_size, np.ones(22, np.bool_), np.zeros(22, np.bool_))
     assert streak[0] == 0
+
+
+def test_offer_block_carries_the_offered_rows_of_every_field():
+    """A step's buffer cases cross from the kernel as one block: each field's offered rows come
+    back with the whole-step arrays' values and dtypes, best first."""
+    from engine.arbiters import from_flat
+    from learner.case_budget import FIELDS
+    from learner.learned_step import offer_block, offer_fields
+
+    world = World(load_scene("pyramid_11"))
+    world.step(30)
+    fl, it = world.flat_arbiters()
+    arb = from_flat(fl, it)
+    n = arb.body1.shape[0]
+    assert n > 3
+    rng = np.random.default_rng(3)
+    features, scale, m_eff = rng.normal(size=(n, 7)), rng.random(n), rng.random(n)
+    pk, codes, priority = rng.normal(size=(n, 4)), rng.integers(0, gate.N_CODES, n), rng.random(n)
+    rows = np.array([n - 1, 0, n // 2])
+    got_rows, arrays, got_priority = offer_fields(offer_block(arb, rows, features, scale, m_eff, pk, codes, priority))
+    label = np.stack([arb.pn[:, 0], arb.pt[:, 0], arb.pn[:, 1], arb.pt[:, 1]], axis=1)
+    whole = dict(zip(FIELDS, (features, pk, label, scale, m_eff, arb.count, arb.friction, codes)))
+    for name, got in zip(FIELDS, arrays):
+        assert got[got_rows].dtype == np.asarray(whole[name]).dtype, name
+        assert np.array_equal(got[got_rows], np.asarray(whole[name])[rows]), name
+    assert np.array_equal(got_priority, priority[rows])
+    empty_rows, empty, _ = offer_fields(offer_block(arb, rows[:0], features, scale, m_eff, pk, codes, priority))
+    assert empty_rows.shape == (0,) and all(a.shape[0] == 0 for a in empty)
