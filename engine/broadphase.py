@@ -136,15 +136,17 @@ def _in_pair_order(found, count, n):
 
 # ------------------------------------------------------------------ the pair cache
 # The one-call box2d-lite step keeps last step's candidate pairs, found on "fat" bounds (each
-# moving body's bound widened by FAT_FRACTION of its larger half-extent and stretched the way it
-# moves by AHEAD_STEPS steps of its velocity), and reuses them while every body's bound still
+# moving body's bound widened by FAT_FRACTION of its larger half-extent and stretched along its
+# free flight over AHEAD_STEPS steps, velocity and gravity), and reuses them while every body's bound still
 # lies inside its fat one: any pair whose bounds overlap now had overlapping fat bounds then, so
 # the kept list is a superset of overlapping_pairs' pairs, in the same (i, j) order. The narrow
 # phase makes no arbiter for a pair that does not touch, so the arbiters are the same, bit for
 # bit. Bodies that left their fat bound are queried again alone (a few), or all pairs are found
 # again by the sweep (many).
 FAT_FRACTION = 0.1
-# ... and stretched by the distance the body's velocity covers in this many steps.
+# ... and stretched by the distance the body would fly in this many steps. Gravity's share keeps
+# falling debris inside its bound for longer: on bomb_pyramid's rollout it turns about a fifth of
+# the requeries into hits (docs/notes/2026-12-17-session-13.md).
 AHEAD_STEPS = 4.0
 # Past this share of escaped bodies, the sweep over every fat bound is cheaper than queries.
 REBUILD_SHARE = 0.125
@@ -166,8 +168,8 @@ def grown_pair_cache(cache):
 
 @numba.njit(cache=True)
 def _fatten(box, i, half, inv_mass, reach, fat):
-    """Body i's fat bound: its bound widened by the pad, and stretched by `reach` (its velocity
-    times AHEAD_STEPS steps) on the side it moves to."""
+    """Body i's fat bound: its bound widened by the pad, and stretched by `reach` (its free
+    flight over AHEAD_STEPS steps, `flights`) on the side it moves to."""
     pad = 0.0 if inv_mass[i] == 0.0 else FAT_FRACTION * max(half[i, 0], half[i, 1])
     fat[i, 0] = box[i, 0] - pad + min(reach[i, 0], 0.0)
     fat[i, 1] = box[i, 1] - pad + min(reach[i, 1], 0.0)
@@ -176,10 +178,24 @@ def _fatten(box, i, half, inv_mass, reach, fat):
 
 
 @numba.njit(cache=True)
-def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt):
+def flights(vel, inv_mass, dt, gx, gy):
+    """(n, 2): how far each body flies in AHEAD_STEPS steps at its velocity under gravity (static
+    bodies: zero)."""
+    t = AHEAD_STEPS * dt
+    fall = 0.5 * t * t
+    reach = np.empty((vel.shape[0], 2))
+    for i in range(vel.shape[0]):
+        g = 0.0 if inv_mass[i] == 0.0 else fall
+        reach[i, 0] = t * vel[i, 0] + g * gx
+        reach[i, 1] = t * vel[i, 1] + g * gy
+    return reach
+
+
+@numba.njit(cache=True)
+def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt, gx, gy):
     """overlapping_pairs' pairs or a superset of them, in (i, j) order, from the pair cache
     (fat bounds, cache array: new_pair_cache), which it updates. cos, sin: of each rotation;
-    vel and dt stretch a rebuilt fat bound the way its body moves."""
+    vel, dt and gravity (gx, gy) stretch a rebuilt fat bound along its body's flight."""
     n = pos.shape[0]
     box = rotated_bounds(pos, cos, sin, half, margin)
     scale = AHEAD_STEPS * dt
@@ -204,7 +220,7 @@ def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt):
     elif n_escaped == 0:
         count = cache[CACHE_COUNT]
         return view2(cache, CACHE_HEADER, count, 2)
-    reach = scale * vel
+    reach = flights(vel, inv_mass, dt, gx, gy)
     if n_escaped > REBUILD_SHARE * n:
         for i in range(n):
             _fatten(box, i, half, inv_mass, reach, fat)

@@ -11,7 +11,7 @@ from engine.broadphase import (CACHE_COUNT, CACHE_HEADER, CACHE_NEEDED, CACHE_VA
 def _check_superset(world, fat, cache):
     margin = np.zeros(world.n_bodies)
     pairs = cached_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin, fat, cache,
-                         world.vel, world.dt)
+                         world.vel, world.dt, *world.gravity.tolist())
     tight = overlapping_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin)
     keys = pairs[:, 0] * world.n_bodies + pairs[:, 1]
     assert np.all(pairs[:, 0] < pairs[:, 1]) and np.all(np.diff(keys) > 0), "sorted, no duplicates"
@@ -51,13 +51,21 @@ def test_the_one_call_step_grows_its_cache_and_stays_the_separate_calls():
     one, separate = World(scene), World(scene)
     separate.separate_calls = True
     one.method._pair_cache = np.zeros(CACHE_HEADER + 2, dtype=np.int64)
-    for _ in range(40):
+    overflowed = 0
+    for _ in range(60):
+        before = one.method._pair_cache
+        grow = before[CACHE_VALID] == 0 and before[CACHE_NEEDED] > 0
         one.step()
         separate.step()
         assert np.array_equal(one.pos, separate.pos) and np.array_equal(one.angvel, separate.angvel)
         for x, y in zip(one.arbiters, separate.arbiters):
             assert np.array_equal(x, y)
-    assert one.method._pair_cache[CACHE_VALID] == 1
+        if grow:
+            # The step after an overflow ran on a cache grown to fit, and kept its pairs.
+            overflowed += 1
+            cache = one.method._pair_cache
+            assert cache.shape[0] > before.shape[0] and cache[CACHE_VALID] == 1
+    assert overflowed >= 2
 
 
 def test_a_non_finite_body_gets_exactly_the_sweeps_pairs():
@@ -69,7 +77,7 @@ def test_a_non_finite_body_gets_exactly_the_sweeps_pairs():
         array[3, 0] = bad
         margin = np.zeros(world.n_bodies)
         pairs = cached_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin, fat, cache,
-                             world.vel, world.dt)
+                             world.vel, world.dt, *world.gravity.tolist())
         tight = overlapping_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, margin)
         assert np.array_equal(pairs, tight) and cache[CACHE_VALID] == 0
 

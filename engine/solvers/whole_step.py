@@ -52,7 +52,8 @@ def collide_phase(bodies, half, friction, margin, old_fl, old_it, fat, pair_cach
     it updates."""
     # Each rotation's cosine and sine once, for the bounds and the narrow phase.
     cos, sin = rotations(bodies.angle)
-    pairs = cached_pairs(bodies.pos, cos, sin, half, bodies.inv_mass, margin, fat, pair_cache, bodies.vel, dt)
+    pairs = cached_pairs(bodies.pos, cos, sin, half, bodies.inv_mass, margin, fat, pair_cache, bodies.vel, dt, gx,
+                         gy)
     fl, it, arb = update_arbiters(pairs, bodies.pos, cos, sin, half, friction, margin, old_fl, old_it, warm_starting)
     prestep_phase(arb, joints, bodies, dt, gx, gy, bias_factor, allowed_penetration, accumulate_impulses,
                   position_correction, warm_starting)
