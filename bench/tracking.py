@@ -213,14 +213,11 @@ def copy_state(world, source):
         raise ValueError("copy_state: scenes that sleep are not supported")
     for name in ("pos", "angle", "vel", "angvel"):
         getattr(world, name)[:] = getattr(source, name)
-    fl, it = source.flat_arbiters()
-    world.set_flat_arbiters(fl.copy(), it.copy())
-    fl, it = world.flat_joints()
-    src_fl, src_it = source.flat_joints()
-    if fl.shape == src_fl.shape and it.shape == src_it.shape:
+    world.set_flat_arbiters(source.flat_arbiters().copy())
+    joints, src_joints = world.flat_joints(), source.flat_joints()
+    if joints.shape == src_joints.shape:
         # In place: the same views stay valid, and no arrays are made per call.
-        fl[:] = src_fl
-        it[:] = src_it
+        joints[:] = src_joints
     else:
         world.joints = source.joints  # the setter copies
     world.arbiter_awake = source.arbiter_awake.copy()

@@ -31,7 +31,7 @@ Arbiters = namedtuple(
 
 
 def empty():
-    return LAYOUT.views(np.empty(0), np.empty(0, np.int64))
+    return LAYOUT.views(np.empty(0))
 
 
 @numba.njit(inline="always")
@@ -100,63 +100,81 @@ def prestep_contacts(arb, bodies, inv_dt, bias_factor, allowed_penetration, accu
 
 
 # ----------------------------------------------------------------- flat storage
-# A store of n rows as two flat arrays (float64 and int64), each field one contiguous block of
-# n rows, in its layout's order. The one-call step (engine/solvers/whole_step.py) hands a step's
-# arbiters back to Python this way: two arrays box in well under a microsecond, the sixteen of
-# the namedtuple in several; World builds the namedtuple of views only when asked. The joints
-# are held the same way (engine/joints.py).
+# A store of n rows as one flat float64 array: its float fields' blocks, then its int fields'
+# blocks held as int64 bits (an int64 view of the array's tail), each block one contiguous run of
+# n rows, in its layout's order. The one-call step (engine/solvers/whole_step.py) takes and hands
+# back a step's arbiters this way: numba boxes each array a kernel returns (about 0.3 us), one
+# array for the store against sixteen for the namedtuple; World builds the namedtuple of views
+# only when asked. The joints are held the same way (engine/joints.py).
 
 
 class FlatLayout:
     """The flat blocks of a namedtuple `record`'s fields, each (name, shape after the row axis),
-    in storage order: `int_fields` in the int64 array, `float_fields` in the float64 one."""
+    in storage order: `float_fields` first, then `int_fields` (int64 bits)."""
 
     def __init__(self, record, int_fields, float_fields):
         self.record = record
-        # (0 for the int64 array or 1 for the float64 one, name, numbers per row, shape) in order.
+        # (0 for the int64 part or 1 for the float64 one, name, numbers per row, shape) in order.
         self.blocks = tuple((k, name, int(np.prod(shape, dtype=np.int64)), shape)
                             for k, fields in enumerate((int_fields, float_fields)) for name, shape in fields)
         assert sorted(name for _, name, _, _ in self.blocks) == sorted(record._fields)
         self.int_width = sum(width for k, _, width, _ in self.blocks if k == 0)
         self.float_width = sum(width for k, _, width, _ in self.blocks if k == 1)
+        self.width = self.int_width + self.float_width
 
-    def views(self, fl, it):
-        """The record of NumPy views on (fl, it), on the Python side (no numba boxing)."""
-        n = it.shape[0] // self.int_width
-        starts, views = [0, 0], {}
+    def rows(self, store):
+        return store.shape[0] // self.width
+
+    def split(self, store):
+        """(float64 part, int64 part) of a store: views."""
+        n = self.rows(store)
+        return store[:n * self.float_width], store[n * self.float_width:].view(np.int64)
+
+    def views(self, store):
+        """The record of NumPy views on a store, on the Python side (no numba boxing)."""
+        n = self.rows(store)
+        parts, starts, views = self.split(store), [0, 0], {}
         for k, name, width, shape in self.blocks:
-            views[name] = (it, fl)[k][starts[k]:starts[k] + n * width].reshape((n, *shape))
+            part = parts[1 - k]
+            views[name] = part[starts[k]:starts[k] + n * width].reshape((n, *shape))
             starts[k] += n * width
         return self.record(**views)
 
-    def to_flat(self, store):
-        """A copy of a record of arrays as (float64 array, int64 array)."""
+    def to_flat(self, record):
+        """A copy of a record of arrays as a store."""
         parts = ([], [])
         for k, name, _, _ in self.blocks:
-            parts[k].append(np.asarray(getattr(store, name), (np.int64, np.float64)[k]).ravel())
-        return np.concatenate(parts[1]), np.concatenate(parts[0])
+            parts[k].append(np.asarray(getattr(record, name), (np.int64, np.float64)[k]).ravel())
+        return np.concatenate(parts[1] + [np.concatenate(parts[0] or [np.zeros(0, np.int64)]).view(np.float64)])
 
 
 LAYOUT = FlatLayout(Arbiters, (("body1", ()), ("body2", ()), ("count", ()), ("feature", (2,))),
                     (("friction", ()), ("normal", (2,)), ("position", (2, 2)), ("separation", (2,)),
                      ("pn", (2,)), ("pt", (2,)), ("pnb", (2,)), ("mass_n", (2,)), ("mass_t", (2,)),
                      ("bias", (2,)), ("r1", (2, 2)), ("r2", (2, 2))))
-INT_WIDTH = LAYOUT.int_width      # numbers per arbiter in the int64 array: 1 + 1 + 1 + 2
-FLOAT_WIDTH = LAYOUT.float_width  # ... and in the float64 array: 1 + 2 + 4 + 2 + 6 * 2 + 4 + 4
+INT_WIDTH = LAYOUT.int_width      # int64 numbers per arbiter: 1 + 1 + 1 + 2
+FLOAT_WIDTH = LAYOUT.float_width  # float64 numbers per arbiter: 1 + 2 + 4 + 2 + 6 * 2 + 4 + 4
+WIDTH = LAYOUT.width
 # The float blocks collide writes (friction, normal, position, separation) come first.
 COLLIDE_FLOATS = 9
 assert [name for _, name, _, _ in LAYOUT.blocks[4:8]] == ["friction", "normal", "position", "separation"]
 assert sum(width for _, _, width, _ in LAYOUT.blocks[4:8]) == COLLIDE_FLOATS
-# Numbers per arbiter of each block, the int64 array's and the float64 array's, for copy_row.
+# Numbers per arbiter of each block, the int64 part's and the float64 part's, for copy_row.
 INT_BLOCKS = np.array([width for k, _, width, _ in LAYOUT.blocks if k == 0])
 FLOAT_BLOCKS = np.array([width for k, _, width, _ in LAYOUT.blocks if k == 1])
 
 
 @numba.njit(cache=True)
-def from_flat(fl, it):
-    """The store held in (fl, it) as views (writes go to the flat arrays), inside a kernel: LAYOUT
-    spelled out."""
-    n = it.shape[0] // INT_WIDTH
+def split_store(store):
+    """(float64 part, int64 part, rows) of an arbiter store, inside a kernel: views."""
+    n = store.shape[0] // WIDTH
+    return store[:n * FLOAT_WIDTH], store[n * FLOAT_WIDTH:].view(np.int64), n
+
+
+@numba.njit(cache=True)
+def from_flat(store):
+    """The store as views (writes go to the store), inside a kernel: LAYOUT spelled out."""
+    fl, it, n = split_store(store)
     return Arbiters(
         it[0:n], it[n:2 * n], it[2 * n:3 * n], fl[0:n], view2(fl, n, n, 2), view3(fl, 3 * n, n, 2, 2),
         view2(fl, 7 * n, n, 2), view2(it, 3 * n, n, 2), view2(fl, 9 * n, n, 2), view2(fl, 11 * n, n, 2),
@@ -166,14 +184,14 @@ def from_flat(fl, it):
 
 
 # What the warm-start merge reads of the last step's store: the pairs, counts, feature ids and
-# impulses, as views without the other eleven blocks (each view costs a reshape and a reference).
+# impulses, as views without the other eleven blocks (each view costs a reference).
 WarmStarts = namedtuple("WarmStarts", ["body1", "body2", "count", "feature", "pn", "pt", "pnb"])
 
 
 @numba.njit(cache=True)
-def warm_starts_from_flat(fl, it):
+def warm_starts_from_flat(store):
     """from_flat's blocks that the warm-start merge reads (the same offsets)."""
-    n = it.shape[0] // INT_WIDTH
+    fl, it, n = split_store(store)
     return WarmStarts(it[0:n], it[n:2 * n], it[2 * n:3 * n], view2(it, 3 * n, n, 2), view2(fl, 9 * n, n, 2),
                       view2(fl, 11 * n, n, 2), view2(fl, 13 * n, n, 2))
 
@@ -189,15 +207,16 @@ def copy_row(src, i, n_src, dst, k, n_dst, blocks):
 
 
 @numba.njit(cache=True)
-def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old_fl, old_it, warm_starting, awake=None):
-    """Collide every candidate pair (sorted by (body1, body2), as the last step's store (old_fl,
-    old_it) is, so the match is a merge walk) and carry each contact's impulses over from the old
-    contact with its feature id when warm starting: this step's store flat (fl, it) and its views.
+def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old_store, warm_starting, awake=None):
+    """Collide every candidate pair (sorted by (body1, body2), as the last step's store is, so the
+    match is a merge walk) and carry each contact's impulses over from the old contact with its
+    feature id when warm starting: this step's store and its views.
 
     margin[i] is body i's share of the speculative distance (zeros for box2d-lite). With `awake`
     (per body), a pair with no awake body keeps its old arbiter as it was. The narrow phase fills
     a scratch of the touching pairs first, so the store is made once at its final size."""
-    old = warm_starts_from_flat(old_fl, old_it)
+    old = warm_starts_from_flat(old_store)
+    old_fl, old_it, _ = split_store(old_store)
     n_pairs = pairs.shape[0]
     # Per touching pair: normal, the two points and separations; its pair, count and features.
     found = np.empty((n_pairs, 8))
@@ -223,11 +242,11 @@ def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old_fl, old_it
         found[n, 4], found[n, 5], found[n, 6], found[n, 7] = sep0, x1, y1, sep1
         ids[n, 0], ids[n, 1], ids[n, 2], ids[n, 3] = k, count, f0, f1
         n += 1
-    fl = np.empty(n * FLOAT_WIDTH)
-    it = np.empty(n * INT_WIDTH, np.int64)
+    store = np.empty(n * WIDTH)
+    fl, it, _ = split_store(store)
     # pn, pt, pnb and the pre-step's blocks (mass_n to r2) follow collide's, and start at zero.
     fl[COLLIDE_FLOATS * n:] = 0.0
-    new = from_flat(fl, it)
+    new = from_flat(store)
     j = 0
     for a in range(n):
         k = np.uint64(ids[a, 0])
@@ -253,10 +272,11 @@ def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old_fl, old_it
         new.position[a, 1, 1] = found[a, 6]
         new.separation[a, 1] = found[a, 7]
         j = _inherit(old, j, b1, b2, new, a, count, warm_starting)
-    return fl, it, new
+    return store, new
 
 
-def flat_contact_count(it):
-    """Contacts in a flat store: the sum of its `count` block."""
+def flat_contact_count(store):
+    """Contacts in a store: the sum of its `count` block."""
+    _, it = LAYOUT.split(store)
     n = it.shape[0] // INT_WIDTH
     return int(it[2 * n:3 * n].sum())

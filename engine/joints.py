@@ -45,22 +45,23 @@ def make_joints(specs, pos, angle):
     )
 
 
-# The joints held as two flat arrays (float64, int64), each field one contiguous block of J rows
-# in Joints' order, as the arbiters are (engine/arbiters.py): the one-call step takes two arrays,
-# where the namedtuple's eleven cost numba's dispatch about 7 us a call. World.joints is a
-# namedtuple of views on them, so writes from either side reach the same numbers.
+# The joints held as one flat store, each field one contiguous block of J rows, as the arbiters
+# are (engine/arbiters.py): the one-call step takes one array, where the namedtuple's eleven cost
+# numba's dispatch about 7 us a call. World.joints is a namedtuple of views on it, so writes from
+# either side reach the same numbers.
 JOINT_LAYOUT = FlatLayout(Joints, (("body1", ()), ("body2", ())),
                           (("local1", (2,)), ("local2", (2,)), ("softness", ()), ("bias_factor", ()), ("p", (2,)),
                            ("r1", (2,)), ("r2", (2,)), ("mass", (2, 2)), ("bias", (2,))))
-JOINT_INT_WIDTH = JOINT_LAYOUT.int_width  # body1, body2
 JOINT_FLOAT_WIDTH = JOINT_LAYOUT.float_width  # local1, local2, softness, bias_factor, p, r1, r2, mass, bias: 18
+JOINT_WIDTH = JOINT_LAYOUT.width  # ... and body1, body2
 
 
 @numba.njit(cache=True)
-def joints_from_flat(fl, it):
-    """The joints held in (fl, it) as views, inside a kernel (writes go to the flat arrays):
+def joints_from_flat(store):
+    """The joints held in a store as views, inside a kernel (writes go to the store):
     JOINT_LAYOUT spelled out."""
-    n = it.shape[0] // JOINT_INT_WIDTH
+    n = store.shape[0] // JOINT_WIDTH
+    fl, it = store[:n * JOINT_FLOAT_WIDTH], store[n * JOINT_FLOAT_WIDTH:].view(np.int64)
     return Joints(
         it[0:n], it[n:2 * n], view2(fl, 0, n, 2), view2(fl, 2 * n, n, 2), fl[4 * n:5 * n], fl[5 * n:6 * n],
         view2(fl, 6 * n, n, 2), view2(fl, 8 * n, n, 2), view2(fl, 10 * n, n, 2), view3(fl, 12 * n, n, 2, 2),

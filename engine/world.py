@@ -19,7 +19,7 @@ arbiter must be left alone (its impulses are kept for when its island wakes).
 import numpy as np
 
 from engine import arbiters as arbiter_store
-from engine.arbiters import INT_WIDTH, update_arbiters
+from engine.arbiters import WIDTH, update_arbiters
 from engine.body_block import new_block
 from engine.broadphase import overlapping_pairs, rotations
 from engine.integrate import Bodies, integrate_velocities  # noqa: F401 (re-exported)
@@ -129,7 +129,7 @@ class World:
         """This step's arbiters (engine/arbiters.py). After a one-call step they are held flat
         and the namedtuple of views is built here on first use (writes reach the flat store)."""
         if self._arbiters is None:
-            self._arbiters = arbiter_store.LAYOUT.views(*self._flat)
+            self._arbiters = arbiter_store.LAYOUT.views(self._flat)
         return self._arbiters
 
     @arbiters.setter
@@ -146,14 +146,14 @@ class World:
     def joints(self, value):
         # A copy into flat storage, viewed as a Joints, so both sides read the same numbers.
         self._joint_flat = JOINT_LAYOUT.to_flat(value)
-        self._joints = JOINT_LAYOUT.views(*self._joint_flat)
+        self._joints = JOINT_LAYOUT.views(self._joint_flat)
 
     def flat_joints(self):
-        """The joints as the one-call step takes them: (float64, int64) flat arrays."""
+        """The joints as the one-call step takes them: one flat store (engine/joints.py)."""
         return self._joint_flat
 
     def flat_arbiters(self):
-        """The arbiters as the one-call step takes them: (float64, int64) flat arrays."""
+        """The arbiters as the one-call step takes them: one flat store (engine/arbiters.py)."""
         if self._flat is None:
             # Set from outside or made by the separate calls: a flat copy, which is the store
             # from now on (its views are built again on use).
@@ -161,14 +161,15 @@ class World:
             self._arbiters = None
         return self._flat
 
-    def set_flat_arbiters(self, fl, it, views=None):
-        """Hold a step's arbiters flat, all awake (sleeping sets its own masks after); `views`, if
-        the caller has them, saves building the namedtuple again on use. Returns their count."""
-        self._flat = (fl, it)
+    def set_flat_arbiters(self, store, views=None):
+        """Hold a step's arbiters as one flat store, all awake (sleeping sets its own masks after);
+        `views`, if the caller has them, saves building the namedtuple again on use. Returns their
+        count."""
+        self._flat = store
         self._arbiters = views
         # All awake: the mask is made when something reads it (most steps, nothing does).
         self._arbiter_awake = None
-        return it.shape[0] // INT_WIDTH
+        return store.shape[0] // WIDTH
 
     @property
     def arbiter_awake(self):
@@ -186,13 +187,13 @@ class World:
     @property
     def contact_count(self):
         if self._arbiters is None:
-            return arbiter_store.flat_contact_count(self._flat[1])
+            return arbiter_store.flat_contact_count(self._flat)
         return int(self._arbiters.count.sum())
 
     @property
     def arbiter_count(self):
         if self._arbiters is None:
-            return self._flat[1].shape[0] // INT_WIDTH
+            return self._flat.shape[0] // WIDTH
         return self._arbiters.body1.shape[0]
 
     def wake(self, body):
@@ -252,9 +253,9 @@ class World:
         cos, sin = rotations(self.angle)
         pairs = overlapping_pairs(self.pos, cos, sin, self.half, self.inv_mass, margin)
         awake = None if self.sleep is None else self.sleep.awake
-        fl, it, views = update_arbiters(pairs, self.pos, cos, sin, self.half, self.friction, margin,
-                                        *self.flat_arbiters(), self.warm_starting, awake)
-        self.set_flat_arbiters(fl, it, views)
+        store, views = update_arbiters(pairs, self.pos, cos, sin, self.half, self.friction, margin,
+                                       self.flat_arbiters(), self.warm_starting, awake)
+        self.set_flat_arbiters(store, views)
         if self.sleep is None:
             return
         self.sleep.wake_touched(self.arbiters)

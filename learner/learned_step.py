@@ -288,25 +288,25 @@ def offer_fields(block):
 
 @numba.njit(cache=True, nogil=True)
 def learned_step(t, iterations, feature_args, model, members, passes_after):
-    """Collide phase, learned_solve and integrate in one call; returns (fl, it, contacts)."""
+    """Collide phase, learned_solve and integrate in one call; returns (arbiter store, contacts)."""
     s = unpack(t)
-    fl, it, arb = collide_phase(*s)
+    store, arb = collide_phase(*s)
     n = arb.body1.shape[0]
     learned_solve(arb, s.joints, s.bodies, iterations, s.accumulate_impulses, np.ones(n, np.bool_),
                   np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, members, passes_after)
     integrate_velocities(s.bodies, s.dt)
-    return fl, it, arb.count.sum()
+    return store, arb.count.sum()
 
 
 @numba.njit(cache=True, nogil=True)
 def hybrid_step(t, iterations, feature_args, model, gate, islands, adaptive, cut):
-    """Collide phase, hybrid_solve and integrate in one call; returns (fl, it, contacts)
+    """Collide phase, hybrid_solve and integrate in one call; returns (arbiter store, contacts)
     followed by hybrid_solve's results."""
     s = unpack(t)
-    fl, it, arb = collide_phase(*s)
+    store, arb = collide_phase(*s)
     n = arb.body1.shape[0]
     codes, tally, offers, frozen = hybrid_solve(
         arb, s.joints, s.bodies, iterations, s.accumulate_impulses, np.ones(n, np.bool_),
         np.ones(s.joints.body1.shape[0], np.bool_), feature_args, model, gate, islands, adaptive, cut)
     integrate_velocities(s.bodies, s.dt)
-    return fl, it, arb.count.sum(), codes, tally, offers, frozen
+    return store, arb.count.sum(), codes, tally, offers, frozen

@@ -86,10 +86,10 @@ class LearnedSolver:
         return world_stats(world, learned=int(awake.sum()))
 
     def whole_step(self, world, method):
-        fl, it, contacts = learned_step(method.step_inputs(world), self._iterations(world),
+        store, contacts = learned_step(method.step_inputs(world), self._iterations(world),
                                         self._features.get(world, self.spec), self.model.packed.args(), self.members,
                                         self.passes_after)
-        n = world.set_flat_arbiters(fl, it)
+        n = world.set_flat_arbiters(store)
         return step_stats(n, contacts, learned=n)
 
 
@@ -256,11 +256,11 @@ class HybridSolver:
             stats = self._plain(world, reason or "out_of_domain")
             integrate_velocities(world.bodies, world.dt)
             return stats
-        fl, it, contacts, *result = hybrid_step(
+        store, contacts, *result = hybrid_step(
             method.step_inputs(world), world.iterations, self._features.get(world, self.spec),
             self.model.packed.args(), self._gate(reason is None), self._island_state(world),
             self._pass_args(world), self._cut())
-        world.set_flat_arbiters(fl, it)
+        world.set_flat_arbiters(store)
         return self._finish(world, contacts, reason, *result)
 
     def _cut(self):

@@ -222,4 +222,5 @@ def test_the_zero_pass_probe_starts_each_step_from_the_plain_worlds_state():
     probe.step()
     for name in ("pos", "angle", "vel", "angvel"):
         assert np.array_equal(getattr(plain, name), getattr(probe, name)), name
-    assert all(np.array_equal(a, b) for a, b in zip(plain.flat_arbiters(), probe.flat_arbiters()))
+    # Bit for bit: the store's tail holds int64 bits.
+    assert np.array_equal(plain.flat_arbiters().view(np.int64), probe.flat_arbiters().view(np.int64))

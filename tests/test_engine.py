@@ -121,8 +121,8 @@ def test_broad_phase_finds_exactly_the_all_pairs_contacts(name, steps):
         from engine.arbiters import update_arbiters
 
         def touching(pairs):
-            _, _, arb = update_arbiters(pairs, world.pos, *rotations(world.angle), world.half, world.friction,
-                                        no_margin, *world.flat_arbiters(), True)
+            _, arb = update_arbiters(pairs, world.pos, *rotations(world.angle), world.half, world.friction,
+                                     no_margin, world.flat_arbiters(), True)
             return list(zip(arb.body1.tolist(), arb.body2.tolist()))
 
         fast = touching(overlapping_pairs(world.pos, *rotations(world.angle), world.half, world.inv_mass, no_margin))

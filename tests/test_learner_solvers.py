@@ -245,8 +245,7 @@ def test_offer_block_carries_the_offered_rows_of_every_field():
 
     world = World(load_scene("pyramid_11"))
     world.step(30)
-    fl, it = world.flat_arbiters()
-    arb = from_flat(fl, it)
+    arb = from_flat(world.flat_arbiters())
     n = arb.body1.shape[0]
     assert n > 3
     rng = np.random.default_rng(3)

@@ -95,12 +95,12 @@ def test_flat_views_on_both_sides_agree():
 
     world = World(load_scene("bomb_pyramid"), solver=PassThrough(Box2DLiteSolver()))
     world.step(80)
-    fl, it = LAYOUT.to_flat(world.arbiters)
-    for store in (LAYOUT.views(fl, it), from_flat(fl, it)):
+    flat = LAYOUT.to_flat(world.arbiters)
+    for store in (LAYOUT.views(flat), from_flat(flat)):
         for x, y in zip(store, world.arbiters):
             assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
     # The warm-start merge's slimmer views read the same blocks.
-    warm = warm_starts_from_flat(fl, it)
+    warm = warm_starts_from_flat(flat)
     for name in warm._fields:
         x, y = getattr(warm, name), getattr(world.arbiters, name)
         assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
@@ -111,8 +111,8 @@ def test_flat_joint_views_on_both_sides_agree():
 
     world = World(load_scene("bridge"))
     world.step(30)
-    fl, it = world.flat_joints()
-    for store in (JOINT_LAYOUT.views(fl, it), joints_from_flat(fl, it)):
+    flat = world.flat_joints()
+    for store in (JOINT_LAYOUT.views(flat), joints_from_flat(flat)):
         for x, y in zip(store, world.joints):
             assert x.dtype == y.dtype and x.shape == y.shape and np.array_equal(x, y)
 
@@ -145,8 +145,8 @@ def test_the_step_inputs_are_in_their_named_orders():
     world = World(load_scene("pendulum"))
     world.step(3)
     arrays, joints, constants = world.method.step_inputs(world)
-    arrays, joints, constants = StepArrays(*arrays), JOINT_LAYOUT.views(*joints), StepConstants(*constants)
+    arrays, joints, constants = StepArrays(*arrays), JOINT_LAYOUT.views(joints), StepConstants(*constants)
     assert arrays.body_block is world.body_block and constants.dt == world.dt
-    assert arrays.old_fl is world.flat_arbiters()[0] and arrays.fat is world.method._fat
+    assert arrays.old_store is world.flat_arbiters() and arrays.fat is world.method._fat
     assert np.shares_memory(joints.body1, world.joints.body1) and np.shares_memory(joints.p, world.joints.p)
     assert constants.position_correction == world.position_correction and constants.gy == world.gravity[1]

@@ -45,9 +45,8 @@ class Box2DLiteMethod:
 
     def step_inputs(self, world):
         """What the one-call collide phase reads, from the world: (arrays, joints, constants) in
-        whole_step.StepArrays' order, World.flat_joints' pair and StepConstants' order."""
-        old_fl, old_it = world.flat_arbiters()
-        return ((world.body_block, old_fl, old_it, self._fat, self.pair_cache()), world.flat_joints(),
+        whole_step.StepArrays' order, World.flat_joints' store and StepConstants' order."""
+        return ((world.body_block, world.flat_arbiters(), self._fat, self.pair_cache()), world.flat_joints(),
                 self.step_constants(world))
 
     def step_constants(self, world):
@@ -73,11 +72,10 @@ class Box2DLiteMethod:
         """The whole step with the method's own passes in one kernel call (`adaptive`:
         AdaptiveSolver.pass_args, or None for the plain passes); returns (arbiters, arbiter
         passes, arbiters frozen)."""
-        old_fl, old_it = world.flat_arbiters()
-        fl, it, passes, frozen = kernels.whole_step(
-            world.body_block, old_fl, old_it, self._fat, self.pair_cache(), *world.flat_joints(),
+        store, passes, frozen = kernels.whole_step(
+            world.body_block, world.flat_arbiters(), self._fat, self.pair_cache(), world.flat_joints(),
             self.step_constants(world), iterations, NOT_ADAPTIVE if adaptive is None else adaptive)
-        return world.set_flat_arbiters(fl, it), passes, frozen
+        return world.set_flat_arbiters(store), passes, frozen
 
     def pair_cache(self):
         """The pair cache array, grown first if the last step's pairs did not fit."""
@@ -88,7 +86,7 @@ class Box2DLiteMethod:
     def collide_phase(self, world):
         """World.collide and World.prestep (no sleeping) in one kernel call; the arbiters are
         held flat. Returns their count."""
-        return world.set_flat_arbiters(*kernels.collide(self.step_inputs(world)))
+        return world.set_flat_arbiters(kernels.collide(self.step_inputs(world)))
 
     def advance(self, world):
         world.prestep()

@@ -2,7 +2,7 @@
 in one call for every other solver: the same kernels in the same order as the separate calls, so
 the same results, without their dispatch (docs/DESIGN.md, one kernel call per step).
 
-`collide_phase` (broad phase -> collide -> forces -> pre-step) returns the arbiters flat and their
+`collide_phase` (broad phase -> collide -> forces -> pre-step) returns the arbiters' store and its
 views; Box2DLiteMethod.whole_step runs it before another solver's solve, and a WholeStepSolver's
 kernel calls it inside, from Box2DLiteMethod.step_inputs' tuples (`unpack` names them).
 """
@@ -21,15 +21,14 @@ from engine.solvers.adaptive import masked_passes
 
 # What the collide phase reads, as three plain tuples (a namedtuple argument costs numba's
 # dispatch about 2 us more per call): the world's body block (engine/body_block.py) and the last
-# step's arbiters flat, the joints flat (World.flat_joints: float64, int64), and the step's
-# constants. Box2DLiteMethod.step_inputs builds (arrays, joints, constants) in these orders;
+# step's arbiter store, the joint store (World.flat_joints), and the step's constants. Box2DLiteMethod.step_inputs builds (arrays, joints, constants) in these orders;
 # `unpack` names them inside a kernel. box2d-lite's contacts have no margin: zeros, made inside.
-StepArrays = namedtuple("StepArrays", ["body_block", "old_fl", "old_it", "fat", "pair_cache"])
+StepArrays = namedtuple("StepArrays", ["body_block", "old_store", "fat", "pair_cache"])
 StepConstants = namedtuple("StepConstants", ["dt", "gx", "gy", "bias_factor", "allowed_penetration",
                                              "warm_starting", "accumulate_impulses", "position_correction"])
 # All of them by name, with the bodies as one Bodies and the joints as one Joints, as the kernels read them:
 # collide_phase's arguments, in its order (`collide_phase(*step)`).
-Step = namedtuple("Step", ["bodies", "half", "friction", "margin", "old_fl", "old_it", "fat", "pair_cache", "joints",
+Step = namedtuple("Step", ["bodies", "half", "friction", "margin", "old_store", "fat", "pair_cache", "joints",
                            *StepConstants._fields])
 
 
@@ -37,27 +36,27 @@ Step = namedtuple("Step", ["bodies", "half", "friction", "margin", "old_fl", "ol
 def unpack(t):
     """Step from Box2DLiteMethod.step_inputs' (arrays, joints, constants), inside a kernel."""
     arrays, joints, constants = t
-    block, old_fl, old_it, fat, pair_cache = arrays
+    block, old_store, fat, pair_cache = arrays
     bodies, half, friction = body_arrays(block)
-    return Step(bodies, half, friction, np.zeros(half.shape[0]), old_fl, old_it, fat, pair_cache,
-                joints_from_flat(*joints), *constants)
+    return Step(bodies, half, friction, np.zeros(half.shape[0]), old_store, fat, pair_cache,
+                joints_from_flat(joints), *constants)
 
 
 @numba.njit(cache=True)
-def collide_phase(bodies, half, friction, margin, old_fl, old_it, fat, pair_cache, joints, dt, gx, gy, bias_factor,
+def collide_phase(bodies, half, friction, margin, old_store, fat, pair_cache, joints, dt, gx, gy, bias_factor,
                   allowed_penetration, warm_starting, accumulate_impulses, position_correction):
     """Broad phase -> collide -> forces -> pre-step of contacts and joints, as World.collide and
-    World.prestep do without sleeping; returns this step's arbiters flat (fl, it) and their views.
+    World.prestep do without sleeping; returns this step's arbiter store and its views.
     The candidate pairs come from the pair cache (fat, pair_cache: broadphase.cached_pairs), which
     it updates."""
     # Each rotation's cosine and sine once, for the bounds and the narrow phase.
     cos, sin = rotations(bodies.angle)
     pairs = cached_pairs(bodies.pos, cos, sin, half, bodies.inv_mass, margin, fat, pair_cache, bodies.vel, dt, gx,
                          gy)
-    fl, it, arb = update_arbiters(pairs, bodies.pos, cos, sin, half, friction, margin, old_fl, old_it, warm_starting)
+    store, arb = update_arbiters(pairs, bodies.pos, cos, sin, half, friction, margin, old_store, warm_starting)
     prestep_phase(arb, joints, bodies, dt, gx, gy, bias_factor, allowed_penetration, accumulate_impulses,
                   position_correction, warm_starting)
-    return fl, it, arb
+    return store, arb
 
 
 @numba.njit(cache=True)
@@ -76,26 +75,26 @@ assert tuple(inspect.signature(collide_phase.py_func).parameters) == Step._field
 
 @numba.njit(cache=True, nogil=True)
 def collide(t):
-    """collide_phase called from Python, with Box2DLiteMethod.step_inputs: the arbiters flat (fl, it)."""
-    fl, it, _ = collide_phase(*unpack(t))
-    return fl, it
+    """collide_phase called from Python, with Box2DLiteMethod.step_inputs: the arbiter store."""
+    store, _ = collide_phase(*unpack(t))
+    return store
 
 
 @numba.njit(cache=True, nogil=True)
-def whole_step(block, old_fl, old_it, fat, pair_cache, joint_fl, joint_it, constants, iterations, adaptive):
-    """One step from the last step's arbiters in flat storage (engine/arbiters.py); returns
-    this step's the same way, then the arbiter passes and the arbiters frozen at the end.
+def whole_step(block, old_store, fat, pair_cache, joint_store, constants, iterations, adaptive):
+    """One step from the last step's arbiter store (engine/arbiters.py); returns this step's, then
+    the arbiter passes and the arbiters frozen at the end.
 
     `constants` are StepConstants' values; `adaptive` is masked_passes' argument
     (AdaptiveSolver.pass_args, or NOT_ADAPTIVE). (The arrays as arguments, not step_inputs'
     tuples: unpacking a tuple of arrays inside costs a reference count per array.)
     """
     dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses, position_correction = constants
-    jt = joints_from_flat(joint_fl, joint_it)
+    jt = joints_from_flat(joint_store)
     bodies, half, friction = body_arrays(block)
-    fl, it, arb = collide_phase(bodies, half, friction, np.zeros(half.shape[0]), old_fl, old_it, fat, pair_cache, jt,
-                                dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
-                                position_correction)
+    store, arb = collide_phase(bodies, half, friction, np.zeros(half.shape[0]), old_store, fat, pair_cache, jt, dt,
+                               gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
+                               position_correction)
     passes, frozen = 0, 0
     # No passes, no schedule or packing for them (the same results: nothing would be solved).
     if iterations > 0 or adaptive[0]:
@@ -103,4 +102,4 @@ def whole_step(block, old_fl, old_it, fat, pair_cache, joint_fl, joint_it, const
                                        np.ones(arb.body1.shape[0], np.bool_), np.ones(jt.body1.shape[0], np.bool_),
                                        adaptive)
     integrate_velocities(bodies, dt)
-    return fl, it, passes, frozen
+    return store, passes, frozen
