@@ -87,12 +87,12 @@ def _out_of_range(value):
     return isinstance(value, int) and not isinstance(value, bool) and abs(value) >= FLOAT_MAX_INT
 
 
-def _first_out_of_range(data):
-    """The location (tuple) of the first NaN, infinite or float-overflowing number, or None."""
+def _first_where(data, test):
+    """The location (tuple) of the first value, in document order, for which `test` holds, or None."""
     stack = [((), data)]
     while stack:
         where, value = stack.pop()
-        if _out_of_range(value):
+        if test(value):
             return where
         if isinstance(value, dict):
             stack.extend(((*where, k), v) for k, v in reversed(list(value.items())))
@@ -117,8 +117,20 @@ def parse_json_body(raw):
     def invalid(message, loc=("body",), kind="json_invalid"):
         return RequestValidationError([{"type": kind, "loc": loc, "msg": message}])
 
+    repeated = {}  # id of an object -> (the object, kept alive so no id is reused; its first key given twice)
+
+    def unique_keys(pairs):
+        # json keeps the last of two equal keys; which one the client meant is anyone's guess
+        # (and a refused NaN may sit in the one dropped), so a repeated key is refused.
+        obj = dict(pairs)
+        if len(obj) < len(pairs):
+            seen = set()
+            repeated[id(obj)] = obj, next(key for key, _ in pairs if key in seen or seen.add(key))
+        return obj
+
     try:
-        data = json.loads(raw, parse_constant=checked(float), parse_float=checked(float), parse_int=checked(int))
+        data = json.loads(raw, parse_constant=checked(float), parse_float=checked(float), parse_int=checked(int),
+                          object_pairs_hook=unique_keys)
     except json.JSONDecodeError as exc:
         raise invalid(f"invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
     except UnicodeDecodeError:
@@ -127,8 +139,15 @@ def parse_json_body(raw):
         raise invalid(f"invalid JSON: {exc}") from None
     except RecursionError:
         raise invalid("invalid JSON: nested too deeply") from None
+    if repeated:
+        where = _first_where(data, lambda value: isinstance(value, dict) and id(value) in repeated)
+        obj = data
+        for part in where:
+            obj = obj[part]
+        raise invalid("appears twice in its object; give each key once", ("body", *where, repeated[id(obj)][1]),
+                      "duplicate_key")
     if refused:
-        where = _first_out_of_range(data)
+        where = _first_where(data, _out_of_range)
         raise invalid("must be a finite number within the float range (NaN, Infinity and out-of-range "
                       "literals such as 1e999 or a 400-digit integer are refused)", ("body", *where),
                       "finite_number")

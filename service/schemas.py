@@ -1,7 +1,7 @@
 """Request and response bodies of the HTTP API (they are also its OpenAPI schema).
 
-Requests are strict: unknown keys, booleans for numbers and strings for numbers are refused, so
-a typo gets a 422 naming the field rather than a silently ignored option. Scene specifications
+Requests are strict: unknown keys, keys given twice, booleans for numbers and strings for numbers
+are refused, so a typo gets a 422 naming the field rather than a silently ignored option. Scene specifications
 are passed through as mappings and validated by the engine, which names the field itself.
 """
 from typing import Annotated, Any, Literal
