@@ -6,6 +6,7 @@ import os
 import shutil
 import threading
 import time
+import zipfile
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -17,6 +18,16 @@ ACTIVE_FILE = "ACTIVE"
 LOCK_FILE = ".lock"
 # `activate`'s default `expected`: activate whatever is active now.
 ANY_VERSION = object()
+# What reading a damaged model directory raises (bad JSON, a truncated npz, missing keys or arrays).
+UNREADABLE = (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError, EOFError, zipfile.BadZipFile)
+
+
+class UnusableModel(ValueError):
+    """A registered version whose files cannot be read as a model (truncated, corrupt, foreign)."""
+
+    def __init__(self, version, cause):
+        super().__init__(f"model version {version} cannot be loaded ({type(cause).__name__}: {cause})")
+        self.version = version
 
 
 @contextmanager
@@ -62,55 +73,74 @@ class ModelRegistry:
         for path in self.models.iterdir():
             if not self._is_version(path):
                 continue
-            info = json.loads((path / "model.json").read_text())
-            out.append({"version": path.name, "created": info.get("created"), "method": info.get("method"),
-                        "k_iterations": (info.get("features") or {}).get("k_iterations"),
-                        "metrics": info.get("metrics", {}), "curve": info.get("curve"),
-                        "parent": info.get("parent"), "origin": info.get("origin")})
+            try:
+                info = json.loads((path / "model.json").read_text())
+                entry = {"version": path.name, "created": info.get("created"), "method": info.get("method"),
+                         "k_iterations": (info.get("features") or {}).get("k_iterations"),
+                         "metrics": info.get("metrics", {}), "curve": info.get("curve"),
+                         "parent": info.get("parent"), "origin": info.get("origin")}
+            except UNREADABLE as exc:  # listed, so it can be seen, but matching no method: never chosen
+                entry = {"version": path.name, "created": None, "method": None, "k_iterations": None,
+                         "metrics": {}, "curve": None, "parent": None, "origin": None,
+                         "error": f"model.json cannot be read ({type(exc).__name__})"}
+            out.append(entry)
         return sorted(out, key=lambda v: (v["created"] or "", v["version"]))
 
     def active_version(self):
         try:
             version = (self.root / ACTIVE_FILE).read_text().strip()
-        except FileNotFoundError:
+        except (FileNotFoundError, UnicodeDecodeError):  # none, or not a name this registry wrote
             return None
         return version if version and self._is_version(self.path(version)) else None
 
     def load(self, version=None):
-        """The model of `version` (None: the active one), or None if there is none."""
+        """The model of `version` (None: the active one), or None if there is none; KeyError for
+        an unknown version, UnusableModel for one whose files cannot be read."""
         version = version or self.active_version()
         if version is None:
             return None
         if not self._is_version(self.path(version)):
             raise KeyError(version)
         if version not in self._cache:
-            self._cache[version] = load_model(self.path(version))
+            try:
+                self._cache[version] = load_model(self.path(version))
+            except UNREADABLE as exc:
+                raise UnusableModel(version, exc) from exc
         return self._cache[version]
+
+    def _usable(self, versions):
+        """The first of `versions` whose model loads (None: none does)."""
+        for version in versions:
+            try:
+                self.load(version)
+            except (KeyError, UnusableModel):
+                continue
+            return version
+        return None
 
     def load_for_method(self, method):
         """The active model if it learned from `method`, else the newest version that did and
         was not a rejected retrain challenger (None if there is none): each scene gets a model
-        of its own method."""
+        of its own method. Versions that cannot be loaded are passed over."""
+        listed = self.versions()
         active = self.active_version()
-        if active is not None and self.load(active).method == method:
-            return self.load(active)
-        versions = [v["version"] for v in self.versions() if v["method"] == method and not _rejected(v)]
-        return self.load(versions[-1]) if versions else None
+        first = [v["version"] for v in listed if v["version"] == active and v["method"] == method]
+        version = self._usable(first + [v["version"] for v in reversed(listed)
+                                        if v["method"] == method and not _rejected(v)])
+        return self.load(version) if version is not None else None
 
     def version_for_k(self, method, k):
-        """The active version if it is `method`'s with K = k, else the newest such (None: none)."""
+        """The active version if it is `method`'s with K = k, else the newest such that loads (None: none)."""
         matching = [v["version"] for v in self.versions()
                     if v["method"] == method and v["k_iterations"] == k and not _rejected(v)]
-        if not matching:
-            return None
         active = self.active_version()
-        return active if active in matching else matching[-1]
+        return self._usable(([active] if active in matching else []) + matching[::-1])
 
     def activate(self, version, expected=ANY_VERSION):
         """Make `version` active; with `expected`, only if the active version is still `expected`
-        (None: no active one). Returns whether it did; KeyError for an unknown version."""
-        if not self._is_version(self.path(version)):
-            raise KeyError(version)
+        (None: no active one). Returns whether it did; KeyError for an unknown version,
+        UnusableModel for one that cannot be loaded (the active version stays as it was)."""
+        self.load(version)
         with self._lock, _registry_lock(self.root / LOCK_FILE):
             if expected is not ANY_VERSION and self.active_version() != expected:
                 return False

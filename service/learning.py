@@ -24,6 +24,10 @@ class LearnerUnavailable(RuntimeError):
     """The learner package (or part of it) is not installed: only analytic worlds are served."""
 
 
+class ModelUnusable(Exception):
+    """The version asked for cannot be loaded (its files are damaged); nothing was changed."""
+
+
 class Learner:
     """The registry and buffer under the data directory, and the model new worlds get."""
 
@@ -37,14 +41,22 @@ class Learner:
         self._lock = threading.Lock()
         self.model = None
         self.model_version = None
+        self.model_error = None  # why the active version is not loaded (readiness says it)
         self.reload_model()
 
     def reload_model(self):
-        """Load the registry's active model; worlds created from now on use it."""
+        """Load the registry's active model; worlds created from now on use it. An active version
+        that cannot be loaded leaves no model (hybrid worlds defer everything) and says why."""
         with self._lock:
             version = self.registry.active_version()
-            model = self.registry.load(version) if version is not None else None
+            try:
+                model = self.registry.load(version) if version is not None else None
+                error = None
+            except ValueError as exc:  # learner.registry.UnusableModel
+                log.warning("serving without a learned model: %s", exc)
+                model, error = None, f"the active {exc}"
             self.model, self.model_version = model, version if model is not None else None
+            self.model_error = error
         return self.model_version
 
     def model_for_k(self, method, k):
@@ -69,11 +81,15 @@ class Learner:
         return self.registry.versions(), self.registry.active_version()
 
     def activate(self, version):
-        """Make `version` active and load it; KeyError if the registry has no such version."""
+        """Make `version` active and load it; KeyError if the registry has no such version,
+        ModelUnusable (and the active version unchanged) if it cannot be loaded."""
         known = {v["version"] for v in self.registry.versions()}
         if version not in known:  # checked here too, so no name reaches the registry's paths unvetted
             raise KeyError(version)
-        self.registry.activate(version)
+        try:
+            self.registry.activate(version)
+        except ValueError as exc:  # learner.registry.UnusableModel
+            raise ModelUnusable(str(exc)) from None
         self.reload_model()
         return version
 

@@ -3,8 +3,11 @@ each test is an input, a data directory or an interleaving that once gave a 500,
 would not start, or lost or corrupted something, checked against the real app, the real
 learner or the real server process."""
 import pytest
+from fastapi.testclient import TestClient
 
-from service_helpers import post_json, service_client
+from service.app import create_app
+from service.settings import Settings
+from service_helpers import JSON, post_json, service_client
 
 
 @pytest.mark.parametrize("raw, url, field", [
@@ -25,3 +28,77 @@ def test_a_key_given_twice_is_a_422_naming_it(tmp_path, raw, url, field):
         assert r.json()["field"] == field and r.json()["errors"][0]["type"] == "duplicate_key"
         assert client.get(f"/v1/worlds/{world}").json()["step"] == 0
         assert len(client.get("/v1/worlds").json()["worlds"]) == 1
+
+
+# ---------------------------------------------------------------- a damaged data directory
+
+
+def real_service(data_dir):
+    """A TestClient on the app with the real learner (registry and buffer) on `data_dir`."""
+    return TestClient(create_app(Settings(data_dir=data_dir)), base_url="http://127.0.0.1",
+                      raise_server_exceptions=False)
+
+
+def version_dir(data_dir, method):
+    return data_dir / "models" / "models" / f"v0000-{method}-default"
+
+
+def first_start(data_dir):
+    with real_service(data_dir) as client:
+        assert client.get("/readyz").status_code == 200
+
+
+DAMAGE = {
+    "model.json truncated": lambda d: (d / "model.json").write_text((d / "model.json").read_text()[:100]),
+    "model.json not an object": lambda d: (d / "model.json").write_text("[1, 2]"),
+    "model.json without its keys": lambda d: (d / "model.json").write_text('{"format": "hybrid-impulse-model/1"}'),
+    "weights not a zip": lambda d: (d / "weights.npz").write_bytes(b"\x93NUMPY garbage"),
+    "weights truncated": lambda d: (d / "weights.npz").write_bytes((d / "weights.npz").read_bytes()[:300]),
+    "weights missing": lambda d: (d / "weights.npz").unlink(),
+}
+
+
+@pytest.mark.parametrize("damage", DAMAGE)
+def test_an_unloadable_active_model_leaves_a_service_that_serves_and_says_why(tmp_path, damage):
+    # The app's start-up loaded the active model and let any error out: the service did not start.
+    first_start(tmp_path)
+    DAMAGE[damage](version_dir(tmp_path, "box2d-lite"))
+    with real_service(tmp_path) as client:
+        ready = client.get("/readyz")
+        assert ready.status_code == 503 and ready.json()["model_version"] is None
+        assert "v0000-box2d-lite-default cannot be loaded" in ready.json()["reasons"][0]
+        for solver, status in (("analytic", 201), ("hybrid", 201), ("learned", 409)):
+            r = client.post("/v1/worlds", json={"scene": "pyramid_4", "solver": solver})
+            assert r.status_code == status, r.text
+            if status == 201:
+                stepped = client.post(f"{r.headers['location']}/step", json={"steps": 30})
+                assert stepped.status_code == 200 and stepped.json()["stats"]["learned"] == 0
+        assert client.get("/v1/learner/models").status_code == 200
+        # Activating it again is refused, and a sound version can be activated instead.
+        r = client.post("/v1/learner/models/v0000-box2d-lite-default/activate", headers=JSON)
+        assert r.status_code == 409 and r.json()["error"] == "unusable_model"
+        assert client.post("/v1/learner/models/v0000-soft-step-default/activate", headers=JSON).status_code == 200
+        assert client.get("/readyz").status_code == 200
+
+
+def test_a_damaged_version_is_listed_but_never_chosen_or_activated(tmp_path):
+    # Listing the models read every model.json and let a bad one out (a 500 on the list, on every
+    # soft-step world and on every activation); an activation wrote ACTIVE before loading.
+    first_start(tmp_path)
+    DAMAGE["model.json truncated"](version_dir(tmp_path, "soft-step"))
+    with real_service(tmp_path) as client:
+        models = client.get("/v1/learner/models")
+        assert models.status_code == 200, models.text
+        listed = {v["version"]: v for v in models.json()["versions"]}
+        assert listed["v0000-soft-step-default"]["method"] is None and listed["v0000-soft-step-default"]["error"]
+        soft = {"bodies": [{"size": [4, 1], "mass": None}, {"size": [1, 1], "mass": 1, "position": [0, 0.99]}],
+                "solver": {"method": "soft-step"}}
+        r = client.post("/v1/worlds", json={"spec": soft, "solver": "hybrid"})
+        assert r.status_code == 201, r.text
+        stepped = client.post(f"{r.headers['location']}/step", json={"steps": 10}).json()
+        assert stepped["stats"]["learned"] == 0
+        assert stepped["stats"]["deferral_reasons"]["method_mismatch"] == stepped["stats"]["deferred"] > 0
+        r = client.post("/v1/learner/models/v0000-soft-step-default/activate", headers=JSON)
+        assert r.status_code == 409 and r.json()["field"] == "version"
+        assert client.get("/readyz").json()["model_version"] == "v0000-box2d-lite-default"
+    assert (tmp_path / "models" / "ACTIVE").read_text().strip() == "v0000-box2d-lite-default"

@@ -9,6 +9,7 @@ from fastapi import APIRouter, Body, Depends, Path, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.errors import ApiError, StrictJSONRoute
+from service.learning import ModelUnusable
 from service.schemas import (ERROR_RESPONSES, Activated, BufferSummary, ErrorResponse, Job, JobList, ModelList,
                              TrainAccepted, TrainRequest)
 from service.state import Service
@@ -66,7 +67,9 @@ async def list_models(svc: Service):
 
 @router.post("/models/{version}/activate", response_model=Activated, dependencies=[Depends(require_token)],
              summary="make a version active (promote or roll back); new worlds use it",
-             responses={**UNAUTHORIZED, 404: {"model": ErrorResponse}})
+             responses={**UNAUTHORIZED, 404: {"model": ErrorResponse},
+                        409: {"model": ErrorResponse, "description": "the version's files cannot be loaded "
+                                                                    "(`unusable_model`); the active one stays"}})
 async def activate(svc: Service, version: str = Path(max_length=128)):
     learner = svc.require_learner()
     try:
@@ -74,6 +77,8 @@ async def activate(svc: Service, version: str = Path(max_length=128)):
     except KeyError:
         raise ApiError(404, f"no model version {version!r} (GET /v1/learner/models lists them)",
                        field="version") from None
+    except ModelUnusable as exc:
+        raise ApiError(409, str(exc), field="version", code="unusable_model") from None
     return {"active": active}
 
 
