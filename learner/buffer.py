@@ -5,6 +5,7 @@ import sqlite3
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -220,13 +221,21 @@ class DeferralBuffer:
 
     # ------------------------------------------------------------------ reading
 
-    def size(self):
+    @contextmanager
+    def _reading(self):
+        """The connection, for a read; a database damaged or gone since it opened is BufferUnavailable."""
         with self._lock:
-            return self._db.execute("SELECT COUNT(*) FROM cases").fetchone()[0]
+            try:
+                yield self._db
+            except sqlite3.Error as exc:
+                raise BufferUnavailable(f"cannot read the deferral buffer at {self.path}: {exc}") from exc
+
+    def size(self):
+        with self._reading() as db:
+            return db.execute("SELECT COUNT(*) FROM cases").fetchone()[0]
 
     def summary(self):
-        with self._lock:
-            db = self._db
+        with self._reading() as db:
             size = db.execute("SELECT COUNT(*) FROM cases").fetchone()[0]
             by_reason = dict(db.execute("SELECT reason, COUNT(*) FROM cases GROUP BY reason").fetchall())
             by_scene = dict(db.execute("SELECT COALESCE(scene, ''), COUNT(*) FROM cases GROUP BY scene").fetchall())
@@ -234,8 +243,8 @@ class DeferralBuffer:
 
     def load(self, method, feature_spec):
         """All stored cases of one method and feature spec as arrays (plus their ids)."""
-        with self._lock:
-            rows = self._db.execute(
+        with self._reading() as db:
+            rows = db.execute(
                 f"SELECT {', '.join(COLUMNS)}, n_features, features, pk, label FROM cases"
                 " WHERE method = ? AND feature_spec = ? ORDER BY id", (method, feature_spec)).fetchall()
         columns = list(zip(*rows)) or [()] * (len(COLUMNS) + 4)

@@ -2,12 +2,15 @@
 each test is an input, a data directory or an interleaving that once gave a 500, a service that
 would not start, or lost or corrupted something, checked against the real app, the real
 learner or the real server process."""
+import math
+import sqlite3
+
 import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.settings import Settings
-from service_helpers import JSON, post_json, service_client
+from service_helpers import JSON, metric, post_json, service_client
 
 
 @pytest.mark.parametrize("raw, url, field", [
@@ -102,3 +105,19 @@ def test_a_damaged_version_is_listed_but_never_chosen_or_activated(tmp_path):
         assert r.status_code == 409 and r.json()["field"] == "version"
         assert client.get("/readyz").json()["model_version"] == "v0000-box2d-lite-default"
     assert (tmp_path / "models" / "ACTIVE").read_text().strip() == "v0000-box2d-lite-default"
+
+
+def test_a_buffer_that_cannot_be_read_is_a_503_and_the_scrape_still_answers(tmp_path):
+    # The buffer wrapped its write errors but not its reads: a database damaged (or its table
+    # gone) after start-up made GET /v1/learner/buffer and every /metrics scrape a 500.
+    with real_service(tmp_path) as client:
+        world = client.post("/v1/worlds", json={"scene": "pyramid_5", "solver": "hybrid"}).headers["location"]
+        assert client.post(f"{world}/step", json={"steps": 60}).status_code == 200
+        assert client.get("/v1/learner/buffer").json()["size"] > 0
+        with sqlite3.connect(tmp_path / "buffer.sqlite3") as db:
+            db.execute("DROP TABLE cases")
+        r = client.get("/v1/learner/buffer")
+        assert r.status_code == 503 and r.json()["error"] == "buffer_unavailable"
+        scrape = client.get("/metrics")
+        assert scrape.status_code == 200 and math.isnan(metric(scrape.text, "hybrid_impulse_buffer_cases"))
+        assert client.get(world).status_code == 200

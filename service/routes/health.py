@@ -1,4 +1,6 @@
 """Liveness, readiness and the Prometheus scrape."""
+import math
+
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
@@ -35,7 +37,10 @@ async def readyz(svc: Service):
 async def metrics(svc: Service):
     learner = svc.learner
     # The buffer's count waits for its commit lock: on a cheap thread, never on the event loop.
-    cases = await svc.in_cheap_worker(learner.buffer.size) if learner is not None else None
+    try:
+        cases = await svc.in_cheap_worker(learner.buffer.size) if learner is not None else None
+    except OSError:  # learner.buffer.BufferUnavailable: the scrape still answers, the count unknown
+        cases = math.nan
     budget = learner.buffer_budget() if learner is not None else None
     text = svc.metrics.render(worlds=len(svc.worlds.entries()), buffer_cases=cases, buffer_budget=budget,
                               model_version=learner.model_version if learner is not None else None,

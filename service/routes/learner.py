@@ -82,7 +82,12 @@ async def activate(svc: Service, version: str = Path(max_length=128)):
     return {"active": active}
 
 
-@router.get("/buffer", response_model=BufferSummary, summary="the deferred cases collected for retraining")
+@router.get("/buffer", response_model=BufferSummary, summary="the deferred cases collected for retraining",
+            responses={503: {"model": ErrorResponse, "description": "the buffer cannot be read "
+                                                                    "(`buffer_unavailable`)"}})
 async def buffer(svc: Service):
     learner = svc.require_learner()
-    return await svc.in_cheap_worker(learner.buffer_summary)
+    try:
+        return await svc.in_cheap_worker(learner.buffer_summary)
+    except OSError as exc:  # learner.buffer.BufferUnavailable
+        raise ApiError(503, str(exc), code="buffer_unavailable") from None
