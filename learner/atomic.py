@@ -1,8 +1,11 @@
 """Atomic files and directories: write beside the target, fsync, then rename into place.
 
 A reader (or a process restarted after a crash) sees either the old version or the complete
-new one, never a half-written one.
+new one, never a half-written one. Each staging file or directory is locked (flock) by its writer
+while it is written, so that `remove_abandoned` (another process's start-up clean-up) removes only
+what a dead writer left.
 """
+import fcntl
 import os
 import shutil
 import tempfile
@@ -34,6 +37,7 @@ def write_text(path, text):
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=TEMP_PREFIX, dir=path.parent)
     try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # held until closed: ours, not abandoned
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
             fh.flush()
@@ -52,12 +56,37 @@ def staging_dir(parent):
     parent = Path(parent)
     parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=TEMP_PREFIX, dir=parent))
-    os.chmod(tmp, 0o755)  # mkdtemp makes it private; published models are ordinary files
+    held = os.open(tmp, os.O_RDONLY)
     try:
-        yield tmp
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        fcntl.flock(held, fcntl.LOCK_EX)  # held while the block writes (and publishes) it
+        os.chmod(tmp, 0o755)  # mkdtemp makes it private; published models are ordinary files
+        try:
+            yield tmp
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    finally:
+        os.close(held)
+
+
+def remove_abandoned(path):
+    """Remove a staging file or directory unless a live writer holds it; True if removed."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except FileNotFoundError:
+        return False
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return False  # its writer is still at it
+        if os.path.isdir(path):
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            Path(path).unlink(missing_ok=True)
+        return True
+    finally:
+        os.close(fd)
 
 
 def publish_dir(tmp, target):

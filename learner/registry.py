@@ -10,7 +10,7 @@ import zipfile
 from contextlib import contextmanager
 from pathlib import Path
 
-from learner.atomic import TEMP_PREFIX, publish_dir, staging_dir, write_text
+from learner.atomic import TEMP_PREFIX, publish_dir, remove_abandoned, staging_dir, write_text
 from learner.defaults import DEFAULT_MODELS, shipped_methods
 from learner.model import load_model
 
@@ -153,8 +153,10 @@ class ModelRegistry:
         return f"v{max(numbers, default=0) + 1:04d}-{method}"
 
     def register(self, model, version=None):
-        """Write a model as a new version (atomically); returns its name. Does not activate."""
-        with self._lock:
+        """Write a model as a new version (atomically); returns its name. Does not activate.
+        The name is chosen and taken under the lock every process shares: two processes
+        registering at once get two versions."""
+        with self._lock, _registry_lock(self.root / LOCK_FILE):
             version = version or self._next_version(model.method)
             if self.path(version).exists():
                 raise FileExistsError(f"version {version} exists")
@@ -166,8 +168,9 @@ class ModelRegistry:
     def ensure_default(self):
         """With no active model, install the shipped default model(s) not yet installed and activate
         box2d-lite's. A process killed between publishing the defaults and activating one leaves
-        them without an active model: the next start completes the job."""
-        with self._lock:
+        them without an active model: the next start completes the job. Two processes starting
+        on one registry at once install each default once."""
+        with self._lock, _registry_lock(self.root / LOCK_FILE):
             if self.active_version() is not None:
                 return self.active_version()
             installed = {}
@@ -189,16 +192,12 @@ class ModelRegistry:
         return self.active_version()
 
     def clean_staging(self):
-        """Remove directories and files left by a write that crashed before its rename (call it
-        when no other process is writing to the registry, e.g. at start-up)."""
+        """Remove directories and files left by a write that crashed before its rename (at
+        start-up); another process's write in progress holds its staging and is left alone."""
         for folder in (self.models, self.root):
             for path in folder.iterdir():
-                if not path.name.startswith(TEMP_PREFIX):
-                    continue
-                if path.is_dir():
-                    shutil.rmtree(path, ignore_errors=True)
-                else:
-                    path.unlink(missing_ok=True)
+                if path.name.startswith(TEMP_PREFIX):
+                    remove_abandoned(path)
 
     def prune_rejected(self, keep):
         """Delete rejected retrain challengers (never promoted, not active) beyond the newest `keep`;

@@ -3,14 +3,33 @@ each test is an input, a data directory or an interleaving that once gave a 500,
 would not start, or lost or corrupted something, checked against the real app, the real
 learner or the real server process."""
 import math
+import os
 import sqlite3
+import subprocess
+import sys
+import textwrap
 
 import pytest
 from fastapi.testclient import TestClient
 
+from conftest import ROOT
+from learner.atomic import publish_dir, staging_dir
+from learner.defaults import default_model_dir, shipped_methods
+from learner.model import load_model
+from learner.registry import ModelRegistry
 from service.app import create_app
 from service.settings import Settings
 from service_helpers import JSON, metric, post_json, service_client
+
+# Far longer than any child process here takes, so only one that hangs runs into it.
+HANG_LIMIT_S = 240
+
+
+def run_child(code):
+    """Run `code` in a fresh interpreter at the repository root."""
+    done = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=HANG_LIMIT_S)
+    assert done.returncode == 0, done.stderr[-2000:]
 
 
 @pytest.mark.parametrize("raw, url, field", [
@@ -121,3 +140,72 @@ def test_a_buffer_that_cannot_be_read_is_a_503_and_the_scrape_still_answers(tmp_
         scrape = client.get("/metrics")
         assert scrape.status_code == 200 and math.isnan(metric(scrape.text, "hybrid_impulse_buffer_cases"))
         assert client.get(world).status_code == 200
+
+
+# ---------------------------------------------------------------- two processes on one data directory
+
+
+def test_a_start_up_leaves_another_processs_model_write_alone(tmp_path):
+    # A service starting on a data directory removed every staging directory there, including
+    # the one a running retrain (another process) was writing: its publish then failed.
+    registry = ModelRegistry(tmp_path)
+    model = load_model(default_model_dir("box2d-lite"))
+    with staging_dir(registry.models) as tmp:  # the other process, between writing and renaming
+        model.write_files(tmp)
+        ModelRegistry(tmp_path).clean_staging()  # a second service starting meanwhile
+        publish_dir(tmp, registry.path("v0001-box2d-lite"))
+    assert registry.load("v0001-box2d-lite").method == "box2d-lite"
+    # What a dead writer left is still removed.
+    run_child(f"""
+        import os
+        from learner.atomic import staging_dir
+        with staging_dir({str(registry.models)!r}) as tmp:
+            (tmp / "model.json").write_text("{{")
+            os._exit(0)
+    """)
+    assert [p.name for p in registry.models.iterdir() if p.name.startswith(".tmp-")]
+    registry.clean_staging()
+    assert not [p.name for p in registry.models.iterdir() if p.name.startswith(".tmp-")]
+
+
+TWO_WRITERS = """
+    import sys
+    from multiprocessing import Barrier, get_context
+    from pathlib import Path
+
+    def write(root, barrier, n):
+        from learner.defaults import default_model_dir
+        from learner.model import load_model
+        from learner.registry import ModelRegistry
+        registry = ModelRegistry(Path(root))
+        model = load_model(default_model_dir("box2d-lite"))
+        barrier.wait()
+        registry.ensure_default()  # two services starting at once
+        for _ in range(n):
+            registry.register(model)  # two retrains finishing at once
+
+    if __name__ == "__main__":
+        context = get_context("spawn")
+        barrier = context.Barrier(2)
+        procs = [context.Process(target=write, args=(sys.argv[1], barrier, 12)) for _ in range(2)]
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join()
+        print(*(p.exitcode for p in procs))
+"""
+
+
+def test_two_processes_registering_at_once_get_a_version_each(tmp_path):
+    # Each process chose the next version name under its own thread lock only: two processes
+    # picked the same name and one failed with FileExistsError after its whole retrain; two
+    # starting at once both installed the shipped default and one failed to open its learner.
+    script = tmp_path / "two_writers.py"
+    script.write_text(textwrap.dedent(TWO_WRITERS))
+    done = subprocess.run([sys.executable, str(script), str(tmp_path / "data")], cwd=ROOT, capture_output=True,
+                          text=True, timeout=HANG_LIMIT_S, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert done.stdout.split() == ["0", "0"], done.stderr[-3000:]
+    registry = ModelRegistry(tmp_path / "data")
+    names = [v["version"] for v in registry.versions()]
+    assert len(names) == len(set(names)) == 24 + len(shipped_methods())
+    assert registry.active_version() == "v0000-box2d-lite-default"
