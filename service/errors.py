@@ -11,6 +11,7 @@ field, and the handlers below never echo input values at all.
 import json
 import logging
 import math
+import re
 
 from fastapi import HTTPException, Request
 from fastapi.exceptions import RequestValidationError
@@ -27,6 +28,9 @@ STATUS_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: 
 
 # Python floats end near 1.8e308: an integer literal beyond that cannot become a number here.
 FLOAT_MAX_INT = 2 ** 1024
+# A \uD800-\uDFFF escape: half of a UTF-16 pair; json decodes one alone to a string no UTF-8
+# writer can encode (the response, the buffer's scene column).
+SURROGATE_ESCAPE = re.compile(r"\\u[dD][89a-fA-F]")
 
 
 class ApiError(Exception):
@@ -87,6 +91,13 @@ def _out_of_range(value):
     return isinstance(value, int) and not isinstance(value, bool) and abs(value) >= FLOAT_MAX_INT
 
 
+def _lone_surrogate(value):
+    """A string holding half a surrogate pair, or an object with such a key (named by the object's
+    place: an error must not echo the key, which no UTF-8 writer can encode)."""
+    texts = value if isinstance(value, dict) else [value] if isinstance(value, str) else ()
+    return any("\ud800" <= c <= "\udfff" for text in texts for c in text)
+
+
 def _first_where(data, test):
     """The location (tuple) of the first value, in document order, for which `test` holds, or None."""
     stack = [((), data)]
@@ -129,7 +140,9 @@ def parse_json_body(raw):
         return obj
 
     try:
-        data = json.loads(raw, parse_constant=checked(float), parse_float=checked(float), parse_int=checked(int),
+        # Strict UTF-8 (RFC 8259): json.loads would take UTF-16 and encoded surrogates from bytes.
+        text = raw.decode("utf-8-sig")
+        data = json.loads(text, parse_constant=checked(float), parse_float=checked(float), parse_int=checked(int),
                           object_pairs_hook=unique_keys)
     except json.JSONDecodeError as exc:
         raise invalid(f"invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
@@ -139,6 +152,11 @@ def parse_json_body(raw):
         raise invalid(f"invalid JSON: {exc}") from None
     except RecursionError:
         raise invalid("invalid JSON: nested too deeply") from None
+    if SURROGATE_ESCAPE.search(text):  # a pair decodes to one character; only a lone half is refused
+        where = _first_where(data, _lone_surrogate)
+        if where is not None:
+            raise invalid("must be Unicode text: a \\uD800-\\uDFFF escape outside a surrogate pair is not a "
+                          "character", ("body", *where), "string_unicode")
     if repeated:
         where = _first_where(data, lambda value: isinstance(value, dict) and id(value) in repeated)
         obj = data

@@ -52,6 +52,30 @@ def test_a_key_given_twice_is_a_422_naming_it(tmp_path, raw, url, field):
         assert len(client.get("/v1/worlds").json()["worlds"]) == 1
 
 
+
+@pytest.mark.parametrize("raw, field", [
+    (b'{"spec": {"name": "a\\ud800b", "bodies": [{"size": [1, 1], "mass": null}]}, "solver": "analytic"}',
+     "spec.name"),
+    (b'{"scene": "single_box", "solver": "analytic", "params": {"\\udc80": 1}}', "params"),  # a key: not echoed
+    # The same half encoded as UTF-8 bytes: not UTF-8 text (json.loads took it from bytes).
+    (b'{"spec": {"name": "a\xed\xa0\x80", "bodies": [{"size": [1, 1], "mass": null}]}, "solver": "analytic"}',
+     "body"),
+])
+def test_half_a_surrogate_pair_is_a_422_and_leaves_the_world_list_readable(tmp_path, raw, field):
+    # json decodes "\ud800" to a string UTF-8 cannot encode: the world was created, its answer
+    # failed to serialise (a 500), and from then on GET /v1/worlds was a 500 for every client.
+    with service_client(tmp_path) as client:
+        r = post_json(client, "/v1/worlds", raw)
+        assert r.status_code == 422 and r.json()["field"] == field, r.text
+        assert client.get("/v1/worlds").json()["worlds"] == []
+        # A whole pair is one character, and an escaped backslash before "u" is no escape at all.
+        ok = '{"spec": {"name": "\\ud83d\\ude00 \\\\ud800", "bodies": [{"size": [1, 1], "mass": null}]}, ' \
+             '"solver": "analytic"}'
+        r = post_json(client, "/v1/worlds", ok.encode())
+        assert r.status_code == 201 and r.json()["scene"] == "inline:\U0001F600 \\ud800", r.text
+        assert client.get("/v1/worlds").status_code == 200
+
+
 # ---------------------------------------------------------------- a damaged data directory
 
 
