@@ -25,6 +25,9 @@ JOINT_KEYS = {"body1", "body2", "anchor", "softness", "bias_factor"}
 
 # Guards against scenes no engine step could handle in reasonable time or memory.
 MAX_BODIES = 20_000
+# The shortest time step, a microsecond: rates built from 1 / dt (soft-step's stiffness, squared;
+# the hybrid's steps per second) overflow, or raise, for steps far shorter.
+MIN_DT = 1e-6
 
 
 class SceneError(ValueError):
@@ -266,7 +269,7 @@ def scene_from_dict(data):
         name=name,
         bodies=body_specs,
         joints=joint_specs,
-        dt=check_number(data.get("dt", 1.0 / 60.0), "dt", positive=True, maximum=1.0),
+        dt=check_number(data.get("dt", 1.0 / 60.0), "dt", positive=True, minimum=MIN_DT, maximum=1.0),
         iterations=_integer(data.get("iterations", 10), "iterations", minimum=0, maximum=MAX_ITERATIONS),
         gravity=check_vector(data.get("gravity", [0.0, -10.0]), "gravity"),
         accumulate_impulses=_boolean(data.get("accumulate_impulses", True), "accumulate_impulses"),

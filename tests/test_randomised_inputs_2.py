@@ -13,11 +13,13 @@ import pytest
 from fastapi.testclient import TestClient
 
 from conftest import ROOT
+from engine.scene import MIN_DT
 from learner.atomic import publish_dir, staging_dir
 from learner.defaults import default_model_dir, shipped_methods
 from learner.model import load_model
 from learner.registry import ModelRegistry
 from service.app import create_app
+from service.learning import open_learner
 from service.settings import Settings
 from service_helpers import JSON, metric, post_json, service_client
 
@@ -83,6 +85,11 @@ def real_service(data_dir):
     """A TestClient on the app with the real learner (registry and buffer) on `data_dir`."""
     return TestClient(create_app(Settings(data_dir=data_dir)), base_url="http://127.0.0.1",
                       raise_server_exceptions=False)
+
+
+def real_learner(data_dir):
+    """The real learner (registry and buffer) on `data_dir`, as the service opens it."""
+    return open_learner(Settings(data_dir=data_dir))
 
 
 def version_dir(data_dir, method):
@@ -233,3 +240,33 @@ def test_two_processes_registering_at_once_get_a_version_each(tmp_path):
     names = [v["version"] for v in registry.versions()]
     assert len(names) == len(set(names)) == 24 + len(shipped_methods())
     assert registry.active_version() == "v0000-box2d-lite-default"
+
+
+# ---------------------------------------------------------------- odd but valid scenes
+
+
+def resting_box(dt, method):
+    return {"bodies": [{"size": [40, 1], "mass": None}, {"size": [1, 1], "mass": 1, "position": [0, 0.99]}],
+            "dt": dt, "solver": {"method": method}}
+
+
+@pytest.mark.parametrize("dt", [5e-324, 1e-300])
+@pytest.mark.parametrize("solver", ["analytic", "hybrid"])
+@pytest.mark.parametrize("method", ["box2d-lite", "soft-step"])
+def test_a_time_step_too_short_to_invert_is_a_422(tmp_path, dt, solver, method):
+    # A positive dt passed validation however small: the hybrid's case budget (steps per second,
+    # 1 / dt) overflowed at world creation, and soft-step's substep choice raised from the
+    # stiffness it needs: 500s.
+    with service_client(tmp_path, learner=real_learner(tmp_path)) as client:
+        r = client.post("/v1/worlds", json={"spec": resting_box(dt, method), "solver": solver})
+        assert r.status_code == 422 and r.json()["field"] == "spec.dt", r.text
+        assert client.get("/v1/worlds").json()["worlds"] == []
+
+
+@pytest.mark.parametrize("method", ["box2d-lite", "soft-step"])
+def test_a_microsecond_step_is_admitted_and_steps(tmp_path, method):
+    with service_client(tmp_path, learner=real_learner(tmp_path)) as client:
+        r = client.post("/v1/worlds", json={"spec": resting_box(MIN_DT, method), "solver": "hybrid"})
+        assert r.status_code == 201, r.text
+        stepped = client.post(f"{r.headers['location']}/step", json={"steps": 20})
+        assert stepped.status_code == 200 and stepped.json()["finite"] is True
