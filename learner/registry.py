@@ -6,10 +6,11 @@ import os
 import shutil
 import threading
 import time
+import zipfile
 from contextlib import contextmanager
 from pathlib import Path
 
-from learner.atomic import TEMP_PREFIX, publish_dir, staging_dir, write_text
+from learner.atomic import TEMP_PREFIX, publish_dir, remove_abandoned, staging_dir, write_text
 from learner.defaults import DEFAULT_MODELS, shipped_methods
 from learner.model import load_model
 
@@ -17,6 +18,16 @@ ACTIVE_FILE = "ACTIVE"
 LOCK_FILE = ".lock"
 # `activate`'s default `expected`: activate whatever is active now.
 ANY_VERSION = object()
+# What reading a damaged model directory raises (bad JSON, a truncated npz, missing keys or arrays).
+UNREADABLE = (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError, EOFError, zipfile.BadZipFile)
+
+
+class UnusableModel(ValueError):
+    """A registered version whose files cannot be read as a model (truncated, corrupt, foreign)."""
+
+    def __init__(self, version, cause):
+        super().__init__(f"model version {version} cannot be loaded ({type(cause).__name__}: {cause})")
+        self.version = version
 
 
 @contextmanager
@@ -62,55 +73,74 @@ class ModelRegistry:
         for path in self.models.iterdir():
             if not self._is_version(path):
                 continue
-            info = json.loads((path / "model.json").read_text())
-            out.append({"version": path.name, "created": info.get("created"), "method": info.get("method"),
-                        "k_iterations": (info.get("features") or {}).get("k_iterations"),
-                        "metrics": info.get("metrics", {}), "curve": info.get("curve"),
-                        "parent": info.get("parent"), "origin": info.get("origin")})
+            try:
+                info = json.loads((path / "model.json").read_text())
+                entry = {"version": path.name, "created": info.get("created"), "method": info.get("method"),
+                         "k_iterations": (info.get("features") or {}).get("k_iterations"),
+                         "metrics": info.get("metrics", {}), "curve": info.get("curve"),
+                         "parent": info.get("parent"), "origin": info.get("origin")}
+            except UNREADABLE as exc:  # listed, so it can be seen, but matching no method: never chosen
+                entry = {"version": path.name, "created": None, "method": None, "k_iterations": None,
+                         "metrics": {}, "curve": None, "parent": None, "origin": None,
+                         "error": f"model.json cannot be read ({type(exc).__name__})"}
+            out.append(entry)
         return sorted(out, key=lambda v: (v["created"] or "", v["version"]))
 
     def active_version(self):
         try:
             version = (self.root / ACTIVE_FILE).read_text().strip()
-        except FileNotFoundError:
+        except (FileNotFoundError, UnicodeDecodeError):  # none, or not a name this registry wrote
             return None
         return version if version and self._is_version(self.path(version)) else None
 
     def load(self, version=None):
-        """The model of `version` (None: the active one), or None if there is none."""
+        """The model of `version` (None: the active one), or None if there is none; KeyError for
+        an unknown version, UnusableModel for one whose files cannot be read."""
         version = version or self.active_version()
         if version is None:
             return None
         if not self._is_version(self.path(version)):
             raise KeyError(version)
         if version not in self._cache:
-            self._cache[version] = load_model(self.path(version))
+            try:
+                self._cache[version] = load_model(self.path(version))
+            except UNREADABLE as exc:
+                raise UnusableModel(version, exc) from exc
         return self._cache[version]
+
+    def _usable(self, versions):
+        """The first of `versions` whose model loads (None: none does)."""
+        for version in versions:
+            try:
+                self.load(version)
+            except (KeyError, UnusableModel):
+                continue
+            return version
+        return None
 
     def load_for_method(self, method):
         """The active model if it learned from `method`, else the newest version that did and
         was not a rejected retrain challenger (None if there is none): each scene gets a model
-        of its own method."""
+        of its own method. Versions that cannot be loaded are passed over."""
+        listed = self.versions()
         active = self.active_version()
-        if active is not None and self.load(active).method == method:
-            return self.load(active)
-        versions = [v["version"] for v in self.versions() if v["method"] == method and not _rejected(v)]
-        return self.load(versions[-1]) if versions else None
+        first = [v["version"] for v in listed if v["version"] == active and v["method"] == method]
+        version = self._usable(first + [v["version"] for v in reversed(listed)
+                                        if v["method"] == method and not _rejected(v)])
+        return self.load(version) if version is not None else None
 
     def version_for_k(self, method, k):
-        """The active version if it is `method`'s with K = k, else the newest such (None: none)."""
+        """The active version if it is `method`'s with K = k, else the newest such that loads (None: none)."""
         matching = [v["version"] for v in self.versions()
                     if v["method"] == method and v["k_iterations"] == k and not _rejected(v)]
-        if not matching:
-            return None
         active = self.active_version()
-        return active if active in matching else matching[-1]
+        return self._usable(([active] if active in matching else []) + matching[::-1])
 
     def activate(self, version, expected=ANY_VERSION):
         """Make `version` active; with `expected`, only if the active version is still `expected`
-        (None: no active one). Returns whether it did; KeyError for an unknown version."""
-        if not self._is_version(self.path(version)):
-            raise KeyError(version)
+        (None: no active one). Returns whether it did; KeyError for an unknown version,
+        UnusableModel for one that cannot be loaded (the active version stays as it was)."""
+        self.load(version)
         with self._lock, _registry_lock(self.root / LOCK_FILE):
             if expected is not ANY_VERSION and self.active_version() != expected:
                 return False
@@ -123,8 +153,10 @@ class ModelRegistry:
         return f"v{max(numbers, default=0) + 1:04d}-{method}"
 
     def register(self, model, version=None):
-        """Write a model as a new version (atomically); returns its name. Does not activate."""
-        with self._lock:
+        """Write a model as a new version (atomically); returns its name. Does not activate.
+        The name is chosen and taken under the lock every process shares: two processes
+        registering at once get two versions."""
+        with self._lock, _registry_lock(self.root / LOCK_FILE):
             version = version or self._next_version(model.method)
             if self.path(version).exists():
                 raise FileExistsError(f"version {version} exists")
@@ -136,8 +168,9 @@ class ModelRegistry:
     def ensure_default(self):
         """With no active model, install the shipped default model(s) not yet installed and activate
         box2d-lite's. A process killed between publishing the defaults and activating one leaves
-        them without an active model: the next start completes the job."""
-        with self._lock:
+        them without an active model: the next start completes the job. Two processes starting
+        on one registry at once install each default once."""
+        with self._lock, _registry_lock(self.root / LOCK_FILE):
             if self.active_version() is not None:
                 return self.active_version()
             installed = {}
@@ -159,16 +192,12 @@ class ModelRegistry:
         return self.active_version()
 
     def clean_staging(self):
-        """Remove directories and files left by a write that crashed before its rename (call it
-        when no other process is writing to the registry, e.g. at start-up)."""
+        """Remove directories and files left by a write that crashed before its rename (at
+        start-up); another process's write in progress holds its staging and is left alone."""
         for folder in (self.models, self.root):
             for path in folder.iterdir():
-                if not path.name.startswith(TEMP_PREFIX):
-                    continue
-                if path.is_dir():
-                    shutil.rmtree(path, ignore_errors=True)
-                else:
-                    path.unlink(missing_ok=True)
+                if path.name.startswith(TEMP_PREFIX):
+                    remove_abandoned(path)
 
     def prune_rejected(self, keep):
         """Delete rejected retrain challengers (never promoted, not active) beyond the newest `keep`;

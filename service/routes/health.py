@@ -1,4 +1,6 @@
 """Liveness, readiness and the Prometheus scrape."""
+import math
+
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 
@@ -22,7 +24,7 @@ async def readyz(svc: Service):
     if svc.learner is None:
         reasons.append(svc.learner_error or "learner unavailable")
     elif svc.learner.model_version is None:
-        reasons.append("no active model")
+        reasons.append(getattr(svc.learner, "model_error", None) or "no active model")
     worlds = len(svc.worlds.entries())
     if worlds >= svc.settings.max_worlds:
         reasons.append(f"at the world limit ({svc.settings.max_worlds})")
@@ -35,7 +37,10 @@ async def readyz(svc: Service):
 async def metrics(svc: Service):
     learner = svc.learner
     # The buffer's count waits for its commit lock: on a cheap thread, never on the event loop.
-    cases = await svc.in_cheap_worker(learner.buffer.size) if learner is not None else None
+    try:
+        cases = await svc.in_cheap_worker(learner.buffer.size) if learner is not None else None
+    except OSError:  # learner.buffer.BufferUnavailable: the scrape still answers, the count unknown
+        cases = math.nan
     budget = learner.buffer_budget() if learner is not None else None
     text = svc.metrics.render(worlds=len(svc.worlds.entries()), buffer_cases=cases, buffer_budget=budget,
                               model_version=learner.model_version if learner is not None else None,
