@@ -26,8 +26,36 @@ class EnsembleModel:
         domain = info["domain"]
         self.domain_lo = np.asarray(domain["lo"], dtype=np.float64)
         self.domain_hi = np.asarray(domain["hi"], dtype=np.float64)
+        self._check_shapes()
         self.packed = PackedModel(self.weights, self.biases, self.x_mean, self.x_inv_std,
                                   info["architecture"]["activation"])
+
+    def _check_shapes(self):
+        """Refuse weights the kernels would read out of bounds or fail on mid-step: every layer
+        (members, in, out) with its bias (members, out), each layer's input the last one's
+        output, the first taking as many features as the standardisation and the domain box hold
+        (for box2d-lite, the feature spec's count) and the last giving 4 corrections."""
+        if not self.weights or len(self.weights) != len(self.biases):
+            raise ValueError("a model needs as many bias vectors as weight layers, at least one")
+        first = self.weights[0]
+        if first.ndim != 3:
+            raise ValueError(f"layer 0: weights of shape {first.shape}, not (members, in, out)")
+        members, inputs = first.shape[0], first.shape[1]
+        if self.info.get("method") == "box2d-lite" and inputs != self.spec.size:
+            raise ValueError(f"layer 0 takes {inputs} features, the feature spec makes {self.spec.size}")
+        for name, array in (("standardisation mean", self.x_mean), ("standardisation std", self.x_inv_std),
+                            ("domain lo", self.domain_lo), ("domain hi", self.domain_hi)):
+            if array.shape != (inputs,):
+                raise ValueError(f"{name} has shape {array.shape}, layer 0 takes {inputs} features")
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            if w.ndim != 3 or w.shape[:2] != (members, inputs) or b.shape != (members, w.shape[2]):
+                raise ValueError(f"layer {i}: weights {w.shape} and bias {b.shape} do not follow "
+                                 f"({members} members, {inputs} inputs)")
+            if not (np.isfinite(w).all() and np.isfinite(b).all()):
+                raise ValueError(f"layer {i}: weights are not all finite")
+            inputs = w.shape[2]
+        if inputs != 4 or members < 1:
+            raise ValueError(f"the last layer gives {inputs} outputs for {members} members; 4 and at least 1 needed")
 
     # ------------------------------------------------------------------ metadata
 

@@ -6,7 +6,7 @@ from learner import gate
 from learner.dataset import load_dataset
 from learner.model import load_model
 from learner.train import TorchEnsemble, calibrate_gate, dataset_rows, train_on_dataset
-from learner_helpers import tiny_dataset, tiny_model
+from learner_helpers import fresh_copy, tiny_dataset, tiny_model
 
 
 def test_numpy_forward_matches_the_torch_network():
@@ -82,3 +82,37 @@ def test_launch_split_is_by_launch():
     train, val, test = (set(data["launch"][data.rows(s)].tolist()) for s in ("train", "val", "test"))
     assert train and val and test
     assert not (train & val) and not (train & test) and not (val & test)
+
+
+def test_weights_that_do_not_chain_are_refused_at_load(tmp_path):
+    """A model directory whose layers the kernels would read out of bounds (a layer that does not
+    take the last one's outputs, a short bias, too few features, a non-finite weight) does not
+    load: the registry then passes it over as unusable instead of failing mid-step."""
+    import pytest
+
+    from learner.registry import ModelRegistry, UnusableModel
+
+    good = tiny_model()
+    good.save(tmp_path, "good")
+    assert load_model(tmp_path / "good").members == good.members
+    w, b = good.weights, good.biases
+    broken = {
+        "layer does not chain": ([w[0], w[1][:, :-1], w[2]], b),
+        "short bias": (w, [b[0], b[1][:, :-1], b[2]]),
+        "too few features": ([w[0][:, :-1], w[1], w[2]], b),
+        "not four outputs": ([w[0], w[1], w[2][:, :, :3]], [b[0], b[1], b[2][:, :3]]),
+        "non-finite weight": ([w[0], np.where(w[1] == w[1].flat[0], np.nan, w[1]), w[2]], b),
+    }
+    for name, (weights, biases) in broken.items():
+        model = fresh_copy(good)
+        model.weights, model.biases = weights, biases
+        model.write_files(tmp_path / "good")
+        with pytest.raises(ValueError):
+            load_model(tmp_path / "good")
+    registry = ModelRegistry(tmp_path / "registry")
+    version = registry.register(good)
+    model = fresh_copy(good)
+    model.weights = [w[0], w[1][:, :-1], w[2]]
+    model.write_files(registry.path(version))
+    with pytest.raises(UnusableModel):
+        registry.load(version)
