@@ -60,7 +60,8 @@ def test_a_world_that_grows_over_its_budget_stops_and_is_refused_until_reset(tmp
 
 
 def test_a_step_longer_than_the_ttl_leaves_the_world_alive(tmp_path):
-    ttl = 0.2
+    # Long enough that the gaps between this test's requests stay inside it on a loaded machine.
+    ttl = 0.5
     with service_client(tmp_path, world_ttl_s=ttl) as client:
         world = client.post("/v1/worlds", json={"scene": "pyramid_20", "solver": "analytic"}).json()
         url = f"/v1/worlds/{world['world_id']}"
@@ -68,6 +69,7 @@ def test_a_step_longer_than_the_ttl_leaves_the_world_alive(tmp_path):
         while True:  # one request that outlasts the TTL on this machine
             client.post(f"{url}/reset", headers=JSON)
             body = client.post(f"{url}/step", json={"steps": steps}).json()
+            assert "stats" in body, body
             if body["stats"]["elapsed_ms"] > 2 * ttl * 1e3 or steps >= 10_000:
                 break
             steps *= 2
