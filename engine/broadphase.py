@@ -167,28 +167,21 @@ def grown_pair_cache(cache):
 
 
 @numba.njit(cache=True)
-def _fatten(box, i, half, inv_mass, reach, fat):
-    """Body i's fat bound: its bound widened by the pad, and stretched by `reach` (its free
-    flight over AHEAD_STEPS steps, `flights`) on the side it moves to."""
-    pad = 0.0 if inv_mass[i] == 0.0 else FAT_FRACTION * max(half[i, 0], half[i, 1])
-    fat[i, 0] = box[i, 0] - pad + min(reach[i, 0], 0.0)
-    fat[i, 1] = box[i, 1] - pad + min(reach[i, 1], 0.0)
-    fat[i, 2] = box[i, 2] + pad + max(reach[i, 0], 0.0)
-    fat[i, 3] = box[i, 3] + pad + max(reach[i, 1], 0.0)
-
-
-@numba.njit(cache=True)
-def flights(vel, inv_mass, dt, gx, gy):
-    """(n, 2): how far each body flies in AHEAD_STEPS steps at its velocity under gravity (static
-    bodies: zero)."""
+def _fatten(box, i, half, inv_mass, flight, fat):
+    """Body i's fat bound: its bound widened by the pad, and stretched on the side it moves to by
+    its free flight over AHEAD_STEPS steps, velocity and gravity (`flight`: (vel, dt, gx, gy))."""
+    vel, dt, gx, gy = flight
     t = AHEAD_STEPS * dt
-    fall = 0.5 * t * t
-    reach = np.empty((vel.shape[0], 2))
-    for i in range(vel.shape[0]):
-        g = 0.0 if inv_mass[i] == 0.0 else fall
-        reach[i, 0] = t * vel[i, 0] + g * gx
-        reach[i, 1] = t * vel[i, 1] + g * gy
-    return reach
+    if inv_mass[i] == 0.0:
+        pad = fall = 0.0
+    else:
+        pad, fall = FAT_FRACTION * max(half[i, 0], half[i, 1]), 0.5 * t * t
+    rx = t * vel[i, 0] + fall * gx
+    ry = t * vel[i, 1] + fall * gy
+    fat[i, 0] = box[i, 0] - pad + min(rx, 0.0)
+    fat[i, 1] = box[i, 1] - pad + min(ry, 0.0)
+    fat[i, 2] = box[i, 2] + pad + max(rx, 0.0)
+    fat[i, 3] = box[i, 3] + pad + max(ry, 0.0)
 
 
 @numba.njit(cache=True)
@@ -200,7 +193,7 @@ def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt, gx,
     box = rotated_bounds(pos, cos, sin, half, margin)
     scale = AHEAD_STEPS * dt
     valid = cache[CACHE_VALID] != 0
-    # One pass: every bound and reach finite, and which bounds left their fat ones.
+    # One pass: every bound and flight finite, and which bounds left their fat ones.
     escaped = np.empty(n, np.bool_)
     n_escaped = 0
     for i in range(n):
@@ -220,13 +213,13 @@ def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt, gx,
     elif n_escaped == 0:
         count = cache[CACHE_COUNT]
         return view2(cache, CACHE_HEADER, count, 2)
-    reach = flights(vel, inv_mass, dt, gx, gy)
+    flight = (vel, dt, gx, gy)
     if n_escaped > REBUILD_SHARE * n:
         for i in range(n):
-            _fatten(box, i, half, inv_mass, reach, fat)
+            _fatten(box, i, half, inv_mass, flight, fat)
         pairs = sweep_pairs(fat, sweep_axes(pos), inv_mass)
     else:
-        pairs = _requery(escaped, n_escaped, box, half, inv_mass, reach, fat, cache)
+        pairs = _requery(escaped, n_escaped, box, half, inv_mass, flight, fat, cache)
     count = pairs.shape[0]
     if CACHE_HEADER + 2 * count <= cache.shape[0]:
         cache[CACHE_HEADER:CACHE_HEADER + 2 * count] = pairs.reshape(2 * count)
@@ -239,13 +232,13 @@ def cached_pairs(pos, cos, sin, half, inv_mass, margin, fat, cache, vel, dt, gx,
 
 
 @numba.njit(cache=True)
-def _requery(escaped, n_escaped, box, half, inv_mass, reach, fat, cache):
+def _requery(escaped, n_escaped, box, half, inv_mass, flight, fat, cache):
     """The cached pairs with those of the escaped bodies found again against every fat bound:
     the kept pairs and the new ones, each sorted, merged."""
     n = box.shape[0]
     for i in range(n):
         if escaped[i]:
-            _fatten(box, i, half, inv_mass, reach, fat)
+            _fatten(box, i, half, inv_mass, flight, fat)
     found = np.empty((4 * n_escaped + 16, 2), dtype=np.int64)
     count = 0
     for e in range(n):
