@@ -228,7 +228,10 @@ def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, fe
     # there are remaining passes): the remaining passes move the bodies they share, each pass
     # carries the change one arbiter further, and a kept answer would not follow.
     for _ in range(hops if hops >= 0 else iterations - k):
-        near = touching_deferred(arb, accept | ~awake, bodies.inv_mass)
+        kept = accept | ~awake
+        if kept.all():
+            break  # nothing deferred: nothing is near one
+        near = touching_deferred(arb, kept, bodies.inv_mass)
         for a in range(n):
             if near[a] and accept[a]:
                 accept[a] = False

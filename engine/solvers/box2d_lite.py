@@ -131,6 +131,10 @@ def scheduled_lanes(arb, bodies, solve_mask):
     past a level's end has its group's first bodies and zero constants, as has a one-point
     arbiter's second point: it computes, and nothing reads it."""
     inv_mass, inv_inertia = bodies.inv_mass, bodies.inv_inertia
+    if not solve_mask.any():
+        # Nothing to solve (a hybrid step that deferred nothing): no groups, without the levels.
+        return (np.full((0, LANES), -1, np.int64), np.empty((0, 2 * LANES), np.int64),
+                np.empty((0, CONST_ROWS * LANES)), np.empty((0, 4 * LANES)))
     level, top = levels(arb.body1, arb.body2, inv_mass, bodies.vel.shape[0], solve_mask)
     # Each level's first group, and where its next arbiter goes.
     size = np.zeros(top + 1, np.int64)
