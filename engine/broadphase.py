@@ -244,13 +244,15 @@ def _requery(escaped, n_escaped, box, half, inv_mass, flight, fat, cache):
     for e in range(n):
         if not escaped[e]:
             continue
+        lx, ly, hx, hy = fat[e, 0], fat[e, 1], fat[e, 2], fat[e, 3]
+        static = inv_mass[e] == 0.0
         for j in range(n):
-            # A pair of two escaped bodies is found once, from its lower one.
-            if j == e or (escaped[j] and j < e):
+            # The overlap first, without short cuts (one well-predicted branch per body); the rare
+            # overlapping ones then skip e itself, a pair of two escaped bodies found from its
+            # lower one already, and static pairs.
+            if (fat[j, 0] > hx) | (lx > fat[j, 2]) | (fat[j, 1] > hy) | (ly > fat[j, 3]):
                 continue
-            if inv_mass[e] == 0.0 and inv_mass[j] == 0.0:
-                continue
-            if fat[j, 0] > fat[e, 2] or fat[e, 0] > fat[j, 2] or fat[j, 1] > fat[e, 3] or fat[e, 1] > fat[j, 3]:
+            if j == e or (escaped[j] and j < e) or (static and inv_mass[j] == 0.0):
                 continue
             if count == found.shape[0]:
                 found = _grown_pairs(found, count)
