@@ -145,7 +145,7 @@ class FlatLayout:
         parts = ([], [])
         for k, name, _, _ in self.blocks:
             parts[k].append(np.asarray(getattr(record, name), (np.int64, np.float64)[k]).ravel())
-        return np.concatenate(parts[1] + [np.concatenate(parts[0] or [np.zeros(0, np.int64)]).view(np.float64)])
+        return np.concatenate(parts[1] + [np.concatenate(parts[0]).view(np.float64)])
 
 
 LAYOUT = FlatLayout(Arbiters, (("body1", ()), ("body2", ()), ("count", ()), ("feature", (2,))),
@@ -165,10 +165,17 @@ FLOAT_BLOCKS = np.array([width for k, _, width, _ in LAYOUT.blocks if k == 1])
 
 
 @numba.njit(cache=True)
+def split_flat(store, float_width, width):
+    """(float64 part, int64 part, rows) of a store of `width` numbers a row, `float_width` of them
+    float64, inside a kernel: views."""
+    n = store.shape[0] // width
+    return store[:n * float_width], store[n * float_width:].view(np.int64), n
+
+
+@numba.njit(cache=True)
 def split_store(store):
-    """(float64 part, int64 part, rows) of an arbiter store, inside a kernel: views."""
-    n = store.shape[0] // WIDTH
-    return store[:n * FLOAT_WIDTH], store[n * FLOAT_WIDTH:].view(np.int64), n
+    """split_flat of an arbiter store."""
+    return split_flat(store, FLOAT_WIDTH, WIDTH)
 
 
 @numba.njit(cache=True)
@@ -277,6 +284,5 @@ def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old_store, war
 
 def flat_contact_count(store):
     """Contacts in a store: the sum of its `count` block."""
-    _, it = LAYOUT.split(store)
-    n = it.shape[0] // INT_WIDTH
-    return int(it[2 * n:3 * n].sum())
+    n = LAYOUT.rows(store)
+    return int(LAYOUT.split(store)[1][2 * n:3 * n].sum())

@@ -4,7 +4,7 @@ from collections import namedtuple
 import numba
 import numpy as np
 
-from engine.arbiters import FlatLayout
+from engine.arbiters import FlatLayout, split_flat
 from engine.flat_views import view2, view3
 from engine.integrate import apply_impulse
 
@@ -60,8 +60,7 @@ JOINT_WIDTH = JOINT_LAYOUT.width  # ... and body1, body2
 def joints_from_flat(store):
     """The joints held in a store as views, inside a kernel (writes go to the store):
     JOINT_LAYOUT spelled out."""
-    n = store.shape[0] // JOINT_WIDTH
-    fl, it = store[:n * JOINT_FLOAT_WIDTH], store[n * JOINT_FLOAT_WIDTH:].view(np.int64)
+    fl, it, n = split_flat(store, JOINT_FLOAT_WIDTH, JOINT_WIDTH)
     return Joints(
         it[0:n], it[n:2 * n], view2(fl, 0, n, 2), view2(fl, 2 * n, n, 2), fl[4 * n:5 * n], fl[5 * n:6 * n],
         view2(fl, 6 * n, n, 2), view2(fl, 8 * n, n, 2), view2(fl, 10 * n, n, 2), view3(fl, 12 * n, n, 2, 2),

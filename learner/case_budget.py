@@ -59,22 +59,23 @@ class CaseBudget:
         `floor` (the rest could not make this second's cut)."""
         return (self._floor, self._step_room if self.per_second else 0)
 
-    def offer(self, rows, arrays, priority, meta, deferred):
-        """A step's best deferred `rows` of its `arrays` (FIELDS' order, whole step), as
-        best_offers picks them within cut(), their priorities, the Cases metadata (g_dt, method,
-        feature_spec, scene, model_version, and a reason for every row or None for the codes'
-        own) and how many arbiters the step deferred. The rows are copied into the pool."""
+    def offer(self, arrays, priority, meta, deferred):
+        """A step's offered rows (FIELDS' order, best_offers' picks within cut(), best first), their
+        priorities, the Cases metadata (g_dt, method, feature_spec, scene, model_version, and a
+        reason for every row or None for the codes' own) and how many arbiters the step deferred.
+        The rows are copied into the pool."""
+        k = priority.shape[0]
         self.offered += deferred
-        self.dropped += deferred - rows.shape[0]
-        if rows.shape[0] == 0:
+        self.dropped += deferred - k
+        if k == 0:
             return
         if self._pool is None:
             self._pool = tuple(np.empty((self._capacity,) + a.shape[1:], a.dtype) for a in arrays)
-        if self._n + rows.shape[0] > self._capacity:
+        if self._n + k > self._capacity:
             self._compact(self._best(2 * (self.per_second - self.spent), None))
-        n, k = self._n, rows.shape[0]
+        n = self._n
         for pool, values in zip(self._pool, arrays):
-            pool[n:n + k] = values[rows]
+            pool[n:n + k] = values
         self._priority[n:n + k] = priority
         if not self._metas or self._metas[-1] != meta:
             self._metas.append(meta)

@@ -242,9 +242,9 @@ def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, fe
     for a in range(n):
         if awake[a]:
             tally[codes[a]] += 1
-    offers = offer_block(arb, best_offers(deferred, priority, cut[0], cut[1]), features, scale, m_eff, pk, codes,
-                         priority)
-    return codes, tally, offers, frozen
+    offered = best_offers(deferred, priority, cut[0], cut[1])
+    label = impulses(arb) if offered.shape[0] else pk  # what the deferred ended with (none offered: unread)
+    return codes, tally, offer_block(arb, offered, features, scale, m_eff, pk, label, codes, priority), frozen
 
 
 # An offer block's columns after the features: K-pass impulses, label, then one each of these.
@@ -253,7 +253,7 @@ OFFER_EXTRA = 8 + len(OFFER_TAIL)
 
 
 @numba.njit(cache=True)
-def offer_block(arb, rows, features, scale, m_eff, pk, codes, priority):
+def offer_block(arb, rows, features, scale, m_eff, pk, label, codes, priority):
     """The offered `rows`, best first, as one (rows, features + OFFER_EXTRA) block: a step's
     cases cross into Python as one array, not eight (numba boxes each array it returns)."""
     k, n_features = rows.shape[0], features.shape[1]
@@ -262,10 +262,7 @@ def offer_block(arb, rows, features, scale, m_eff, pk, codes, priority):
         a = rows[i]
         block[i, :n_features] = features[a]
         block[i, n_features:n_features + 4] = pk[a]
-        block[i, n_features + 4] = arb.pn[a, 0]
-        block[i, n_features + 5] = arb.pt[a, 0]
-        block[i, n_features + 6] = arb.pn[a, 1]
-        block[i, n_features + 7] = arb.pt[a, 1]
+        block[i, n_features + 4:n_features + 8] = label[a]
         tail = n_features + 8
         block[i, tail] = scale[a]
         block[i, tail + 1] = m_eff[a]
@@ -277,13 +274,13 @@ def offer_block(arb, rows, features, scale, m_eff, pk, codes, priority):
 
 
 def offer_fields(block):
-    """offer_block's block as CaseBudget.offer's (rows, arrays in case_budget.FIELDS' order,
+    """offer_block's block as CaseBudget.offer's (arrays in case_budget.FIELDS' order,
     priorities), with the dtypes the whole-step arrays had."""
     tail = block.shape[1] - len(OFFER_TAIL)
     features, pk, label = block[:, :tail - 8], block[:, tail - 8:tail - 4], block[:, tail - 4:tail]
     scale, m_eff, count, friction, code, priority = block[:, tail:].T
     arrays = (features, pk, label, scale, m_eff, count.astype(np.int64), friction, code.astype(np.int64))
-    return np.arange(block.shape[0]), arrays, priority
+    return arrays, priority
 
 
 # ------------------------------------------------------------------ whole steps (no sleeping)

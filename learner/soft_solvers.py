@@ -104,7 +104,7 @@ class SoftStepHybridSolver(HybridSolver):
                 sub, row = np.divmod(np.flatnonzero(deferred.ravel())[rows], deferred.shape[1])
                 arrays = (features[sub, row], pk[sub, row], label[sub, row], scale[sub, row], m_eff[sub, row],
                           arb.count[row], arb.friction[row], codes[sub, row])
-                self.budget.offer(np.arange(rows.shape[0]), arrays, priority[rows],
+                self.budget.offer(arrays, priority[rows],
                                   (gravity_h(world), METHOD, self.spec.key, self.scene_label, self.model_version,
                                    None if use_model else reason), int(priority.shape[0]))
         self._end_step()

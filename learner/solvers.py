@@ -279,8 +279,8 @@ class HybridSolver:
             reasons = {reason: sum(reasons.values())}
         self._count(sum(tally), learned, converged, reasons)
         if self.buffer is not None:
-            rows, arrays, priority = offer_fields(offers)
-            self.budget.offer(rows, arrays, priority, self._case_meta(world, reason),
+            arrays, priority = offer_fields(offers)
+            self.budget.offer(arrays, priority, self._case_meta(world, reason),
                               deferred=codes.shape[0] - learned - converged)
         self._end_step()
         return self._with_frozen(step_stats(codes.shape[0], contacts, learned=learned, converged=converged,

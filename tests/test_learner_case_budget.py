@@ -21,7 +21,7 @@ def offer(budget, features, priority):
     """A step that deferred every row offers what best_offers picks within the budget's cut."""
     priority = np.asarray(priority, dtype=float)
     rows = best_offers(np.ones(priority.shape[0], np.bool_), priority, *budget.cut())
-    budget.offer(rows, step_arrays(features), priority[rows], META, priority.shape[0])
+    budget.offer(tuple(a[rows] for a in step_arrays(features)), priority[rows], META, priority.shape[0])
 
 
 def test_a_second_keeps_its_budget_best_first():

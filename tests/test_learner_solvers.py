@@ -250,14 +250,14 @@ def test_offer_block_carries_the_offered_rows_of_every_field():
     assert n > 3
     rng = np.random.default_rng(3)
     features, scale, m_eff = rng.normal(size=(n, 7)), rng.random(n), rng.random(n)
-    pk, codes, priority = rng.normal(size=(n, 4)), rng.integers(0, gate.N_CODES, n), rng.random(n)
+    pk, label, codes = rng.normal(size=(n, 4)), rng.normal(size=(n, 4)), rng.integers(0, gate.N_CODES, n)
+    priority = rng.random(n)
     rows = np.array([n - 1, 0, n // 2])
-    got_rows, arrays, got_priority = offer_fields(offer_block(arb, rows, features, scale, m_eff, pk, codes, priority))
-    label = np.stack([arb.pn[:, 0], arb.pt[:, 0], arb.pn[:, 1], arb.pt[:, 1]], axis=1)
+    arrays, got_priority = offer_fields(offer_block(arb, rows, features, scale, m_eff, pk, label, codes, priority))
     whole = dict(zip(FIELDS, (features, pk, label, scale, m_eff, arb.count, arb.friction, codes)))
     for name, got in zip(FIELDS, arrays):
-        assert got[got_rows].dtype == np.asarray(whole[name]).dtype, name
-        assert np.array_equal(got[got_rows], np.asarray(whole[name])[rows]), name
+        assert got.dtype == np.asarray(whole[name]).dtype, name
+        assert np.array_equal(got, np.asarray(whole[name])[rows]), name
     assert np.array_equal(got_priority, priority[rows])
-    empty_rows, empty, _ = offer_fields(offer_block(arb, rows[:0], features, scale, m_eff, pk, codes, priority))
-    assert empty_rows.shape == (0,) and all(a.shape[0] == 0 for a in empty)
+    empty, _ = offer_fields(offer_block(arb, rows[:0], features, scale, m_eff, pk, label, codes, priority))
+    assert all(a.shape[0] == 0 for a in empty)

@@ -21,8 +21,9 @@ from engine.solvers.adaptive import masked_passes
 
 # What the collide phase reads, as three plain tuples (a namedtuple argument costs numba's
 # dispatch about 2 us more per call): the world's body block (engine/body_block.py) and the last
-# step's arbiter store, the joint store (World.flat_joints), and the step's constants. Box2DLiteMethod.step_inputs builds (arrays, joints, constants) in these orders;
-# `unpack` names them inside a kernel. box2d-lite's contacts have no margin: zeros, made inside.
+# step's arbiter store, the joint store (World.flat_joints), and the step's constants.
+# Box2DLiteMethod.step_inputs builds (arrays, joints, constants) in these orders; `unpack` names
+# them inside a kernel. box2d-lite's contacts have no margin: zeros, made inside.
 StepArrays = namedtuple("StepArrays", ["body_block", "old_store", "fat", "pair_cache"])
 StepConstants = namedtuple("StepConstants", ["dt", "gx", "gy", "bias_factor", "allowed_penetration",
                                              "warm_starting", "accumulate_impulses", "position_correction"])
