@@ -103,8 +103,8 @@ def prestep_contacts(arb, bodies, inv_dt, bias_factor, allowed_penetration, accu
 # A store of n rows as one flat float64 array: its float fields' blocks, then its int fields'
 # blocks held as int64 bits (an int64 view of the array's tail), each block one contiguous run of
 # n rows, in its layout's order. The one-call step (engine/solvers/whole_step.py) takes and hands
-# back a step's arbiters this way: numba boxes each array a kernel returns (about 0.3 us), one
-# array for the store against sixteen for the namedtuple; World builds the namedtuple of views
+# back a step's arbiters this way: numba boxes each array a kernel returns (a new NumPy object
+# and its type unpickled), one array for the store against sixteen for the namedtuple; World builds the namedtuple of views
 # only when asked. The joints are held the same way (engine/joints.py).
 
 

@@ -145,8 +145,7 @@ def _in_pair_order(found, count, n):
 # again by the sweep (many).
 FAT_FRACTION = 0.1
 # ... and stretched by the distance the body would fly in this many steps. Gravity's share keeps
-# falling debris inside its bound for longer: on bomb_pyramid's rollout it turns about a fifth of
-# the requeries into hits (docs/notes/2026-12-17-session-13.md).
+# falling debris inside its bound for longer, so fewer steps query it again.
 AHEAD_STEPS = 4.0
 # Past this share of escaped bodies, the sweep over every fat bound is cheaper than queries.
 REBUILD_SHARE = 0.125

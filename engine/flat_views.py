@@ -1,9 +1,9 @@
 """A flat array's blocks as 2-D and 3-D views inside a kernel, without numba's reshape.
 
-numba's `reshape` calls a C helper to check that a reshape needs no copy, about 35 ns per view,
-and a step builds some 26 views of its flat stores (bodies, arbiters, joints, pair cache). A block
-of a C-contiguous 1-D array is always viewable, so these views are made directly: the same data,
-shape, strides and owner, with the bounds checked here instead.
+numba's `reshape` calls a C helper to check that a reshape needs no copy, for every view, and a
+step builds a view of every block of its flat stores (bodies, arbiters, joints, pair cache). A
+block of a C-contiguous 1-D array is always viewable, so these views are made directly: the same
+data, shape, strides and owner, with the bounds checked here instead.
 """
 import numba
 from numba import types
