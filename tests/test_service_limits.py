@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from engine import World
+from engine import World, load_scene
 from engine.solvers.box2d_lite import Box2DLiteSolver
 from learner.registry import ModelRegistry
 from learner_doubles import ControlledTraining, MemoryBuffer, MemoryRegistry, double_learner, make_solver
@@ -60,20 +60,20 @@ def test_a_world_that_grows_over_its_budget_stops_and_is_refused_until_reset(tmp
 
 
 def test_a_step_longer_than_the_ttl_leaves_the_world_alive(tmp_path):
-    # Long enough that the gaps between this test's requests stay inside it on a loaded machine.
-    ttl = 0.5
-    with service_client(tmp_path, world_ttl_s=ttl) as client:
+    # One request sized to outlast the TTL three times over on this machine (timed on a world
+    # outside the service first), so the only gaps are the one before it and the one after,
+    # each far shorter than the TTL even while other threads of the suite hold the interpreter.
+    ttl = 1.0
+    probe = World(load_scene("pyramid_20"))
+    probe.step(50)
+    started = time.perf_counter()
+    probe.step(200)
+    steps = int(3 * ttl / ((time.perf_counter() - started) / 200)) + 1
+    with service_client(tmp_path, world_ttl_s=ttl, max_steps=steps, max_request_work=10 ** 12) as client:
         world = client.post("/v1/worlds", json={"scene": "pyramid_20", "solver": "analytic"}).json()
         url = f"/v1/worlds/{world['world_id']}"
-        steps = 500
-        while True:  # one request that outlasts the TTL on this machine
-            client.post(f"{url}/reset", headers=JSON)
-            body = client.post(f"{url}/step", json={"steps": steps}).json()
-            assert "stats" in body, body
-            if body["stats"]["elapsed_ms"] > 2 * ttl * 1e3 or steps >= 10_000:
-                break
-            steps *= 2
-        assert body["stats"]["elapsed_ms"] > ttl * 1e3
+        body = client.post(f"{url}/step", json={"steps": steps}).json()
+        assert body["stats"]["elapsed_ms"] > ttl * 1e3 and not body["truncated"]
         assert client.get(url).json()["step"] == steps  # idle only from the end of the request
         time.sleep(2 * ttl + 0.1)
         assert client.get(url).status_code == 404  # idle for longer than the TTL: gone
