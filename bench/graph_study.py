@@ -9,11 +9,15 @@ of `--rounds` rounds of summed messages (0: the per-arbiter network alone) with 
 tolerance loss, and prints the held-out prediction rate per scenario beside the K passes alone
 and the network's rate on its own training launches (how well it fits, against how well it
 generalises). `--extra N` adds N launches per scenario with a random bomb (x, rotation, spin,
-speed); `--order` tells each message whether its sender comes first in the solver's order.
+speed); `--order` tells each message whether its sender comes first in the solver's order;
+`--coupling` gives each edge the exact coupling of the two arbiters' contact slots through their
+shared body (what a unit impulse at each sender slot does to each receiver slot's relative
+velocity, as the impulse that would cancel it) and lets the messages multiply by it.
 
     hybrid-impulse bench graph-study --k 2 --rounds 6      # about 3 minutes on one core
     hybrid-impulse bench graph-study --k 2 --rounds 0      # the per-arbiter baseline
     hybrid-impulse bench graph-study --k 2 --extra 40 --hidden 128 --epochs 40   # about 20 minutes
+    hybrid-impulse bench graph-study --k 2 --rounds 6 --coupling --order
 """
 import time
 
@@ -30,6 +34,8 @@ from learner.learned_step import cheap_passes, featurise
 from learner.sweeps import BOMB_SCENES, Launch, heldout_launches, training_launches
 
 EDGE_FEATURES = 5
+# The coupling block per edge: 2 receiver slots x (normal, tangent) by 2 sender slots x the same.
+COUPLING = 16
 # The extra launches' seed stream, apart from the recipe's and the held-out one.
 EXTRA_SEED = 2_000_029
 
@@ -52,6 +58,8 @@ class GraphRecorder:
             graph = {"x": x.astype(np.float32), "pk": impulses(arb), "scale": scale, "m_eff": m_eff,
                      "count": arb.count.copy(), "g_dt": gravity_dt(world)}
             graph.update(_edges(arb.body1, arb.body2, arb.normal, world.inv_mass > 0))
+            graph["coupling"] = coupling(arb, world.inv_mass, world.inv_inertia, graph["src"], graph["dst"],
+                                         graph.pop("body"))
         iterate(arb, world.joints, world.bodies, world.iterations - k, world.accumulate_impulses, world.arbiter_awake,
                 world.joint_awake)
         if take:
@@ -68,18 +76,48 @@ def _edges(body1, body2, normal, dynamic):
         for side, b in ((-1.0, body1[a]), (1.0, body2[a])):
             if dynamic[b]:
                 touching.setdefault(int(b), []).append((a, side))
-    src, dst, features = [], [], []
-    for pairs in touching.values():
+    src, dst, through, features = [], [], [], []
+    for body, pairs in touching.items():
         for a, sa in pairs:
             for b, sb in pairs:
                 if a != b:
+                    through.append(body)
                     dot = normal[a] @ normal[b]
                     cross = normal[a, 0] * normal[b, 1] - normal[a, 1] * normal[b, 0]
                     src.append(a)
                     dst.append(b)
                     features.append((sa * sb * dot, sa * sb * cross, sa, sb, 1.0 if a < b else -1.0))
-    return {"src": np.array(src, np.int64), "dst": np.array(dst, np.int64),
+    return {"src": np.array(src, np.int64), "dst": np.array(dst, np.int64), "body": np.array(through, np.int64),
             "edge": np.array(features, np.float32).reshape(-1, EDGE_FEATURES)}
+
+
+def _directions(normal):
+    """(2, 2): the contact normal and tangent (t = (n.y, -n.x), the solver's)."""
+    return np.array([normal, (normal[1], -normal[0])])
+
+
+def coupling(arb, inv_mass, inv_inertia, src, dst, body):
+    """(E, 16) float32 per edge: entry 4 * (2 d + u) + (2 c + v) is how much a unit impulse along
+    direction v (normal, tangent) at the sender's slot c changes the receiver's relative velocity
+    along u at its slot d, through the body they share, times the receiver's effective mass there:
+    the impulse at the receiver that would cancel that change. Unused slots are zero."""
+    out = np.zeros((src.shape[0], COUPLING), np.float32)
+    for e, (a, b, i) in enumerate(zip(src, dst, body)):
+        side_a = -1.0 if arb.body1[a] == i else 1.0  # an arbiter pushes its body1 by -P, body2 by +P
+        side_b = -1.0 if arb.body1[b] == i else 1.0
+        lever_a = arb.r1[a] if side_a < 0 else arb.r2[a]
+        lever_b = arb.r1[b] if side_b < 0 else arb.r2[b]
+        dirs_a, dirs_b = _directions(arb.normal[a]), _directions(arb.normal[b])
+        for d in range(arb.count[b]):
+            for u in range(2):
+                mass = (arb.mass_n if u == 0 else arb.mass_t)[b, d]
+                ru = lever_b[d, 0] * dirs_b[u, 1] - lever_b[d, 1] * dirs_b[u, 0]
+                for c in range(arb.count[a]):
+                    for v in range(2):
+                        rv = lever_a[c, 0] * dirs_a[v, 1] - lever_a[c, 1] * dirs_a[v, 0]
+                        gain = inv_mass[i] * (dirs_a[v] @ dirs_b[u]) + inv_inertia[i] * rv * ru
+                        out[e, 4 * (2 * d + u) + 2 * c + v] = side_a * side_b * gain * mass
+    return out
 
 
 def record(launches, spec, every, steps):
@@ -106,23 +144,31 @@ def extra_launches(count, seed):
     return launches
 
 
-def _network(torch, n_features, hidden, rounds, n_edge):
+def _network(torch, n_features, hidden, rounds, n_edge, with_coupling):
     nn = torch.nn
+    n_message = hidden + n_edge + (COUPLING + 4 if with_coupling else 0)
 
     class GraphNetwork(nn.Module):
         def __init__(self):
             super().__init__()
             self.encode = nn.Sequential(nn.Linear(n_features, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
-            self.message = nn.ModuleList(nn.Sequential(nn.Linear(hidden + n_edge, hidden), nn.ReLU()) for _ in range(rounds))
+            self.message = nn.ModuleList(nn.Sequential(nn.Linear(n_message, hidden), nn.ReLU()) for _ in range(rounds))
             self.update = nn.ModuleList(nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU()) for _ in range(rounds))
+            # With the coupling, each round's sender also states an impulse change (its 4 slots),
+            # which the edge's coupling block carries to the receiver's slots exactly.
+            self.state = nn.ModuleList(nn.Linear(hidden, 4) for _ in range(rounds if with_coupling else 0))
             self.decode = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 4))
             with torch.no_grad():
                 self.decode[-1].weight.mul_(0.1)  # start near the K passes' answer
 
         def forward(self, x, src, dst, edge):
-            edge, h = edge[:, :n_edge], self.encode(x)
-            for message, update in zip(self.message, self.update):
-                summed = torch.zeros_like(h).index_add_(0, dst, message(torch.cat([h[src], edge], 1)))
+            basic, block, h = edge[:, :n_edge], edge[:, EDGE_FEATURES:], self.encode(x)
+            for r, (message, update) in enumerate(zip(self.message, self.update)):
+                inputs = [h[src], basic]
+                if with_coupling:
+                    carried = torch.bmm(block.view(-1, 4, 4), self.state[r](h)[src].unsqueeze(2)).squeeze(2)
+                    inputs += [block, carried]
+                summed = torch.zeros_like(h).index_add_(0, dst, message(torch.cat(inputs, 1)))
                 h = h + update(torch.cat([h, summed], 1))
             return self.decode(h)
 
@@ -140,7 +186,7 @@ def _batch(torch, graphs, mean, std):
     return (tensor([(g["x"] - mean) / std for g in graphs]),
             tensor([g["src"] + o for g, o in zip(graphs, offsets)], torch.int64),
             tensor([g["dst"] + o for g, o in zip(graphs, offsets)], torch.int64),
-            tensor([g["edge"] for g in graphs]),
+            tensor([np.concatenate([g["edge"], g["coupling"]], axis=1) for g in graphs]),
             tensor([(g["p_ref"] - g["pk"]) / g["scale"][:, None] for g in graphs]),
             tensor([g["scale"] for g in graphs]),
             tensor([1.0 / _tolerance(g) for g in graphs]),
@@ -175,6 +221,8 @@ def add_arguments(parser):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--order", action="store_true",
                         help="tell each message whether its sender comes first in the solver's order")
+    parser.add_argument("--coupling", action="store_true",
+                        help="give each edge the exact coupling of the two arbiters' slots, and messages that use it")
     parser.add_argument("--extra", type=int, default=0,
                         help="random-bomb launches per scenario added to the training set (default 0)")
 
@@ -203,7 +251,8 @@ def run(args):
     std[std < 1e-9] = 1.0
     print(f"K = {args.k}, {args.rounds} rounds: {len(train)} training graphs ({x.shape[0]} arbiters), "
           f"{len(test)} held-out graphs")
-    net = _network(torch, x.shape[1], args.hidden, args.rounds, EDGE_FEATURES if args.order else EDGE_FEATURES - 1)
+    net = _network(torch, x.shape[1], args.hidden, args.rounds, EDGE_FEATURES if args.order else EDGE_FEATURES - 1,
+                   args.coupling)
     optimiser = torch.optim.Adam(net.parameters(), lr=2e-3)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, args.epochs)
     rng = np.random.default_rng(args.seed)

@@ -31,3 +31,47 @@ def test_edges_join_arbiters_through_dynamic_bodies_only_and_carry_the_solver_or
     # Through box 1, arbiter 0 has it as body2 (+1) and arbiter 1 as body1 (-1).
     zero_to_one = edges["edge"][(edges["src"] == 0) & (edges["dst"] == 1)][0]
     assert tuple(zero_to_one[2:4]) == (1.0, -1.0) and zero_to_one[0] == -1.0
+
+
+def _relative_velocity(world, arb, b, d):
+    """(normal, tangent) relative velocity at slot d of arbiter b, as the solver measures it."""
+    i, j = arb.body1[b], arb.body2[b]
+    r1, r2 = arb.r1[b, d], arb.r2[b, d]
+    dv = (world.vel[j] + world.angvel[j] * np.array([-r2[1], r2[0]])
+          - world.vel[i] - world.angvel[i] * np.array([-r1[1], r1[0]]))
+    n = arb.normal[b]
+    return np.array([dv @ n, dv @ np.array([n[1], -n[0]])])
+
+
+def test_coupling_is_what_an_impulse_at_the_sender_does_to_the_receiver():
+    from engine import World, load_scene
+    from engine.integrate import apply_impulse
+
+    world = World(load_scene("pyramid_11"))
+    world.step(60)  # its rows have landed on each other
+    world.collide()
+    world.prestep()
+    arb = world.arbiters
+    edges = graph_study._edges(arb.body1, arb.body2, arb.normal, world.inv_mass > 0)
+    block = graph_study.coupling(arb, world.inv_mass, world.inv_inertia, edges["src"], edges["dst"], edges["body"])
+    assert block.shape == (edges["src"].shape[0], graph_study.COUPLING) and np.abs(block).max() > 0.1
+    checked = 0
+    for e in range(0, edges["src"].shape[0], 7):
+        a, b, shared = edges["src"][e], edges["dst"][e], edges["body"][e]
+        if {arb.body1[a], arb.body2[a]} & {arb.body1[b], arb.body2[b]} != {shared}:
+            continue  # two arbiters of one pair would also couple through its other body
+        for c in range(arb.count[a]):
+            for v in range(2):
+                n = arb.normal[a]
+                p = n if v == 0 else np.array([n[1], -n[0]])
+                before = [_relative_velocity(world, arb, b, d) for d in range(arb.count[b])]
+                saved = world.vel.copy(), world.angvel.copy()
+                apply_impulse(world.bodies, arb.body1[a], arb.body2[a], p[0], p[1], *arb.r1[a, c], *arb.r2[a, c])
+                for d in range(arb.count[b]):
+                    change = _relative_velocity(world, arb, b, d) - before[d]
+                    want = change * np.array([arb.mass_n[b, d], arb.mass_t[b, d]])
+                    got = block[e, [4 * 2 * d + 2 * c + v, 4 * (2 * d + 1) + 2 * c + v]]
+                    assert np.allclose(got, want, rtol=1e-4, atol=1e-6)
+                    checked += 1
+                world.vel[:], world.angvel[:] = saved
+    assert checked > 20
