@@ -9,6 +9,10 @@ each scenario, on held-out launches (teacher-forced, METRICS.md §1), side by si
   hybrid        the certified hybrid over that model: deferral, precision, rollouts tracking;
   cost          microseconds per step of analytic, learned and hybrid (one thread).
 
+Beside the curve, the 10-pass answer's own sensitivity: the rate of one pass fewer (9), one
+more (11) and of the converged answer (100 passes) against it. Where those are low, a model
+must reproduce where this unconverged iteration stops more closely than the engine itself does.
+
 The shipped model is K's model where its K is in the list; the others are trained once into
 --models (datagen and training, a minute or two each) and reused when found there. With
 --record, each model's point of the curve is written into its model.json ("curve"), where
@@ -28,6 +32,8 @@ import json  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 from bench.evaluate import evaluate_family, time_steps  # noqa: E402
+from bench.teacher_forcing import merge_teacher_forced, summarise_teacher_forced, teacher_forced  # noqa: E402
+from engine.solvers.box2d_lite import Box2DLiteSolver  # noqa: E402
 from learner.defaults import DEFAULT_CONFIG, DEFAULT_FEATURES, default_model_dir  # noqa: E402
 from learner.factory import make_solver  # noqa: E402
 from learner.atomic import write_text  # noqa: E402
@@ -38,7 +44,8 @@ FAMILIES = ("scenario1", "scenario2", "scenario3")
 DEFAULT_KS = (0, 1, 2, 4, 8)
 # The seed paper's prediction rates, lowest and highest scenario.
 PAPER_RATES = (0.55, 0.89)
-
+# Passes against the scene's 10 for the reference's own sensitivity: one fewer, one more, converged.
+SENSITIVITY_PASSES = (9, 11, 100)
 
 
 def record_curve(directory, point):
@@ -95,6 +102,16 @@ def measure_cost(model, family, steps, repeats, seed=0):
     return row
 
 
+def sensitivity(family, launches, steps, seed=0):
+    """{str(passes): rate} (string keys, as JSON keeps them) of SENSITIVITY_PASSES analytic passes against the scene's own (METRICS.md §1,
+    teacher-forced on the held-out launches the curve uses)."""
+    totals = {}
+    for launch in heldout_launches(family, launches, seed):
+        solvers = {str(n): Box2DLiteSolver(iterations=n) for n in SENSITIVITY_PASSES}
+        merge_teacher_forced(totals, teacher_forced(launch.build(), solvers, steps))
+    return {n: m["prediction_rate"] for n, m in summarise_teacher_forced(totals).items()}
+
+
 def k_curve(ks, models_dir, launches, steps, rollouts, repeats, seed=0, show_progress=True):
     points = []
     for k in ks:
@@ -110,8 +127,13 @@ def k_curve(ks, models_dir, launches, steps, rollouts, repeats, seed=0, show_pro
                       f"rollouts {f['rollouts_tracking']}/{f['rollouts']}  learned {f['cost']['learned_ratio']:.2f}x  "
                       f"hybrid {f['cost']['hybrid_ratio']:.2f}x", flush=True)
         points.append(point)
+    reference = {family: sensitivity(family, launches, steps, seed) for family in FAMILIES}
+    if show_progress:
+        for family, rates in reference.items():
+            print(f"the 10 passes' sensitivity, {family}: " + "  ".join(
+                f"{n} passes {_pct(rate)}" for n, rate in rates.items()), flush=True)
     return {"launches": launches, "steps": steps, "rollouts": rollouts, "repeats": repeats, "seed": seed,
-            "paper_rates": PAPER_RATES, "points": points}
+            "paper_rates": PAPER_RATES, "points": points, "sensitivity": reference}
 
 
 def register_models(result, registry_root):
@@ -149,6 +171,14 @@ def markdown(result, command):
             lines.append(f"| {point['k']} | {family} | {_pct(f['passes_rate'])} | {_pct(f['model_rate'])} | "
                          f"{_pct(f['deferral'])} | {_pct(f['precision'])} | {f['rollouts_tracking']} / {f['rollouts']} | "
                          f"{f['cost']['learned_ratio']:.2f}x | {f['cost']['hybrid_ratio']:.2f}x |")
+    lines += ["", "The reference's own sensitivity: the rate, by the same rule, of other pass counts against",
+              "the 10 passes. A model at any K is judged against an answer that one pass more or fewer moves",
+              "this far.", "",
+              "| scenario | " + " | ".join(f"{n} passes" for n in SENSITIVITY_PASSES) + " |",
+              "|---|" + "---|" * len(SENSITIVITY_PASSES)]
+    for family, rates in result.get("sensitivity", {}).items():
+        lines.append(f"| {family} | " + " | ".join(_pct(rates.get(str(n)))
+                                                  for n in SENSITIVITY_PASSES) + " |")
     lines += ["", "![rate against K](k_curve.png)", ""]
     return "\n".join(lines)
 
@@ -167,9 +197,14 @@ def plot(result, path):
         model = [_percent(p["families"][family]["model_rate"]) for p in result["points"]]
         ax.plot(ks, passes, "--o", color=colour, label=f"{family}: K passes alone")
         ax.plot(ks, model, "-s", color=colour, label=f"{family}: model for K")
+        rates = result.get("sensitivity", {}).get(family, {})
+        nine = rates.get("9")
+        if nine is not None:
+            ax.plot([9], [_percent(nine)], "x", color=colour, markersize=9)
+    ax.plot([], [], "xk", label="9 passes alone (one fewer than the reference)")
     ax.set_xlabel("K (analytic passes before the network)")
     ax.set_ylabel("prediction rate against the 10 passes (%)")
-    ax.set_xticks(ks)
+    ax.set_xticks(sorted(set(ks) | {9}))
     ax.set_ylim(0, 101)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()

@@ -43,3 +43,18 @@ def test_a_recorded_point_is_listed_with_the_model(curve, tmp_path):
     version = registry.register(load_model(copy))
     (listed,) = [v for v in registry.versions() if v["version"] == version]
     assert listed["k_iterations"] == 8 and listed["curve"]["families"]["scenario3"]["deferral"] is not None
+
+
+def test_the_sensitivity_rows_are_other_pass_counts_against_the_scene_own(curve, monkeypatch):
+    steps = 90  # past the bomb's impact on the pyramid
+    rates = k_curve.sensitivity("scenario3", 1, steps)
+    scene = heldout_launches("scenario3", 1)[0].build()
+    nine = summarise_teacher_forced(teacher_forced(scene, {"p": Box2DLiteSolver(iterations=9)}, steps))["p"]
+    assert set(rates) == {str(n) for n in k_curve.SENSITIVITY_PASSES} and rates["9"] == nine["prediction_rate"]
+    # A bombed pyramid's 10 passes are far from converged: one pass fewer, and convergence, move them.
+    assert rates["100"] < rates["9"] < 1.0
+    shown = curve["sensitivity"]["scenario2"]
+    page = k_curve.markdown(curve, "hybrid-impulse bench k-curve --ks 8")
+    assert "| scenario2 | " + " | ".join(f"{100 * shown[str(n)]:.1f} %" for n in (9, 11, 100)) + " |" in page
+    monkeypatch.setattr(k_curve, "SENSITIVITY_PASSES", (10,))
+    assert k_curve.sensitivity("scenario3", 1, steps) == {"10": 1.0}  # the reference against itself
