@@ -160,16 +160,19 @@ def markdown(result, command):
     lines = ["# How many passes is the network worth?", "",
              f"`{command}`: for each K, the rate of the K analytic passes alone and of a model trained for",
              "that K (METRICS.md §1, teacher-forced on held-out launches: "
-             f"{result['launches']} per scenario x {result['steps']} steps), the certified hybrid's deferral,",
-             "precision and rollouts, and the cost of a step against the analytic one (same process, one",
+             f"{result['launches']} per scenario x {result['steps']} steps), the certified hybrid's rate (its",
+             "kept answers and the analytic answers of what it defers), deferral, precision and rollouts, and",
+             "the cost of a step against the analytic one (same process, one",
              f"thread). The seed paper scores {PAPER_RATES[0]:.0%}-{PAPER_RATES[1]:.0%} with no pass at all (K = 0).", "",
-             "| K | scenario | passes alone | model | hybrid deferral | hybrid precision | hybrid rollouts tracking "
+             "| K | scenario | passes alone | model | hybrid rate | hybrid deferral | hybrid precision "
+             "| hybrid rollouts tracking "
              "| learned cost | hybrid cost |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for point in result["points"]:
         for family, f in point["families"].items():
             lines.append(f"| {point['k']} | {family} | {_pct(f['passes_rate'])} | {_pct(f['model_rate'])} | "
-                         f"{_pct(f['deferral'])} | {_pct(f['precision'])} | {f['rollouts_tracking']} / {f['rollouts']} | "
+                         f"{_pct(f['hybrid_rate'])} | {_pct(f['deferral'])} | {_pct(f['precision'])} | "
+                         f"{f['rollouts_tracking']} / {f['rollouts']} | "
                          f"{f['cost']['learned_ratio']:.2f}x | {f['cost']['hybrid_ratio']:.2f}x |")
     lines += ["", "The reference's own sensitivity: the rate, by the same rule, of other pass counts against",
               "the 10 passes. A model at any K is judged against an answer that one pass more or fewer moves",
