@@ -177,7 +177,9 @@ def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, fe
     codes = np.full(n, CONVERGED, np.int64)
     priority = np.zeros(n)
     residual = residuals(arb, awake, bodies)
-    need = awake & (residual >= limit)
+    # At K = 0 no pass ran: a kept warm start would be last step's impulses applied again, and
+    # nothing would remove the velocity they leave, which then grows step by step.
+    need = awake & ((residual >= limit) | (k == 0))
     # Features only when something is left to predict or to buffer (a resting scene needs none).
     if need.any():
         features, scale, m_eff = featurise(arb, bodies, warm, previous, feature_args)

@@ -1,4 +1,5 @@
 """The learned and hybrid solvers: the contract's statistics, safety, and exactness when deferring."""
+import copy
 import json
 
 import numpy as np
@@ -10,6 +11,8 @@ from cli.main import main as cli_main
 from learner import gate
 from learner.buffer import DeferralBuffer
 from learner.factory import make_solver
+from learner.model import EnsembleModel
+from learner.sweeps import heldout_launches
 from learner_helpers import fresh_copy, tiny_model
 
 STAT_KEYS = {"arbiters", "contacts", "learned", "converged", "deferred", "deferral_reasons"}
@@ -261,3 +264,17 @@ def test_offer_block_carries_the_offered_rows_of_every_field():
     assert np.array_equal(got_priority, priority[rows])
     empty, _ = offer_fields(offer_block(arb, rows[:0], features, scale, m_eff, pk, label, codes, priority))
     assert all(a.shape[0] == 0 for a in empty)
+
+
+def test_with_no_pass_before_the_network_no_warm_start_is_kept_unsolved():
+    # At K = 0 a kept warm start is last step's impulses applied again, and nothing removes the
+    # velocity they leave: a box resting on the ground gained that much every step and tipped.
+    info = copy.deepcopy(tiny_model().info)
+    info["features"]["k_iterations"] = 0
+    model = EnsembleModel(tiny_model().weights, tiny_model().biases, info)
+    scene = heldout_launches("scenario1", 4)[1].build()  # the box rests; the bomb arrives at step 33
+    # No network answer is kept (an uncertainty threshold of 0): only a kept warm start could
+    # leave the analytic trajectory.
+    plain, hybrid, stats = run_both(scene, make_solver("hybrid", scene, model, threshold=0.0), 30)
+    assert np.abs(hybrid.vel - plain.vel).max() < 1e-12 and np.abs(hybrid.pos - plain.pos).max() < 1e-12
+    assert all(s["converged"] == 0 for s in stats) and sum(s["arbiters"] for s in stats) > 0
