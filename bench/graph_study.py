@@ -13,11 +13,15 @@ speed); `--order` tells each message whether its sender comes first in the solve
 `--coupling` gives each edge the exact coupling of the two arbiters' contact slots through their
 shared body (what a unit impulse at each sender slot does to each receiver slot's relative
 velocity, as the impulse that would cancel it) and lets the messages multiply by it.
+`--sweeps S` replaces the rounds by S sweeps along the solver's order, as a Gauss-Seidel pass
+runs: each arbiter in turn updates from its neighbours, the earlier ones already updated in this
+sweep and the later ones not yet (sweeps alternate forward and backward).
 
     hybrid-impulse bench graph-study --k 2 --rounds 6      # about 3 minutes on one core
     hybrid-impulse bench graph-study --k 2 --rounds 0      # the per-arbiter baseline
     hybrid-impulse bench graph-study --k 2 --extra 40 --hidden 128 --epochs 40   # about 20 minutes
     hybrid-impulse bench graph-study --k 2 --rounds 6 --coupling --order
+    hybrid-impulse bench graph-study --k 2 --sweeps 2 --coupling
 """
 import time
 
@@ -161,7 +165,7 @@ def _network(torch, n_features, hidden, rounds, n_edge, with_coupling):
             with torch.no_grad():
                 self.decode[-1].weight.mul_(0.1)  # start near the K passes' answer
 
-        def forward(self, x, src, dst, edge):
+        def forward(self, x, src, dst, edge, positions=None):
             basic, block, h = edge[:, :n_edge], edge[:, EDGE_FEATURES:], self.encode(x)
             for r, (message, update) in enumerate(zip(self.message, self.update)):
                 inputs = [h[src], basic]
@@ -173,6 +177,57 @@ def _network(torch, n_features, hidden, rounds, n_edge, with_coupling):
             return self.decode(h)
 
     return GraphNetwork()
+
+
+def _sweep_network(torch, n_features, hidden, sweeps, n_edge, with_coupling):
+    """Message passing along the solver's order: see the module's --sweeps."""
+    nn = torch.nn
+    n_message = hidden + n_edge + (COUPLING + 4 if with_coupling else 0)
+
+    class SweepNetwork(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.encode = nn.Sequential(nn.Linear(n_features, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+            self.message = nn.ModuleList(nn.Sequential(nn.Linear(n_message, hidden), nn.ReLU()) for _ in range(sweeps))
+            self.update = nn.ModuleList(nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU()) for _ in range(sweeps))
+            self.state = nn.ModuleList(nn.Linear(hidden, 4) for _ in range(sweeps if with_coupling else 0))
+            self.decode = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 4))
+            with torch.no_grad():
+                self.decode[-1].weight.mul_(0.1)
+
+        def forward(self, x, src, dst, edge, positions):
+            basic, block, h = edge[:, :n_edge], edge[:, EDGE_FEATURES:], self.encode(x)
+            for r in range(len(self.message)):
+                steps = positions if r % 2 == 0 else positions[::-1]
+                for nodes, edges, slot in steps:
+                    inputs = [h[src[edges]], basic[edges]]
+                    if self.state:
+                        told = self.state[r](h[src[edges]]).unsqueeze(2)
+                        inputs += [block[edges], torch.bmm(block[edges].view(-1, 4, 4), told).squeeze(2)]
+                    summed = torch.zeros(nodes.shape[0], h.shape[1]).index_add_(
+                        0, slot, self.message[r](torch.cat(inputs, 1)))
+                    mine = h[nodes]
+                    h = h.index_copy(0, nodes, mine + self.update[r](torch.cat([mine, summed], 1)))
+            return self.decode(h)
+
+    return SweepNetwork()
+
+
+def _positions(torch, graphs):
+    """Per position i of the solver's order, over a batch joined as _batch joins it: the nodes
+    at that position in every graph long enough, the edges into them, and each edge's receiver
+    as an index into those nodes."""
+    offsets = np.cumsum([0] + [g["x"].shape[0] for g in graphs[:-1]])
+    dst = np.concatenate([g["dst"] for g in graphs])
+    local = dst.copy()
+    dst = dst + np.repeat(offsets, [g["dst"].shape[0] for g in graphs])
+    steps = []
+    for i in range(max(g["x"].shape[0] for g in graphs)):
+        nodes = np.array([o + i for g, o in zip(graphs, offsets) if g["x"].shape[0] > i], np.int64)
+        edges = np.flatnonzero(local == i)
+        slot = np.searchsorted(nodes, dst[edges])
+        steps.append((torch.as_tensor(nodes), torch.as_tensor(edges), torch.as_tensor(slot)))
+    return steps
 
 
 def _batch(torch, graphs, mean, std):
@@ -197,13 +252,14 @@ def _tolerance(g):
     return tolerance(np.sqrt((g["p_ref"] ** 2).sum(axis=1)), g["m_eff"], g["g_dt"])
 
 
-def rates(torch, net, graphs, mean, std):
+def rates(torch, net, graphs, mean, std, sweeps=0):
     """{family: (model rate, K passes' rate)} by METRICS.md §1."""
     hits = {}
     with torch.no_grad():
         for g in graphs:
             x, src, dst, edge, _, _, _, mask = _batch(torch, [g], mean, std)
-            p = (g["pk"] + net(x, src, dst, edge).numpy() * g["scale"][:, None]) * mask.numpy()
+            positions = _positions(torch, [g]) if sweeps else None
+            p = (g["pk"] + net(x, src, dst, edge, positions).numpy() * g["scale"][:, None]) * mask.numpy()
             tol = _tolerance(g)
             ok = np.sqrt(((p - g["p_ref"]) ** 2).sum(axis=1)) <= tol
             ok_passes = np.sqrt(((g["pk"] - g["p_ref"]) ** 2).sum(axis=1)) <= tol
@@ -223,14 +279,16 @@ def add_arguments(parser):
                         help="tell each message whether its sender comes first in the solver's order")
     parser.add_argument("--coupling", action="store_true",
                         help="give each edge the exact coupling of the two arbiters' slots, and messages that use it")
+    parser.add_argument("--sweeps", type=int, default=0,
+                        help="sweeps along the solver's order instead of rounds (default 0: rounds)")
     parser.add_argument("--extra", type=int, default=0,
                         help="random-bomb launches per scenario added to the training set (default 0)")
 
 
 def run(args):
     if not 0 <= args.k <= 10 or args.rounds < 0 or args.hidden < 1 or args.epochs < 1 or args.every < 1 \
-            or args.extra < 0:
-        print("error: --k from 0 to 10, --rounds and --extra >= 0, --hidden, --epochs and --every >= 1")
+            or args.extra < 0 or args.sweeps < 0:
+        print("error: --k from 0 to 10, --rounds, --sweeps and --extra >= 0, --hidden, --epochs and --every >= 1")
         return 2
     import torch
 
@@ -249,28 +307,38 @@ def run(args):
     x = np.concatenate([g["x"] for g in train])
     mean, std = x.mean(axis=0), x.std(axis=0)
     std[std < 1e-9] = 1.0
-    print(f"K = {args.k}, {args.rounds} rounds: {len(train)} training graphs ({x.shape[0]} arbiters), "
-          f"{len(test)} held-out graphs")
-    net = _network(torch, x.shape[1], args.hidden, args.rounds, EDGE_FEATURES if args.order else EDGE_FEATURES - 1,
-                   args.coupling)
+    reach = f"{args.sweeps} sweeps" if args.sweeps else f"{args.rounds} rounds"
+    print(f"K = {args.k}, {reach}: {len(train)} training graphs ({x.shape[0]} arbiters), {len(test)} held-out graphs")
+    n_edge = EDGE_FEATURES if args.order else EDGE_FEATURES - 1
+    net = (_sweep_network(torch, x.shape[1], args.hidden, args.sweeps, n_edge, args.coupling) if args.sweeps
+           else _network(torch, x.shape[1], args.hidden, args.rounds, n_edge, args.coupling))
+    # Sweeps step through the longest graph of a batch: batches of graphs of like size.
+    by_size = sorted(range(len(train)), key=lambda j: train[j]["x"].shape[0]) if args.sweeps else None
     optimiser = torch.optim.Adam(net.parameters(), lr=2e-3)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, args.epochs)
     rng = np.random.default_rng(args.seed)
     for epoch in range(1, args.epochs + 1):
-        started, total, order = time.time(), 0.0, rng.permutation(len(train))
-        for i in range(0, len(order), 16):
-            x_b, src, dst, edge, target, scale, inv_tol, mask = _batch(torch, [train[j] for j in order[i:i + 16]],
-                                                                      mean, std)
-            diff = (net(x_b, src, dst, edge) - target) * mask * scale[:, None]
+        started, total = time.time(), 0.0
+        if by_size is None:
+            order = rng.permutation(len(train))
+            batches = [order[i:i + 16] for i in range(0, len(order), 16)]
+        else:
+            batches = [by_size[i:i + 16] for i in range(0, len(by_size), 16)]
+            batches = [batches[i] for i in rng.permutation(len(batches))]
+        for chosen in batches:
+            graphs = [train[j] for j in chosen]
+            x_b, src, dst, edge, target, scale, inv_tol, mask = _batch(torch, graphs, mean, std)
+            positions = _positions(torch, graphs) if args.sweeps else None
+            diff = (net(x_b, src, dst, edge, positions) - target) * mask * scale[:, None]
             loss = torch.log1p((diff * diff).sum(dim=1) * inv_tol * inv_tol).mean()
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
             total += loss.item()
         schedule.step()
-        print(f"  epoch {epoch:3d}  loss {total / -(-len(order) // 16):.4f}  {time.time() - started:.0f} s", flush=True)
-    fitted = rates(torch, net, train, mean, std)
-    for family, (model, passes) in sorted(rates(torch, net, test, mean, std).items()):
+        print(f"  epoch {epoch:3d}  loss {total / len(batches):.4f}  {time.time() - started:.0f} s", flush=True)
+    fitted = rates(torch, net, train, mean, std, args.sweeps)
+    for family, (model, passes) in sorted(rates(torch, net, test, mean, std, args.sweeps).items()):
         print(f"  {family}: network {100 * model:5.1f} %   {args.k} passes alone {100 * passes:5.1f} %   "
               f"(training launches: network {100 * fitted[family][0]:5.1f} %)")
     return 0

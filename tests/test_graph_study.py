@@ -75,3 +75,33 @@ def test_coupling_is_what_an_impulse_at_the_sender_does_to_the_receiver():
                     checked += 1
                 world.vel[:], world.angvel[:] = saved
     assert checked > 20
+
+
+def test_a_sweep_runs_along_the_solver_order_as_a_gauss_seidel_pass_does():
+    import torch
+
+    torch.manual_seed(0)
+    # A chain 0 - 1 - 2 (arbiters sharing a body with their neighbours), one forward sweep.
+    graph = {"x": np.random.default_rng(0).normal(size=(3, 5)).astype(np.float32),
+             "src": np.array([0, 1, 1, 2]), "dst": np.array([1, 0, 2, 1]),
+             "edge": np.ones((4, graph_study.EDGE_FEATURES), np.float32),
+             "coupling": np.ones((4, graph_study.COUPLING), np.float32)}
+    net = graph_study._sweep_network(torch, 5, 8, 1, 4, True)
+
+    def out(x):
+        edge = torch.as_tensor(np.concatenate([graph["edge"], graph["coupling"]], axis=1))
+        with torch.no_grad():
+            return net(torch.as_tensor(x), torch.as_tensor(graph["src"]), torch.as_tensor(graph["dst"]), edge,
+                       graph_study._positions(torch, [graph])).numpy()
+
+    base = out(graph["x"])
+    first, last = graph["x"].copy(), graph["x"].copy()
+    first[0] += 1.0
+    last[2] += 1.0
+    # Arbiter 2 comes after 1, which was updated from 0 in this sweep: 0 reaches 2 in one sweep.
+    assert not np.allclose(out(first)[2], base[2])
+    # Arbiter 0 came first and saw 1 before 1 saw 2: 2 does not reach 0.
+    assert np.allclose(out(last)[0], base[0])
+    # Two graphs joined in one batch sweep as each does alone.
+    both = graph_study._positions(torch, [graph, graph])
+    assert [n.tolist() for n, _, _ in both] == [[0, 3], [1, 4], [2, 5]]
