@@ -314,6 +314,7 @@ def run(args):
            else _network(torch, x.shape[1], args.hidden, args.rounds, n_edge, args.coupling))
     # Sweeps step through the longest graph of a batch: batches of graphs of like size.
     by_size = sorted(range(len(train)), key=lambda j: train[j]["x"].shape[0]) if args.sweeps else None
+    per_batch = x.shape[0] / -(-len(train) // 16)  # arbiters in a batch, on average
     optimiser = torch.optim.Adam(net.parameters(), lr=2e-3)
     schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, args.epochs)
     rng = np.random.default_rng(args.seed)
@@ -330,7 +331,9 @@ def run(args):
             x_b, src, dst, edge, target, scale, inv_tol, mask = _batch(torch, graphs, mean, std)
             positions = _positions(torch, graphs) if args.sweeps else None
             diff = (net(x_b, src, dst, edge, positions) - target) * mask * scale[:, None]
-            loss = torch.log1p((diff * diff).sum(dim=1) * inv_tol * inv_tol).mean()
+            per_arbiter = torch.log1p((diff * diff).sum(dim=1) * inv_tol * inv_tol)
+            # Like-sized batches hold from 16 to 2000 arbiters: weigh each arbiter the same.
+            loss = per_arbiter.mean() if by_size is None else per_arbiter.sum() / per_batch
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
