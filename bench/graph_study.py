@@ -149,6 +149,8 @@ def extra_launches(count, seed):
 
 
 def _network(torch, n_features, hidden, rounds, n_edge, with_coupling):
+    """The study's network: `rounds` rounds of summed messages, or as many sweeps along the
+    solver's order when forward is given the batch's positions (_positions)."""
     nn = torch.nn
     n_message = hidden + n_edge + (COUPLING + 4 if with_coupling else 0)
 
@@ -167,50 +169,31 @@ def _network(torch, n_features, hidden, rounds, n_edge, with_coupling):
 
         def forward(self, x, src, dst, edge, positions=None):
             basic, block, h = edge[:, :n_edge], edge[:, EDGE_FEATURES:], self.encode(x)
-            for r, (message, update) in enumerate(zip(self.message, self.update)):
-                inputs = [h[src], basic]
-                if with_coupling:
-                    carried = torch.bmm(block.view(-1, 4, 4), self.state[r](h)[src].unsqueeze(2)).squeeze(2)
-                    inputs += [block, carried]
-                summed = torch.zeros_like(h).index_add_(0, dst, message(torch.cat(inputs, 1)))
-                h = h + update(torch.cat([h, summed], 1))
+            for r in range(rounds):
+                # A sweep alternates direction; a round takes every arbiter at once.
+                steps = [None] if positions is None else positions if r % 2 == 0 else positions[::-1]
+                for step in steps:
+                    h = self._update(r, h, src, dst, basic, block, step)
             return self.decode(h)
+
+        def _update(self, r, h, src, dst, basic, block, step):
+            """Round r over every arbiter (step None), or one position of sweep r: its arbiters
+            update from the edges into them, reading the other arbiters as they are now."""
+            if step is None:
+                mine, senders, slot = h, src, dst
+            else:
+                nodes, edges, slot = step
+                mine, senders, basic, block = h[nodes], src[edges], basic[edges], block[edges]
+            sender = h[senders]
+            inputs = [sender, basic]
+            if with_coupling:
+                told = self.state[r](sender).unsqueeze(2)
+                inputs += [block, torch.bmm(block.view(-1, 4, 4), told).squeeze(2)]
+            summed = torch.zeros_like(mine).index_add_(0, slot, self.message[r](torch.cat(inputs, 1)))
+            new = mine + self.update[r](torch.cat([mine, summed], 1))
+            return new if step is None else h.index_copy(0, nodes, new)
 
     return GraphNetwork()
-
-
-def _sweep_network(torch, n_features, hidden, sweeps, n_edge, with_coupling):
-    """Message passing along the solver's order: see the module's --sweeps."""
-    nn = torch.nn
-    n_message = hidden + n_edge + (COUPLING + 4 if with_coupling else 0)
-
-    class SweepNetwork(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.encode = nn.Sequential(nn.Linear(n_features, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
-            self.message = nn.ModuleList(nn.Sequential(nn.Linear(n_message, hidden), nn.ReLU()) for _ in range(sweeps))
-            self.update = nn.ModuleList(nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU()) for _ in range(sweeps))
-            self.state = nn.ModuleList(nn.Linear(hidden, 4) for _ in range(sweeps if with_coupling else 0))
-            self.decode = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, 4))
-            with torch.no_grad():
-                self.decode[-1].weight.mul_(0.1)
-
-        def forward(self, x, src, dst, edge, positions):
-            basic, block, h = edge[:, :n_edge], edge[:, EDGE_FEATURES:], self.encode(x)
-            for r in range(len(self.message)):
-                steps = positions if r % 2 == 0 else positions[::-1]
-                for nodes, edges, slot in steps:
-                    inputs = [h[src[edges]], basic[edges]]
-                    if self.state:
-                        told = self.state[r](h[src[edges]]).unsqueeze(2)
-                        inputs += [block[edges], torch.bmm(block[edges].view(-1, 4, 4), told).squeeze(2)]
-                    summed = torch.zeros(nodes.shape[0], h.shape[1]).index_add_(
-                        0, slot, self.message[r](torch.cat(inputs, 1)))
-                    mine = h[nodes]
-                    h = h.index_copy(0, nodes, mine + self.update[r](torch.cat([mine, summed], 1)))
-            return self.decode(h)
-
-    return SweepNetwork()
 
 
 def _positions(torch, graphs):
@@ -310,8 +293,7 @@ def run(args):
     reach = f"{args.sweeps} sweeps" if args.sweeps else f"{args.rounds} rounds"
     print(f"K = {args.k}, {reach}: {len(train)} training graphs ({x.shape[0]} arbiters), {len(test)} held-out graphs")
     n_edge = EDGE_FEATURES if args.order else EDGE_FEATURES - 1
-    net = (_sweep_network(torch, x.shape[1], args.hidden, args.sweeps, n_edge, args.coupling) if args.sweeps
-           else _network(torch, x.shape[1], args.hidden, args.rounds, n_edge, args.coupling))
+    net = _network(torch, x.shape[1], args.hidden, args.sweeps or args.rounds, n_edge, args.coupling)
     # Sweeps step through the longest graph of a batch: batches of graphs of like size.
     by_size = sorted(range(len(train)), key=lambda j: train[j]["x"].shape[0]) if args.sweeps else None
     per_batch = x.shape[0] / -(-len(train) // 16)  # arbiters in a batch, on average

@@ -86,7 +86,7 @@ def test_a_sweep_runs_along_the_solver_order_as_a_gauss_seidel_pass_does():
              "src": np.array([0, 1, 1, 2]), "dst": np.array([1, 0, 2, 1]),
              "edge": np.ones((4, graph_study.EDGE_FEATURES), np.float32),
              "coupling": np.ones((4, graph_study.COUPLING), np.float32)}
-    net = graph_study._sweep_network(torch, 5, 8, 1, 4, True)
+    net = graph_study._network(torch, 5, 8, 1, 4, True)
 
     def out(x):
         edge = torch.as_tensor(np.concatenate([graph["edge"], graph["coupling"]], axis=1))
