@@ -49,8 +49,8 @@ class GraphRecorder:
 
     name = "graph-recorder"
 
-    def __init__(self, spec, every):
-        self.spec, self.every, self.graphs = spec, every, []
+    def __init__(self, spec, every, with_coupling=False):
+        self.spec, self.every, self.graphs, self.with_coupling = spec, every, [], with_coupling
 
     def solve(self, world):
         arb, k = world.arbiters, self.spec.k_iterations
@@ -62,8 +62,11 @@ class GraphRecorder:
             graph = {"x": x.astype(np.float32), "pk": impulses(arb), "scale": scale, "m_eff": m_eff,
                      "count": arb.count.copy(), "g_dt": gravity_dt(world)}
             graph.update(_edges(arb.body1, arb.body2, arb.normal, world.inv_mass > 0))
-            graph["coupling"] = coupling(arb, world.inv_mass, world.inv_inertia, graph["src"], graph["dst"],
-                                         graph.pop("body"))
+            through = graph.pop("body")
+            # Without --coupling the edges carry no block (its Python loops are the recording's
+            # slowest part).
+            graph["coupling"] = (coupling(arb, world.inv_mass, world.inv_inertia, graph["src"], graph["dst"], through)
+                                 if self.with_coupling else np.zeros((through.shape[0], 0), np.float32))
         iterate(arb, world.joints, world.bodies, world.iterations - k, world.accumulate_impulses, world.arbiter_awake,
                 world.joint_awake)
         if take:
@@ -124,10 +127,10 @@ def coupling(arb, inv_mass, inv_inertia, src, dst, body):
     return out
 
 
-def record(launches, spec, every, steps):
+def record(launches, spec, every, steps, with_coupling=False):
     graphs = []
     for launch in launches:
-        recorder = GraphRecorder(spec, every)
+        recorder = GraphRecorder(spec, every, with_coupling)
         World(launch.build(), solver=recorder).step(steps)
         for graph in recorder.graphs:
             graph["family"] = launch.family
@@ -284,9 +287,9 @@ def run(args):
         launches += training_launches(family, stride=options.get("stride", 1), count=options.get("count", 0),
                                       seed=recipe["seed"])
     launches += extra_launches(args.extra, args.seed)
-    train = record(launches, spec, args.every, recipe["steps"])
+    train = record(launches, spec, args.every, recipe["steps"], args.coupling)
     test = record([l for f in ("scenario1", "scenario2", "scenario3") for l in heldout_launches(f, 4, args.seed)],
-                  spec, args.every, recipe["steps"])
+                  spec, args.every, recipe["steps"], args.coupling)
     x = np.concatenate([g["x"] for g in train])
     mean, std = x.mean(axis=0), x.std(axis=0)
     std[std < 1e-9] = 1.0
