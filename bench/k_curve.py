@@ -103,8 +103,8 @@ def measure_cost(model, family, steps, repeats, seed=0):
 
 
 def sensitivity(family, launches, steps, seed=0):
-    """{str(passes): rate} (string keys, as JSON keeps them) of SENSITIVITY_PASSES analytic passes against the scene's own (METRICS.md §1,
-    teacher-forced on the held-out launches the curve uses)."""
+    """{str(passes): rate} of SENSITIVITY_PASSES analytic passes against the scene's own (METRICS.md
+    §1, teacher-forced on the held-out launches the curve uses); string keys, as JSON keeps them."""
     totals = {}
     for launch in heldout_launches(family, launches, seed):
         solvers = {str(n): Box2DLiteSolver(iterations=n) for n in SENSITIVITY_PASSES}
