@@ -41,8 +41,6 @@ class CaseBudget:
         self.window_steps = max(1, int(round(1.0 / dt)))
         self.step_in_window = 0
         self.spent = 0
-        self.offered = 0
-        self.dropped = 0
         self._step_room = max(1, -(-STEP_SHARE * self.per_second // self.window_steps))
         self._capacity = POOL_BUDGETS * self.per_second + self._step_room
         self._pool = None  # FIELDS' arrays, `_capacity` rows each, made on the first offer
@@ -59,14 +57,11 @@ class CaseBudget:
         `floor` (the rest could not make this second's cut)."""
         return (self._floor, self._step_room if self.per_second else 0)
 
-    def offer(self, arrays, priority, meta, deferred):
+    def offer(self, arrays, priority, meta):
         """A step's offered rows (FIELDS' order, best_offers' picks within cut(), best first), their
-        priorities, the Cases metadata (g_dt, method, feature_spec, scene, model_version, and a
-        reason for every row or None for the codes' own) and how many arbiters the step deferred.
-        The rows are copied into the pool."""
+        priorities and the Cases metadata (g_dt, method, feature_spec, scene, model_version, and a
+        reason for every row or None for the codes' own). The rows are copied into the pool."""
         k = priority.shape[0]
-        self.offered += deferred
-        self.dropped += deferred - k
         if k == 0:
             return
         if self._pool is None:
@@ -144,7 +139,6 @@ class CaseBudget:
             if len(seen) > SEEN_KEYS:
                 seen.clear()
             keep = np.asarray(keep, dtype=np.int64)
-        self.dropped += self._n - keep.shape[0]
         return np.sort(keep)
 
     def _compact(self, index):

@@ -106,6 +106,6 @@ class SoftStepHybridSolver(HybridSolver):
                           arb.count[row], arb.friction[row], codes[sub, row])
                 self.budget.offer(arrays, priority[rows],
                                   (gravity_h(world), METHOD, self.spec.key, self.scene_label, self.model_version,
-                                   None if use_model else reason), int(priority.shape[0]))
+                                   None if use_model else reason))
         self._end_step()
         return substep_totals(world, learned=learned, reasons=reasons)

@@ -280,8 +280,7 @@ class HybridSolver:
         self._count(sum(tally), learned, converged, reasons)
         if self.buffer is not None:
             arrays, priority = offer_fields(offers)
-            self.budget.offer(arrays, priority, self._case_meta(world, reason),
-                              deferred=codes.shape[0] - learned - converged)
+            self.budget.offer(arrays, priority, self._case_meta(world, reason))
         self._end_step()
         return self._with_frozen(step_stats(codes.shape[0], contacts, learned=learned, converged=converged,
                                             reasons=reasons), frozen)

@@ -21,7 +21,7 @@ def offer(budget, features, priority):
     """A step that deferred every row offers what best_offers picks within the budget's cut."""
     priority = np.asarray(priority, dtype=float)
     rows = best_offers(np.ones(priority.shape[0], np.bool_), priority, *budget.cut())
-    budget.offer(tuple(a[rows] for a in step_arrays(features)), priority[rows], META, priority.shape[0])
+    budget.offer(tuple(a[rows] for a in step_arrays(features)), priority[rows], META)
 
 
 def test_a_second_keeps_its_budget_best_first():
@@ -39,7 +39,6 @@ def test_a_second_keeps_its_budget_best_first():
     assert len(cases) == 3 and cases.scene == "scene" and cases.g_dt == META[0]
     assert set(cases.reason) == {"uncertified"}
     assert np.allclose(np.sort(cases.features[:, 0]), np.sort(np.concatenate(priorities))[-3:], rtol=1e-3)
-    assert budget.dropped == 17 and budget.offered == 20
     assert budget.take() is None
 
 
@@ -78,7 +77,7 @@ def test_a_zero_budget_keeps_nothing_and_bad_budgets_are_refused():
     budget = CaseBudget(0, 1.0)
     offer(budget, np.eye(3), [1.0, 2.0, 3.0])
     budget.end_step()
-    assert budget.take() is None and budget.dropped == 3
+    assert budget.take() is None
     for bad in (-1, 1.5, True, "3"):
         with pytest.raises(ValueError, match="cases_per_second"):
             CaseBudget(bad, 1.0)
