@@ -176,10 +176,15 @@ def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, fe
     limit = certificate_limits(arb, bodies.inv_mass, g_dt, certificate)
     codes = np.full(n, CONVERGED, np.int64)
     priority = np.zeros(n)
-    residual = residuals(arb, awake, bodies)
-    # At K = 0 no pass ran: a kept warm start would be last step's impulses applied again, and
-    # nothing would remove the velocity they leave, which then grows step by step.
-    need = awake & ((residual >= limit) | (k == 0))
+    if k > 0:
+        residual = residuals(arb, awake, bodies)
+        need = awake & (residual >= limit)
+    else:
+        # No pass ran, so there is no converged answer: a kept warm start would be last step's
+        # impulses applied again, and nothing would remove the velocity they leave, which then
+        # grows step by step.
+        residual = np.zeros(n)
+        need = awake.copy()
     # Features only when something is left to predict or to buffer (a resting scene needs none).
     if need.any():
         features, scale, m_eff = featurise(arb, bodies, warm, previous, feature_args)
@@ -213,8 +218,9 @@ def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, fe
     else:
         for a in rows:
             codes[a] = OUT_OF_DOMAIN
-    # The certificate, on the state with every candidate answer in place.
-    if rows.shape[0]:
+    # The certificate, on the state with every candidate answer in place (and the buffer's
+    # priorities: at K = 0 it is measured here for the first time).
+    if rows.shape[0] or k == 0:
         residual = residuals(arb, awake, bodies)
     accept = np.zeros(n, np.bool_)
     for a in range(n):
