@@ -24,7 +24,7 @@ async def readyz(svc: Service):
     if svc.learner is None:
         reasons.append(svc.learner_error or "learner unavailable")
     elif svc.learner.model_version is None:
-        reasons.append(getattr(svc.learner, "model_error", None) or "no active model")
+        reasons.append(svc.learner.model_error or "no active model")
     worlds = len(svc.worlds.entries())
     if worlds >= svc.settings.max_worlds:
         reasons.append(f"at the world limit ({svc.settings.max_worlds})")
