@@ -1,5 +1,6 @@
 """engine/flat_views: the same views as slicing and reshaping, bounds refused, owners kept alive."""
 import gc
+import weakref
 
 import numba
 import numpy as np
@@ -47,10 +48,14 @@ def test_out_of_bounds_refused(start, n):
         _both(np.zeros(100), start, n)
 
 
-def test_view_keeps_its_owner_alive():
+def test_view_keeps_its_owner_alive_and_lets_it_go():
     flat = np.arange(20.0)
+    owner = weakref.ref(flat)
     two = _rows(flat, 4, 3)
     del flat
     gc.collect()
-    np.zeros(1000)  # reuse freed memory, if the view had let it go
+    assert owner() is not None  # the view holds the flat array, as a slice does
     assert two.tolist() == [[4.0, 5.0], [6.0, 7.0], [8.0, 9.0]]
+    del two
+    gc.collect()
+    assert owner() is None  # ... and only while it lives: no reference leaks
