@@ -104,8 +104,9 @@ def prestep_contacts(arb, bodies, inv_dt, bias_factor, allowed_penetration, accu
 # blocks held as int64 bits (an int64 view of the array's tail), each block one contiguous run of
 # n rows, in its layout's order. The one-call step (engine/solvers/whole_step.py) takes and hands
 # back a step's arbiters this way: numba boxes each array a kernel returns (a new NumPy object
-# and its type unpickled), one array for the store against sixteen for the namedtuple; World builds the namedtuple of views
-# only when asked. The joints are held the same way (engine/joints.py).
+# and its type unpickled), one array for the store against sixteen for the namedtuple; World
+# builds the namedtuple of views only when asked. The joints are held the same way
+# (engine/joints.py).
 
 
 class FlatLayout:
@@ -114,12 +115,13 @@ class FlatLayout:
 
     def __init__(self, record, int_fields, float_fields):
         self.record = record
-        # (0 for the int64 part or 1 for the float64 one, name, numbers per row, shape) in order.
+        # (0 for the float64 part or 1 for the int64 one, name, numbers per row, shape) in
+        # storage order.
         self.blocks = tuple((k, name, int(np.prod(shape, dtype=np.int64)), shape)
-                            for k, fields in enumerate((int_fields, float_fields)) for name, shape in fields)
+                            for k, fields in enumerate((float_fields, int_fields)) for name, shape in fields)
         assert sorted(name for _, name, _, _ in self.blocks) == sorted(record._fields)
-        self.int_width = sum(width for k, _, width, _ in self.blocks if k == 0)
-        self.float_width = sum(width for k, _, width, _ in self.blocks if k == 1)
+        self.float_width = sum(width for k, _, width, _ in self.blocks if k == 0)
+        self.int_width = sum(width for k, _, width, _ in self.blocks if k == 1)
         self.width = self.int_width + self.float_width
 
     def rows(self, store):
@@ -135,8 +137,7 @@ class FlatLayout:
         n = self.rows(store)
         parts, starts, views = self.split(store), [0, 0], {}
         for k, name, width, shape in self.blocks:
-            part = parts[1 - k]
-            views[name] = part[starts[k]:starts[k] + n * width].reshape((n, *shape))
+            views[name] = parts[k][starts[k]:starts[k] + n * width].reshape((n, *shape))
             starts[k] += n * width
         return self.record(**views)
 
@@ -144,8 +145,8 @@ class FlatLayout:
         """A copy of a record of arrays as a store."""
         parts = ([], [])
         for k, name, _, _ in self.blocks:
-            parts[k].append(np.asarray(getattr(record, name), (np.int64, np.float64)[k]).ravel())
-        return np.concatenate(parts[1] + [np.concatenate(parts[0]).view(np.float64)])
+            parts[k].append(np.asarray(getattr(record, name), (np.float64, np.int64)[k]).ravel())
+        return np.concatenate(parts[0] + [np.concatenate(parts[1]).view(np.float64)])
 
 
 LAYOUT = FlatLayout(Arbiters, (("body1", ()), ("body2", ()), ("count", ()), ("feature", (2,))),
@@ -157,11 +158,11 @@ FLOAT_WIDTH = LAYOUT.float_width  # float64 numbers per arbiter: 1 + 2 + 4 + 2 +
 WIDTH = LAYOUT.width
 # The float blocks collide writes (friction, normal, position, separation) come first.
 COLLIDE_FLOATS = 9
-assert [name for _, name, _, _ in LAYOUT.blocks[4:8]] == ["friction", "normal", "position", "separation"]
-assert sum(width for _, _, width, _ in LAYOUT.blocks[4:8]) == COLLIDE_FLOATS
+assert [name for _, name, _, _ in LAYOUT.blocks[:4]] == ["friction", "normal", "position", "separation"]
+assert sum(width for _, _, width, _ in LAYOUT.blocks[:4]) == COLLIDE_FLOATS
 # Numbers per arbiter of each block, the int64 part's and the float64 part's, for copy_row.
-INT_BLOCKS = np.array([width for k, _, width, _ in LAYOUT.blocks if k == 0])
-FLOAT_BLOCKS = np.array([width for k, _, width, _ in LAYOUT.blocks if k == 1])
+FLOAT_BLOCKS = np.array([width for k, _, width, _ in LAYOUT.blocks if k == 0])
+INT_BLOCKS = np.array([width for k, _, width, _ in LAYOUT.blocks if k == 1])
 
 
 @numba.njit(cache=True)
