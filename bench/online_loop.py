@@ -41,7 +41,8 @@ from learner.factory import make_solver
 from learner.features import feature_args, impulses
 from learner.forward import forward, mean_prediction
 from learner.impulses import apply_impulses
-from learner.learned_step import cheap_passes, featurise, residuals
+from engine.solvers.certified import residuals
+from learner.learned_step import cheap_passes, featurise
 from learner.model import load_model
 from learner.registry import ModelRegistry
 from learner.retrain import retrain

@@ -7,7 +7,7 @@ from bench import tracking
 from engine import World
 from engine.integrate import integrate_velocities
 from learner import gate
-from learner.learned_step import residuals
+from engine.solvers.certified import residuals
 from learner.metrics import correct
 
 
@@ -166,7 +166,7 @@ def teacher_forced_steps(reference_scene, configs, steps, compare_impulses=True)
 
 def contact_residuals(world):
     """(A,) how far one more solve of each arbiter, alone, would move its impulses
-    (learned_step.residuals: the certificate's measure) in the world's current state."""
+    (certified.residuals: the certificate's measure) in the world's current state."""
     arb = world.arbiters
     return residuals(arb, np.ones(arb.body1.shape[0], np.bool_), world.bodies)
 

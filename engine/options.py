@@ -45,9 +45,14 @@ class WorkOptions:
 
 @dataclass(frozen=True)
 class Box2DLiteOptions(WorkOptions):
-    """`box2d-lite`: the original's step has no options of its own."""
+    """`box2d-lite`: the original's step, and its certified solve."""
 
     method: ClassVar[str] = "box2d-lite"
+
+    # Passes until every awake arbiter meets the certificate (engine/solvers/certified.py), at
+    # most max_iterations a step, instead of the scene's fixed `iterations`.
+    certify: bool = False
+    max_iterations: int = option(1000, "certify", minimum=1, maximum=MAX_ITERATIONS)
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,7 @@ service passing the message on, can tell exactly what to fix.
 import gzip
 import json
 import math
+import re
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -19,7 +20,9 @@ TOP_KEYS = {
     "accumulate_impulses", "warm_starting", "position_correction", "bodies", "joints",
     "solver", "steps", "frames",
 }
-BODY_KEYS = {"size", "mass", "friction", "position", "rotation", "velocity", "angular_velocity"}
+BODY_KEYS = {"size", "mass", "friction", "position", "rotation", "velocity", "angular_velocity", "name"}
+# A body's optional name, by which actions may address it (engine/actions.py): a word, not a number.
+BODY_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]{0,63}$")
 JOINT_KEYS = {"body1", "body2", "anchor", "softness", "bias_factor"}
 
 
@@ -54,6 +57,13 @@ class BodySpec(_Spec):
     rotation: float = 0.0
     velocity: tuple = (0.0, 0.0)
     angular_velocity: float = 0.0
+    name: str | None = None  # how actions may address it; None: by index only
+
+    def to_dict(self):
+        out = super().to_dict()
+        if out["name"] is None:
+            del out["name"]  # unnamed bodies read as they always did
+        return out
 
 
 @dataclass(frozen=True)
@@ -171,7 +181,16 @@ def _body(data, where):
         rotation=check_number(data.get("rotation", 0.0), f"{where}.rotation"),
         velocity=check_vector(data.get("velocity", [0, 0]), f"{where}.velocity"),
         angular_velocity=check_number(data.get("angular_velocity", 0.0), f"{where}.angular_velocity"),
+        name=_body_name(data.get("name"), f"{where}.name"),
     )
+
+
+def _body_name(value, where):
+    if value is None:
+        return None
+    if not isinstance(value, str) or not BODY_NAME.match(value):
+        raise SceneError(where, "must be a word of letters, digits, _ or - (at most 64, not starting with a digit)")
+    return value
 
 
 def box_inertia(mass, width, height):
@@ -243,6 +262,8 @@ def _solver_block(data):
         switch = specs[key].metadata.get("requires")
         if switch and given.get(switch) is not True:
             raise SceneError(f"solver.{key}", f"applies only with solver.{switch}: true")
+    if given.get("certify") and given.get("adaptive"):
+        raise SceneError("solver.certify", "does not combine with solver.adaptive (both decide when passes stop)")
     return options(**given)
 
 
@@ -261,10 +282,18 @@ def scene_from_dict(data):
     if len(bodies) > MAX_BODIES:
         raise SceneError("bodies", f"at most {MAX_BODIES} bodies")
     body_specs = tuple(_body(b, f"bodies[{i}]") for i, b in enumerate(bodies))
+    named = {}
+    for i, body in enumerate(body_specs):
+        if body.name is not None and named.setdefault(body.name, i) != i:
+            raise SceneError(f"bodies[{i}].name", f"{body.name!r} is already the name of bodies[{named[body.name]}]")
     joints = data.get("joints", [])
     if not isinstance(joints, list):
         raise SceneError("joints", "must be a list")
     joint_specs = tuple(_joint(j, f"joints[{i}]", len(body_specs), body_specs) for i, j in enumerate(joints))
+    accumulate = _boolean(data.get("accumulate_impulses", True), "accumulate_impulses")
+    solver = _solver_block(data.get("solver", {"method": "box2d-lite"}))
+    if getattr(solver, "certify", False) and not accumulate:
+        raise SceneError("solver.certify", "needs accumulate_impulses: the certificate judges accumulated impulses")
     return Scene(
         name=name,
         bodies=body_specs,
@@ -272,10 +301,10 @@ def scene_from_dict(data):
         dt=check_number(data.get("dt", 1.0 / 60.0), "dt", positive=True, minimum=MIN_DT, maximum=1.0),
         iterations=_integer(data.get("iterations", 10), "iterations", minimum=0, maximum=MAX_ITERATIONS),
         gravity=check_vector(data.get("gravity", [0.0, -10.0]), "gravity"),
-        accumulate_impulses=_boolean(data.get("accumulate_impulses", True), "accumulate_impulses"),
+        accumulate_impulses=accumulate,
         warm_starting=_boolean(data.get("warm_starting", True), "warm_starting"),
         position_correction=_boolean(data.get("position_correction", True), "position_correction"),
-        solver=_solver_block(data.get("solver", {"method": "box2d-lite"})),
+        solver=solver,
     )
 
 

@@ -5,10 +5,10 @@ import numpy as np
 
 from engine.integrate import integrate_velocities
 from engine.islands import island_roots
-from engine.solvers.adaptive import masked_passes
-from engine.solvers.box2d_lite import iterate, lane_passes, load_pair, point_impulses, scheduled_lanes
+from engine.solvers.box2d_lite import iterate, lane_passes, scheduled_lanes
+from engine.solvers.certified import certificate_limits, residuals
+from engine.solvers.passes import masked_passes
 from engine.solvers.whole_step import collide_phase, unpack
-from engine.tolerance import tolerance
 from learner.case_budget import best_offers
 from learner.features import extract_into, impulses
 from learner.forward import forward_into, mean_prediction
@@ -42,44 +42,6 @@ def featurise(arb, bodies, warm, previous, feature_args):
     if n:
         extract_into(arb, bodies, warm, previous, g_dt, neighbours, rounds, mode, g_vec, features, scale, m_eff)
     return features, scale, m_eff
-
-
-@numba.njit(cache=True)
-def residuals(arb, mask, bodies):
-    """(A,) the certificate's measure: how far one more solve of each masked arbiter, alone, from
-    the current state would move its accumulated impulses (the norm over its slots). Nothing
-    is written; arbiters outside the mask get 0."""
-    n = arb.body1.shape[0]
-    out = np.zeros(n)
-    for a in range(n):
-        if not mask[a]:
-            continue
-        b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a])
-        im1, ii1, im2, ii2 = bodies.inv_mass[b1], bodies.inv_inertia[b1], bodies.inv_mass[b2], bodies.inv_inertia[b2]
-        v = load_pair(bodies.vel, bodies.angvel, b1, b2)
-        change2 = 0.0
-        for c in range(arb.count[a]):
-            pn, pt = arb.pn[a, c], arb.pt[a, c]
-            got = point_impulses(v[0], v[1], v[2], v[3], v[4], v[5], im1, ii1, im2, ii2,
-                                 arb.normal[a, 0], arb.normal[a, 1], arb.r1[a, c, 0], arb.r1[a, c, 1],
-                                 arb.r2[a, c, 0], arb.r2[a, c, 1], arb.mass_n[a, c], arb.mass_t[a, c],
-                                 arb.bias[a, c], pn, pt, arb.friction[a], True)
-            v = got[:6]
-            dn = got[6] - pn
-            dt = got[7] - pt
-            change2 += dn * dn + dt * dt
-        out[a] = np.sqrt(change2)
-    return out
-
-
-@numba.njit(cache=True)
-def certificate_limits(arb, inv_mass, g_dt, certificate):
-    """(A,) the certificate's tolerance: `certificate` x METRICS.md's absolute part per arbiter."""
-    n = arb.body1.shape[0]
-    out = np.empty(n)
-    for a in range(n):
-        out[a] = certificate * tolerance(0.0, 1.0 / (inv_mass[arb.body1[a]] + inv_mass[arb.body2[a]]), g_dt)
-    return out
 
 
 @numba.njit(cache=True)
@@ -245,7 +207,7 @@ def hybrid_solve(arb, jt, bodies, iterations, accumulate, awake, joint_awake, fe
                 accept[a] = False
                 codes[a] = UNCERTIFIED
     deferred = awake & ~accept
-    _, frozen = masked_passes(arb, jt, bodies, iterations - k, accumulate, deferred, joint_awake, adaptive)
+    _, frozen, _, _ = masked_passes(arb, jt, bodies, iterations - k, accumulate, deferred, joint_awake, adaptive)
     tally = np.zeros(N_CODES, np.int64)
     for a in range(n):
         if awake[a]:

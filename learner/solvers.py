@@ -2,9 +2,12 @@
 (docs/DESIGN.md, the learner's solvers)."""
 import numpy as np
 
+from engine.carried import carried_keys, carried_value
 from engine.integrate import integrate_velocities
 from engine.methods import analytic_solver
-from engine.solvers.adaptive import NOT_ADAPTIVE, AdaptiveSolver
+from engine.solvers.adaptive import AdaptiveSolver
+from engine.solvers.certified import CERTIFICATE
+from engine.solvers.passes import PLAIN
 from learner import gate
 from learner.case_budget import DEFAULT_PER_SECOND, CaseBudget
 from learner.features import FeatureArgs, FeatureSpec
@@ -13,11 +16,6 @@ from learner.learned_step import hybrid_solve, hybrid_step, learned_solve, learn
 KINDS = ("analytic", "learned", "hybrid", "warm-start")
 # The method whose passes the feature pipeline runs; other methods get their own solvers.
 FEATURE_METHOD = "box2d-lite"
-# The certificate's tolerance: an answer is kept when one more solve of its arbiter would move
-# its impulses by less than this many times METRICS.md §1's absolute part (0.01 m_eff |g| dt),
-# tighter than what the 10 analytic passes leave: looser settings keep answers those passes would
-# have moved, and rollouts drift out of their envelopes (docs/notes/2026-12-17-certificate.md).
-CERTIFICATE = 1.0
 # A kept answer as many arbiters (or fewer) from a deferred one as there are remaining passes is
 # deferred too (-1; 2 at K = 8): each remaining pass carries the change one arbiter further.
 NEAR_HOPS = -1
@@ -226,8 +224,8 @@ class HybridSolver:
     def _pass_args(self, world):
         """masked_passes' `adaptive` argument for the deferred passes, after the K cheap ones."""
         if self._adaptive is None:
-            return NOT_ADAPTIVE
-        return self._adaptive.pass_args(world, min(self.spec.k_iterations, world.iterations))
+            return PLAIN
+        return self._adaptive.pass_plan(world, min(self.spec.k_iterations, world.iterations))
 
     def _plain(self, world, reason):
         """The analytic solve, every awake arbiter deferred for `reason`."""
@@ -309,3 +307,19 @@ class HybridSolver:
         if self._adaptive is not None:
             stats["frozen"] = int(frozen)
         return stats
+
+    # ------------------------------------------------------------ carried state (engine/carried.py)
+
+    def carried_state(self):
+        """What the next step reads of this solver: each island's skip streak and arbiter count,
+        per body (empty before the first step)."""
+        empty = np.zeros(0, np.int64)
+        streak, size = self._islands if self._islands is not None else (empty, empty)
+        return {"island_streak": streak.copy(), "island_size": size.copy()}
+
+    def restore_carried_state(self, state):
+        """Put back carried_state's arrays, each checked first (SnapshotError names the key)."""
+        carried_keys(state, ("island_streak", "island_size"))
+        streak = carried_value(state, "island_streak", np.int64, (None,), minimum=0)
+        size = carried_value(state, "island_size", np.int64, streak.shape, minimum=0)
+        self._islands = (streak.copy(), size.copy()) if streak.shape[0] else None

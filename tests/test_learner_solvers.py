@@ -103,8 +103,8 @@ def test_a_kept_answer_satisfies_its_contacts():
     """The certificate: one more solve of a kept arbiter, alone, moves its impulses by less than
     its tolerance. Judged on the state the step left, for the kept arbiters whose bodies no
     deferred arbiter touches (the remaining passes move only the deferred arbiters' bodies)."""
-    from learner.learned_step import residuals
-    from learner.solvers import CERTIFICATE
+    from engine.solvers.certified import residuals
+    from engine.solvers.certified import CERTIFICATE
 
     model = tiny_model()
     scene = load_scene("bomb_pyramid", {"x": 0.5})

@@ -6,7 +6,7 @@ import numpy as np
 from engine.joints import apply_joint_impulse
 from engine.options import WorkOptions
 # The plain kernel's per-arbiter solves, so both kernels share one arithmetic.
-from engine.solvers.box2d_lite import (BIAS, MASS_N, MASS_T, R1X, R1Y, R2X, R2Y, iterate, load_pair,
+from engine.solvers.box2d_lite import (ADAPTIVE_MODE, BIAS, MASS_N, MASS_T, R1X, R1Y, R2X, R2Y, iterate, load_pair,
                                        pack_points, point_impulses, store_pair)
 from engine.solvers.schedule import level_order
 from engine.tolerance import ABSOLUTE, RELATIVE
@@ -197,25 +197,6 @@ def iterate_adaptive(arb, jt, bodies, min_iterations, max_iterations, tolerance_
     return arbiter_passes, frozen, passes
 
 
-@numba.njit(cache=True)
-def masked_passes(arb, jt, bodies, iterations, accumulate_impulses, solve_mask, joint_mask, adaptive):
-    """`iterations` passes over the arbiters in solve_mask and the joints in joint_mask: the
-    plain ones, or iterate_adaptive's when `adaptive` (AdaptiveSolver.pass_args, or
-    NOT_ADAPTIVE) says so and impulses accumulate. Returns (arbiter passes, arbiters frozen)."""
-    enabled, min_iterations, tolerance_factor, gravity_dt, check_every, rejoin, relative_tolerance = adaptive
-    if enabled and accumulate_impulses:
-        passes, frozen, _ = iterate_adaptive(arb, jt, bodies, min(min_iterations, iterations), iterations,
-                                             tolerance_factor, gravity_dt, solve_mask, joint_mask, check_every,
-                                             rejoin, relative_tolerance)
-        return passes, frozen
-    iterate(arb, jt, bodies, iterations, accumulate_impulses, solve_mask, joint_mask)
-    return iterations * np.count_nonzero(solve_mask), 0
-
-
-# masked_passes' `adaptive` argument for the plain passes.
-NOT_ADAPTIVE = (False, 0, 0.0, 0.0, 1, False, 0.0)
-
-
 def _check_number(value, name):
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value < 0:
         raise ValueError(f"{name}: must be a finite number >= 0, got {value!r}")
@@ -264,23 +245,28 @@ class AdaptiveSolver:
         arbiter_mask, joint_mask = world.arbiter_awake, world.joint_awake
         n_arb = arb.body1.shape[0]
         asleep = int(n_arb - np.count_nonzero(arbiter_mask))
-        # Without accumulated impulses there is no increment to judge: plain passes.
-        passes, frozen = masked_passes(arb, world.joints, world.bodies, max_iterations, world.accumulate_impulses,
-                                       arbiter_mask, joint_mask, self.pass_args(world))
+        if not world.accumulate_impulses:
+            # Without accumulated impulses there is no increment to judge: plain passes.
+            iterate(arb, world.joints, world.bodies, max_iterations, False, arbiter_mask, joint_mask)
+            return self.stats(n_arb, asleep, max_iterations * (n_arb - asleep), 0)
+        min_passes, factor, gravity_dt, check_every, rejoin, relative = self.pass_plan(world)[1:]
+        passes, frozen, _ = iterate_adaptive(arb, world.joints, world.bodies, min(min_passes, max_iterations),
+                                             max_iterations, factor, gravity_dt, arbiter_mask, joint_mask, check_every,
+                                             rejoin, relative)
         return self.stats(n_arb, asleep, passes, frozen)
 
     def whole_step(self, world, method):
         """The step in one kernel call (Box2DLiteMethod.plain_step), with these passes."""
         max_iterations = world.iterations if self.max_iterations is None else self.max_iterations
-        n_arb, passes, frozen = method.plain_step(world, max_iterations, self.pass_args(world))
+        n_arb, passes, frozen, _, _ = method.plain_step(world, max_iterations, self.pass_plan(world))
         return self.stats(n_arb, 0, passes, frozen)
 
-    def pass_args(self, world, done=0):
-        """masked_passes' `adaptive` argument for this solver in `world`, after `done` passes
-        over every arbiter have run elsewhere (a learned solver's cheap passes): those count
-        towards the minimum, and judging starts no earlier than the first pass run here."""
+    def pass_plan(self, world, done=0):
+        """passes.masked_passes' plan for this solver in `world`, after `done` passes over every
+        arbiter have run elsewhere (a learned solver's cheap passes): those count towards the
+        minimum, and judging starts no earlier than the first pass run here."""
         gravity_dt = float(np.hypot(world.gravity[0], world.gravity[1])) * world.dt
-        return (True, max(1, self.min_iterations - done), self.tolerance_factor, gravity_dt, self.check_every,
+        return (ADAPTIVE_MODE, max(1, self.min_iterations - done), self.tolerance_factor, gravity_dt, self.check_every,
                 self.rejoin, self.relative_tolerance)
 
     @staticmethod

@@ -16,6 +16,9 @@ from numba.np.arrayobj import make_array, populate_array
 from engine.joints import apply_joint_impulse
 from engine.solvers.schedule import levels
 
+# How a step's passes run (the first field of a pass plan, engine/solvers/passes.py): the plain
+# passes, adaptive iterations, or certified passes.
+PLAIN_MODE, ADAPTIVE_MODE, CERTIFIED_MODE = 0, 1, 2
 
 
 @numba.njit(inline="always")
@@ -310,5 +313,5 @@ class Box2DLiteSolver:
 
     def whole_step(self, world, method):
         """The step in one kernel call (Box2DLiteMethod.plain_step)."""
-        method.plain_step(world, world.iterations if self.iterations is None else self.iterations, None)
+        method.plain_step(world, world.iterations if self.iterations is None else self.iterations)
         return None

@@ -9,8 +9,10 @@ from engine.broadphase import CACHE_NEEDED, grown_pair_cache, new_pair_cache
 from engine.integrate import integrate_velocities
 from engine.protocols import WholeStepSolver
 from engine.solvers import whole_step as kernels
-from engine.solvers.adaptive import NOT_ADAPTIVE, AdaptiveSolver
+from engine.solvers.adaptive import AdaptiveSolver
 from engine.solvers.box2d_lite import Box2DLiteSolver
+from engine.solvers.certified import CertifiedSolver
+from engine.solvers.passes import PLAIN
 
 # Box2D-Lite's position correction: fraction of penetration removed per step, and the
 # penetration allowed before it kicks in (keeps resting contacts from jittering).
@@ -33,6 +35,8 @@ class Box2DLiteMethod:
 
     def default_solver(self):
         options = self._options
+        if options.certify:
+            return CertifiedSolver(max_passes=options.max_iterations)
         if options.adaptive:
             return AdaptiveSolver(min_iterations=options.adaptive_min_iterations,
                                   tolerance_factor=options.adaptive_tolerance_factor,
@@ -68,14 +72,14 @@ class Box2DLiteMethod:
         integrate_velocities(world.bodies, world.dt)
         return stats
 
-    def plain_step(self, world, iterations, adaptive):
-        """The whole step with the method's own passes in one kernel call (`adaptive`:
-        AdaptiveSolver.pass_args, or None for the plain passes); returns (arbiters, arbiter
-        passes, arbiters frozen)."""
-        store, passes, frozen = kernels.whole_step(
+    def plain_step(self, world, iterations, plan=PLAIN):
+        """The whole step with the method's own passes in one kernel call (`plan`: a solver's
+        pass_plan, engine/solvers/passes.py); returns (arbiters, arbiter passes, arbiters frozen,
+        passes, arbiters uncertified)."""
+        store, *counts = kernels.whole_step(
             world.body_block, world.flat_arbiters(), self._fat, self.pair_cache(), world.flat_joints(),
-            self.step_constants(world), iterations, NOT_ADAPTIVE if adaptive is None else adaptive)
-        return world.set_flat_arbiters(store), passes, frozen
+            self.step_constants(world), iterations, plan)
+        return world.set_flat_arbiters(store), *counts
 
     def pair_cache(self):
         """The pair cache array, grown first if the last step's pairs did not fit."""

@@ -17,7 +17,7 @@ from engine.body_block import body_arrays
 from engine.broadphase import cached_pairs, rotations
 from engine.integrate import integrate_forces, integrate_velocities
 from engine.joints import joints_from_flat, prestep_joints
-from engine.solvers.adaptive import masked_passes
+from engine.solvers.passes import masked_passes
 
 # What the collide phase reads, as three plain tuples (a namedtuple argument costs numba's
 # dispatch about 2 us more per call): the world's body block (engine/body_block.py) and the last
@@ -82,13 +82,13 @@ def collide(t):
 
 
 @numba.njit(cache=True, nogil=True)
-def whole_step(block, old_store, fat, pair_cache, joint_store, constants, iterations, adaptive):
+def whole_step(block, old_store, fat, pair_cache, joint_store, constants, iterations, plan):
     """One step from the last step's arbiter store (engine/arbiters.py); returns this step's, then
-    the arbiter passes and the arbiters frozen at the end.
+    masked_passes' counts (arbiter passes, arbiters frozen, passes, arbiters uncertified).
 
-    `constants` are StepConstants' values; `adaptive` is masked_passes' argument
-    (AdaptiveSolver.pass_args, or NOT_ADAPTIVE). (The arrays as arguments, not step_inputs'
-    tuples: unpacking a tuple of arrays inside costs a reference count per array.)
+    `constants` are StepConstants' values; `plan` is masked_passes' (passes.PLAIN, or a solver's
+    pass_plan). (The arrays as arguments, not step_inputs' tuples: unpacking a tuple of arrays
+    inside costs a reference count per array.)
     """
     dt, gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses, position_correction = constants
     jt = joints_from_flat(joint_store)
@@ -96,11 +96,10 @@ def whole_step(block, old_store, fat, pair_cache, joint_store, constants, iterat
     store, arb = collide_phase(bodies, half, friction, np.zeros(half.shape[0]), old_store, fat, pair_cache, jt, dt,
                                gx, gy, bias_factor, allowed_penetration, warm_starting, accumulate_impulses,
                                position_correction)
-    passes, frozen = 0, 0
+    counts = (0, 0, 0, 0)
     # No passes, no schedule or packing for them (the same results: nothing would be solved).
-    if iterations > 0 or adaptive[0]:
-        passes, frozen = masked_passes(arb, jt, bodies, iterations, accumulate_impulses,
-                                       np.ones(arb.body1.shape[0], np.bool_), np.ones(jt.body1.shape[0], np.bool_),
-                                       adaptive)
+    if iterations > 0 or plan[0] != 0:
+        counts = masked_passes(arb, jt, bodies, iterations, accumulate_impulses, np.ones(arb.body1.shape[0], np.bool_),
+                               np.ones(jt.body1.shape[0], np.bool_), plan)
     integrate_velocities(bodies, dt)
-    return store, passes, frozen
+    return store, counts[0], counts[1], counts[2], counts[3]
