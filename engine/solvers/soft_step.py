@@ -5,6 +5,7 @@ from collections import namedtuple
 import numba
 import numpy as np
 
+from engine.carried import carried_keys, carried_value
 from engine.integrate import Bodies, apply_impulse, integrate_forces, integrate_velocities
 from engine.islands import island_roots
 from engine.protocols import SubstepSolver
@@ -759,6 +760,24 @@ class SoftStepMethod:
             _add_stats(totals, world.solver.solve(world))
             substep_end(arb, jt, stage, world.bodies, relax_passes, self.block_solve, arbiter_awake, joint_awake)
         return totals
+
+    # ------------------------------------------------------------ carried state (engine/carried.py)
+
+    def carried_state(self):
+        """What the next step reads of this method: the stiffness its stacks need (fading over
+        seconds) and the substeps it chose from it."""
+        return {"need": np.float64(self.need), "substeps": np.int64(self.substeps)}
+
+    def restore_carried_state(self, state):
+        """Put back carried_state's values, each checked first (SnapshotError names the key)."""
+        carried_keys(state, ("need", "substeps"))
+        need = float(carried_value(state, "need", np.float64, (), minimum=0.0))
+        substeps = int(carried_value(state, "substeps", np.int64, (), minimum=self.options.substeps,
+                                     maximum=self.max_substeps))
+        self.need = need
+        if substeps != self.substeps:
+            self._set_substeps(substeps)
+        self.stage = None
 
 
 def _body_awake(world):
