@@ -18,6 +18,7 @@ COMMANDS = {
 # bench target -> (module, one-line help)
 BENCHES = {
     "engine": ("bench.engine_speed", "microseconds per step beside pymunk (Chipmunk2D)"),
+    "certified": ("bench.certified_speed", "the certified solve against plain passes to the same certificate"),
     "stability": ("bench.stability_table", "the hard-case suite with every method"),
     "service": ("bench.service_load", "concurrent HTTP clients stepping worlds"),
     "speed-vs-error": ("bench.report", "the speed-against-error report"),
