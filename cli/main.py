@@ -24,6 +24,7 @@ BENCHES = {
     "speed-vs-error": ("bench.report", "the speed-against-error report"),
     "online": ("bench.online_loop", "the hybrid's deferral, buffer cost and retraining loop"),
     "graph-study": ("bench.graph_study", "a study: message passing over the contact graph at low K"),
+    "start-study": ("bench.start_study", "a study: a learned start for the certified solve, beside perfect starts"),
     "k-curve": ("bench.k_curve", "prediction rate, deferral and cost against the passes K before the network"),
 }
 
