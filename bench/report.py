@@ -5,15 +5,16 @@ case) every configuration below is measured side by side in one run:
 
   analytic    box2d-lite with 1, 2, 4 and 10 iterations; adaptive iterations ("convergence
               freeze", LEARNING-NOTES.md: 2 passes for all, then only the arbiters whose
-              increment exceeds 0.1 x the tolerance), up to 10 and up to 100 passes
+              increment exceeds 0.1 x the tolerance), up to 10 and up to 100 passes; the
+              certified solve (`"certify": true`, at most 1000 passes a step)
   soft-step   1, 2, 4 and 8 substeps
   learned     the model's impulses for every arbiter (one row per available model)
   hybrid      the gate at 0.25, 1 and 4 times the model's calibrated thresholds (its
               uncertainty threshold and its velocity cap, both: either alone saturates)
   warm-start  the model's impulses followed by 1 or 2 analytic passes
 
-Each is measured against a converged reference of its own method (box2d-lite: 100 iterations;
-soft-step: 16 substeps), with METRICS.md's definitions implemented in learner/metrics.py and
+Each is measured against a converged reference of its own method (box2d-lite: the certified
+solve at a cap of 5000 passes; soft-step: 16 substeps), with METRICS.md's definitions implemented in learner/metrics.py and
 bench/tracking.py: §1 prediction rate and §2 one-step velocity error (whole-step teacher
 forcing, `metrics.teacher_forced_steps`), §3 rollout tracking beside the chaos envelope, §4
 microseconds per step (every configuration of a family in turns, median of the repeats after a
@@ -55,11 +56,16 @@ from learner.sweeps import heldout_launches  # noqa: E402
 
 SOLVER_KINDS = ("analytic", "soft-step", "learned", "hybrid", "warm-start")
 LEARNED_KINDS = ("learned", "hybrid", "warm-start")
-REFERENCE_ITERATIONS = 100
+# box2d-lite's reference is the certified solve at a high cap: 100 plain passes fall short of the
+# certificate in bombed pyramids (docs/notes/2026-12-25-certified-solve.md); velocities, nearly
+# unique where impulses are not, are the report's error.
+REFERENCE_CAP = 5000
 REFERENCE_SUBSTEPS = 16
-REFERENCE = (f"the same method converged: box2d-lite with {REFERENCE_ITERATIONS} iterations, "
+ADAPTIVE_MAX = 100
+REFERENCE = (f"the same method converged: box2d-lite certified (at most {REFERENCE_CAP} passes a step), "
              f"soft-step with {REFERENCE_SUBSTEPS} substeps")
-REFERENCE_OF = {"box2d-lite": f"box2d-lite {REFERENCE_ITERATIONS} it", "soft-step": f"soft-step {REFERENCE_SUBSTEPS} sub"}
+REFERENCE_OF = {"box2d-lite": f"box2d-lite certified, cap {REFERENCE_CAP}",
+                "soft-step": f"soft-step {REFERENCE_SUBSTEPS} sub"}
 BASELINE = "box2d-lite 10 it"  # the configuration speed ratios are quoted against
 ITERATIONS = (1, 2, 4, 10)
 SUBSTEPS = (1, 2, 4, 8)
@@ -116,8 +122,7 @@ def reference_scene(method, data):
     """The converged reference of `method` for a launch's scene dict."""
     data = dict(data)
     if method == "box2d-lite":
-        data["solver"] = {"method": "box2d-lite"}
-        data["iterations"] = REFERENCE_ITERATIONS
+        data["solver"] = {"method": "box2d-lite", "certify": True, "max_iterations": REFERENCE_CAP}
     else:
         data["solver"] = {"method": method, "substeps": REFERENCE_SUBSTEPS}
     return scene_from_dict(data)
@@ -140,7 +145,8 @@ def configurations(models):
     """Every configuration of the report; `models`: the models to measure (any methods)."""
     out = [Config(f"box2d-lite {k} it", "analytic", "box2d-lite", {}, _fixed(k)) for k in ITERATIONS]
     out.append(Config("adaptive 2-10 it", "analytic", "box2d-lite", {}, _adaptive(None)))
-    out.append(Config("adaptive 2-100 it", "analytic", "box2d-lite", {}, _adaptive(REFERENCE_ITERATIONS)))
+    out.append(Config("adaptive 2-100 it", "analytic", "box2d-lite", {}, _adaptive(ADAPTIVE_MAX)))
+    out.append(Config("certified", "analytic", "box2d-lite", {"certify": True}))
     out += [Config(f"soft-step {n} sub", "soft-step", "soft-step", {"substeps": n}) for n in SUBSTEPS]
     for model in models:
         tag = "" if model.method == "box2d-lite" else f" ({model.method})"

@@ -2,7 +2,6 @@
 
     hybrid-impulse train --data data/default --registry data/registry
     hybrid-impulse train --rebuild-default        # regenerates the shipped default model
-    hybrid-impulse train --rebuild-default --method soft-step   # and the soft-step one
 """
 import json
 import time
@@ -13,7 +12,6 @@ from learner.dataset import load_dataset
 from learner.defaults import DEFAULT_CONFIG, DEFAULT_FEATURES, install_default_model
 from learner.features import FeatureSpec
 from learner.registry import ModelRegistry
-from learner.soft_data import rebuild_default
 from learner.train import CONFIG, print_curve, print_summary, train_on_dataset
 
 
@@ -25,9 +23,7 @@ def add_arguments(parser):
     parser.add_argument("--config", default=None, help=f"JSON overrides of {json.dumps(CONFIG)}")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rebuild-default", action="store_true",
-                        help="regenerate the default data and rebuild learner/default_models/<--method>")
-    parser.add_argument("--method", choices=("box2d-lite", "soft-step"), default="box2d-lite",
-                        help="with --rebuild-default: which shipped model (soft-step: learner/soft_data.py)")
+                        help="regenerate the default data and rebuild learner/default_models/box2d-lite")
 
 
 def run(args):
@@ -41,9 +37,7 @@ def run(args):
         print(f"--config: unknown keys {sorted(unknown)} (known: {sorted(CONFIG)})")
         return 2
     started = time.time()
-    if args.rebuild_default and args.method == "soft-step":
-        model, path = rebuild_default(config, seed=args.seed)
-    elif args.rebuild_default:
+    if args.rebuild_default:
         data = generate(PRESETS["default"], FeatureSpec.from_dict(DEFAULT_FEATURES))
         model = train_on_dataset(data, {**DEFAULT_CONFIG, **config}, seed=args.seed)
         model.info["version"] = "box2d-lite-default"

@@ -1,12 +1,9 @@
-"""The shipped default model(s) under learner/default_models/, one directory per method.
+"""The shipped default model under learner/default_models/, one directory per method (box2d-lite
+only: soft-step's learner was retired, docs/notes/2026-12-25-learned-start.md).
 
-Rebuild the box2d-lite one (data generation and training, seed 0, about a minute or two):
+Rebuild it (data generation and training, seed 0, about a minute or two):
 
     python -m cli.main train --rebuild-default
-
-and the soft-step one (learner/soft_data.py: recording per substep and training, about 30 s):
-
-    python -m cli.main train --rebuild-default --method soft-step
 """
 import os
 import shutil

@@ -3,15 +3,15 @@ from pathlib import Path
 
 from learner.defaults import default_model_dir
 from learner.model import load_model
-from learner.soft_solvers import SoftStepHybridSolver, SoftStepLearnedSolver
-from learner.solvers import KINDS, HybridSolver, LearnedSolver, WarmStartSolver
+from learner.solvers import FEATURE_METHOD, KINDS, HybridSolver, LearnedSolver, WarmStartSolver
 
 
 def make_solver(kind, scene, model=None, buffer=None, scene_label=None, **options):
     """A solver for World(scene, solver=...), or None for "analytic" (the world's own).
 
-    `model` may be a ModelRegistry: the registry's model for the scene's method is used. A
-    soft-step scene gets the soft-step solvers (learner/soft_solvers.py).
+    `model` may be a ModelRegistry: the registry's model for the scene's method is used. The
+    learned solvers serve box2d-lite scenes; the hybrid over another method's scene is that
+    method's analytic solve, every arbiter deferred as `method_mismatch`.
 
     `options` go to the solver: the hybrid's threshold / velocity_cap / certificate (to move its
     gate) and cases_per_second (its buffer budget; call its flush() when a request is done), the
@@ -20,12 +20,12 @@ def make_solver(kind, scene, model=None, buffer=None, scene_label=None, **option
         return None
     if hasattr(model, "load_for_method"):  # a ModelRegistry: its model for the scene's method
         model = model.load_for_method(scene.method)
-    soft = scene.method == "soft-step"
-    if kind == "learned":
-        return (SoftStepLearnedSolver if soft else LearnedSolver)(scene, model, **options)
     if kind == "hybrid":
-        return (SoftStepHybridSolver if soft else HybridSolver)(scene, model, buffer=buffer, scene_label=scene_label,
-                                                                **options)
+        return HybridSolver(scene, model, buffer=buffer, scene_label=scene_label, **options)
+    if kind in ("learned", "warm-start") and scene.method != FEATURE_METHOD:
+        raise ValueError(f"the {kind} solver serves {FEATURE_METHOD} scenes, not {scene.method!r}")
+    if kind == "learned":
+        return LearnedSolver(scene, model, **options)
     if kind == "warm-start":
         return WarmStartSolver(scene, model, **options)
     raise ValueError(f"unknown solver kind {kind!r} (known: {', '.join(KINDS)})")

@@ -194,7 +194,7 @@ class HybridSolver:
     def _whole_world_reason(self, world):
         if self.model is None:
             return "no_model"
-        if world.scene.method != self.model.method:
+        if world.scene.method != self.model.method or world.scene.method != FEATURE_METHOD:
             return "method_mismatch"
         if self._scene_checked is not world.scene:
             # The scene never changes under a world: check its constants once.

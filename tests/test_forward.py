@@ -7,9 +7,8 @@ from learner.forward import forward, tanh_inplace
 from learner.model import load_model
 
 
-@pytest.mark.parametrize("method", ["box2d-lite", "soft-step"])
-def test_the_forward_pass_is_the_ensembles_math(method):
-    model = load_model(default_model_dir(method))
+def test_the_forward_pass_is_the_ensembles_math():
+    model = load_model(default_model_dir("box2d-lite"))
     features = np.random.default_rng(0).normal(size=(37, model.x_mean.shape[0])) * 3
     activation = {"tanh": np.tanh, "relu": lambda x: np.maximum(x, 0.0)}[model.info["architecture"]["activation"]]
     h = (features - model.x_mean) * model.x_inv_std

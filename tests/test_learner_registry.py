@@ -17,7 +17,7 @@ def test_ensure_default_installs_and_activates_the_shipped_model(tmp_path):
     versions = registry.versions()
     # Every shipped method's model is installed beside it (box2d-lite's is the active one).
     assert sorted(v["version"] for v in versions) == [f"v0000-{m}-default" for m in shipped_methods()]
-    assert {"box2d-lite", "soft-step"} <= set(shipped_methods())
+    assert shipped_methods() == ["box2d-lite"]  # soft-step's learner was retired
     assert {"version", "created", "method", "metrics"} <= set(versions[0])
     # A second call on a non-empty registry changes nothing.
     assert registry.ensure_default() == version and len(registry.versions()) == len(versions)
@@ -109,7 +109,9 @@ def test_a_method_never_falls_back_to_a_rejected_challenger(tmp_path):
     model that was not rejected, and a lookup by K skips rejected ones too."""
     registry = ModelRegistry(tmp_path)
     registry.ensure_default()
-    soft = [v["version"] for v in registry.versions() if v["method"] == "soft-step"]
+    other = fresh_copy(tiny_model())
+    other.info["method"] = "soft-step"
+    soft = [registry.register(other)]
     trained = tiny_model()
     promoted = fresh_copy(trained)
     promoted.info.update(origin="retrain", metrics={"retrain": {"promoted": True}})

@@ -92,13 +92,18 @@ def real_learner(data_dir):
     return open_learner(Settings(data_dir=data_dir))
 
 
-def version_dir(data_dir, method):
-    return data_dir / "models" / "models" / f"v0000-{method}-default"
+def version_dir(data_dir, version="v0000-box2d-lite-default"):
+    return data_dir / "models" / "models" / version
+
+
+# A second sound version beside the shipped one, registered by first_start.
+SPARE = "v0001-box2d-lite-spare"
 
 
 def first_start(data_dir):
     with real_service(data_dir) as client:
         assert client.get("/readyz").status_code == 200
+    ModelRegistry(data_dir / "models").register(load_model(default_model_dir("box2d-lite")), SPARE)
 
 
 DAMAGE = {
@@ -115,7 +120,7 @@ DAMAGE = {
 def test_an_unloadable_active_model_leaves_a_service_that_serves_and_says_why(tmp_path, damage):
     # The app's start-up loaded the active model and let any error out: the service did not start.
     first_start(tmp_path)
-    DAMAGE[damage](version_dir(tmp_path, "box2d-lite"))
+    DAMAGE[damage](version_dir(tmp_path))
     with real_service(tmp_path) as client:
         ready = client.get("/readyz")
         assert ready.status_code == 503 and ready.json()["model_version"] is None
@@ -130,20 +135,20 @@ def test_an_unloadable_active_model_leaves_a_service_that_serves_and_says_why(tm
         # Activating it again is refused, and a sound version can be activated instead.
         r = client.post("/v1/learner/models/v0000-box2d-lite-default/activate", headers=JSON)
         assert r.status_code == 409 and r.json()["error"] == "unusable_model"
-        assert client.post("/v1/learner/models/v0000-soft-step-default/activate", headers=JSON).status_code == 200
+        assert client.post(f"/v1/learner/models/{SPARE}/activate", headers=JSON).status_code == 200
         assert client.get("/readyz").status_code == 200
 
 
 def test_a_damaged_version_is_listed_but_never_chosen_or_activated(tmp_path):
     # Listing the models read every model.json and let a bad one out (a 500 on the list, on every
-    # soft-step world and on every activation); an activation wrote ACTIVE before loading.
+    # world of another method and on every activation); an activation wrote ACTIVE before loading.
     first_start(tmp_path)
-    DAMAGE["model.json truncated"](version_dir(tmp_path, "soft-step"))
+    DAMAGE["model.json truncated"](version_dir(tmp_path, SPARE))
     with real_service(tmp_path) as client:
         models = client.get("/v1/learner/models")
         assert models.status_code == 200, models.text
         listed = {v["version"]: v for v in models.json()["versions"]}
-        assert listed["v0000-soft-step-default"]["method"] is None and listed["v0000-soft-step-default"]["error"]
+        assert listed[SPARE]["method"] is None and listed[SPARE]["error"]
         soft = {"bodies": [{"size": [4, 1], "mass": None}, {"size": [1, 1], "mass": 1, "position": [0, 0.99]}],
                 "solver": {"method": "soft-step"}}
         r = client.post("/v1/worlds", json={"spec": soft, "solver": "hybrid"})
@@ -151,7 +156,7 @@ def test_a_damaged_version_is_listed_but_never_chosen_or_activated(tmp_path):
         stepped = client.post(f"{r.headers['location']}/step", json={"steps": 10}).json()
         assert stepped["stats"]["learned"] == 0
         assert stepped["stats"]["deferral_reasons"]["method_mismatch"] == stepped["stats"]["deferred"] > 0
-        r = client.post("/v1/learner/models/v0000-soft-step-default/activate", headers=JSON)
+        r = client.post(f"/v1/learner/models/{SPARE}/activate", headers=JSON)
         assert r.status_code == 409 and r.json()["field"] == "version"
         assert client.get("/readyz").json()["model_version"] == "v0000-box2d-lite-default"
     assert (tmp_path / "models" / "ACTIVE").read_text().strip() == "v0000-box2d-lite-default"

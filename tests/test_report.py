@@ -177,9 +177,9 @@ def test_tiny_report_has_the_shape_and_every_configuration(model, tmp_path):
     result = report.build_report(settings, [model], show_progress=False)
     out = report.write_report(result, tmp_path / "r")
     data = json.loads((out / "speed_vs_error.json").read_text())
-    assert isinstance(data["reference"], str) and "100 iterations" in data["reference"]
+    assert isinstance(data["reference"], str) and "certified" in data["reference"]
     configs = [c.label for c in report.configurations([model])]
-    assert len(configs) == 4 + 2 + 4 + 1 + 3 + 2
+    assert len(configs) == 4 + 2 + 1 + 4 + 1 + 3 + 2
     for scene in ("bomb_box", "bullet_50"):
         rows = [r for r in data["rows"] if r["scene"] == scene]
         assert [r["config"] for r in rows] == configs
@@ -200,7 +200,7 @@ def test_tiny_report_has_the_shape_and_every_configuration(model, tmp_path):
             assert r["rollouts"] == 1 and r["rollout_step"] == 30
     # More iterations, less error: the analytic rows measure what they say.
     by = {r["config"]: r for r in data["rows"] if r["scene"] == "bomb_box"}
-    assert by["box2d-lite 1 it"]["error"] > by["box2d-lite 10 it"]["error"]
+    assert by["box2d-lite 1 it"]["error"] > by["box2d-lite 10 it"]["error"] > by["certified"]["error"]
     assert by["soft-step 1 sub"]["error"] > by["soft-step 8 sub"]["error"]
     assert [row["case"] for row in data["stability"]["rows"]] == ["bullet_50"] * len(data["stability"]["passed"])
     text = (out / "speed_vs_error.md").read_text()

@@ -109,9 +109,9 @@ def test_retraining_through_the_api_and_the_active_model_after_restart(tmp_path)
         assert httpx.get(f"{url}/v1/learner/models", timeout=60).json()["active"] == active
 
 
-def test_a_soft_step_world_gets_the_soft_step_model(tmp_path):
-    """The active model learned from box2d-lite; a soft-step world is given the shipped
-    soft-step model instead of being deferred whole for method_mismatch."""
+def test_a_soft_step_world_is_the_analytic_soft_step_deferred_whole(tmp_path):
+    """soft-step has no learned solver (retired): a hybrid soft-step world steps as the analytic
+    soft-step does, every arbiter solve of every substep deferred for method_mismatch."""
     from fastapi.testclient import TestClient
 
     from engine.catalog import scene_dict
@@ -122,11 +122,15 @@ def test_a_soft_step_world_gets_the_soft_step_model(tmp_path):
     spec["solver"] = {"method": "soft-step"}
     with TestClient(create_app(Settings(data_dir=tmp_path / "data")), base_url="http://127.0.0.1") as client:
         created = client.post("/v1/worlds", json={"spec": spec, "solver": "hybrid"})
-        assert created.status_code == 201, created.text
-        assert created.json()["model_version"].endswith("soft-step-default")
-        stepped = client.post(f"/v1/worlds/{created.json()['world_id']}/step", json={"steps": 30}).json()
-        assert stepped["stats"]["deferral_reasons"].get("method_mismatch", 0) == 0
-        assert stepped["stats"]["learned"] > 0
+        analytic = client.post("/v1/worlds", json={"spec": spec, "solver": "analytic"})
+        assert created.status_code == analytic.status_code == 201, created.text
+        stepped = client.post(f"/v1/worlds/{created.json()['world_id']}/step", json={"steps": 60}).json()
+        plain = client.post(f"/v1/worlds/{analytic.json()['world_id']}/step", json={"steps": 60}).json()
+        assert stepped["stats"]["learned"] == stepped["stats"]["converged"] == 0
+        assert stepped["stats"]["deferral_reasons"]["method_mismatch"] == stepped["stats"]["deferred"] > 0
+        assert stepped["state"] == plain["state"]
+        learned = client.post("/v1/worlds", json={"spec": spec, "solver": "learned"})
+        assert learned.status_code == 422 and learned.json()["field"] == "solver"
 
 
 def test_a_world_picks_its_model_by_k(tmp_path):

@@ -788,11 +788,15 @@ def _body_awake(world):
 
 
 def _add_stats(totals, stats):
+    """Sum a substep's statistics into the step's: numbers add, and so do counts in a dict
+    (deferral reasons); anything else is the last substep's."""
     for key, value in (stats or {}).items():
         if isinstance(value, (int, float)) and not isinstance(value, bool) and key in totals:
             totals[key] += value
+        elif isinstance(value, dict) and isinstance(totals.get(key), dict):
+            _add_stats(totals[key], value)
         else:
-            totals[key] = value
+            totals[key] = dict(value) if isinstance(value, dict) else value
 
 
 def _joint_mass_ratio(scene):
