@@ -192,7 +192,9 @@ class HybridSolver:
     # ------------------------------------------------------------------ gate
 
     def _whole_world_reason(self, world):
-        if self.model is None:
+        # A certified scene has no learned start worth its call (docs/notes/2026-12-25-learned-start.md):
+        # its hybrid is the certified solve, every arbiter deferred.
+        if self.model is None or getattr(world.scene.solver, "certify", False):
             return "no_model"
         if world.scene.method != self.model.method or world.scene.method != FEATURE_METHOD:
             return "method_mismatch"
@@ -234,8 +236,10 @@ class HybridSolver:
         n_awake = int(world.arbiter_awake.sum())
         self.last_decisions = np.full(n, gate.OUT_OF_DOMAIN, dtype=np.int64)
         self._count(n_awake, 0, 0, {reason: n_awake})
-        return self._with_frozen(world_stats(world, reasons={reason: n_awake} if n_awake else None),
-                                 inner.get("frozen", 0))
+        stats = world_stats(world, reasons={reason: n_awake} if n_awake else None)
+        # The certified solve's counts ride along (passes run, arbiters left uncertified).
+        stats.update({key: inner[key] for key in ("passes", "uncertified") if key in inner})
+        return self._with_frozen(stats, inner.get("frozen", 0))
 
     def solve(self, world):
         reason = self._whole_world_reason(world)

@@ -137,3 +137,18 @@ def test_certify_needs_accumulated_impulses():
     with pytest.raises(SceneError) as err:
         scene_from_dict(data)
     assert err.value.field == "solver.certify"
+
+
+def test_a_hybrid_world_over_a_certified_scene_is_the_certified_solve():
+    from learner.defaults import default_model_dir
+    from learner.factory import make_solver
+    from learner.model import load_model
+
+    scene = certified_scene("bomb_pyramid", {"x": 3.6})
+    analytic = World(scene)
+    hybrid = World(scene, solver=make_solver("hybrid", scene, load_model(default_model_dir())))
+    for _ in range(70):
+        a, h = analytic.step(), hybrid.step()
+        assert (h["passes"], h["uncertified"]) == (a["passes"], a["uncertified"])
+        assert h["deferred"] == h["deferral_reasons"]["no_model"] == h["arbiters"]
+    assert np.array_equal(analytic.pos, hybrid.pos) and np.array_equal(analytic.vel, hybrid.vel)
