@@ -8,7 +8,7 @@ import sys
 
 from engine import load_scene
 from engine.replay import replay
-from engine.scene import SceneError, write_json
+from engine.scene import SceneError, scene_from_dict, write_json
 
 
 def add_arguments(parser):
@@ -16,6 +16,9 @@ def add_arguments(parser):
     parser.add_argument("--steps", type=int, default=600, help="steps to run (default 600)")
     parser.add_argument("--out", help="write the trajectory here (.json or .json.gz); default: a summary on stdout")
     parser.add_argument("--params", default=None, help='JSON object of scene parameters, e.g. \'{"x": -2.5}\'')
+    parser.add_argument("--certify", action="store_true",
+                        help="box2d-lite's certified solve (the scene's solver block with \"certify\": true); each "
+                             "frame then has the step's passes and uncertified arbiters")
     add_solver_arguments(parser)
 
 
@@ -57,6 +60,10 @@ def run(args):
     try:
         params = json.loads(args.params) if args.params else None
         scene = load_scene(args.scene, params)
+        if args.certify:
+            data = scene.to_dict()
+            data["solver"] = {**data.get("solver", {}), "certify": True}
+            scene = scene_from_dict(data)
     except (SceneError, json.JSONDecodeError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -6,7 +6,7 @@ from engine.world import World
 def frame(world, stats):
     out = {"step": world.step_count, "contacts": world.contact_count}
     out.update(world.state())
-    for key in ("learned", "converged", "deferred"):
+    for key in ("learned", "converged", "deferred", "passes", "uncertified"):
         if key in stats:
             out[key] = stats[key]
     return out

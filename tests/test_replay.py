@@ -21,6 +21,20 @@ def test_replay_writes_one_frame_per_step(tmp_path):
     assert data["frames"][0]["step"] == 1 and "contacts" in data["frames"][0]
 
 
+def test_a_certified_replay_counts_each_steps_passes(tmp_path):
+    out = tmp_path / "pyramid.json"
+    result = subprocess.run([sys.executable, "-m", "cli.main", "replay", "bomb_stack", "--steps", "70", "--certify",
+                             "--params", json.dumps({"x": 0.9}), "--out", str(out)],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    frames = read_json(out)["frames"]
+    passes = [f["passes"] for f in frames]
+    assert all(f["uncertified"] == 0 for f in frames)
+    # At rest before the bomb lands the warm start is certified as it is; the impact needs more
+    # passes than the scene's 10.
+    assert min(passes) == 0 and max(passes) > 10
+
+
 def test_replay_rejects_bad_scene_with_a_clear_error():
     result = subprocess.run([sys.executable, "-m", "cli.main", "replay", "nowhere_scene", "--steps", "5"],
                             capture_output=True, text=True, timeout=60)
