@@ -14,9 +14,10 @@ import numba
 import numpy as np
 
 from engine.joints import apply_joint_impulse
-from engine.solvers.box2d_lite import (BIAS, CERTIFIED_MODE, IM1, II1, IM2, II2, LANES, MU, NX, NY, POINT_ROW, R1X,
-                                       R1Y, R2X, R2Y, TWO, _solve_group, lane_pass, lane_scratch, load_pair, max_of,
-                                       min_of, point_impulses, scheduled_lanes, store_pair, unpack_impulses)
+from engine.solvers.box2d_lite import (BIAS, CERTIFIED_MODE, IM1, II1, IM2, II2, LANES, MU, NX, NY, POINT_ROW, PN0,
+                                       PN1, PT0, PT1, R1X, R1Y, R2X, R2Y, V1X, V1Y, V2X, V2Y, W1, W2, _solve_group,
+                                       apply_pair, lane_pass, lane_scratch, load_pair, max_of, min_of, point_impulses,
+                                       scheduled_lanes, store_pair, unpack_impulses)
 from engine.tolerance import tolerance
 
 # The certificate, in units of METRICS.md's absolute part (0.01 m_eff |g| dt); the hybrid's too.
@@ -109,37 +110,67 @@ def _cone(pn, pt, mu):
     return pn, max_of(-mu * pn, min_of(pt, mu * pn))
 
 
+@numba.njit(inline="always")
+def _momentum_point(q, l, row, imp, direction, c, beta, v):
+    """One contact point of lane l: its impulses moved by beta times its direction, clamped to the
+    cone, and the change applied to the lane's velocities v; returns (velocities, pn, pt)."""
+    kn, kt = (2 * c) * LANES + l, (2 * c + 1) * LANES + l
+    pn0, pt0 = imp[kn], imp[kt]
+    pn, pt = _cone(pn0 + beta * direction[kn], pt0 + beta * direction[kt], q[MU * LANES + l])
+    dn, dt = pn - pn0, pt - pt0
+    nx, ny = q[NX * LANES + l], q[NY * LANES + l]
+    px, py = dn * nx + dt * ny, dn * ny - dt * nx
+    return apply_pair(v[0], v[1], v[2], v[3], v[4], v[5], q[IM1 * LANES + l], q[II1 * LANES + l],
+                      q[IM2 * LANES + l], q[II2 * LANES + l], q[(row + R1X) * LANES + l], q[(row + R1Y) * LANES + l],
+                      q[(row + R2X) * LANES + l], q[(row + R2Y) * LANES + l], px, py), pn, pt
+
+
 @numba.njit(cache=True)
 def nncg_step(members, pairs, consts, impulses, direction, vel, angvel, beta):
     """impulses <- cone(impulses + beta * direction) lane by lane, each lane's change applied to
-    its bodies' velocities (as apply_impulses does); direction <- beta * direction."""
+    its bodies' velocities (as apply_impulses does); direction <- beta * direction. Lanes as in
+    box2d_lite.lane_pass: the results of a group go to a stack scratch first, both points always
+    computed (an unused point's impulses, direction and lever arms are zero: it changes nothing)."""
+    lanes = lane_scratch()
     for g in range(members.shape[0]):
-        q = consts[g]
+        q, imp, d, bodies = consts[g], impulses[g], direction[g], pairs[g]
         for l in range(LANES):
-            if members[g, l] < 0:
-                continue
-            b1, b2 = pairs[g, l], pairs[g, LANES + l]
-            v = load_pair(vel, angvel, b1, b2)
-            v1x, v1y, w1, v2x, v2y, w2 = v
-            nx, ny = q[NX * LANES + l], q[NY * LANES + l]
-            mu = q[MU * LANES + l]
-            im1, ii1, im2, ii2 = q[IM1 * LANES + l], q[II1 * LANES + l], q[IM2 * LANES + l], q[II2 * LANES + l]
-            points = 2 if q[TWO * LANES + l] != 0.0 else 1
-            for c in range(points):
-                row = POINT_ROW + c * (BIAS + 1)
-                kn, kt = (2 * c) * LANES + l, (2 * c + 1) * LANES + l
-                pn0, pt0 = impulses[g, kn], impulses[g, kt]
-                pn, pt = _cone(pn0 + beta * direction[g, kn], pt0 + beta * direction[g, kt], mu)
-                direction[g, kn] *= beta
-                direction[g, kt] *= beta
-                impulses[g, kn], impulses[g, kt] = pn, pt
-                dn, dt = pn - pn0, pt - pt0
-                px, py = dn * nx + dt * ny, dn * ny - dt * nx
-                r1x, r1y = q[(row + R1X) * LANES + l], q[(row + R1Y) * LANES + l]
-                r2x, r2y = q[(row + R2X) * LANES + l], q[(row + R2Y) * LANES + l]
-                v1x, v1y, w1 = v1x - im1 * px, v1y - im1 * py, w1 - ii1 * (r1x * py - r1y * px)
-                v2x, v2y, w2 = v2x + im2 * px, v2y + im2 * py, w2 + ii2 * (r2x * py - r2y * px)
-            store_pair(vel, angvel, b1, b2, (v1x, v1y, w1, v2x, v2y, w2))
+            v = load_pair(vel, angvel, bodies[l], bodies[LANES + l])
+            v, pn0, pt0 = _momentum_point(q, l, POINT_ROW, imp, d, 0, beta, v)
+            v, pn1, pt1 = _momentum_point(q, l, POINT_ROW + BIAS + 1, imp, d, 1, beta, v)
+            lanes[PN0 * LANES + l], lanes[PT0 * LANES + l] = pn0, pt0
+            lanes[PN1 * LANES + l], lanes[PT1 * LANES + l] = pn1, pt1
+            lanes[V1X * LANES + l], lanes[V1Y * LANES + l], lanes[W1 * LANES + l] = v[0], v[1], v[2]
+            lanes[V2X * LANES + l], lanes[V2Y * LANES + l], lanes[W2 * LANES + l] = v[3], v[4], v[5]
+        for r in range((PT1 + 1) * LANES):
+            imp[r] = lanes[r]
+            d[r] *= beta
+        for l in range(LANES):
+            if members[g, l] >= 0:
+                store_pair(vel, angvel, bodies[l], bodies[LANES + l],
+                           (lanes[V1X * LANES + l], lanes[V1Y * LANES + l], lanes[W1 * LANES + l],
+                            lanes[V2X * LANES + l], lanes[V2Y * LANES + l], lanes[W2 * LANES + l]))
+
+
+@numba.njit(inline="always")
+def _increments(impulses, previous, limit2):
+    """A pass's increments, into `previous` (which held the impulses before it): their squared
+    norm over every lane (for beta), and how many lanes moved by their tolerance or more (while
+    any did, the state cannot be certified yet)."""
+    step2 = 0.0
+    moved = 0
+    for g in range(impulses.shape[0]):
+        for l in range(LANES):
+            d0 = impulses[g, l] - previous[g, l]
+            d1 = impulses[g, LANES + l] - previous[g, LANES + l]
+            d2 = impulses[g, 2 * LANES + l] - previous[g, 2 * LANES + l]
+            d3 = impulses[g, 3 * LANES + l] - previous[g, 3 * LANES + l]
+            previous[g, l], previous[g, LANES + l] = d0, d1
+            previous[g, 2 * LANES + l], previous[g, 3 * LANES + l] = d2, d3
+            lane2 = d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3
+            step2 += lane2
+            moved += lane2 >= limit2[g, l]
+    return step2, moved
 
 
 @numba.njit(cache=True)
@@ -156,6 +187,7 @@ def certified_passes(arb, jt, bodies, solve_mask, joint_mask, g_dt, max_passes, 
     lanes = scheduled_lanes(arb, bodies, solve_mask)
     members, pairs, consts, impulses = lanes
     limits = lane_limits(members, certificate_limits(arb, bodies.inv_mass, g_dt, certificate))
+    limit2 = limits * limits
     vel, angvel = bodies.vel, bodies.angvel
     n_joints = jt.body1.shape[0]
     previous = np.empty_like(impulses)
@@ -172,20 +204,7 @@ def certified_passes(arb, jt, bodies, solve_mask, joint_mask, g_dt, max_passes, 
             if joint_mask[j]:
                 apply_joint_impulse(jt, j, bodies)
         passes += 1
-        # The pass's increments (into `previous`): their squared norm for beta, and whether any
-        # lane moved by its tolerance or more (then the state cannot be certified yet).
-        step2 = 0.0
-        moved = False
-        for g in range(members.shape[0]):
-            for l in range(LANES):
-                lane2 = 0.0
-                for r in range(4):
-                    k = r * LANES + l
-                    d = impulses[g, k] - previous[g, k]
-                    previous[g, k] = d
-                    lane2 += d * d
-                step2 += lane2
-                moved |= lane2 >=  limits[g, l] * limits[g, l]
+        step2, moved = _increments(impulses, previous, limit2)
         beta = step2 / last2 if last2 > 0.0 else 0.0
         last2 = step2
         if beta > 1.0:
@@ -194,7 +213,7 @@ def certified_passes(arb, jt, bodies, solve_mask, joint_mask, g_dt, max_passes, 
             if beta > 0.0:
                 nncg_step(members, pairs, consts, impulses, direction, vel, angvel, beta)
             direction += previous  # beta times the last direction, plus this pass's increment
-        if passes >= min_passes and (not moved or passes == max_passes):
+        if passes >= min_passes and (moved == 0 or passes == max_passes):
             uncertified = lane_uncertified(members, pairs, consts, impulses, vel, angvel, limits)
     if uncertified < 0:
         uncertified = lane_uncertified(members, pairs, consts, impulses, vel, angvel, limits)
