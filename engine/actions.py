@@ -96,10 +96,10 @@ def _action(world, names, item, where):
         raise SceneError(f"{where}.body", "is required: a body index or name")
     body = _body(world, names, item["body"], f"{where}.body")
     given = {key: item[key] for key in EFFECTS + ("point",) if item.get(key) is not None}
-    if not any(key in given for key in EFFECTS):
-        raise SceneError(where, f"gives nothing to do: give at least one of {', '.join(EFFECTS)}")
     if "point" in given and "impulse" not in given:
         raise SceneError(f"{where}.point", "places an impulse: give `impulse` with it")
+    if not any(key in given for key in EFFECTS):
+        raise SceneError(where, f"gives nothing to do: give at least one of {', '.join(EFFECTS)}")
     vectors = {key: check_vector(given[key], f"{where}.{key}") for key in ("force", "impulse", "point", "velocity")
                if key in given}
     numbers = {key: check_number(given[key], f"{where}.{key}") for key in ("torque", "angular_velocity")

@@ -22,6 +22,7 @@ import base64
 import binascii
 import hashlib
 import json
+import math
 import threading
 import weakref
 from collections import OrderedDict
@@ -207,7 +208,7 @@ def _scene(text, max_bodies):
             raise SnapshotError("scene.bodies", f"{len(known.bodies)} bodies; this server takes at most {max_bodies}")
         return known
     try:
-        data = json.loads(text, parse_constant=_refuse_constant)
+        data = json.loads(text, parse_constant=_refuse_constant, parse_int=_bounded_int)
     except (ValueError, RecursionError) as exc:  # JSONDecodeError is a ValueError; so is a 5000-digit integer
         raise SnapshotError("scene", f"must be JSON text: {str(exc)[:120]}") from None
     bodies = data.get("bodies") if isinstance(data, dict) else None
@@ -228,6 +229,12 @@ def _scene(text, max_bodies):
 
 def _refuse_constant(name):
     raise ValueError(f"{name} is not a number JSON allows")
+
+
+def _bounded_int(text):
+    """An integer literal, or infinity past the float range (the scene's checks then name its field)."""
+    value = int(text)
+    return value if abs(value) < 2 ** 1024 else math.inf
 
 
 def _info(data):

@@ -29,15 +29,13 @@ IMPACT_SPEED, EARLY = 0.5, 30
 LIMITS = {"max_bodies": 20_000, "max_arbiters": 10 ** 6}
 
 
-def _models():
-    return {method: load_model(default_model_dir(method)) for method in METHODS}
-
-
-MODELS = _models()
+# The shipped model: a soft-step world's hybrid defers every arbiter to soft-step's own solve
+# (method_mismatch), as the service's does.
+MODEL = load_model(default_model_dir("box2d-lite"))
 
 
 def solver_for(kind, scene):
-    return make_solver(kind, scene, model=MODELS[scene.method]) if kind != "analytic" else None
+    return make_solver(kind, scene, model=MODEL) if kind != "analytic" else None
 
 
 def same_state(a, b):
