@@ -15,7 +15,7 @@ from fastapi import FastAPI
 from service import learning
 from service.errors import HANDLERS
 from service.middleware import BodyLimitMiddleware, RequestGuardMiddleware, RequestMetricsMiddleware
-from service.routes import health, learner, scenes, viewer, worlds
+from service.routes import batch, health, learner, scenes, viewer, worlds
 from service.settings import Settings
 from service.state import BUFFER_WRITERS, ServiceState
 from service.telemetry import ServiceMetrics
@@ -64,7 +64,7 @@ def create_app(settings=None, *, open_learner=learning.open_learner):
         lifespan=lifespan,
         exception_handlers=HANDLERS,
     )
-    for module in (health, scenes, worlds, learner, viewer):
+    for module in (health, scenes, worlds, batch, learner, viewer):
         app.include_router(module.router)
     # Added last runs first: metrics see every request, 413s and refused hosts included.
     app.add_middleware(RequestGuardMiddleware, allowed_hosts=settings.allowed_hosts)

@@ -72,6 +72,19 @@ class Learner:
                 # The active model learned from another method: use this method's own, if any
                 # (a soft-step world gets the soft-step model; none means `method_mismatch`).
                 model = self.registry.load_for_method(scene.method) or model
+        return self._solver(kind, scene, scene_label, model)
+
+    def solver_of_version(self, kind, scene, scene_label, version):
+        """A solver for a world restored from a snapshot: with model `version` exactly, or none
+        (None, as the original had); KeyError if the registry has no such version."""
+        model = None
+        if version is not None:
+            if version not in {v["version"] for v in self.registry.versions()}:
+                raise KeyError(version)
+            model = self.registry.load(version)
+        return self._solver(kind, scene, scene_label, model)
+
+    def _solver(self, kind, scene, scene_label, model):
         options = {}
         if kind == "hybrid" and self.cases_per_second is not None:
             options["cases_per_second"] = self.cases_per_second

@@ -6,7 +6,7 @@ are passed through as mappings and validated by the engine, which names the fiel
 """
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, WrapValidator, model_validator
 
 SolverKind = Literal["analytic", "learned", "hybrid"]
 JobState = Literal["queued", "running", "succeeded", "rejected", "superseded", "failed"]
@@ -18,6 +18,12 @@ SCENE_NAME = r"^[a-z][a-z_]*(_-?[0-9]+)?$"
 SceneName = Annotated[str, Field(min_length=1, max_length=64, pattern=SCENE_NAME, examples=["bomb_stack"])]
 # Response numbers: a world whose state blew up reports its non-finite values as null.
 Number = float | None
+Vector = Annotated[list[FiniteNumber], Field(min_length=2, max_length=2)]
+# Actions per step request or batch item, and items per batch, at most (the body limit bounds
+# them too; the server's max_batch_items may be lower).
+MAX_ACTIONS = 4096
+MAX_BATCH_ITEMS = 4096
+MAX_COPIES = 1024
 
 
 class Request(BaseModel):
@@ -67,29 +73,76 @@ class SceneList(BaseModel):
 
 
 class CreateWorld(Request):
-    scene: SceneName | None = Field(None, description="a built-in scene (GET /v1/scenes); or give `spec`")
+    scene: SceneName | None = Field(None, description="a built-in scene (GET /v1/scenes); or give `spec` or `snapshot`")
     params: dict[str, FiniteNumber] | None = Field(
         None, max_length=16, description="parameters of the built-in scene, e.g. {\"x\": -2.5}")
     spec: dict[str, Any] | None = Field(None, description="an inline impulse-scene/1 scene; or give `scene`")
-    solver: SolverKind = "hybrid"
+    snapshot: dict[str, Any] | None = Field(None, description=(
+        "a snapshot document (GET /v1/worlds/{id}/snapshot, JSON form): a world that continues exactly as "
+        "the original would have, with the original's solver and model version"))
+    solver: SolverKind | None = Field(None, description="analytic, learned or hybrid (default hybrid; a snapshot "
+                                                        "carries its own)")
     model_k: Annotated[int, Field(strict=True, ge=0, le=10, description=(
         "learned and hybrid: use the registered model of the scene's method with this many analytic "
         "passes before the network (GET /v1/learner/models shows each model's k_iterations); "
         "default: the active model"))] | None = None
+    copies: Annotated[int, Field(strict=True, ge=1, le=MAX_COPIES, description=(
+        "create this many identical worlds at once (branching a snapshot, or a batch of one scene); "
+        "the answer is then `world_ids`"))] | None = None
 
     @model_validator(mode="after")
     def _one_source(self):
-        if (self.scene is None) == (self.spec is None):
-            raise ValueError("give exactly one of `scene` (a built-in name) or `spec` (an impulse-scene/1 scene)")
+        if sum(source is not None for source in (self.scene, self.spec, self.snapshot)) != 1:
+            raise ValueError("give exactly one of `scene` (a built-in name), `spec` (an impulse-scene/1 scene) "
+                             "or `snapshot` (a snapshot document)")
         if self.params is not None and self.scene is None:
             raise ValueError("`params` apply to a built-in `scene` only")
         return self
 
 
+class WorldsCreated(BaseModel):
+    world_ids: list[str] = Field(description="the new worlds, all in the same state")
+    world: "WorldDetail" = Field(description="the first of them (every copy is the same)")
+
+
+def _body_ref(value, _handler):
+    """A body's index (a whole number, not a boolean) or name: one error naming the field, not one per alternative."""
+    if isinstance(value, bool) or not isinstance(value, (int, str)):
+        raise ValueError("must be a body index (an integer) or a body name")
+    if isinstance(value, int) and value < 0:
+        raise ValueError("must be a body index, 0 or more")
+    if isinstance(value, str) and not 1 <= len(value) <= 64:
+        raise ValueError("must be a body name of 1 to 64 characters")
+    return value
+
+
+BodyRef = Annotated[int | str, WrapValidator(_body_ref)]
+
+
+class Action(Request):
+    """What to do to one body: a force and torque held for the request's steps, an impulse at a
+    point applied once before the first step, a velocity set before the first step."""
+
+    body: BodyRef = Field(description="the body's index, or its name in the scene")
+    force: Vector | None = Field(None, description="N, world frame, held: v += dt F / m before every step")
+    torque: FiniteNumber | None = Field(None, description="N m, held: w += dt T / I before every step")
+    impulse: Vector | None = Field(None, description="N s, world frame, once before the first step")
+    point: Vector | None = Field(None, description="where the impulse acts, world frame (default: the centre)")
+    velocity: Vector | None = Field(None, description="m/s, set before the first step")
+    angular_velocity: FiniteNumber | None = Field(None, description="rad/s, set before the first step")
+
+
+Steps = Annotated[int, Field(strict=True, ge=1, description="steps to advance (at most the server's max_steps)")]
+Actions = Annotated[list[Action], Field(max_length=MAX_ACTIONS, description=(
+    "per body: `force`/`torque` held for every step of the request, `impulse` (at `point`) and "
+    "`velocity`/`angular_velocity` applied once before the first; a bad one changes nothing"))]
+
+
 class StepRequest(Request):
-    steps: Annotated[int, Field(strict=True, ge=1, description="steps to advance (at most the server's max_steps)")] = 1
+    steps: Steps = 1
     include_contacts: Annotated[bool, Field(strict=True, description=(
         "also return the last step's contact points and who solved each (the viewer draws them)"))] = False
+    actions: Actions | None = None
 
 
 class WorldState(BaseModel):
@@ -112,6 +165,8 @@ class WorldSummary(BaseModel):
 
 
 class WorldDetail(WorldSummary):
+    state_hash: str = Field(description="a hash of everything the next step depends on: equal hashes, equal "
+                                        "continuations (the step count aside)")
     state: WorldState
 
 
@@ -149,6 +204,36 @@ class WorldStepped(WorldDetail):
 class WorldList(BaseModel):
     worlds: list[WorldSummary]
     max_worlds: int
+
+
+WorldsCreated.model_rebuild()
+
+
+# ------------------------------------------------------------------ batches
+
+
+class BatchItem(Request):
+    world_id: Annotated[str, Field(min_length=1, max_length=64)]
+    steps: Steps = 1
+    actions: Actions | None = None
+
+
+class BatchRequest(Request):
+    items: Annotated[list[BatchItem], Field(min_length=1, max_length=MAX_BATCH_ITEMS, description=(
+        "one per world, each world at most once; at most the server's max_batch_items"))]
+
+
+class BatchResult(BaseModel):
+    world_id: str
+    status: int = Field(description="what a single step request for this item would have answered")
+    result: WorldStepped | None = Field(None, description="the stepped world, when status is 200")
+    error: ErrorResponse | None = Field(None, description="why not, otherwise; no other item is affected")
+
+
+class BatchStepped(BaseModel):
+    results: list[BatchResult] = Field(description="one per item, in the request's order")
+    elapsed_ms: float = Field(description="time spent stepping, all items together, excluding HTTP")
+    work: int = Field(description="work spent, all items together, within one request's max_request_work")
 
 
 # ------------------------------------------------------------------ learner

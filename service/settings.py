@@ -56,6 +56,8 @@ class Settings(BaseSettings):
     max_request_work: int = Field(50_000_000, ge=1, description=(
         "pair-passes one step request may spend before it stops, truncated (default 50000000)"))
     max_steps: int = Field(10_000, ge=1, description="steps per request at most (default 10000)")
+    max_batch_items: int = Field(256, ge=1, le=4096, description=(  # a batch is one request: max_request_work in all
+        "worlds one batch step request may name at most (default 256)"))
     max_body_bytes: int = Field(1_048_576, ge=1, description="request body size at most (default 1 MiB)")
     max_drain_bytes: int = Field(64 * 1_048_576, ge=0, description=(
         "an oversized body is read and dropped up to this size so the client sees its 413 (default 64 MiB)"))

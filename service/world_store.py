@@ -13,6 +13,8 @@ import uuid
 from collections import deque
 from dataclasses import dataclass, field
 
+from engine.carried import body_rows
+from engine.snapshot import state_hash
 from service.errors import ApiError
 
 # Worlds dropped (deleted or expired) whose solver may still hold cases a failed flush kept.
@@ -53,14 +55,26 @@ class WorldEntry:
     def touch(self):
         self.last_used = time.monotonic()
 
-    def detail(self, summary=None):
-        """The summary (given, or read now) and the state."""
+    def detail(self, summary=None, hashed=None, packed=False):
+        """The summary (given, or read now), the state hash (given, or taken now) and the state:
+        JSON lists, or with `packed` one (bodies, 6) float64 block (service/packing.py)."""
         out = dict(summary) if summary is not None else self.summary()
+        out["state_hash"] = hashed if hashed is not None else state_hash(self.world)
+        if packed:
+            out["state"] = packed_bodies(self.world)
+            return out
         state = self.world.state()
         if not out["finite"]:
             state = {key: _nulls_for_non_finite(value) for key, value in state.items()}
         out["state"] = state
         return out
+
+
+def packed_bodies(world):
+    """The bodies' state as msgpack answers carry it: x, y, angle, vx, vy, angular velocity per
+    body, one little-endian float64 block with its shape."""
+    rows = body_rows(world)
+    return {"dtype": "<f8", "shape": list(rows.shape), "data": rows.astype("<f8", copy=False).tobytes()}
 
 
 def _nulls_for_non_finite(values):
@@ -85,10 +99,10 @@ class WorldStore:
         self._next_sweep = 0.0
         self.dropped = deque(maxlen=MAX_DROPPED)  # solvers of removed worlds, flushed later
 
-    def check_room(self):
-        """WorldLimitReached unless a world can be added (after expiring idle ones if full)."""
-        self.expire_idle(force=len(self._entries) >= self.max_worlds)
-        if len(self._entries) >= self.max_worlds:
+    def check_room(self, count=1):
+        """WorldLimitReached unless `count` worlds can be added (after expiring idle ones if full)."""
+        self.expire_idle(force=len(self._entries) + count > self.max_worlds)
+        if len(self._entries) + count > self.max_worlds:
             raise WorldLimitReached(self.max_worlds)
 
     def add(self, world, scene, solver, model_version, passes=1):
@@ -96,6 +110,11 @@ class WorldStore:
         entry = WorldEntry(uuid.uuid4().hex, world, scene, solver, model_version, passes)
         self._entries[entry.world_id] = entry
         return entry
+
+    def add_all(self, worlds, scene, solver, model_version, passes=1):
+        """Add every world (one scene, solver and model) or none: WorldLimitReached if they do not all fit."""
+        self.check_room(len(worlds))
+        return [self.add(world, scene, solver, model_version, passes) for world in worlds]
 
     def get(self, world_id):
         """The entry (marked as used now), or None if there is none or it expired."""
@@ -137,29 +156,47 @@ class WorldStore:
 # ---------------------------------------------------------------- stepping
 
 
+class RequestWork:
+    """The work one request may spend (`max_request_work`), shared by every world it steps."""
+
+    def __init__(self, limit=math.inf):
+        self.limit = limit
+        self.spent = 0
+
+    @property
+    def exhausted(self):
+        return self.spent >= self.limit
+
+
 class StepRun:
-    """One step request, advanced in slices (`advance`), with its totals, its work and why it stopped.
+    """One world's part of a step request, advanced step by step (`step_once`, or `advance` in
+    slices), with its totals, its work, its actions and why it stopped.
 
     Work is counted as bodies plus arbiters x passes per step. The run stops early, with the
-    state it reached, once its work reaches `max_request_work` ("request_work") or a step leaves
-    the world over its per-world budgets ("world_budget"). A solver that buffers cases (the
-    hybrid's `flush`) is flushed between steps, every `flush_every` steps, by the caller.
+    state it reached, once the request's work (`budget`, a RequestWork shared by the worlds of
+    one request; by default its own of `max_request_work`) is spent ("request_work") or a step
+    leaves the world over its per-world budgets ("world_budget"). `actions` (engine.actions.Actions)
+    are applied around its steps. A solver that buffers cases (the hybrid's `flush`) is flushed
+    between steps, every `flush_every` steps, by the caller.
     """
 
     def __init__(self, world, steps, *, passes=1, max_pairs=math.inf, max_step_work=math.inf,
-                 max_request_work=math.inf, flush_every=60):
+                 max_request_work=math.inf, flush_every=60, budget=None, actions=None):
         self.world = world
         self.steps = steps
         self.passes = passes
         self.max_pairs = max_pairs
         self.max_step_work = max_step_work
-        self.max_request_work = max_request_work
+        self.budget = budget if budget is not None else RequestWork(max_request_work)
+        self.actions = actions
         self.flush_every = flush_every
         self.flushable = hasattr(world.solver, "flush")
         self.done = 0
         self.work = 0
         self.stopped = None
         self.seconds = 0.0
+        self.state_hash = None  # taken when the run ends (`end`)
+        self.ended = False
         self._since_flush = 0
         self._totals = dict.fromkeys(COUNTED, 0)
         self._reasons = {}
@@ -176,23 +213,44 @@ class StepRun:
     def flush_due(self):
         return self.flushable and self._since_flush >= self.flush_every
 
+    @property
+    def runnable(self):
+        return not self.finished and not self.flush_due
+
     def advance(self, seconds=math.inf):
         """Step until `seconds` have passed, a flush is due or the run ends (in a worker thread)."""
         start = time.perf_counter()
-        world = self.world
-        while not self.finished and not self.flush_due:
-            self._count(world, world.step())
-            self.done += 1
-            self._since_flush += 1
-            arbiters = world.arbiter_count
-            self.work += world.n_bodies + arbiters * self.passes
-            if arbiters > self.max_pairs or arbiters * self.passes > self.max_step_work:
-                self.stopped = "world_budget"
-            elif self.work >= self.max_request_work and self.done < self.steps:
-                self.stopped = "request_work"
+        while self.runnable:
+            self.step_once()
             if time.perf_counter() - start >= seconds:
                 break
+
+    def step_once(self):
+        """One step (with the actions due before it), counted and checked against the budgets."""
+        start = time.perf_counter()
+        world = self.world
+        if self.budget.exhausted:  # spent by another world of the request
+            self.stopped = "request_work"
+            return
+        if self.actions:
+            self.actions.before_step(world, self.done == 0)
+        self._count(world, world.step())
+        self.done += 1
+        self._since_flush += 1
+        arbiters = world.arbiter_count
+        work = world.n_bodies + arbiters * self.passes
+        self.work += work
+        self.budget.spent += work
+        if arbiters > self.max_pairs or arbiters * self.passes > self.max_step_work:
+            self.stopped = "world_budget"
+        elif self.budget.exhausted and self.done < self.steps:
+            self.stopped = "request_work"
         self.seconds += time.perf_counter() - start
+
+    def end(self):
+        """Note the state hash the answer carries (in the worker, once the run has finished)."""
+        self.state_hash = state_hash(self.world)
+        self.ended = True
 
     def flush(self):
         """Write the solver's pending cases (OSError, e.g. BufferUnavailable, keeps them pending)."""

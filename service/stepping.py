@@ -1,0 +1,115 @@
+"""Stepping a request's worlds: the checks before, the slices on the stepping threads, the buffer
+writes between them, and the answer after; shared by the single and the batch step routes."""
+import logging
+
+from engine.actions import Actions
+from engine.scene import SceneError
+from service.admission import over_budget
+from service.errors import ApiError
+
+log = logging.getLogger("hybrid_impulse.service")
+
+# Seconds of stepping a request gets on a stepping thread before it queues again behind the others.
+SLICE_S = 0.02
+
+
+def buffer_unavailable(entry, run, exc):
+    step = entry.world.step_count
+    done = run.done if run is not None else 0
+    log.warning("deferral buffer unavailable (world %s at step %d): %s", entry.world_id, step, exc)
+    return ApiError(503, f"the deferral buffer cannot store this world's deferred cases ({exc}); the world "
+                         f"advanced {done} steps of this request and is at step {step}; its cases are kept "
+                         "in memory and written by its next request", code="buffer_unavailable",
+                    extra={"world_id": entry.world_id, "step": step, "steps_done": done})
+
+
+def step_slice(run, entry, gate):
+    """One slice of a request on a stepping thread, within the gate; the list then shows the step
+    it reached. A run that ends here notes its state hash, and writes its last cases on this
+    thread, past the gate."""
+    with gate:
+        run.advance(SLICE_S)
+        entry.refresh()
+        if run.finished:
+            run.end()
+    if run.finished:
+        run.flush()
+
+
+def group_slice(group, entries, gate):
+    """One slice of a batch (service/group_run.py) on a stepping thread, within the gate; the list
+    then shows where each world got. Runs that ended here note their state hashes and write their
+    last cases past the gate; returns {index of a run: OSError} for the writes that failed (their
+    cases are kept), so one world's full buffer fails no other."""
+    runs = group.runs
+    with gate:
+        moving = [i for i, run in enumerate(runs) if run.runnable]
+        group.advance(SLICE_S)
+        for i in moving:
+            entries[i].refresh()
+        ending = [i for i, run in enumerate(runs) if run.finished and not run.ended]
+        for i in ending:
+            runs[i].end()
+    failed = {}
+    for i in ending:
+        try:
+            runs[i].flush()
+        except OSError as exc:  # learner.buffer.BufferUnavailable
+            failed[i] = exc
+    return failed
+
+
+async def writing(entry, run, in_thread, fn, *args):
+    """`in_thread(fn, *args)`, which may write the buffer; a failed write keeps the cases and answers 503."""
+    try:
+        await in_thread(fn, *args)
+    except OSError as exc:  # learner.buffer.BufferUnavailable is an OSError
+        entry.unflushed = True
+        raise buffer_unavailable(entry, run, exc) from None
+
+
+async def flush(svc, entry, run):
+    if run.flushable:
+        await writing(entry, run, svc.in_buffer_writer, run.flush)
+        entry.unflushed = False
+
+
+async def flush_dropped(svc):
+    """Write what removed worlds' solvers still hold; once one fails, it and the rest wait for the next time."""
+    dropped = svc.worlds.dropped
+    while dropped:
+        solver = dropped.popleft()
+        try:
+            await svc.in_buffer_writer(solver.flush)
+        except OSError:
+            dropped.appendleft(solver)
+            return
+
+
+def check_steppable(entry, settings):
+    """ApiError(409) unless the entry's world can step: finite, and within its budgets."""
+    world = entry.world
+    if not world.is_finite():
+        raise ApiError(409, "the world's state is no longer finite; GET it to inspect, reset or delete it",
+                       code="non_finite_state")
+    reason = over_budget(world.arbiter_count, entry.passes, settings.max_pairs, settings.max_step_work)
+    if reason is not None:
+        raise ApiError(409, f"the world is over its budget: {reason}; reset or delete it", code="over_budget")
+
+
+def parse_actions(world, actions, field="actions"):
+    """engine.actions.Actions of a request's actions for `world`, or ApiError(422) naming the field."""
+    try:
+        return Actions.parse(world, [a.model_dump(exclude_none=True) for a in actions or ()], field)
+    except SceneError as exc:
+        raise ApiError(422, exc.message, field=exc.field, code="invalid_action") from None
+
+
+def stepped_body(entry, run, packed, contacts=None):
+    """WorldStepped's body, keys in its order: the summary the last slice published, after its last step."""
+    out = entry.detail(entry.listed, hashed=run.state_hash, packed=packed)
+    out["stats"] = run.stats()
+    out["contact_points"] = contacts
+    out["truncated"] = run.truncated
+    out["truncated_reason"] = run.stopped if run.truncated else None
+    return out
