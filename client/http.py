@@ -1,0 +1,125 @@
+"""A small Python client for the worlds routes: create (from a scene or a snapshot, k copies), step
+with actions, snapshot, batch steps, reset, delete.
+
+    from client import Client
+    with Client("http://127.0.0.1:8000") as api:
+        world = api.create(scene="bomb_box", solver="analytic")
+        api.step(world["world_id"], 30, actions=[{"body": 2, "impulse": [0, 400], "point": [0, 15.5]}])
+        snap = api.snapshot(world["world_id"])
+        branches = api.create(snapshot=snap, copies=4)["world_ids"]
+        results = api.batch([{"world_id": w, "steps": 10} for w in branches])
+
+Answers come as msgpack (packed=True, the default), so each state is one NumPy array, (bodies, 6):
+x, y, angle, vx, vy, angular velocity (`bodies` of a result). An error answer raises
+RequestFailed with the server's status, code and field.
+"""
+import base64
+
+import httpx
+import msgpack
+import numpy as np
+
+MSGPACK = "application/msgpack"
+
+
+class RequestFailed(Exception):
+    """The server answered an error: `status`, `code` (e.g. invalid_action), `field` (e.g. actions[0].body)."""
+
+    def __init__(self, status, body):
+        self.status = status
+        self.body = body if isinstance(body, dict) else {}
+        self.code = self.body.get("error")
+        self.field = self.body.get("field")
+        super().__init__(f"{status} {self.code}: {self.body.get('detail', body)}")
+
+
+def bodies(answer):
+    """A world's state from an answer (packed or JSON) as a (bodies, 6) float64 array (a new one)."""
+    state = answer["state"]
+    if "data" in state:
+        return np.frombuffer(state["data"], dtype=state["dtype"]).reshape(state["shape"]).copy()
+    columns = [np.asarray(state["position"], dtype=float), np.asarray(state["rotation"], dtype=float)[:, None],
+               np.asarray(state["velocity"], dtype=float), np.asarray(state["angular_velocity"], dtype=float)[:, None]]
+    return np.hstack(columns)
+
+
+def json_document(snapshot):
+    """A snapshot document with its arrays' bytes as base64 text, as POST /v1/worlds takes it
+    (a binary snapshot converted; a JSON one returned as it is)."""
+    out = {}
+    for key, value in snapshot.items():
+        if isinstance(value, dict) and isinstance(value.get("data"), (bytes, bytearray)):
+            value = {**value, "data": base64.b64encode(value["data"]).decode("ascii")}
+        elif isinstance(value, dict) and key not in ("world",):
+            value = json_document(value)
+        out[key] = value
+    return out
+
+
+class Client:
+    """The worlds routes over one keep-alive connection (`http`: an httpx.Client to use instead,
+    e.g. a test's). Every method returns the answer's body."""
+
+    def __init__(self, base_url="http://127.0.0.1:8000", *, packed=True, timeout=60.0, http=None):
+        self.packed = packed
+        self._own = http is None
+        self.http = http if http is not None else httpx.Client(base_url=base_url, timeout=timeout)
+
+    def close(self):
+        if self._own:
+            self.http.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ---------------------------------------------------------------- routes
+
+    def create(self, scene=None, *, params=None, spec=None, snapshot=None, solver=None, model_k=None, copies=None):
+        """A new world (or `copies` of one: the answer's `world_ids`) from a scene name, a spec or a snapshot."""
+        body = {"scene": scene, "params": params, "spec": spec, "solver": solver, "model_k": model_k,
+                "copies": copies, "snapshot": None if snapshot is None else json_document(snapshot)}
+        return self._call("POST", "/v1/worlds", {k: v for k, v in body.items() if v is not None})
+
+    def get(self, world_id):
+        return self._call("GET", f"/v1/worlds/{world_id}")
+
+    def step(self, world_id, steps=1, actions=None):
+        body = {"steps": steps} if not actions else {"steps": steps, "actions": list(actions)}
+        return self._call("POST", f"/v1/worlds/{world_id}/step", body)
+
+    def batch(self, items):
+        """Step many worlds in one request: items [{"world_id", "steps", "actions"}]; the results, in order."""
+        return self._call("POST", "/v1/batch/step", {"items": list(items)})["results"]
+
+    def snapshot(self, world_id, binary=None):
+        """The world's snapshot document (binary: its arrays as bytes; default: as the client is packed)."""
+        return self._call("GET", f"/v1/worlds/{world_id}/snapshot", packed=self.packed if binary is None else binary)
+
+    def reset(self, world_id):
+        return self._call("POST", f"/v1/worlds/{world_id}/reset", {})
+
+    def delete(self, world_id):
+        response = self.http.delete(f"/v1/worlds/{world_id}")
+        if response.status_code not in (204, 404):
+            raise RequestFailed(response.status_code, _error_body(response))
+
+    def _call(self, method, url, body=None, packed=None):
+        packed = self.packed if packed is None else packed
+        headers = {"accept": MSGPACK if packed else "application/json"}
+        response = self.http.request(method, url, json=body, headers=headers) if body is not None else \
+            self.http.request(method, url, headers=headers)
+        if response.status_code >= 400:
+            raise RequestFailed(response.status_code, _error_body(response))
+        if response.headers.get("content-type", "").startswith(MSGPACK):
+            return msgpack.unpackb(response.content, raw=False)
+        return response.json()
+
+
+def _error_body(response):
+    try:
+        return response.json()
+    except ValueError:
+        return {"detail": response.text[:200]}
