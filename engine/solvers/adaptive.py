@@ -5,67 +5,15 @@ import numpy as np
 
 from engine.joints import apply_joint_impulse
 from engine.options import WorkOptions
-# The plain kernel's per-arbiter solves, so both kernels share one arithmetic.
-from engine.solvers.box2d_lite import (ADAPTIVE_MODE, BIAS, MASS_N, MASS_T, R1X, R1Y, R2X, R2Y, iterate, load_pair,
-                                       pack_points, point_impulses, store_pair)
-from engine.solvers.schedule import level_order
+# The plain passes' lane schedule and group solve, so both share one arithmetic and one order.
+from engine.solvers.box2d_lite import (ADAPTIVE_MODE, LANES, PN0, PN1, PT0, PT1, V1X, V1Y, V2X, V2Y, W1, W2,
+                                       solve_group, iterate, lane_scratch, scheduled_lanes, store_pair,
+                                       unpack_impulses)
 from engine.tolerance import ABSOLUTE, RELATIVE
 
 DEFAULTS = WorkOptions()  # the scene's defaults (engine/options.py) are the solver's
 # The prototype's "convergence freeze" (LEARNING-NOTES.md), as AdaptiveSolver keywords.
 PROTOTYPE = {"min_iterations": 2, "tolerance_factor": 0.1, "relative_tolerance": RELATIVE}
-
-
-@numba.njit(inline="always")
-def _tracked_point(v, a, c, im1, ii1, im2, ii2, arb, packed):
-    """The plain kernel's point solve (accumulated impulses), also returning the point's
-    squared increment and squared accumulated impulse, for judging convergence in the pass."""
-    q = packed[a, c]
-    pn0 = arb.pn[a, c]
-    pt0 = arb.pt[a, c]
-    out = point_impulses(v[0], v[1], v[2], v[3], v[4], v[5], im1, ii1, im2, ii2,
-                 arb.normal[a, 0], arb.normal[a, 1], q[R1X], q[R1Y], q[R2X], q[R2Y],
-                 q[MASS_N], q[MASS_T], q[BIAS], pn0, pt0, arb.friction[a], True)
-    pn, pt = out[6], out[7]
-    arb.pn[a, c] = pn
-    arb.pt[a, c] = pt
-    dn = pn - pn0
-    dt = pt - pt0
-    return out[:6], dn * dn + dt * dt, pn * pn + pt * pt
-
-
-@numba.njit(inline="always")
-def _tracked_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia):
-    """One pass over arbiter a's points; returns its squared increment and squared impulse."""
-    b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a])
-    im1, ii1, im2, ii2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
-    v = load_pair(vel, angvel, b1, b2)
-    inc2 = 0.0
-    p2 = 0.0
-    for c in range(arb.count[a]):
-        v, dinc, dp = _tracked_point(v, a, c, im1, ii1, im2, ii2, arb, packed)
-        inc2 += dinc
-        p2 += dp
-    store_pair(vel, angvel, b1, b2, v)
-    return inc2, p2
-
-
-@numba.njit(inline="always")
-def _tracked_two(a, b, arb, packed, vel, angvel, inv_mass, inv_inertia):
-    """_tracked_one for two independent two-point arbiters, interleaved in straight-line code
-    so their dependency chains overlap."""
-    a1, a2, b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a]), np.uint64(arb.body1[b]), np.uint64(arb.body2[b])
-    ima1, iia1, ima2, iia2 = inv_mass[a1], inv_inertia[a1], inv_mass[a2], inv_inertia[a2]
-    imb1, iib1, imb2, iib2 = inv_mass[b1], inv_inertia[b1], inv_mass[b2], inv_inertia[b2]
-    va = load_pair(vel, angvel, a1, a2)
-    vb = load_pair(vel, angvel, b1, b2)
-    va, inc_a0, p_a0 = _tracked_point(va, a, 0, ima1, iia1, ima2, iia2, arb, packed)
-    vb, inc_b0, p_b0 = _tracked_point(vb, b, 0, imb1, iib1, imb2, iib2, arb, packed)
-    va, inc_a1, p_a1 = _tracked_point(va, a, 1, ima1, iia1, ima2, iia2, arb, packed)
-    vb, inc_b1, p_b1 = _tracked_point(vb, b, 1, imb1, iib1, imb2, iib2, arb, packed)
-    store_pair(vel, angvel, a1, a2, va)
-    store_pair(vel, angvel, b1, b2, vb)
-    return inc_a0 + inc_a1, p_a0 + p_a1, inc_b0 + inc_b1, p_b0 + p_b1
 
 
 @numba.njit(inline="always")
@@ -91,61 +39,76 @@ def gravity_tolerances(arb, inv_mass, tolerance_factor, gravity_impulse):
 
 
 @numba.njit(cache=True)
+def lane_tolerances(members, pairs, arb, inv_mass, tolerance_factor, gravity_dt, n_bodies):
+    """Per lane of scheduled_lanes' groups: its arbiter's absolute tolerance (gravity_tolerances),
+    and the two bodies whose touches make it stale, a static body (or an empty lane's) as the
+    slot n_bodies, which no solve writes."""
+    limit = gravity_tolerances(arb, inv_mass, tolerance_factor, gravity_dt)
+    n_groups = members.shape[0]
+    tol = np.zeros((n_groups, LANES))
+    moved = np.full((n_groups, 2 * LANES), n_bodies, np.uint64)
+    for g in range(n_groups):
+        for l in range(LANES):
+            if members[g, l] < 0:
+                continue
+            tol[g, l] = limit[np.uint64(members[g, l])]
+            for k in (l, LANES + l):
+                b = np.uint64(pairs[g, k])
+                if inv_mass[b] != 0.0:
+                    moved[g, k] = b
+    return tol, moved
+
+
+@numba.njit(cache=True)
 def iterate_adaptive(arb, jt, bodies, min_iterations, max_iterations, tolerance_factor, gravity_dt, solve_mask,
                      joint_mask, check_every=1, rejoin=True, relative_tolerance=RELATIVE):
     """Up to `max_iterations` passes over the arbiters in solve_mask that have not converged, and
     every pass over the joints in joint_mask; arbiters outside solve_mask (accepted predictions, a
-    sleeping island) are left alone. Returns (arbiter passes, arbiters frozen at the end, passes run)."""
-    vel, angvel, inv_mass, inv_inertia = bodies.vel, bodies.angvel, bodies.inv_mass, bodies.inv_inertia
-    n_arb = arb.body1.shape[0]
-    n_joint = jt.body1.shape[0]
-    order, starts = level_order(arb.body1, arb.body2, inv_mass, vel.shape[0])
-    packed = pack_points(arb)
-    # Sequence numbers order the solves of the step. frozen_at[a]: when a froze (-1: still
-    # iterating); touched[b]: the last solve that had not converged and moved body b.
-    frozen_at = np.full(n_arb, -1, np.int64)
-    touched = np.full(vel.shape[0] + 1, -1, np.int64)
+    sleeping island) are left alone. Returns (arbiter passes, arbiters frozen at the end, passes run).
 
-    # The bodies whose touches make an arbiter stale: a static body never moves, so it reads
-    # the extra slot past the bodies, which no solve writes.
-    moved1 = np.empty(n_arb, np.uint64)
-    moved2 = np.empty(n_arb, np.uint64)
-    for a in range(n_arb):
-        b1, b2 = arb.body1[a], arb.body2[a]
-        moved1[a] = b1 if inv_mass[b1] != 0.0 else vel.shape[0]
-        moved2[a] = b2 if inv_mass[b2] != 0.0 else vel.shape[0]
-    # The tolerance's parts: relative to ||P||, and each arbiter's share of a step of gravity.
+    The passes are box2d-lite's lane passes (scheduled_lanes' groups, level by level): a frozen
+    arbiter's lane is solved with its group and not stored, and a group whose lanes are all
+    frozen is skipped."""
+    vel, angvel, inv_mass = bodies.vel, bodies.angvel, bodies.inv_mass
+    n_bodies = vel.shape[0]
+    n_joint = jt.body1.shape[0]
+    members, pairs, consts, impulses = scheduled_lanes(arb, bodies, solve_mask)
+    n_groups = members.shape[0]
+    tol, moved = lane_tolerances(members, pairs, arb, inv_mass, tolerance_factor, gravity_dt, n_bodies)
     relative_tol = tolerance_factor * relative_tolerance
-    gravity_tol = gravity_tolerances(arb, inv_mass, tolerance_factor, gravity_dt)
-    todo = np.empty(n_arb, np.int64)
-    todo_starts = np.empty(starts.shape[0], np.int64)
+    tol2 = tol * tol
+    # Solves are ordered by (pass, group), and a group's lanes share no dynamic body.
+    # frozen_at[g, l]: when lane l froze (-1: still iterating); touched[b]: the last solve that
+    # had not converged and moved body b.
+    frozen_at = np.full((n_groups, LANES), -1, np.int64)
+    touched = np.full(n_bodies + 1, -1, np.int64)
+    active = np.zeros((n_groups, LANES), np.bool_)
+    group_active = np.zeros(n_groups, np.bool_)
+    lanes = lane_scratch()
     arbiter_passes = 0
     frozen = 0
     passes = 0
-    seq = 0
-    count = arb.count
     judge = True
     n_todo = 0
     for it in range(max_iterations):
-        # This pass's arbiters, grouped by level: the unfrozen, and (with rejoin) the frozen
-        # whose bodies were touched after they froze. After an unjudged pass nothing froze
-        # or went stale (check_every > 1), so the list stands.
+        # This pass's lanes: the unfrozen, and (with rejoin) the frozen whose bodies were touched
+        # after they froze. After an unjudged pass nothing froze or went stale (check_every > 1),
+        # so the lanes stand.
         if judge:
             n_todo = 0
-            for lv in range(starts.shape[0] - 1):
-                todo_starts[lv] = n_todo
-                for k in range(starts[lv], starts[lv + 1]):
-                    # Branch-free: whether an arbiter is frozen or stale is data, and
-                    # mispredicted branches here cost as much as a sparse pass's solves.
-                    a = np.uint64(order[k])
-                    at = frozen_at[a]
-                    stale = (touched[moved1[a]] > at) | (touched[moved2[a]] > at)
-                    take = solve_mask[a] & ((at < 0) | (rejoin & stale))
+            for g in range(n_groups):
+                any_lane = False
+                for l in range(LANES):
+                    # Branch-free: whether a lane is frozen or stale is data.
+                    at = frozen_at[g, l]
+                    stale = (touched[moved[g, l]] > at) | (touched[moved[g, LANES + l]] > at)
+                    take = (members[g, l] >= 0) & ((at < 0) | (rejoin & stale))
                     frozen -= take & (at >= 0)
-                    frozen_at[a] = -1 if take else at
-                    todo[n_todo] = a
+                    frozen_at[g, l] = -1 if take else at
+                    active[g, l] = take
                     n_todo += take
-            todo_starts[starts.shape[0] - 1] = n_todo
+                    any_lane |= take
+                group_active[g] = any_lane
         if n_todo == 0 and n_joint == 0:
             break
         passes += 1
@@ -153,47 +116,44 @@ def iterate_adaptive(arb, jt, bodies, min_iterations, max_iterations, tolerance_
         # Judged from the minimum on, every check_every passes; after the last it would not matter.
         judge = it + 1 >= min_iterations and it + 1 < max_iterations \
             and (it + 1 - min_iterations) % check_every == 0
-        for lv in range(todo_starts.shape[0] - 1):
-            k = todo_starts[lv]
-            end = todo_starts[lv + 1]
-            while k < end:
-                a = np.uint64(todo[k])
-                if k + 1 < end and count[a] == 2 and count[todo[k + 1]] == 2:
-                    b = np.uint64(todo[k + 1])
-                    inc_a, p_a, inc_b, p_b = _tracked_two(a, b, arb, packed, vel, angvel, inv_mass,
-                                                          inv_inertia)
-                    if judge:
-                        seq += 1
-                        if below_tolerance(inc_a, p_a, relative_tol, gravity_tol[a]):
-                            frozen_at[a] = seq
-                            frozen += 1
-                        else:
-                            touched[np.uint64(arb.body1[a])] = seq
-                            touched[np.uint64(arb.body2[a])] = seq
-                        seq += 1
-                        if below_tolerance(inc_b, p_b, relative_tol, gravity_tol[b]):
-                            frozen_at[b] = seq
-                            frozen += 1
-                        else:
-                            touched[np.uint64(arb.body1[b])] = seq
-                            touched[np.uint64(arb.body2[b])] = seq
+        for g in range(n_groups):
+            if not group_active[g]:
+                continue
+            imp = impulses[g]
+            solve_group(lanes, pairs[g], consts[g], imp, vel, angvel, True)
+            seq = it * n_groups + g
+            for l in range(LANES):
+                if not active[g, l]:
+                    continue
+                if judge:
+                    dn0 = lanes[PN0 * LANES + l] - imp[PN0 * LANES + l]
+                    dt0 = lanes[PT0 * LANES + l] - imp[PT0 * LANES + l]
+                    dn1 = lanes[PN1 * LANES + l] - imp[PN1 * LANES + l]
+                    dt1 = lanes[PT1 * LANES + l] - imp[PT1 * LANES + l]
+                    inc2 = (0.0 + (dn0 * dn0 + dt0 * dt0)) + (dn1 * dn1 + dt1 * dt1)
+                    if relative_tol == 0.0:
+                        # below_tolerance without the impulse's norm, which a zero factor ignores.
+                        converged = inc2 < tol2[g, l]
                     else:
-                        seq += 2
-                    k += 2
-                else:
-                    inc_a, p_a = _tracked_one(a, arb, packed, vel, angvel, inv_mass, inv_inertia)
-                    seq += 1
-                    if judge:
-                        if below_tolerance(inc_a, p_a, relative_tol, gravity_tol[a]):
-                            frozen_at[a] = seq
-                            frozen += 1
-                        else:
-                            touched[np.uint64(arb.body1[a])] = seq
-                            touched[np.uint64(arb.body2[a])] = seq
-                    k += 1
+                        pn0, pt0 = lanes[PN0 * LANES + l], lanes[PT0 * LANES + l]
+                        pn1, pt1 = lanes[PN1 * LANES + l], lanes[PT1 * LANES + l]
+                        p2 = (0.0 + (pn0 * pn0 + pt0 * pt0)) + (pn1 * pn1 + pt1 * pt1)
+                        converged = below_tolerance(inc2, p2, relative_tol, tol[g, l])
+                    if converged:
+                        frozen_at[g, l] = seq
+                        frozen += 1
+                    else:
+                        touched[np.uint64(pairs[g, l])] = seq
+                        touched[np.uint64(pairs[g, LANES + l])] = seq
+                for r in range(PT1 + 1):
+                    imp[r * LANES + l] = lanes[r * LANES + l]
+                store_pair(vel, angvel, pairs[g, l], pairs[g, LANES + l],
+                           (lanes[V1X * LANES + l], lanes[V1Y * LANES + l], lanes[W1 * LANES + l],
+                            lanes[V2X * LANES + l], lanes[V2Y * LANES + l], lanes[W2 * LANES + l]))
         for j in range(n_joint):
             if joint_mask[j]:
                 apply_joint_impulse(jt, j, bodies)
+    unpack_impulses(members, impulses, arb)
     return arbiter_passes, frozen, passes
 
 
@@ -233,6 +193,7 @@ class AdaptiveSolver:
         self.max_iterations = None if max_iterations is None else _check_count(max_iterations, "max_iterations", 0)
         self.tolerance_factor = _check_number(tolerance_factor, "tolerance_factor")
         self.relative_tolerance = _check_number(relative_tolerance, "relative_tolerance")
+        self._plan_key = self._plan = None  # pass_plan's last plan and what it was built for
 
     def __repr__(self):
         return (f"AdaptiveSolver(min_iterations={self.min_iterations}, max_iterations={self.max_iterations}, "
@@ -265,9 +226,14 @@ class AdaptiveSolver:
         """passes.masked_passes' plan for this solver in `world`, after `done` passes over every
         arbiter have run elsewhere (a learned solver's cheap passes): those count towards the
         minimum, and judging starts no earlier than the first pass run here."""
-        gravity_dt = float(np.hypot(world.gravity[0], world.gravity[1])) * world.dt
-        return (ADAPTIVE_MODE, max(1, self.min_iterations - done), self.tolerance_factor, gravity_dt, self.check_every,
-                self.rejoin, self.relative_tolerance)
+        key = (*world.gravity.tolist(), world.dt, done)
+        if key != self._plan_key:
+            # Built again only when gravity or the step changes (a NumPy call on scalars costs a
+            # microsecond, a tenth of a small scene's passes).
+            gravity_dt = float(np.hypot(key[0], key[1])) * world.dt
+            self._plan_key, self._plan = key, (ADAPTIVE_MODE, max(1, self.min_iterations - done), self.tolerance_factor,
+                                               gravity_dt, self.check_every, self.rejoin, self.relative_tolerance)
+        return self._plan
 
     @staticmethod
     def stats(n_arb, asleep, passes, frozen):

@@ -76,25 +76,9 @@ def point_impulses(v1x, v1y, w1, v2x, v2y, w2, im1, ii1, im2, ii2, nx, ny, r1x, 
     return v1x, v1y, w1, v2x, v2y, w2, pn, pt
 
 
-# Per-point constants of the pass, packed contiguously: lever arms, effective masses, bias.
+# Per-point constants of the pass (rows of a lane group's, scheduled_lanes): lever arms, effective
+# masses, bias.
 R1X, R1Y, R2X, R2Y, MASS_N, MASS_T, BIAS = range(7)
-POINT_WIDTH = 8
-
-
-@numba.njit(cache=True)
-def pack_points(arb):
-    n = arb.body1.shape[0]
-    packed = np.empty((n, 2, POINT_WIDTH))
-    for a in range(n):
-        for c in range(arb.count[a]):
-            packed[a, c, R1X] = arb.r1[a, c, 0]
-            packed[a, c, R1Y] = arb.r1[a, c, 1]
-            packed[a, c, R2X] = arb.r2[a, c, 0]
-            packed[a, c, R2Y] = arb.r2[a, c, 1]
-            packed[a, c, MASS_N] = arb.mass_n[a, c]
-            packed[a, c, MASS_T] = arb.mass_t[a, c]
-            packed[a, c, BIAS] = arb.bias[a, c]
-    return packed
 
 
 @numba.njit(inline="always")
@@ -232,7 +216,7 @@ def _lane_point(v, q, l, row, pn, pt, accumulate_impulses):
 
 
 @numba.njit(inline="always")
-def _solve_group(lanes, bodies, q, imp, vel, angvel, accumulate_impulses):
+def solve_group(lanes, bodies, q, imp, vel, angvel, accumulate_impulses):
     """One pass over a group's arbiters (its rows flat, as in _lane_point) into `lanes`, storing
     nothing else. Each lane does one arbiter's scalar arithmetic in the same order; both points
     are always solved, and a one-point arbiter keeps its first point's velocities (a select:
@@ -253,6 +237,10 @@ def _solve_group(lanes, bodies, q, imp, vel, angvel, accumulate_impulses):
         lanes[PN1 * LANES + l], lanes[PT1 * LANES + l] = p1[6], p1[7]
 
 
+# The name certified.py imports it by (a private name: import solve_group instead).
+_solve_group = solve_group
+
+
 @numba.njit(cache=True)
 def lane_pass(members, bodies, consts, impulses, vel, angvel, accumulate_impulses):
     """One pass of sequential impulses over scheduled_lanes' groups, in order (level by level).
@@ -260,7 +248,7 @@ def lane_pass(members, bodies, consts, impulses, vel, angvel, accumulate_impulse
     so two lanes storing the same one store the same numbers."""
     lanes = lane_scratch()
     for g in range(members.shape[0]):
-        _solve_group(lanes, bodies[g], consts[g], impulses[g], vel, angvel, accumulate_impulses)
+        solve_group(lanes, bodies[g], consts[g], impulses[g], vel, angvel, accumulate_impulses)
         for r in range((PT1 + 1) * LANES):  # the impulse rows, the same in both
             impulses[g, r] = lanes[r]
         for l in range(LANES):

@@ -3,8 +3,6 @@ that share no dynamic body commute, so each level's arbiters are independent."""
 import numba
 import numpy as np
 
-from engine.counting_sort import counting_order
-
 
 @numba.njit(cache=True)
 def levels(body1, body2, inv_mass, n_bodies, mask=None):
@@ -32,12 +30,3 @@ def levels(body1, body2, inv_mass, n_bodies, mask=None):
         if lv > top:
             top = lv
     return level, top
-
-
-@numba.njit(cache=True)
-def level_order(body1, body2, inv_mass, n_bodies):
-    """(order, level_starts): arbiter indices grouped by level; level k is
-    order[level_starts[k]:level_starts[k + 1]], in original order within a level."""
-    level, top = levels(body1, body2, inv_mass, n_bodies)
-    order, starts = counting_order(level, top + 1)
-    return order, starts[1:]
