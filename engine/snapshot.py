@@ -97,31 +97,50 @@ def world_from(snap, solver=None):
 
 # ------------------------------------------------------------------ the state hash
 
-_SCENE_TEXTS = {}  # id(scene) -> (weak reference, its text): a scene is written once
+_SCENE_TEXTS = {}  # id(scene) -> (weak reference, its text, the text's digest): a scene is written once
 _KNOWN = OrderedDict()  # scene text -> Scene, the most recently decoded last
 _KNOWN_LOCK = threading.Lock()  # decode runs on several service threads
 
 
 def state_hash(world):
     """A hash of everything the next step depends on (the scene, the solver's kind and model, every
-    carried array; not the step count): equal hashes mean equal continuations. 32 hex digits."""
+    carried array; not the step count): equal hashes mean equal continuations. 32 hex digits.
+
+    It reads the stores whole (the body block, the arbiters' and the joints' flat stores), which
+    hold exactly the carried arrays' bits in the layout LAYOUT_HASH names, plus what the scene
+    fixes: a few buffer updates, where a snapshot's named arrays are some forty."""
     h = hashlib.blake2b(digest_size=16)
     solver = world.solver
-    h.update(f"{LAYOUT_HASH}|{type(solver).__name__}|{getattr(solver, 'model_version', None)}|".encode())
-    h.update(scene_text(world.scene).encode())
-    _update(h, carried.carried_views(world))
+    h.update(f"{LAYOUT_HASH}|{type(solver).__name__}|{getattr(solver, 'model_version', None)}|"
+             f"{_scene_memo(world.scene)[2]}|".encode())
+    h.update(world.body_block)
+    h.update(world.flat_arbiters())
+    h.update(world.flat_joints())
+    rest = {}
+    if world.sleep is not None:
+        rest.update((f"sleep.{name}", getattr(world.sleep, name)) for name, _, _ in carried.SLEEP_FIELDS)
+    for prefix in carried.CARRIERS:
+        take_state = getattr(getattr(world, prefix), "carried_state", None)
+        if take_state is not None:
+            rest.update((f"{prefix}.{key}", np.asarray(value)) for key, value in take_state().items())
+    _update(h, rest)
     return h.hexdigest()
 
 
 def scene_text(scene):
     """The scene's impulse-scene/1 mapping as canonical JSON text (kept per scene object)."""
+    return _scene_memo(scene)[1]
+
+
+def _scene_memo(scene):
     kept = _SCENE_TEXTS.get(id(scene))
     if kept is not None and kept[0]() is scene:
-        return kept[1]
+        return kept
     text = json.dumps(scene.to_dict(), sort_keys=True, separators=(",", ":"), allow_nan=False)
     key = id(scene)
-    _SCENE_TEXTS[key] = (weakref.ref(scene, lambda _ref: _SCENE_TEXTS.pop(key, None)), text)
-    return text
+    kept = _SCENE_TEXTS[key] = (weakref.ref(scene, lambda _ref: _SCENE_TEXTS.pop(key, None)), text,
+                                hashlib.sha256(text.encode()).hexdigest())
+    return kept
 
 
 def checksum(snap):

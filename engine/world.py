@@ -237,8 +237,9 @@ class World:
         self.joints.p[:] = joint_p
 
     def is_finite(self):
-        return bool(np.isfinite(self.pos).all() and np.isfinite(self.angle).all()
-                    and np.isfinite(self.vel).all() and np.isfinite(self.angvel).all())
+        # The whole body block in one call: its other fields (sizes, inverse masses, friction) are
+        # finite by the scene's checks, so this is the poses' and velocities' finiteness.
+        return bool(np.isfinite(self.body_block).all())
 
     # ------------------------------------------------------------------- step
 
