@@ -27,10 +27,14 @@ class GroupRun:
         run gets its turn whatever the slices (in a worker thread)."""
         start = time.perf_counter()
         runs = self.runs
-        while any(run.runnable for run in runs):
+        idle = 0  # runs passed over in a row: a whole round of them and none can step
+        while runs and idle < len(runs):
             run = runs[self._cursor]
             self._cursor = (self._cursor + 1) % len(runs)
-            if run.runnable:
-                run.step_once()
-                if time.perf_counter() - start >= seconds:
-                    return
+            if not run.runnable:
+                idle += 1
+                continue
+            idle = 0
+            run.step_once()
+            if time.perf_counter() - start >= seconds:
+                return

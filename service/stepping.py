@@ -38,9 +38,9 @@ def step_slice(run, entry, gate):
 
 def group_slice(group, entries, gate):
     """One slice of a batch (service/group_run.py) on a stepping thread, within the gate; the list
-    then shows where each world got. Runs that ended here note their state hashes and write their
-    last cases past the gate; returns {index of a run: OSError} for the writes that failed (their
-    cases are kept), so one world's full buffer fails no other."""
+    then shows where each world got. Runs that ended in it note their state hashes; those with no
+    cases to write are flushed here (nothing to wait for), and the indexes of the others are
+    returned, for the caller to write all at once (the buffer commits them together)."""
     runs = group.runs
     with gate:
         moving = [i for i, run in enumerate(runs) if run.runnable]
@@ -50,13 +50,21 @@ def group_slice(group, entries, gate):
         ending = [i for i, run in enumerate(runs) if run.finished and not run.ended]
         for i in ending:
             runs[i].end()
-    failed = {}
+    writing = []
     for i in ending:
-        try:
+        if has_cases(runs[i]):
+            writing.append(i)
+        else:
             runs[i].flush()
-        except OSError as exc:  # learner.buffer.BufferUnavailable
-            failed[i] = exc
-    return failed
+    return writing
+
+
+def has_cases(run):
+    """Whether the run's solver may hold cases to write (one that cannot say is assumed to)."""
+    if not run.flushable:
+        return False
+    pending = getattr(run.world.solver, "pending_cases", None)
+    return pending is None or pending() > 0
 
 
 async def writing(entry, run, in_thread, fn, *args):
@@ -98,7 +106,10 @@ def check_steppable(entry, settings):
 
 
 def parse_actions(world, actions, field="actions"):
-    """engine.actions.Actions of a request's actions for `world`, or ApiError(422) naming the field."""
+    """engine.actions.Actions of a request's actions for `world` (None for none), or ApiError(422)
+    naming the field."""
+    if not actions:
+        return None
     try:
         return Actions.parse(world, [a.model_dump(exclude_none=True) for a in actions or ()], field)
     except SceneError as exc:

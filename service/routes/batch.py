@@ -8,6 +8,7 @@ each other). Items that cannot step (no such world, a world named twice, too man
 action, a world not finite or over its budgets) are answered with the error a single request
 would get, naming the item's field (`items[3].actions[0].body`), and change nothing.
 """
+import asyncio
 from contextlib import AsyncExitStack
 
 from fastapi import APIRouter, Request
@@ -18,8 +19,7 @@ from service.learning import FLUSH_STEPS
 from service.packing import MSGPACK_CONTENT, answer, wants_msgpack
 from service.schemas import ERROR_RESPONSES, BatchRequest, BatchStepped, ErrorResponse
 from service.state import Service
-from service.stepping import (buffer_unavailable, check_steppable, flush, flush_dropped, group_slice, parse_actions,
-                              stepped_body)
+from service.stepping import check_steppable, flush, flush_dropped, group_slice, parse_actions, stepped_body
 from service.world_store import RequestWork, StepRun
 
 router = APIRouter(prefix="/v1/batch", route_class=StrictJSONRoute, responses=ERROR_RESPONSES, tags=["batch"])
@@ -109,27 +109,39 @@ async def _run(http, svc, items, entries, results):
     group = GroupRun([runs[i] for i in order])
     try:
         while not group.finished:
-            failed = await svc.in_step_worker(group_slice, group, [entries[i] for i in order], svc.step_gate)
-            for k, exc in failed.items():
-                i = order[k]
-                entries[i].unflushed = True
-                results[i] = _failed(items[i].world_id, buffer_unavailable(entries[i], runs[i], exc))
-            for i in order:
-                if runs[i].flush_due and not runs[i].finished and results[i] is None:
-                    await write(i)
+            ending = await svc.in_step_worker(group_slice, group, [entries[i] for i in order], svc.step_gate)
+            # The ended runs' last cases, written together: the buffer commits them in one transaction.
+            await asyncio.gather(*(write(order[k]) for k in ending))
+            await asyncio.gather(*(write(i) for i in order
+                                   if runs[i].flush_due and not runs[i].finished and results[i] is None))
             if not group.finished and await http.is_disconnected():
                 for i in order:
                     if not runs[i].finished:
                         runs[i].stopped = "client_gone"  # nobody will read the answer: free the thread
+        await asyncio.gather(*(write(i) for i in order
+                               if results[i] is None and (runs[i].flush_due or runs[i].stopped == "client_gone")))
         for i in order:
-            if results[i] is None and (runs[i].flush_due or runs[i].stopped == "client_gone"):
-                await write(i)
             if results[i] is None:
                 entries[i].unflushed = False
-    finally:
+    except BaseException:
         for i in order:
             entries[i].refresh()  # a slice may not have published its last steps
+        raise
+    finally:
+        totals = {}
+        for i in order:
             if runs[i].done:
-                svc.metrics.record_steps(entries[i].solver, runs[i].stats())
+                _add(totals.setdefault(entries[i].solver, {}), runs[i].stats())
+        for solver, stats in totals.items():  # once per solver kind: the counters' labels cost per call
+            svc.metrics.record_steps(solver, stats)
     return {i: runs[i] for i in order}
+
+
+def _add(totals, stats):
+    """Sum a run's StepStats-shaped counts into `totals`."""
+    for key in ("steps", "arbiters", "learned", "converged"):
+        totals[key] = totals.get(key, 0) + stats.get(key, 0)
+    reasons = totals.setdefault("deferral_reasons", {})
+    for reason, count in stats["deferral_reasons"].items():
+        reasons[reason] = reasons.get(reason, 0) + count
 
