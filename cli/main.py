@@ -21,6 +21,7 @@ BENCHES = {
     "certified": ("bench.certified_speed", "the certified solve against plain passes to the same certificate"),
     "stability": ("bench.stability_table", "the hard-case suite with every method"),
     "service": ("bench.service_load", "concurrent HTTP clients stepping worlds"),
+    "worlds": ("bench.worlds_batch", "a batch step against separate requests; a snapshot and its restore"),
     "speed-vs-error": ("bench.report", "the speed-against-error report"),
     "online": ("bench.online_loop", "the hybrid's deferral, buffer cost and retraining loop"),
     "graph-study": ("bench.graph_study", "a study: message passing over the contact graph at low K"),
