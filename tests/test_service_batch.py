@@ -129,3 +129,20 @@ def test_ten_thousand_tiny_items_are_refused_and_healthz_keeps_answering(tmp_pat
     assert huge.status_code == 422 and huge.json()["field"] == "items"
     assert bounded.status_code == 200 and all(x["status"] == 200 for x in bounded.json()["results"])
     assert answers and set(answers) == {200}
+
+
+def test_bench_worlds_runs_end_to_end(tmp_path):
+    # A smoke run of `hybrid-impulse bench worlds` (tiny sizes); its numbers are for the command.
+    import json
+
+    from cli.main import main
+
+    out = tmp_path / "worlds.json"
+    assert main(["bench", "worlds", "--worlds", "4", "--repeats", "1", "--snapshot-scene", "pyramid_5",
+                 "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    batch, snap = result["batch"], result["snapshot"]
+    assert batch["worlds"] == 4 and batch["separate_ms"] > 0 and batch["batch_json_ms"] > 0
+    assert batch["batch_over_separate"] > 0 and batch["batch_msgpack_world_steps_per_s"] > 0
+    assert snap["bodies"] == 16 and snap["json_bytes"] > snap["msgpack_bytes"] > 0
+    assert all(snap[f"{name}_ms"] > 0 for name in ("take_write_json", "read_restore_msgpack", "http_restore"))

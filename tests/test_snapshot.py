@@ -130,6 +130,16 @@ def test_sleeping_islands_are_carried(name, method):
     assert asleep > 0, "nothing slept: the sleep state was not exercised"
 
 
+@pytest.mark.parametrize("kind", SOLVERS)
+@pytest.mark.parametrize("name", ["pyramid_11", "bomb_stack"])
+def test_a_certified_world_continues_bit_for_bit(name, kind):
+    # box2d-lite's certified solve (passes until every contact is certified) carries nothing of its own.
+    scene = solver_scene(name, "box2d-lite", {"certify": True})
+    world = World(scene, solver=solver_for(kind, scene))
+    for _ in moments(world):
+        follow(world, copy_through_documents(take(world), kind, binary=False))
+
+
 def test_restoring_in_place_rewinds_a_world():
     scene = solver_scene("bomb_pyramid", "box2d-lite")
     world = World(scene, solver=solver_for("hybrid", scene))
