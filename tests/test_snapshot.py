@@ -173,3 +173,27 @@ def test_the_hash_tells_states_apart():
     other = World(scene, solver=solver_for("hybrid", scene))
     other.step(30)
     assert state_hash(other) != state_hash(world)  # the solver is part of what the next step depends on
+
+
+@pytest.mark.parametrize("name, method, kind, dropped", [
+    ("bomb_stack", "box2d-lite", "analytic", "arbiters.pt"),
+    ("pendulum", "box2d-lite", "analytic", "joints.p"),
+    ("tall_stack", "soft-step", "analytic", "method.need"),
+    ("pyramid", "box2d-lite", "hybrid", "solver.island_streak"),
+])
+def test_a_snapshot_without_a_carrier_does_not_continue(name, method, kind, dropped):
+    # The other side of the continuation tests: each carrier decides some catalog scene's future,
+    # so a snapshot that left it out would be caught (the moment it matters: the scene's last).
+    scene = solver_scene(name, method)
+    world = World(scene, solver=solver_for(kind, scene))
+    for _ in moments(world):
+        pass
+    snap = take(world)
+    snap.arrays[dropped] = np.zeros_like(snap.arrays[dropped])
+    if dropped == "solver.island_streak":
+        snap.arrays["solver.island_size"] = np.zeros_like(snap.arrays["solver.island_size"])
+    copy = world_from(snap, solver=solver_for(kind, scene))
+    for _ in range(FOLLOW):
+        world.step()
+        copy.step()
+    assert copy.pos.tobytes() != world.pos.tobytes() or copy.vel.tobytes() != world.vel.tobytes()
