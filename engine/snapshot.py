@@ -44,8 +44,9 @@ CARRIER_DTYPES = ("<f8", "<i8", "|b1")
 CARRIER_NDIM = 2
 # The caller's strings: at most this many, each at most this long.
 MAX_INFO, MAX_INFO_CHARS = 8, 200
-# Scenes recognised by their text without validating them again (branching restores one scene often).
-KNOWN_SCENES = 64
+# Scenes recognised by their text without validating them again (branching restores one scene often):
+# at most this many, of at most this many characters each (8 MiB in all).
+KNOWN_SCENES, KNOWN_SCENE_CHARS = 64, 128 * 1024
 
 
 @dataclass
@@ -239,10 +240,11 @@ def _scene(text, max_bodies):
         raise SnapshotError(f"scene.{exc.field}" if exc.field else "scene", exc.message) from None
     except (OverflowError, RecursionError, TypeError):  # e.g. a 400-digit integer where a float goes
         raise SnapshotError("scene", "holds a value no scene field can take") from None
-    with _KNOWN_LOCK:
-        _KNOWN[text] = scene
-        if len(_KNOWN) > KNOWN_SCENES:
-            _KNOWN.popitem(last=False)
+    if len(text) <= KNOWN_SCENE_CHARS:
+        with _KNOWN_LOCK:
+            _KNOWN[text] = scene
+            if len(_KNOWN) > KNOWN_SCENES:
+                _KNOWN.popitem(last=False)
     return scene
 
 
