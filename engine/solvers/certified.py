@@ -15,9 +15,9 @@ import numpy as np
 
 from engine.joints import apply_joint_impulse
 from engine.solvers.box2d_lite import (BIAS, CERTIFIED_MODE, IM1, II1, IM2, II2, LANES, MU, NX, NY, POINT_ROW, PN0,
-                                       PN1, PT0, PT1, R1X, R1Y, R2X, R2Y, V1X, V1Y, V2X, V2Y, W1, W2, _solve_group,
+                                       PN1, PT0, PT1, R1X, R1Y, R2X, R2Y, V1X, V1Y, V2X, V2Y, W1, W2,
                                        apply_pair, lane_pass, lane_scratch, load_pair, max_of, min_of, point_impulses,
-                                       scheduled_lanes, store_pair, unpack_impulses)
+                                       scheduled_lanes, solve_group, store_pair, unpack_impulses)
 from engine.tolerance import tolerance
 
 # The certificate, in units of METRICS.md's absolute part (0.01 m_eff |g| dt); the hybrid's too.
@@ -93,7 +93,7 @@ def lane_uncertified(members, pairs, consts, impulses, vel, angvel, limits):
     lanes = lane_scratch()
     failed = 0
     for g in range(members.shape[0]):
-        _solve_group(lanes, pairs[g], consts[g], impulses[g], vel, angvel, True)
+        solve_group(lanes, pairs[g], consts[g], impulses[g], vel, angvel, True)
         for l in range(LANES):
             change2 = 0.0
             for r in range(4):
