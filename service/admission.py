@@ -18,8 +18,11 @@ CHUNK_ROWS = 64
 
 
 def passes_per_step(world):
-    """Contact passes one step makes over each arbiter: iterations, or substeps x (biased + relax)."""
+    """Contact passes one step makes over each arbiter, at most: iterations, a certified scene's
+    max_iterations, or substeps x (biased + relax)."""
     options = world.scene.solver
+    if getattr(options, "certify", False):
+        return max(1, int(options.max_iterations))
     if isinstance(options, SoftStepOptions):
         return max(1, options.substeps * (options.iterations + options.relax_iterations))
     return max(1, int(world.iterations))

@@ -183,6 +183,9 @@ class StepStats(BaseModel):
     deferral_reasons: dict[str, int]
     elapsed_ms: float = Field(description="time spent stepping, excluding HTTP")
     work: int = Field(0, description="work spent: bodies plus arbiters x solver passes, summed over the steps")
+    passes: int | None = Field(None, description="a certified world: contact passes run, summed over the steps")
+    uncertified: int | None = Field(None, description="a certified world: arbiters left uncertified at the "
+                                                      "pass cap, summed over the steps")
 
 
 class ContactPoint(BaseModel):

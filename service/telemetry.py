@@ -37,6 +37,10 @@ class ServiceMetrics:
                                 "arbiter solves the cheap passes had converged (no network call)", ("solver",))
         self.deferred = metric(Counter, "arbiters_deferred_total", "arbiter solves deferred to the analytic solver",
                                ("solver", "reason"))
+        self.passes = metric(Counter, "contact_passes_total", "contact passes run by certified worlds' steps",
+                             ("solver",))
+        self.uncertified = metric(Counter, "arbiters_uncertified_total",
+                                  "arbiters certified worlds' steps left uncertified at the pass cap", ("solver",))
         self.worlds = metric(Gauge, "worlds", "live worlds")
         self.worlds_expired = metric(Counter, "worlds_expired_total", "worlds deleted after sitting idle")
         self.buffer_cases = metric(Gauge, "buffer_cases", "cases in the deferral buffer")
@@ -58,6 +62,9 @@ class ServiceMetrics:
         self.converged.labels(solver).inc(stats.get("converged", 0))
         for reason, count in stats["deferral_reasons"].items():
             self.deferred.labels(solver, reason).inc(count)
+        if stats.get("passes") is not None:
+            self.passes.labels(solver).inc(stats["passes"])
+            self.uncertified.labels(solver).inc(stats.get("uncertified") or 0)
 
     def render(self, *, worlds, buffer_cases=None, buffer_budget=None, model_version=None, jobs=None):
         """The exposition text, with the gauges set to the values the scrape passes in."""

@@ -19,8 +19,10 @@ from service.errors import ApiError
 
 # Worlds dropped (deleted or expired) whose solver may still hold cases a failed flush kept.
 MAX_DROPPED = 1024
-# A step's counts summed over a request, in StepStats' order.
+# A step's counts summed over a request, in StepStats' order; a certified world's step also
+# reports the passes it ran and the arbiters it left uncertified (CERTIFIED_COUNTS).
 COUNTED = ("arbiters", "contacts", "learned", "converged", "deferred")
+CERTIFIED_COUNTS = ("passes", "uncertified")
 
 
 @dataclass(eq=False)
@@ -172,7 +174,8 @@ class StepRun:
     """One world's part of a step request, advanced step by step (`step_once`, or `advance` in
     slices), with its totals, its work, its actions and why it stopped.
 
-    Work is counted as bodies plus arbiters x passes per step. The run stops early, with the
+    Work is counted as bodies plus arbiters x passes per step (the passes a certified step ran,
+    else the world's fixed passes). The run stops early, with the
     state it reached, once the request's work (`budget`, a RequestWork shared by the worlds of
     one request; by default its own of `max_request_work`) is spent ("request_work") or a step
     leaves the world over its per-world budgets ("world_budget"). `actions` (engine.actions.Actions)
@@ -234,14 +237,16 @@ class StepRun:
             return
         if self.actions:
             self.actions.before_step(world, self.done == 0)
-        self._count(world, world.step())
+        stats = world.step()
+        self._count(world, stats)
         self.done += 1
         self._since_flush += 1
         arbiters = world.arbiter_count
-        work = world.n_bodies + arbiters * self.passes
+        passes = stats.get("passes", self.passes) if stats else self.passes
+        work = world.n_bodies + arbiters * passes
         self.work += work
         self.budget.spent += work
-        if arbiters > self.max_pairs or arbiters * self.passes > self.max_step_work:
+        if arbiters > self.max_pairs or arbiters * passes > self.max_step_work:
             self.stopped = "world_budget"
         elif self.budget.exhausted and self.done < self.steps:
             self.stopped = "request_work"
@@ -269,6 +274,9 @@ class StepRun:
             stats = {"arbiters": world.arbiter_count, "contacts": world.contact_count}
         for key in COUNTED:
             self._totals[key] += stats.get(key, 0)
+        for key in CERTIFIED_COUNTS:
+            if key in stats:
+                self._totals[key] = self._totals.get(key, 0) + stats[key]
         for reason, n in stats.get("deferral_reasons", {}).items():
             self._reasons[reason] = self._reasons.get(reason, 0) + n
 
@@ -279,4 +287,5 @@ class StepRun:
         if unexplained > 0:
             reasons["unspecified"] = unexplained
         return {"steps": self.done, **self._totals, "deferral_reasons": reasons,
-                "elapsed_ms": self.seconds * 1e3, "work": self.work}
+                "elapsed_ms": self.seconds * 1e3, "work": self.work,
+                **{key: self._totals.get(key) for key in CERTIFIED_COUNTS}}

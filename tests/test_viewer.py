@@ -92,6 +92,14 @@ def test_canvas_draws_the_boxes_where_the_api_says(server, tmp_path):
     assert probe[0]["contacts"] > 0 and probe[1]["contacts"] > 0
 
 
+def test_a_certified_pair_of_worlds_shows_its_passes(server, tmp_path):
+    probe, _ = render(f"{server}/?scene=bomb_stack&left=analytic&right=hybrid&steps=40&certify=1", tmp_path)
+    for pane in probe:
+        world = api(f"{server}/v1/worlds/{pane['world_id']}")
+        assert world["scene"].startswith("inline:") and world["step"] == 40
+        assert "passes/step" in pane["readout"] and "uncertified 0" in pane["readout"]
+
+
 def test_step_reports_contact_points_and_who_solved_them(server):
     request = urllib.request.Request(
         f"{server}/v1/worlds", data=json.dumps({"scene": "bomb_box", "solver": "hybrid"}).encode(),
