@@ -280,7 +280,7 @@ class HybridSolver:
             # Outside the model's scene-wide domain the network never ran: one reason for all.
             reasons = {reason: sum(reasons.values())}
         self._count(sum(tally), learned, converged, reasons)
-        if self.buffer is not None:
+        if self.buffer is not None and offers.shape[0]:
             arrays, priority = offer_fields(offers)
             self.budget.offer(arrays, priority, self._case_meta(world, reason))
         self._end_step()
