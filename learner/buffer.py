@@ -121,8 +121,16 @@ class _Queued:
 
 
 class DeferralBuffer:
+    # What the database driver raises when a commit or read fails (answered as BufferUnavailable).
+    DATABASE_ERRORS = (sqlite3.Error,)
+
     def __init__(self, path, max_cases=DEFAULT_MAX_CASES):
         self.path = Path(path)
+        self._prepare(max_cases)
+        self._db = self._open()
+
+    def _prepare(self, max_cases):
+        """The bound, and the locks and queue of the group commit (every backend's)."""
         if max_cases < 1:
             raise ValueError("max_cases must be at least 1")
         self.max_cases = int(max_cases)
@@ -130,15 +138,18 @@ class DeferralBuffer:
         self._queue_lock = threading.Lock()  # appends waiting for a commit
         self._queue = []
         self._writer = None  # the thread `submit` appends on, started on first use
+
+    def _open(self):
+        """The SQLite connection, the table made if new (learner/buffer_pg.py opens PostgreSQL instead)."""
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None,
-                                       timeout=30.0)
-            self._db.execute("PRAGMA journal_mode=WAL")
-            self._db.execute("PRAGMA synchronous=FULL")
-            self._db.execute(SCHEMA)
+            db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None, timeout=30.0)
+            db.execute("PRAGMA journal_mode=WAL")
+            db.execute("PRAGMA synchronous=FULL")
+            db.execute(SCHEMA)
         except (OSError, sqlite3.Error) as exc:
             raise BufferUnavailable(f"cannot open the deferral buffer at {self.path}: {exc}") from exc
+        return db
 
     # ------------------------------------------------------------------ writing
 
@@ -158,7 +169,7 @@ class DeferralBuffer:
                     group, self._queue = self._queue, []
                 self._commit(group)
         if entry.error is not None:
-            if isinstance(entry.error, (OSError, sqlite3.Error)):
+            if isinstance(entry.error, (OSError, *self.DATABASE_ERRORS)):
                 raise BufferUnavailable(f"deferral buffer commit failed: {entry.error}") from entry.error
             raise entry.error
         return entry.stored
@@ -247,18 +258,7 @@ class DeferralBuffer:
             rows = db.execute(
                 f"SELECT {', '.join(COLUMNS)}, n_features, features, pk, label FROM cases"
                 " WHERE method = ? AND feature_spec = ? ORDER BY id", (method, feature_spec)).fetchall()
-        columns = list(zip(*rows)) or [()] * (len(COLUMNS) + 4)
-        out = {name: np.array(values, dtype=dtype) for (name, dtype), values in zip(COLUMNS.items(), columns)}
-        width = rows[0][len(COLUMNS)] if rows else 0
-        for name, values, dtype, size in zip(("features", "pk", "label"), columns[-3:],
-                                             (np.float32, np.float64, np.float64), (width, 4, 4)):
-            blob = np.frombuffer(b"".join(values), dtype=dtype).reshape(len(rows), size)
-            out[name] = blob.astype(np.float64, copy=False)
-        # Rows stored before append() refused non-finite ones would poison a retrain.
-        keep = finite_rows(out["features"], out["pk"], out["label"], out["scale"], out["m_eff"], out["friction"])
-        if not keep.all():
-            out = {name: values[keep] for name, values in out.items()}
-        return out
+        return loaded_arrays(rows)
 
     def close(self):
         with self._queue_lock:
@@ -267,3 +267,20 @@ class DeferralBuffer:
             writer.shutdown(wait=True)
         with self._lock:
             self._db.close()
+
+
+def loaded_arrays(rows):
+    """`load`'s arrays from the selected rows (COLUMNS, then n_features and the three blobs), less
+    any row holding a non-finite number."""
+    columns = list(zip(*rows)) or [()] * (len(COLUMNS) + 4)
+    out = {name: np.array(values, dtype=dtype) for (name, dtype), values in zip(COLUMNS.items(), columns)}
+    width = rows[0][len(COLUMNS)] if rows else 0
+    for name, values, dtype, size in zip(("features", "pk", "label"), columns[-3:],
+                                         (np.float32, np.float64, np.float64), (width, 4, 4)):
+        blob = np.frombuffer(b"".join(values), dtype=dtype).reshape(len(rows), size)
+        out[name] = blob.astype(np.float64, copy=False)
+    # Rows stored before append() refused non-finite ones would poison a retrain.
+    keep = finite_rows(out["features"], out["pk"], out["label"], out["scale"], out["m_eff"], out["friction"])
+    if not keep.all():
+        out = {name: values[keep] for name, values in out.items()}
+    return out
