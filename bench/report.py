@@ -6,7 +6,8 @@ case) every configuration below is measured side by side in one run:
   analytic    box2d-lite with 1, 2, 4 and 10 iterations; adaptive iterations ("convergence
               freeze", LEARNING-NOTES.md: 2 passes for all, then only the arbiters whose
               increment exceeds 0.1 x the tolerance), up to 10 and up to 100 passes; the
-              certified solve (`"certify": true`, at most 1000 passes a step)
+              certified solve (`"certify": true`, at most 1000 passes a step), and its passes
+              capped at 10 and 30
   soft-step   1, 2, 4 and 8 substeps
   learned     the model's impulses for every arbiter (one row per available model)
   hybrid      the gate at 0.25, 1 and 4 times the model's calibrated thresholds (its
@@ -68,6 +69,7 @@ REFERENCE_OF = {"box2d-lite": f"box2d-lite certified, cap {REFERENCE_CAP}",
                 "soft-step": f"soft-step {REFERENCE_SUBSTEPS} sub"}
 BASELINE = "box2d-lite 10 it"  # the configuration speed ratios are quoted against
 ITERATIONS = (1, 2, 4, 10)
+CERTIFIED_CAPS = (10, 30)
 SUBSTEPS = (1, 2, 4, 8)
 GATE_FACTORS = (0.25, 1.0, 4.0)
 WARM_START_ITERATIONS = (1, 2)
@@ -146,6 +148,9 @@ def configurations(models):
     out = [Config(f"box2d-lite {k} it", "analytic", "box2d-lite", {}, _fixed(k)) for k in ITERATIONS]
     out.append(Config("adaptive 2-10 it", "analytic", "box2d-lite", {}, _adaptive(None)))
     out.append(Config("adaptive 2-100 it", "analytic", "box2d-lite", {}, _adaptive(ADAPTIVE_MAX)))
+    # The certified solve's passes, capped: a cheaper way to a given error than more plain passes.
+    out += [Config(f"certified cap {cap}", "analytic", "box2d-lite", {"certify": True, "max_iterations": cap})
+            for cap in CERTIFIED_CAPS]
     out.append(Config("certified", "analytic", "box2d-lite", {"certify": True}))
     out += [Config(f"soft-step {n} sub", "soft-step", "soft-step", {"substeps": n}) for n in SUBSTEPS]
     for model in models:

@@ -179,7 +179,7 @@ def test_tiny_report_has_the_shape_and_every_configuration(model, tmp_path):
     data = json.loads((out / "speed_vs_error.json").read_text())
     assert isinstance(data["reference"], str) and "certified" in data["reference"]
     configs = [c.label for c in report.configurations([model])]
-    assert len(configs) == 4 + 2 + 1 + 4 + 1 + 3 + 2
+    assert len(configs) == 4 + 2 + 3 + 4 + 1 + 3 + 2
     for scene in ("bomb_box", "bullet_50"):
         rows = [r for r in data["rows"] if r["scene"] == scene]
         assert [r["config"] for r in rows] == configs
