@@ -191,6 +191,29 @@ class ModelRegistry:
             self.activate(installed["box2d-lite"], expected=None)
         return self.active_version()
 
+    def files_of(self, version):
+        """{file name: bytes} of a registered version (model.json, weights.npz): what `install` takes."""
+        if not self._is_version(self.path(version)):
+            raise KeyError(version)
+        return {path.name: path.read_bytes() for path in self.path(version).iterdir() if path.is_file()}
+
+    def install(self, version, files):
+        """Register a version another registry made, under its own name, from `files_of`'s
+        mapping, unless this registry has it already (True if it installed it); not activated."""
+        if not version or "/" in version or version.startswith((".", TEMP_PREFIX)):
+            raise ValueError(f"not a version name: {version!r}")
+        for name in files:
+            if not name or "/" in name or name.startswith("."):
+                raise ValueError(f"not a model file name: {name!r}")
+        with self._lock, _registry_lock(self.root / LOCK_FILE):
+            if self._is_version(self.path(version)):
+                return False
+            with staging_dir(self.models) as tmp:
+                for name, data in files.items():
+                    (tmp / name).write_bytes(data)
+                publish_dir(tmp, self.path(version))
+        return True
+
     def clean_staging(self):
         """Remove directories and files left by a write that crashed before its rename (at
         start-up); another process's write in progress holds its staging and is left alone."""

@@ -26,8 +26,9 @@ from service.world_store import WorldStore
 log = logging.getLogger("hybrid_impulse.service")
 
 
-def create_app(settings=None, *, open_learner=learning.open_learner):
-    """The app. `open_learner(settings)` returns a `learning.Learner` (tests pass their own)."""
+def create_app(settings=None, *, open_learner=learning.open_learner, shard_id=None, keeper=None):
+    """The app. `open_learner(settings)` returns a `learning.Learner` (tests pass their own). A
+    shard (service/shards/) names its worlds `<shard_id>-...` and keeps each in `keeper`."""
     settings = settings or Settings.from_env()
     metrics = ServiceMetrics()
 
@@ -43,11 +44,14 @@ def create_app(settings=None, *, open_learner=learning.open_learner):
         jobs = TrainingJobs(learner_handle.train, settings.max_jobs) if learner_handle is not None else None
         app.state.service = ServiceState(
             settings=settings, metrics=metrics,
-            worlds=WorldStore(settings.max_worlds, settings.world_ttl_s, on_expire=metrics.worlds_expired.inc),
+            worlds=WorldStore(settings.max_worlds, settings.world_ttl_s, on_expire=metrics.worlds_expired.inc,
+                              id_prefix=f"{shard_id}-" if shard_id else "",
+                              on_drop=keeper.forget if keeper is not None else None),
             learner=learner_handle, learner_error=learner_error, jobs=jobs,
             step_limiter=anyio.CapacityLimiter(settings.step_workers + BUFFER_WRITERS),
             cheap_limiter=anyio.CapacityLimiter(settings.cheap_workers),
             step_gate=threading.BoundedSemaphore(settings.step_workers),
+            shard_id=shard_id, keeper=keeper,
         )
         try:
             yield

@@ -59,6 +59,20 @@ class Learner:
             self.model_error = error
         return self.model_version
 
+    def use_version(self, version, files=None):
+        """A shard: new worlds get model `version` (the ingress pushes the one it activated),
+        installed from `files` (ModelRegistry.files_of) first where this registry lacks it.
+        KeyError for a version it neither has nor is given, ModelUnusable if it cannot be loaded."""
+        if files is not None:
+            self.registry.install(version, files)
+        with self._lock:
+            try:
+                model = self.registry.load(version)
+            except ValueError as exc:  # learner.registry.UnusableModel
+                raise ModelUnusable(str(exc)) from None
+            self.model, self.model_version, self.model_error = model, version, None
+        return version
+
     def model_for_k(self, method, k):
         """The registered model of `method` with K = k (the active one if it qualifies), or None."""
         version = self.registry.version_for_k(method, k)
@@ -143,7 +157,7 @@ class Learner:
 def open_learner(settings):
     """The learner on `settings.data_dir`: install the shipped model on first start, load the active one."""
     try:  # the learner is optional: without it the service serves analytic worlds
-        from learner.buffer import DeferralBuffer
+        from learner.buffer_location import open_buffer
         from learner.registry import ModelRegistry
         from learner.factory import make_solver
         import learner.retrain  # noqa: F401  (fail now, not at the first training request)
@@ -154,8 +168,13 @@ def open_learner(settings):
         registry = ModelRegistry(settings.models_dir)
         registry.clean_staging()  # staging left by a process killed mid-write (none runs yet)
         registry.ensure_default()
-        buffer = DeferralBuffer(settings.buffer_path, max_cases=settings.buffer_max_cases)
+        buffer = open_buffer(settings.buffer_location, settings.buffer_max_cases)
+    except ImportError as exc:  # a --buffer-url without psycopg installed
+        raise LearnerUnavailable(f"the PostgreSQL buffer needs psycopg ({exc}): pip install 'psycopg[binary]'") \
+            from None
     except OSError as exc:  # includes learner.buffer.BufferUnavailable
+        if settings.buffer_url is not None:
+            raise LearnerUnavailable(str(exc)) from None
         raise LearnerUnavailable(f"the data directory {settings.data_dir} cannot hold the learner's files: {exc}") \
             from None
     return Learner(registry, buffer, make_solver, ChildProcessTraining(settings),
@@ -182,7 +201,7 @@ class ChildProcessTraining:
         receive, send = context.Pipe(duplex=False)
         s = self.settings
         process = context.Process(target=_retrain_child, name="retrain",
-                                  args=(send, str(s.models_dir), str(s.buffer_path), s.buffer_max_cases,
+                                  args=(send, str(s.models_dir), s.buffer_location, s.buffer_max_cases,
                                         seed, s.torch_threads))
         process.start()
         send.close()
@@ -211,17 +230,17 @@ class ChildProcessTraining:
             process.terminate()
 
 
-def _retrain_child(send, models_dir, buffer_path, max_cases, seed, threads):
+def _retrain_child(send, models_dir, buffer_location, max_cases, seed, threads):
     _die_with_parent()
     try:
         limit_blas_threads(threads)
         set_torch_threads(threads)
         # Only now: BLAS reads its thread count when NumPy (imported by the learner) loads.
-        from learner.buffer import DeferralBuffer
+        from learner.buffer_location import open_buffer
         from learner.registry import ModelRegistry
         from learner.retrain import retrain
 
-        buffer = DeferralBuffer(Path(buffer_path), max_cases=max_cases)
+        buffer = open_buffer(buffer_location, max_cases)
         try:
             def progress(fraction, message):
                 send.send(("progress", (float(fraction), str(message))))

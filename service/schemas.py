@@ -44,9 +44,10 @@ class ErrorResponse(BaseModel):
     detail: str = Field(description="what went wrong, for a person")
     field: str | None = Field(None, description="the first offending field, if any")
     errors: list[ErrorItem] = Field(default_factory=list)
-    # buffer_unavailable only: how far the world got before its cases could not be stored.
-    world_id: str | None = Field(None, description="buffer_unavailable: the world stepped")
-    step: int | None = Field(None, description="buffer_unavailable: the world's step count now")
+    # buffer_unavailable: how far the world got before its cases could not be stored;
+    # step_mismatch: where the world is.
+    world_id: str | None = Field(None, description="buffer_unavailable, step_mismatch: the world")
+    step: int | None = Field(None, description="buffer_unavailable, step_mismatch: the world's step count now")
     steps_done: int | None = Field(None, description="buffer_unavailable: steps this request advanced")
 
 
@@ -138,8 +139,16 @@ Actions = Annotated[list[Action], Field(max_length=MAX_ACTIONS, description=(
     "`velocity`/`angular_velocity` applied once before the first; a bad one changes nothing"))]
 
 
+# What a retried step request carries so it is never stepped twice.
+ExpectedStep = Annotated[int, Field(strict=True, ge=0, description=(
+    "the world's step count this request expects to start from (the `step` of its last answer): a world "
+    "elsewhere, say because the request was made before and this is its retry, is not stepped (409 "
+    "`step_mismatch`, with the world's `step`)"))]
+
+
 class StepRequest(Request):
     steps: Steps = 1
+    expected_step: ExpectedStep | None = None
     include_contacts: Annotated[bool, Field(strict=True, description=(
         "also return the last step's contact points and who solved each (the viewer draws them)"))] = False
     actions: Actions | None = None
@@ -218,6 +227,7 @@ WorldsCreated.model_rebuild()
 class BatchItem(Request):
     world_id: Annotated[str, Field(min_length=1, max_length=64)]
     steps: Steps = 1
+    expected_step: ExpectedStep | None = None
     actions: Actions | None = None
 
 
@@ -294,9 +304,18 @@ class Health(BaseModel):
     status: Literal["ok"]
 
 
-class Readiness(BaseModel):
+class ShardReadiness(BaseModel):
+    shard: str
     ready: bool
     model_version: str | None
     worlds: int
+
+
+class Readiness(BaseModel):
+    ready: bool
+    model_version: str | None = Field(description="the active model (sharded: every shard's, if they agree)")
+    worlds: int
     max_worlds: int
     reasons: list[str] = Field(description="why not ready; empty when ready")
+    shard: str | None = Field(None, description="a shard's own /readyz: its id")
+    shards: list[ShardReadiness] | None = Field(None, description="the ingress's /readyz: each shard's")

@@ -71,6 +71,12 @@ class Settings(BaseSettings):
         "deferred cases each hybrid world may add to the buffer per simulated second (default 64; 0: none)"))
     max_jobs: int = Field(100, ge=1, description="finished training jobs kept in memory (default 100)")
     max_rejected_models: int = Field(10, ge=0, description="rejected challengers kept in the registry (default 10)")
+    buffer_url: str | None = Field(None, description=(  # several shards or machines share one buffer
+        "postgresql://... : the deferral buffer in PostgreSQL (default: buffer.sqlite3 in the data directory)"))
+    shards: int = Field(0, ge=0, le=64, description=(  # 0: today's single process, which imports no Ray
+        "serve from this many shard processes on Ray behind one ingress (default 0: one process)"))
+    ray_address: str | None = Field(None, description=(
+        "join this running Ray cluster (`ray start --head`) for the shards (default: start one on this machine)"))
     allowed_hosts: Annotated[tuple[str, ...], NoDecode] = Field(LOOPBACK_HOSTS, description=(
         "comma-separated Host names the server answers (default loopback names; * for any)"))
     # No flag: when set, the learner's mutating routes need `Authorization: Bearer ...`.
@@ -85,6 +91,20 @@ class Settings(BaseSettings):
         if not hosts:
             raise ValueError("must name at least one host (or *)")
         return tuple(hosts)
+
+    @field_validator("buffer_url", mode="after")
+    @classmethod
+    def _buffer_url(cls, value):
+        if value is not None and not value.startswith(("postgresql://", "postgres://")):
+            raise ValueError("must be a postgresql:// URL (leave it unset for the SQLite buffer)")
+        return value or None
+
+    @field_validator("ray_address", mode="after")
+    @classmethod
+    def _ray_address(cls, value):
+        if value is None:
+            return None
+        return value.strip() or None
 
     @field_validator("learner_token", mode="after")
     @classmethod
@@ -103,6 +123,16 @@ class Settings(BaseSettings):
     @property
     def buffer_path(self):
         return self.data_dir / "buffer.sqlite3"
+
+    @property
+    def buffer_location(self):
+        """The deferral buffer's URL, or else its SQLite file (learner.buffer_location.open_buffer)."""
+        return self.buffer_url or str(self.buffer_path)
+
+    @property
+    def sharded(self):
+        """Whether `serve` runs shards on Ray (--shards or --ray-address) rather than one process."""
+        return self.shards > 0 or self.ray_address is not None
 
     @classmethod
     def from_env(cls, environ=None, **overrides):
@@ -135,7 +165,8 @@ def describe_errors(exc):
 
 def add_arguments(parser):
     """Flags for every setting; each defaults to None so the environment (or default) applies."""
-    kinds = {"port": int, "data_dir": Path, "world_ttl_s": float, "host": str, "allowed_hosts": str}
+    kinds = {"port": int, "data_dir": Path, "world_ttl_s": float, "host": str, "allowed_hosts": str,
+             "buffer_url": str, "ray_address": str}
     for name, (flag, text) in FLAGS.items():
         parser.add_argument(flag, dest=name, type=kinds.get(name, int), help=text)
 

@@ -26,6 +26,19 @@ class ServiceState:
     cheap_limiter: anyio.CapacityLimiter
     step_gate: threading.BoundedSemaphore  # step_workers: the threads stepping at once
     buffer_limiter: anyio.CapacityLimiter = field(default_factory=lambda: anyio.CapacityLimiter(BUFFER_WRITERS))
+    shard_id: str | None = None  # a shard's name (`serve --shards`); None: the single process
+    keeper: object = None  # a shard's WorldKeeper (service/world_keeper.py); None: worlds are not kept
+
+    def keep(self, entry):
+        """A shard keeps the entry's world where another shard can read it, at the end of a request
+        that changed it (whoever holds its lock); the single process keeps nothing."""
+        if self.keeper is not None:
+            self.keeper.keep(entry)
+
+    async def keep_all(self, entries):
+        """`keep` for many worlds (copies, a batch), on a cheap thread."""
+        if self.keeper is not None and entries:
+            await self.in_cheap_worker(self.keeper.keep_all, entries)
 
     # Not cancellable once started: a client that hangs up cannot leave a world half-stepped
     # while its lock is released.

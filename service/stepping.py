@@ -105,6 +105,16 @@ def check_steppable(entry, settings):
         raise ApiError(409, f"the world is over its budget: {reason}; reset or delete it", code="over_budget")
 
 
+def check_expected_step(entry, expected, field="expected_step"):
+    """ApiError(409, step_mismatch) if the request expects the world at another step than it is:
+    a retried request, whose first try was stepped, steps nothing twice."""
+    step = entry.world.step_count
+    if expected is not None and expected != step:
+        raise ApiError(409, f"the world is at step {step}, not {expected}; nothing was stepped (GET the world "
+                            "to see its state)", field=field, code="step_mismatch",
+                       extra={"world_id": entry.world_id, "step": step})
+
+
 def parse_actions(world, actions, field="actions"):
     """engine.actions.Actions of a request's actions for `world` (None for none), or ApiError(422)
     naming the field."""

@@ -93,11 +93,13 @@ class WorldLimitReached(ApiError):
 
 
 class WorldStore:
-    def __init__(self, max_worlds, ttl_s, on_expire=None):
+    def __init__(self, max_worlds, ttl_s, on_expire=None, id_prefix="", on_drop=None):
         self.max_worlds = max_worlds
         self.ttl_s = ttl_s
         self._entries = {}
         self._on_expire = on_expire  # called with the number of worlds expired
+        self.id_prefix = id_prefix  # a shard names its worlds `s0-...`: the ingress routes by the prefix
+        self._on_drop = on_drop  # called with each removed or expired world's id (a shard forgets its snapshot)
         self._next_sweep = 0.0
         self.dropped = deque(maxlen=MAX_DROPPED)  # solvers of removed worlds, flushed later
 
@@ -109,8 +111,15 @@ class WorldStore:
 
     def add(self, world, scene, solver, model_version, passes=1):
         self.check_room()
-        entry = WorldEntry(uuid.uuid4().hex, world, scene, solver, model_version, passes)
+        entry = WorldEntry(self.id_prefix + uuid.uuid4().hex, world, scene, solver, model_version, passes)
         self._entries[entry.world_id] = entry
+        return entry
+
+    def adopt(self, world_id, world, scene, solver, model_version, passes=1):
+        """Take in a world under the id it already has (a failed shard's, from its snapshot),
+        over the limit if need be: a world another shard acknowledged is never turned away."""
+        entry = WorldEntry(world_id, world, scene, solver, model_version, passes)
+        self._entries[world_id] = entry
         return entry
 
     def add_all(self, worlds, scene, solver, model_version, passes=1):
@@ -151,6 +160,8 @@ class WorldStore:
             self._on_expire(len(stale))
 
     def _drop(self, entry):
+        if self._on_drop is not None:
+            self._on_drop(entry.world_id)
         if entry.unflushed:  # a failed flush left cases in its solver: written by a later request
             self.dropped.append(entry.world.solver)
 

@@ -5,7 +5,7 @@ A batch is one request: its worlds share the request's work budget (max_request_
 in lockstep through one group (service/group_run.py), in slices that take turns with every
 other request's, under each world's lock (taken in world-id order, so two batches never wait on
 each other). Items that cannot step (no such world, a world named twice, too many steps, a bad
-action, a world not finite or over its budgets) are answered with the error a single request
+action, a world not at its `expected_step`, not finite or over its budgets) are answered with the error a single request
 would get, naming the item's field (`items[3].actions[0].body`), and change nothing.
 """
 import asyncio
@@ -19,7 +19,8 @@ from service.learning import FLUSH_STEPS
 from service.packing import MSGPACK_CONTENT, answer, wants_msgpack
 from service.schemas import ERROR_RESPONSES, BatchRequest, BatchStepped, ErrorResponse
 from service.state import Service
-from service.stepping import check_steppable, flush, flush_dropped, group_slice, parse_actions, stepped_body
+from service.stepping import (check_expected_step, check_steppable, flush, flush_dropped, group_slice, parse_actions,
+                              stepped_body)
 from service.world_store import RequestWork, StepRun
 
 router = APIRouter(prefix="/v1/batch", route_class=StrictJSONRoute, responses=ERROR_RESPONSES, tags=["batch"])
@@ -66,6 +67,7 @@ async def batch_step(http: Request, svc: Service, request: BatchRequest):
         finally:
             for entry in entries.values():
                 entry.touch()  # idle from the end of the request, not its start
+        await svc.keep_all([entries[i] for i, run in runs.items() if run.done])  # a shard's, before the answer
         packed = wants_msgpack(http)
         for i, run in runs.items():
             if results[i] is None:
@@ -86,6 +88,7 @@ async def _run(http, svc, items, entries, results):
     runs = {}
     for i, entry in entries.items():
         try:
+            check_expected_step(entry, items[i].expected_step, f"items[{i}].expected_step")
             check_steppable(entry, s)
             actions = parse_actions(entry.world, items[i].actions, f"items[{i}].actions")
         except ApiError as exc:

@@ -30,6 +30,8 @@ async def readyz(svc: Service):
         reasons.append(f"at the world limit ({svc.settings.max_worlds})")
     body = {"ready": not reasons, "model_version": svc.learner.model_version if svc.learner else None,
             "worlds": worlds, "max_worlds": svc.settings.max_worlds, "reasons": reasons}
+    if svc.shard_id is not None:
+        body["shard"] = svc.shard_id
     return JSONResponse(body, status_code=200 if not reasons else 503)
 
 

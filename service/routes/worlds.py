@@ -2,6 +2,7 @@
 within budgets with actions, reset, delete (docs/DESIGN.md, the service)."""
 import json
 import logging
+from contextlib import AsyncExitStack
 
 from fastapi import APIRouter, Body, Path, Request, Response
 
@@ -17,8 +18,8 @@ from service.scene_source import scene_for_request
 from service.schemas import (ERROR_RESPONSES, CreateWorld, ErrorResponse, StepRequest, WorldDetail, WorldList,
                              WorldsCreated, WorldStepped)
 from service.state import Service
-from service.stepping import (check_steppable, flush, flush_dropped, parse_actions, step_slice, stepped_body,
-                              writing)
+from service.stepping import (check_expected_step, check_steppable, flush, flush_dropped, parse_actions, step_slice,
+                              stepped_body, writing)
 from service.world_store import StepRun
 
 log = logging.getLogger("hybrid_impulse.service")
@@ -100,6 +101,11 @@ async def create_world(http: Request, svc: Service, request: CreateWorld):
     build = _from_snapshot if request.snapshot is not None else _from_scene
     worlds, label, kind, model_version, passes = await svc.in_cheap_worker(build, svc, request, copies)
     entries = svc.worlds.add_all(worlds, label, kind, model_version, passes)
+    if svc.keeper is not None:  # a shard: kept before they are acknowledged
+        async with AsyncExitStack() as locks:
+            for entry in entries:
+                await locks.enter_async_context(entry.lock)
+            await svc.keep_all(entries)
     packed = wants_msgpack(http)
     headers = {"Location": f"/v1/worlds/{entries[0].world_id}"}
     detail = entries[0].detail(packed=packed)
@@ -151,8 +157,9 @@ async def get_snapshot(http: Request, svc: Service, world_id: str = WorldId):
 @router.post("/{world_id}/step", response_model=WorldStepped, summary="advance a world, with actions",
              responses={**NOT_FOUND, **UNAVAILABLE,
                         200: {"content": MSGPACK_CONTENT},
-                        409: {"model": ErrorResponse, "description": "the state is not finite, or the world "
-                                                                    "is over its budgets (`over_budget`)"},
+                        409: {"model": ErrorResponse, "description": "the state is not finite, the world "
+                                                                    "is over its budgets (`over_budget`), or not "
+                                                                    "at `expected_step` (`step_mismatch`)"},
                         422: {"model": ErrorResponse, "description": "invalid request or action "
                                                                      "(`invalid_action`: the world is untouched)"}})
 async def step(http: Request, svc: Service, world_id: str = WorldId, request: StepRequest | None = Body(None)):
@@ -165,6 +172,7 @@ async def step(http: Request, svc: Service, world_id: str = WorldId, request: St
     entry = _entry(svc, world_id)
     async with entry.lock:
         world = entry.world
+        check_expected_step(entry, request.expected_step)
         check_steppable(entry, s)
         run = StepRun(world, steps, passes=entry.passes, max_pairs=s.max_pairs, max_step_work=s.max_step_work,
                       max_request_work=s.max_request_work, flush_every=FLUSH_STEPS,
@@ -188,6 +196,7 @@ async def step(http: Request, svc: Service, world_id: str = WorldId, request: St
             entry.touch()  # idle from the end of the request, not its start
             if run.done:
                 svc.metrics.record_steps(entry.solver, run.stats())
+                svc.keep(entry)  # where it is now, as the answer (or the 503) says
         if svc.worlds.dropped:
             await flush_dropped(svc)
         packed = wants_msgpack(http)
@@ -209,6 +218,7 @@ async def reset(http: Request, svc: Service, world_id: str = WorldId):
         finally:
             entry.touch()
             entry.refresh()
+        svc.keep(entry)
         packed = wants_msgpack(http)
         return answer(entry.detail(packed=packed), packed)
 

@@ -1,0 +1,60 @@
+"""A shard's worlds, each kept as its latest snapshot (engine/snapshot.py's document, msgpack form)
+at the end of every request that changed it, before the answer goes out, where another shard can
+read it; and a failed shard's worlds made again from theirs (docs/DESIGN.md, shards).
+
+The store is a FileSnapshots (service/snapshot_files.py) or anything with its put, delete and
+candidates. A world whose state is no longer finite is not kept: a snapshot holds finite numbers
+only, so it would come back at its last finite step.
+"""
+import logging
+
+import msgpack
+
+from engine.snapshot import SnapshotError, encode
+from service import snapshots
+from service.admission import passes_per_step
+from service.errors import ApiError
+
+log = logging.getLogger("hybrid_impulse.service")
+
+
+class WorldKeeper:
+    def __init__(self, store):
+        self.store = store
+
+    def keep(self, entry):
+        """Write the entry's world as it is now (whoever holds its lock)."""
+        snap = snapshots.snapshot_of(entry)
+        if not snap.is_finite():
+            return
+        self.store.put(entry.world_id, msgpack.packb(encode(snap, binary=True), use_bin_type=True))
+
+    def keep_all(self, entries):
+        for entry in entries:
+            self.keep(entry)
+
+    def forget(self, world_id):
+        self.store.delete(world_id)
+
+    def restore(self, prefix, settings, learner):
+        """[(world id, World, scene label, solver kind, model version, passes)] of every kept world
+        whose id starts with `prefix`, each from its newest snapshot that decodes whole."""
+        out = []
+        settle = getattr(self.store, "settle", None)  # a store of several files a world says which it took
+        for world_id, payloads in self.store.candidates(prefix).items():
+            for index, payload in enumerate(payloads):
+                try:
+                    doc = msgpack.unpackb(payload, raw=False)
+                    snap, label, kind, version = snapshots.read(doc, settings)
+                    world = snapshots.build(learner, snap, label, kind, version, 1)[0]
+                except (ValueError, SnapshotError, ApiError, msgpack.UnpackException) as exc:
+                    log.warning("world %s: a kept snapshot does not decode (%s); trying an older one", world_id,
+                                getattr(exc, "message", exc))
+                    continue
+                out.append((world_id, world, label, kind, version, passes_per_step(world)))
+                if settle is not None:
+                    settle(world_id, index)
+                break
+            else:
+                log.error("world %s: no kept snapshot decodes; it cannot come back", world_id)
+        return out
