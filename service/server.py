@@ -1,4 +1,5 @@
-"""Start the HTTP service: `hybrid-impulse serve --host 127.0.0.1 --port 8000 --data-dir DIR`.
+"""Start the HTTP service: `hybrid-impulse serve --host 127.0.0.1 --port 8000 --data-dir DIR`; with
+`--shards N` or `--ray-address ADDRESS`, N shard processes on Ray behind one ingress (service/shards/).
 
 Every flag can also be set by an environment variable (HYBRID_IMPULSE_PORT, ...; see
 service/settings.py); HYBRID_IMPULSE_LEARNER_TOKEN protects the learner's mutating routes.
@@ -9,6 +10,7 @@ import sys
 import tempfile
 
 from service import settings as service_settings
+from service.http_parser import http_parser
 from service.threads import limit_blas_threads
 
 
@@ -16,15 +18,6 @@ def add_arguments(parser):
     service_settings.add_arguments(parser)
     parser.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     parser.add_argument("--access-log", action="store_true", help="log every request (off: it costs throughput)")
-
-
-def http_parser():
-    """uvicorn's C parser (httptools, a dependency) where it is installed, else its pure-Python h11."""
-    try:
-        import httptools  # noqa: F401
-    except ImportError:
-        return "h11"
-    return "httptools"
 
 
 def data_dir_problem(path):
@@ -59,6 +52,12 @@ def run(args):
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     parser = http_parser()
     print(f"hybrid-impulse: data directory {settings.data_dir}, HTTP parser {parser}", flush=True)
+    if settings.sharded:  # only here is Ray imported: one process never loads it
+        from service.shards import serve
+
+        print(f"hybrid-impulse: shards on Ray ({settings.ray_address or 'a Ray of its own on this machine'})",
+              flush=True)
+        return serve.run(settings, args)
     if settings.host not in service_settings.LOOPBACK_HOSTS and "*" not in settings.allowed_hosts:
         print(f"hybrid-impulse: listening on {settings.host}, answering only the Host names "
               f"{', '.join(settings.allowed_hosts)} (--allowed-hosts, HYBRID_IMPULSE_ALLOWED_HOSTS)", flush=True)

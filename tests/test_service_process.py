@@ -12,7 +12,8 @@ from bench.launcher import start_server
 
 
 def test_real_server_on_loopback_steps_like_the_engine(tmp_path):
-    with running_server(tmp_path / "data", tmp_path / "server.log") as (proc, url):
+    # -X importtime's list of every module the process imported: a `serve` with no flag loads no Ray.
+    with running_server(tmp_path / "data", tmp_path / "server.log", env={"PYTHONPROFILEIMPORTTIME": "1"}) as (proc, url):
         assert url.startswith("http://127.0.0.1:")
         with httpx.Client(base_url=url, timeout=30) as http:
             created = http.post("/v1/worlds", json={"scene": "pyramid_11", "solver": "analytic"})
@@ -33,6 +34,9 @@ def test_real_server_on_loopback_steps_like_the_engine(tmp_path):
         assert proc.wait(15) in (0, -signal.SIGTERM)  # uvicorn re-raises the signal once it has shut down
     log = (tmp_path / "server.log").read_text()
     assert "Application shutdown complete" in log and "Traceback" not in log
+    imported = {line.rsplit("|", 1)[1].strip() for line in log.splitlines() if line.startswith("import time:")}
+    assert "service.app" in imported and "uvicorn" in imported  # the list is there
+    assert not {m for m in imported if m == "ray" or m.startswith(("ray.", "service.shards"))}
 
 
 def test_kill_minus_nine_loses_no_acknowledged_buffer_case(tmp_path):
