@@ -24,7 +24,10 @@ COPY pyproject.toml README.md ./
 COPY engine engine
 COPY learner learner
 COPY service service
-RUN pip install --find-links /wheels . && pip check
+# The `hybrid-impulse` script is cli.main: without it the image cannot start.
+COPY cli cli
+# With the cluster extra (Ray, psycopg): one image for a single process, a head and its workers.
+RUN pip install --find-links /wheels ".[cluster]" && pip check
 
 FROM python:${PYTHON_VERSION}-slim
 ENV PATH=/opt/venv/bin:$PATH \
