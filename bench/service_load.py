@@ -3,6 +3,7 @@
     hybrid-impulse bench service                 # 16 clients, 20 s, hybrid bomb_stack worlds
     hybrid-impulse bench service --duration 5    # shorter
     hybrid-impulse bench service --url http://127.0.0.1:8000   # against a running server
+    hybrid-impulse bench service --shards 2      # beside 2 shards and a trivial handler (service_side_by_side)
 
 Overhead (first, on a fresh server): a 100-step request on the 11-row pyramid against the same
 100 steps on an engine World in this process with the same solver, interleaved (taking turns to
@@ -42,6 +43,14 @@ def add_arguments(parser):
     parser.add_argument("--mixed-workers", default="1,2",
                         help="step-worker counts of the mixed-load row, one fresh server each (default 1,2; "
                              "empty: skip the row)")
+    parser.add_argument("--shards", type=int, default=0,
+                        help="N > 0: the single process, `serve --shards N` and a trivial FastAPI handler side by "
+                             "side, loaded in turns (bench/service_side_by_side.py; default 0: the single process)")
+    parser.add_argument("--shard-args", default="",
+                        help="with --shards: extra `serve` flags for the sharded server only (say "
+                             "`--buffer-url postgresql://...`: one SQLite file shared by shards serialises their commits)")
+    parser.add_argument("--rounds", type=int, default=3, help="with --shards: turns per server (default 3)")
+    parser.add_argument("--steps", type=int, default=1, help="with --shards: steps a request (default 1)")
     parser.add_argument("--out", help="also write the results here as JSON")
 
 
@@ -81,8 +90,8 @@ class _Connection:
         await self.writer.wait_closed()
 
 
-async def _client(conn, world_id, stop_at, latencies, errors):
-    path, body = f"/v1/worlds/{world_id}/step", b'{"steps": 1}'
+async def _client(conn, world_id, stop_at, latencies, errors, body=b'{"steps": 1}'):
+    path = f"/v1/worlds/{world_id}/step"
     while time.perf_counter() < stop_at:
         start = time.perf_counter()
         try:
@@ -96,16 +105,17 @@ async def _client(conn, world_id, stop_at, latencies, errors):
             errors.append(status)
 
 
-async def _load(url, world_ids, duration, warmup=3):
-    host, port = url.split("//", 1)[1].split(":")
-    conns = [_Connection(host, int(port)) for _ in world_ids]
+async def _load(url, world_ids, duration, warmup=3, body=b'{"steps": 1}'):
+    """`url`: the server, or one URL per world (a client that goes straight to each world's shard)."""
+    urls = url if isinstance(url, list) else [url] * len(world_ids)
+    conns = [_Connection(host, int(port)) for host, port in (u.split("//", 1)[1].split(":") for u in urls)]
     for conn, world_id in zip(conns, world_ids):  # connections open, first steps taken
         await conn.open()
         for _ in range(warmup):
-            await conn.post(f"/v1/worlds/{world_id}/step", b'{"steps": 1}')
+            await conn.post(f"/v1/worlds/{world_id}/step", body)
     latencies, errors = [], []
     start = time.perf_counter()
-    await asyncio.gather(*(_client(c, w, start + duration, latencies, errors) for c, w in zip(conns, world_ids)))
+    await asyncio.gather(*(_client(c, w, start + duration, latencies, errors, body) for c, w in zip(conns, world_ids)))
     wall = time.perf_counter() - start
     for conn in conns:
         await conn.close()
@@ -343,6 +353,10 @@ def _print_overhead(o):
 
 def run(args):
     limit_blas_threads(1)
+    if args.shards > 0:
+        from bench.service_side_by_side import run as side_by_side
+
+        return side_by_side(args)
     proc = data_dir = None
     if args.url is None:
         root = Path(tempfile.mkdtemp(prefix="hybrid-impulse-bench-"))
