@@ -49,6 +49,8 @@ def add_arguments(parser):
     parser.add_argument("--shard-args", default="",
                         help="with --shards: extra `serve` flags for the sharded server only (say "
                              "`--buffer-url postgresql://...`: one SQLite file shared by shards serialises their commits)")
+    parser.add_argument("--pin", action="store_true",
+                        help="with --shards: the single process on one core, each shard on one of its own")
     parser.add_argument("--rounds", type=int, default=3, help="with --shards: turns per server (default 3)")
     parser.add_argument("--steps", type=int, default=1, help="with --shards: steps a request (default 1)")
     parser.add_argument("--out", help="also write the results here as JSON")

@@ -9,10 +9,13 @@ world's shard, as a client that learned the map from GET /v1/shards would (the i
 the path: another design, measured beside the proxy). A row gives
 the median of its rounds' requests/s, p50 and p99 of every latency it saw, and its 5xx count;
 the verdicts are issue 31's bars: N shards >= 0.8x the single process's requests/s with p99 <=
-1.5x and no 5xx; the single process >= 0.85x the trivial handler's requests/s.
+1.5x and no 5xx; the single process >= 0.85x the trivial handler's requests/s. With `--pin`
+(the scaling row: say `--scene pyramid_20 --steps 10 --solver analytic`), the single process runs
+on one core and each shard on one of its own, so N shards against one process is their scaling.
 """
 import asyncio
 import json
+import os
 import signal
 import statistics
 import subprocess
@@ -54,6 +57,33 @@ def _worlds(url, clients, scene, solver):
         return [http.post("/v1/worlds", {"scene": scene, "solver": kind})[1]["world_id"] for _ in range(clients)], kind
     finally:
         http.close()
+
+
+def pin(pid, cpu):
+    """Every thread of process `pid` onto core `cpu` (taskset -a), as the scaling row runs them."""
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            os.sched_setaffinity(int(task.name), {cpu})
+        except OSError:
+            pass  # a thread that ended meanwhile
+
+
+def _pin_servers(procs, shards):
+    """The single process on core 0, shard i on core i (mod the cores); the ingress and the clients
+    go where the scheduler puts them. [(what, pid, core)]"""
+    cores = sorted(os.sched_getaffinity(0))
+    single = procs["single"][0].pid
+    pin(single, cores[0])
+    pinned = [("single", single, cores[0])]
+    http = _Client(procs[f"shards={shards}"][1])
+    try:
+        listed = http.request("GET", "/v1/shards")[1]["shards"]
+    finally:
+        http.close()
+    for i, shard in enumerate(listed):
+        pin(shard["pid"], cores[i % len(cores)])
+        pinned.append((shard["shard_id"], shard["pid"], cores[i % len(cores)]))
+    return pinned
 
 
 def _shard_urls(url, world_ids):
@@ -110,6 +140,9 @@ def run(args):
                                                       str(args.shards), *extra, *args.shard_args.split(),
                                                       timeout_s=240)
         procs["trivial"] = start_trivial(root / "trivial.log")
+        if args.pin:
+            for what, pid, core in _pin_servers(procs, args.shards):
+                print(f"pinned: {what} (pid {pid}) to core {core}")
         targets, kind = {}, args.solver
         for name, (_, url) in procs.items():
             if name == "trivial":

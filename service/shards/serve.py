@@ -54,6 +54,10 @@ def build(settings, host, task=retrain_task):
 def run(settings, args):
     """Serve until SIGTERM or Ctrl-C; the shards and this machine's Ray go with the ingress."""
     settings = settings.model_copy(update={"shards": start_ray(settings)})
+    if settings.buffer_url is None:
+        print(f"hybrid-impulse: the shards share the SQLite buffer and keep their worlds' snapshots in "
+              f"{settings.data_dir}: every node must see that directory, and their buffer commits take turns; "
+              "--buffer-url postgresql://... puts both in PostgreSQL", flush=True)
     try:
         app, supervisor = build(settings, shard_host(settings))
         supervisor.start()
