@@ -171,7 +171,9 @@ def test_the_contract_across_shards_listing_batches_snapshots_metrics_and_readin
     # Errors are the single process's.
     assert service.post(f"/v1/worlds/{worlds[0]}/step", json={"steps": 3, "expected_step": 0}).json()["error"] == \
         "step_mismatch"
-    assert service.get("/v1/worlds/s1-nothing").status_code == 404
+    missing = service.get("/v1/worlds/s1-nothing")
+    assert missing.status_code == 404
+    assert len(missing.headers.get_list("date")) == len(missing.headers.get_list("server")) == 1  # the ingress's
     assert service.get("/v1/worlds/nothing-at-all").json()["field"] == "world_id"
     assert service.post(f"/v1/worlds/{worlds[0]}/step", content=b'{"steps": NaN}',
                         headers={"content-type": "application/json"}).status_code == 422
@@ -322,12 +324,16 @@ def test_a_node_removed_under_load_has_its_worlds_rehomed(service, cluster):
     time.sleep(1.0)
     cluster.remove_node(cluster.worker, allow_graceful=False)
     removed = time.monotonic()
+    # The node's processes may answer for a moment after its raylet is gone: done once no listed
+    # shard is on it (the supervisor saw them die and moved their worlds) and its worlds answer.
+    while any(s["node_id"] == worker_node for s in shards(service)):
+        assert time.monotonic() - removed < 30.0, shards(service)
+        time.sleep(0.05)
     back = back_within(service, on_node, removed, 30.0)
     stepper.stop.set()
     stepper.join(30)
     assert not stepper.errors, stepper.errors
-    live = shards(service)
-    assert all(s["node_id"] != worker_node for s in live)
+    assert all(s["node_id"] != worker_node for s in shards(service))
     for world_id in worlds:
         world = service.get(f"/v1/worlds/{world_id}").json()
         assert world["step"] == stepper.acked[world_id] >= back.get(world_id, world)["step"]

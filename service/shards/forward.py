@@ -13,8 +13,9 @@ import time
 # is sent whole with the head, so the shard must not answer 100 Continue first.
 HOP_HEADERS = frozenset({b"connection", b"keep-alive", b"proxy-connection", b"transfer-encoding", b"te", b"trailer",
                          b"upgrade", b"content-length", b"expect"})
-# Answer headers not passed back: the ingress's own server frames the answer again.
-ANSWER_HOP_HEADERS = frozenset({b"connection", b"keep-alive", b"transfer-encoding"})
+# Answer headers not passed back: the ingress's own server frames the answer again, with its own
+# `date` and `server` (passed on, the client would get each twice).
+ANSWER_HOP_HEADERS = frozenset({b"connection", b"keep-alive", b"transfer-encoding", b"date", b"server"})
 # A connection idle longer than this is closed rather than reused (the shards keep theirs far
 # longer), so a request never meets a connection the shard is just closing.
 IDLE_S = 120.0

@@ -23,8 +23,9 @@ def start_ray(settings):
     if settings.ray_address is not None:
         ray.init(address=settings.ray_address, namespace="hybrid-impulse", log_to_driver=False)
         return settings.shards or max(1, sum(1 for node in ray.nodes() if node["Alive"]))
-    ray.init(num_cpus=settings.shards + 1, object_store_memory=OBJECT_STORE_BYTES, include_dashboard=False,
-             namespace="hybrid-impulse", log_to_driver=False)
+    # address="local": a Ray of its own even where another runs on this machine (ray start, a test's).
+    ray.init(address="local", num_cpus=settings.shards + 1, object_store_memory=OBJECT_STORE_BYTES,
+             include_dashboard=False, namespace="hybrid-impulse", log_to_driver=False)
     return settings.shards
 
 
