@@ -82,14 +82,21 @@ class ShardConnections:
         except BaseException:
             writer.close()  # cancelled mid-answer: the connection's state is unknown
             raise
-        if keep and len(self._idle) < MAX_IDLE and not self.closed:
+        if self.closed:
+            # Failed over while it answered: another shard may already have taken in its worlds
+            # without what this answer acknowledges, so the answer must not reach the client.
+            writer.close()
+            raise ShardFailed(f"{self.host}:{self.port}: the shard was failed over while it answered")
+        if keep and len(self._idle) < MAX_IDLE:
             self._idle.append((reader, writer, time.monotonic()))
         else:
             writer.close()
         return answer
 
     def close(self):
-        """No more requests to this shard (any thread): its kept connections go at the next one."""
+        """No more requests to this shard (any thread), and no answer from it passed on after this
+        (the supervisor calls it before another shard takes in its worlds): its kept connections
+        go at the next request."""
         self.closed = True
 
     def _drop_idle(self):
