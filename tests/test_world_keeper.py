@@ -89,3 +89,20 @@ def test_the_single_process_keeps_nothing(tmp_path):
         assert client.post(f"/v1/worlds/{world}/step", json={"steps": 3}).status_code == 200
         assert "shard" not in client.get("/readyz").json()
     assert not (tmp_path / "snapshots").exists()
+
+
+def test_a_state_no_longer_finite_is_not_kept_over_the_last_finite_one(tmp_path):
+    store = FileSnapshots(tmp_path / "snapshots")
+    with shard_client(tmp_path, "s0", store) as s0:
+        world = s0.post("/v1/worlds", json={"scene": "bomb_box", "solver": "analytic"}).json()["world_id"]
+        s0.post(f"/v1/worlds/{world}/step", json={"steps": 4})
+        svc = s0.app.state.service
+        entry = svc.worlds.get(world)
+        entry.world.step(2)
+        entry.world.body_block[0] = float("nan")  # a step that blew up, say
+        assert not entry.world.is_finite()
+        svc.keeper.keep(entry)
+        svc.keeper.keep(entry)  # twice: kept, it would be over both files
+        [(_, back, *_)] = WorldKeeper(FileSnapshots(tmp_path / "snapshots")).restore("s0-", svc.settings,
+                                                                                    svc.learner)
+        assert back.step_count == 4
