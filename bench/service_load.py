@@ -48,7 +48,7 @@ def add_arguments(parser):
                              "side, loaded in turns (bench/service_side_by_side.py; default 0: the single process)")
     parser.add_argument("--shard-args", default="",
                         help="with --shards: extra `serve` flags for the sharded server only (say "
-                             "`--buffer-url postgresql://...`: one SQLite file shared by shards serialises their commits)")
+                             "`--buffer-url postgresql://...`: shards sharing one SQLite file take turns to commit)")
     parser.add_argument("--pin", action="store_true",
                         help="with --shards: the single process on one core, each shard on one of its own")
     parser.add_argument("--rounds", type=int, default=3, help="with --shards: turns per server (default 3)")

@@ -4,10 +4,10 @@ behind the ingress (`serve --shards N`) and a trivial FastAPI sync POST handler
 of a shared machine falls on every side alike.
 
 Each round loads each server once (the order rotating), `clients` clients, one world each,
-posting `{"steps": K}` on their own keep-alive connections for `duration` seconds; a fourth row sends the sharded worlds' requests straight to each
-world's shard, as a client that learned the map from GET /v1/shards would (the ingress out of
-the path: another design, measured beside the proxy). A row gives
-the median of its rounds' requests/s, p50 and p99 of every latency it saw, and its 5xx count;
+posting `{"steps": K}` on their own keep-alive connections for `duration` seconds; a fourth row
+sends the sharded worlds' requests straight to each world's shard, as a client that learned the
+map from GET /v1/shards would (the ingress out of the path: another design, measured beside the
+proxy). A row gives the median of its rounds' requests/s, p50 and p99 of every latency it saw, and its 5xx count;
 the verdicts are issue 31's bars: N shards >= 0.8x the single process's requests/s with p99 <=
 1.5x and no 5xx; the single process >= 0.85x the trivial handler's requests/s. With `--pin`
 (the scaling row: say `--scene pyramid_20 --steps 10 --solver analytic`), the single process runs

@@ -13,7 +13,8 @@ from bench.launcher import start_server
 
 def test_real_server_on_loopback_steps_like_the_engine(tmp_path):
     # -X importtime's list of every module the process imported: a `serve` with no flag loads no Ray.
-    with running_server(tmp_path / "data", tmp_path / "server.log", env={"PYTHONPROFILEIMPORTTIME": "1"}) as (proc, url):
+    importtime = {"PYTHONPROFILEIMPORTTIME": "1"}
+    with running_server(tmp_path / "data", tmp_path / "server.log", env=importtime) as (proc, url):
         assert url.startswith("http://127.0.0.1:")
         with httpx.Client(base_url=url, timeout=30) as http:
             created = http.post("/v1/worlds", json={"scene": "pyramid_11", "solver": "analytic"})

@@ -106,9 +106,9 @@ class Ingress:
                 self.supervisor.suspect(handle)
                 moved = await self._moved(world_id, handle, deadline)
                 if moved is None:
-                    return await self._lost(send, "shard_unavailable", f"the shard serving world {world_id!r} cannot be "
-                                            "reached and its worlds are not back elsewhere yet; try again shortly",
-                                            world_id)
+                    return await self._lost(send, "shard_unavailable", f"the shard serving world {world_id!r} "
+                                            "cannot be reached and its worlds are not back elsewhere yet; try again "
+                                            "shortly", world_id)
                 handle = moved
             except ShardFailed:
                 self.supervisor.suspect(handle)

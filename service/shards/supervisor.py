@@ -200,7 +200,8 @@ class Supervisor:
         with self._lock:
             if self.shards.pop(dead.shard_id, None) is None:
                 return  # already done
-        log.warning("shard %s (pid %d on %s) is lost: %s; moving its worlds", dead.shard_id, dead.pid, dead.node_ip, why)
+        log.warning("shard %s (pid %d on %s) is lost: %s; moving its worlds", dead.shard_id, dead.pid, dead.node_ip,
+                    why)
         try:
             ray.kill(dead.actor)  # if it is only unreachable, it must not go on writing its worlds
         except RayError:
