@@ -14,7 +14,7 @@ from numba.extending import intrinsic
 from numba.np.arrayobj import make_array, populate_array
 
 from engine.joints import apply_joint_impulse
-from engine.solvers.schedule import levels
+from engine.solvers.schedule import lane_slots, levels
 
 # How a step's passes run (the first field of a pass plan, engine/solvers/passes.py): the plain
 # passes, adaptive iterations, or certified passes.
@@ -111,6 +111,21 @@ LANE_ROWS = 10
 
 
 @numba.njit(cache=True)
+def pad_lanes(members, pairs, *rows):
+    """The lanes past a level's end (members -1; members (G, lanes), pairs (G, 2 lanes)): their
+    group's first bodies, and zeros in each block of `rows` (lane-contiguous, as the groups'
+    constants), so they compute and nothing reads them."""
+    lanes = members.shape[1]
+    for g in range(members.shape[0]):
+        for l in range(lanes):
+            if members[g, l] >= 0:
+                continue
+            pairs[g, l], pairs[g, lanes + l] = pairs[g, 0], pairs[g, lanes]
+            for block in rows:
+                block[g, l::lanes] = 0.0
+
+
+@numba.njit(cache=True)
 def scheduled_lanes(arb, bodies, solve_mask):
     """The arbiters in solve_mask in lane groups, level by level (schedule.levels), each level's in
     Box2D-Lite's order: (members (G, LANES) arbiter per lane or -1, bodies (G, 2 * LANES), consts
@@ -123,27 +138,15 @@ def scheduled_lanes(arb, bodies, solve_mask):
         return (np.full((0, LANES), -1, np.int64), np.empty((0, 2 * LANES), np.int64),
                 np.empty((0, CONST_ROWS * LANES)), np.empty((0, 4 * LANES)))
     level, top = levels(arb.body1, arb.body2, inv_mass, bodies.vel.shape[0], solve_mask)
-    # Each level's first group, and where its next arbiter goes.
-    size = np.zeros(top + 1, np.int64)
-    for a in range(level.shape[0]):
-        size[level[a]] += 1
-    first = np.empty(top + 1, np.int64)
-    n_groups = 0
-    for lv in range(1, top + 1):
-        first[lv] = n_groups
-        n_groups += (size[lv] + LANES - 1) // LANES
-    fill = np.zeros(top + 1, np.int64)
+    group, lane, n_groups = lane_slots(level, top, LANES)
     members = np.full((n_groups, LANES), -1, np.int64)
     pairs = np.empty((n_groups, 2 * LANES), np.int64)
     consts = np.empty((n_groups, CONST_ROWS * LANES))
     impulses = np.empty((n_groups, 4 * LANES))
     for a in range(level.shape[0]):
-        lv = level[a]
-        if lv == 0:
+        if group[a] < 0:
             continue
-        g = first[lv] + fill[lv] // LANES
-        l = fill[lv] % LANES
-        fill[lv] += 1
+        g, l = np.uint64(group[a]), np.uint64(lane[a])
         b1, b2 = np.uint64(arb.body1[a]), np.uint64(arb.body2[a])
         members[g, l] = a
         pairs[g, l], pairs[g, LANES + l] = b1, b2
@@ -164,12 +167,7 @@ def scheduled_lanes(arb, bodies, solve_mask):
             consts[g, (row + BIAS) * LANES + l] = arb.bias[a, c] if used else 0.0
             impulses[g, (2 * c) * LANES + l] = arb.pn[a, c] if used else 0.0
             impulses[g, (2 * c + 1) * LANES + l] = arb.pt[a, c] if used else 0.0
-    for lv in range(1, top + 1):
-        g = first[lv] + (size[lv] - 1) // LANES
-        for l in range((size[lv] - 1) % LANES + 1, LANES):
-            pairs[g, l], pairs[g, LANES + l] = pairs[g, 0], pairs[g, LANES]
-            consts[g, l::LANES] = 0.0
-            impulses[g, l::LANES] = 0.0
+    pad_lanes(members, pairs, consts, impulses)
     return members, pairs, consts, impulses
 
 
@@ -184,24 +182,31 @@ def unpack_impulses(members, impulses, arb):
                     arb.pn[a, c], arb.pt[a, c] = impulses[g, 2 * c * LANES + l], impulses[g, (2 * c + 1) * LANES + l]
 
 
-@intrinsic
-def lane_scratch(typingctx):
-    """A LANE_ROWS x LANES float64 array, flat, on the stack of the calling kernel (never return it).
+def stack_scratch(size):
+    """An intrinsic making a flat float64 array of `size` on the stack of the calling kernel (never
+    return it).
 
-    LLVM can prove that stack memory aliases none of the arbiter and body arrays, so the lane
-    loop, which loads from those and stores only here, vectorizes without runtime checks (a
-    heap scratch array defeats it)."""
-    array_type = types.Array(types.float64, 1, "C")
+    LLVM can prove that stack memory aliases none of the arbiter and body arrays, so a lane loop
+    that loads from those and stores only here vectorizes without runtime checks (a heap scratch
+    array defeats it)."""
+    @intrinsic
+    def scratch(typingctx):
+        array_type = types.Array(types.float64, 1, "C")
 
-    def codegen(context, builder, signature, args):
-        data = cgutils.alloca_once(builder, context.get_value_type(types.float64), size=LANE_ROWS * LANES)
-        scratch = make_array(array_type)(context, builder)
-        intp = lambda k: context.get_constant(types.intp, k)
-        populate_array(scratch, data=data, shape=[intp(LANE_ROWS * LANES)], strides=[intp(8)], itemsize=intp(8),
-                       meminfo=None)
-        return scratch._getvalue()
+        def codegen(context, builder, signature, args):
+            data = cgutils.alloca_once(builder, context.get_value_type(types.float64), size=size)
+            out = make_array(array_type)(context, builder)
+            intp = lambda k: context.get_constant(types.intp, k)
+            populate_array(out, data=data, shape=[intp(size)], strides=[intp(8)], itemsize=intp(8), meminfo=None)
+            return out._getvalue()
 
-    return array_type(), codegen
+        return array_type(), codegen
+
+    return scratch
+
+
+# The lane pass's results: LANE_ROWS x LANES, flat.
+lane_scratch = stack_scratch(LANE_ROWS * LANES)
 
 
 @numba.njit(inline="always")
@@ -235,10 +240,6 @@ def solve_group(lanes, bodies, q, imp, vel, angvel, accumulate_impulses):
         lanes[W2 * LANES + l] = p1[5] if two else p0[5]
         lanes[PN0 * LANES + l], lanes[PT0 * LANES + l] = p0[6], p0[7]
         lanes[PN1 * LANES + l], lanes[PT1 * LANES + l] = p1[6], p1[7]
-
-
-# The name certified.py imports it by (a private name: import solve_group instead).
-_solve_group = solve_group
 
 
 @numba.njit(cache=True)

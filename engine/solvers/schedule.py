@@ -30,3 +30,29 @@ def levels(body1, body2, inv_mass, n_bodies, mask=None):
         if lv > top:
             top = lv
     return level, top
+
+
+@numba.njit(cache=True)
+def lane_slots(level, top, lanes):
+    """(group, lane, groups): each arbiter's group and lane when every level's arbiters, in
+    their order, fill groups of `lanes` (a level's groups after the last level's), -1 for an
+    arbiter of level 0 (outside the mask); and how many groups there are."""
+    size = np.zeros(top + 1, np.int64)
+    for a in range(level.shape[0]):
+        size[level[a]] += 1
+    first = np.empty(top + 1, np.int64)
+    n_groups = 0
+    for lv in range(1, top + 1):
+        first[lv] = n_groups
+        n_groups += (size[lv] + lanes - 1) // lanes
+    fill = np.zeros(top + 1, np.int64)
+    group = np.full(level.shape[0], -1, np.int64)
+    lane = np.full(level.shape[0], -1, np.int64)
+    for a in range(level.shape[0]):
+        lv = level[a]
+        if lv == 0:
+            continue
+        group[a] = first[lv] + fill[lv] // lanes
+        lane[a] = fill[lv] % lanes
+        fill[lv] += 1
+    return group, lane, n_groups
