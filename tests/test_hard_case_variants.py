@@ -7,7 +7,7 @@ import pytest
 from bench.hard_case_variants import JITTER, evaluate_variant, variant, variant_scene
 from bench.hard_cases import CATEGORIES, CRITERIA_OF, PUSH_SPEED_LIMIT
 from engine.options import SoftStepOptions
-from engine.solvers.soft_step import island_push_limits
+from engine.solvers.soft_stages import island_push_limits
 
 SEEDS = range(3)
 
@@ -99,8 +99,6 @@ def test_the_random_bench_prints_rates_and_failing_seeds(capsys):
 def test_substeps_follow_what_the_stacks_need():
     from engine import World
     from engine.catalog import solver_scene
-    from engine.solvers import soft_step
-
     base = SoftStepOptions().substeps
     pyramid = World(solver_scene("pyramid_20", "soft-step"))
     pyramid.step(60)
@@ -121,7 +119,7 @@ def test_substeps_follow_what_the_stacks_need():
 def test_required_stiffness_grows_with_a_column_s_height():
     from engine import World
     from engine.catalog import solver_scene
-    from engine.solvers.soft_step import required_stiffness
+    from engine.solvers.soft_substeps import required_stiffness
 
     need = []
     for boxes in (10, 20, 40):
@@ -135,7 +133,7 @@ def test_required_stiffness_grows_with_a_column_s_height():
 
 
 def test_a_capped_push_out_still_resists_a_tilt():
-    from engine.solvers.soft_step import contact_bias
+    from engine.solvers.soft_lanes import contact_bias
 
     h, slop, push, rate = 1 / 240, 0.001, 0.5, 17.0
     # Both points deep past the cap: the deeper pushes at the cap, the shallower less by rate x 1 cm.

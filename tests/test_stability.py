@@ -110,7 +110,7 @@ def test_a_jittered_tall_stack_holds_with_eight_substeps():
 def test_contact_stiffness_follows_the_substeps():
     from engine import World
     from bench.hard_cases import case_scene
-    from engine.solvers.soft_step import soft_coefficients
+    from engine.solvers.soft_substeps import soft_coefficients
 
     for substeps in (4, 8):
         world = World(case_scene(BY_NAME["tall_stack_20"], "soft-step", {"substeps": substeps}))
