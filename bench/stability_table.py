@@ -1,50 +1,20 @@
 """`hybrid-impulse bench stability`: the hard-case suite with every method, as a table.
 
 Each case of bench.hard_cases.SUITE runs for 20 s of simulated time (METRICS.md section 5)
-with each configuration in CONFIGURATIONS; a configuration is (label, method, solver factory),
-the factory building the contact solver for a scene or returning None for the method's own
-analytic solve. The hybrid row over soft-step is added by registering a factory:
-
-    CONFIGURATIONS.append(("hybrid/soft-step", "soft-step", lambda scene: make_hybrid(scene)))
-
-(the learner's hybrid solver; `hybrid_factory` below is the one place that does it). Hybrid
-rows also print the fraction of arbiter solves (one per arbiter per substep) they deferred,
-with the count per reason.
+with each method in METHODS, by its own analytic solve (the soft-step learner, whose hybrid row
+this table had, is retired).
 """
 import sys
 import time
 
 from bench.hard_cases import CRITERIA, SECONDS, SUITE, case_scene, measure, run_case
 
-# (label, method, solver factory or None)
-CONFIGURATIONS = [
-    ("box2d-lite", "box2d-lite", None),
-    ("soft-step", "soft-step", None),
-]
-
-
-def hybrid_factory():
-    """The hybrid over soft-step, or None while the learner provides none (issue 3)."""
-    try:
-        from learner.factory import solver_for_cli  # noqa: PLC0415 (optional until issue 3 lands)
-    except ImportError:
-        return None
-    return lambda scene: solver_for_cli("hybrid", scene, None)
-
-
-def configurations(include_hybrid=True):
-    rows = list(CONFIGURATIONS)
-    if include_hybrid:
-        factory = hybrid_factory()
-        if factory is not None:
-            rows.append(("hybrid/soft-step", "soft-step", factory))
-    return rows
+METHODS = ("box2d-lite", "soft-step")
 
 
 def add_arguments(parser):
     parser.add_argument("--cases", nargs="*", default=None, help="case names (default: the whole suite)")
     parser.add_argument("--seconds", type=float, default=SECONDS, help="simulated time per case (default 20)")
-    parser.add_argument("--no-hybrid", action="store_true", help="only the analytic methods")
     parser.add_argument("--substeps", type=int, default=None,
                         help="soft-step substeps (default: the method's, 4); its springs stiffen with them")
     parser.add_argument("--soft", action="append", default=[], metavar="KEY=VALUE",
@@ -58,27 +28,11 @@ def add_arguments(parser):
                         help="with --random: only these categories (e.g. 'tall stack' overlap)")
     parser.add_argument("--verbose", action="store_true", help="with --random: a row per variant")
     parser.add_argument("--cost", action="store_true",
-                        help="instead: microseconds per step of soft-step vs box2d-lite on pyramid_20, side by side")
+                        help="instead: microseconds per step of soft-step vs box2d-lite, side by side, on "
+                             "pyramid_20 and tall_stack_40 (--cases picks scenes)")
     parser.add_argument("--compare", action="store_true",
                         help="instead: soft-step against box2d-lite on pyramid_11 and the bomb scenes, per "
                              "checkpoint beside box2d-lite's envelope (--cases picks scenes)")
-
-
-def _deferral(solver):
-    """A hybrid's deferred fraction of its arbiter solves over the run, with the count per
-    reason and the number of solves (None for a solver that does not keep totals)."""
-    totals = getattr(solver, "totals", None)
-    if totals is None:
-        return None
-    rate = 1.0 - (totals["learned"] + totals["converged"]) / totals["solves"] if totals["solves"] else 0.0
-    return {"rate": rate, "solves": totals["solves"], "reasons": {k: v for k, v in totals["reasons"].items() if v}}
-
-
-def _deferral_cell(deferral):
-    if deferral is None:
-        return ""
-    reasons = ", ".join(f"{k} {v}" for k, v in deferral["reasons"].items())
-    return f"{deferral['rate']:>9.1%}  {reasons or '-'} (of {deferral['solves']})"
 
 
 def _cell(value):
@@ -167,35 +121,42 @@ def _verdict(diff, envelope, two_sided):
     return f"outside: {diff / max(0.05, envelope):.1f}x max(0.05 m, envelope)"
 
 
-def cost(scene_name="pyramid_20", warmup=120, repeats=31, steps=10, soft_options=None):
-    """us/step of each method (METRICS.md section 4): the two worlds step in turns, `steps`
-    steps each, `repeats` times; prints the medians and the median of the per-turn ratios
-    (a shared machine slows both sides of one turn alike, so the ratio is the steadier number)."""
+COST_SCENES = ("pyramid_20", "tall_stack_40")
+
+
+def cost(scene_names=COST_SCENES, warmup=120, repeats=31, steps=10, soft_options=None):
+    """us/step of each method per scene (METRICS.md section 4): the two worlds step in turns,
+    `steps` steps each, `repeats` times, timed by the thread's CPU time (a shared machine's other
+    processes stay out); prints the medians and the median of the per-turn ratios (a slow spell
+    slows both sides of one turn alike, so the ratio is the steadier number)."""
     import numpy as np
 
     from engine import World
     from engine.catalog import scene_dict
     from engine.scene import scene_from_dict
 
-    worlds = {}
-    for method in ("box2d-lite", "soft-step"):
-        data = scene_dict(scene_name)
-        options = (soft_options or {}) if method == "soft-step" else {}
-        data["solver"] = {"method": method, **options}
-        worlds[method] = World(scene_from_dict(data))
-        worlds[method].step(warmup)  # JIT compilation and the first impacts stay out
-    times = {m: [] for m in worlds}
-    for _ in range(repeats):
-        for method, world in worlds.items():
-            start = time.perf_counter()
-            world.step(steps)
-            times[method].append((time.perf_counter() - start) / steps * 1e6)
-    for method, us in times.items():
-        print(f"{scene_name} {method:<11} {float(np.median(us)):9.1f} us/step (median of {repeats} x {steps} steps)")
-    ratios = np.array(times["soft-step"]) / np.array(times["box2d-lite"])
-    print(f"soft-step{' ' + str(soft_options) if soft_options else ''} / box2d-lite: "
-          f"{float(np.median(ratios)):.2f}x (median per-turn ratio; quartiles "
-          f"{float(np.percentile(ratios, 25)):.2f}-{float(np.percentile(ratios, 75)):.2f})")
+    for scene_name in scene_names:
+        worlds = {}
+        for method in ("box2d-lite", "soft-step"):
+            data = scene_dict(scene_name)
+            options = (soft_options or {}) if method == "soft-step" else {}
+            data["solver"] = {"method": method, **options}
+            worlds[method] = World(scene_from_dict(data))
+            worlds[method].step(warmup)  # JIT compilation and the first impacts stay out
+        times = {m: [] for m in worlds}
+        for _ in range(repeats):
+            for method, world in worlds.items():
+                start = time.thread_time()
+                world.step(steps)
+                times[method].append((time.thread_time() - start) / steps * 1e6)
+        for method, us in times.items():
+            print(f"{scene_name} {method:<11} {float(np.median(us)):9.1f} us/step (median of {repeats} x {steps} "
+                  "steps)")
+        ratios = np.array(times["soft-step"]) / np.array(times["box2d-lite"])
+        print(f"{scene_name} soft-step{' ' + str(soft_options) if soft_options else ''} / box2d-lite: "
+              f"{float(np.median(ratios)):.2f}x (median per-turn ratio; quartiles "
+              f"{float(np.percentile(ratios, 25)):.2f}-{float(np.percentile(ratios, 75)):.2f}; soft-step at "
+              f"{worlds['soft-step'].method.substeps} substeps)", flush=True)
     return 0
 
 
@@ -210,7 +171,7 @@ def run(args):
         print(f"--soft: {err}", file=sys.stderr)
         return 2
     if args.cost:
-        return cost(soft_options=soft_options)
+        return cost(args.cases or COST_SCENES, soft_options=soft_options)
     if args.random is not None:
         from bench.hard_cases import CATEGORIES  # noqa: PLC0415
 
@@ -219,8 +180,8 @@ def run(args):
             print("--random: N must be at least 1, --seconds positive, --categories among "
                   f"{', '.join(CATEGORIES)}", file=sys.stderr)
             return 2
-        return random_table(args.random, args.seed, args.categories or CATEGORIES, args.seconds,
-                            not args.no_hybrid, soft_options, args.verbose)
+        return random_table(args.random, args.seed, args.categories or CATEGORIES, args.seconds, soft_options,
+                            args.verbose)
     if args.compare:
         from engine.catalog import scene_dict  # noqa: PLC0415
         from engine.scene import SceneError  # noqa: PLC0415
@@ -242,69 +203,57 @@ def run(args):
         print("--seconds: must be positive", file=sys.stderr)
         return 2
     header = (f"{'case':<22}{'method':<18}" + "".join(f"{c:<10}" for c in CRITERIA)
-              + f"{'max pen m':>10}{'E drift m':>10}{'h lost m':>10}{'peak m/s':>10}{'final m/s':>10}{'wall s':>8}"
-              + f"{'deferred':>10}  by reason")
+              + f"{'max pen m':>10}{'E drift m':>10}{'h lost m':>10}{'peak m/s':>10}{'final m/s':>10}{'wall s':>8}")
     print(header)
     passed = {}
-    for row in table_rows(cases, args.seconds, not args.no_hybrid, soft_options):
+    for row in table_rows(cases, args.seconds, soft_options):
         checks, out = row["checks"], row["measures"]
         passed.setdefault(row["method"], []).append(row["passed"])
         print(f"{row['case']:<22}{row['method']:<18}" + "".join(f"{_cell(checks.get(c)):<10}" for c in CRITERIA)
               + f"{out['max_penetration']:>10.4f}{out['energy_drift']:>10.3f}{out['height_lost']:>10.3f}"
-              + f"{out['peak_speed']:>10.2f}{out['final_speed']:>10.3f}{row['wall_s']:>8.1f}"
-              + _deferral_cell(row["deferral"]), flush=True)
+              + f"{out['peak_speed']:>10.2f}{out['final_speed']:>10.3f}{row['wall_s']:>8.1f}", flush=True)
     print()
     for label, results in passed.items():
         print(f"{label}: {sum(results)} of {len(results)} hard cases pass")
     return 0
 
 
-def random_rows(count, seed=0, categories=None, seconds=SECONDS, include_hybrid=True, soft_options=None):
-    """One row per variant (seeds seed .. seed + count - 1 of each category) and configuration,
+def random_rows(count, seed=0, categories=None, seconds=SECONDS, soft_options=None):
+    """One row per variant (seeds seed .. seed + count - 1 of each category) and method,
     as measured (a generator): {"category", "seed", "kind", "method", "checks", "passed",
     "measures", "wall_s"}."""
     from bench.hard_case_variants import variant, variant_scene  # noqa: PLC0415
     from bench.hard_cases import CATEGORIES  # noqa: PLC0415
 
-    rows = configurations(include_hybrid)
     for category in categories or CATEGORIES:
         for s in range(seed, seed + count):
             v = variant(category, s)
-            for label, method, factory in rows:
+            for method in METHODS:
                 scene = variant_scene(v, method, soft_options if method == "soft-step" else None)
-                solver = factory(scene) if factory else None
                 start = time.perf_counter()
-                checks, out = measure(run_case(scene, seconds, solver=solver), category)
-                yield {"category": category, "seed": s, "kind": v.kind, "method": label, "checks": checks,
-                       "passed": all(checks.values()), "measures": out, "wall_s": time.perf_counter() - start,
-                       "deferral": _deferral(solver)}
+                checks, out = measure(run_case(scene, seconds), category)
+                yield {"category": category, "seed": s, "kind": v.kind, "method": method, "checks": checks,
+                       "passed": all(checks.values()), "measures": out, "wall_s": time.perf_counter() - start}
 
 
-def random_table(count, seed, categories, seconds=SECONDS, include_hybrid=True, soft_options=None,
-                 verbose=False):
-    """Pass rates per category and configuration over seeded variants, with the failing seeds
+def random_table(count, seed, categories, seconds=SECONDS, soft_options=None, verbose=False):
+    """Pass rates per category and method over seeded variants, with the failing seeds
     (replay one: --random 1 --seed S --categories CATEGORY --verbose)."""
     results = {}  # (method, category) -> [(seed, passed, failed criteria)]
-    deferred = {}  # (method, category) -> [deferred solves, solves]
     print(f"{count} seeded variants per category (seeds {seed}..{seed + count - 1}), {seconds:g} s each"
           + (f", soft-step options {soft_options}" if soft_options else ""), flush=True)
-    for row in random_rows(count, seed, categories, seconds, include_hybrid, soft_options):
+    for row in random_rows(count, seed, categories, seconds, soft_options):
         failed = [c for c, ok in row["checks"].items() if not ok]
         results.setdefault((row["method"], row["category"]), []).append((row["seed"], row["passed"], failed))
-        if row["deferral"] is not None:
-            tally = deferred.setdefault((row["method"], row["category"]), [0.0, 0])
-            tally[0] += row["deferral"]["rate"] * row["deferral"]["solves"]
-            tally[1] += row["deferral"]["solves"]
         if verbose or not row["passed"]:
             out = row["measures"]
             print(f"  {row['category']:<12} seed {row['seed']:<5} {row['method']:<17} "
                   f"{'pass' if row['passed'] else 'FAIL ' + ','.join(failed):<22} {row['kind']:<40} "
                   f"h lost {out['height_lost']:7.3f}  sideways {out.get('sideways', 0.0):6.3f}  "
                   f"peak {out['peak_speed']:7.2f}  final {out['final_speed']:6.3f}  "
-                  f"pen {out['max_penetration']:.4f}  {row['wall_s']:5.1f} s"
-                  + (f"  deferred {row['deferral']['rate']:.1%}" if row["deferral"] else ""), flush=True)
+                  f"pen {out['max_penetration']:.4f}  {row['wall_s']:5.1f} s", flush=True)
     print()
-    print(f"{'method':<18}{'category':<13}{'passed':>8}{'rate':>8}{'deferred':>10}  failing seeds")
+    print(f"{'method':<18}{'category':<13}{'passed':>8}{'rate':>8}  failing seeds")
     for method in dict.fromkeys(m for m, _ in results):
         total = passed = 0
         for category in categories:
@@ -312,24 +261,19 @@ def random_table(count, seed, categories, seconds=SECONDS, include_hybrid=True, 
             ok = sum(p for _, p, _ in rows)
             total, passed = total + len(rows), passed + ok
             failing = " ".join(f"{s}({','.join(f)})" for s, p, f in rows if not p)
-            tally = deferred.get((method, category))
-            share = f"{tally[0] / max(1, tally[1]):.1%}" if tally else ""
-            print(f"{method:<18}{category:<13}{ok:>4}/{len(rows):<3}{ok / max(1, len(rows)):>8.0%}{share:>10}  "
-                  f"{failing or '-'}")
+            print(f"{method:<18}{category:<13}{ok:>4}/{len(rows):<3}{ok / max(1, len(rows)):>8.0%}  {failing or '-'}")
         print(f"{method:<18}{'overall':<13}{passed:>4}/{total:<3}{passed / max(1, total):>8.1%}")
     return 0
 
 
-def table_rows(cases=SUITE, seconds=SECONDS, include_hybrid=True, soft_options=None):
-    """The table's rows, one per case and configuration, as they are measured (a generator):
+def table_rows(cases=SUITE, seconds=SECONDS, soft_options=None):
+    """The table's rows, one per case and method, as they are measured (a generator):
     {"case", "category", "method", "checks": {criterion: bool or None}, "passed",
     "measures": bench.hard_cases.measure's numbers, "wall_s"}."""
     for case in cases:
-        for label, method, factory in configurations(include_hybrid):
+        for method in METHODS:
             scene = case_scene(case, method, soft_options if method == "soft-step" else None)
-            solver = factory(scene) if factory else None
             start = time.perf_counter()
-            checks, out = measure(run_case(scene, seconds, solver=solver), case.category)
-            yield {"case": case.label, "category": case.category, "method": label, "checks": checks,
-                   "passed": all(checks.values()), "measures": out, "wall_s": time.perf_counter() - start,
-                   "deferral": _deferral(solver)}
+            checks, out = measure(run_case(scene, seconds), case.category)
+            yield {"case": case.label, "category": case.category, "method": method, "checks": checks,
+                   "passed": all(checks.values()), "measures": out, "wall_s": time.perf_counter() - start}

@@ -86,7 +86,7 @@ def test_the_random_bench_prints_rates_and_failing_seeds(capsys):
 
     parser = argparse.ArgumentParser()
     stability.add_arguments(parser)
-    args = ["--random", "2", "--seed", "5", "--categories", "overlap", "--seconds", "2", "--no-hybrid"]
+    args = ["--random", "2", "--seed", "5", "--categories", "overlap", "--seconds", "2"]
     assert stability.run(parser.parse_args(args)) == 0
     out = capsys.readouterr().out
     lines = [line.split() for line in out.splitlines() if line.startswith("box2d-lite") or line.startswith("soft-step")]

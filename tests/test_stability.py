@@ -95,7 +95,7 @@ def test_the_bench_prints_a_row_per_case_and_method(capsys):
 
     parser = argparse.ArgumentParser()
     stability.add_arguments(parser)
-    assert stability.run(parser.parse_args(["--cases", "bullet_50", "--seconds", "2", "--no-hybrid"])) == 0
+    assert stability.run(parser.parse_args(["--cases", "bullet_50", "--seconds", "2"])) == 0
     out = capsys.readouterr().out
     assert "bullet_50" in out and "box2d-lite" in out and "soft-step: 1 of 1" in out
     assert stability.run(parser.parse_args(["--cases", "nope"])) == 2
