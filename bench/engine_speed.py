@@ -103,9 +103,17 @@ def add_arguments(parser):
     parser.add_argument("--json", action="store_true", help="print the rows as JSON")
     parser.add_argument("--no-work", action="store_true",
                         help="skip the adaptive-iteration and sleeping rows (bench/engine_work.py)")
+    parser.add_argument("--adaptive-cost", action="store_true",
+                        help="instead: adaptive iterations' step against the plain step on bomb_pyramid and "
+                             "pyramid_20, with the passes each ran")
 
 
 def run(args):
+    if args.adaptive_cost:
+        from bench import engine_work as bench_work
+
+        bench_work.print_adaptive_cost(bench_work.adaptive_cost_rows(repeats=args.repeats))
+        return 0
     rows = [bench_scene(name, args.steps, args.repeats, args.warmup)
             for name in progress(args.scenes, desc="bench engine")]
     if args.json:

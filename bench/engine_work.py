@@ -166,6 +166,29 @@ def adaptive_rows(steps=300, repeats=5, launches=LAUNCHES):
             "judged": list(judged), "fixed": {"plain_us": plain_us, "zero_pass_us": fixed_us}}
 
 
+def adaptive_cost_rows(names=("bomb_pyramid", "pyramid_20"), steps=300, repeats=5):
+    """Adaptive iterations' step against the plain one-call step on each scene: us per step
+    (thread time, the two rollouts stepped in turn), their ratio, and the arbiter passes each
+    ran per step."""
+    makers = {"plain": _plain(), "adaptive": _adaptive({})}
+    rows = []
+    for name in names:
+        step, _, passes = _time_rollouts(load_scene(name), makers, steps, repeats)
+        rows.append({"scene": name, "steps": steps, "step_us": step, "passes_per_step": passes})
+    return rows
+
+
+def print_adaptive_cost(rows):
+    print(f"adaptive iterations against the plain step ({rows[0]['steps'] if rows else 0}-step rollouts in turn, "
+          "median of repeats):")
+    print(f"{'scene':<16}{'plain us':>10}{'adaptive us':>13}{'step x':>8}{'plain passes':>14}"
+          f"{'adaptive passes':>17}{'passes x':>10}")
+    for r in rows:
+        us, p = r["step_us"], r["passes_per_step"]
+        print(f"{r['scene']:<16}{us['plain']:>10.1f}{us['adaptive']:>13.1f}{us['adaptive'] / us['plain']:>8.2f}"
+              f"{p['plain']:>14.0f}{p['adaptive']:>17.0f}{p['adaptive'] / p['plain']:>10.2f}")
+
+
 def soft_adaptive_rows(names=("tall_stack_20", "pyramid_11"), steps=300, repeats=5):
     """soft-step with adaptive iterations beside the plain method (and the same with a zero
     tolerance, which freezes nothing, for the pass count): us per step, the share of contact
