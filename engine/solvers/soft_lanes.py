@@ -1,7 +1,8 @@
 """soft-step's contact solve, warm start and separations in vector lanes (docs/DESIGN.md, soft-step).
 
 Once per step the awake arbiters are packed into groups of LANES level by level (schedule.levels:
-each level's arbiters share no dynamic body, and every body sees its arbiters in index order), a
+each level's arbiters share no dynamic body, and every body sees its arbiters in index order, so
+the passes run the sequential order's arithmetic), a
 group's rows flat as box2d-lite's (row r of lane l at r * LANES + l): the step's constants, and
 the state the substeps carry (accumulated impulses and current separations). Every substep's
 warm start, biased solve, separations and relax then run over the groups, each lane doing one
@@ -25,8 +26,9 @@ from engine.solvers.schedule import lane_slots, levels
 from engine.tolerance import ABSOLUTE
 
 # Arbiters per group: two AVX2 vectors of four, so each instruction of a lane's long chain of
-# dependent arithmetic has a second, independent one beside it (four lanes left the soft solve
-# waiting on its own latency: 1.3-1.6x the cycles per arbiter, docs/notes/2026-12-25-soft-step-and-adaptive-speed.md).
+# dependent arithmetic has an independent one beside it (pyramid_20: 1.45-1.49x a box2d-lite step
+# against 1.53x with four; a column, one arbiter per level, pays for the empty lanes: 12x against
+# 9.7x; docs/notes/2026-12-25-soft-step-and-adaptive-speed.md).
 LANES = 8
 # A group solve's results (box2d_lite's layout: impulses, then velocities), LANE_ROWS x LANES.
 lane_scratch = stack_scratch(LANE_ROWS * LANES)
