@@ -6,7 +6,7 @@ import numpy as np
 from engine.joints import apply_joint_impulse
 from engine.options import WorkOptions
 # The plain passes' lane schedule and group solve, so both share one arithmetic and one order.
-from engine.solvers.box2d_lite import (ADAPTIVE_MODE, LANES, PN0, PN1, PT0, PT1, V1X, V1Y, V2X, V2Y, W1, W2,
+from engine.solvers.box2d_lite import (ADAPTIVE_MODE, IM1, IM2, LANES, PN0, PN1, PT0, PT1, V1X, V1Y, V2X, V2Y, W1, W2,
                                        solve_group, iterate, lane_scratch, scheduled_lanes, store_pair,
                                        unpack_impulses)
 from engine.tolerance import ABSOLUTE, RELATIVE
@@ -26,37 +26,36 @@ def below_tolerance(inc2, p2, relative_tol, gravity_tol):
     return inc2 < tol * tol
 
 
-@numba.njit(cache=True)
-def gravity_tolerances(arb, inv_mass, tolerance_factor, gravity_impulse):
-    """Each arbiter's absolute tolerance: tolerance_factor x ABSOLUTE of `gravity_impulse`
-    (|g| times the step, or a soft-step substep) on its effective mass; 0 between static bodies."""
-    n = arb.body1.shape[0]
-    out = np.empty(n)
-    for a in range(n):
-        im = inv_mass[arb.body1[a]] + inv_mass[arb.body2[a]]
-        out[a] = tolerance_factor * ABSOLUTE * gravity_impulse / im if im > 0.0 else 0.0
-    return out
+@numba.njit(inline="always")
+def gravity_tolerance(im, tolerance_factor, gravity_impulse):
+    """An arbiter's absolute tolerance: tolerance_factor x ABSOLUTE of `gravity_impulse` (|g|
+    times the step, or a soft-step substep) on its effective mass (im: its two bodies' inverse
+    masses summed); 0 between static bodies."""
+    return tolerance_factor * ABSOLUTE * gravity_impulse / im if im > 0.0 else 0.0
 
 
 @numba.njit(cache=True)
-def lane_tolerances(members, pairs, arb, inv_mass, tolerance_factor, gravity_dt, n_bodies):
-    """Per lane of scheduled_lanes' groups: its arbiter's absolute tolerance (gravity_tolerances),
-    and the two bodies whose touches make it stale, a static body (or an empty lane's) as the
-    slot n_bodies, which no solve writes."""
-    limit = gravity_tolerances(arb, inv_mass, tolerance_factor, gravity_dt)
+def lane_tolerances(members, pairs, consts, inv_mass, tolerance_factor, gravity_dt, n_bodies):
+    """Per lane of scheduled_lanes' groups: its arbiter's absolute tolerance (gravity_tolerance,
+    from the inverse masses in its constants) and its square, and the two bodies whose touches
+    make it stale, a static body (or an empty lane's) as the slot n_bodies, which no solve
+    writes."""
     n_groups = members.shape[0]
     tol = np.zeros((n_groups, LANES))
+    tol2 = np.zeros((n_groups, LANES))
     moved = np.full((n_groups, 2 * LANES), n_bodies, np.uint64)
     for g in range(n_groups):
         for l in range(LANES):
             if members[g, l] < 0:
                 continue
-            tol[g, l] = limit[np.uint64(members[g, l])]
+            tol[g, l] = gravity_tolerance(consts[g, IM1 * LANES + l] + consts[g, IM2 * LANES + l], tolerance_factor,
+                                          gravity_dt)
+            tol2[g, l] = tol[g, l] * tol[g, l]
             for k in (l, LANES + l):
                 b = np.uint64(pairs[g, k])
                 if inv_mass[b] != 0.0:
                     moved[g, k] = b
-    return tol, moved
+    return tol, tol2, moved
 
 
 @numba.njit(cache=True)
@@ -74,9 +73,8 @@ def iterate_adaptive(arb, jt, bodies, min_iterations, max_iterations, tolerance_
     n_joint = jt.body1.shape[0]
     members, pairs, consts, impulses = scheduled_lanes(arb, bodies, solve_mask)
     n_groups = members.shape[0]
-    tol, moved = lane_tolerances(members, pairs, arb, inv_mass, tolerance_factor, gravity_dt, n_bodies)
+    tol, tol2, moved = lane_tolerances(members, pairs, consts, inv_mass, tolerance_factor, gravity_dt, n_bodies)
     relative_tol = tolerance_factor * relative_tolerance
-    tol2 = tol * tol
     # Solves are ordered by (pass, group), and a group's lanes share no dynamic body.
     # frozen_at[g, l]: when lane l froze (-1: still iterating); touched[b]: the last solve that
     # had not converged and moved body b.

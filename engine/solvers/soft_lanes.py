@@ -21,9 +21,8 @@ from engine.solvers.box2d_lite import (LANE_ROWS, PN0, PN1, PT0, PT1, V1X, V1Y, 
 from engine.solvers.box2d_lite import apply_pair as _push
 from engine.solvers.box2d_lite import max_of as _max
 from engine.solvers.box2d_lite import min_of as _min
-from engine.solvers.adaptive import below_tolerance
+from engine.solvers.adaptive import below_tolerance, gravity_tolerance
 from engine.solvers.schedule import lane_slots, levels
-from engine.tolerance import ABSOLUTE
 
 # Arbiters per group: two AVX2 vectors of four, so each instruction of a lane's long chain of
 # dependent arithmetic has an independent one beside it (pyramid_20: 1.45-1.49x a box2d-lite step
@@ -328,13 +327,13 @@ def lanes_in(members, mask):
 
 @numba.njit(cache=True)
 def gravity_tolerances(members, consts, tolerance_factor, gravity_impulse):
-    """(G, LANES) each lane's absolute tolerance, as adaptive.gravity_tolerances gives its arbiter."""
+    """(G, LANES) each lane's absolute tolerance (adaptive.gravity_tolerance; 0 past a level's end)."""
     out = np.zeros(members.shape)
     for g in range(members.shape[0]):
         for l in range(LANES):
-            im = consts[g, IM1 * LANES + l] + consts[g, IM2 * LANES + l]
-            if members[g, l] >= 0 and im > 0.0:
-                out[g, l] = tolerance_factor * ABSOLUTE * gravity_impulse / im
+            if members[g, l] >= 0:
+                out[g, l] = gravity_tolerance(consts[g, IM1 * LANES + l] + consts[g, IM2 * LANES + l],
+                                              tolerance_factor, gravity_impulse)
     return out
 
 
