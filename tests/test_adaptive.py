@@ -224,3 +224,20 @@ def test_the_zero_pass_probe_starts_each_step_from_the_plain_worlds_state():
         assert np.array_equal(getattr(plain, name), getattr(probe, name)), name
     # Bit for bit: the store's tail holds int64 bits.
     assert np.array_equal(plain.flat_arbiters().view(np.int64), probe.flat_arbiters().view(np.int64))
+
+
+def test_the_adaptive_cost_rows_count_fewer_passes_on_a_settling_pyramid(capsys):
+    from bench import engine_work
+
+    rows = engine_work.adaptive_cost_rows(("pyramid_4",), steps=20, repeats=1)
+    passes = rows[0]["passes_per_step"]
+    # The plain step runs its 10 passes over every arbiter; adaptive freezes the settled ones.
+    plain = World(load_scene("pyramid_4"))
+    counts = []
+    for _ in range(20):
+        plain.step()
+        counts.append(plain.iterations * plain.arbiter_count)
+    assert passes["plain"] == sum(counts) / 20
+    assert 0 < passes["adaptive"] < passes["plain"]
+    engine_work.print_adaptive_cost(rows)
+    assert "pyramid_4" in capsys.readouterr().out

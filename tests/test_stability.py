@@ -118,3 +118,14 @@ def test_contact_stiffness_follows_the_substeps():
         hertz = 0.25 / h  # a quarter of the substep rate
         np.testing.assert_allclose(world.method.contact_soft, soft_coefficients(hertz, 10.0, h))
         np.testing.assert_allclose(world.method.joint_soft, soft_coefficients(2 * hertz, 10.0, h))
+
+
+def test_the_cost_bench_prints_both_methods_and_their_ratio_per_scene(capsys):
+    from bench import stability_table as stability
+
+    assert stability.cost(("pyramid_4", "tall_stack_5"), warmup=2, repeats=3, steps=2) == 0
+    lines = capsys.readouterr().out.splitlines()
+    for scene in ("pyramid_4", "tall_stack_5"):
+        assert any(line.startswith(f"{scene} box2d-lite") for line in lines)
+        assert any(line.startswith(f"{scene} soft-step") and "us/step" in line for line in lines)
+        assert any(line.startswith(f"{scene} soft-step / box2d-lite:") and "substeps" in line for line in lines)
