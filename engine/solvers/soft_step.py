@@ -58,7 +58,6 @@ class SoftStepMethod:
         self.stage = None  # this step's Stage, built after collide
         self.substep = 0   # index of the substep being solved
         self.passes = options.iterations
-        self.arbiter_passes = 0  # the last step's, by the method's own solve (None: another solver's)
         # The one-call step's candidate pairs, kept between steps (engine/broadphase.py's pair cache).
         self._fat, self._pair_cache = new_pair_cache(len(scene.bodies))
 
@@ -126,7 +125,6 @@ class SoftStepMethod:
         if isinstance(world.solver, SubstepSolver):
             stats = world.solver.run_substeps(world, relax_passes)
         else:
-            self.arbiter_passes = None
             stats = self._substep_loop(world, relax_passes)
         if self.options.sweep:
             sweep_fast_bodies(self.stage.pos0, self.stage.angle0, world.pos, world.angle, world.half,
@@ -140,10 +138,9 @@ class SoftStepMethod:
                 world.arbiter_awake, world.joint_awake)
 
     def adaptive_stats(self, passes, frozen):
-        """A step's contact solves' work (every substep's biased and relax solves): kept as
-        `arbiter_passes`, and with adaptive iterations reported, with the arbiters frozen at the
-        end of each solve, summed; None without (the plain method reports nothing)."""
-        self.arbiter_passes = int(passes)
+        """With adaptive iterations, a step reports its contact solves' work (every substep's
+        biased and relax solves): arbiter passes, and arbiters frozen at the end of each solve,
+        summed; None without (the plain method reports nothing)."""
         if not self.options.adaptive:
             return None
         return {"arbiter_passes": int(passes), "frozen": int(frozen)}
