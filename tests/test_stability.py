@@ -95,7 +95,7 @@ def test_the_bench_prints_a_row_per_case_and_method(capsys):
 
     parser = argparse.ArgumentParser()
     stability.add_arguments(parser)
-    assert stability.run(parser.parse_args(["--cases", "bullet_50", "--seconds", "2", "--no-hybrid"])) == 0
+    assert stability.run(parser.parse_args(["--cases", "bullet_50", "--seconds", "2"])) == 0
     out = capsys.readouterr().out
     assert "bullet_50" in out and "box2d-lite" in out and "soft-step: 1 of 1" in out
     assert stability.run(parser.parse_args(["--cases", "nope"])) == 2
@@ -110,7 +110,7 @@ def test_a_jittered_tall_stack_holds_with_eight_substeps():
 def test_contact_stiffness_follows_the_substeps():
     from engine import World
     from bench.hard_cases import case_scene
-    from engine.solvers.soft_step import soft_coefficients
+    from engine.solvers.soft_substeps import soft_coefficients
 
     for substeps in (4, 8):
         world = World(case_scene(BY_NAME["tall_stack_20"], "soft-step", {"substeps": substeps}))
@@ -118,3 +118,14 @@ def test_contact_stiffness_follows_the_substeps():
         hertz = 0.25 / h  # a quarter of the substep rate
         np.testing.assert_allclose(world.method.contact_soft, soft_coefficients(hertz, 10.0, h))
         np.testing.assert_allclose(world.method.joint_soft, soft_coefficients(2 * hertz, 10.0, h))
+
+
+def test_the_cost_bench_prints_both_methods_and_their_ratio_per_scene(capsys):
+    from bench import stability_table as stability
+
+    assert stability.cost(("pyramid_4", "tall_stack_5"), warmup=2, repeats=3, steps=2) == 0
+    lines = capsys.readouterr().out.splitlines()
+    for scene in ("pyramid_4", "tall_stack_5"):
+        assert any(line.startswith(f"{scene} box2d-lite") for line in lines)
+        assert any(line.startswith(f"{scene} soft-step") and "us/step" in line for line in lines)
+        assert any(line.startswith(f"{scene} soft-step / box2d-lite:") and "substeps" in line for line in lines)
