@@ -62,7 +62,7 @@ class Settings(BaseSettings):
     max_drain_bytes: int = Field(64 * 1_048_576, ge=0, description=(
         "an oversized body is read and dropped up to this size so the client sees its 413 (default 64 MiB)"))
     world_ttl_s: float = Field(3600.0, gt=0, description="seconds before an untouched world is deleted (default 3600)")
-    step_workers: int = Field(2, ge=1, description="threads that step worlds (default 2)")  # never the event loop
+    step_workers: int = Field(2, ge=1, description="threads that step worlds (default 2)")  # a small run: the loop
     cheap_workers: int = Field(4, ge=1, description=(  # the routes that must never wait behind steps
         "threads for scene lookups, world creation, models and buffer (default 4)"))
     torch_threads: int = Field(1, ge=1, description="torch and BLAS threads (default 1)")  # and OMP_NUM_THREADS

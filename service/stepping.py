@@ -11,6 +11,10 @@ log = logging.getLogger("hybrid_impulse.service")
 
 # Seconds of stepping a request gets on a stepping thread before it queues again behind the others.
 SLICE_S = 0.02
+# A run whose steps x (bodies + arbiters x passes) is at most this steps on the event loop, for at
+# most INLINE_S: a small step costs less than the hand-off to a thread, and /healthz waits no longer.
+INLINE_WORK = 1000
+INLINE_S = 0.001
 
 
 def buffer_unavailable(entry, run, exc):
@@ -23,28 +27,59 @@ def buffer_unavailable(entry, run, exc):
                     extra={"world_id": entry.world_id, "step": step, "steps_done": done})
 
 
+def advance_slice(run, entry, seconds):
+    """Step the run for up to `seconds`; the list then shows the step it reached, and a run that
+    ends here notes its state hash."""
+    run.advance(seconds)
+    entry.refresh()
+    if run.finished:
+        run.end()
+
+
 def step_slice(run, entry, gate):
-    """One slice of a request on a stepping thread, within the gate; the list then shows the step
-    it reached. A run that ends here notes its state hash, and writes its last cases on this
-    thread, past the gate."""
+    """One slice of a request on a stepping thread, within the gate; a run that ends here writes
+    its last cases on this thread, past the gate."""
     with gate:
-        run.advance(SLICE_S)
-        entry.refresh()
-        if run.finished:
-            run.end()
+        advance_slice(run, entry, SLICE_S)
     if run.finished:
         run.flush()
 
 
-def group_slice(group, entries, gate):
-    """One slice of a batch (service/group_run.py) on a stepping thread, within the gate; the list
-    then shows where each world got. Runs that ended in it note their state hashes; those with no
-    cases to write are flushed here (nothing to wait for), and the indexes of the others are
-    returned, for the caller to write all at once (the buffer commits them together)."""
+def runs_inline(runs, entries):
+    """Whether the runs, all not yet started, are small enough together (INLINE_WORK, from their
+    worlds' arbiters now) to start on the event loop."""
+    work = 0
+    for run, entry in zip(runs, entries):
+        if run.done:
+            return False
+        work += run.steps * (run.world.n_bodies + run.world.arbiter_count * entry.passes)
+    return work <= INLINE_WORK
+
+
+async def slices(svc, entry, run):
+    """Advance the run to its end or its next due flush: a small run's first slice on the event
+    loop (its cases, if any, written on a buffer thread), the rest on the stepping threads."""
+    if runs_inline([run], [entry]):
+        advance_slice(run, entry, INLINE_S)
+        if run.finished:
+            if has_cases(run):
+                await flush(svc, entry, run)
+            else:
+                run.flush()  # nothing to write: no I/O on the loop
+        return
+    await writing(entry, run, svc.in_step_worker, step_slice, run, entry, svc.step_gate)
+
+
+def group_slice(group, entries, gate, seconds=SLICE_S):
+    """One slice of a batch (service/group_run.py) on a stepping thread within the gate, or on the
+    event loop (a null gate, INLINE_S); the list then shows where each world got. Runs that ended
+    in it note their state hashes; those with no cases to write are flushed here (nothing to wait
+    for), and the indexes of the others are returned, for the caller to write all at once (the
+    buffer commits them together)."""
     runs = group.runs
     with gate:
         moving = [i for i, run in enumerate(runs) if run.runnable]
-        group.advance(SLICE_S)
+        group.advance(seconds)
         for i in moving:
             entries[i].refresh()
         ending = [i for i, run in enumerate(runs) if run.finished and not run.ended]

@@ -11,6 +11,7 @@ from learner.registry import ModelRegistry
 from learner_doubles import ControlledTraining, MemoryBuffer, MemoryRegistry, double_learner, make_solver
 from learner_helpers import fresh_copy, tiny_model
 from service.learning import Learner
+from service.stepping import INLINE_WORK
 from service.training import TrainingJobs
 from service_helpers import JSON, post_json, service_client
 
@@ -123,8 +124,10 @@ class BlockingSolver:
         self.gate.set()
         self.inside = threading.Event()
         self.model_version = "m1"
+        self.threads = []  # the thread of each solve
 
     def solve(self, world):
+        self.threads.append(threading.get_ident())
         self.inside.set()
         self.gate.wait(10)
         return self.inner.solve(world)
@@ -146,7 +149,8 @@ def test_the_list_answers_from_published_summaries_during_a_step(tmp_path, monke
         solver = solvers[0]
         solver.gate.clear()
         solver.inside.clear()
-        stepping = threading.Thread(target=lambda: client.post(f"{url}/step", json={"steps": 1}))
+        # Over INLINE_WORK, so on a stepping thread (a small run steps on the event loop, and nothing reads meanwhile).
+        stepping = threading.Thread(target=lambda: client.post(f"{url}/step", json={"steps": INLINE_WORK}))
         stepping.start()
         assert solver.inside.wait(10)  # the world is in the middle of a step
         with monkeypatch.context() as patch:  # reading the world now would be reading half a step
@@ -160,7 +164,27 @@ def test_the_list_answers_from_published_summaries_during_a_step(tmp_path, monke
         listed = response.json()["worlds"]
         stepping.join(10)
         assert [w["step"] for w in listed] == [3]  # the last published summary, read without the world
-        assert client.get("/v1/worlds").json()["worlds"][0]["step"] == 4
+        assert client.get("/v1/worlds").json()["worlds"][0]["step"] == 3 + INLINE_WORK
+
+
+def test_a_small_run_steps_on_the_event_loop_and_a_large_one_on_a_stepping_thread(tmp_path):
+    registry = MemoryRegistry()
+    solvers = []
+
+    def recording_solver(kind, scene, **_):
+        solvers.append(BlockingSolver())
+        return solvers[-1]
+
+    learner = Learner(registry, MemoryBuffer(), recording_solver, ControlledTraining(registry))
+    with service_client(tmp_path, learner) as client:
+        world = client.post("/v1/worlds", json={"scene": "bomb_box_0", "solver": "hybrid"}).json()
+        url = f"/v1/worlds/{world['world_id']}/step"
+        loop_thread = client.portal.call(threading.get_ident)  # the app's event loop runs on the portal's thread
+        assert client.post(url, json={"steps": 3}).json()["step"] == 3
+        assert set(solvers[0].threads) == {loop_thread}
+        assert client.post(url, json={"steps": INLINE_WORK}).json()["step"] == 3 + INLINE_WORK
+        assert solvers[0].threads[-1] != loop_thread  # handed to a stepping thread
+        assert client.get("/healthz").status_code == 200
 
 
 def test_the_job_list_keeps_only_the_newest_finished_jobs():

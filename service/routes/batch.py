@@ -9,7 +9,7 @@ action, a world not at its `expected_step`, not finite or over its budgets) are 
 would get, naming the item's field (`items[3].actions[0].body`), and change nothing.
 """
 import asyncio
-from contextlib import AsyncExitStack
+from contextlib import AsyncExitStack, nullcontext
 
 from fastapi import APIRouter, Request
 
@@ -19,8 +19,8 @@ from service.learning import FLUSH_STEPS
 from service.packing import MSGPACK_CONTENT, answer, wants_msgpack
 from service.schemas import ERROR_RESPONSES, BatchRequest, BatchStepped, ErrorResponse
 from service.state import Service
-from service.stepping import (check_expected_step, check_steppable, flush, flush_dropped, group_slice, parse_actions,
-                              stepped_body)
+from service.stepping import (INLINE_S, check_expected_step, check_steppable, flush, flush_dropped, group_slice,
+                              parse_actions, runs_inline, stepped_body)
 from service.world_store import RequestWork, StepRun
 
 router = APIRouter(prefix="/v1/batch", route_class=StrictJSONRoute, responses=ERROR_RESPONSES, tags=["batch"])
@@ -110,9 +110,15 @@ async def _run(http, svc, items, entries, results):
             await write(i)  # the cases a failed flush kept: written first, or no step
     order = [i for i in runs if results[i] is None]
     group = GroupRun([runs[i] for i in order])
+    stepped = [entries[i] for i in order]
+    inline = runs_inline(group.runs, stepped)  # a small batch's first slice on the event loop
     try:
         while not group.finished:
-            ending = await svc.in_step_worker(group_slice, group, [entries[i] for i in order], svc.step_gate)
+            if inline:
+                inline = False
+                ending = group_slice(group, stepped, nullcontext(), INLINE_S)
+            else:
+                ending = await svc.in_step_worker(group_slice, group, stepped, svc.step_gate)
             # The ended runs' last cases, written together: the buffer commits them in one transaction.
             await asyncio.gather(*(write(order[k]) for k in ending))
             await asyncio.gather(*(write(i) for i in order

@@ -18,8 +18,8 @@ from service.scene_source import scene_for_request
 from service.schemas import (ERROR_RESPONSES, CreateWorld, ErrorResponse, StepRequest, WorldDetail, WorldList,
                              WorldsCreated, WorldStepped)
 from service.state import Service
-from service.stepping import (check_expected_step, check_steppable, flush, flush_dropped, parse_actions, step_slice,
-                              stepped_body, writing)
+from service.stepping import (check_expected_step, check_steppable, flush, flush_dropped, parse_actions, slices,
+                              stepped_body)
 from service.world_store import StepRun
 
 log = logging.getLogger("hybrid_impulse.service")
@@ -181,7 +181,7 @@ async def step(http: Request, svc: Service, world_id: str = WorldId, request: St
             if entry.unflushed:
                 await flush(svc, entry, run)  # the cases a failed flush kept: written first, or no step
             while not run.finished:
-                await writing(entry, run, svc.in_step_worker, step_slice, run, entry, svc.step_gate)
+                await slices(svc, entry, run)
                 if run.flush_due and not run.finished:
                     await flush(svc, entry, run)
                 if not run.finished and await http.is_disconnected():
