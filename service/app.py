@@ -68,8 +68,10 @@ def create_app(settings=None, *, open_learner=learning.open_learner, shard_id=No
         lifespan=lifespan,
         exception_handlers=HANDLERS,
     )
+    # The routes join the app's own router (their paths and tags are already whole): an included
+    # router (FastAPI's _IncludedRouter) matches every request twice over its routes.
     for module in (health, scenes, worlds, batch, learner, viewer):
-        app.include_router(module.router)
+        app.router.routes.extend(module.router.routes)
     # Added last runs first: metrics see every request, 413s and refused hosts included.
     app.add_middleware(RequestGuardMiddleware, allowed_hosts=settings.allowed_hosts)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, drain_bytes=settings.max_drain_bytes)
