@@ -49,22 +49,36 @@ class ServiceMetrics:
         self.model = metric(Gauge, "active_model_info", "the active model version (value 1)", ("version",))
         self.jobs = metric(Gauge, "training_jobs", "training jobs since start, by state", ("state",))
         self._scrape = threading.Lock()  # two scrapes at once must not interleave their gauge updates
+        self._children = {}  # (metric, labels) -> its child: `labels()` takes a lock and builds a key each call
+
+    def _child(self, metric, *labels):
+        """The metric's child for these labels (a bounded set, never cleared), looked up once."""
+        child = self._children.get((metric, labels))
+        if child is None:
+            child = self._children[metric, labels] = metric.labels(*labels)
+        return child
+
+    def _add(self, metric, count, *labels):
+        """Count `count` on the child (which exists from then on, at 0 if `count` is 0)."""
+        child = self._child(metric, *labels)
+        if count:
+            child.inc(count)
 
     def observe_request(self, method, route, status, seconds):
-        self.latency.labels(method, route).observe(seconds)
-        self.requests.labels(method, route, str(status)).inc()
+        self._child(self.latency, method, route).observe(seconds)
+        self._child(self.requests, method, route, str(status)).inc()
 
     def record_steps(self, solver, stats):
         """Count one step request's totals (a StepStats-shaped mapping)."""
-        self.steps.labels(solver).inc(stats["steps"])
-        self.arbiters.labels(solver).inc(stats["arbiters"])
-        self.learned.labels(solver).inc(stats["learned"])
-        self.converged.labels(solver).inc(stats.get("converged", 0))
+        self._add(self.steps, stats["steps"], solver)
+        self._add(self.arbiters, stats["arbiters"], solver)
+        self._add(self.learned, stats["learned"], solver)
+        self._add(self.converged, stats.get("converged", 0), solver)
         for reason, count in stats["deferral_reasons"].items():
-            self.deferred.labels(solver, reason).inc(count)
+            self._add(self.deferred, count, solver, reason)
         if stats.get("passes") is not None:
-            self.passes.labels(solver).inc(stats["passes"])
-            self.uncertified.labels(solver).inc(stats.get("uncertified") or 0)
+            self._add(self.passes, stats["passes"], solver)
+            self._add(self.uncertified, stats.get("uncertified") or 0, solver)
 
     def render(self, *, worlds, buffer_cases=None, buffer_budget=None, model_version=None, jobs=None):
         """The exposition text, with the gauges set to the values the scrape passes in."""
