@@ -10,7 +10,8 @@ one step, JSON and msgpack; the row gives world-steps per second of each (the me
 repeats) and the batch's throughput over the separate requests'.
 Snapshot: a pyramid_20 world after 200 steps (settled: about 400 arbiters). In the engine, the
 snapshot taken and written (JSON text, msgpack bytes) and read back into a new world (decoded,
-checked, restored); over HTTP, GET .../snapshot and POST /v1/worlds {"snapshot"} round trips.
+checked, restored); over HTTP, GET .../snapshot and POST /v1/worlds {"snapshot"} round trips (the
+restore in JSON, and in msgpack with the binary snapshot as it came).
 Medians, and the documents' sizes.
 """
 import json
@@ -44,9 +45,13 @@ class _Connection:
         host, port = url.split("//", 1)[1].split(":")
         self.http = HTTPConnection(host, int(port), timeout=120)
 
-    def call(self, method, path, payload=None, accept="application/json"):
-        body = json.dumps(payload).encode() if payload is not None else b""
-        headers = {"content-type": "application/json", "accept": accept}
+    def call(self, method, path, payload=None, accept="application/json", send=None):
+        """`send`: the body's media type (default JSON; MSGPACK packs it)."""
+        if send == MSGPACK:
+            body, headers = msgpack.packb(payload, use_bin_type=True), {"content-type": MSGPACK, "accept": accept}
+        else:
+            body = json.dumps(payload).encode() if payload is not None else b""
+            headers = {"content-type": "application/json", "accept": accept}
         try:
             response, data = self._send(method, path, body, headers)
         except (RemoteDisconnected, ConnectionResetError, BrokenPipeError):
@@ -124,11 +129,14 @@ def snapshot_row(http, scene, repeats, settle=200):
     url = f"/v1/worlds/{created['world_id']}"
     http.call("POST", f"{url}/step", {"steps": settle})
     doc = http.call("GET", f"{url}/snapshot")
+    binary = http.call("GET", f"{url}/snapshot", accept=MSGPACK)
     made = []
     served = {
         "http_get_json": lambda: http.call("GET", f"{url}/snapshot"),
         "http_get_msgpack": lambda: http.call("GET", f"{url}/snapshot", accept=MSGPACK),
         "http_restore": lambda: made.append(http.call("POST", "/v1/worlds", {"snapshot": doc})["world_id"]),
+        "http_restore_msgpack": lambda: made.append(http.call("POST", "/v1/worlds", {"snapshot": binary},
+                                                              accept=MSGPACK, send=MSGPACK)["world_id"]),
     }
     row = {"scene": scene, "bodies": world.n_bodies, "arbiters": world.arbiter_count, "step": settle,
            "json_bytes": len(text), "msgpack_bytes": len(packed), "repeats": repeats}
@@ -160,7 +168,7 @@ def _print(batch, snap):
           f"JSON {snap['json_bytes'] / 1024:.0f} KiB, msgpack {snap['msgpack_bytes'] / 1024:.0f} KiB; "
           f"median of {snap['repeats']}")
     for name in ("take_write_json", "take_write_msgpack", "read_restore_json", "read_restore_msgpack",
-                 "http_get_json", "http_get_msgpack", "http_restore"):
+                 "http_get_json", "http_get_msgpack", "http_restore", "http_restore_msgpack"):
         print(f"  {name:<26}{snap[name + '_ms']:>9.2f} ms")
 
 

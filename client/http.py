@@ -9,7 +9,7 @@ with actions, snapshot, batch steps, reset, delete.
         branches = api.create(snapshot=snap, copies=4)["world_ids"]
         results = api.batch([{"world_id": w, "steps": 10} for w in branches])
 
-Answers come as msgpack (packed=True, the default), so each state is one NumPy array, (bodies, 6):
+Requests and answers go as msgpack (packed=True, the default), so each state is one NumPy array, (bodies, 6):
 x, y, angle, vx, vy, angular velocity (`bodies` of a result). An error answer raises
 RequestFailed with the server's status, code and field.
 """
@@ -80,7 +80,7 @@ class Client:
     def create(self, scene=None, *, params=None, spec=None, snapshot=None, solver=None, model_k=None, copies=None):
         """A new world (or `copies` of one: the answer's `world_ids`) from a scene name, a spec or a snapshot."""
         body = {"scene": scene, "params": params, "spec": spec, "solver": solver, "model_k": model_k,
-                "copies": copies, "snapshot": None if snapshot is None else json_document(snapshot)}
+                "copies": copies, "snapshot": snapshot if snapshot is None or self.packed else json_document(snapshot)}
         return self._call("POST", "/v1/worlds", {k: v for k, v in body.items() if v is not None})
 
     def get(self, world_id):
@@ -109,8 +109,13 @@ class Client:
     def _call(self, method, url, body=None, packed=None):
         packed = self.packed if packed is None else packed
         headers = {"accept": MSGPACK if packed else "application/json"}
-        response = self.http.request(method, url, json=body, headers=headers) if body is not None else \
-            self.http.request(method, url, headers=headers)
+        if body is None:
+            response = self.http.request(method, url, headers=headers)
+        elif packed:  # the body in msgpack too: a binary snapshot's arrays travel as bytes, not base64
+            response = self.http.request(method, url, content=msgpack.packb(body, use_bin_type=True),
+                                         headers={**headers, "content-type": MSGPACK})
+        else:
+            response = self.http.request(method, url, json=body, headers=headers)
         if response.status_code >= 400:
             raise RequestFailed(response.status_code, _error_body(response))
         if response.headers.get("content-type", "").startswith(MSGPACK):

@@ -6,12 +6,15 @@
 Request bodies are parsed strictly here rather than by FastAPI: Python's `json` module accepts
 `NaN`, `Infinity` and turns `1e999` into infinity, and FastAPI's default 422 handler then fails
 with a 500 trying to echo those values back. `StrictJSONRoute` refuses them up front, naming the
-field, and the handlers below never echo input values at all.
+field, and the handlers below never echo input values at all. A msgpack body
+(`Content-Type: application/msgpack`, as a binary snapshot comes back) is held to the same rules.
 """
 import json
 import logging
 import math
 import re
+
+import msgpack
 
 from fastapi import HTTPException, Request
 from fastapi.exceptions import RequestValidationError
@@ -172,25 +175,84 @@ def parse_json_body(raw):
     return data
 
 
-def is_json_media_type(content_type):
+MSGPACK_BODY_TYPES = ("application/msgpack", "application/x-msgpack")
+# Values a msgpack body may hold: what JSON can say, and bytes (a binary snapshot's arrays).
+PLAIN_TYPES = (dict, list, str, bytes, int, float, bool, type(None))
+
+
+def _not_plain(value):
+    """A value a JSON body could not hold either (a map with a non-text key, an extension type)
+    or a number out of range."""
+    if isinstance(value, dict):
+        return not all(isinstance(key, str) for key in value)
+    return not isinstance(value, PLAIN_TYPES) or _out_of_range(value)
+
+
+def parse_msgpack_body(raw):
+    """A parsed msgpack body, held to parse_json_body's rules (text keys, each once, finite
+    numbers; binary values stay bytes), or RequestValidationError naming where it breaks one."""
+    repeated = {}
+
+    def unique_keys(pairs):
+        obj = dict(pairs)
+        if len(obj) < len(pairs):
+            repeated[id(obj)] = obj
+        return obj
+
+    def invalid(message, loc=("body",), kind="msgpack_invalid"):
+        return RequestValidationError([{"type": kind, "loc": loc, "msg": message}])
+
+    try:
+        data = msgpack.unpackb(raw, raw=False, strict_map_key=False, object_pairs_hook=unique_keys)
+    except (ValueError, TypeError, msgpack.UnpackException) as exc:  # cut short, extra bytes, bad UTF-8
+        raise invalid(f"invalid msgpack: {type(exc).__name__}") from None
+    if repeated:
+        where = _first_where(data, lambda value: isinstance(value, dict) and id(value) in repeated)
+        raise invalid("repeats a key in this map; give each key once", ("body", *where), "duplicate_key")
+    where = _first_where(data, _not_plain)
+    if where is not None:
+        raise invalid("must be a map with text keys, a list, text, bytes, or a finite number within the float "
+                      "range", ("body", *where), "plain_value")
+    return data
+
+
+def body_media_type(content_type):
+    """"json", "msgpack", or None for a body this service does not read."""
     if not content_type:
-        return False
+        return None
     media = content_type.split(";", 1)[0].strip().lower()
-    return media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
+    if media == "application/json" or (media.startswith("application/") and media.endswith("+json")):
+        return "json"
+    return "msgpack" if media in MSGPACK_BODY_TYPES else None
+
+
+def _as_json_request(request, raw, data):
+    """The request as FastAPI reads a parsed JSON body: its content type said as JSON, the body
+    and its parse cached (Starlette keeps them in `_body` and `_json`)."""
+    scope = dict(request.scope)
+    scope["headers"] = [(k, v) for k, v in scope["headers"] if k != b"content-type"]
+    scope["headers"].append((b"content-type", b"application/json"))
+    out = Request(scope, request.receive)
+    out._body, out._json = raw, data
+    return out
 
 
 class StrictJSONRoute(APIRoute):
-    """An APIRoute whose JSON body is parsed by `parse_json_body` before FastAPI sees it."""
+    """An APIRoute whose body, JSON or msgpack, is parsed by `parse_json_body` or
+    `parse_msgpack_body` before FastAPI sees it."""
 
     def get_route_handler(self):
         handler = super().get_route_handler()
 
         async def strict_handler(request: Request):
-            if is_json_media_type(request.headers.get("content-type")):
+            media = body_media_type(request.headers.get("content-type"))
+            if media is not None:
                 raw = await request.body()
-                if raw:
+                if raw and media == "json":
                     # Starlette caches the parsed body here; FastAPI then reads it without reparsing.
                     request._json = parse_json_body(raw)
+                elif raw:
+                    request = _as_json_request(request, raw, parse_msgpack_body(raw))
             return await handler(request)
 
         return strict_handler

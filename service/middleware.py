@@ -8,7 +8,7 @@ import json
 import time
 from urllib.parse import urlsplit
 
-from service.errors import BodyTooLarge, error_content, is_json_media_type
+from service.errors import BodyTooLarge, body_media_type, error_content
 
 # Any other method a client invents is counted as "other": labels stay a bounded set.
 METHODS = {"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"}
@@ -117,9 +117,9 @@ class RequestGuardMiddleware:
     - the Host must be one of `allowed_hosts` (a DNS-rebinding page sends its own name), 400;
     - a mutating request (POST, PUT, PATCH, DELETE) carrying an `Origin` must come from this
       server's own origin, and one with `Sec-Fetch-Site` from the same origin, 403;
-    - a POST, PUT or PATCH must say `Content-Type: application/json` even with an empty body,
-      415: a page can send text/plain or form posts to another site without asking first,
-      never JSON.
+    - a POST, PUT or PATCH must say `Content-Type: application/json` (or msgpack) even with an
+      empty body, 415: a page can send text/plain or form posts to another site without asking
+      first, never JSON or msgpack.
     """
 
     def __init__(self, app, allowed_hosts):
@@ -140,9 +140,10 @@ class RequestGuardMiddleware:
             refusal = self._cross_site(scope, host)
             if refusal is not None:
                 return await send_error(send, 403, "foreign_origin", refusal, "origin")
-            if method in WITH_BODY and not is_json_media_type(header(scope, b"content-type")):
+            if method in WITH_BODY and body_media_type(header(scope, b"content-type")) is None:
                 return await send_error(send, 415, "unsupported_media_type", "this route takes `Content-Type: "
-                                        "application/json` (also with an empty body)", "content-type")
+                                        "application/json` or `application/msgpack` (also with an empty body)",
+                                        "content-type")
         return await self.app(scope, receive, send)
 
     def _cross_site(self, scope, host):

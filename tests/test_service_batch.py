@@ -145,4 +145,5 @@ def test_bench_worlds_runs_end_to_end(tmp_path):
     assert batch["worlds"] == 4 and batch["separate_ms"] > 0 and batch["batch_json_ms"] > 0
     assert batch["batch_over_separate"] > 0 and batch["batch_msgpack_world_steps_per_s"] > 0
     assert snap["bodies"] == 16 and snap["json_bytes"] > snap["msgpack_bytes"] > 0
-    assert all(snap[f"{name}_ms"] > 0 for name in ("take_write_json", "read_restore_msgpack", "http_restore"))
+    assert all(snap[f"{name}_ms"] > 0 for name in ("take_write_json", "read_restore_msgpack", "http_restore",
+                                                                 "http_restore_msgpack"))

@@ -84,6 +84,38 @@ def test_the_binary_snapshot_is_the_same_document(real):
     side_by_side(real, world["world_id"], twin["world_id"])
 
 
+def test_a_binary_snapshot_posted_back_as_msgpack_continues_bit_for_bit(real):
+    world = created(real.post("/v1/worlds", json={"scene": "bomb_pyramid"}))
+    step(real, world["world_id"], 50)
+    binary = real.get(f"/v1/worlds/{world['world_id']}/snapshot", headers=MSGPACK).content
+    body = msgpack.packb({"snapshot": msgpack.unpackb(binary), "copies": 2}, use_bin_type=True)
+    made = real.post("/v1/worlds", content=body, headers={"content-type": "application/msgpack", **MSGPACK})
+    assert made.status_code == 201 and made.headers["content-type"] == "application/msgpack"
+    a, b = msgpack.unpackb(made.content)["world_ids"]
+    side_by_side(real, world["world_id"], a)
+    last = step(real, b, FOLLOW)  # the second copy, stepped on its own, reaches the same state
+    assert (last["state"], last["state_hash"]) == (lambda w: (w["state"], w["state_hash"]))(
+        real.get(f"/v1/worlds/{a}").json())
+
+
+@pytest.mark.parametrize("body, field", [
+    (b"\x81\xa5steps", "body"),  # cut short
+    (msgpack.packb({"steps": 1}) + b"\x01", "body"),  # bytes after the body
+    (msgpack.packb({"steps": float("nan")}), "steps"),
+    (msgpack.packb({"actions": [{"body": 1, "force": [0.0, float("inf")]}]}), "actions[0].force[1]"),
+    (msgpack.packb({1: 2}, strict_types=False), "body"),
+    (msgpack.packb({"steps": msgpack.ExtType(5, b"x")}), "steps"),
+    (b"\x82\xa5steps\x01\xa5steps\x02", "body"),  # a key given twice
+])
+def test_a_hostile_msgpack_body_is_a_422_naming_where_and_steps_nothing(client, body, field):
+    world = created(client.post("/v1/worlds", json={"scene": "bomb_box", "solver": "analytic"}))
+    r = client.post(f"/v1/worlds/{world['world_id']}/step", content=body,
+                    headers={"content-type": "application/msgpack"})
+    assert r.status_code == 422, r.text
+    assert r.json()["field"] == field
+    assert client.get(f"/v1/worlds/{world['world_id']}").json()["step"] == 0
+
+
 def test_copies_branch_alike_with_the_same_actions_and_apart_with_different_ones(real):
     world = created(real.post("/v1/worlds", json={"scene": "bomb_stack"}))
     step(real, world["world_id"], 30)

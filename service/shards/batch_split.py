@@ -12,7 +12,7 @@ import re
 import msgpack
 from pydantic_core import to_json
 
-from service.errors import error_content, parse_json_body
+from service.errors import body_media_type, error_content, parse_json_body, parse_msgpack_body
 from service.packing import MSGPACK
 from service.shards.forward import ShardFailed, ShardUnreachable
 
@@ -20,12 +20,24 @@ PATH = "/v1/batch/step"
 ITEM_INDEX = re.compile(r"items\[(\d+)\]")
 
 
-def plan(ingress, body):
-    """[(shard handle, [request indexes])] for a batch spanning shards, or None to send it whole."""
+def _media(scope):
+    """The body's media type ("json", "msgpack" or None), as the shards' guard reads it."""
+    content_type = dict(scope["headers"]).get(b"content-type", b"").decode("latin-1")
+    return body_media_type(content_type)
+
+
+def _parsed(body, media):
+    """The body parsed as its media type says, or None where a shard would refuse it."""
     try:
-        request = parse_json_body(body) if body else None
+        if body and media == "msgpack":
+            return parse_msgpack_body(body)
+        return parse_json_body(body) if body and media == "json" else None
     except Exception:
         return None
+
+
+def plan(ingress, request):
+    """[(shard handle, [request indexes])] for a batch (parsed) spanning shards, or None to send it whole."""
     if not isinstance(request, dict) or set(request) != {"items"} or not isinstance(request["items"], list):
         return None
     items = request["items"]
@@ -61,14 +73,11 @@ def _failed_item(world_id, status, error):
 
 
 async def batch_step(ingress, scope, body, send):
-    planned = plan(ingress, body)
+    media = _media(scope)
+    request = _parsed(body, media)
+    planned = plan(ingress, request)
     if planned is None:
-        items = None
-        try:
-            request = parse_json_body(body) if body else None
-            items = request.get("items") if isinstance(request, dict) else None
-        except Exception:
-            pass
+        items = request.get("items") if isinstance(request, dict) else None
         first = items[0].get("world_id") if isinstance(items, list) and items and isinstance(items[0], dict) else None
         handle = ingress.supervisor.shard_for(first) if isinstance(first, str) else None
         return await ingress.to_any(scope, body, send, handle=handle)
@@ -76,7 +85,8 @@ async def batch_step(ingress, scope, body, send):
     target = scope.get("raw_path") or PATH.encode()
 
     async def send_part(handle, indexes):
-        payload = json.dumps({"items": [items[i] for i in indexes]}).encode()
+        part = {"items": [items[i] for i in indexes]}
+        payload = msgpack.packb(part, use_bin_type=True) if media == "msgpack" else json.dumps(part).encode()
         try:
             return await handle.connections.request("POST", target, scope["headers"], payload)
         except (ShardUnreachable, ShardFailed) as exc:
