@@ -6,7 +6,6 @@ import os
 import re
 import shlex
 import shutil
-import signal
 import site
 import subprocess
 import sys
@@ -15,6 +14,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from server_process import stop_server
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKERFILE = ROOT / "docker" / "Dockerfile"
@@ -97,12 +97,7 @@ def test_the_build_context_installs_into_a_fresh_venv_and_serves(tmp_path):
                                cwd=tmp_path, env=env, capture_output=True, text=True, check=True).stdout
         assert where.startswith(purelib)
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        stop_server(proc, 20)
 
 
 @pytest.mark.parametrize("line, expected", [
