@@ -205,30 +205,33 @@ class DeferralBuffer:
         Every entry is marked done only after COMMIT: its writer may then acknowledge it. If the
         transaction fails, none of them is stored and each writer raises the error.
         """
-        db = self._db
         try:
-            db.execute("BEGIN IMMEDIATE")
-            try:
-                for entry in group:
-                    before = db.total_changes
-                    db.executemany(
-                        "INSERT OR IGNORE INTO cases (key, created, scene, reason, model_version, method,"
-                        " feature_spec, n_features, features, pk, label, scale, m_eff, g_dt, count, friction)"
-                        " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", entry.rows)
-                    entry.stored = db.total_changes - before
-                excess = db.execute("SELECT COUNT(*) FROM cases").fetchone()[0] - self.max_cases
-                if excess > 0:
-                    db.execute("DELETE FROM cases WHERE id IN (SELECT id FROM cases ORDER BY id LIMIT ?)",
-                               (excess,))
-                db.execute("COMMIT")
-            except BaseException:
-                db.execute("ROLLBACK")
-                raise
+            self._write_group(group)
         except BaseException as exc:
             for entry in group:
                 entry.stored, entry.error = 0, exc
         for entry in group:
             entry.done = True
+
+    def _write_group(self, group):
+        """The group's rows and the bound in one committed transaction, each entry's `stored` set."""
+        db = self._db
+        db.execute("BEGIN IMMEDIATE")
+        try:
+            for entry in group:
+                before = db.total_changes
+                db.executemany(
+                    "INSERT OR IGNORE INTO cases (key, created, scene, reason, model_version, method,"
+                    " feature_spec, n_features, features, pk, label, scale, m_eff, g_dt, count, friction)"
+                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)", entry.rows)
+                entry.stored = db.total_changes - before
+            excess = db.execute("SELECT COUNT(*) FROM cases").fetchone()[0] - self.max_cases
+            if excess > 0:
+                db.execute("DELETE FROM cases WHERE id IN (SELECT id FROM cases ORDER BY id LIMIT ?)", (excess,))
+            db.execute("COMMIT")
+        except BaseException:
+            db.execute("ROLLBACK")
+            raise
 
     # ------------------------------------------------------------------ reading
 

@@ -93,27 +93,21 @@ class PostgresBuffer(DeferralBuffer):
             self._db = self._open()
         return self._db
 
-    def _commit(self, group):
-        """One transaction for a group of queued appends (the connection lock is held); every
-        entry is marked done only after COMMIT, and none is stored if it fails."""
-        try:
-            db = self._connection()
-            with db.transaction():
-                size = db.execute(f"SELECT size FROM {SIZE_TABLE} FOR UPDATE").fetchone()[0]
-                for entry in group:
-                    columns = [list(values) for values in zip(*entry.rows)]
-                    entry.stored = db.execute(INSERT, columns).rowcount
-                    size += entry.stored
-                excess = size - self.max_cases
-                if excess > 0:
-                    size -= db.execute(f"DELETE FROM {TABLE} WHERE id IN "
-                                       f"(SELECT id FROM {TABLE} ORDER BY id LIMIT %s)", (excess,)).rowcount
-                db.execute(f"UPDATE {SIZE_TABLE} SET size = %s", (size,))
-        except BaseException as exc:
+    def _write_group(self, group):
+        """The group's rows and the bound in one transaction; the locked size row keeps the bound
+        exact while other processes commit."""
+        db = self._connection()
+        with db.transaction():
+            size = db.execute(f"SELECT size FROM {SIZE_TABLE} FOR UPDATE").fetchone()[0]
             for entry in group:
-                entry.stored, entry.error = 0, exc
-        for entry in group:
-            entry.done = True
+                columns = [list(values) for values in zip(*entry.rows)]
+                entry.stored = db.execute(INSERT, columns).rowcount
+                size += entry.stored
+            excess = size - self.max_cases
+            if excess > 0:
+                size -= db.execute(f"DELETE FROM {TABLE} WHERE id IN "
+                                   f"(SELECT id FROM {TABLE} ORDER BY id LIMIT %s)", (excess,)).rowcount
+            db.execute(f"UPDATE {SIZE_TABLE} SET size = %s", (size,))
 
     @contextmanager
     def _reading(self):

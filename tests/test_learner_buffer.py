@@ -137,31 +137,38 @@ WRITER = textwrap.dedent("""
     sys.path.insert(0, {root!r})
     sys.path.insert(0, {tests!r})
     from test_learner_buffer import make_cases
-    from learner.buffer import DeferralBuffer
-    buffer = DeferralBuffer({path!r})
+    from learner.buffer import DEFAULT_MAX_CASES
+    from learner.buffer_location import open_buffer
+    buffer = open_buffer({location!r}, DEFAULT_MAX_CASES)
     start = 0
     while True:
         buffer.append(make_cases(start, 7))
-        print(start + 7, flush=True)   # acknowledged: every case below this number is stored
+        print(start + 7, flush=True)   # acknowledged: every case below this number is committed
         start += 7
         time.sleep(0.002)
 """)
 
 
-def test_every_acknowledged_case_survives_sigkill(tmp_path):
-    path = tmp_path / "b.sqlite"
-    code = WRITER.format(root=str(ROOT), tests=str(ROOT / "tests"), path=str(path))
+def acknowledged_before_sigkill(location, at_least=140):
+    """Run a writer appending to the buffer at `location` until it has acknowledged `at_least`
+    cases, SIGKILL it, and return how many it acknowledged."""
+    code = WRITER.format(root=str(ROOT), tests=str(ROOT / "tests"), location=str(location))
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     acknowledged = 0
     try:
         for line in proc.stdout:
             acknowledged = int(line)
-            if acknowledged >= 140:
+            if acknowledged >= at_least:
                 break
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    assert proc.returncode == -signal.SIGKILL
-    assert acknowledged >= 140
+    assert proc.returncode == -signal.SIGKILL and acknowledged >= at_least
+    return acknowledged
+
+
+def test_every_acknowledged_case_survives_sigkill(tmp_path):
+    path = tmp_path / "b.sqlite"
+    acknowledged = acknowledged_before_sigkill(path)
     buffer = DeferralBuffer(path)
     assert set(range(acknowledged)) <= set(case_numbers(buffer).tolist())

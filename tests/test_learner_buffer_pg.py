@@ -1,12 +1,6 @@
 """The deferral buffer in PostgreSQL: the SQLite buffer's dedupe, bound, group commit and
 durability under SIGKILL, on a real server (a throwaway cluster), shared by several processes."""
-import os
-import signal
-import subprocess
-import sys
-import textwrap
 import threading
-from pathlib import Path
 
 import pytest
 
@@ -15,9 +9,8 @@ psycopg = pytest.importorskip("psycopg", reason="the PostgreSQL buffer needs psy
 from learner.buffer import BufferUnavailable  # noqa: E402
 from learner.buffer_location import open_buffer  # noqa: E402
 from learner.buffer_pg import TABLE, PostgresBuffer, redacted  # noqa: E402
-from test_learner_buffer import case_numbers, make_cases, run_queued_behind_a_commit  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
+from test_learner_buffer import (acknowledged_before_sigkill, case_numbers, make_cases,  # noqa: E402
+                                 run_queued_behind_a_commit)
 
 
 def stored_rows(url):
@@ -120,34 +113,8 @@ def test_a_server_that_is_not_there_is_buffer_unavailable_naming_it_without_its_
     assert redacted("postgresql://u@h:5/d") == "postgresql://u@h:5/d"
 
 
-WRITER = textwrap.dedent("""
-    import sys, time
-    sys.path.insert(0, {root!r})
-    sys.path.insert(0, {tests!r})
-    from test_learner_buffer import make_cases
-    from learner.buffer_pg import PostgresBuffer
-    buffer = PostgresBuffer({url!r})
-    start = 0
-    while True:
-        buffer.append(make_cases(start, 7))
-        print(start + 7, flush=True)   # acknowledged: every case below this number is committed
-        start += 7
-""")
-
-
 def test_every_acknowledged_case_survives_sigkill_of_its_writer(postgres_url):
-    code = WRITER.format(root=str(ROOT), tests=str(ROOT / "tests"), url=postgres_url)
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
-    acknowledged = 0
-    try:
-        for line in proc.stdout:
-            acknowledged = int(line)
-            if acknowledged >= 140:
-                break
-    finally:
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.wait()
-    assert proc.returncode == -signal.SIGKILL and acknowledged >= 140
+    acknowledged = acknowledged_before_sigkill(postgres_url)
     buffer = PostgresBuffer(postgres_url)
     assert set(range(acknowledged)) <= set(case_numbers(buffer).tolist())
     assert buffer.size() == stored_rows(postgres_url) >= acknowledged
