@@ -2,14 +2,13 @@
 /metrics off the event loop, the list beside a step in progress, bounded jobs, superseded retrains."""
 import threading
 import time
+from contextlib import contextmanager
 
 import pytest
 
 from engine import World, load_scene
 from engine.solvers.box2d_lite import Box2DLiteSolver
-from learner.registry import ModelRegistry
 from learner_doubles import ControlledTraining, MemoryBuffer, MemoryRegistry, double_learner, make_solver
-from learner_helpers import fresh_copy, tiny_model
 from service.learning import Learner
 from service.stepping import INLINE_WORK
 from service.training import TrainingJobs
@@ -133,7 +132,9 @@ class BlockingSolver:
         return self.inner.solve(world)
 
 
-def test_the_list_answers_from_published_summaries_during_a_step(tmp_path, monkeypatch):
+@contextmanager
+def blocking_worlds(tmp_path):
+    """A service whose hybrid worlds step through BlockingSolvers: (client, the solvers made)."""
     registry = MemoryRegistry()
     solvers = []
 
@@ -143,6 +144,11 @@ def test_the_list_answers_from_published_summaries_during_a_step(tmp_path, monke
 
     learner = Learner(registry, MemoryBuffer(), blocking_solver, ControlledTraining(registry))
     with service_client(tmp_path, learner) as client:
+        yield client, solvers
+
+
+def test_the_list_answers_from_published_summaries_during_a_step(tmp_path, monkeypatch):
+    with blocking_worlds(tmp_path) as (client, solvers):
         world = client.post("/v1/worlds", json={"scene": "bomb_box_0", "solver": "hybrid"}).json()
         url = f"/v1/worlds/{world['world_id']}"
         assert client.post(f"{url}/step", json={"steps": 3}).json()["step"] == 3
@@ -168,15 +174,7 @@ def test_the_list_answers_from_published_summaries_during_a_step(tmp_path, monke
 
 
 def test_a_small_run_steps_on_the_event_loop_and_a_large_one_on_a_stepping_thread(tmp_path):
-    registry = MemoryRegistry()
-    solvers = []
-
-    def recording_solver(kind, scene, **_):
-        solvers.append(BlockingSolver())
-        return solvers[-1]
-
-    learner = Learner(registry, MemoryBuffer(), recording_solver, ControlledTraining(registry))
-    with service_client(tmp_path, learner) as client:
+    with blocking_worlds(tmp_path) as (client, solvers):
         world = client.post("/v1/worlds", json={"scene": "bomb_box_0", "solver": "hybrid"}).json()
         url = f"/v1/worlds/{world['world_id']}/step"
         loop_thread = client.portal.call(threading.get_ident)  # the app's event loop runs on the portal's thread
