@@ -283,7 +283,15 @@ def update_arbiters(pairs, pos, cos, sin, half, friction, margin, old_store, war
     return store, new
 
 
+assert [name for k, name, _, _ in LAYOUT.blocks if k == 1][2] == "count"
+
+
+@numba.njit(cache=True)
 def flat_contact_count(store):
-    """Contacts in a store: the sum of its `count` block."""
-    n = LAYOUT.rows(store)
-    return int(LAYOUT.split(store)[1][2 * n:3 * n].sum())
+    """Contacts in a store: the sum of its `count` block (the third int block). A kernel: NumPy's
+    slices and sum cost 2 us a call, which every step request and batch item paid twice."""
+    _, ints, n = split_flat(store, FLOAT_WIDTH, WIDTH)
+    total = 0
+    for a in range(2 * n, 3 * n):
+        total += ints[a]
+    return total

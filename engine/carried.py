@@ -60,6 +60,14 @@ def carried_views(world):
     out.update((f"arbiters.{name}", getattr(arbiters, name)) for name in Arbiters._fields)
     joints = JOINT_LAYOUT.views(world.flat_joints())
     out.update((f"joints.{name}", getattr(joints, name)) for name in Joints._fields)
+    out.update(sleep_and_carriers(world))
+    return out
+
+
+def sleep_and_carriers(world):
+    """{name: array} of the sleeping islands' arrays (views) and the method's and solver's carried
+    state: what is carried besides the bodies, the arbiters and the joints."""
+    out = {}
     if world.sleep is not None:
         out.update((f"sleep.{name}", getattr(world.sleep, name)) for name, _, _ in SLEEP_FIELDS)
     for prefix in CARRIERS:

@@ -113,7 +113,7 @@ def state_hash(world):
     h = hashlib.blake2b(digest_size=16)
     solver = world.solver
     h.update(f"{LAYOUT_HASH}|{type(solver).__name__}|{getattr(solver, 'model_version', None)}|"
-             f"{_scene_memo(world.scene)[2]}|".encode())
+             f"{scene_digest(world.scene)}|".encode())
     h.update(world.body_block)
     h.update(world.flat_arbiters())
     h.update(world.flat_joints())
@@ -131,6 +131,11 @@ def state_hash(world):
 def scene_text(scene):
     """The scene's impulse-scene/1 mapping as canonical JSON text (kept per scene object)."""
     return _scene_memo(scene)[1]
+
+
+def scene_digest(scene):
+    """SHA-256 of scene_text(scene), hex (kept with it)."""
+    return _scene_memo(scene)[2]
 
 
 def _scene_memo(scene):
@@ -204,9 +209,9 @@ def decode(doc, *, max_bodies, max_arbiters):
                                       "differ from this one's")
     if not isinstance(doc["checksum"], str):
         raise SnapshotError("checksum", "must be a string")
-    scene = _scene(doc["scene"], max_bodies)
+    scene = scene_of_text(doc["scene"], max_bodies)
     snapshot_checks.check_step(doc["step"], doc["time"], scene.dt)
-    info = _info(doc["world"])
+    info = checked_info(doc["world"])
     arrays = _arrays(doc, scene, max_arbiters)
     snap = Snapshot(scene, doc["step"], arrays, info, doc["scene"])
     if doc["checksum"] != checksum(snap):
@@ -215,7 +220,7 @@ def decode(doc, *, max_bodies, max_arbiters):
     return snap
 
 
-def _scene(text, max_bodies):
+def scene_of_text(text, max_bodies):
     """The Scene of a snapshot's scene text: one decoded before, or parsed and validated now."""
     if not isinstance(text, str):
         raise SnapshotError("scene", "must be the scene's impulse-scene/1 text (a string)")
@@ -258,7 +263,8 @@ def _bounded_int(text):
     return value if abs(value) < 2 ** 1024 else math.inf
 
 
-def _info(data):
+def checked_info(data):
+    """The caller's strings of a snapshot (its `world`), checked."""
     if not isinstance(data, dict) or len(data) > MAX_INFO:
         raise SnapshotError("world", f"must be an object of at most {MAX_INFO} strings")
     for key, value in data.items():
@@ -273,14 +279,12 @@ def _arrays(doc, scene, max_arbiters):
     """{name: array} from the document's array entries: the engine's exactly, and the carriers'."""
     expected = {name: dtype for name, dtype, _ in carried.layout()}
     wanted = snapshot_checks.expected_names(scene)
-    n = len(scene.bodies)
-    # Any carrier array holds at most a few numbers per body and per arbiter.
-    cap = 4 * (n + max_arbiters + len(scene.joints)) + 64
+    cap = entry_cap(scene, max_arbiters)
     out = {}
     for prefix in ("bodies", "arbiters", "joints", "sleep", "method", "solver"):
         part = doc[prefix]
         if prefix == "bodies":
-            out["bodies"] = _array(part, "bodies", expected["bodies"], cap * 6)
+            out["bodies"] = array_of_entry(part, "bodies", expected["bodies"], cap * 6)
             continue
         if prefix == "sleep" and not scene.solver.sleep:
             if part is not None:
@@ -293,18 +297,24 @@ def _arrays(doc, scene, max_arbiters):
             if prefix in carried.CARRIERS:
                 if not (isinstance(key, str) and key.isidentifier() and len(key) <= 64):
                     raise SnapshotError(prefix, "keys must be words of at most 64 characters")
-                out[name] = _array(entry, name, None, cap)
+                out[name] = array_of_entry(entry, name, None, cap)
             elif name not in expected:
                 raise SnapshotError(name, "unknown array")
             else:
-                out[name] = _array(entry, name, expected[name], cap * 8)
+                out[name] = array_of_entry(entry, name, expected[name], cap * 8)
     for name in wanted:
         if name not in out:
             raise SnapshotError(name, "is missing")
     return out
 
 
-def _array(entry, where, dtype, cap):
+def entry_cap(scene, max_arbiters):
+    """The most numbers a carrier's array holds for `scene` (a few per body and per arbiter); the
+    engine's arrays hold at most 8 times this."""
+    return 4 * (len(scene.bodies) + max_arbiters + len(scene.joints)) + 64
+
+
+def array_of_entry(entry, where, dtype, cap):
     """One array entry decoded: {"dtype", "shape", "data"} with data of exactly the size they give."""
     if not isinstance(entry, dict) or set(entry) != {"dtype", "shape", "data"}:
         raise SnapshotError(where, "must be an array entry: {\"dtype\", \"shape\", \"data\"}")

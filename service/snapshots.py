@@ -15,15 +15,22 @@ from service.errors import ApiError
 KINDS = ("analytic", "learned", "hybrid")
 
 
+def info_of(entry):
+    """The service's strings of an entry's world: what a snapshot of it carries besides its state."""
+    return {"scene": entry.scene, "solver": entry.solver, "model_version": entry.model_version}
+
+
 def snapshot_of(entry):
     """The entry's world as a Snapshot, with the service's strings (whoever holds its lock)."""
-    return take(entry.world, {"scene": entry.scene, "solver": entry.solver, "model_version": entry.model_version})
+    return take(entry.world, info_of(entry))
 
 
-def read(doc, settings):
-    """(Snapshot, scene label, solver kind, model version) of a document, or ApiError 422."""
+def read(doc, settings, reader=decode):
+    """(Snapshot, scene label, solver kind, model version) of a document, or ApiError 422;
+    `reader` makes the Snapshot (engine.snapshot.decode; a shard's kept records are
+    engine.block_snapshot.read's)."""
     try:
-        snap = decode(doc, max_bodies=settings.max_bodies, max_arbiters=settings.max_pairs)
+        snap = reader(doc, max_bodies=settings.max_bodies, max_arbiters=settings.max_pairs)
     except SnapshotError as exc:
         raise _invalid(exc.field, exc.message) from None
     info = snap.info

@@ -161,10 +161,11 @@ def parse_actions(world, actions, field="actions"):
         raise ApiError(422, exc.message, field=exc.field, code="invalid_action") from None
 
 
-def stepped_body(entry, run, packed, contacts=None):
-    """WorldStepped's body, keys in its order: the summary the last slice published, after its last step."""
+def stepped_body(entry, run, packed, contacts=None, stats=None):
+    """WorldStepped's body, keys in its order: the summary the last slice published, after its
+    last step; `stats`, the run's if the caller has them already."""
     out = entry.detail(entry.listed, hashed=run.state_hash, packed=packed)
-    out["stats"] = run.stats()
+    out["stats"] = stats if stats is not None else run.stats()
     out["contact_points"] = contacts
     out["truncated"] = run.truncated
     out["truncated_reason"] = run.stopped if run.truncated else None

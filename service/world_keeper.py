@@ -1,29 +1,21 @@
-"""A shard's worlds, each kept as its latest snapshot (engine/snapshot.py's document, msgpack form)
-at the end of every request that changed it, before the answer goes out, where another shard can
-read it; and a failed shard's worlds made again from theirs (docs/DESIGN.md, shards).
+"""A shard's worlds, each kept as its latest record (engine/block_snapshot.py: a snapshot packed as
+the engine's blocks, a tenth of a document's cost) at the end of every request that changed it,
+before the answer goes out, where another shard can read it; and a failed shard's worlds made
+again from theirs (docs/DESIGN.md, shards).
 
 The store is a FileSnapshots (service/snapshot_files.py) or anything with its put, delete and
-candidates. A world whose state is no longer finite is not kept: a snapshot holds finite numbers
+candidates. A world whose state is no longer finite is not kept: a record holds finite numbers
 only, so it would come back at its last finite step.
 """
 import logging
 
-import msgpack
-import numpy as np
-
-from engine.snapshot import SnapshotError, encode
+from engine import block_snapshot
+from engine.snapshot import SnapshotError
 from service import snapshots
 from service.admission import passes_per_step
 from service.errors import ApiError
 
 log = logging.getLogger("hybrid_impulse.service")
-
-
-def _finite(snap):
-    """Snapshot.is_finite in one NumPy call over every float array (a quarter of its cost: it runs
-    at the end of every request a shard answers)."""
-    floats = [a.ravel() for a in snap.arrays.values() if a.dtype.kind == "f"]
-    return not floats or bool(np.isfinite(np.concatenate(floats)).all())
 
 
 class WorldKeeper:
@@ -32,10 +24,9 @@ class WorldKeeper:
 
     def keep(self, entry):
         """Write the entry's world as it is now (whoever holds its lock)."""
-        snap = snapshots.snapshot_of(entry)
-        if not _finite(snap):
-            return
-        self.store.put(entry.world_id, msgpack.packb(encode(snap, binary=True), use_bin_type=True))
+        record = block_snapshot.write(entry.world, snapshots.info_of(entry))
+        if record is not None:
+            self.store.put(entry.world_id, record)
 
     def keep_all(self, entries):
         for entry in entries:
@@ -52,10 +43,9 @@ class WorldKeeper:
         for world_id, payloads in self.store.candidates(prefix).items():
             for index, payload in enumerate(payloads):
                 try:
-                    doc = msgpack.unpackb(payload, raw=False)
-                    snap, label, kind, version = snapshots.read(doc, settings)
+                    snap, label, kind, version = snapshots.read(payload, settings, block_snapshot.read)
                     world = snapshots.build(learner, snap, label, kind, version, 1)[0]
-                except (ValueError, SnapshotError, ApiError, msgpack.UnpackException) as exc:
+                except (ValueError, SnapshotError, ApiError) as exc:
                     log.warning("world %s: a kept snapshot does not decode (%s); trying an older one", world_id,
                                 getattr(exc, "message", exc))
                     continue

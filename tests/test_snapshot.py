@@ -1,13 +1,14 @@
 """Snapshots continue bit for bit: on every catalog scene, with both methods, the analytic and the
-hybrid solver, taken mid-impact and at rest, through the JSON and the binary document; equal
-state hashes at every step, and equal carried arrays (every carrier: engine/carried.py)."""
+hybrid solver, taken mid-impact and at rest, through the JSON and the binary document and a
+shard's kept record (engine/block_snapshot.py); equal state hashes at every step, and equal
+carried arrays (every carrier: engine/carried.py)."""
 import json
 
 import msgpack
 import numpy as np
 import pytest
 
-from engine import World
+from engine import World, block_snapshot
 from engine.actions import Actions, drive
 from engine.carried import capture
 from engine.catalog import CATALOG, solver_scene
@@ -59,6 +60,12 @@ def copy_through_documents(snap, kind, binary):
     return world_from(restored, solver=solver_for(kind, restored.scene))
 
 
+def copy_through_record(world, kind):
+    """A new world from the world's kept record, as another shard would make it."""
+    restored = block_snapshot.read(block_snapshot.write(world, {"solver": kind}), **LIMITS)
+    return world_from(restored, solver=solver_for(kind, restored.scene))
+
+
 def speeds(world):
     dynamic = world.inv_mass != 0.0
     return float(np.max(np.hypot(world.vel[dynamic, 0], world.vel[dynamic, 1]), initial=0.0))
@@ -85,13 +92,15 @@ def moments(world):
             yield "late"
 
 
-def follow(original, copy, steps=FOLLOW):
-    """The original and its copy step side by side; the original is left where it got to."""
-    same_state(original, copy)
+def follow(original, *copies, steps=FOLLOW):
+    """The original and its copies step side by side; the original is left where it got to."""
+    for copy in copies:
+        same_state(original, copy)
     for _ in range(steps):
         original.step()
-        copy.step()
-        same_state(original, copy)
+        for copy in copies:
+            copy.step()
+            same_state(original, copy)
 
 
 @pytest.mark.parametrize("kind", SOLVERS)
@@ -105,10 +114,11 @@ def test_a_restored_world_continues_bit_for_bit(name, method, kind):
         snap = take(world, {"solver": kind})
         # The binary form at the first moment, JSON at the second: both are the same document.
         copy = copy_through_documents(snap, kind, binary=not seen)
+        copies = (copy, copy_through_record(world, kind)) if not seen else (copy,)
         if moment == "impact":
             assert world.arbiter_count > 0  # in contact, moving: the impulses matter
         seen.append(moment)
-        follow(world, copy)
+        follow(world, *copies)
     assert len(seen) == 2
 
 
@@ -120,13 +130,15 @@ def test_sleeping_islands_are_carried(name, method):
     world.step(200)
     asleep = int(np.count_nonzero(world.sleep.island != -1))
     copy = world_from(decode(json.loads(json.dumps(encode(take(world)))), **LIMITS))
-    follow(world, copy, 10)
+    kept = copy_through_record(world, "analytic")
+    follow(world, copy, kept, steps=10)
     # A push on the top body wakes its island in both, the same way.
     top = int(np.argmax(np.where(world.inv_mass != 0.0, world.pos[:, 1], -np.inf)))
     push = [{"body": top, "impulse": [5.0, 0.0], "point": [float(world.pos[top, 0]), float(world.pos[top, 1]) + 0.3]}]
     drive(world, Actions.parse(world, push), 1)
     drive(copy, Actions.parse(copy, push), 1)
-    follow(world, copy, 10)
+    drive(kept, Actions.parse(kept, push), 1)
+    follow(world, copy, kept, steps=10)
     assert asleep > 0, "nothing slept: the sleep state was not exercised"
 
 
@@ -159,7 +171,7 @@ def test_the_pair_cache_is_not_needed_to_continue():
     world.step(120)
     copy = world_from(take(world))
     assert world.method.pair_cache()[1] == 1 and copy.method.pair_cache()[1] == 0  # CACHE_VALID: warm, cold
-    follow(world, copy, 40)
+    follow(world, copy, steps=40)
 
 
 def test_the_hash_tells_states_apart():

@@ -63,7 +63,7 @@ async def batch_step(http: Request, svc: Service, request: BatchRequest):
         for _, entry in sorted(entries.items(), key=lambda pair: pair[1].world_id):
             await locks.enter_async_context(entry.lock)
         try:
-            runs = await _run(http, svc, items, entries, results)
+            runs, stats = await _run(http, svc, items, entries, results)
         finally:
             for entry in entries.values():
                 entry.touch()  # idle from the end of the request, not its start
@@ -72,7 +72,7 @@ async def batch_step(http: Request, svc: Service, request: BatchRequest):
         for i, run in runs.items():
             if results[i] is None:
                 results[i] = {"world_id": items[i].world_id, "status": 200,
-                              "result": stepped_body(entries[i], run, packed), "error": None}
+                              "result": stepped_body(entries[i], run, packed, stats=stats[i]), "error": None}
     if svc.worlds.dropped:
         await flush_dropped(svc)
     body = {"results": results, "elapsed_ms": sum(run.seconds for run in runs.values()) * 1e3,
@@ -81,8 +81,8 @@ async def batch_step(http: Request, svc: Service, request: BatchRequest):
 
 
 async def _run(http, svc, items, entries, results):
-    """Check, then step the items' worlds as one group; {item index: StepRun} of those stepped
-    (an item that failed on the way has its error in `results`)."""
+    """Check, then step the items' worlds as one group; ({item index: StepRun}, {item index: its
+    stats}) of those stepped (an item that failed on the way has its error in `results`)."""
     s = svc.settings
     budget = RequestWork(s.max_request_work)
     runs = {}
@@ -137,13 +137,14 @@ async def _run(http, svc, items, entries, results):
             entries[i].refresh()  # a slice may not have published its last steps
         raise
     finally:
+        stats = {i: runs[i].stats() for i in order}
         totals = {}
         for i in order:
             if runs[i].done:
-                _add(totals.setdefault(entries[i].solver, {}), runs[i].stats())
-        for solver, stats in totals.items():  # once per solver kind: the counters' labels cost per call
-            svc.metrics.record_steps(solver, stats)
-    return {i: runs[i] for i in order}
+                _add(totals.setdefault(entries[i].solver, {}), stats[i])
+        for solver, summed in totals.items():  # once per solver kind: the counters' labels cost per call
+            svc.metrics.record_steps(solver, summed)
+    return {i: runs[i] for i in order}, stats
 
 
 def _add(totals, stats):
