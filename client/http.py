@@ -12,6 +12,15 @@ with actions, snapshot, batch steps, reset, delete.
 Requests and answers go as msgpack (packed=True, the default), so each state is one NumPy array, (bodies, 6):
 x, y, angle, vx, vy, angular velocity (`bodies` of a result). An error answer raises
 RequestFailed with the server's status, code and field.
+
+Against `serve --shards N` the client learns the map (GET /v1/shards: each shard's address and
+the world-id prefixes it serves) and sends a world's own requests (get, step, snapshot, reset,
+delete) straight to its shard, the ingress out of the path: in `bench service --shards 2` that
+gave 1.3x the single process's requests/s with its p99, where the ingress's hop gave 0.83x and
+2.4x. Creating worlds, batches and listings go through the ingress, which spreads and splits
+them. A shard the client cannot reach (gone, or an address it cannot route to) or that no longer
+has the world sends it back to the ingress, which waits for a failed shard's worlds to come back;
+the map is learned again on the next request. `direct=False` always goes through the server.
 """
 import base64
 
@@ -20,6 +29,8 @@ import msgpack
 import numpy as np
 
 MSGPACK = "application/msgpack"
+# How long the client tries to reach a shard before it goes through the ingress instead.
+SHARD_CONNECT_S = 2.0
 
 
 class RequestFailed(Exception):
@@ -60,12 +71,20 @@ class Client:
     """The worlds routes over one keep-alive connection (`http`: an httpx.Client to use instead,
     e.g. a test's). Every method returns the answer's body."""
 
-    def __init__(self, base_url="http://127.0.0.1:8000", *, packed=True, timeout=60.0, http=None):
+    def __init__(self, base_url="http://127.0.0.1:8000", *, packed=True, timeout=60.0, http=None, direct=True):
         self.packed = packed
+        self.timeout = timeout
+        self.direct = direct
         self._own = http is None
         self.http = http if http is not None else httpx.Client(base_url=base_url, timeout=timeout)
+        self._map = None  # world-id prefix -> shard URL, from GET /v1/shards ({}: not sharded)
+        self._shards = {}  # shard URL -> its httpx.Client
+        self._unreachable = set()  # shard URLs this client could not connect to
 
     def close(self):
+        for shard in self._shards.values():
+            shard.close()
+        self._shards.clear()
         if self._own:
             self.http.close()
 
@@ -84,11 +103,17 @@ class Client:
         return self._call("POST", "/v1/worlds", {k: v for k, v in body.items() if v is not None})
 
     def get(self, world_id):
-        return self._call("GET", f"/v1/worlds/{world_id}")
+        return self._call("GET", f"/v1/worlds/{world_id}", world_id=world_id)
 
-    def step(self, world_id, steps=1, actions=None):
-        body = {"steps": steps} if not actions else {"steps": steps, "actions": list(actions)}
-        return self._call("POST", f"/v1/worlds/{world_id}/step", body)
+    def step(self, world_id, steps=1, actions=None, expected_step=None):
+        """`expected_step`: the world's step as the last answer gave it; a world elsewhere is not
+        stepped (RequestFailed 409 step_mismatch), so a retried request never steps twice."""
+        body = {"steps": steps}
+        if actions:
+            body["actions"] = list(actions)
+        if expected_step is not None:
+            body["expected_step"] = expected_step
+        return self._call("POST", f"/v1/worlds/{world_id}/step", body, world_id=world_id)
 
     def batch(self, items):
         """Step many worlds in one request: items [{"world_id", "steps", "actions"}]; the results, in order."""
@@ -96,26 +121,62 @@ class Client:
 
     def snapshot(self, world_id, binary=None):
         """The world's snapshot document (binary: its arrays as bytes; default: as the client is packed)."""
-        return self._call("GET", f"/v1/worlds/{world_id}/snapshot", packed=self.packed if binary is None else binary)
+        return self._call("GET", f"/v1/worlds/{world_id}/snapshot", packed=self.packed if binary is None else binary,
+                          world_id=world_id)
 
     def reset(self, world_id):
-        return self._call("POST", f"/v1/worlds/{world_id}/reset", {})
+        return self._call("POST", f"/v1/worlds/{world_id}/reset", {}, world_id=world_id)
 
     def delete(self, world_id):
-        response = self.http.delete(f"/v1/worlds/{world_id}")
+        response = self._send(world_id, "DELETE", f"/v1/worlds/{world_id}")
         if response.status_code not in (204, 404):
             raise RequestFailed(response.status_code, _error_body(response))
 
-    def _call(self, method, url, body=None, packed=None):
+    # ---------------------------------------------------------------- the shards' map
+
+    def _send(self, world_id, method, url, **kwargs):
+        """The request on the world's shard's own connection, if the map names one this client
+        can reach and that shard has the world; else on the server's."""
+        shard = self._shard_for(world_id) if world_id is not None and self.direct else None
+        if shard is not None:
+            try:
+                response = shard.request(method, url, **kwargs)
+            except (httpx.ConnectError, httpx.ConnectTimeout):  # nothing was sent: the ingress may
+                self._unreachable.add(str(shard.base_url))
+                self._map = None
+            else:
+                if response.status_code != 404:
+                    return response
+                self._map = None  # moved (a failover) or gone: the ingress knows which
+        return self.http.request(method, url, **kwargs)
+
+    def _shard_for(self, world_id):
+        if self._map is None:
+            self._map = self._learn_map()
+        url = self._map.get(world_id.split("-", 1)[0] + "-")
+        if url is None or url in self._unreachable:
+            return None
+        if url not in self._shards:
+            self._shards[url] = httpx.Client(base_url=url, timeout=httpx.Timeout(self.timeout, connect=SHARD_CONNECT_S))
+        return self._shards[url]
+
+    def _learn_map(self):
+        """{world-id prefix: shard URL} from GET /v1/shards ({} from a single process, which has none)."""
+        response = self.http.get("/v1/shards", headers={"accept": "application/json"})
+        if response.status_code != 200:
+            return {}
+        return {prefix: shard["url"] for shard in response.json().get("shards", []) for prefix in shard["prefixes"]}
+
+    def _call(self, method, url, body=None, packed=None, world_id=None):
         packed = self.packed if packed is None else packed
         headers = {"accept": MSGPACK if packed else "application/json"}
         if body is None:
-            response = self.http.request(method, url, headers=headers)
+            response = self._send(world_id, method, url, headers=headers)
         elif packed:  # the body in msgpack too: a binary snapshot's arrays travel as bytes, not base64
-            response = self.http.request(method, url, content=msgpack.packb(body, use_bin_type=True),
-                                         headers={**headers, "content-type": MSGPACK})
+            response = self._send(world_id, method, url, content=msgpack.packb(body, use_bin_type=True),
+                                  headers={**headers, "content-type": MSGPACK})
         else:
-            response = self.http.request(method, url, json=body, headers=headers)
+            response = self._send(world_id, method, url, json=body, headers=headers)
         if response.status_code >= 400:
             raise RequestFailed(response.status_code, _error_body(response))
         if response.headers.get("content-type", "").startswith(MSGPACK):

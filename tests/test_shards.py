@@ -23,6 +23,7 @@ from ray import cloudpickle  # noqa: E402
 from ray.cluster_utils import Cluster  # noqa: E402
 
 from bench.launcher import LISTENING  # noqa: E402
+from client import Client, RequestFailed  # noqa: E402
 from engine import World, load_scene  # noqa: E402
 from engine.catalog import describe  # noqa: E402
 from engine.snapshot import state_hash  # noqa: E402
@@ -188,6 +189,32 @@ def test_the_contract_across_shards_listing_batches_snapshots_metrics_and_readin
     assert ready["ready"] and [s["shard"] for s in ready["shards"]] == ["s0", "s1"]
     for world_id in [*worlds, *copies]:
         assert service.delete(f"/v1/worlds/{world_id}").status_code == 204
+
+
+def forwarded(http):
+    return metric(http.get("/metrics").text, "hybrid_impulse_ingress_forwarded_requests", shard="ingress")
+
+
+def test_the_client_sends_a_worlds_requests_straight_to_its_shard(service):
+    with Client(str(service.base_url)) as api:
+        worlds = [api.create(scene="bomb_box", solver="analytic")["world_id"] for _ in range(4)]
+        assert {w.split("-")[0] for w in worlds} == {"s0", "s1"}
+        before = forwarded(service)
+        answers = [api.step(w, 7) for w in worlds] + [api.step(w, 3, expected_step=7) for w in worlds]
+        assert api.get(worlds[0])["step"] == 10 and api.snapshot(worlds[1])["step"] == 10
+        assert forwarded(service) == before, "a world's request went through the ingress"
+        assert {a["state_hash"] for a in answers[4:]} == {analytic_hash_at("bomb_box", 10)}
+        with pytest.raises(RequestFailed) as caught:
+            api.step(worlds[2], 1, expected_step=3)
+        assert caught.value.status == 409 and caught.value.code == "step_mismatch"
+        # A shard the client cannot reach: the request goes through the ingress, and the map is learned again.
+        prefix = worlds[3].split("-")[0] + "-"
+        api._map[prefix] = "http://127.0.0.1:9"
+        assert api.step(worlds[3], 1)["step"] == 11 and forwarded(service) == before + 1
+        assert api.step(worlds[3], 1)["step"] == 12 and forwarded(service) == before + 1
+        for world_id in worlds:
+            api.delete(world_id)
+    assert [w for w in worlds if service.get(f"/v1/worlds/{w}").status_code != 404] == []
 
 
 def test_a_promoted_model_reaches_every_shard_and_their_new_hybrid_worlds(service):

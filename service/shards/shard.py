@@ -33,6 +33,9 @@ class Shard:
         from service.world_keeper import WorldKeeper
 
         settings = Settings(**self.fields)
+        if "*" not in settings.allowed_hosts and self.host not in settings.allowed_hosts:
+            # Its own address too, which GET /v1/shards gives the clients that learn the map.
+            settings = settings.model_copy(update={"allowed_hosts": (*settings.allowed_hosts, self.host)})
         self.settings = settings
         app = create_app(settings, shard_id=self.shard_id, keeper=WorldKeeper(open_snapshots(settings)))
         self._app = app
