@@ -171,10 +171,11 @@ def run(args):
                 proc.wait(60)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    print(f"  {'server':<18}{'requests/s':>11}{'rounds':>22}{'p50':>9}{'p99':>9}{'5xx':>6}{'errors':>8}")
+    width = max(22, *(len(row["rounds_requests_per_s"]) * 5 + 2 for row in rows.values()))
+    print(f"  {'server':<18}{'requests/s':>11}{'rounds':>{width}}{'p50':>9}{'p99':>9}{'5xx':>6}{'errors':>8}")
     for row in rows.values():
         spread = "/".join(f"{x:.0f}" for x in row["rounds_requests_per_s"])
-        print(f"  {row['server']:<18}{row['requests_per_s']:>11.0f}{spread:>22}{row['p50_ms']:>7.1f}ms"
+        print(f"  {row['server']:<18}{row['requests_per_s']:>11.0f}{spread:>{width}}{row['p50_ms']:>7.1f}ms"
               f"{row['p99_ms']:>7.1f}ms{row['server_errors']:>6}{row['errors']:>8}")
     bars = verdicts(rows, args.shards)
     for bar, value, met in bars:

@@ -35,3 +35,13 @@ def body_arrays(block):
     bodies = Bodies(view2(block, 0, n, 2), block[2 * n:3 * n], view2(block, 3 * n, n, 2), block[5 * n:6 * n],
                     block[8 * n:9 * n], block[9 * n:10 * n])
     return bodies, view2(block, 6 * n, n, 2), block[10 * n:11 * n]
+
+
+@numba.njit(cache=True)
+def all_finite(block):
+    """Whether every number of a block is finite (a kernel: NumPy's isfinite and all cost 2 us a
+    call, which a step request pays twice)."""
+    for value in block:
+        if not np.isfinite(value):
+            return False
+    return True

@@ -20,7 +20,7 @@ import numpy as np
 
 from engine import arbiters as arbiter_store
 from engine.arbiters import WIDTH, update_arbiters
-from engine.body_block import new_block
+from engine.body_block import all_finite, new_block
 from engine.broadphase import overlapping_pairs, rotations
 from engine.integrate import Bodies, integrate_velocities  # noqa: F401 (re-exported)
 from engine.islands import Sleep
@@ -239,7 +239,7 @@ class World:
     def is_finite(self):
         # The whole body block in one call: its other fields (sizes, inverse masses, friction) are
         # finite by the scene's checks, so this is the poses' and velocities' finiteness.
-        return bool(np.isfinite(self.body_block).all())
+        return all_finite(self.body_block)
 
     # ------------------------------------------------------------------- step
 
