@@ -10,7 +10,7 @@ one step, JSON and msgpack; the row gives world-steps per second of each (the me
 repeats) and the batch's throughput over the separate requests'.
 Snapshot: a pyramid_20 world after 200 steps (settled: about 400 arbiters). In the engine, the
 snapshot taken and written (JSON text, msgpack bytes) and read back into a new world (decoded,
-checked, restored); over HTTP, GET .../snapshot and POST /v1/worlds {"snapshot"} round trips (the
+checked, restored), and the same for a shard's kept record (engine/block_snapshot.py); over HTTP, GET .../snapshot and POST /v1/worlds {"snapshot"} round trips (the
 restore in JSON, and in msgpack with the binary snapshot as it came).
 Medians, and the documents' sizes.
 """
@@ -111,7 +111,7 @@ def batch_row(http, scene, solver, n, repeats):
 
 def snapshot_row(http, scene, repeats, settle=200):
     """Engine and HTTP times of a snapshot and its restore, with the documents' sizes."""
-    from engine import World, load_scene
+    from engine import World, block_snapshot, load_scene
     from engine.snapshot import decode, encode, take, world_from
 
     world = World(load_scene(scene))
@@ -119,11 +119,14 @@ def snapshot_row(http, scene, repeats, settle=200):
     limits = {"max_bodies": 20_000, "max_arbiters": 10 ** 6}
     text = json.dumps(encode(take(world))).encode()
     packed = msgpack.packb(encode(take(world), binary=True))
+    record = block_snapshot.write(world, {"solver": "analytic"})
     engine = {
         "take_write_json": lambda: json.dumps(encode(take(world))).encode(),
         "take_write_msgpack": lambda: msgpack.packb(encode(take(world), binary=True)),
         "read_restore_json": lambda: world_from(decode(json.loads(text), **limits)),
         "read_restore_msgpack": lambda: world_from(decode(msgpack.unpackb(packed), **limits)),
+        "keep_record": lambda: block_snapshot.write(world, {"solver": "analytic"}),
+        "read_restore_record": lambda: world_from(block_snapshot.read(record, **limits)),
     }
     created = http.call("POST", "/v1/worlds", {"scene": scene, "solver": "analytic"})
     url = f"/v1/worlds/{created['world_id']}"
@@ -139,7 +142,7 @@ def snapshot_row(http, scene, repeats, settle=200):
                                                               accept=MSGPACK, send=MSGPACK)["world_id"]),
     }
     row = {"scene": scene, "bodies": world.n_bodies, "arbiters": world.arbiter_count, "step": settle,
-           "json_bytes": len(text), "msgpack_bytes": len(packed), "repeats": repeats}
+           "json_bytes": len(text), "msgpack_bytes": len(packed), "record_bytes": len(record), "repeats": repeats}
     for group in (engine, served):
         for fn in group.values():
             fn()
@@ -165,9 +168,11 @@ def _print(batch, snap):
     print(f"  batch throughput / separate: {batch['batch_over_separate']:.1f}x (JSON), "
           f"{batch['batch_msgpack_over_separate']:.1f}x (msgpack)")
     print(f"snapshot: {snap['scene']} at step {snap['step']} ({snap['bodies']} bodies, {snap['arbiters']} arbiters); "
-          f"JSON {snap['json_bytes'] / 1024:.0f} KiB, msgpack {snap['msgpack_bytes'] / 1024:.0f} KiB; "
+          f"JSON {snap['json_bytes'] / 1024:.0f} KiB, msgpack {snap['msgpack_bytes'] / 1024:.0f} KiB, "
+          f"a shard's kept record {snap['record_bytes'] / 1024:.0f} KiB; "
           f"median of {snap['repeats']}")
     for name in ("take_write_json", "take_write_msgpack", "read_restore_json", "read_restore_msgpack",
+                 "keep_record", "read_restore_record",
                  "http_get_json", "http_get_msgpack", "http_restore", "http_restore_msgpack"):
         print(f"  {name:<26}{snap[name + '_ms']:>9.2f} ms")
 
