@@ -137,28 +137,34 @@ class Client:
     def _send(self, world_id, method, url, **kwargs):
         """The request on the world's shard's own connection, if the map names one this client
         can reach and that shard has the world; else on the server's."""
-        shard = self._shard_for(world_id) if world_id is not None and self.direct else None
-        if shard is not None:
+        shard_url = self._shard_url(world_id) if world_id is not None and self.direct else None
+        if shard_url is not None:
+            shard = self._shards.get(shard_url)
+            if shard is None:
+                shard = self._shards[shard_url] = httpx.Client(
+                    base_url=shard_url, timeout=httpx.Timeout(self.timeout, connect=SHARD_CONNECT_S))
             try:
                 response = shard.request(method, url, **kwargs)
             except (httpx.ConnectError, httpx.ConnectTimeout):  # nothing was sent: the ingress may
-                self._unreachable.add(str(shard.base_url))
+                self._unreachable.add(shard_url)
                 self._map = None
+            except (httpx.ReadError, httpx.WriteError, httpx.RemoteProtocolError) as exc:  # cut off once sent
+                self._map = None
+                raise RequestFailed(503, {"error": "shard_failed", "detail": (
+                    f"the shard serving world {world_id!r} stopped while it handled this request ({exc}); it may "
+                    "or may not have happened: GET the world (or step with expected_step) to know")}) from None
             else:
                 if response.status_code != 404:
                     return response
                 self._map = None  # moved (a failover) or gone: the ingress knows which
         return self.http.request(method, url, **kwargs)
 
-    def _shard_for(self, world_id):
+    def _shard_url(self, world_id):
+        """The world's shard's URL from the map (learned now if need be), unless it is unreachable."""
         if self._map is None:
             self._map = self._learn_map()
         url = self._map.get(world_id.split("-", 1)[0] + "-")
-        if url is None or url in self._unreachable:
-            return None
-        if url not in self._shards:
-            self._shards[url] = httpx.Client(base_url=url, timeout=httpx.Timeout(self.timeout, connect=SHARD_CONNECT_S))
-        return self._shards[url]
+        return None if url in self._unreachable else url
 
     def _learn_map(self):
         """{world-id prefix: shard URL} from GET /v1/shards ({} from a single process, which has none)."""

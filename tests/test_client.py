@@ -2,6 +2,8 @@
 routes, and the environment through gymnasium.utils.env_checker-style checks (spaces, seeded
 resets, deterministic steps, fresh data every call, reset_mask, both autoreset modes) on a few
 scenes."""
+import socket
+import threading
 from copy import deepcopy
 from itertools import combinations
 
@@ -23,6 +25,43 @@ def api(tmp_path):
     with service_client(tmp_path) as http:
         yield Client(http=http)
 
+
+
+def hangs_up_after_reading():
+    """A listening socket whose server reads one request and closes without an answer (a shard
+    killed mid-request); its URL."""
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+
+    def serve():
+        connection, _ = server.accept()
+        connection.recv(65536)
+        connection.close()
+        server.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    return f"http://127.0.0.1:{server.getsockname()[1]}"
+
+
+def test_a_shard_the_client_cannot_reach_sends_it_through_the_server(api):
+    world = api.create("bomb_box", solver="analytic")["world_id"]
+    assert api.step(world, 2)["step"] == 2 and api._map == {}  # a single process lists no shards
+    closed = socket.socket()
+    closed.bind(("127.0.0.1", 0))
+    port = closed.getsockname()[1]
+    closed.close()  # nothing listens there: the connection is refused, so nothing was sent
+    api._map = {"s7-": f"http://127.0.0.1:{port}"}
+    with pytest.raises(RequestFailed) as caught:
+        api.step("s7-abc", 1)
+    assert caught.value.status == 404 and caught.value.field == "world_id"  # the server's answer
+    assert api._map is None and f"http://127.0.0.1:{port}" in api._unreachable  # learned again next time
+    # Cut off once the request was sent: it may have happened, so it is not sent again.
+    api._map = {"s7-": hangs_up_after_reading()}
+    with pytest.raises(RequestFailed) as caught:
+        api.step("s7-abc", 1)
+    assert caught.value.status == 503 and caught.value.code == "shard_failed"
+    assert api._map is None
 
 def test_the_client_drives_saves_branches_and_batches(api):
     world = api.create("bomb_box", solver="analytic")
