@@ -58,7 +58,8 @@ def read(record, *, max_bodies, max_arbiters):
         raise SnapshotError("layout", f"must be {snapshot.LAYOUT_HASH!r}: written by an engine whose stores differ")
     scene = snapshot.scene_of_text(doc["scene"], max_bodies)
     step = doc["step"]
-    snapshot_checks.check_step(step, step * scene.dt if isinstance(step, int) else None, scene.dt)
+    exact = isinstance(step, int) and 0 <= step <= snapshot_checks.MAX_STEP  # else check_step refuses it
+    snapshot_checks.check_step(step, step * scene.dt if exact else None, scene.dt)
     info = snapshot.checked_info(doc["world"])
     parts = _parts(doc["parts"], scene, max_arbiters)
     if doc["checksum"] != checksum(step, info, hashlib.sha256(doc["scene"].encode()).hexdigest(), parts):

@@ -59,6 +59,8 @@ def test_a_state_no_longer_finite_is_not_written():
     (lambda raw, doc: msgpack.packb({**doc, "layout": "0" * 16}), "layout"),
     (lambda raw, doc: msgpack.packb({**doc, "step": doc["step"] + 1}), "checksum"),
     (lambda raw, doc: msgpack.packb({**doc, "step": -1}), "step"),
+    (lambda raw, doc: msgpack.packb({**doc, "step": 2 ** 63}), "step"),
+    (lambda raw, doc: msgpack.packb({**doc, "step": True}), "step"),
     (lambda raw, doc: msgpack.packb({**doc, "world": {"solver": 3}}), "world.solver"),
     (lambda raw, doc: resealed({**doc, "parts": {k: v for k, v in doc["parts"].items() if k != "joints"}}),
      "parts.joints"),
