@@ -15,12 +15,13 @@ RequestFailed with the server's status, code and field.
 
 Against `serve --shards N` the client learns the map (GET /v1/shards: each shard's address and
 the world-id prefixes it serves) and sends a world's own requests (get, step, snapshot, reset,
-delete) straight to its shard, the ingress out of the path: in `bench service --shards 2` that
-gave 1.3x the single process's requests/s with its p99, where the ingress's hop gave 0.83x and
-2.4x. Creating worlds, batches and listings go through the ingress, which spreads and splits
-them. A shard the client cannot reach (gone, or an address it cannot route to) or that no longer
-has the world sends it back to the ingress, which waits for a failed shard's worlds to come back;
-the map is learned again on the next request. `direct=False` always goes through the server.
+delete) straight to its shard, so the ingress's hop is off their path (docs/DESIGN.md, shards).
+Creating worlds, batches and listings go through the ingress, which spreads and splits them. A
+shard the client cannot reach (gone, or an address it cannot route to, tried for
+SHARD_CONNECT_S) or that no longer has the world sends the request back to the ingress, which
+waits for a failed shard's worlds to come back; the map is learned again on the next request.
+A shard cut off after the request went out is RequestFailed 503 `shard_failed`, as the ingress
+answers it. `direct=False` always goes through the server.
 """
 import base64
 
@@ -171,7 +172,8 @@ class Client:
         response = self.http.get("/v1/shards", headers={"accept": "application/json"})
         if response.status_code != 200:
             return {}
-        return {prefix: shard["url"] for shard in response.json().get("shards", []) for prefix in shard["prefixes"]}
+        return {prefix: shard["url"] for shard in response.json().get("shards", []) if shard.get("url")
+                for prefix in shard.get("prefixes", ())}
 
     def _call(self, method, url, body=None, packed=None, world_id=None):
         packed = self.packed if packed is None else packed
