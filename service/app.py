@@ -26,6 +26,9 @@ from service.world_store import WorldStore
 log = logging.getLogger("hybrid_impulse.service")
 
 
+HOT_PATHS = ("/v1/worlds/{world_id}/step", "/v1/batch/step")
+
+
 def create_app(settings=None, *, open_learner=learning.open_learner, shard_id=None, keeper=None):
     """The app. `open_learner(settings)` returns a `learning.Learner` (tests pass their own). A
     shard (service/shards/) names its worlds `<shard_id>-...` and keeps each in `keeper`."""
@@ -72,6 +75,9 @@ def create_app(settings=None, *, open_learner=learning.open_learner, shard_id=No
     # router (FastAPI's _IncludedRouter) matches every request twice over its routes.
     for module in (health, scenes, worlds, batch, learner, viewer):
         app.router.routes.extend(module.router.routes)
+    # The router tries its routes in order: the step routes, most of the traffic, first (13 routes
+    # tried before the single step was a tenth of a small step request's time).
+    app.router.routes.sort(key=lambda route: getattr(route, "path", None) not in HOT_PATHS)
     # Added last runs first: metrics see every request, 413s and refused hosts included.
     app.add_middleware(RequestGuardMiddleware, allowed_hosts=settings.allowed_hosts)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes, drain_bytes=settings.max_drain_bytes)

@@ -61,8 +61,14 @@ class ServiceState:
         return self.learner
 
 
-async def service_state(request: Request) -> ServiceState:
+def service_of(request: Request) -> ServiceState:
+    """The app's ServiceState, read straight from the request: the step routes do, since FastAPI's
+    solving of the `Service` dependency was a tenth of a small step request's time."""
     return request.app.state.service
+
+
+async def service_state(request: Request) -> ServiceState:
+    return service_of(request)
 
 
 # A route's parameter `svc: Service` receives the app's ServiceState.

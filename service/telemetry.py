@@ -50,6 +50,8 @@ class ServiceMetrics:
         self.jobs = metric(Gauge, "training_jobs", "training jobs since start, by state", ("state",))
         self._scrape = threading.Lock()  # two scrapes at once must not interleave their gauge updates
         self._children = {}  # (metric, labels) -> its child: `labels()` takes a lock and builds a key each call
+        self._step_children = {}  # solver -> [(stats key, its counter's child)]
+        self._deferred_children = {}  # solver -> {deferral reason: its counter's child}
 
     def _child(self, metric, *labels):
         """The metric's child for these labels (a bounded set, never cleared), looked up once."""
@@ -69,13 +71,25 @@ class ServiceMetrics:
         self._child(self.requests, method, route, str(status)).inc()
 
     def record_steps(self, solver, stats):
-        """Count one step request's totals (a StepStats-shaped mapping)."""
-        self._add(self.steps, stats["steps"], solver)
-        self._add(self.arbiters, stats["arbiters"], solver)
-        self._add(self.learned, stats["learned"], solver)
-        self._add(self.converged, stats.get("converged", 0), solver)
+        """Count one step request's totals (a StepStats-shaped mapping): every series of the
+        solver exists from its first request on (at 0), and only counts that are not 0 touch one."""
+        children = self._step_children.get(solver)
+        if children is None:
+            children = self._step_children[solver] = [
+                (key, self._child(metric, solver)) for key, metric in
+                (("steps", self.steps), ("arbiters", self.arbiters), ("learned", self.learned),
+                 ("converged", self.converged))]
+        for key, child in children:
+            count = stats.get(key, 0)
+            if count:
+                child.inc(count)
+        deferred = self._deferred_children.setdefault(solver, {})
         for reason, count in stats["deferral_reasons"].items():
-            self._add(self.deferred, count, solver, reason)
+            child = deferred.get(reason)
+            if child is None:
+                child = deferred[reason] = self._child(self.deferred, solver, reason)
+            if count:
+                child.inc(count)
         if stats.get("passes") is not None:
             self._add(self.passes, stats["passes"], solver)
             self._add(self.uncertified, stats.get("uncertified") or 0, solver)

@@ -18,7 +18,7 @@ from service.group_run import GroupRun
 from service.learning import FLUSH_STEPS
 from service.packing import MSGPACK_CONTENT, answer, wants_msgpack
 from service.schemas import ERROR_RESPONSES, BatchRequest, BatchStepped, ErrorResponse
-from service.state import Service
+from service.state import service_of
 from service.stepping import (INLINE_S, check_expected_step, check_steppable, flush, flush_dropped, group_slice,
                               parse_actions, runs_inline, stepped_body)
 from service.world_store import RequestWork, StepRun
@@ -38,7 +38,8 @@ def _failed(world_id, exc):
              responses={200: {"content": MSGPACK_CONTENT},
                         422: {"model": ErrorResponse, "description": "invalid request, or more items than the "
                                                                      "server's max_batch_items"}})
-async def batch_step(http: Request, svc: Service, request: BatchRequest):
+async def batch_step(http: Request, request: BatchRequest):
+    svc = service_of(http)  # a hot route: no dependency for FastAPI to solve (service/state.py)
     s = svc.settings
     items = request.items
     if len(items) > s.max_batch_items:

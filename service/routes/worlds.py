@@ -17,7 +17,7 @@ from service.packing import MSGPACK_CONTENT, answer, wants_msgpack
 from service.scene_source import scene_for_request
 from service.schemas import (ERROR_RESPONSES, CreateWorld, ErrorResponse, StepRequest, WorldDetail, WorldList,
                              WorldsCreated, WorldStepped)
-from service.state import Service
+from service.state import Service, service_of
 from service.stepping import (check_expected_step, check_steppable, flush, flush_dropped, parse_actions, slices,
                               stepped_body)
 from service.world_store import StepRun
@@ -162,7 +162,8 @@ async def get_snapshot(http: Request, svc: Service, world_id: str = WorldId):
                                                                     "at `expected_step` (`step_mismatch`)"},
                         422: {"model": ErrorResponse, "description": "invalid request or action "
                                                                      "(`invalid_action`: the world is untouched)"}})
-async def step(http: Request, svc: Service, world_id: str = WorldId, request: StepRequest | None = Body(None)):
+async def step(http: Request, world_id: str = WorldId, request: StepRequest | None = Body(None)):
+    svc = service_of(http)  # the hot route: no dependency for FastAPI to solve (service/state.py)
     request = request or StepRequest()
     s = svc.settings
     steps = request.steps
@@ -194,13 +195,14 @@ async def step(http: Request, svc: Service, world_id: str = WorldId, request: St
             raise
         finally:
             entry.touch()  # idle from the end of the request, not its start
+            stats = run.stats()
             if run.done:
-                svc.metrics.record_steps(entry.solver, run.stats())
+                svc.metrics.record_steps(entry.solver, stats)
                 svc.keep(entry)  # where it is now, as the answer (or the 503) says
         if svc.worlds.dropped:
             await flush_dropped(svc)
         packed = wants_msgpack(http)
-        out = stepped_body(entry, run, packed, contact_points(world) if request.include_contacts else None)
+        out = stepped_body(entry, run, packed, contact_points(world) if request.include_contacts else None, stats)
     # Serialised once, as FastAPI's own serialiser would (non-finite numbers as null), without
     # validating it against the response model first: tests hold its shape to the schema.
     return answer(out, packed)
