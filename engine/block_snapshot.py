@@ -37,7 +37,7 @@ def write(world, info):
         return None
     entries = {name: {"dtype": value.dtype.str, "shape": list(value.shape), "data": value.tobytes()}
                for name, value in parts.items()}
-    digest = checksum(world.step_count, info, snapshot.scene_digest(world.scene), parts)
+    digest = checksum(world.step_count, info, snapshot.scene_digest(world.scene), entries)
     return msgpack.packb({"format": FORMAT, "layout": snapshot.LAYOUT_HASH, "checksum": digest,
                           "step": world.step_count, "scene": snapshot.scene_text(world.scene), "world": dict(info),
                           "parts": entries}, use_bin_type=True)
@@ -61,8 +61,8 @@ def read(record, *, max_bodies, max_arbiters):
     exact = isinstance(step, int) and 0 <= step <= snapshot_checks.MAX_STEP  # else check_step refuses it
     snapshot_checks.check_step(step, step * scene.dt if exact else None, scene.dt)
     info = snapshot.checked_info(doc["world"])
-    parts = _parts(doc["parts"], scene, max_arbiters)
-    if doc["checksum"] != checksum(step, info, hashlib.sha256(doc["scene"].encode()).hexdigest(), parts):
+    parts = _parts(doc["parts"], scene, max_arbiters)  # each entry checked: its dtype, shape and size agree
+    if doc["checksum"] != checksum(step, info, hashlib.sha256(doc["scene"].encode()).hexdigest(), doc["parts"]):
         raise SnapshotError("checksum", "does not match the record's content: it was changed or cut short")
     arrays = {"bodies": parts.pop("bodies")}
     for prefix, store in STORES:
@@ -89,6 +89,8 @@ def _parts(entries, scene, max_arbiters):
     sleep = {f"sleep.{name}": np.dtype(dtype).str for name, dtype, _ in SLEEP_FIELDS} if scene.solver.sleep else {}
     out = {}
     for name, entry in entries.items():
+        if isinstance(entry, dict) and not isinstance(entry.get("data"), bytes):
+            raise SnapshotError(f"parts.{str(name)[:64]}.data", "must be bytes (a record is msgpack)")
         prefix, _, key = str(name).partition(".")
         if name in blocks:
             out[name] = snapshot.array_of_entry(entry, name, "<f8", blocks[name])
@@ -114,13 +116,13 @@ def _floats(parts):
             yield value
 
 
-def checksum(step, info, scene_digest, parts):
-    """SHA-256 over the record's content: its step, strings and scene, every part's name, dtype,
-    shape and bytes."""
+def checksum(step, info, scene_digest, entries):
+    """SHA-256 over the record's content: its step, strings and scene, every entry's name, dtype,
+    shape and bytes (as written: the bytes are hashed where they lie, not copied)."""
     h = hashlib.sha256(f"{FORMAT}|{snapshot.LAYOUT_HASH}|{step}|{scene_digest}|"
                        f"{json.dumps(info, sort_keys=True, separators=(',', ':'))}|".encode())
-    for name in sorted(parts):
-        value = parts[name]
-        h.update(f"{name}|{value.dtype.str}|{list(value.shape)}\0".encode())
-        h.update(value.tobytes())
+    for name in sorted(entries):
+        entry = entries[name]
+        h.update(f"{name}|{entry['dtype']}|{entry['shape']}\0".encode())
+        h.update(entry["data"])
     return h.hexdigest()

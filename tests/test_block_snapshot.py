@@ -25,9 +25,8 @@ def record():
 
 def resealed(doc):
     """The document packed again with a fresh checksum: a check behind the checksum must catch it."""
-    parts = {name: np.frombuffer(e["data"], np.dtype(e["dtype"])).reshape(e["shape"]) for name, e in doc["parts"].items()}
     digest = block_snapshot.checksum(doc["step"], doc["world"], hashlib.sha256(doc["scene"].encode()).hexdigest(),
-                                     parts)
+                                     doc["parts"])
     return msgpack.packb({**doc, "checksum": digest}, use_bin_type=True)
 
 
@@ -73,6 +72,8 @@ def test_a_state_no_longer_finite_is_not_written():
     (lambda raw, doc: resealed(arbiter_change(doc, "body1", -5)), "arbiters.body1[0]"),
     (lambda raw, doc: resealed({**doc, "parts": {**doc["parts"], "bodies": {
         **doc["parts"]["bodies"], "dtype": "<i8"}}}), "bodies.dtype"),
+    (lambda raw, doc: msgpack.packb({**doc, "parts": {**doc["parts"], "bodies": {
+        **doc["parts"]["bodies"], "data": "AAAA"}}}), "parts.bodies.data"),
 ])
 def test_a_bad_record_is_refused_naming_the_field(record, change, field):
     doc = msgpack.unpackb(record)
