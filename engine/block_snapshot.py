@@ -6,8 +6,7 @@ checked by the same checks on the way back, but packed as the world stores it: t
 (n, 6) rows, the arbiters' and the joints' flat stores (engine/arbiters.py, engine/joints.py),
 then the sleeping islands' and the carriers' arrays. A document writes some thirty named arrays,
 each with its own entry and checksum line, which cost about as much as a small world's whole
-request;
-this writes five or so, for a fifth of that (docs/notes/2026-12-25-past-one-process.md).
+request; this writes five or so, for a fifth of that (docs/notes/2026-12-25-past-one-process.md).
 
     record = write(world, {"solver": "analytic"})      # msgpack bytes, or None if not finite
     snap = read(record, max_bodies=2000, max_arbiters=10000)
