@@ -75,8 +75,8 @@ def create_app(settings=None, *, open_learner=learning.open_learner, shard_id=No
     # router (FastAPI's _IncludedRouter) matches every request twice over its routes.
     for module in (health, scenes, worlds, batch, learner, viewer):
         app.router.routes.extend(module.router.routes)
-    # The router tries its routes in order: the step routes, most of the traffic, first (13 routes
-    # tried before the single step was a tenth of a small step request's time).
+    # The router tries its routes in order: the step routes, most of the traffic, first (the 13
+    # routes it tried before the single step cost about 8 % of a small step request).
     app.router.routes.sort(key=lambda route: getattr(route, "path", None) not in HOT_PATHS)
     # Added last runs first: metrics see every request, 413s and refused hosts included.
     app.add_middleware(RequestGuardMiddleware, allowed_hosts=settings.allowed_hosts)
