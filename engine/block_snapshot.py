@@ -25,7 +25,7 @@ from engine.joints import JOINT_LAYOUT
 
 FORMAT = "hybrid-impulse-blocks/1"
 KEYS = ("format", "layout", "checksum", "step", "scene", "world", "parts")
-STORES = (("arbiters", LAYOUT), ("joints", JOINT_LAYOUT))
+STORES = {"arbiters": LAYOUT, "joints": JOINT_LAYOUT}  # the flat stores' parts and their layouts
 
 
 def write(world, info):
@@ -65,7 +65,7 @@ def read(record, *, max_bodies, max_arbiters):
     if doc["checksum"] != checksum(step, info, hashlib.sha256(doc["scene"].encode()).hexdigest(), doc["parts"]):
         raise SnapshotError("checksum", "does not match the record's content: it was changed or cut short")
     arrays = {"bodies": parts.pop("bodies")}
-    for prefix, store in STORES:
+    for prefix, store in STORES.items():
         flat = parts.pop(prefix)
         if flat.ndim != 1 or flat.shape[0] % store.width:
             raise SnapshotError(prefix, f"must be a flat store of rows of {store.width} numbers")
@@ -109,7 +109,7 @@ def _parts(entries, scene, max_arbiters):
 def _floats(parts):
     """The float numbers of a record's parts (a store's int block holds int64 bits, not floats)."""
     for name, value in parts.items():
-        store = dict(STORES).get(name)
+        store = STORES.get(name)
         if store is not None:
             yield store.split(value)[0]
         elif value.dtype.kind == "f":
