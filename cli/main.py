@@ -22,6 +22,7 @@ BENCHES = {
     "stability": ("bench.stability_table", "the hard-case suite with every method"),
     "service": ("bench.service_load", "concurrent HTTP clients stepping worlds"),
     "worlds": ("bench.worlds_batch", "a batch step against separate requests; a snapshot and its restore"),
+    "request-cost": ("bench.request_cost", "a step request inside the process against the trivial handler"),
     "speed-vs-error": ("bench.report", "the speed-against-error report"),
     "online": ("bench.online_loop", "the hybrid's deferral, buffer cost and retraining loop"),
     "graph-study": ("bench.graph_study", "a study: message passing over the contact graph at low K"),
